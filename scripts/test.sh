@@ -1,0 +1,22 @@
+#!/usr/bin/env bash
+# All tests: installs what is missing, then runs ctest (release and sanitizer builds) and pytest.
+set -uo pipefail
+R2DIFF_PRESETS="release sanitize" source "$(dirname "$0")/bootstrap.sh" || exit 1
+cd "$R2DIFF_ROOT"
+
+status=0
+for preset in release sanitize; do
+  echo "== ctest ($preset)"
+  ctest --preset "$preset" -j2 || status=1
+done
+
+echo "== pytest"
+python -m pytest "$@"
+rc=$?
+if ((rc == 5)); then
+  echo "pytest collected no tests: the Python suite is missing" >&2
+  status=1
+elif ((rc != 0)); then
+  status=1
+fi
+exit $status
