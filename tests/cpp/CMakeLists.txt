@@ -20,11 +20,21 @@ if(OpenCV_FOUND)
   target_link_libraries(r2diff_header_check PRIVATE ${OpenCV_LIBS})
 endif()
 
-add_executable(r2diff_tests test_version.cpp)
-target_link_libraries(r2diff_tests PRIVATE r2diff::r2diff GTest::gtest_main)
-target_compile_definitions(r2diff_tests PRIVATE R2DIFF_CMAKE_VERSION="${PROJECT_VERSION}")
-add_dependencies(r2diff_tests r2diff_header_check)
-gtest_discover_tests(r2diff_tests DISCOVERY_TIMEOUT 60)
+# One GoogleTest program per tests/cpp/test_<topic>.cpp, so a topic builds and runs on its own.
+# Golden vectors (reference outputs of the PyTorch model) are read from R2DIFF_GOLDEN_DIR.
+set(R2DIFF_GOLDEN_DIR "${PROJECT_BINARY_DIR}/golden" CACHE PATH "Golden vectors written by the Python reference")
+file(GLOB R2DIFF_TEST_SOURCES CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/test_*.cpp)
+foreach(source IN LISTS R2DIFF_TEST_SOURCES)
+  get_filename_component(topic ${source} NAME_WE)
+  add_executable(r2diff_${topic} ${source})
+  target_include_directories(r2diff_${topic} PRIVATE ${CMAKE_CURRENT_SOURCE_DIR})
+  target_link_libraries(r2diff_${topic} PRIVATE r2diff::r2diff GTest::gtest_main GTest::gmock)
+  target_compile_definitions(r2diff_${topic} PRIVATE
+    R2DIFF_CMAKE_VERSION="${PROJECT_VERSION}" R2DIFF_GOLDEN_DIR="${R2DIFF_GOLDEN_DIR}"
+    R2DIFF_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
+  add_dependencies(r2diff_${topic} r2diff_header_check)
+  gtest_discover_tests(r2diff_${topic} DISCOVERY_TIMEOUT 60)
+endforeach()
 
 # An outside project finds the installed package with find_package(r2diff CONFIG) and builds against it.
 add_test(NAME consumer_find_package
