@@ -11,6 +11,7 @@ from r2diff import __version__
 # One module per subcommand family, in the order of the data flow: data -> train -> export -> engine -> eval.
 SUBCOMMAND_MODULES = [
     "r2diff.doctor",
+    "r2diff.schedule",
 ]
 
 
