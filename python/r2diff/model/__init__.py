@@ -1,0 +1,1 @@
+"""PyTorch reference of the R2-Diff denoiser: config, network, training, prediction and export."""

@@ -1,0 +1,126 @@
+"""Architecture configuration of the R2-Diff denoiser, with the `paper` and `cpu` presets.
+
+The config is stored whole in every checkpoint and model file, so a model is rebuilt from its file alone.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+
+# Per-state layout of a motion (the dataset contract): [u, v, z, r6d(6), g].
+STATE_DIM = 10
+# Output head groups of the authors' model, each predicting a slice of the state, in state order.
+HEAD_GROUPS = (("uv", 0, 2), ("z", 2, 3), ("rotation", 3, 9), ("grasp_state", 9, 10))
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Every number that shapes the denoiser. See docs/architecture.md for the op sequence."""
+
+    preset: str
+    # Network input: a square image of `image_size` pixels with 4 channels (RGB in [0,1], depth in metres),
+    # obtained from the stored image by an integer box down-sampling (stored size = factor * image_size).
+    image_size: int
+    in_channels: int = 4
+    # U-Net encoder (ConvNeXt blocks) and decoder.
+    dims: tuple[int, ...] = (96, 192, 384, 768)
+    enc_depths: tuple[int, ...] = (3, 3, 9, 3)
+    dec_depths: tuple[int, ...] = (3, 3, 3)
+    drop_path_rate: float = 0.1
+    layer_scale_init: float = 1e-6
+    # Channels of the full-resolution feature map F; also the transformer width (the authors feed the
+    # sampled STE features into the transformer without a projection).
+    feature_dim: int = 128
+    # Transformer encoder (post-norm, GELU, no dropout).
+    num_layers: int = 8
+    num_heads: int = 4
+    ff_dim: int = 1024
+    # Motion length T (states per motion); set from the dataset.
+    motion_length: int = 101
+    state_dim: int = STATE_DIM
+    # Sinusoidal step embedding: frequencies exp(-i ln(step_max_period) / (half - 1)).
+    step_max_period: float = 5000.0
+    # Sinusoidal position encoding: frequencies exp(-2i ln(pos_max_period) / d).
+    pos_max_period: float = 10000.0
+    # Epsilons of the three norm kinds.
+    block_norm_eps: float = 1e-6  # LayerNorm over channels inside ConvNeXt blocks
+    group_norm_eps: float = 1e-5  # GroupNorm(1, C) of the down/up-sampling layers
+    transformer_norm_eps: float = 1e-5  # LayerNorm of the transformer layers
+    notes: str = ""
+
+    def __post_init__(self) -> None:
+        if len(self.dims) != len(self.enc_depths) or len(self.dec_depths) != len(self.dims) - 1:
+            raise ValueError(
+                f"config: {len(self.dims)} dims need {len(self.dims)} encoder depths and {len(self.dims) - 1} "
+                f"decoder depths, got {len(self.enc_depths)} and {len(self.dec_depths)}"
+            )
+        reduction = 4 * 2 ** (len(self.dims) - 1)
+        if self.image_size % reduction:
+            raise ValueError(f"config: image_size {self.image_size} must be a multiple of {reduction} (the encoder's total stride)")
+        if self.feature_dim % self.num_heads or self.feature_dim % 4:
+            raise ValueError(f"config: feature_dim {self.feature_dim} must be divisible by num_heads {self.num_heads} and by 4")
+        if any(d % 2 for d in self.dims[1:]):
+            raise ValueError(f"config: dims {self.dims} must be even (the decoder halves them)")
+        if self.motion_length < 2:
+            raise ValueError(f"config: motion_length must be at least 2, got {self.motion_length}")
+
+    @property
+    def head_hidden(self) -> int:
+        return self.feature_dim // 2
+
+    def replace(self, **changes) -> "ModelConfig":
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict:
+        out = {}
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            out[f.name] = list(value) if isinstance(value, tuple) else value
+        return out
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), sort_keys=True)
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "ModelConfig":
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ValueError(f"config: unknown keys {unknown}")
+        values = {k: (tuple(v) if isinstance(v, list) else v) for k, v in data.items()}
+        return cls(**values)
+
+    @classmethod
+    def from_json(cls, text: str) -> "ModelConfig":
+        return cls.from_dict(json.loads(text))
+
+
+PRESETS = {
+    # The authors' Denoising_Diffusion with their RLBench defaults: ConvNeXt-T encoder at 256 px, decoder
+    # depths 3/3/3, 128-d features, 8 post-norm layers of 4 heads, ff 1024, 101 states.
+    "paper": ModelConfig(preset="paper", image_size=256),
+    # Same family, sized for a 2-core CPU: 64 px input, a four-stage encoder of 16/32/64/128 channels with
+    # one block per stage, a 64-d feature map and transformer of 3 layers.
+    "cpu": ModelConfig(
+        preset="cpu",
+        image_size=64,
+        dims=(16, 32, 64, 128),
+        enc_depths=(1, 1, 1, 1),
+        dec_depths=(1, 1, 1),
+        drop_path_rate=0.0,
+        feature_dim=64,
+        num_layers=3,
+        num_heads=4,
+        ff_dim=256,
+        notes="cpu preset: 64 px input (box down-sampled), dims 16/32/64/128, depths 1/1/1/1 and 1/1/1, "
+        "feature_dim 64, 3 transformer layers, ff 256, no drop-path",
+    ),
+}
+
+
+def preset(name: str, **overrides) -> ModelConfig:
+    if name not in PRESETS:
+        raise ValueError(f"unknown preset {name!r}; choose one of {sorted(PRESETS)}")
+    return PRESETS[name].replace(**overrides)

@@ -1,0 +1,165 @@
+"""The R2-Diff denoiser: epsilon = x_n + Head(Transformer([motion tokens, step token, image tokens])).
+
+`encode` runs the U-Net once per image; `predict_noise` samples the STE features along the current (noisy)
+motion and runs the transformer, once per denoising step. docs/architecture.md is the op-by-op spec.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+from r2diff.model.config import HEAD_GROUPS, ModelConfig
+from r2diff.model.encoder import Decoder, Encoder
+from r2diff.model.ste import sample_features
+
+
+def step_embedding(steps: torch.Tensor, dim: int, max_period: float) -> torch.Tensor:
+    """[sin(n w_i), cos(n w_i)] for i < dim/2, w_i = exp(-i ln(max_period) / (dim/2 - 1)); float64 math, float32 out."""
+    half = dim // 2
+    freqs = torch.exp(torch.arange(half, dtype=torch.float64) * (-math.log(max_period) / (half - 1)))
+    args = steps.to(torch.float64)[:, None] * freqs[None, :]
+    return torch.cat([torch.sin(args), torch.cos(args)], dim=-1).to(torch.float32)
+
+
+def position_encoding(length: int, dim: int, max_period: float) -> torch.Tensor:
+    """pe[p, 2i] = sin(p w_i), pe[p, 2i+1] = cos(p w_i), w_i = exp(-2i ln(max_period) / dim); float64 math, float32 out."""
+    pos = torch.arange(length, dtype=torch.float64)[:, None]
+    freqs = torch.exp(torch.arange(0, dim, 2, dtype=torch.float64) * (-math.log(max_period) / dim))
+    pe = torch.zeros(length, dim, dtype=torch.float64)
+    pe[:, 0::2] = torch.sin(pos * freqs)
+    pe[:, 1::2] = torch.cos(pos * freqs)
+    return pe.to(torch.float32)
+
+
+def _mlp(in_dim: int, dim: int) -> nn.Sequential:
+    return nn.Sequential(nn.Linear(in_dim, dim), nn.GELU(), nn.Linear(dim, 2 * dim), nn.GELU(), nn.Linear(2 * dim, dim))
+
+
+class SelfAttention(nn.Module):
+    """Multi-head softmax attention with nn.MultiheadAttention's parameter layout (packed q, k, v projection)."""
+
+    def __init__(self, dim: int, heads: int) -> None:
+        super().__init__()
+        self.heads = heads
+        self.in_proj_weight = nn.Parameter(torch.empty(3 * dim, dim))
+        self.in_proj_bias = nn.Parameter(torch.zeros(3 * dim))
+        self.out_proj = nn.Linear(dim, dim)
+        nn.init.xavier_uniform_(self.in_proj_weight)
+        nn.init.zeros_(self.out_proj.bias)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        b, length, dim = x.shape
+        head_dim = dim // self.heads
+        qkv = torch.nn.functional.linear(x, self.in_proj_weight, self.in_proj_bias)
+        q, k, v = (t.reshape(b, length, self.heads, head_dim).transpose(1, 2) for t in qkv.split(dim, dim=-1))
+        scores = (q / math.sqrt(head_dim)) @ k.transpose(-2, -1)  # (B, h, L, L)
+        out = torch.softmax(scores, dim=-1) @ v
+        return self.out_proj(out.transpose(1, 2).reshape(b, length, dim))
+
+
+class TransformerLayer(nn.Module):
+    """Post-norm encoder layer, nn.TransformerEncoderLayer(norm_first=False, activation="gelu", dropout=0) math."""
+
+    def __init__(self, dim: int, heads: int, ff_dim: int, eps: float) -> None:
+        super().__init__()
+        self.self_attn = SelfAttention(dim, heads)
+        self.linear1 = nn.Linear(dim, ff_dim)
+        self.linear2 = nn.Linear(ff_dim, dim)
+        self.norm1 = nn.LayerNorm(dim, eps=eps)
+        self.norm2 = nn.LayerNorm(dim, eps=eps)
+        self.act = nn.GELU(approximate="none")
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = self.norm1(x + self.self_attn(x))
+        return self.norm2(x + self.linear2(self.act(self.linear1(x))))
+
+
+class HeadLinear(nn.Module):
+    """Linear followed by a PReLU with one learnt slope (the authors' LinearBlock default)."""
+
+    def __init__(self, in_dim: int, out_dim: int) -> None:
+        super().__init__()
+        self.linear = nn.Linear(in_dim, out_dim)
+        self.act = nn.PReLU(num_parameters=1, init=0.25)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.act(self.linear(x))
+
+
+def _head(dim: int, hidden: int, out_dim: int) -> nn.Sequential:
+    return nn.Sequential(HeadLinear(dim, hidden), nn.GELU(), HeadLinear(hidden, hidden), nn.GELU(), HeadLinear(hidden, out_dim))
+
+
+class Predictor(nn.Module):
+    """Tokens -> transformer -> per-group heads; the noise is predicted as a residual of the noisy motion."""
+
+    def __init__(self, cfg: ModelConfig) -> None:
+        super().__init__()
+        d = cfg.feature_dim
+        self.cfg = cfg
+        self.motion_embed = _mlp(cfg.state_dim, d)
+        self.step_embed = _mlp(d, d)
+        self.layers = nn.ModuleList(
+            TransformerLayer(d, cfg.num_heads, cfg.ff_dim, cfg.transformer_norm_eps) for _ in range(cfg.num_layers)
+        )
+        self.heads = nn.ModuleDict({name: _head(d, cfg.head_hidden, stop - start) for name, start, stop in HEAD_GROUPS})
+        self.register_buffer("pos_enc", position_encoding(cfg.motion_length + 1, d, cfg.pos_max_period), persistent=False)
+
+    def forward(self, image_tokens: torch.Tensor, motion: torch.Tensor, steps: torch.Tensor) -> torch.Tensor:
+        t = motion.shape[1]
+        pe = self.pos_enc
+        motion_tokens = self.motion_embed(motion) + pe[:t]
+        step_token = self.step_embed(step_embedding(steps, self.cfg.feature_dim, self.cfg.step_max_period).to(motion.device))
+        step_token = (step_token + pe[t])[:, None, :]
+        image_tokens = image_tokens + pe[:t]
+        x = torch.cat([motion_tokens, step_token, image_tokens], dim=1)  # (B, 2T + 1, d)
+        for layer in self.layers:
+            x = layer(x)
+        out = x[:, :t]
+        residual = torch.cat([self.heads[name](out) for name, _, _ in HEAD_GROUPS], dim=-1)
+        return motion + residual
+
+
+class Denoiser(nn.Module):
+    """The whole network: image (B, 4, S, S) and noisy normalised motion (B, T, 10) at step n -> epsilon (B, T, 10)."""
+
+    def __init__(self, cfg: ModelConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.enc = Encoder(cfg)
+        self.dec = Decoder(cfg)
+        self.predictor = Predictor(cfg)
+        # Normalised (u, v) -> grid_sample coordinates (see ste.grid_transform); identity until set from data.
+        self.register_buffer("grid_scale", torch.ones(2))
+        self.register_buffer("grid_offset", torch.zeros(2))
+
+    def set_grid_transform(self, scale, offset) -> None:
+        self.grid_scale.copy_(torch.as_tensor(scale, dtype=torch.float32))
+        self.grid_offset.copy_(torch.as_tensor(offset, dtype=torch.float32))
+
+    def encode(self, image: torch.Tensor) -> torch.Tensor:
+        """Feature map F (B, feature_dim, S, S) of an image batch (B, 4, S, S)."""
+        expected = (self.cfg.in_channels, self.cfg.image_size, self.cfg.image_size)
+        if image.dim() != 4 or tuple(image.shape[1:]) != expected:
+            raise ValueError(f"Denoiser.encode: expected images (B, {expected[0]}, {expected[1]}, {expected[2]}), got {tuple(image.shape)}")
+        return self.dec(self.enc(image))
+
+    def ste(self, feature_map: torch.Tensor, motion: torch.Tensor) -> torch.Tensor:
+        """STE features (B, T, C) of F along the (u, v) of a normalised motion (B, T, 10)."""
+        grid = motion[..., 0:2] * self.grid_scale + self.grid_offset
+        return sample_features(feature_map, grid)
+
+    def predict_noise(self, feature_map: torch.Tensor, motion: torch.Tensor, steps: torch.Tensor) -> torch.Tensor:
+        if motion.dim() != 3 or motion.shape[1:] != (self.cfg.motion_length, self.cfg.state_dim):
+            raise ValueError(
+                f"Denoiser: expected motions (B, {self.cfg.motion_length}, {self.cfg.state_dim}), got {tuple(motion.shape)}"
+            )
+        if steps.shape != (motion.shape[0],):
+            raise ValueError(f"Denoiser: expected one step per motion ({motion.shape[0]},), got {tuple(steps.shape)}")
+        return self.predictor(self.ste(feature_map, motion), motion, steps)
+
+    def forward(self, image: torch.Tensor, motion: torch.Tensor, steps: torch.Tensor) -> torch.Tensor:
+        return self.predict_noise(self.encode(image), motion, steps)
