@@ -2,7 +2,7 @@ find_package(GTest REQUIRED)
 include(GoogleTest)
 
 # Every public header must compile on its own: one translation unit per header.
-file(GLOB R2DIFF_PUBLIC_HEADERS RELATIVE ${PROJECT_SOURCE_DIR}/include CONFIGURE_DEPENDS
+file(GLOB_RECURSE R2DIFF_PUBLIC_HEADERS RELATIVE ${PROJECT_SOURCE_DIR}/include CONFIGURE_DEPENDS
      ${PROJECT_SOURCE_DIR}/include/r2diff/*.hpp)
 if(NOT OpenCV_FOUND)
   list(REMOVE_ITEM R2DIFF_PUBLIC_HEADERS r2diff/opencv.hpp)
@@ -23,6 +23,12 @@ endif()
 # One GoogleTest program per tests/cpp/test_<topic>.cpp, so a topic builds and runs on its own.
 # Golden vectors (reference outputs of the PyTorch model) are read from R2DIFF_GOLDEN_DIR.
 set(R2DIFF_GOLDEN_DIR "${PROJECT_BINARY_DIR}/golden" CACHE PATH "Golden vectors written by the Python reference")
+# ctest writes the golden vectors first (a fixture), with the Python that has the reference installed.
+find_program(R2DIFF_PYTHON NAMES python PATHS ${PROJECT_SOURCE_DIR}/.venv/bin NO_DEFAULT_PATH)
+find_program(R2DIFF_PYTHON NAMES python3 python REQUIRED)
+add_test(NAME golden_ops COMMAND ${R2DIFF_PYTHON} ${PROJECT_SOURCE_DIR}/tests/golden/make_op_goldens.py ${R2DIFF_GOLDEN_DIR})
+set_tests_properties(golden_ops PROPERTIES FIXTURES_SETUP golden TIMEOUT 300)
+
 file(GLOB R2DIFF_TEST_SOURCES CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/test_*.cpp)
 foreach(source IN LISTS R2DIFF_TEST_SOURCES)
   get_filename_component(topic ${source} NAME_WE)
@@ -33,7 +39,7 @@ foreach(source IN LISTS R2DIFF_TEST_SOURCES)
     R2DIFF_CMAKE_VERSION="${PROJECT_VERSION}" R2DIFF_GOLDEN_DIR="${R2DIFF_GOLDEN_DIR}"
     R2DIFF_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
   add_dependencies(r2diff_${topic} r2diff_header_check)
-  gtest_discover_tests(r2diff_${topic} DISCOVERY_TIMEOUT 60)
+  gtest_discover_tests(r2diff_${topic} DISCOVERY_TIMEOUT 60 PROPERTIES FIXTURES_REQUIRED golden)
 endforeach()
 
 # An outside project finds the installed package with find_package(r2diff CONFIG) and builds against it.

@@ -1,0 +1,38 @@
+// Element-wise activations, in place. GELU is the exact erf form, PyTorch's default.
+#pragma once
+
+#include <algorithm>
+#include <cmath>
+
+#include "r2diff/tensor.hpp"
+
+namespace r2diff::ops {
+
+template <typename T>
+void gelu(T* x, Index n) {
+  const T inv_sqrt2 = T(0.70710678118654752440);
+  for (Index i = 0; i < n; ++i) x[i] = T(0.5) * x[i] * (T(1) + std::erf(x[i] * inv_sqrt2));
+}
+
+template <typename T>
+void silu(T* x, Index n) {
+  for (Index i = 0; i < n; ++i) x[i] = x[i] / (T(1) + std::exp(-x[i]));
+}
+
+template <typename T>
+void relu(T* x, Index n) {
+  for (Index i = 0; i < n; ++i) x[i] = std::max(x[i], T(0));
+}
+
+enum class Activation { kGelu, kSilu, kRelu };
+
+template <typename T>
+void apply(Activation activation, T* x, Index n) {
+  switch (activation) {
+    case Activation::kGelu: gelu(x, n); break;
+    case Activation::kSilu: silu(x, n); break;
+    case Activation::kRelu: relu(x, n); break;
+  }
+}
+
+}  // namespace r2diff::ops

@@ -1,0 +1,120 @@
+// 2-D convolution on channels-last maps with zero padding: dense (groups = 1) by im2col + GEMM, and
+// depthwise (groups = channels) by a direct loop whose inner run is the contiguous channel vector.
+#pragma once
+
+#include <algorithm>
+#include <string>
+
+#include "r2diff/error.hpp"
+#include "r2diff/ops/gemm.hpp"
+#include "r2diff/ops/parameters.hpp"
+
+namespace r2diff::ops {
+
+struct Conv2dShape {
+  Index in_channels = 0;
+  Index out_channels = 0;
+  Index kernel = 1;
+  Index stride = 1;
+  Index padding = 0;
+  Index groups = 1;
+
+  Index out_size(Index in) const { return (in + 2 * padding - kernel) / stride + 1; }
+  bool depthwise() const { return groups > 1; }
+};
+
+template <typename T>
+struct Conv2d {
+  Conv2dShape shape;
+  // Dense: out x (kernel * kernel * in), columns ordered (ky, kx, ci) like the im2col rows.
+  // Depthwise: (kernel * kernel) x channels, so the channel run is contiguous.
+  Buffer<T> weight;
+  Buffer<T> bias;
+
+  static Conv2d load(const SafetensorsFile& file, const std::string& prefix, const Conv2dShape& shape,
+                     bool with_bias = true) {
+    const Index k = shape.kernel;
+    if (shape.groups != 1 && !(shape.groups == shape.in_channels && shape.groups == shape.out_channels))
+      throw Error(prefix + ": only dense (groups = 1) and depthwise convolutions are supported");
+    Conv2d conv;
+    conv.shape = shape;
+    const Index cin_per_group = shape.in_channels / shape.groups;
+    const auto torch_weight =
+        file.read<T>(join(prefix, "weight"), {shape.out_channels, cin_per_group, k, k});  // (out, in/g, ky, kx)
+    conv.weight.resize(torch_weight.size());
+    for (Index o = 0; o < shape.out_channels; ++o)
+      for (Index c = 0; c < cin_per_group; ++c)
+        for (Index ky = 0; ky < k; ++ky)
+          for (Index kx = 0; kx < k; ++kx) {
+            const T w = torch_weight[static_cast<std::size_t>(((o * cin_per_group + c) * k + ky) * k + kx)];
+            const Index dst = shape.depthwise() ? (ky * k + kx) * shape.out_channels + o
+                                                : o * (k * k * cin_per_group) + (ky * k + kx) * cin_per_group + c;
+            conv.weight[static_cast<std::size_t>(dst)] = w;
+          }
+    if (with_bias) conv.bias = load_parameter<T>(file, join(prefix, "bias"), {shape.out_channels});
+    return conv;
+  }
+
+  // Scratch the dense path needs for an h x w input (the im2col matrix); zero for depthwise.
+  Index workspace_size(Index h, Index w) const {
+    if (shape.depthwise()) return 0;
+    return shape.out_size(h) * shape.out_size(w) * shape.kernel * shape.kernel * shape.in_channels;
+  }
+
+  // x: h x w x in, y: out_h x out_w x out (must not alias x).
+  void operator()(const T* x, Index h, Index w, T* y, T* workspace) const {
+    if (shape.depthwise())
+      depthwise(x, h, w, y);
+    else
+      dense(x, h, w, y, workspace);
+  }
+
+ private:
+  void dense(const T* x, Index h, Index w, T* y, T* cols) const {
+    const Index k = shape.kernel, cin = shape.in_channels;
+    const Index oh = shape.out_size(h), ow = shape.out_size(w);
+    const Index row_len = k * k * cin;
+    for (Index oy = 0; oy < oh; ++oy)
+      for (Index ox = 0; ox < ow; ++ox) {
+        T* row = cols + (oy * ow + ox) * row_len;
+        for (Index ky = 0; ky < k; ++ky) {
+          const Index iy = oy * shape.stride - shape.padding + ky;
+          for (Index kx = 0; kx < k; ++kx) {
+            const Index ix = ox * shape.stride - shape.padding + kx;
+            T* dst = row + (ky * k + kx) * cin;
+            if (iy < 0 || iy >= h || ix < 0 || ix >= w)
+              std::fill(dst, dst + cin, T(0));
+            else
+              std::copy(x + (iy * w + ix) * cin, x + (iy * w + ix + 1) * cin, dst);
+          }
+        }
+      }
+    matmul_nt(cols, weight.data(), bias.empty() ? nullptr : bias.data(), y, oh * ow, shape.out_channels, row_len);
+  }
+
+  void depthwise(const T* x, Index h, Index w, T* y) const {
+    const Index k = shape.kernel, c = shape.out_channels;
+    const Index oh = shape.out_size(h), ow = shape.out_size(w);
+    for (Index oy = 0; oy < oh; ++oy)
+      for (Index ox = 0; ox < ow; ++ox) {
+        T* out = y + (oy * ow + ox) * c;
+        if (bias.empty())
+          std::fill(out, out + c, T(0));
+        else
+          std::copy(bias.begin(), bias.end(), out);
+        for (Index ky = 0; ky < k; ++ky) {
+          const Index iy = oy * shape.stride - shape.padding + ky;
+          if (iy < 0 || iy >= h) continue;
+          for (Index kx = 0; kx < k; ++kx) {
+            const Index ix = ox * shape.stride - shape.padding + kx;
+            if (ix < 0 || ix >= w) continue;
+            const T* in = x + (iy * w + ix) * c;
+            const T* wk = weight.data() + (ky * k + kx) * c;
+            for (Index i = 0; i < c; ++i) out[i] += in[i] * wk[i];
+          }
+        }
+      }
+  }
+};
+
+}  // namespace r2diff::ops

@@ -1,0 +1,144 @@
+// Each engine op against PyTorch (float64 reference, tests/golden/make_op_goldens.py), in float and double.
+#include <gtest/gtest.h>
+
+#include "golden.hpp"
+#include "r2diff/ops/activation.hpp"
+#include "r2diff/ops/attention.hpp"
+#include "r2diff/ops/conv2d.hpp"
+#include "r2diff/ops/conv_transpose2d.hpp"
+#include "r2diff/ops/grid_sample.hpp"
+#include "r2diff/ops/layer_norm.hpp"
+#include "r2diff/ops/linear.hpp"
+#include "r2diff/ops/softmax.hpp"
+#include "r2diff/ops/transformer_encoder_layer.hpp"
+
+namespace r2diff {
+namespace {
+
+using testing::case_params;
+using testing::expect_close;
+
+const SafetensorsFile& ops_file() { return testing::golden_file("ops.safetensors"); }
+
+template <typename T>
+class OpsParity : public ::testing::Test {
+ protected:
+  std::vector<T> input(const std::string& name) { return ops_file().read<T>(name); }
+  std::vector<double> expected(const std::string& name) { return ops_file().read<double>(name + ".expected"); }
+};
+
+using Scalars = ::testing::Types<float, double>;
+TYPED_TEST_SUITE(OpsParity, Scalars);
+
+TYPED_TEST(OpsParity, Linear) {
+  using T = TypeParam;
+  const auto layer = ops::Linear<T>::load(ops_file(), "linear.params", 13, 5);
+  const auto x = this->input("linear.x");
+  std::vector<T> y(7 * 5);
+  layer(x.data(), 7, y.data());
+  expect_close("linear", y, this->expected("linear"));
+}
+
+TYPED_TEST(OpsParity, Conv2d) {
+  using T = TypeParam;
+  for (const std::string name : {"conv_dense", "conv_patchify", "conv_depthwise"}) {
+    const auto p = case_params(ops_file(), name);
+    ops::Conv2dShape shape{p["in_channels"], p["out_channels"], p["kernel"], p["stride"], p["padding"], p["groups"]};
+    const auto conv = ops::Conv2d<T>::load(ops_file(), name + ".params", shape);
+    const Index h = p["h"], w = p["w"];
+    const auto x = this->input(name + ".x");
+    std::vector<T> y(static_cast<std::size_t>(shape.out_size(h) * shape.out_size(w) * shape.out_channels));
+    std::vector<T> scratch(static_cast<std::size_t>(conv.workspace_size(h, w)));
+    conv(x.data(), h, w, y.data(), scratch.data());
+    expect_close(name, y, this->expected(name));
+  }
+}
+
+TYPED_TEST(OpsParity, ConvTranspose2d) {
+  using T = TypeParam;
+  for (const std::string name : {"conv_transpose_k2s2", "conv_transpose_k3s2p1"}) {
+    const auto p = case_params(ops_file(), name);
+    ops::ConvTranspose2dShape shape{p["in_channels"], p["out_channels"], p["kernel"],
+                                    p["stride"],      p["padding"],      p["output_padding"]};
+    const auto conv = ops::ConvTranspose2d<T>::load(ops_file(), name + ".params", shape);
+    const Index h = p["h"], w = p["w"];
+    const auto x = this->input(name + ".x");
+    std::vector<T> y(static_cast<std::size_t>(shape.out_size(h) * shape.out_size(w) * shape.out_channels));
+    std::vector<T> scratch(static_cast<std::size_t>(conv.workspace_size(h, w)));
+    conv(x.data(), h, w, y.data(), scratch.data());
+    expect_close(name, y, this->expected(name));
+  }
+}
+
+TYPED_TEST(OpsParity, LayerNorm) {
+  using T = TypeParam;
+  const auto norm = ops::LayerNorm<T>::load(ops_file(), "layer_norm.params", 16, 1e-6);
+  auto x = this->input("layer_norm.x");
+  norm(x.data(), 9, x.data());  // in place, as the transformer uses it
+  expect_close("layer_norm", x, this->expected("layer_norm"));
+}
+
+TYPED_TEST(OpsParity, Activations) {
+  using T = TypeParam;
+  const std::pair<const char*, ops::Activation> cases[] = {
+      {"gelu", ops::Activation::kGelu}, {"silu", ops::Activation::kSilu}, {"relu", ops::Activation::kRelu}};
+  for (const auto& [name, activation] : cases) {
+    auto x = this->input(std::string(name) + ".x");
+    ops::apply(activation, x.data(), static_cast<Index>(x.size()));
+    expect_close(name, x, this->expected(name));
+  }
+}
+
+TYPED_TEST(OpsParity, Softmax) {
+  using T = TypeParam;
+  auto x = this->input("softmax.x");
+  ops::softmax_rows(x.data(), 5, 17);
+  expect_close("softmax", x, this->expected("softmax"));
+}
+
+TYPED_TEST(OpsParity, SelfAttention) {
+  using T = TypeParam;
+  const auto attention = ops::SelfAttention<T>::load(ops_file(), "attention.params", 16, 4);
+  const auto x = this->input("attention.x");
+  std::vector<T> y(x.size());
+  std::vector<T> scratch(static_cast<std::size_t>(attention.workspace_size(2, 7)));
+  attention(x.data(), 2, 7, y.data(), scratch.data());
+  expect_close("attention", y, this->expected("attention"));
+}
+
+TYPED_TEST(OpsParity, TransformerEncoderLayer) {
+  using T = TypeParam;
+  for (const std::string name : {"encoder_post_norm", "encoder_pre_norm"}) {
+    const auto p = case_params(ops_file(), name);
+    ops::TransformerLayerShape shape;
+    shape.dim = p["dim"];
+    shape.heads = p["heads"];
+    shape.feedforward = p["feedforward"];
+    shape.norm_first = p["norm_first"];
+    shape.activation = p["activation"] == "gelu" ? ops::Activation::kGelu : ops::Activation::kRelu;
+    const auto layer = ops::TransformerEncoderLayer<T>::load(ops_file(), name + ".params", shape);
+    const Index batch = p["batch"], length = p["length"];
+    auto x = this->input(name + ".x");
+    std::vector<T> scratch(static_cast<std::size_t>(layer.workspace_size(batch, length)));
+    layer(x.data(), batch, length, scratch.data());
+    expect_close(name, x, this->expected(name));
+  }
+}
+
+TYPED_TEST(OpsParity, GridSample) {
+  using T = TypeParam;
+  for (const std::string name : {"grid_sample_zeros", "grid_sample_border"}) {
+    const auto p = case_params(ops_file(), name);
+    const Index h = p["h"], w = p["w"], c = p["c"], points = p["points"];
+    const auto padding = p["padding"] == "zeros" ? ops::Padding::kZeros : ops::Padding::kBorder;
+    const auto map = this->input(name + ".map");
+    const auto grid = this->input(name + ".grid");
+    std::vector<T> y(static_cast<std::size_t>(points * c));
+    for (Index i = 0; i < points; ++i)
+      ops::grid_sample_point(map.data(), h, w, c, grid[2 * i], grid[2 * i + 1], padding, y.data() + i * c);
+    expect_close(name, y, this->expected(name));
+  }
+}
+
+}  // namespace
+}  // namespace r2diff
