@@ -2,3 +2,9 @@
 #pragma once
 
 #include "r2diff/version.hpp"
+#include "r2diff/error.hpp"
+#include "r2diff/status.hpp"
+#include "r2diff/camera.hpp"
+#include "r2diff/rotation.hpp"
+#include "r2diff/schedule.hpp"
+#include "r2diff/model.hpp"

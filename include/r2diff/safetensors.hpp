@@ -4,10 +4,12 @@
 #pragma once
 
 #include <algorithm>
+#include <cmath>
 #include <cstddef>
 #include <cstdint>
 #include <cstring>
 #include <map>
+#include <set>
 #include <nlohmann/json.hpp>
 #include <string>
 #include <vector>
@@ -96,6 +98,9 @@ class SafetensorsFile {
     return it->second;
   }
 
+  // Whether read() was called for the tensor: lets a loader find tensors its architecture never asked for.
+  bool was_read(const std::string& name) const { return read_.count(name) != 0; }
+
   const std::string& metadata_value(const std::string& key) const {
     const auto it = metadata_.find(key);
     if (it == metadata_.end()) throw Error(path_ + ": missing metadata field '" + key + "'");
@@ -115,8 +120,15 @@ class SafetensorsFile {
   template <typename Scalar>
   std::vector<Scalar> read(const std::string& name) const {
     const TensorEntry& entry = tensor(name);
+    read_.insert(name);
     std::vector<Scalar> out(static_cast<std::size_t>(entry.numel()));
-    for (std::size_t i = 0; i < out.size(); ++i) out[i] = static_cast<Scalar>(element(entry, i));
+    for (std::size_t i = 0; i < out.size(); ++i) {
+      const double value = element(entry, i);
+      // A NaN or inf anywhere in a model poisons every prediction: refuse it at load, by name.
+      if (!std::isfinite(value))
+        throw Error(path_ + ": tensor '" + name + "' holds a non-finite value at element " + std::to_string(i));
+      out[i] = static_cast<Scalar>(value);
+    }
     return out;
   }
 
@@ -264,6 +276,7 @@ class SafetensorsFile {
   MappedFile file_;
   std::map<std::string, TensorEntry> tensors_;
   std::map<std::string, std::string> metadata_;
+  mutable std::set<std::string> read_;
 };
 
 }  // namespace r2diff

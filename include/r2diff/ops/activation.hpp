@@ -24,6 +24,12 @@ void relu(T* x, Index n) {
   for (Index i = 0; i < n; ++i) x[i] = std::max(x[i], T(0));
 }
 
+// PReLU with one learned slope for all channels (PyTorch's default num_parameters = 1).
+template <typename T>
+void prelu(T* x, Index n, T slope) {
+  for (Index i = 0; i < n; ++i) x[i] = x[i] >= T(0) ? x[i] : slope * x[i];
+}
+
 enum class Activation { kGelu, kSilu, kRelu };
 
 template <typename T>

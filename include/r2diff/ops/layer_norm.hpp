@@ -4,13 +4,19 @@
 
 #include <cmath>
 #include <string>
+#include <type_traits>
 
 #include "r2diff/ops/parameters.hpp"
 
 namespace r2diff::ops {
 
+// Statistics of float maps are summed in double: large maps (GroupNorm over H*W*C) lose digits otherwise.
+template <typename T>
+using Accumulator = std::conditional_t<(sizeof(T) < sizeof(double)), double, T>;
+
 template <typename T>
 struct LayerNorm {
+  using Accumulator = ops::Accumulator<T>;
   Index channels = 0;
   T eps = T(1e-5);
   Buffer<T> weight;
@@ -31,14 +37,15 @@ struct LayerNorm {
     for (Index r = 0; r < rows; ++r) {
       const T* xr = x + r * c;
       T* yr = y + r * c;
-      T mean = 0;
+      Accumulator mean = 0;
       for (Index i = 0; i < c; ++i) mean += xr[i];
-      mean /= T(c);
-      T var = 0;
+      mean /= Accumulator(c);
+      Accumulator var = 0;
       for (Index i = 0; i < c; ++i) var += (xr[i] - mean) * (xr[i] - mean);
-      var /= T(c);
-      const T inv = T(1) / std::sqrt(var + eps);
-      for (Index i = 0; i < c; ++i) yr[i] = (xr[i] - mean) * inv * weight[i] + bias[i];
+      var /= Accumulator(c);
+      const T m = static_cast<T>(mean);
+      const T inv = static_cast<T>(1 / std::sqrt(var + eps));
+      for (Index i = 0; i < c; ++i) yr[i] = (xr[i] - m) * inv * weight[i] + bias[i];
     }
   }
 };

@@ -1,0 +1,157 @@
+// The noise predictor epsilon(F, x_n, n) of docs/architecture.md: motion tokens, one step token and STE
+// image tokens with sinusoidal positions, a post-norm transformer encoder, and per-group residual heads.
+// Buffers are sized at load for up to `max_batch` motions refined together; calls do not allocate.
+#pragma once
+
+#include <algorithm>
+#include <array>
+#include <string>
+#include <vector>
+
+#include "r2diff/model_config.hpp"
+#include "r2diff/ops/sinusoidal.hpp"
+#include "r2diff/ops/transformer_encoder_layer.hpp"
+#include "r2diff/ste_sampler.hpp"
+
+namespace r2diff {
+
+template <typename T>
+class Denoiser {
+ public:
+  // Output heads in state order: name, first state dimension, width.
+  struct HeadGroup {
+    const char* name;
+    Index begin;
+    Index width;
+  };
+  static constexpr std::array<HeadGroup, 4> kHeadGroups = {
+      HeadGroup{"uv", 0, 2}, HeadGroup{"z", 2, 1}, HeadGroup{"rotation", 3, 6}, HeadGroup{"grasp_state", 9, 1}};
+
+  Denoiser(const SafetensorsFile& file, const std::string& prefix, const ModelConfig& config, int max_step,
+           Index max_batch)
+      : config_(config), max_step_(max_step), max_batch_(max_batch) {
+    using ops::join;
+    const Index d = config.feature_dim, T_ = config.motion_length;
+    const std::string p = join(prefix, "predictor");
+    sampler_ = SteSampler<T>::load(file, prefix, config.image_size, d);
+    motion_embed_ = {ops::Linear<T>::load(file, join(p, "motion_embed.0"), config.state_dim, d),
+                     ops::Linear<T>::load(file, join(p, "motion_embed.2"), d, 2 * d),
+                     ops::Linear<T>::load(file, join(p, "motion_embed.4"), 2 * d, d)};
+    const std::array<ops::Linear<T>, 3> step_embed = {ops::Linear<T>::load(file, join(p, "step_embed.0"), d, d),
+                                                      ops::Linear<T>::load(file, join(p, "step_embed.2"), d, 2 * d),
+                                                      ops::Linear<T>::load(file, join(p, "step_embed.4"), 2 * d, d)};
+    ops::TransformerLayerShape shape;
+    shape.dim = d;
+    shape.heads = config.num_heads;
+    shape.feedforward = config.ff_dim;
+    shape.norm_first = false;
+    shape.eps = config.transformer_norm_eps;
+    shape.activation = ops::Activation::kGelu;
+    for (Index k = 0; k < config.num_layers; ++k)
+      layers_.push_back(ops::TransformerEncoderLayer<T>::load(file, join(p, "layers." + std::to_string(k)), shape));
+    const Index hidden = config.head_hidden();
+    for (std::size_t g = 0; g < kHeadGroups.size(); ++g) {
+      const std::string head = join(p, std::string("heads.") + kHeadGroups[g].name);
+      const Index widths[4] = {d, hidden, hidden, kHeadGroups[g].width};
+      for (int i = 0; i < 3; ++i) {
+        const std::string layer = join(head, std::to_string(2 * i));
+        heads_[g][i].linear = ops::Linear<T>::load(file, join(layer, "linear"), widths[i], widths[i + 1]);
+        heads_[g][i].slope = file.read<T>(join(layer, "act.weight"), {1})[0];
+      }
+    }
+
+    // Position encodings of positions 0..T, and the step token (step MLP + position T) of every step:
+    // both depend on nothing but the step, so they are computed once here instead of on every call.
+    positions_.resize(static_cast<std::size_t>((T_ + 1) * d));
+    for (Index t = 0; t <= T_; ++t) ops::position_encoding(double(t), d, config.pos_max_period, &positions_[t * d]);
+    step_tokens_.resize(static_cast<std::size_t>((max_step + 1) * d));
+    Buffer<T> e(static_cast<std::size_t>(d)), h1(static_cast<std::size_t>(2 * d)), h2(static_cast<std::size_t>(2 * d));
+    for (int n = 0; n <= max_step; ++n) {
+      ops::step_embedding(double(n), d, config.step_max_period, e.data());
+      step_embed[0](e.data(), 1, h1.data());
+      ops::gelu(h1.data(), d);
+      step_embed[1](h1.data(), 1, h2.data());
+      ops::gelu(h2.data(), 2 * d);
+      T* token = &step_tokens_[static_cast<std::size_t>(n * d)];
+      step_embed[2](h2.data(), 1, token);
+      for (Index i = 0; i < d; ++i) token[i] += positions_[static_cast<std::size_t>(T_ * d + i)];
+    }
+
+    const Index rows = max_batch * T_, tokens = max_batch * config.tokens();
+    tokens_.resize(static_cast<std::size_t>(tokens * d));
+    hidden_a_.resize(static_cast<std::size_t>(rows * 2 * d));
+    hidden_b_.resize(static_cast<std::size_t>(rows * 2 * d));
+    motion_rows_.resize(static_cast<std::size_t>(rows * d));
+    Index scratch = 0;
+    for (const auto& layer : layers_) scratch = std::max(scratch, layer.workspace_size(max_batch, config.tokens()));
+    layer_scratch_.resize(static_cast<std::size_t>(scratch));
+  }
+
+  Index max_batch() const { return max_batch_; }
+  int max_step() const { return max_step_; }
+  const ModelConfig& config() const { return config_; }
+
+  // feature_map: S x S x C of the image; x: batch x T x 10 (normalised noisy motions, all of that image);
+  // step in [0, max_step]; epsilon: batch x T x 10. Preconditions are the caller's (the predictor checks).
+  void operator()(const T* feature_map, const T* x, Index batch, int step, T* epsilon) {
+    const Index d = config_.feature_dim, T_ = config_.motion_length, L = config_.tokens(), D = config_.state_dim;
+    const Index rows = batch * T_;
+    // Motion MLP over all states of all motions at once.
+    motion_embed_[0](x, rows, hidden_a_.data());
+    ops::gelu(hidden_a_.data(), rows * d);
+    motion_embed_[1](hidden_a_.data(), rows, hidden_b_.data());
+    ops::gelu(hidden_b_.data(), rows * 2 * d);
+    motion_embed_[2](hidden_b_.data(), rows, motion_rows_.data());
+    const T* step_token = &step_tokens_[static_cast<std::size_t>(step * d)];
+    for (Index b = 0; b < batch; ++b) {
+      T* seq = &tokens_[static_cast<std::size_t>(b * L * d)];
+      for (Index t = 0; t < T_; ++t)
+        for (Index i = 0; i < d; ++i)
+          seq[t * d + i] = motion_rows_[static_cast<std::size_t>((b * T_ + t) * d + i)] + positions_[t * d + i];
+      std::copy(step_token, step_token + d, seq + T_ * d);
+      T* image_tokens = seq + (T_ + 1) * d;
+      sampler_(feature_map, x + b * T_ * D, T_, D, image_tokens);
+      for (Index t = 0; t < T_; ++t)
+        for (Index i = 0; i < d; ++i) image_tokens[t * d + i] += positions_[t * d + i];
+    }
+    for (const auto& layer : layers_) layer(tokens_.data(), batch, L, layer_scratch_.data());
+    // Gather the motion tokens, then the residual heads.
+    for (Index b = 0; b < batch; ++b)
+      std::copy(&tokens_[static_cast<std::size_t>(b * L * d)], &tokens_[static_cast<std::size_t>((b * L + T_) * d)],
+                &motion_rows_[static_cast<std::size_t>(b * T_ * d)]);
+    std::copy(x, x + rows * D, epsilon);
+    const Index hidden = config_.head_hidden();
+    for (std::size_t g = 0; g < kHeadGroups.size(); ++g) {
+      const auto& head = heads_[g];
+      head[0].linear(motion_rows_.data(), rows, hidden_a_.data());
+      ops::prelu(hidden_a_.data(), rows * hidden, head[0].slope);
+      ops::gelu(hidden_a_.data(), rows * hidden);
+      head[1].linear(hidden_a_.data(), rows, hidden_b_.data());
+      ops::prelu(hidden_b_.data(), rows * hidden, head[1].slope);
+      ops::gelu(hidden_b_.data(), rows * hidden);
+      const Index width = kHeadGroups[g].width, begin = kHeadGroups[g].begin;
+      head[2].linear(hidden_b_.data(), rows, hidden_a_.data());
+      ops::prelu(hidden_a_.data(), rows * width, head[2].slope);
+      for (Index r = 0; r < rows; ++r)
+        for (Index i = 0; i < width; ++i) epsilon[r * D + begin + i] += hidden_a_[static_cast<std::size_t>(r * width + i)];
+    }
+  }
+
+ private:
+  struct HeadLinear {
+    ops::Linear<T> linear;
+    T slope = T(0.25);
+  };
+
+  ModelConfig config_;
+  int max_step_ = 0;
+  Index max_batch_ = 1;
+  SteSampler<T> sampler_;
+  std::array<ops::Linear<T>, 3> motion_embed_;
+  std::vector<ops::TransformerEncoderLayer<T>> layers_;
+  std::array<std::array<HeadLinear, 3>, 4> heads_;
+  Buffer<T> positions_, step_tokens_;
+  Buffer<T> tokens_, hidden_a_, hidden_b_, motion_rows_, layer_scratch_;
+};
+
+}  // namespace r2diff

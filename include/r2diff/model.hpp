@@ -1,0 +1,220 @@
+// A model file loaded for inference: every tensor validated against the config, the encoder, the
+// denoiser, the schedule, normaliser, camera and retrieval index, and the embedded self-test run.
+// All buffers are sized here; the pipeline steps below neither allocate nor throw.
+#pragma once
+
+#include <algorithm>
+#include <cmath>
+#include <cstdint>
+#include <nlohmann/json.hpp>
+#include <string>
+#include <vector>
+
+#include "r2diff/camera.hpp"
+#include "r2diff/denoiser.hpp"
+#include "r2diff/image_encoder.hpp"
+#include "r2diff/preprocess.hpp"
+#include "r2diff/retrieval_index.hpp"
+#include "r2diff/sampler.hpp"
+#include "r2diff/schedule.hpp"
+
+namespace r2diff {
+
+inline constexpr int kModelFormatVersion = 1;
+
+struct LoadOptions {
+  Index max_batch = 1;        // most motions refined together (top-k candidates)
+  bool run_self_test = true;  // run the file's own prediction check at load
+};
+
+struct SelfTestResult {
+  bool retrieved_match = false;
+  double max_abs_error = 0;  // against selftest.expected, normalised units
+  double tolerance = 0;
+};
+
+template <typename T>
+class Model {
+ public:
+  explicit Model(const std::string& path, LoadOptions options = {})
+      : file_(path),
+        meta_(parse_metadata(file_)),
+        config_(ModelConfig::from_json(file_.metadata_value("config"))),
+        schedule_(read_betas(file_, meta_)),
+        coef_(schedule_),
+        encoder_(file_, "denoiser", config_),
+        denoiser_(file_, "denoiser", config_, schedule_.steps(), std::max<Index>(1, options.max_batch)) {
+    const std::string& where = file_.path();
+    refine_step_ = meta_["schedule"].value("refine_step", schedule_.steps() / 2);
+    if (refine_step_ < 0 || refine_step_ > schedule_.steps())
+      throw Error(where + ": schedule.refine_step " + std::to_string(refine_step_) + " outside 0..N");
+    norm_min_ = to_buffer(file_.read<double>("normaliser.min", {config_.state_dim}));
+    norm_max_ = to_buffer(file_.read<double>("normaliser.max", {config_.state_dim}));
+    for (Index i = 0; i < config_.state_dim; ++i)
+      if (norm_max_[i] < norm_min_[i]) throw Error(where + ": normaliser.max < normaliser.min in dimension " + std::to_string(i));
+    const auto K = file_.read<double>("camera.intrinsics", {3, 3});
+    const auto E = file_.read<double>("camera.extrinsics", {4, 4});
+    for (int r = 0; r < 3; ++r)
+      for (int c = 0; c < 3; ++c) camera_.intrinsics(r, c) = K[static_cast<std::size_t>(r * 3 + c)];
+    for (int r = 0; r < 4; ++r)
+      for (int c = 0; c < 4; ++c) camera_.world_to_camera(r, c) = E[static_cast<std::size_t>(r * 4 + c)];
+    const auto& pre = meta_["preprocess"];
+    preprocessor_.stored_size = pre.value("stored_image_size", Index{0});
+    preprocessor_.network_size = config_.image_size;
+    if (preprocessor_.stored_size < config_.image_size || preprocessor_.stored_size % config_.image_size)
+      throw Error(where + ": preprocess.stored_image_size " + std::to_string(preprocessor_.stored_size) +
+                  " is not a positive multiple of the network image size " + std::to_string(config_.image_size));
+    index_ = RetrievalIndex<T>::load(file_, meta_["retrieval"].value("count", Index{0}), config_.motion_length,
+                                     config_.feature_dim);
+    sampler_ = SteSampler<T>::load(file_, "denoiser", config_.image_size, config_.feature_dim);
+    check_every_weight_used();
+
+    const Index S = config_.image_size, C = config_.feature_dim, states = config_.motion_length * config_.state_dim;
+    image_.resize(static_cast<std::size_t>(S * S * 4));
+    feature_map_.resize(static_cast<std::size_t>(S * S * C));
+    ste_scratch_.resize(static_cast<std::size_t>(config_.motion_length * C));
+    eps_.resize(static_cast<std::size_t>(denoiser_.max_batch() * states));
+    noise_.resize(static_cast<std::size_t>(denoiser_.max_batch() * states));
+    taus_.resize(static_cast<std::size_t>(schedule_.steps() + 1));
+    if (options.run_self_test) {
+      const SelfTestResult result = self_test();
+      if (!result.retrieved_match || !(result.max_abs_error <= result.tolerance))
+        throw Error(where + ": self-test failed: " +
+                    (result.retrieved_match ? "" : std::string("retrieved a different motion; ")) +
+                    "max abs error " + std::to_string(result.max_abs_error) + " (tolerance " +
+                    std::to_string(result.tolerance) + ")");
+    }
+  }
+
+  Model(const Model&) = delete;
+  Model& operator=(const Model&) = delete;
+
+  const ModelConfig& config() const { return config_; }
+  const DdpmSchedule<double>& schedule() const { return schedule_; }
+  const StepCoefficients<T>& coefficients() const { return coef_; }
+  const Camera& camera() const { return camera_; }
+  const RetrievalIndex<T>& index() const { return index_; }
+  const Preprocessor<T>& preprocessor() const { return preprocessor_; }
+  int refine_step() const { return refine_step_; }
+  Index max_batch() const { return denoiser_.max_batch(); }
+  const nlohmann::json& metadata(const std::string& key) const { return meta_.at(key); }
+  const T* feature_map() const { return feature_map_.data(); }
+  Denoiser<T>& denoiser() { return denoiser_; }
+
+  // Step 1: validate and preprocess the stored RGB-D image, run the encoder into the feature map.
+  Status encode(const std::uint8_t* rgb, const float* depth, Index height, Index width,
+                DepthRange range = {}) noexcept {
+    const Status status = preprocessor_.validate(rgb, depth, height, width, range);
+    if (status != Status::kOk) return status;
+    preprocessor_(rgb, depth, image_.data());
+    encoder_(image_.data(), feature_map_.data());
+    return Status::kOk;
+  }
+
+  // Step 2: the k nearest index entries to the encoded image, best first.
+  void retrieve(Index k, Index* indices, T* distances) noexcept {
+    index_.search(sampler_, feature_map_.data(), k, indices, distances, ste_scratch_.data());
+  }
+
+  // Step 3 (DDPM): noise `batch` motions x (normalised, batch x T x 10) to step n and refine them back to 0.
+  // noise(j, out) fills batch x T x 10 draws: j = 0 for the noising, j = 1..n for the steps.
+  template <typename Noise>
+  void refine(T* x, Index batch, int n, Noise&& noise) noexcept {
+    const Index count = batch * config_.motion_length * config_.state_dim;
+    noise(0, noise_.data());
+    noise_to(coef_, n, x, noise_.data(), count, x);
+    ddpm_refine(denoiser_, coef_, feature_map_.data(), x, batch, n, noise, eps_.data(), noise_.data());
+  }
+
+  // Step 3 (DDIM, eta = 0): noise to n with noise(0, ...), then S deterministic steps.
+  template <typename Noise>
+  void refine_ddim(T* x, Index batch, int n, int sampling_steps, Noise&& noise) noexcept {
+    const Index count = batch * config_.motion_length * config_.state_dim;
+    noise(0, noise_.data());
+    noise_to(coef_, n, x, noise_.data(), count, x);
+    ddim_refine(denoiser_, coef_, feature_map_.data(), x, batch, n, sampling_steps, eps_.data(), taus_.data());
+  }
+
+  // Normalised state -> pixels, metres, r6d, grasp (the dataset's units).
+  void denormalise(const T* x, Index states, double* out) const noexcept {
+    const Index D = config_.state_dim;
+    for (Index t = 0; t < states; ++t)
+      for (Index i = 0; i < D; ++i)
+        out[t * D + i] = (static_cast<double>(x[t * D + i]) + 1.0) / 2.0 * (norm_max_[i] - norm_min_[i]) + norm_min_[i];
+  }
+
+  // The file's own check: preprocess selftest.rgb/depth, retrieve, refine with selftest.noise.
+  SelfTestResult self_test() {
+    const auto& spec = meta_.at("selftest");
+    const Index S = preprocessor_.stored_size, states = config_.motion_length * config_.state_dim;
+    const int n = spec.value("refine_step", refine_step_);
+    if (n < 0 || n > schedule_.steps()) throw Error(file_.path() + ": selftest.refine_step outside 0..N");
+    const auto rgb = file_.read<std::uint8_t>("selftest.rgb", {S, S, 3});
+    const auto depth = file_.read<float>("selftest.depth", {S, S});
+    const auto noise = file_.read<T>("selftest.noise", {n + 1, config_.motion_length, config_.state_dim});
+    const auto expected = file_.read<double>("selftest.expected", {config_.motion_length, config_.state_dim});
+    SelfTestResult result;
+    result.tolerance = spec.value("tolerance", 1e-4);
+    if (encode(rgb.data(), depth.data(), S, S, DepthRange{-1e30, 1e30}) != Status::kOk)
+      throw Error(file_.path() + ": selftest image is not usable");
+    Index best = -1;
+    T distance = 0;
+    retrieve(1, &best, &distance);
+    result.retrieved_match = best == spec.value("retrieved_index", Index{-2});
+    std::vector<T> x(index_.motion(std::max<Index>(best, 0)), index_.motion(std::max<Index>(best, 0)) + states);
+    refine(x.data(), 1, n, [&](int j, T* out) { std::copy_n(noise.data() + j * states, states, out); });
+    for (Index i = 0; i < states; ++i)
+      result.max_abs_error = std::max(result.max_abs_error, std::abs(static_cast<double>(x[i]) - expected[i]));
+    return result;
+  }
+
+ private:
+  static nlohmann::json parse_metadata(const SafetensorsFile& file) {
+    nlohmann::json meta = nlohmann::json::object();
+    for (const auto& [key, value] : file.metadata()) {
+      nlohmann::json parsed = nlohmann::json::parse(value, nullptr, false);
+      if (parsed.is_discarded()) throw Error(file.path() + ": metadata field '" + key + "' is not valid JSON");
+      meta[key] = std::move(parsed);
+    }
+    for (const char* key : {"format_version", "config", "schedule", "normaliser", "camera", "preprocess", "retrieval",
+                            "selftest"})
+      if (!meta.contains(key)) throw Error(file.path() + ": missing metadata field '" + key + "'");
+    const auto& version = meta["format_version"];
+    const std::string text = version.is_string() ? version.get<std::string>() : version.dump();
+    if (text != std::to_string(kModelFormatVersion))
+      throw Error(file.path() + ": format_version " + text + " is not supported (this engine reads version " +
+                  std::to_string(kModelFormatVersion) + ")");
+    return meta;
+  }
+
+  static std::vector<double> read_betas(const SafetensorsFile& file, const nlohmann::json& meta) {
+    const int steps = meta["schedule"].value("steps", 0);
+    if (steps < 1) throw Error(file.path() + ": schedule.steps must be at least 1");
+    return file.read<double>("schedule.betas", {steps + 1});
+  }
+
+  // A weight the engine does not consume means the file and the engine disagree about the architecture.
+  void check_every_weight_used() const {
+    for (const auto& [name, entry] : file_.tensors())
+      if (name.rfind("denoiser.", 0) == 0 && !file_.was_read(name))
+        throw Error(file_.path() + ": tensor '" + name + "' is not part of the architecture in the config");
+  }
+
+  SafetensorsFile file_;
+  nlohmann::json meta_;
+  ModelConfig config_;
+  DdpmSchedule<double> schedule_;
+  StepCoefficients<T> coef_;
+  ImageEncoder<T> encoder_;
+  Denoiser<T> denoiser_;
+  SteSampler<T> sampler_;
+  RetrievalIndex<T> index_;
+  Preprocessor<T> preprocessor_;
+  Camera camera_;
+  Buffer<double> norm_min_, norm_max_;
+  int refine_step_ = 0;
+  Buffer<T> image_, feature_map_, ste_scratch_, eps_, noise_;
+  std::vector<int> taus_;
+};
+
+}  // namespace r2diff

@@ -1,0 +1,87 @@
+// The denoiser's architecture, read from the model file's `config` metadata (docs/architecture.md).
+#pragma once
+
+#include <nlohmann/json.hpp>
+#include <string>
+#include <vector>
+
+#include "r2diff/error.hpp"
+#include "r2diff/tensor.hpp"
+
+namespace r2diff {
+
+struct ModelConfig {
+  std::string preset;
+  Index image_size = 0;  // the network's square input side S
+  Index in_channels = 4;
+  std::vector<Index> dims, enc_depths, dec_depths;
+  Index feature_dim = 0;  // C, also the transformer width d
+  Index num_layers = 0;
+  Index num_heads = 0;
+  Index ff_dim = 0;
+  Index motion_length = 0;  // T
+  Index state_dim = 10;
+  double step_max_period = 5000;
+  double pos_max_period = 10000;
+  double block_norm_eps = 1e-6;
+  double group_norm_eps = 1e-5;
+  double transformer_norm_eps = 1e-5;
+
+  Index levels() const { return static_cast<Index>(dims.size()); }
+  Index head_hidden() const { return feature_dim / 2; }
+  Index tokens() const { return 2 * motion_length + 1; }
+  // Side of encoder level i: S / 4 / 2^i.
+  Index level_size(Index i) const { return image_size / 4 >> i; }
+
+  static ModelConfig from_json(const std::string& text) {
+    const nlohmann::json json = nlohmann::json::parse(text, nullptr, false);
+    if (json.is_discarded() || !json.is_object()) throw Error("config: metadata is not a JSON object");
+    ModelConfig c;
+    auto get = [&](const char* key, auto& value) {
+      if (!json.contains(key)) throw Error(std::string("config: missing field '") + key + "'");
+      try {
+        json.at(key).get_to(value);
+      } catch (const nlohmann::json::exception&) {
+        throw Error(std::string("config: field '") + key + "' has the wrong type");
+      }
+    };
+    get("preset", c.preset);
+    get("image_size", c.image_size);
+    get("in_channels", c.in_channels);
+    get("dims", c.dims);
+    get("enc_depths", c.enc_depths);
+    get("dec_depths", c.dec_depths);
+    get("feature_dim", c.feature_dim);
+    get("num_layers", c.num_layers);
+    get("num_heads", c.num_heads);
+    get("ff_dim", c.ff_dim);
+    get("motion_length", c.motion_length);
+    get("state_dim", c.state_dim);
+    get("step_max_period", c.step_max_period);
+    get("pos_max_period", c.pos_max_period);
+    get("block_norm_eps", c.block_norm_eps);
+    get("group_norm_eps", c.group_norm_eps);
+    get("transformer_norm_eps", c.transformer_norm_eps);
+    c.validate();
+    return c;
+  }
+
+  void validate() const {
+    auto fail = [](const std::string& what) { throw Error("config: " + what); };
+    if (state_dim != 10) fail("state_dim must be 10 ([u, v, z, r6d, g]), got " + std::to_string(state_dim));
+    if (in_channels != 4) fail("in_channels must be 4 (RGB + depth), got " + std::to_string(in_channels));
+    if (dims.empty() || dims.size() != enc_depths.size() || dec_depths.size() + 1 != dims.size())
+      fail("dims, enc_depths and dec_depths must have n, n and n - 1 entries");
+    for (const Index d : dims)
+      if (d <= 0 || d % 2) fail("every entry of dims must be positive and even");
+    const Index reduction = Index{4} << (levels() - 1);
+    if (image_size <= 0 || image_size % reduction)
+      fail("image_size " + std::to_string(image_size) + " must be a positive multiple of " + std::to_string(reduction));
+    if (feature_dim <= 0 || feature_dim % 4 || num_heads <= 0 || feature_dim % num_heads)
+      fail("feature_dim must be a multiple of 4 and of num_heads");
+    if (num_layers < 0 || ff_dim <= 0) fail("num_layers must be >= 0 and ff_dim > 0");
+    if (motion_length < 2) fail("motion_length must be at least 2");
+  }
+};
+
+}  // namespace r2diff
