@@ -11,7 +11,12 @@ from r2diff import __version__
 # One module per subcommand family, in the order of the data flow: data -> train -> export -> engine -> eval.
 SUBCOMMAND_MODULES = [
     "r2diff.doctor",
+    "r2diff.data.collect",
+    "r2diff.data.dataset_cli",
+    "r2diff.data.replay",
     "r2diff.schedule",
+    "r2diff.train",
+    "r2diff.export",
 ]
 
 

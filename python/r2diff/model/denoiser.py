@@ -16,22 +16,22 @@ from r2diff.model.encoder import Decoder, Encoder
 from r2diff.model.ste import sample_features
 
 
-def step_embedding(steps: torch.Tensor, dim: int, max_period: float) -> torch.Tensor:
-    """[sin(n w_i), cos(n w_i)] for i < dim/2, w_i = exp(-i ln(max_period) / (dim/2 - 1)); float64 math, float32 out."""
+def step_embedding(steps: torch.Tensor, dim: int, max_period: float, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+    """[sin(n w_i), cos(n w_i)] for i < dim/2, w_i = exp(-i ln(max_period) / (dim/2 - 1)); float64 math, rounded to dtype."""
     half = dim // 2
     freqs = torch.exp(torch.arange(half, dtype=torch.float64) * (-math.log(max_period) / (half - 1)))
     args = steps.to(torch.float64)[:, None] * freqs[None, :]
-    return torch.cat([torch.sin(args), torch.cos(args)], dim=-1).to(torch.float32)
+    return torch.cat([torch.sin(args), torch.cos(args)], dim=-1).to(dtype)
 
 
-def position_encoding(length: int, dim: int, max_period: float) -> torch.Tensor:
-    """pe[p, 2i] = sin(p w_i), pe[p, 2i+1] = cos(p w_i), w_i = exp(-2i ln(max_period) / dim); float64 math, float32 out."""
+def position_encoding(length: int, dim: int, max_period: float, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+    """pe[p, 2i] = sin(p w_i), pe[p, 2i+1] = cos(p w_i), w_i = exp(-2i ln(max_period) / dim); float64 math, rounded to dtype."""
     pos = torch.arange(length, dtype=torch.float64)[:, None]
     freqs = torch.exp(torch.arange(0, dim, 2, dtype=torch.float64) * (-math.log(max_period) / dim))
     pe = torch.zeros(length, dim, dtype=torch.float64)
     pe[:, 0::2] = torch.sin(pos * freqs)
     pe[:, 1::2] = torch.cos(pos * freqs)
-    return pe.to(torch.float32)
+    return pe.to(dtype)
 
 
 def _mlp(in_dim: int, dim: int) -> nn.Sequential:
@@ -106,13 +106,13 @@ class Predictor(nn.Module):
             TransformerLayer(d, cfg.num_heads, cfg.ff_dim, cfg.transformer_norm_eps) for _ in range(cfg.num_layers)
         )
         self.heads = nn.ModuleDict({name: _head(d, cfg.head_hidden, stop - start) for name, start, stop in HEAD_GROUPS})
-        self.register_buffer("pos_enc", position_encoding(cfg.motion_length + 1, d, cfg.pos_max_period), persistent=False)
 
     def forward(self, image_tokens: torch.Tensor, motion: torch.Tensor, steps: torch.Tensor) -> torch.Tensor:
-        t = motion.shape[1]
-        pe = self.pos_enc
+        t, d = motion.shape[1], self.cfg.feature_dim
+        # Both tables are computed in float64 and rounded to the model's dtype (never stored).
+        pe = position_encoding(t + 1, d, self.cfg.pos_max_period, motion.dtype).to(motion.device)
         motion_tokens = self.motion_embed(motion) + pe[:t]
-        step_token = self.step_embed(step_embedding(steps, self.cfg.feature_dim, self.cfg.step_max_period).to(motion.device))
+        step_token = self.step_embed(step_embedding(steps, d, self.cfg.step_max_period, motion.dtype).to(motion.device))
         step_token = (step_token + pe[t])[:, None, :]
         image_tokens = image_tokens + pe[:t]
         x = torch.cat([motion_tokens, step_token, image_tokens], dim=1)  # (B, 2T + 1, d)

@@ -1,0 +1,49 @@
+"""`r2diff export`: the model file of a training run, or the golden vectors of the engine's parity tests."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "export",
+        help="write the model file (docs/model-format.md) of a run, or golden vectors for the engine tests",
+        description="With RUN_DIR: write MODEL.safetensors from RUN_DIR/checkpoint.pt (EMA weights) and DATASET "
+        "(retrieval index of the training motions and their STE features, camera, self-test from a test image), "
+        "then reload it and re-run its self-test. With --golden DIR: write DIR/model.safetensors, "
+        "DIR/layers_f32.safetensors and DIR/layers_f64.safetensors from a small random model regenerated from --seed.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    p.add_argument("run_dir", nargs="?", help="training run directory (r2diff train --out)")
+    p.add_argument("--data", help="the dataset HDF5 file the run trained on")
+    p.add_argument("--out", help="model file to write (.safetensors)")
+    p.add_argument("--golden", metavar="DIR", help="write golden vectors to DIR instead of exporting a run")
+    p.add_argument("--seed", type=int, default=0, help="seed of the golden model / the self-test noise")
+    p.add_argument("--selftest-episode", type=int, default=0, help="test-split episode whose image is the self-test input")
+    p.add_argument("--selftest-steps", type=int, default=3, help="refinement steps n of the self-test (kept small: it runs at every load)")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.golden:
+        if args.run_dir:
+            raise SystemExit("export: give either RUN_DIR or --golden DIR, not both")
+        from r2diff.model.golden import write_golden
+
+        for path in write_golden(args.golden, args.seed):
+            print(f"wrote {path}")
+        return 0
+    if not (args.run_dir and args.data and args.out):
+        raise SystemExit("export: RUN_DIR, --data and --out are required (or --golden DIR)")
+    import os
+
+    from r2diff.model.export import export_run, run_selftest
+
+    mf = export_run(args.run_dir, args.data, args.out, args.selftest_episode, args.selftest_steps, args.seed)
+    err = run_selftest(mf)
+    st = mf.selftest["meta"]
+    print(f"wrote {args.out} ({os.path.getsize(args.out) / 1e6:.1f} MB): {mf.model.cfg.preset} preset, "
+          f"{mf.index_motions.shape[0]} retrieval entries, alpha_bar_N {mf.schedule.alpha_bar_N:.6g}; "
+          f"self-test retrieves {st['retrieved_index']}, max abs error {err:.2g} after reload")
+    return 0

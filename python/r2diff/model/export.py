@@ -1,0 +1,175 @@
+"""The model file (docs/model-format.md): write it from a training run, read it back, run its self-test."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from safetensors import safe_open
+from safetensors.numpy import save_file
+
+from r2diff import __version__
+from r2diff.model import data as data_io
+from r2diff.model.config import ModelConfig
+from r2diff.model.denoiser import Denoiser
+from r2diff.model.predict import Coefficients, index_features, predict
+from r2diff.schedule import Normaliser, Schedule, ddpm_schedule
+
+FORMAT_VERSION = "1"
+SELFTEST_TOLERANCE = 1e-4
+
+
+@dataclass
+class ModelFile:
+    """Everything a model file holds, as PyTorch / numpy objects."""
+
+    model: Denoiser
+    schedule: Schedule
+    schedule_info: dict
+    normaliser: Normaliser
+    camera: dict  # name, intrinsics (3,3), extrinsics (4,4), stored_image_size
+    index_motions: torch.Tensor  # (J, T, 10) normalised
+    index_features: torch.Tensor  # (J, T, C)
+    selftest: dict  # rgb, depth, noise, distances, expected, expected_motion, meta
+    metadata: dict
+
+    @property
+    def refine_step(self) -> int:
+        return int(self.schedule_info["refine_step"])
+
+
+def make_selftest(model: Denoiser, schedule: Schedule, normaliser: Normaliser, rgb: np.ndarray, depth: np.ndarray,
+                  index_motions: torch.Tensor, index_feats: torch.Tensor, refine_step: int, seed: int, top_k: int = 3) -> dict:
+    """STE retrieval and DDPM refinement of one stored image with recorded noise (docs/model-format.md)."""
+    image = data_io.preprocess_images(rgb[None], depth[None], model.cfg.image_size)
+    t, d = model.cfg.motion_length, model.cfg.state_dim
+    noise = torch.randn((refine_step + 1, 1, t, d), generator=torch.Generator().manual_seed(seed))
+    coef = Coefficients.from_schedule(schedule)
+    pred = predict(model, image, coef, mode="ste", n=refine_step, index_motions=index_motions, index_feats=index_feats,
+                   k=1, noise=noise)
+    ranked = torch.sort(pred.distances, stable=True).indices[:top_k]
+    expected = pred.motion[0]
+    return {
+        "rgb": np.ascontiguousarray(rgb, dtype=np.uint8),
+        "depth": np.ascontiguousarray(depth, dtype=np.float32),
+        "noise": noise[:, 0].numpy(),
+        "distances": pred.distances.numpy().astype(np.float32),
+        "expected": expected.numpy(),
+        "expected_motion": normaliser.denormalise(expected.numpy()).astype(np.float32),
+        "meta": {"mode": "ste", "refine_step": refine_step, "retrieved_index": int(pred.indices[0]),
+                 "top_k": [int(i) for i in ranked], "tolerance": SELFTEST_TOLERANCE},
+    }
+
+
+def write_model_file(path: str, model: Denoiser, schedule: Schedule, schedule_info: dict, normaliser: Normaliser,
+                     camera: dict, index_motions: torch.Tensor, index_feats: torch.Tensor, selftest: dict,
+                     training: dict) -> None:
+    cfg = model.cfg
+    stored = int(camera["stored_image_size"])
+    tensors = {f"denoiser.{k}": v.detach().to(torch.float32).contiguous().numpy() for k, v in model.state_dict().items()}
+    tensors.update({
+        "schedule.betas": np.asarray(schedule.betas, dtype=np.float64),
+        "normaliser.min": np.asarray(normaliser.minimum, dtype=np.float64),
+        "normaliser.max": np.asarray(normaliser.maximum, dtype=np.float64),
+        "camera.intrinsics": np.asarray(camera["intrinsics"], dtype=np.float64),
+        "camera.extrinsics": np.asarray(camera["extrinsics"], dtype=np.float64),
+        "retrieval.motions": index_motions.to(torch.float32).contiguous().numpy(),
+        "retrieval.features": index_feats.to(torch.float32).contiguous().numpy(),
+    })
+    for key in ("rgb", "depth", "noise", "distances", "expected", "expected_motion"):
+        tensors[f"selftest.{key}"] = np.ascontiguousarray(selftest[key])
+    info = dict(schedule_info, steps=schedule.steps, alpha_bar_N=schedule.alpha_bar_N, betas="schedule.betas")
+    info.setdefault("refine_step", schedule.steps // 2)
+    metadata = {
+        "format_version": FORMAT_VERSION,
+        "config": cfg.to_json(),
+        "schedule": json.dumps(info, sort_keys=True),
+        "normaliser": json.dumps({"min": "normaliser.min", "max": "normaliser.max"}),
+        "camera": json.dumps({"name": camera["name"], "intrinsics": "camera.intrinsics", "extrinsics": "camera.extrinsics",
+                              "stored_image_size": stored}),
+        "preprocess": json.dumps({"stored_image_size": stored, "network_image_size": cfg.image_size,
+                                  "box_factor": stored // cfg.image_size, "rgb_scale": 1.0 / 255.0, "depth": "metres"}),
+        "retrieval": json.dumps({"count": int(index_motions.shape[0]), "motions": "retrieval.motions",
+                                 "features": "retrieval.features", "distance": "euclidean over (T, C)"}),
+        "selftest": json.dumps(selftest["meta"], sort_keys=True),
+        "training": json.dumps(dict(training, r2diff=__version__), sort_keys=True, default=str),
+    }
+    save_file(tensors, path, metadata=metadata)
+
+
+def export_run(run_dir: str, data: str, out: str, selftest_episode: int = 0, selftest_steps: int = 3,
+               seed: int = 0, batch: int = 32) -> ModelFile:
+    """Model file from RUN_DIR/checkpoint.pt (EMA weights) and the training dataset (index, camera, self-test)."""
+    from r2diff.model.train import load_checkpoint
+
+    ckpt = load_checkpoint(run_dir)
+    cfg = ModelConfig.from_dict(ckpt["config"])
+    model = Denoiser(cfg)
+    model.load_state_dict(ckpt["ema"])
+    model.eval()
+    info = data_io.read_info(data)
+    if info.motion_length != cfg.motion_length:
+        raise ValueError(f"{data}: motion length {info.motion_length} differs from the model's {cfg.motion_length}")
+    opts = ckpt["options"]
+    train = data_io.read_split(data, "train", cfg.image_size, opts.get("limit_episodes"))
+    normaliser = Normaliser(ckpt["normaliser_min"].numpy(), ckpt["normaliser_max"].numpy())
+    check = data_io.normaliser_for(train.motions)
+    if not (np.array_equal(check.minimum, normaliser.minimum) and np.array_equal(check.maximum, normaliser.maximum)):
+        raise ValueError(f"{data}: its train motions do not give the run's normaliser; is it the dataset the run trained on?")
+    schedule = ddpm_schedule(ckpt["betas"].numpy(), ckpt["schedule"]["kind"])
+    index_motions = torch.from_numpy(normaliser.normalise(train.motions)).to(torch.float32)
+    feats = index_features(model, train.images, index_motions, batch)
+    with __import__("h5py").File(data, "r") as f:
+        if selftest_episode >= f["test/rgb"].shape[0]:
+            raise ValueError(f"--selftest-episode {selftest_episode}: the test split has {f['test/rgb'].shape[0]} episodes")
+        rgb = f["test/rgb"][selftest_episode]
+        depth = f["test/depth"][selftest_episode]
+    selftest = make_selftest(model, schedule, normaliser, rgb, depth, index_motions, feats, selftest_steps, seed)
+    camera = {"name": info.camera_name, "intrinsics": info.intrinsics, "extrinsics": info.extrinsics,
+              "stored_image_size": info.stored_image_size}
+    training = {"task": info.task, "dataset": info.path, "iteration": ckpt["iteration"], "seed": opts.get("seed"),
+                "loss": opts.get("loss"), "ema_decay": opts.get("ema_decay"), "preset": cfg.preset}
+    write_model_file(out, model, schedule, ckpt["schedule"], normaliser, camera, index_motions, feats, selftest, training)
+    return load_model_file(out)
+
+
+def load_model_file(path: str) -> ModelFile:
+    with safe_open(path, "np") as f:
+        raw_meta = f.metadata() or {}
+        tensors = {k: f.get_tensor(k) for k in f.keys()}
+    if raw_meta.get("format_version") != FORMAT_VERSION:
+        raise ValueError(f"{path}: format_version {raw_meta.get('format_version')!r}, this reader knows {FORMAT_VERSION!r}")
+    meta = {k: json.loads(v) if k != "format_version" else v for k, v in raw_meta.items()}
+    cfg = ModelConfig.from_dict(meta["config"])
+    model = Denoiser(cfg)
+    state = {k[len("denoiser."):]: torch.from_numpy(v.copy()) for k, v in tensors.items() if k.startswith("denoiser.")}
+    model.load_state_dict(state, strict=True)
+    model.eval()
+    return ModelFile(
+        model=model,
+        schedule=ddpm_schedule(tensors["schedule.betas"], meta["schedule"]["kind"]),
+        schedule_info=meta["schedule"],
+        normaliser=Normaliser(tensors["normaliser.min"], tensors["normaliser.max"]),
+        camera=dict(meta["camera"], intrinsics=tensors["camera.intrinsics"], extrinsics=tensors["camera.extrinsics"]),
+        index_motions=torch.from_numpy(tensors["retrieval.motions"].copy()),
+        index_features=torch.from_numpy(tensors["retrieval.features"].copy()),
+        selftest={**{k[len("selftest."):]: v for k, v in tensors.items() if k.startswith("selftest.")}, "meta": meta["selftest"]},
+        metadata=meta,
+    )
+
+
+def run_selftest(mf: ModelFile) -> float:
+    """Re-run the recorded self-test; returns the max abs error, raises if retrieval or output disagree."""
+    st = mf.selftest
+    n = int(st["meta"]["refine_step"])
+    image = data_io.preprocess_images(st["rgb"][None], st["depth"][None], mf.model.cfg.image_size)
+    pred = predict(mf.model, image, Coefficients.from_schedule(mf.schedule), mode="ste", n=n, index_motions=mf.index_motions,
+                   index_feats=mf.index_features, k=1, noise=torch.from_numpy(st["noise"].copy())[:, None])
+    if int(pred.indices[0]) != int(st["meta"]["retrieved_index"]):
+        raise ValueError(f"self-test: retrieved {int(pred.indices[0])}, the file expects {st['meta']['retrieved_index']}")
+    err = float(np.abs(pred.motion[0].numpy() - st["expected"]).max())
+    if err > float(st["meta"]["tolerance"]):
+        raise ValueError(f"self-test: max abs error {err:.3g} exceeds the tolerance {st['meta']['tolerance']}")
+    return err

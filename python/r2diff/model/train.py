@@ -1,0 +1,377 @@
+"""Training the R2-Diff denoiser: epsilon prediction under a tuned, linear or cosine DDPM schedule.
+
+The authors' defaults (Adam, lr 1e-4, batch 64, StepLR every 5000 iterations by 0.99, L1 loss summed over
+the state groups), an EMA of the weights for export, atomic checkpoints that resume to the same weights as
+an uninterrupted run, CSV and TensorBoard logs, and DistributedDataParallel under torchrun (one process per
+GPU, or gloo processes on CPU).
+"""
+
+from __future__ import annotations
+
+import copy
+import csv
+import json
+import os
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from tqdm import tqdm
+
+from r2diff.model import data as data_io
+from r2diff.model.config import HEAD_GROUPS, ModelConfig, preset
+from r2diff.model.denoiser import Denoiser
+from r2diff.model.ste import grid_transform
+from r2diff import schedule as sched
+
+CHECKPOINT = "checkpoint.pt"
+LOG_CSV = "train.csv"
+CSV_FIELDS = ["iteration", "loss", "val_loss", "lr", "samples_per_s", "elapsed_s"]
+
+
+@dataclass
+class TrainOptions:
+    data: str
+    out: str
+    preset: str = "cpu"
+    schedule: str = "tuned"  # tuned | linear | cosine
+    iterations: int = 50000
+    batch_size: int = 64
+    lr: float = 1e-4
+    lr_step: int = 5000
+    lr_gamma: float = 0.99
+    loss: str = "l1"  # l1 (authors' code) | l2 (paper)
+    ema_decay: float = 0.999
+    seed: int = 0
+    diffusion_steps: int = sched.DEFAULT_STEPS
+    rank: int = 1
+    formula: str = "paper"
+    statistic: str = "max"
+    sigma: float = sched.DEFAULT_SIGMA
+    w_rot: float = sched.DEFAULT_W_ROT
+    w_grasp: float = sched.DEFAULT_W_GRASP
+    beta0: float = sched.DEFAULT_BETA0
+    lower_beta0: bool = False
+    checkpoint_every: int = 500
+    log_every: int = 10
+    max_minutes: float | None = None
+    limit_episodes: int | None = None
+    resume: bool = False
+    progress: bool = True
+    model_overrides: dict = field(default_factory=dict)
+
+
+def make_schedule(opts: TrainOptions, normalised_motions: np.ndarray) -> tuple[sched.Schedule, dict]:
+    """The DDPM schedule of the run and a JSON-able description of how it was made."""
+    if opts.schedule == "tuned":
+        result = sched.tune(normalised_motions, rank=opts.rank, w_rot=opts.w_rot, w_grasp=opts.w_grasp,
+                            formula=opts.formula, statistic=opts.statistic, sigma=opts.sigma,
+                            steps=opts.diffusion_steps, beta0=opts.beta0, lower_beta0=opts.lower_beta0)
+        s = result.schedule
+        info = {"kind": "tuned", "rank": opts.rank, "formula": opts.formula, "statistic": opts.statistic,
+                "sigma": opts.sigma, "w_rot": opts.w_rot, "w_grasp": opts.w_grasp, "distance": result.distance,
+                "beta0": s.beta0, "gamma": s.gamma, "beta0_requested": s.beta0_requested,
+                "target_alpha_bar": s.target_alpha_bar}
+        if s.beta0_lowered:
+            print(f"schedule: beta_0 lowered from {s.beta0_requested:g} to {s.beta0:g} to reach alpha_bar_N = {s.target_alpha_bar:.6g}")
+    elif opts.schedule == "linear":
+        s, info = sched.linear_schedule(opts.diffusion_steps), {"kind": "linear", "beta_start": 1e-4, "beta_end": 0.02}
+    elif opts.schedule == "cosine":
+        s, info = sched.cosine_schedule(opts.diffusion_steps), {"kind": "cosine", "max_beta": 0.999}
+    else:
+        raise ValueError(f"unknown schedule {opts.schedule!r}; use tuned, linear or cosine")
+    info.update(steps=s.steps, alpha_bar_N=s.alpha_bar_N)
+    return s, info
+
+
+def noise_loss(pred: torch.Tensor, target: torch.Tensor, kind: str) -> torch.Tensor:
+    """l1: sum over the state groups (uv, z, rotation, grasp) of each group's mean |error| (the authors');
+    l2: mean squared error over all values (the paper's ||eps - eps_theta||^2)."""
+    if kind == "l1":
+        return sum((pred[..., a:b] - target[..., a:b]).abs().mean() for _, a, b in HEAD_GROUPS)
+    if kind == "l2":
+        return ((pred - target) ** 2).mean()
+    raise ValueError(f"unknown loss {kind!r}; use l1 or l2")
+
+
+@torch.no_grad()
+def ema_update(ema: torch.nn.Module, model: torch.nn.Module, decay: float, iteration: int) -> None:
+    # Warm-up (1 + i) / (10 + i) keeps early EMA weights from lagging at their random initialisation.
+    d = min(decay, (1.0 + iteration) / (10.0 + iteration))
+    for e, p in zip(ema.parameters(), model.parameters()):
+        e.mul_(d).add_(p.detach(), alpha=1.0 - d)
+    for e, b in zip(ema.buffers(), model.buffers()):
+        e.copy_(b)
+
+
+class BatchOrder:
+    """Epochs of shuffled episode indices from a generator shared by all ranks; each rank takes its slice."""
+
+    def __init__(self, count: int, batch: int, seed: int) -> None:
+        if batch > count:
+            raise ValueError(f"batch size {batch} exceeds the {count} training episodes")
+        self.count, self.batch = count, batch
+        self.gen = torch.Generator().manual_seed(seed)
+        self.perm = torch.randperm(count, generator=self.gen)
+        self.pos = 0
+
+    def next(self) -> torch.Tensor:
+        if self.pos + self.batch > self.count:
+            self.perm = torch.randperm(self.count, generator=self.gen)
+            self.pos = 0
+        idx = self.perm[self.pos : self.pos + self.batch]
+        self.pos += self.batch
+        return idx
+
+    def state(self) -> dict:
+        return {"gen": self.gen.get_state(), "perm": self.perm.clone(), "pos": self.pos}
+
+    def load(self, state: dict) -> None:
+        self.gen.set_state(state["gen"])
+        self.perm, self.pos = state["perm"].clone(), state["pos"]
+
+
+def _atomic_save(obj, path: Path) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def _dist_info() -> tuple[int, int]:
+    if dist.is_available() and dist.is_initialized():
+        return dist.get_rank(), dist.get_world_size()
+    return 0, 1
+
+
+def _append_csv(path: Path, rows: list[dict]) -> None:
+    new = not path.exists()
+    with path.open("a", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=CSV_FIELDS)
+        if new:
+            writer.writeheader()
+        writer.writerows(rows)
+
+
+def _truncate_csv(path: Path, iteration: int) -> None:
+    """Drop rows logged after the checkpoint a resumed run restarts from."""
+    if not path.exists():
+        return
+    with path.open(newline="") as f:
+        rows = [r for r in csv.DictReader(f) if int(r["iteration"]) <= iteration]
+    with path.open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=CSV_FIELDS)
+        writer.writeheader()
+        writer.writerows(rows)
+
+
+@dataclass
+class TrainResult:
+    model: Denoiser
+    ema: Denoiser
+    iteration: int
+    last_loss: float
+    samples_per_s: float
+    wall_s: float
+
+
+def train(opts: TrainOptions) -> TrainResult:
+    rank, world = _dist_info()
+    out = Path(opts.out)
+    if rank == 0:
+        out.mkdir(parents=True, exist_ok=True)
+    if opts.batch_size % world:
+        raise ValueError(f"batch size {opts.batch_size} is not divisible by the {world} processes")
+    device = torch.device(f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}" if torch.cuda.is_available() else "cpu")
+
+    info = data_io.read_info(opts.data)
+    base = preset(opts.preset, motion_length=info.motion_length, **opts.model_overrides)
+    cfg: ModelConfig = base
+    train_split = data_io.read_split(opts.data, "train", cfg.image_size, opts.limit_episodes)
+    normaliser = data_io.normaliser_for(train_split.motions)
+    motions = torch.from_numpy(normaliser.normalise(train_split.motions)).to(torch.float32)
+    test_split = data_io.read_split(opts.data, "test", cfg.image_size, 64)
+    val_motions = torch.from_numpy(normaliser.normalise(test_split.motions)).to(torch.float32)
+    schedule, schedule_info = make_schedule(opts, normaliser.normalise(train_split.motions))
+    a = torch.from_numpy(schedule.sqrt_alpha_bars).to(torch.float32).to(device)
+    b = torch.from_numpy(schedule.sqrt_one_minus_alpha_bars).to(torch.float32).to(device)
+
+    torch.manual_seed(opts.seed)  # the same initial weights on every rank
+    model = Denoiser(cfg)
+    scale, offset = grid_transform(normaliser.minimum[:2], normaliser.maximum[:2], info.stored_image_size, cfg.image_size)
+    model.set_grid_transform(scale, offset)
+    model.to(device)
+    ema = copy.deepcopy(model).eval().requires_grad_(False)
+    optimizer = torch.optim.Adam(model.parameters(), lr=opts.lr)
+    lr_sched = torch.optim.lr_scheduler.StepLR(optimizer, step_size=opts.lr_step, gamma=opts.lr_gamma)
+    order = BatchOrder(len(motions), opts.batch_size, opts.seed)
+    noise_gen = torch.Generator().manual_seed(opts.seed * 1009 + 1 + rank)
+    torch.manual_seed(opts.seed * 1009 + 7 + rank)  # drop-path draws
+    iteration = 0
+
+    ckpt_path = out / CHECKPOINT
+    if opts.resume:
+        if not ckpt_path.exists():
+            raise FileNotFoundError(f"--resume: no checkpoint at {ckpt_path}")
+        ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+        if ckpt["config"] != cfg.to_dict():
+            raise ValueError(f"--resume: the checkpoint's model config differs from this run's ({ckpt_path})")
+        model.load_state_dict(ckpt["model"])
+        ema.load_state_dict(ckpt["ema"])
+        optimizer.load_state_dict(ckpt["optimizer"])
+        lr_sched.load_state_dict(ckpt["lr_scheduler"])
+        order.load(ckpt["order"])
+        noise_gen.set_state(ckpt["noise_gen"][rank])
+        torch.set_rng_state(ckpt["torch_rng"][rank])
+        iteration = ckpt["iteration"]
+        if rank == 0:
+            _truncate_csv(out / LOG_CSV, iteration)
+
+    net = model
+    if world > 1:
+        net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
+
+    writer = None
+    if rank == 0:
+        from torch.utils.tensorboard import SummaryWriter
+
+        writer = SummaryWriter(str(out / "tensorboard"), purge_step=iteration + 1)
+        (out / "run.json").write_text(json.dumps({
+            "options": asdict(opts), "config": cfg.to_dict(), "schedule": schedule_info, "world_size": world,
+            "dataset": {"path": info.path, "task": info.task, "train_episodes": len(motions),
+                        "stored_image_size": info.stored_image_size, "motion_length": info.motion_length},
+        }, indent=2, default=str))
+
+    def checkpoint(it: int) -> None:
+        states = [None] * world
+        rng = [None] * world
+        if world > 1:
+            dist.all_gather_object(states, noise_gen.get_state())
+            dist.all_gather_object(rng, torch.get_rng_state())
+        else:
+            states, rng = [noise_gen.get_state()], [torch.get_rng_state()]
+        if rank == 0:
+            _atomic_save({
+                "iteration": it, "config": cfg.to_dict(), "model": model.state_dict(), "ema": ema.state_dict(),
+                "optimizer": optimizer.state_dict(), "lr_scheduler": lr_sched.state_dict(), "order": order.state(),
+                "noise_gen": states, "torch_rng": rng, "schedule": schedule_info,
+                "betas": torch.from_numpy(schedule.betas), "normaliser_min": torch.from_numpy(normaliser.minimum),
+                "normaliser_max": torch.from_numpy(normaliser.maximum), "options": asdict(opts),
+            }, ckpt_path)
+
+    val_gen = torch.Generator().manual_seed(12345)
+    val_steps = torch.randint(1, schedule.steps + 1, (len(val_motions),), generator=val_gen)
+    val_eps = torch.randn(val_motions.shape, generator=val_gen)
+
+    @torch.no_grad()
+    def val_loss() -> float:
+        x = a[val_steps].cpu()[:, None, None] * val_motions + b[val_steps].cpu()[:, None, None] * val_eps
+        pred = torch.cat([ema(test_split.images[i : i + 32].to(device), x[i : i + 32].to(device), val_steps[i : i + 32].to(device)).cpu()
+                          for i in range(0, len(x), 32)])
+        return float(noise_loss(pred, val_eps, opts.loss))
+
+    per_rank = opts.batch_size // world
+    start_time = time.perf_counter()
+    deadline = start_time + 60 * opts.max_minutes if opts.max_minutes else None
+    rows: list[dict] = []
+    window_t, window_n = time.perf_counter(), 0
+    samples_per_s = float("nan")
+    last_loss = float("nan")
+    bar = tqdm(total=opts.iterations, initial=iteration, desc="train", unit="it", disable=not (opts.progress and rank == 0), dynamic_ncols=True)
+    model.train()
+    while iteration < opts.iterations:
+        idx = order.next()[rank * per_rank : (rank + 1) * per_rank]
+        x0 = motions[idx]
+        steps = torch.randint(1, schedule.steps + 1, (per_rank,), generator=noise_gen)
+        eps = torch.randn(x0.shape, generator=noise_gen)
+        x0, eps, steps = x0.to(device), eps.to(device), steps.to(device)
+        xn = a[steps][:, None, None] * x0 + b[steps][:, None, None] * eps
+        pred = net(train_split.images[idx].to(device), xn, steps)
+        loss = noise_loss(pred, eps, opts.loss)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        lr_sched.step()
+        ema_update(ema, model, opts.ema_decay, iteration)
+        iteration += 1
+        window_n += opts.batch_size
+        last_loss = float(loss.detach())
+        if world > 1:
+            t = torch.tensor([last_loss], dtype=torch.float64)
+            dist.all_reduce(t)
+            last_loss = float(t) / world
+        bar.update(1)
+        stop = deadline is not None and time.perf_counter() > deadline
+        if world > 1:
+            flag = torch.tensor([1 if stop else 0])
+            dist.all_reduce(flag, op=dist.ReduceOp.MAX)
+            stop = bool(flag.item())
+        is_ckpt = iteration % opts.checkpoint_every == 0 or iteration == opts.iterations or stop
+        if iteration % opts.log_every == 0 or is_ckpt:
+            now = time.perf_counter()
+            samples_per_s = window_n / max(now - window_t, 1e-9)
+            window_t, window_n = now, 0
+            row = {"iteration": iteration, "loss": f"{last_loss:.6g}", "val_loss": "", "lr": f"{optimizer.param_groups[0]['lr']:.6g}",
+                   "samples_per_s": f"{samples_per_s:.2f}", "elapsed_s": f"{now - start_time:.1f}"}
+            if is_ckpt and rank == 0:
+                v = val_loss()
+                row["val_loss"] = f"{v:.6g}"
+                writer.add_scalar("val/loss", v, iteration)
+            if rank == 0:
+                writer.add_scalar("train/loss", last_loss, iteration)
+                writer.add_scalar("train/lr", optimizer.param_groups[0]["lr"], iteration)
+                writer.add_scalar("train/samples_per_s", samples_per_s, iteration)
+                rows.append(row)
+            bar.set_postfix(loss=f"{last_loss:.4f}", samples_s=f"{samples_per_s:.1f}")
+        if is_ckpt:
+            if rank == 0:
+                _append_csv(out / LOG_CSV, rows)
+                rows = []
+            checkpoint(iteration)
+        if stop:
+            break
+    bar.close()
+    if writer is not None:
+        writer.close()
+    wall = time.perf_counter() - start_time
+    return TrainResult(model, ema, iteration, last_loss, samples_per_s, wall)
+
+
+def load_checkpoint(run_dir: str) -> dict:
+    path = Path(run_dir) / CHECKPOINT
+    if not path.exists():
+        raise FileNotFoundError(f"no checkpoint at {path} (train with `r2diff train --out {run_dir}` first)")
+    return torch.load(path, map_location="cpu", weights_only=False)
+
+
+def plot_losses(csv_path: str, png_path: str, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    with open(csv_path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    it = [int(r["iteration"]) for r in rows]
+    loss = [float(r["loss"]) for r in rows]
+    val = [(int(r["iteration"]), float(r["val_loss"])) for r in rows if r["val_loss"]]
+    fig, ax = plt.subplots(figsize=(7, 4))
+    # A running mean over 20 logged points shows the trend under the per-batch noise.
+    k = min(20, len(loss))
+    smooth = np.convolve(loss, np.ones(k) / k, mode="valid") if k else []
+    ax.plot(it, loss, color="0.75", lw=0.8, label="train (per batch)")
+    if len(smooth):
+        ax.plot(it[k - 1 :], smooth, color="C0", lw=1.5, label=f"train (mean of {k} logs)")
+    if val:
+        ax.plot(*zip(*val), "o-", color="C1", ms=3, label="test (EMA, fixed noise)")
+    ax.set_xlabel("iteration")
+    ax.set_ylabel("loss")
+    ax.set_yscale("log")
+    ax.set_title(title)
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(png_path, dpi=110)
+    plt.close(fig)

@@ -1,0 +1,95 @@
+"""`r2diff train`: train the R2-Diff denoiser on a dataset (single process, or under torchrun with DDP)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    from r2diff.model.train import TrainOptions
+
+    d = TrainOptions(data="", out="")
+    p = subparsers.add_parser(
+        "train",
+        help="train the denoiser (epsilon prediction) under a tuned, linear or cosine schedule",
+        description="Trains the R2-Diff denoiser on the train split of DATASET and writes RUN_DIR/checkpoint.pt "
+        "(weights, EMA weights, optimiser, RNG state, schedule, normaliser), train.csv, TensorBoard logs, "
+        "run.json and loss.png. Multi-GPU / multi-node: launch under torchrun "
+        "(`torchrun --nproc_per_node G -m r2diff.cli train ...`); each process takes batch/G samples.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    p.add_argument("--data", required=True, help="dataset HDF5 file (r2diff collect)")
+    p.add_argument("--out", required=True, help="run directory for checkpoints and logs")
+    p.add_argument("--preset", default=d.preset, choices=["paper", "cpu"], help="architecture preset (docs/architecture.md)")
+    p.add_argument("--schedule", default=d.schedule, choices=["tuned", "linear", "cosine"],
+                   help="DDPM schedule: R2-Diff's tuned one, or linear 1e-4..0.02 / squaredcos_cap_v2 for the baselines")
+    p.add_argument("--iterations", type=int, default=d.iterations, help="total optimiser steps (the authors' MAX_ITER)")
+    p.add_argument("--max-minutes", type=float, default=None, help="stop (with a checkpoint) after this many minutes")
+    p.add_argument("--batch-size", type=int, default=d.batch_size, help="global batch size (split over processes)")
+    p.add_argument("--lr", type=float, default=d.lr, help="Adam learning rate")
+    p.add_argument("--lr-step", type=int, default=d.lr_step, help="StepLR period in iterations")
+    p.add_argument("--lr-gamma", type=float, default=d.lr_gamma, help="StepLR factor per period")
+    p.add_argument("--loss", default=d.loss, choices=["l1", "l2"], help="l1: sum of per-group mean |error| (authors' code); l2: MSE (paper)")
+    p.add_argument("--ema-decay", type=float, default=d.ema_decay, help="EMA decay of the exported weights")
+    p.add_argument("--seed", type=int, default=d.seed, help="seed of initial weights, batch order and noise")
+    p.add_argument("--diffusion-steps", type=int, default=d.diffusion_steps, help="N, the number of diffusion steps")
+    p.add_argument("--rank", type=int, default=d.rank, help="tuned schedule: k-th nearest neighbour")
+    p.add_argument("--formula", default=d.formula, choices=["paper", "code"], help="tuned schedule: target formula")
+    p.add_argument("--statistic", default=d.statistic, choices=["max", "mean", "median", "mean+2std"], help="tuned schedule: statistic over motions")
+    p.add_argument("--sigma", type=float, default=d.sigma, help="tuned schedule: sigma of the code formula")
+    p.add_argument("--w-rot", type=float, default=d.w_rot, help="tuned schedule: rotation weight w_r")
+    p.add_argument("--w-grasp", type=float, default=d.w_grasp, help="tuned schedule: grasp weight w_g")
+    p.add_argument("--beta0", type=float, default=d.beta0, help="tuned schedule: beta_0 of beta_n = beta_0 + gamma n")
+    p.add_argument("--lower-beta0", action="store_true", help="tuned schedule: lower beta_0 (reported) when no schedule reaches the target")
+    p.add_argument("--checkpoint-every", type=int, default=d.checkpoint_every, help="iterations between checkpoints (and test losses)")
+    p.add_argument("--log-every", type=int, default=d.log_every, help="iterations between CSV / TensorBoard rows")
+    p.add_argument("--limit-episodes", type=int, default=None, help="use only the first E training episodes")
+    p.add_argument("--model", default="{}", help='JSON object of ModelConfig overrides, e.g. \'{"num_layers": 2}\'')
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
+    p.add_argument("--resume", action="store_true", help="continue from RUN_DIR/checkpoint.pt")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    import torch
+    import torch.distributed as dist
+
+    from r2diff.model.train import LOG_CSV, TrainOptions, plot_losses, train
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    try:
+        overrides = json.loads(args.model)
+    except json.JSONDecodeError as err:
+        raise SystemExit(f"--model is not a JSON object: {err}")
+    if not isinstance(overrides, dict):
+        raise SystemExit("--model must be a JSON object")
+    opts = TrainOptions(
+        data=args.data, out=args.out, preset=args.preset, schedule=args.schedule, iterations=args.iterations,
+        batch_size=args.batch_size, lr=args.lr, lr_step=args.lr_step, lr_gamma=args.lr_gamma, loss=args.loss,
+        ema_decay=args.ema_decay, seed=args.seed, diffusion_steps=args.diffusion_steps, rank=args.rank,
+        formula=args.formula, statistic=args.statistic, sigma=args.sigma, w_rot=args.w_rot, w_grasp=args.w_grasp,
+        beta0=args.beta0, lower_beta0=args.lower_beta0, checkpoint_every=args.checkpoint_every,
+        log_every=args.log_every, max_minutes=args.max_minutes, limit_episodes=args.limit_episodes,
+        resume=args.resume, progress=not args.no_progress, model_overrides=overrides,
+    )
+    distributed = int(os.environ.get("WORLD_SIZE", "1")) > 1
+    if distributed:
+        dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
+        if torch.cuda.is_available():
+            torch.cuda.set_device(int(os.environ.get("LOCAL_RANK", 0)))
+    try:
+        result = train(opts)
+    finally:
+        if distributed:
+            dist.destroy_process_group()
+    if not distributed or int(os.environ.get("RANK", "0")) == 0:
+        csv_path = os.path.join(args.out, LOG_CSV)
+        if os.path.exists(csv_path):
+            plot_losses(csv_path, os.path.join(args.out, "loss.png"), f"{os.path.basename(args.data)}, preset {args.preset}, {args.schedule} schedule")
+        print(f"trained to iteration {result.iteration}: loss {result.last_loss:.5g}, {result.samples_per_s:.1f} samples/s, "
+              f"{result.wall_s:.0f} s; checkpoint {os.path.join(args.out, 'checkpoint.pt')}")
+    return 0

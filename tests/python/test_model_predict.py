@@ -1,0 +1,133 @@
+"""Prediction against independent references: diffusers' DDPM and DDIM schedulers, retrieval identities."""
+
+import numpy as np
+import pytest
+import torch
+from diffusers import DDIMScheduler, DDPMScheduler
+
+from r2diff.model.config import preset
+from r2diff.model.denoiser import Denoiser
+from r2diff.model.predict import (Coefficients, cheat_distances, ddim_refine, ddpm_refine, index_features,
+                                  mse_distances, noise_to, predict, top_k)
+from r2diff.schedule import linear_schedule, tuned_schedule
+
+T = 6
+
+
+def _model(seed=0):
+    torch.manual_seed(seed)
+    cfg = preset("cpu", image_size=32, dims=(8, 16, 32, 64), feature_dim=16, num_layers=1, num_heads=2, ff_dim=32,
+                 motion_length=T)
+    return Denoiser(cfg).eval()
+
+
+def test_ddpm_refine_equals_diffusers_ancestral_steps():
+    model = _model()
+    schedule = tuned_schedule(0.3, steps=40)
+    coef = Coefficients.from_schedule(schedule)
+    ref = DDPMScheduler(num_train_timesteps=40, trained_betas=schedule.betas[1:], variance_type="fixed_small",
+                        clip_sample=False, prediction_type="epsilon")
+    ref.set_timesteps(40)
+    fmap = model.encode(torch.rand(1, 4, 32, 32))
+    start = torch.rand(2, T, 10) * 2 - 1
+    n = 7
+    eps0 = torch.randn(2, T, 10)
+    x_n = noise_to(start, n, coef, eps0)
+    torch.testing.assert_close(x_n, ref.add_noise(start, eps0, torch.tensor([n - 1])), atol=1e-6, rtol=1e-6)
+    # diffusers draws its variance noise with torch.randn(generator=...) once per step; replay the same draws.
+    g_ours, g_ref = torch.Generator().manual_seed(5), torch.Generator().manual_seed(5)
+    noise = torch.stack([torch.randn((2, T, 10), generator=g_ours) for _ in range(n)])
+    ours = ddpm_refine(model, fmap, x_n, n, coef, noise)
+    x = x_n
+    with torch.no_grad():
+        for k in range(n, 0, -1):
+            eps = model.predict_noise(fmap, x, torch.full((2,), k))
+            x = ref.step(eps, k - 1, x, generator=g_ref).prev_sample
+    torch.testing.assert_close(ours, x, atol=2e-5, rtol=1e-5)
+
+
+def test_ddim_refine_equals_diffusers_ddim():
+    model = _model(1)
+    schedule = linear_schedule(20, 1e-3, 0.2)
+    coef = Coefficients.from_schedule(schedule)
+    ref = DDIMScheduler(num_train_timesteps=20, trained_betas=schedule.betas[1:], clip_sample=False,
+                        set_alpha_to_one=True, prediction_type="epsilon")
+    ref.set_timesteps(4)  # spacing 20 // 4 = 5: our n = 20, 15, 10, 5 -> 0 are diffusers' t = 19, 14, 9, 4 -> -1
+    fmap = model.encode(torch.rand(1, 4, 32, 32))
+    x_n = torch.randn(1, T, 10)
+    ours = ddim_refine(model, fmap, x_n, 20, 4, coef)
+    x = x_n
+    with torch.no_grad():
+        for n in (20, 15, 10, 5):
+            eps = model.predict_noise(fmap, x, torch.tensor([n]))
+            x = ref.step(eps, n - 1, x, eta=0.0).prev_sample
+    torch.testing.assert_close(ours, x, atol=2e-5, rtol=1e-5)
+
+
+def _index(model, j=5, seed=3):
+    g = torch.Generator().manual_seed(seed)
+    images = torch.rand((j, 4, 32, 32), generator=g)
+    motions = torch.rand((j, T, 10), generator=g) * 1.6 - 0.8
+    return images, motions, index_features(model, images, motions)
+
+
+def test_ste_retrieval_of_a_training_image_finds_itself():
+    model = _model(2)
+    images, motions, feats = _index(model)
+    coef = Coefficients.from_schedule(linear_schedule(10))
+    for i in range(len(images)):
+        pred = predict(model, images[i : i + 1], coef, mode="ste", n=0, index_motions=motions, index_feats=feats, k=2)
+        assert int(pred.indices[0]) == i
+        assert float(pred.distances[i]) == pytest.approx(0.0, abs=1e-5)
+        assert float(pred.distances[pred.indices[1]]) >= float(pred.distances[i])
+        # n = 0 means no refinement: the output is the retrieved motion itself.
+        torch.testing.assert_close(pred.motion[0], motions[i])
+
+
+def test_mse_and_cheat_retrieval():
+    model = _model(3)
+    images, motions, feats = _index(model)
+    with torch.no_grad():
+        d = mse_distances(model, model.encode(images[2:3]), images)
+    assert int(top_k(d, 1)[0]) == 2 and float(d[2]) == pytest.approx(0.0, abs=1e-10)
+    truth = motions[4] + 0.01
+    assert int(top_k(cheat_distances(truth, motions), 1)[0]) == 4
+    # Rotation counts with w_r, grasp not at all (w_g = 0): a grasp-only difference is invisible.
+    shifted = motions[1].clone()
+    shifted[:, 9] += 5.0
+    assert float(cheat_distances(shifted, motions)[1]) == 0.0
+
+
+def test_top_k_order_and_ties():
+    d = torch.tensor([3.0, 1.0, 2.0, 1.0])
+    assert top_k(d, 3).tolist() == [1, 3, 2]
+    with pytest.raises(ValueError, match="top-k"):
+        top_k(d, 5)
+
+
+def test_injected_noise_reproduces_and_is_checked():
+    model = _model(4)
+    images, motions, feats = _index(model)
+    coef = Coefficients.from_schedule(linear_schedule(30))
+    noise = torch.randn(6, 1, T, 10)
+    a = predict(model, images[:1], coef, n=5, index_motions=motions, index_feats=feats, noise=noise).motion
+    b = predict(model, images[:1], coef, n=5, index_motions=motions, index_feats=feats, noise=noise.clone()).motion
+    c = predict(model, images[:1], coef, n=5, index_motions=motions, index_feats=feats,
+                generator=torch.Generator().manual_seed(9)).motion
+    assert torch.equal(a, b) and not torch.equal(a, c)
+    with pytest.raises(ValueError, match="injected noise must have shape"):
+        predict(model, images[:1], coef, n=5, index_motions=motions, index_feats=feats, noise=torch.zeros(5, 1, T, 10))
+
+
+def test_rand_mode_starts_from_noise_at_N():
+    model = _model(5)
+    coef = Coefficients.from_schedule(linear_schedule(8))
+    noise = torch.randn(9, 1, T, 10)
+    pred = predict(model, torch.rand(1, 4, 32, 32), coef, mode="rand", noise=noise)
+    assert pred.retrieved is None and pred.motion.shape == (1, T, 10)
+    fmap = model.encode(torch.rand(1, 4, 32, 32))
+    assert np.isfinite(pred.motion.numpy()).all()
+    with pytest.raises(ValueError, match="unknown prediction mode"):
+        predict(model, torch.rand(1, 4, 32, 32), coef, mode="vinn", index_motions=torch.zeros(1, T, 10))
+    with pytest.raises(ValueError, match="outside"):
+        ddpm_refine(model, fmap, noise[0], 9, coef, noise[1:])
