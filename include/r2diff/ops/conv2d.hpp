@@ -28,7 +28,8 @@ struct Conv2d {
   Conv2dShape shape;
   // Dense: out x (kernel * kernel * in), columns ordered (ky, kx, ci) like the im2col rows.
   // Depthwise: (kernel * kernel) x channels, so the channel run is contiguous.
-  Buffer<T> weight;
+  Buffer<T> weight;         // depthwise only
+  PackedWeight<T> packed;   // dense only: the rows above, packed for the GEMM
   Buffer<T> bias;
 
   static Conv2d load(const SafetensorsFile& file, const std::string& prefix, const Conv2dShape& shape,
@@ -51,6 +52,10 @@ struct Conv2d {
                                                 : o * (k * k * cin_per_group) + (ky * k + kx) * cin_per_group + c;
             conv.weight[static_cast<std::size_t>(dst)] = w;
           }
+    if (!shape.depthwise()) {
+      conv.packed = PackedWeight<T>::from_rows(conv.weight.data(), shape.out_channels, k * k * cin_per_group);
+      conv.weight = Buffer<T>();
+    }
     if (with_bias) conv.bias = load_parameter<T>(file, join(prefix, "bias"), {shape.out_channels});
     return conv;
   }
@@ -74,6 +79,11 @@ struct Conv2d {
     const Index k = shape.kernel, cin = shape.in_channels;
     const Index oh = shape.out_size(h), ow = shape.out_size(w);
     const Index row_len = k * k * cin;
+    // A 1x1 stride-1 convolution needs no im2col: the map already is the matrix.
+    if (k == 1 && shape.stride == 1 && shape.padding == 0) {
+      packed.multiply(x, oh * ow, bias.empty() ? nullptr : bias.data(), y);
+      return;
+    }
     for (Index oy = 0; oy < oh; ++oy)
       for (Index ox = 0; ox < ow; ++ox) {
         T* row = cols + (oy * ow + ox) * row_len;
@@ -89,7 +99,7 @@ struct Conv2d {
           }
         }
       }
-    matmul_nt(cols, weight.data(), bias.empty() ? nullptr : bias.data(), y, oh * ow, shape.out_channels, row_len);
+    packed.multiply(cols, oh * ow, bias.empty() ? nullptr : bias.data(), y);
   }
 
   void depthwise(const T* x, Index h, Index w, T* y) const {

@@ -24,7 +24,7 @@ struct ConvTranspose2dShape {
 template <typename T>
 struct ConvTranspose2d {
   ConvTranspose2dShape shape;
-  Buffer<T> weight;  // (ky, kx, out) x in: row r of the GEMM's B matrix
+  PackedWeight<T> weight;  // rows (ky, kx, out), columns in: packed for the GEMM
   Buffer<T> bias;
 
   static ConvTranspose2d load(const SafetensorsFile& file, const std::string& prefix,
@@ -33,13 +33,14 @@ struct ConvTranspose2d {
     ConvTranspose2d conv;
     conv.shape = shape;
     const auto torch_weight = file.read<T>(join(prefix, "weight"), {cin, cout, k, k});  // (in, out, ky, kx)
-    conv.weight.resize(torch_weight.size());
+    Buffer<T> rows(torch_weight.size());
     for (Index i = 0; i < cin; ++i)
       for (Index o = 0; o < cout; ++o)
         for (Index ky = 0; ky < k; ++ky)
           for (Index kx = 0; kx < k; ++kx)
-            conv.weight[static_cast<std::size_t>(((ky * k + kx) * cout + o) * cin + i)] =
+            rows[static_cast<std::size_t>(((ky * k + kx) * cout + o) * cin + i)] =
                 torch_weight[static_cast<std::size_t>(((i * cout + o) * k + ky) * k + kx)];
+    conv.weight = PackedWeight<T>::from_rows(rows.data(), k * k * cout, cin);
     if (with_bias) conv.bias = load_parameter<T>(file, join(prefix, "bias"), {cout});
     return conv;
   }
@@ -50,7 +51,7 @@ struct ConvTranspose2d {
   void operator()(const T* x, Index h, Index w, T* y, T* cols) const {
     const Index k = shape.kernel, cout = shape.out_channels;
     const Index oh = shape.out_size(h), ow = shape.out_size(w);
-    matmul_nt(x, weight.data(), static_cast<const T*>(nullptr), cols, h * w, k * k * cout, shape.in_channels);
+    weight.multiply(x, h * w, static_cast<const T*>(nullptr), cols);
     for (Index p = 0; p < oh * ow; ++p) {
       T* out = y + p * cout;
       if (bias.empty())

@@ -1,18 +1,101 @@
-// C = A * B^T (+ bias per column): the one matrix product every layer goes through, so that the
-// kernel behind it can be changed in one place. A is m x k, B is n x k (PyTorch's weight layout), C m x n.
+// The matrix products every layer goes through: C (m x n) = A (m x k) * B (+ bias per column), with B
+// held in column panels of kPanel values (k x kPanel each, zero padded). Weights are packed once at load;
+// activations (attention's K and V) are packed into caller-provided scratch. The kernel keeps a
+// kRows x kPanel block of C in registers and streams one panel, so nothing is allocated per call
+// (Eigen's general product would take heap blocks for these sizes).
 #pragma once
+
+#include <algorithm>
 
 #include "r2diff/tensor.hpp"
 
 namespace r2diff::ops {
 
+inline constexpr Index kPanel = 16;
+inline constexpr Index kRows = 4;
+
+inline Index panel_count(Index n) { return (n + kPanel - 1) / kPanel; }
+inline Index packed_size(Index n, Index k) { return panel_count(n) * k * kPanel; }
+
+// B given as n x k rows (PyTorch's weight layout, C = A B^T), row stride ldb.
 template <typename T>
-void matmul_nt(const T* a, const T* b, const T* bias, T* c, Index m, Index n, Index k) {
-  ConstMatrixMap<T> A(a, m, k);
-  ConstMatrixMap<T> B(b, n, k);
-  MatrixMap<T> C(c, m, n);
-  C.noalias() = A * B.transpose();
-  if (bias != nullptr) C.rowwise() += ConstVectorMap<T>(bias, n).transpose();
+void pack_transposed(const T* b, Index n, Index k, Index ldb, T* packed) {
+  for (Index panel = 0; panel < panel_count(n); ++panel) {
+    T* out = packed + panel * k * kPanel;
+    for (Index p = 0; p < k; ++p)
+      for (Index j = 0; j < kPanel; ++j) {
+        const Index col = panel * kPanel + j;
+        out[p * kPanel + j] = col < n ? b[col * ldb + p] : T(0);
+      }
+  }
 }
+
+// B given as k x n rows (C = A B), row stride ldb.
+template <typename T>
+void pack(const T* b, Index k, Index n, Index ldb, T* packed) {
+  for (Index panel = 0; panel < panel_count(n); ++panel) {
+    T* out = packed + panel * k * kPanel;
+    const Index width = std::min(kPanel, n - panel * kPanel);
+    for (Index p = 0; p < k; ++p) {
+      const T* row = b + p * ldb + panel * kPanel;
+      std::copy(row, row + width, out + p * kPanel);
+      std::fill(out + p * kPanel + width, out + (p + 1) * kPanel, T(0));
+    }
+  }
+}
+
+// rows x cols block (rows <= kRows, cols <= kPanel) of C: A rows times one panel.
+template <typename T, Index Rows>
+inline void gemm_block(const T* a, Index lda, const T* panel, Index k, const T* bias, T* c, Index ldc, Index cols) {
+  T acc[Rows][kPanel] = {};
+  for (Index p = 0; p < k; ++p) {
+    const T* bp = panel + p * kPanel;
+    for (Index r = 0; r < Rows; ++r) {
+      const T av = a[r * lda + p];
+      for (Index j = 0; j < kPanel; ++j) acc[r][j] += av * bp[j];
+    }
+  }
+  for (Index r = 0; r < Rows; ++r)
+    for (Index j = 0; j < cols; ++j) c[r * ldc + j] = acc[r][j] + (bias != nullptr ? bias[j] : T(0));
+}
+
+// C = A * B (+ bias): A m x k (row stride lda), B packed (n columns, depth k), C m x n (row stride ldc).
+// Panels [panel_begin, panel_end) only, so callers can split the columns between threads.
+template <typename T>
+void gemm_packed(const T* a, Index lda, const T* packed, Index m, Index n, Index k, const T* bias, T* c, Index ldc,
+                 Index panel_begin = 0, Index panel_end = -1) {
+  if (panel_end < 0) panel_end = panel_count(n);
+  for (Index panel = panel_begin; panel < panel_end; ++panel) {
+    const T* bp = packed + panel * k * kPanel;
+    const Index col = panel * kPanel, cols = std::min(kPanel, n - col);
+    const T* bias_panel = bias != nullptr ? bias + col : nullptr;
+    Index row = 0;
+    for (; row + kRows <= m; row += kRows)
+      gemm_block<T, kRows>(a + row * lda, lda, bp, k, bias_panel, c + row * ldc + col, ldc, cols);
+    for (; row < m; ++row) gemm_block<T, 1>(a + row * lda, lda, bp, k, bias_panel, c + row * ldc + col, ldc, cols);
+  }
+}
+
+// A weight matrix (out x in, PyTorch layout) packed once for C = X W^T.
+template <typename T>
+struct PackedWeight {
+  Index out = 0;
+  Index in = 0;
+  Buffer<T> panels;
+
+  static PackedWeight from_rows(const T* w, Index out, Index in) {
+    PackedWeight packed;
+    packed.out = out;
+    packed.in = in;
+    packed.panels.resize(static_cast<std::size_t>(packed_size(out, in)));
+    pack_transposed(w, out, in, in, packed.panels.data());
+    return packed;
+  }
+
+  // y (rows x out) = x (rows x in) W^T + bias.
+  void multiply(const T* x, Index rows, const T* bias, T* y) const {
+    gemm_packed(x, in, panels.data(), rows, out, in, bias, y, out);
+  }
+};
 
 }  // namespace r2diff::ops

@@ -12,22 +12,22 @@ template <typename T>
 struct Linear {
   Index in = 0;
   Index out = 0;
-  Buffer<T> weight;  // out x in
-  Buffer<T> bias;    // out, or empty
+  PackedWeight<T> weight;  // out x in, packed for the GEMM
+  Buffer<T> bias;          // out, or empty
 
   static Linear load(const SafetensorsFile& file, const std::string& prefix, Index in, Index out,
                      bool with_bias = true) {
     Linear layer;
     layer.in = in;
     layer.out = out;
-    layer.weight = load_parameter<T>(file, join(prefix, "weight"), {out, in});
+    layer.weight = PackedWeight<T>::from_rows(load_parameter<T>(file, join(prefix, "weight"), {out, in}).data(), out, in);
     if (with_bias) layer.bias = load_parameter<T>(file, join(prefix, "bias"), {out});
     return layer;
   }
 
   // x: rows x in, y: rows x out (must not alias x).
   void operator()(const T* x, Index rows, T* y) const {
-    matmul_nt(x, weight.data(), bias.empty() ? nullptr : bias.data(), y, rows, out, in);
+    weight.multiply(x, rows, bias.empty() ? nullptr : bias.data(), y);
   }
 };
 
