@@ -1,0 +1,110 @@
+"""The model file: written from a run, read back per docs/model-format.md, self-test; golden vectors."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from safetensors import safe_open
+from safetensors.numpy import load_file, save_file
+
+from r2diff import cli
+from r2diff.model.data import read_split
+from r2diff.model.export import export_run, load_model_file, run_selftest
+from r2diff.model.golden import golden_model, write_golden
+from r2diff.model.predict import index_features
+from r2diff.model.synthetic import write_synthetic_dataset
+from r2diff.model.train import TrainOptions, train
+
+TINY = {"image_size": 32, "dims": [8, 16, 32, 64], "feature_dim": 16, "num_layers": 1, "num_heads": 2, "ff_dim": 32}
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory):
+    root = tmp_path_factory.mktemp("export")
+    data = write_synthetic_dataset(str(root / "syn.h5"), train=10, test=3, image_size=64, motion_length=8)
+    train(TrainOptions(data=data, out=str(root / "run"), iterations=4, batch_size=4, checkpoint_every=4, diffusion_steps=40,
+                       progress=False, model_overrides=TINY))
+    path = str(root / "model.safetensors")
+    assert cli.main(["export", str(root / "run"), "--data", data, "--out", path]) == 0
+    return data, path
+
+
+def test_model_file_follows_the_spec(exported):
+    data, path = exported
+    with safe_open(path, "np") as f:
+        meta = f.metadata()
+        names = set(f.keys())
+    assert meta["format_version"] == "1"
+    for key in ("config", "schedule", "normaliser", "camera", "preprocess", "retrieval", "selftest", "training"):
+        json.loads(meta[key])
+    cfg = json.loads(meta["config"])
+    tensors = load_file(path)
+    assert tensors["schedule.betas"].dtype == np.float64 and tensors["schedule.betas"][0] == 0.0
+    assert tensors["schedule.betas"].shape == (41,)
+    assert tensors["retrieval.motions"].shape == (10, 8, 10) and tensors["retrieval.features"].shape == (10, 8, cfg["feature_dim"])
+    assert tensors["selftest.rgb"].dtype == np.uint8 and tensors["selftest.rgb"].shape == (64, 64, 3)
+    st = json.loads(meta["selftest"])
+    assert tensors["selftest.noise"].shape == (st["refine_step"] + 1, 8, 10)
+    pre = json.loads(meta["preprocess"])
+    assert (pre["stored_image_size"], pre["network_image_size"], pre["box_factor"]) == (64, 32, 2)
+    weights = {n for n in names if n.startswith("denoiser.")}
+    mf = load_model_file(path)
+    assert weights == {f"denoiser.{k}" for k in mf.model.state_dict()}
+    assert all(tensors[n].dtype == np.float32 for n in weights)
+    # The index features are the STE features of each training image along its own motion, by the EMA weights.
+    split = read_split(data, "train", 32)
+    feats = index_features(mf.model, split.images, mf.index_motions)
+    torch.testing.assert_close(feats, mf.index_features, atol=1e-5, rtol=1e-5)
+    # The normalised index motions denormalise to the dataset's motions.
+    np.testing.assert_allclose(mf.normaliser.denormalise(mf.index_motions.numpy()), split.motions, atol=1e-3)
+
+
+def test_selftest_passes_and_catches_a_corrupted_file(exported, tmp_path):
+    _, path = exported
+    assert run_selftest(load_model_file(path)) <= 1e-4
+    tensors = load_file(path)
+    with safe_open(path, "np") as f:
+        meta = f.metadata()
+    tensors["denoiser.predictor.heads.uv.4.linear.bias"] = tensors["denoiser.predictor.heads.uv.4.linear.bias"] + 0.01
+    bad = str(tmp_path / "bad.safetensors")
+    save_file(tensors, bad, metadata=meta)
+    with pytest.raises(ValueError, match="self-test"):
+        run_selftest(load_model_file(bad))
+
+
+def test_wrong_format_version_is_refused(exported, tmp_path):
+    _, path = exported
+    with safe_open(path, "np") as f:
+        meta = dict(f.metadata(), format_version="2")
+    bad = str(tmp_path / "v2.safetensors")
+    save_file(load_file(path), bad, metadata=meta)
+    with pytest.raises(ValueError, match="format_version"):
+        load_model_file(bad)
+
+
+def test_golden_vectors_regenerate_identically_and_f64_agrees(tmp_path):
+    a, b = tmp_path / "a", tmp_path / "b"
+    write_golden(str(a), seed=0)
+    write_golden(str(b), seed=0)
+    for name in ("layers_f32.safetensors", "layers_f64.safetensors", "model.safetensors"):
+        ta, tb = load_file(str(a / name)), load_file(str(b / name))
+        assert ta.keys() == tb.keys(), name
+        for key in ta:
+            assert ta[key].dtype == tb[key].dtype and np.array_equal(ta[key], tb[key]), f"{name}: {key}"
+        with safe_open(str(a / name), "np") as fa, safe_open(str(b / name), "np") as fb:
+            assert fa.metadata() == fb.metadata(), name
+    f32, f64 = load_file(str(a / "layers_f32.safetensors")), load_file(str(a / "layers_f64.safetensors"))
+    assert f64["eps"].dtype == np.float64
+    np.testing.assert_allclose(f32["eps"], f64["eps"], atol=1e-4)
+    np.testing.assert_allclose(f32["e2e.output"], f64["e2e.output"], atol=1e-4)
+    assert int(f32["e2e.retrieved"][0]) == int(f64["e2e.retrieved"][0])
+    with safe_open(str(a / "layers_f32.safetensors"), "np") as f:
+        order = json.loads(f.metadata()["order"])
+    assert order[0] == "layer.enc.stem" and order[-1] == "eps" and set(order) <= set(f32)
+    # The per-layer vectors are the model's own: recompute the first layer from the stored input.
+    model = golden_model(0)
+    with torch.no_grad():
+        stem = model.enc.stem(torch.from_numpy(f32["input.image"]))
+    np.testing.assert_allclose(stem.numpy()[0], f32["layer.enc.stem"][0], atol=1e-6)
+    assert run_selftest(load_model_file(str(a / "model.safetensors"))) <= 1e-4

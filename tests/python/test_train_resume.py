@@ -1,0 +1,65 @@
+"""A training run killed mid-way and resumed ends with the same weights as an uninterrupted run."""
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+import torch
+
+from r2diff.model.synthetic import write_synthetic_dataset
+
+TINY = {"image_size": 32, "dims": [8, 16, 32, 64], "feature_dim": 16, "num_layers": 1, "num_heads": 2, "ff_dim": 32}
+
+
+def _train_cmd(data, out, iterations, *extra):
+    return [sys.executable, "-m", "r2diff.cli", "train", "--data", str(data), "--out", str(out), "--iterations", str(iterations),
+            "--batch-size", "4", "--checkpoint-every", "3", "--log-every", "1", "--diffusion-steps", "50", "--seed", "3",
+            "--threads", "1", "--no-progress", "--model", json.dumps(TINY), *extra]
+
+
+def _load(run):
+    return torch.load(run / "checkpoint.pt", map_location="cpu", weights_only=False)
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    return write_synthetic_dataset(str(tmp_path_factory.mktemp("data") / "syn.h5"), train=12, test=4, image_size=32, motion_length=8)
+
+
+def test_killed_and_resumed_run_matches_uninterrupted(dataset, tmp_path):
+    killed = tmp_path / "killed"
+    proc = subprocess.Popen(_train_cmd(dataset, killed, 100000), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    deadline = time.time() + 120
+    while not (killed / "checkpoint.pt").exists():
+        assert proc.poll() is None, proc.stderr.read().decode()
+        assert time.time() < deadline, "no checkpoint within 120 s"
+        time.sleep(0.05)
+    time.sleep(0.3)  # let it run on past the checkpoint, so the kill lands mid-way between two
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    reached = _load(killed)["iteration"]
+    assert 3 <= reached < 100000 and reached % 3 == 0
+    final = reached + 4
+    subprocess.run(_train_cmd(dataset, killed, final, "--resume"), check=True, capture_output=True)
+    fresh = tmp_path / "fresh"
+    subprocess.run(_train_cmd(dataset, fresh, final), check=True, capture_output=True)
+    a, b = _load(killed), _load(fresh)
+    assert a["iteration"] == b["iteration"] == final
+    for part in ("model", "ema"):
+        assert a[part].keys() == b[part].keys()
+        for key in a[part]:
+            assert torch.equal(a[part][key], b[part][key]), f"{part}.{key} differs after resume"
+    # The log of the resumed run has each iteration once, in order.
+    with open(killed / "train.csv", newline="") as f:
+        its = [int(r["iteration"]) for r in csv.DictReader(f)]
+    assert its == list(range(1, final + 1))
+
+
+def test_resume_without_checkpoint_is_a_clear_error(dataset, tmp_path):
+    result = subprocess.run(_train_cmd(dataset, tmp_path / "none", 5, "--resume"), capture_output=True, text=True)
+    assert result.returncode != 0 and "no checkpoint" in result.stderr
