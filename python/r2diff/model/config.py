@@ -101,21 +101,22 @@ PRESETS = {
     # The authors' Denoising_Diffusion with their RLBench defaults: ConvNeXt-T encoder at 256 px, decoder
     # depths 3/3/3, 128-d features, 8 post-norm layers of 4 heads, ff 1024, 101 states.
     "paper": ModelConfig(preset="paper", image_size=256),
-    # Same family, sized for a 2-core CPU: 64 px input, a four-stage encoder of 16/32/64/128 channels with
-    # one block per stage, a 64-d feature map and transformer of 3 layers.
+    # Same family, sized for a 2-core CPU: 64 px input (a 256 px dataset image box-averaged by 4), a four-stage
+    # encoder of 8/16/32/64 channels with one block per stage, a 32-d feature map and a 2-layer transformer.
+    # T stays the dataset's (100): the engine predicts the motion the executor tracks.
     "cpu": ModelConfig(
         preset="cpu",
         image_size=64,
-        dims=(16, 32, 64, 128),
+        dims=(8, 16, 32, 64),
         enc_depths=(1, 1, 1, 1),
         dec_depths=(1, 1, 1),
         drop_path_rate=0.0,
-        feature_dim=64,
-        num_layers=3,
+        feature_dim=32,
+        num_layers=2,
         num_heads=4,
-        ff_dim=256,
-        notes="cpu preset: 64 px input (box down-sampled), dims 16/32/64/128, depths 1/1/1/1 and 1/1/1, "
-        "feature_dim 64, 3 transformer layers, ff 256, no drop-path",
+        ff_dim=128,
+        notes="cpu preset: 64 px input (box down-sampled), dims 8/16/32/64, depths 1/1/1/1 and 1/1/1, "
+        "feature_dim 32, 2 transformer layers of 4 heads, ff 128, no drop-path",
     ),
 }
 

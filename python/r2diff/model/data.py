@@ -81,7 +81,9 @@ def read_split(path: str, split: str, image_size: int, limit: int | None = None)
         motions = np.asarray(group["motion"][:stop], dtype=np.float64)
         if motions.ndim != 3 or motions.shape[2] != STATE_DIM:
             raise ValueError(f"{path}: /{split}/motion must be (E, T, {STATE_DIM}), got {motions.shape}")
-        images = preprocess_images(group["rgb"][:stop], group["depth"][:stop], image_size)
+        # In chunks: the full-resolution float copy of a whole split would not fit in memory.
+        images = torch.cat([preprocess_images(group["rgb"][i : min(i + 64, stop)], group["depth"][i : min(i + 64, stop)], image_size)
+                            for i in range(0, stop, 64)])
         seeds = np.asarray(group["seed"][:stop], dtype=np.int64)
     return Split(images, motions, seeds)
 
