@@ -116,6 +116,11 @@ class Model {
     index_.search(sampler_, feature_map_.data(), k, indices, distances, ste_scratch_.data());
   }
 
+  // STE features of the encoded image along one normalised motion (T x 10 -> T x C).
+  void sample(const T* motion, T* features) const noexcept {
+    sampler_(feature_map_.data(), motion, config_.motion_length, config_.state_dim, features);
+  }
+
   // Step 3 (DDPM): noise `batch` motions x (normalised, batch x T x 10) to step n and refine them back to 0.
   // noise(j, out) fills batch x T x 10 draws: j = 0 for the noising, j = 1..n for the steps.
   template <typename Noise>
