@@ -1,0 +1,70 @@
+"""`r2diff dataset info|check|show`: inspect a collected dataset."""
+
+from __future__ import annotations
+
+import argparse
+import os
+
+from r2diff.data import storage
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser("dataset", help="summarise, validate or draw a collected dataset",
+                                   description="Inspect an HDF5 dataset written by `r2diff collect`.")
+    actions = parser.add_subparsers(dest="action", metavar="ACTION", required=True)
+
+    p = actions.add_parser("info", help="print the collection parameters and per-split summaries")
+    p.add_argument("path", help="dataset file (.h5)")
+    p.set_defaults(func=run_info)
+
+    p = actions.add_parser("check", help="validate shapes, ranges, NaNs and train/test disjointness",
+                           description="Exits 1 and names every problem found, or prints 'ok'.")
+    p.add_argument("path", help="dataset file (.h5)")
+    p.set_defaults(func=run_check)
+
+    p = actions.add_parser("show", help="draw an episode's motion on its first frame into a PNG")
+    p.add_argument("path", help="dataset file (.h5)")
+    p.add_argument("--split", default="train", choices=storage.SPLITS, help="split (default: %(default)s)")
+    p.add_argument("--index", type=int, default=0, help="episode index within the split (default: %(default)s)")
+    p.add_argument("--out", required=True, help="output PNG path")
+    p.set_defaults(func=run_show)
+
+
+def _exists(path: str) -> bool:
+    if not os.path.exists(path):
+        print(f"error: no dataset at {path}")
+        return False
+    return True
+
+
+def run_info(args: argparse.Namespace) -> int:
+    if not _exists(args.path):
+        return 2
+    print(storage.info(args.path))
+    return 0
+
+
+def run_check(args: argparse.Namespace) -> int:
+    if not _exists(args.path):
+        return 2
+    problems = storage.check(args.path)
+    for problem in problems:
+        print(f"problem: {problem}")
+    if problems:
+        return 1
+    print(f"ok: {args.path}")
+    return 0
+
+
+def run_show(args: argparse.Namespace) -> int:
+    from r2diff.data.show import overlay
+
+    if not _exists(args.path):
+        return 2
+    try:
+        overlay(args.path, args.split, args.index, args.out)
+    except ValueError as error:
+        print(f"error: {error}")
+        return 2
+    print(f"wrote {args.out}")
+    return 0

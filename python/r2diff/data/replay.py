@@ -1,0 +1,92 @@
+"""`r2diff replay`: execute a dataset's ground-truth motions open-loop and report the success rate."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+import numpy as np
+
+from r2diff.data import storage
+
+
+def replay(path: str, split: str = "test", limit: int | None = None, controller=None, strip_dir: str | None = None,
+           strips: int = 0, progress: bool = True) -> dict:
+    import h5py
+    from tqdm import tqdm
+
+    from r2diff.data.executor import Controller, Executor, frame_strip
+
+    with h5py.File(path, "r") as f:
+        task, camera_name, size = f.attrs["task"], f.attrs["camera_name"], int(f.attrs["image_size"])
+    data = storage.read_split(path, split)
+    camera = storage.read_camera(path)
+    n = len(data.seed) if limit is None else min(limit, len(data.seed))
+    executor = Executor(task, controller or Controller(), camera_name if strips else None, size)
+    results = []
+    start = time.perf_counter()
+    try:
+        for i in tqdm(range(n), unit="ep", desc=f"replay {task} {split}", disable=not progress, dynamic_ncols=True):
+            result = executor.run(data.motion[i], data.rand_vec[i], camera, frames=8 if i < strips else 0)
+            if i < strips:
+                import matplotlib.image
+
+                matplotlib.image.imsave(os.path.join(strip_dir, f"{task}-{split}-{i}.png"), frame_strip(result.frames))
+            results.append(result)
+    finally:
+        executor.close()
+    success = np.array([r.success for r in results])
+    return dict(task=task, split=split, episodes=n, success_rate=float(success.mean()),
+                failed_indices=np.nonzero(~success)[0].tolist(),
+                mean_final_distance=float(np.mean([r.final_distance for r in results])),
+                wall_s=time.perf_counter() - start)
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    from r2diff.data.executor import Controller
+
+    default = Controller()
+    parser = subparsers.add_parser(
+        "replay",
+        help="replay a dataset's ground-truth motions open-loop and print the success rate",
+        description="Rebuilds each episode's start state, maps its stored motion (u, v, z) back to world "
+        "waypoints through the stored camera and tracks them with the open-loop executor (docs/data.md).",
+    )
+    parser.add_argument("path", help="dataset file (.h5)")
+    parser.add_argument("--split", default="test", choices=storage.SPLITS, help="split (default: %(default)s)")
+    parser.add_argument("--limit", type=int, help="replay only the first LIMIT episodes")
+    parser.add_argument("--kp", type=float, default=default.kp, help="hand position gain (default: %(default)s)")
+    parser.add_argument("--steps-per-waypoint", type=int, default=default.steps_per_waypoint,
+                        help="env steps per motion state (default: %(default)s)")
+    parser.add_argument("--lead", type=int, default=default.lead,
+                        help="steps the target runs ahead of the current step (default: %(default)s)")
+    parser.add_argument("--hold-steps", type=int, default=default.hold_steps,
+                        help="steps the last waypoint is held (default: %(default)s)")
+    parser.add_argument("--strips", type=int, default=0, help="save frame strips of the first N episodes")
+    parser.add_argument("--strip-dir", default=".", help="folder for the frame strip PNGs (default: %(default)s)")
+    parser.add_argument("--no-progress", action="store_true", help="do not show the progress bar")
+    parser.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from r2diff.data.executor import Controller
+
+    if not os.path.exists(args.path):
+        print(f"error: no dataset at {args.path}")
+        return 2
+    try:
+        controller = Controller(args.kp, args.steps_per_waypoint, args.lead, args.hold_steps)
+        if args.strips:
+            os.makedirs(args.strip_dir, exist_ok=True)
+        result = replay(args.path, args.split, args.limit, controller, args.strip_dir, args.strips,
+                        not args.no_progress)
+    except ValueError as error:
+        print(f"error: {error}")
+        return 2
+    print(f"{result['task']} {result['split']}: replay success {result['success_rate']:.1%} of "
+          f"{result['episodes']} episodes, mean final distance {result['mean_final_distance']:.4f} m, "
+          f"{result['wall_s']:.1f} s")
+    if result["failed_indices"]:
+        print(f"failed indices: {result['failed_indices']}")
+    return 0

@@ -1,0 +1,42 @@
+"""A dataset episode's first frame with its motion drawn on it: colour by time, gripper closures marked."""
+
+from __future__ import annotations
+
+import h5py
+import numpy as np
+
+
+def overlay(path: str, split: str, index: int, out: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    with h5py.File(path, "r") as f:
+        if split not in f:
+            raise ValueError(f"{path} has no split {split!r}")
+        n = f[split]["seed"].shape[0]
+        if not 0 <= index < n:
+            raise ValueError(f"index {index} is outside {split} (0..{n - 1})")
+        rgb = f[split]["rgb"][index]
+        motion = f[split]["motion"][index]
+        seed = int(f[split]["seed"][index])
+        task = f.attrs["task"]
+    size = rgb.shape[0]
+    fig, ax = plt.subplots(figsize=(5, 5), dpi=max(100, size // 5 * 2))
+    ax.imshow(rgb, extent=(-0.5, size - 0.5, size - 0.5, -0.5))
+    time = np.linspace(0, 1, len(motion))
+    ax.plot(motion[:, 0], motion[:, 1], color="white", linewidth=0.8, alpha=0.6)
+    points = ax.scatter(motion[:, 0], motion[:, 1], c=time, cmap="viridis", s=10, zorder=3)
+    closed = motion[:, 9] < 0.5
+    ax.scatter(motion[closed, 0], motion[closed, 1], facecolors="none", edgecolors="red", s=40, linewidths=1.0,
+               zorder=4, label="gripper closed (g < 0.5)")
+    ax.scatter(*motion[0, :2], marker="s", color="white", edgecolors="black", s=50, zorder=5, label="start")
+    ax.set_xlim(-0.5, size - 0.5)
+    ax.set_ylim(size - 0.5, -0.5)
+    ax.set_title(f"{task} {split}[{index}] seed {seed}")
+    ax.legend(loc="lower left", fontsize=7)
+    fig.colorbar(points, ax=ax, fraction=0.046, pad=0.04, label="time (0 = start, 1 = end)")
+    ax.set_axis_off()
+    fig.savefig(out, bbox_inches="tight")
+    plt.close(fig)

@@ -1,0 +1,318 @@
+"""The HDF5 dataset: schema, atomic and resumable writing, reading, and the consistency check.
+
+Layout (schema_version 1, docs/data.md): root attributes describe the collection; /camera holds K and the
+world->camera transform; /train and /test hold per-episode arrays (first axis = episode) and the full-rate
+trajectories concatenated along their first axis, episode e occupying rows
+traj_start[e] .. traj_start[e] + length[e] (length[e] + 1 states).
+
+Writing goes to PATH + ".partial" and becomes PATH by an atomic rename only once both splits are complete,
+so a killed collection never touches an existing PATH. Episodes are committed in batches: the datasets are
+flushed first, then the split's `episodes`, `next_index` and `failed_seeds` attributes; on --resume
+anything past the last commit is cut off and collection continues at `next_index`.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+from importlib import metadata
+
+import h5py
+import numpy as np
+
+SCHEMA_VERSION = 1
+SPLITS = ("train", "test")
+# Per-episode arrays: name -> (dtype, shape after the episode axis given the file's sizes).
+_PER_EPISODE = {
+    "rgb": (np.uint8, lambda s: (s["image_size"], s["image_size"], 3)),
+    "depth": (np.float32, lambda s: (s["image_size"], s["image_size"])),
+    "motion": (np.float32, lambda s: (s["motion_length"], 10)),
+    "seed": (np.int64, lambda s: ()),
+    "rand_vec": (np.float64, lambda s: (s["rand_vec_dim"],)),
+    "start_qpos": (np.float64, lambda s: (s["nq"],)),
+    "start_qvel": (np.float64, lambda s: (s["nv"],)),
+    "object_pos": (np.float64, lambda s: (3,)),
+    "goal_pos": (np.float64, lambda s: (3,)),
+    "length": (np.int32, lambda s: ()),
+    "success_step": (np.int32, lambda s: ()),
+    "traj_start": (np.int64, lambda s: ()),
+}
+# Full-rate trajectories, one row per state.
+_FULL_RATE = {
+    "hand_pos": (np.float64, (3,)),
+    "tcp_pos": (np.float64, (3,)),
+    "gripper_opening": (np.float64, ()),
+    "gripper_command": (np.float64, ()),
+}
+_COMPRESSED = {"rgb", "depth"}
+
+
+def package_versions() -> dict[str, str]:
+    versions = {}
+    for name in ("r2diff", "metaworld", "mujoco", "gymnasium", "numpy", "h5py"):
+        try:
+            versions[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            versions[name] = "not installed"
+    return versions
+
+
+def partial_path(path: str) -> str:
+    return str(path) + ".partial"
+
+
+class Writer:
+    """Appends episodes to PATH.partial; `finish()` renames it to PATH."""
+
+    def __init__(self, path: str, attrs: dict, sizes: dict, intrinsics: np.ndarray, extrinsics: np.ndarray,
+                 resume: bool = False):
+        self.path = str(path)
+        self.tmp = partial_path(path)
+        if resume and os.path.exists(self.tmp):
+            self.file = h5py.File(self.tmp, "a")
+            stored = {k: self.file.attrs[k] for k in ("task", "camera_name", "image_size", "motion_length",
+                                                       "seed_base")}
+            wanted = {k: attrs[k] for k in stored}
+            if {k: str(v) for k, v in stored.items()} != {k: str(v) for k, v in wanted.items()}:
+                self.file.close()
+                raise ValueError(f"cannot resume {self.tmp}: it was collected with {stored}, this run asks for "
+                                 f"{wanted}")
+            self._truncate_to_commit()
+        else:
+            if resume:
+                print(f"nothing to resume at {self.tmp}; starting a new collection")
+            self.file = h5py.File(self.tmp, "w")
+            self._create(attrs, sizes, intrinsics, extrinsics)
+
+    def _create(self, attrs, sizes, intrinsics, extrinsics):
+        f = self.file
+        f.attrs["schema_version"] = SCHEMA_VERSION
+        for key, value in attrs.items():
+            f.attrs[key] = value
+        f.attrs["versions"] = json.dumps(package_versions())
+        f.attrs["complete"] = False
+        cam = f.create_group("camera")
+        cam.create_dataset("intrinsics", data=np.asarray(intrinsics, dtype=np.float64))
+        cam.create_dataset("extrinsics", data=np.asarray(extrinsics, dtype=np.float64))
+        for split in SPLITS:
+            g = f.create_group(split)
+            for name, (dtype, shape_of) in _PER_EPISODE.items():
+                shape = shape_of(sizes)
+                kwargs = dict(compression="gzip", compression_opts=4, shuffle=True) if name in _COMPRESSED else {}
+                g.create_dataset(name, shape=(0,) + shape, maxshape=(None,) + shape, dtype=dtype,
+                                 chunks=(1,) + shape if name in _COMPRESSED else True, **kwargs)
+            t = g.create_group("traj")
+            for name, (dtype, shape) in _FULL_RATE.items():
+                t.create_dataset(name, shape=(0,) + shape, maxshape=(None,) + shape, dtype=dtype, chunks=True)
+            g.attrs["episodes"] = 0
+            g.attrs["next_index"] = 0
+            g.attrs["failed_seeds"] = "[]"
+        f.flush()
+
+    def _truncate_to_commit(self):
+        for split in SPLITS:
+            g = self.file[split]
+            episodes = int(g.attrs["episodes"])
+            for name in _PER_EPISODE:
+                g[name].resize(episodes, axis=0)
+            rows = int(g["traj_start"][-1] + g["length"][-1] + 1) if episodes else 0
+            for name in _FULL_RATE:
+                g["traj"][name].resize(rows, axis=0)
+
+    def episodes(self, split: str) -> int:
+        return int(self.file[split].attrs["episodes"])
+
+    def next_index(self, split: str) -> int:
+        return int(self.file[split].attrs["next_index"])
+
+    def failed_seeds(self, split: str) -> list[int]:
+        return json.loads(self.file[split].attrs["failed_seeds"])
+
+    def append(self, split: str, episode: dict) -> None:
+        g = self.file[split]
+        n = g["seed"].shape[0]
+        rows = g["traj"]["hand_pos"].shape[0]
+        episode = dict(episode, traj_start=rows)
+        for name in _PER_EPISODE:
+            g[name].resize(n + 1, axis=0)
+            g[name][n] = episode[name]
+        states = episode["length"] + 1
+        for name in _FULL_RATE:
+            g["traj"][name].resize(rows + states, axis=0)
+            g["traj"][name][rows:] = episode[name]
+
+    def commit(self, split: str, next_index: int, failed_seeds: list[int]) -> None:
+        """Make everything appended so far durable, then record it as committed."""
+        self.file.flush()
+        g = self.file[split]
+        g.attrs["episodes"] = g["seed"].shape[0]
+        g.attrs["next_index"] = next_index
+        g.attrs["failed_seeds"] = json.dumps([int(s) for s in failed_seeds])
+        self.file.flush()
+
+    def finish(self) -> None:
+        self.file.attrs["complete"] = True
+        self.file.close()
+        os.replace(self.tmp, self.path)
+
+    def close(self) -> None:
+        if self.file.id.valid:
+            self.file.close()
+
+
+@dataclass
+class Split:
+    """One split read into memory (without the images unless asked)."""
+
+    seed: np.ndarray
+    rand_vec: np.ndarray
+    motion: np.ndarray
+    length: np.ndarray
+
+
+def read_camera(path: str):
+    from r2diff.data.camera import Camera
+
+    with h5py.File(path, "r") as f:
+        size = int(f.attrs["image_size"])
+        return Camera(f["camera/intrinsics"][()], f["camera/extrinsics"][()], size, size)
+
+
+def read_split(path: str, split: str) -> Split:
+    with h5py.File(path, "r") as f:
+        if split not in f:
+            raise ValueError(f"{path} has no split {split!r}; it has {', '.join(k for k in f if k in SPLITS)}")
+        g = f[split]
+        return Split(g["seed"][()], g["rand_vec"][()], g["motion"][()], g["length"][()])
+
+
+def info(path: str) -> str:
+    """A human-readable summary of a dataset file."""
+    lines = [f"{path}"]
+    with h5py.File(path, "r") as f:
+        a = f.attrs
+        lines.append(f"  schema {a['schema_version']}  task {a['task']}  camera {a['camera_name']}  "
+                     f"image {a['image_size']}x{a['image_size']}  T {a['motion_length']}  seed base {a['seed_base']}"
+                     f"  complete {bool(a.get('complete', False))}")
+        lines.append(f"  collection {a['collection']}")
+        lines.append(f"  versions {a['versions']}")
+        for split in SPLITS:
+            g = f[split]
+            n = g["seed"].shape[0]
+            failed = json.loads(g.attrs["failed_seeds"])
+            line = f"  {split:5s} {n} episodes, {len(failed)} expert failures"
+            if n:
+                length = g["length"][()]
+                seeds = g["seed"][()]
+                motion = g["motion"][()]
+                line += (f", length {length.min()}-{length.max()} (mean {length.mean():.1f}) steps, "
+                         f"seeds {seeds.min()}-{seeds.max()}, u {motion[..., 0].min():.1f}..{motion[..., 0].max():.1f}"
+                         f" v {motion[..., 1].min():.1f}..{motion[..., 1].max():.1f}"
+                         f" z {motion[..., 2].min():.3f}..{motion[..., 2].max():.3f} m"
+                         f", closed-gripper share {(motion[..., 9] < 0.5).mean():.2f}")
+            lines.append(line)
+    return "\n".join(lines)
+
+
+def check(path: str) -> list[str]:
+    """Every problem found in a dataset file, each named; an empty list means it is valid."""
+    problems = []
+    try:
+        f = h5py.File(path, "r")
+    except OSError as error:
+        return [f"cannot open {path} as HDF5: {error}"]
+    with f:
+        for key in ("schema_version", "task", "camera_name", "image_size", "motion_length", "seed_base",
+                    "collection", "versions"):
+            if key not in f.attrs:
+                problems.append(f"root attribute {key!r} is missing")
+        if problems:
+            return problems
+        if int(f.attrs["schema_version"]) != SCHEMA_VERSION:
+            problems.append(f"schema_version is {f.attrs['schema_version']}, expected {SCHEMA_VERSION}")
+        size, T = int(f.attrs["image_size"]), int(f.attrs["motion_length"])
+        for name, shape in (("camera/intrinsics", (3, 3)), ("camera/extrinsics", (4, 4))):
+            if name not in f:
+                problems.append(f"{name} is missing")
+            elif f[name].shape != shape:
+                problems.append(f"{name} has shape {f[name].shape}, expected {shape}")
+        if not problems:
+            R = f["camera/extrinsics"][()][:3, :3]
+            if not np.allclose(R @ R.T, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
+                problems.append("camera/extrinsics does not hold a proper rotation")
+        seeds, vecs = {}, {}
+        for split in SPLITS:
+            if split not in f:
+                problems.append(f"split {split!r} is missing")
+                continue
+            g = f[split]
+            missing = [n for n in _PER_EPISODE if n not in g] + [f"traj/{n}" for n in _FULL_RATE if f"traj/{n}" not in g]
+            if missing:
+                problems.append(f"{split}: datasets missing: {', '.join(missing)}")
+                continue
+            n = g["seed"].shape[0]
+            if n == 0:
+                problems.append(f"{split}: no episodes")
+                continue
+            expected = {"rgb": (n, size, size, 3), "depth": (n, size, size), "motion": (n, T, 10)}
+            for name in _PER_EPISODE:
+                if g[name].shape[0] != n:
+                    problems.append(f"{split}/{name} has {g[name].shape[0]} episodes, {split}/seed has {n}")
+            for name, shape in expected.items():
+                if g[name].shape != shape:
+                    problems.append(f"{split}/{name} has shape {g[name].shape}, expected {shape}")
+            if g["rgb"].dtype != np.uint8:
+                problems.append(f"{split}/rgb has dtype {g['rgb'].dtype}, expected uint8")
+            depth = g["depth"][()]
+            if not np.all(np.isfinite(depth)):
+                problems.append(f"{split}/depth has {np.sum(~np.isfinite(depth))} NaN or infinite values")
+            elif depth.min() <= 0:
+                problems.append(f"{split}/depth has non-positive values (min {depth.min()})")
+            motion = g["motion"][()]
+            if not np.all(np.isfinite(motion)):
+                problems.append(f"{split}/motion has {np.sum(~np.isfinite(motion))} NaN or infinite values")
+            else:
+                for dim, label, low, high in ((0, "u", -0.5, size - 0.5), (1, "v", -0.5, size - 0.5)):
+                    outside = np.sum((motion[..., dim] < low) | (motion[..., dim] > high))
+                    if outside:
+                        problems.append(f"{split}/motion: {outside} states have {label} outside the image "
+                                        f"[{low}, {high}]")
+                if motion[..., 2].min() <= 0:
+                    problems.append(f"{split}/motion: depth z <= 0 in some state")
+                columns = motion[..., 3:9].reshape(-1, 2, 3)
+                norms = np.linalg.norm(columns, axis=-1)
+                if np.abs(norms - 1).max() > 1e-3:
+                    problems.append(f"{split}/motion: rotation columns are not unit vectors "
+                                    f"(largest error {np.abs(norms - 1).max():.2e})")
+                if motion[..., 9].min() < 0 or motion[..., 9].max() > 1:
+                    problems.append(f"{split}/motion: g outside [0, 1]")
+            length = g["length"][()]
+            if length.min() < 1:
+                problems.append(f"{split}/length has episodes with no steps")
+            start = g["traj_start"][()]
+            rows = g["traj/hand_pos"].shape[0]
+            if np.any(start != np.concatenate([[0], np.cumsum(length + 1)[:-1]])) or rows != int(np.sum(length + 1)):
+                problems.append(f"{split}/traj_start and length do not tile the {rows} full-rate rows")
+            for name in _FULL_RATE:
+                data = g["traj"][name][()]
+                if data.shape[0] != rows:
+                    problems.append(f"{split}/traj/{name} has {data.shape[0]} rows, traj/hand_pos has {rows}")
+                if not np.all(np.isfinite(data)):
+                    problems.append(f"{split}/traj/{name} has NaN or infinite values")
+            step = g["success_step"][()]
+            if np.any(step < 1) or np.any(step > length):
+                problems.append(f"{split}/success_step outside 1..length")
+            seed = g["seed"][()]
+            if len(np.unique(seed)) != n:
+                problems.append(f"{split}/seed has repeated seeds")
+            seeds[split] = seed
+            vecs[split] = g["rand_vec"][()]
+        if len(seeds) == 2:
+            shared = np.intersect1d(seeds["train"], seeds["test"])
+            if shared.size:
+                problems.append(f"train and test share {shared.size} seeds (e.g. {shared[:5].tolist()})")
+            same = (vecs["train"][:, None, :] == vecs["test"][None, :, :]).all(-1)
+            if same.any():
+                problems.append(f"train and test share {int(same.any(1).sum())} start states (identical rand_vec)")
+    return problems

@@ -1,0 +1,159 @@
+"""Collection and storage: what a small dataset holds, its checks, atomic writes and --resume."""
+
+import hashlib
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import h5py
+import numpy as np
+import pytest
+
+from r2diff.data import camera as C
+from r2diff.data import collect, sim, storage
+
+SIZE = 48
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    path = str(tmp_path_factory.mktemp("data") / "reach.h5")
+    result = collect.collect("reach-v3", path, train=4, test=2, image_size=SIZE, motion_length=20, seed_base=100,
+                             progress=False)
+    return path, result
+
+
+def test_collected_file_follows_the_contract(dataset):
+    path, result = dataset
+    assert storage.check(path) == []
+    with h5py.File(path, "r") as f:
+        assert f.attrs["schema_version"] == 1 and f.attrs["task"] == "reach-v3"
+        assert f.attrs["image_size"] == SIZE and f.attrs["motion_length"] == 20 and f.attrs["seed_base"] == 100
+        assert json.loads(f.attrs["collection"])["train"] == 4
+        assert set(json.loads(f.attrs["versions"])) >= {"r2diff", "metaworld", "mujoco", "gymnasium", "numpy"}
+        assert f["train/rgb"].shape == (4, SIZE, SIZE, 3) and f["train/rgb"].dtype == np.uint8
+        assert f["test/depth"].shape == (2, SIZE, SIZE) and f["test/depth"].dtype == np.float32
+        assert f["train/motion"].shape == (4, 20, 10) and f["train/seed"].dtype == np.int64
+        train, test = set(f["train/seed"][()].tolist()), set(f["test/seed"][()].tolist())
+    assert not train & test
+    assert result["train"]["episodes"] == 4 and result["test"]["episodes"] == 2
+
+
+def test_stored_episode_rebuilds_and_matches_its_motion(dataset):
+    path, _ = dataset
+    cam = storage.read_camera(path)
+    with h5py.File(path, "r") as f:
+        g = f["train"]
+        rand_vec, qpos, motion = g["rand_vec"][1], g["start_qpos"][1], g["motion"][1]
+        start, length = int(g["traj_start"][1]), int(g["length"][1])
+        hand = g["traj/hand_pos"][start:start + length + 1]
+        command = g["traj/gripper_command"][start:start + length + 1]
+        rgb, depth, goal = g["rgb"][1], g["depth"][1], g["goal_pos"][1]
+    env = sim.make_env("reach-v3", "corner", SIZE)
+    try:
+        sim.reset_to(env, rand_vec)
+        np.testing.assert_array_equal(env.data.qpos, qpos)
+        np.testing.assert_array_equal(sim.goal_pos(env), goal)
+        again_rgb, again_depth = C.render_rgbd(env, "corner")
+        np.testing.assert_array_equal(again_rgb, rgb)
+        np.testing.assert_allclose(again_depth, depth, atol=1e-6)
+        np.testing.assert_allclose(cam.extrinsics, C.camera_model(env.model, env.data, "corner", SIZE, SIZE).extrinsics)
+    finally:
+        env.close()
+    # The motion's first and last states are the demo's first and last hand positions.
+    np.testing.assert_allclose(cam.backproject(motion[[0, -1], :3].astype(np.float64)), hand[[0, -1]], atol=1e-5)
+    # g is the expert's gripper command mapped to [0, 1] with 1 = open (command -1).
+    assert motion[0, 9] == pytest.approx((1 - command[0]) / 2)
+    assert motion[-1, 9] == pytest.approx((1 - command[-1]) / 2)
+
+
+def test_check_names_each_problem(dataset, tmp_path):
+    path, _ = dataset
+    broken = str(tmp_path / "broken.h5")
+    with open(path, "rb") as src, open(broken, "wb") as dst:
+        dst.write(src.read())
+    with h5py.File(broken, "a") as f:
+        f["train/motion"][0, 3, 0] = np.nan
+        f["test/seed"][0] = f["train/seed"][2]
+        f["train/depth"][1, 0, 0] = -1.0
+    problems = storage.check(broken)
+    assert any("train/motion has 1 NaN" in p for p in problems)
+    assert any("train and test share 1 seeds" in p for p in problems)
+    assert any("train/depth has non-positive" in p for p in problems)
+    assert len(problems) == 3
+
+
+def test_collect_refuses_to_overwrite_without_asking(dataset):
+    path, _ = dataset
+    with pytest.raises(FileExistsError, match="--overwrite"):
+        collect.collect("reach-v3", path, train=1, test=1, image_size=SIZE, progress=False)
+    with pytest.raises(ValueError, match="unknown Meta-World v3 task 'reach-v9'"):
+        collect.collect("reach-v9", path + ".x", train=1, test=1, progress=False)
+
+
+def _digest(path):
+    with open(path, "rb") as f:
+        return hashlib.sha256(f.read()).hexdigest()
+
+
+def test_killed_collection_keeps_old_file_and_resumes(dataset, tmp_path, monkeypatch):
+    reference, _ = dataset
+    out = str(tmp_path / "reach.h5")
+    with open(reference, "rb") as src, open(out, "wb") as dst:
+        dst.write(src.read())
+    before = _digest(out)
+    # Commit after every episode so that the kill lands between commits.
+    command = [sys.executable, "-c",
+               "import sys; from r2diff.data import collect; collect.COMMIT_EVERY = 1; "
+               "from r2diff.cli import main; sys.exit(main(sys.argv[1:]))",
+               "collect", "--task", "reach-v3", "--out", out, "--train", "40", "--test", "2", "--image-size",
+               str(SIZE), "-T", "20", "--seed-base", "100", "--overwrite", "--no-progress"]
+    proc = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    partial = storage.partial_path(out)
+    deadline = time.time() + 120
+    committed = 0
+    while time.time() < deadline and committed < 3:
+        time.sleep(0.5)
+        try:
+            with h5py.File(partial, "r", locking=False) as f:
+                committed = int(f["train"].attrs["episodes"])
+        except (OSError, KeyError):
+            pass
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert committed >= 3, "the collection never committed an episode"
+    assert _digest(out) == before, "a killed collection changed the existing file"
+    assert os.path.exists(partial)
+
+    result = collect.collect("reach-v3", out, train=40, test=2, image_size=SIZE, motion_length=20,
+                             seed_base=100, resume=True, overwrite=True, progress=False)
+    assert not os.path.exists(partial)
+    assert result["train"]["episodes"] == 40
+    assert storage.check(out) == []
+    with h5py.File(out, "r") as f, h5py.File(reference, "r") as ref:
+        # The resumed file starts with the same episodes an uninterrupted run stores.
+        np.testing.assert_array_equal(f["train/seed"][:4], ref["train/seed"][()])
+        np.testing.assert_array_equal(f["train/motion"][:4], ref["train/motion"][()])
+        np.testing.assert_array_equal(f["test/seed"][()], ref["test/seed"][()])
+        assert len(np.unique(f["train/seed"][()])) == 40
+
+
+def test_parallel_collection_matches_serial(dataset, tmp_path):
+    reference, _ = dataset
+    out = str(tmp_path / "parallel.h5")
+    collect.collect("reach-v3", out, train=4, test=2, image_size=SIZE, motion_length=20, seed_base=100, workers=2,
+                    progress=False)
+    with h5py.File(out, "r") as f, h5py.File(reference, "r") as ref:
+        for name in ("seed", "motion", "rgb", "rand_vec"):
+            np.testing.assert_array_equal(f[f"train/{name}"][()], ref[f"train/{name}"][()])
+
+
+def test_every_task_has_a_policy():
+    assert len(sim.policy_table()) == len(sim.task_classes()) == 50
+    assert sim.policy_table()["peg-insert-side-v3"].__name__ == "SawyerPegInsertionSideV3Policy"
+    assert sim.policy_table()["door-open-v3"].__name__ == "SawyerDoorOpenV3Policy"
