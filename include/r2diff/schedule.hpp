@@ -295,9 +295,11 @@ NeighbourStats<Scalar> nearest_neighbours(const Scalar* motions, std::int64_t co
       if (j == i) continue;
       const Scalar* b = motions + j * stride;
       Scalar sum = 0;
-      for (std::size_t k = 0; k < stride; ++k) {
-        const Scalar diff = a[k] - b[k];
-        sum += weights[k % kStateDim] * diff * diff;
+      for (std::size_t k = 0; k < stride; k += kStateDim) {
+        for (std::size_t d = 0; d < static_cast<std::size_t>(kStateDim); ++d) {
+          const Scalar diff = a[k + d] - b[k + d];
+          sum += weights[d] * diff * diff;
+        }
       }
       candidates[filled++] = {sum, static_cast<std::int64_t>(j)};
     }

@@ -300,6 +300,18 @@ def _log_alpha_bar_linear(beta0: float, gamma: float, steps: int) -> float:
     return total
 
 
+def _check_solver_inputs(target: float, steps: int, beta0: float) -> None:
+    if not isinstance(steps, (int, np.integer)) or steps < 1:
+        raise ValueError(f"steps must be an integer >= 1, got {steps!r}")
+    if not (math.isfinite(beta0) and 0.0 <= beta0 < 1.0):
+        raise ValueError(f"beta0 must lie in [0, 1), got {beta0}")
+    if not (math.isfinite(target) and 0.0 < target < 1.0):
+        raise ValueError(
+            f"target alpha_bar_N must lie in (0, 1), got {target}"
+            + (" (zero nearest-neighbour distance: duplicate motions?)" if target == 1.0 else "")
+        )
+
+
 def max_reachable_alpha_bar(steps: int, beta0: float) -> float:
     """The largest alpha_bar_N a non-decreasing linear schedule from beta0 reaches (gamma = 0)."""
     return math.exp(steps * math.log1p(-beta0))
@@ -311,15 +323,7 @@ def solve_gamma(target: float, steps: int = DEFAULT_STEPS, beta0: float = DEFAUL
     The log-product is strictly decreasing in gamma on [0, (1 - beta0) / N), from N log(1 - beta0) to
     -inf, so the root is bracketed whenever target <= (1 - beta0)^N. Raises ValueError otherwise.
     """
-    if not isinstance(steps, (int, np.integer)) or steps < 1:
-        raise ValueError(f"steps must be an integer >= 1, got {steps!r}")
-    if not (math.isfinite(beta0) and 0.0 <= beta0 < 1.0):
-        raise ValueError(f"beta0 must lie in [0, 1), got {beta0}")
-    if not (math.isfinite(target) and 0.0 < target < 1.0):
-        raise ValueError(
-            f"target alpha_bar_N must lie in (0, 1), got {target}"
-            + (" (zero nearest-neighbour distance: duplicate motions?)" if target == 1.0 else "")
-        )
+    _check_solver_inputs(target, steps, beta0)
     log_target = math.log(target)
     at_zero = steps * math.log1p(-beta0)
     if at_zero < log_target:
@@ -328,9 +332,9 @@ def solve_gamma(target: float, steps: int = DEFAULT_STEPS, beta0: float = DEFAUL
             f"even constant betas give {math.exp(at_zero):.12g}; lower beta_0 below "
             f"{-math.expm1(log_target / steps):.6g} (option lower_beta0 / --lower-beta0) or use fewer steps"
         )
-    lo, hi = 0.0, (1.0 - beta0) / steps  # f(lo) >= 0 > f(hi) = -inf
     if at_zero == log_target:
         return 0.0
+    lo, hi = 0.0, (1.0 - beta0) / steps  # f(lo) >= 0 > f(hi) = -inf
     while True:
         mid = lo + 0.5 * (hi - lo)
         if mid <= lo or mid >= hi:
@@ -363,8 +367,9 @@ def tuned_schedule(
     already add too much noise), raise ValueError, or with ``lower_beta0`` use :func:`lowered_beta0`
     (the result's ``beta0_lowered`` is then true and ``beta0_requested`` keeps the asked value).
     """
+    _check_solver_inputs(target, steps, beta0)
     requested = beta0
-    if lower_beta0 and 0.0 < target < 1.0 and max_reachable_alpha_bar(steps, beta0) < target:
+    if lower_beta0 and max_reachable_alpha_bar(steps, beta0) < target:
         beta0 = lowered_beta0(target, steps)
     gamma = solve_gamma(target, steps, beta0)
     betas = np.zeros(steps + 1)

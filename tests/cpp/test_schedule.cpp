@@ -100,6 +100,7 @@ TEST(Schedule, InvalidInputsThrowWithTheReason) {
   EXPECT_NE(error_message([] { r2diff::solve_gamma(std::nan(""), 10, 1e-5); }).find("(0, 1)"), std::string::npos);
   EXPECT_NE(error_message([] { r2diff::solve_gamma(0.5, 0, 1e-5); }).find("steps"), std::string::npos);
   EXPECT_NE(error_message([] { r2diff::solve_gamma(0.5, 10, 1.0); }).find("beta0"), std::string::npos);
+  EXPECT_NE(error_message([] { r2diff::tuned_schedule(0.5, 10, 1.5, true); }).find("beta0"), std::string::npos);
   EXPECT_NE(error_message([] { r2diff::DdpmSchedule<double>({0.1, 0.2}); }).find("betas[0]"), std::string::npos);
   EXPECT_NE(error_message([] { r2diff::DdpmSchedule<double>({0.0, 0.2, 1.0}); }).find("betas[2] = 1"),
             std::string::npos);

@@ -208,6 +208,13 @@ def test_invalid_targets_are_rejected(target):
         sch.solve_gamma(target)
 
 
+def test_lowering_never_hides_an_invalid_beta0_or_step_count():
+    with pytest.raises(ValueError, match="beta0 must lie in"):
+        sch.tuned_schedule(0.5, 10, 1.5, lower_beta0=True)
+    with pytest.raises(ValueError, match="steps must be an integer"):
+        sch.tuned_schedule(0.5, 0, 1e-5, lower_beta0=True)
+
+
 def test_zero_distance_is_reported_as_duplicates():
     with pytest.raises(ValueError, match="duplicate motions"):
         sch.tuned_schedule(sch.target_alpha_bar(0.0))
