@@ -157,3 +157,23 @@ def test_every_task_has_a_policy():
     assert len(sim.policy_table()) == len(sim.task_classes()) == 50
     assert sim.policy_table()["peg-insert-side-v3"].__name__ == "SawyerPegInsertionSideV3Policy"
     assert sim.policy_table()["door-open-v3"].__name__ == "SawyerDoorOpenV3Policy"
+
+
+def test_dataset_and_replay_commands(dataset, tmp_path, capsys):
+    from r2diff import cli
+
+    path, _ = dataset
+    assert cli.main(["dataset", "info", path]) == 0
+    assert "train 4 episodes, 0 expert failures" in capsys.readouterr().out
+    assert cli.main(["dataset", "check", path]) == 0
+    png = tmp_path / "show.png"
+    assert cli.main(["dataset", "show", path, "--split", "test", "--index", "1", "--out", str(png)]) == 0
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert cli.main(["dataset", "show", path, "--index", "9", "--out", str(png)]) == 2
+    assert "index 9 is outside train (0..3)" in capsys.readouterr().out
+    # T = 20 is coarse for the default pace; reach still succeeds at one step per waypoint.
+    assert cli.main(["replay", path, "--split", "test", "--no-progress", "--strips", "1",
+                     "--strip-dir", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "reach-v3 test: replay success 100.0% of 2 episodes" in out
+    assert (tmp_path / "reach-v3-test-0.png").exists()
