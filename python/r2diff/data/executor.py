@@ -42,7 +42,11 @@ class Controller:
 class Result:
     success: bool
     success_step: int | None
+    # The task's own info["obj_to_target"] at the last step (door-open-v3 always reports 0 there).
     final_distance: float
+    # ||first object (obs[4:7]) - goal|| at the last step, the same for every task (meaningless for reach,
+    # whose object never moves).
+    object_goal_distance: float
     steps: int
     frames: list[np.ndarray] = field(default_factory=list)
 
@@ -92,8 +96,8 @@ class Executor:
                 success_step = k + 1
             if k + 1 in keep:
                 images.append(render_rgbd(env, self.camera_name)[0])
-        return Result(success_step is not None, success_step, float(info.get("obj_to_target", np.nan)), steps,
-                      images)
+        return Result(success_step is not None, success_step, float(info.get("obj_to_target", np.nan)),
+                      float(np.linalg.norm(sim.object_pos(obs) - sim.goal_pos(env))), steps, images)
 
 
 def frame_strip(frames: list[np.ndarray]) -> np.ndarray:

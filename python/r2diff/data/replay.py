@@ -40,6 +40,7 @@ def replay(path: str, split: str = "test", limit: int | None = None, controller=
     return dict(task=task, split=split, episodes=n, success_rate=float(success.mean()),
                 failed_indices=np.nonzero(~success)[0].tolist(),
                 mean_final_distance=float(np.mean([r.final_distance for r in results])),
+                mean_object_goal_distance=float(np.mean([r.object_goal_distance for r in results])),
                 wall_s=time.perf_counter() - start)
 
 
@@ -85,7 +86,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"error: {error}")
         return 2
     print(f"{result['task']} {result['split']}: replay success {result['success_rate']:.1%} of "
-          f"{result['episodes']} episodes, mean final distance {result['mean_final_distance']:.4f} m, "
+          f"{result['episodes']} episodes, mean final obj_to_target {result['mean_final_distance']:.4f} m, "
+          f"object-goal {result['mean_object_goal_distance']:.4f} m, "
           f"{result['wall_s']:.1f} s")
     if result["failed_indices"]:
         print(f"failed indices: {result['failed_indices']}")

@@ -264,11 +264,16 @@ def check(path: str) -> list[str]:
                     problems.append(f"{split}/{name} has shape {g[name].shape}, expected {shape}")
             if g["rgb"].dtype != np.uint8:
                 problems.append(f"{split}/rgb has dtype {g['rgb'].dtype}, expected uint8")
-            depth = g["depth"][()]
-            if not np.all(np.isfinite(depth)):
-                problems.append(f"{split}/depth has {np.sum(~np.isfinite(depth))} NaN or infinite values")
-            elif depth.min() <= 0:
-                problems.append(f"{split}/depth has non-positive values (min {depth.min()})")
+            bad_depth, low_depth = 0, np.inf
+            for first in range(0, n, 100):  # in blocks: a split's depth maps do not need to fit in memory
+                depth = g["depth"][first:first + 100]
+                finite = np.isfinite(depth)
+                bad_depth += int(np.sum(~finite))
+                low_depth = min(low_depth, float(depth[finite].min())) if finite.any() else low_depth
+            if bad_depth:
+                problems.append(f"{split}/depth has {bad_depth} NaN or infinite values")
+            if low_depth <= 0:
+                problems.append(f"{split}/depth has non-positive values (min {low_depth})")
             motion = g["motion"][()]
             if not np.all(np.isfinite(motion)):
                 problems.append(f"{split}/motion has {np.sum(~np.isfinite(motion))} NaN or infinite values")
