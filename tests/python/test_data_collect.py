@@ -130,6 +130,9 @@ def test_killed_collection_keeps_old_file_and_resumes(dataset, tmp_path, monkeyp
     assert _digest(out) == before, "a killed collection changed the existing file"
     assert os.path.exists(partial)
 
+    with pytest.raises(ValueError, match=r"other parameters.*'seed_base': \(100, 7\)"):
+        collect.collect("reach-v3", out, train=40, test=2, image_size=SIZE, motion_length=20, seed_base=7,
+                        resume=True, overwrite=True, progress=False)
     result = collect.collect("reach-v3", out, train=40, test=2, image_size=SIZE, motion_length=20,
                              seed_base=100, resume=True, overwrite=True, progress=False)
     assert not os.path.exists(partial)

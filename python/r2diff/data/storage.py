@@ -71,13 +71,13 @@ class Writer:
         self.tmp = partial_path(path)
         if resume and os.path.exists(self.tmp):
             self.file = h5py.File(self.tmp, "a")
-            stored = {k: self.file.attrs[k] for k in ("task", "camera_name", "image_size", "motion_length",
-                                                       "seed_base")}
-            wanted = {k: attrs[k] for k in stored}
-            if {k: str(v) for k, v in stored.items()} != {k: str(v) for k, v in wanted.items()}:
+            stored, wanted = json.loads(self.file.attrs["collection"]), json.loads(attrs["collection"])
+            if stored != wanted:
                 self.file.close()
-                raise ValueError(f"cannot resume {self.tmp}: it was collected with {stored}, this run asks for "
-                                 f"{wanted}")
+                differ = {k: (stored.get(k), wanted.get(k)) for k in set(stored) | set(wanted)
+                          if stored.get(k) != wanted.get(k)}
+                raise ValueError(f"cannot resume {self.tmp}: it was collected with other parameters "
+                                 f"(stored, requested): {differ}")
             self._truncate_to_commit()
         else:
             if resume:
