@@ -142,3 +142,36 @@ def test_config_json_round_trip_and_errors():
         preset("cpu", image_size=48)
     with pytest.raises(ValueError, match="unknown preset"):
         preset("gpu")
+
+
+def test_patch_conv_transpose_equals_torch_conv_transpose():
+    from r2diff.model.encoder import PatchConvTranspose2d
+
+    torch.manual_seed(3)
+    ours = PatchConvTranspose2d(5, 7, 4)
+    ref = torch.nn.ConvTranspose2d(5, 7, 4, stride=4)
+    ref.load_state_dict(ours.state_dict())
+    x = torch.randn(2, 5, 3, 6)
+    torch.testing.assert_close(ours(x), ref(x), atol=1e-5, rtol=1e-5)
+
+
+def test_training_path_equals_dense_feature_map_path():
+    # forward() samples the last transposed conv only at the STE points; predict_noise(encode()) builds all of F.
+    torch.manual_seed(4)
+    model = Denoiser(_small_cfg()).eval()
+    model.set_grid_transform([1.1, 0.9], [0.05, -0.1])  # some points fall outside the image (zero padding)
+    image = torch.randn(3, 4, 32, 32)
+    motion = torch.rand(3, 6, 10) * 2.2 - 1.1
+    steps = torch.tensor([1, 50, 999])
+    with torch.no_grad():
+        dense = model.predict_noise(model.encode(image), motion, steps)
+        sparse = model(image, motion, steps)
+    torch.testing.assert_close(sparse, dense, atol=1e-5, rtol=1e-5)
+    from r2diff.model.ste import sample_patch_expanded
+
+    coarse = model.dec.coarse(model.enc(image))
+    last = model.dec.last_upsample[0]
+    grid = motion[..., :2] * model.grid_scale + model.grid_offset
+    with torch.no_grad():
+        torch.testing.assert_close(sample_patch_expanded(coarse, last.weight, last.bias, grid),
+                                   sample_features(last(coarse), grid), atol=1e-6, rtol=1e-5)

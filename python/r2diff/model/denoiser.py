@@ -13,7 +13,7 @@ from torch import nn
 
 from r2diff.model.config import HEAD_GROUPS, ModelConfig
 from r2diff.model.encoder import Decoder, Encoder
-from r2diff.model.ste import sample_features
+from r2diff.model.ste import sample_features, sample_patch_expanded
 
 
 def step_embedding(steps: torch.Tensor, dim: int, max_period: float, dtype: torch.dtype = torch.float32) -> torch.Tensor:
@@ -55,8 +55,8 @@ class SelfAttention(nn.Module):
         head_dim = dim // self.heads
         qkv = torch.nn.functional.linear(x, self.in_proj_weight, self.in_proj_bias)
         q, k, v = (t.reshape(b, length, self.heads, head_dim).transpose(1, 2) for t in qkv.split(dim, dim=-1))
-        scores = (q / math.sqrt(head_dim)) @ k.transpose(-2, -1)  # (B, h, L, L)
-        out = torch.softmax(scores, dim=-1) @ v
+        # softmax(q k^T / sqrt(head_dim)) v per head, no mask; the fused kernel computes exactly this math.
+        out = torch.nn.functional.scaled_dot_product_attention(q, k, v)  # (B, h, L, head_dim)
         return self.out_proj(out.transpose(1, 2).reshape(b, length, dim))
 
 
@@ -140,11 +140,22 @@ class Denoiser(nn.Module):
         self.grid_scale.copy_(torch.as_tensor(scale, dtype=torch.float32))
         self.grid_offset.copy_(torch.as_tensor(offset, dtype=torch.float32))
 
-    def encode(self, image: torch.Tensor) -> torch.Tensor:
-        """Feature map F (B, feature_dim, S, S) of an image batch (B, 4, S, S)."""
+    def _check_image(self, image: torch.Tensor) -> None:
         expected = (self.cfg.in_channels, self.cfg.image_size, self.cfg.image_size)
         if image.dim() != 4 or tuple(image.shape[1:]) != expected:
-            raise ValueError(f"Denoiser.encode: expected images (B, {expected[0]}, {expected[1]}, {expected[2]}), got {tuple(image.shape)}")
+            raise ValueError(f"Denoiser: expected images (B, {expected[0]}, {expected[1]}, {expected[2]}), got {tuple(image.shape)}")
+
+    def _check(self, motion: torch.Tensor, steps: torch.Tensor) -> None:
+        if motion.dim() != 3 or motion.shape[1:] != (self.cfg.motion_length, self.cfg.state_dim):
+            raise ValueError(
+                f"Denoiser: expected motions (B, {self.cfg.motion_length}, {self.cfg.state_dim}), got {tuple(motion.shape)}"
+            )
+        if steps.shape != (motion.shape[0],):
+            raise ValueError(f"Denoiser: expected one step per motion ({motion.shape[0]},), got {tuple(steps.shape)}")
+
+    def encode(self, image: torch.Tensor) -> torch.Tensor:
+        """Feature map F (B, feature_dim, S, S) of an image batch (B, 4, S, S)."""
+        self._check_image(image)
         return self.dec(self.enc(image))
 
     def ste(self, feature_map: torch.Tensor, motion: torch.Tensor) -> torch.Tensor:
@@ -153,13 +164,16 @@ class Denoiser(nn.Module):
         return sample_features(feature_map, grid)
 
     def predict_noise(self, feature_map: torch.Tensor, motion: torch.Tensor, steps: torch.Tensor) -> torch.Tensor:
-        if motion.dim() != 3 or motion.shape[1:] != (self.cfg.motion_length, self.cfg.state_dim):
-            raise ValueError(
-                f"Denoiser: expected motions (B, {self.cfg.motion_length}, {self.cfg.state_dim}), got {tuple(motion.shape)}"
-            )
-        if steps.shape != (motion.shape[0],):
-            raise ValueError(f"Denoiser: expected one step per motion ({motion.shape[0]},), got {tuple(steps.shape)}")
+        """Epsilon (B, T, 10) from a feature map of encode() (batch B, or 1 shared by all motions)."""
+        self._check(motion, steps)
         return self.predictor(self.ste(feature_map, motion), motion, steps)
 
     def forward(self, image: torch.Tensor, motion: torch.Tensor, steps: torch.Tensor) -> torch.Tensor:
-        return self.predict_noise(self.encode(image), motion, steps)
+        """Training path: the same epsilon as predict_noise(encode(image), ...), but F is only evaluated at the
+        STE sample points (ste.sample_patch_expanded), never materialised at full resolution."""
+        self._check(motion, steps)
+        self._check_image(image)
+        coarse = self.dec.coarse(self.enc(image))
+        last = self.dec.last_upsample[0]
+        grid = motion[..., 0:2] * self.grid_scale + self.grid_offset
+        return self.predictor(sample_patch_expanded(coarse, last.weight, last.bias, grid), motion, steps)

@@ -48,6 +48,29 @@ class ConvNeXtBlock(nn.Module):
         return x + self.drop_path(y)
 
 
+class PatchConvTranspose2d(nn.Module):
+    """ConvTranspose2d with kernel = stride = k: every input pixel writes its own k x k output patch.
+
+    Same parameters and math as nn.ConvTranspose2d(cin, cout, k, stride=k) (weight (cin, cout, k, k), bias
+    (cout,)), computed as one matrix product per pixel, which is several times faster on CPU than the
+    generic transposed convolution.
+    """
+
+    def __init__(self, cin: int, cout: int, k: int) -> None:
+        super().__init__()
+        reference = nn.ConvTranspose2d(cin, cout, k, stride=k)  # for its default initialisation
+        self.k = k
+        self.weight = nn.Parameter(reference.weight.detach().clone())
+        self.bias = nn.Parameter(reference.bias.detach().clone())
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        b, cin, h, w = x.shape
+        cout, k = self.weight.shape[1], self.k
+        y = x.permute(0, 2, 3, 1).reshape(b * h * w, cin) @ self.weight.reshape(cin, cout * k * k)
+        y = y.reshape(b, h, w, cout, k, k).permute(0, 3, 1, 4, 2, 5).reshape(b, cout, h * k, w * k)
+        return y + self.bias[None, :, None, None]
+
+
 def _group_norm(dim: int, cfg: ModelConfig) -> nn.GroupNorm:
     # GroupNorm with one group: mean and variance over all of (C, H, W) of a sample, then a per-channel affine.
     # The authors' norm='layer' is this, not ConvNeXt's per-pixel channels-first LayerNorm.
@@ -97,7 +120,7 @@ class Decoder(nn.Module):
         super().__init__()
         dims = cfg.dims
         self.upsample_layers = nn.ModuleList(
-            nn.Sequential(_group_norm(dims[i + 1], cfg), nn.ConvTranspose2d(dims[i + 1], dims[i + 1] // 2, 2, 2))
+            nn.Sequential(_group_norm(dims[i + 1], cfg), PatchConvTranspose2d(dims[i + 1], dims[i + 1] // 2, 2))
             for i in range(len(dims) - 1)
         )
         # Drop-path rates run from the rate down to 0 in construction order (level 0 first), as the authors'.
@@ -109,12 +132,16 @@ class Decoder(nn.Module):
             blocks = [ConvNeXtBlock(dims[i], rates[cur + j], cfg.layer_scale_init, cfg.block_norm_eps) for j in range(depth)]
             self.stages.append(nn.Sequential(fuse, *blocks))
             cur += depth
-        self.last_upsample = nn.Sequential(nn.ConvTranspose2d(dims[0], cfg.feature_dim, 4, 4))
+        self.last_upsample = nn.Sequential(PatchConvTranspose2d(dims[0], cfg.feature_dim, 4))
 
-    def forward(self, features: list[torch.Tensor]) -> torch.Tensor:
+    def coarse(self, features: list[torch.Tensor]) -> torch.Tensor:
+        """The decoder up to, not including, the last transposed conv: (B, dims[0], S/4, S/4)."""
         x = features[-1]
         for level in reversed(range(len(self.stages))):
             x = self.upsample_layers[level](x)
             x = torch.cat([x, features[level]], dim=1)
             x = self.stages[level](x)
-        return self.last_upsample(x)
+        return x
+
+    def forward(self, features: list[torch.Tensor]) -> torch.Tensor:
+        return self.last_upsample(self.coarse(features))

@@ -25,6 +25,37 @@ def sample_features(feature_map: torch.Tensor, grid_xy: torch.Tensor) -> torch.T
     return sampled[:, :, 0, :].transpose(1, 2)  # (B, C, 1, T) -> (B, T, C)
 
 
+def sample_patch_expanded(coarse: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, grid_xy: torch.Tensor) -> torch.Tensor:
+    """sample_features(PatchConvTranspose2d(coarse), grid_xy) without building the full-resolution map.
+
+    With kernel = stride = k, full-resolution pixel (y, x) is coarse[:, y // k, x // k] @ weight[:, :, y % k, x % k]
+    + bias, so the four bilinear corners of each sample are computed directly: the same math as the dense
+    path (up to float rounding), at a fraction of the cost when only T points per image are needed (training).
+    """
+    b, cin, hc, wc = coarse.shape
+    k = weight.shape[-1]
+    h, w = hc * k, wc * k
+    px = (grid_xy[..., 0] + 1) * 0.5 * (w - 1)
+    py = (grid_xy[..., 1] + 1) * 0.5 * (h - 1)
+    x0, y0 = torch.floor(px), torch.floor(py)
+    ax, ay = px - x0, py - y0
+    x0, y0 = x0.long(), y0.long()
+    cout = weight.shape[1]
+    w_all = weight.permute(0, 2, 3, 1).reshape(cin, k * k * cout)  # columns: (y % k, x % k, cout)
+    flat = coarse.permute(0, 2, 3, 1).reshape(b, hc * wc, cin)
+    out = 0.0
+    for dy, dx, wt in ((0, 0, (1 - ax) * (1 - ay)), (0, 1, ax * (1 - ay)), (1, 0, (1 - ax) * ay), (1, 1, ax * ay)):
+        xs, ys = x0 + dx, y0 + dy
+        inside = ((xs >= 0) & (xs < w) & (ys >= 0) & (ys < h)).to(coarse.dtype)
+        xs, ys = xs.clamp(0, w - 1), ys.clamp(0, h - 1)
+        cell = torch.gather(flat, 1, ((ys // k) * wc + xs // k)[..., None].expand(-1, -1, cin))  # (B, T, cin)
+        patch = (cell @ w_all).reshape(b, -1, k * k, cout)  # the whole k x k output patch of that coarse pixel
+        sub = ((ys % k) * k + xs % k)[..., None, None].expand(-1, -1, 1, cout)
+        value = torch.gather(patch, 2, sub)[:, :, 0] + bias
+        out = out + value * (wt * inside)[..., None]
+    return out
+
+
 def grid_transform(uv_min: np.ndarray, uv_max: np.ndarray, stored_size: int, image_size: int) -> tuple[np.ndarray, np.ndarray]:
     """(scale, offset), each (2,), with grid = scale * uv_normalised + offset.
 
