@@ -56,7 +56,7 @@ class Denoiser {
       for (int i = 0; i < 3; ++i) {
         const std::string layer = join(head, std::to_string(2 * i));
         heads_[g][i].linear = ops::Linear<T>::load(file, join(layer, "linear"), widths[i], widths[i + 1]);
-        heads_[g][i].slope = file.read<T>(join(layer, "act.weight"), {1})[0];
+        heads_[g][i].slope = ops::load_parameter<T>(file, join(layer, "act.weight"), {1})[0];
       }
     }
 

@@ -252,7 +252,7 @@ class SafetensorsFile {
     if (begin > end) throw Error(where + ": data_offsets begin after they end");
     if (end > data_size)
       throw Error(where + ": data_offsets end at byte " + std::to_string(end) + " past the data section (" +
-                  std::to_string(data_size) + " bytes)");
+                  std::to_string(data_size) + " bytes): the file is truncated or corrupt");
     if (end - begin != numel * dtype_size(entry.dtype))
       throw Error(where + ": holds " + std::to_string(end - begin) + " bytes but shape " + shape_string(entry.shape) +
                   " of " + dtype_name(entry.dtype) + " needs " + std::to_string(numel * dtype_size(entry.dtype)));

@@ -21,8 +21,8 @@ struct SteSampler {
     SteSampler sampler;
     sampler.map_size = map_size;
     sampler.channels = channels;
-    const auto scale = file.read<T>(ops::join(prefix, "grid_scale"), {2});
-    const auto offset = file.read<T>(ops::join(prefix, "grid_offset"), {2});
+    const auto scale = ops::load_parameter<T>(file, ops::join(prefix, "grid_scale"), {2});
+    const auto offset = ops::load_parameter<T>(file, ops::join(prefix, "grid_offset"), {2});
     for (int i = 0; i < 2; ++i) {
       sampler.scale[i] = scale[static_cast<std::size_t>(i)];
       sampler.offset[i] = offset[static_cast<std::size_t>(i)];

@@ -41,7 +41,7 @@ struct Conv2d {
     conv.shape = shape;
     const Index cin_per_group = shape.in_channels / shape.groups;
     const auto torch_weight =
-        file.read<T>(join(prefix, "weight"), {shape.out_channels, cin_per_group, k, k});  // (out, in/g, ky, kx)
+        load_parameter<T>(file, join(prefix, "weight"), {shape.out_channels, cin_per_group, k, k});  // (out, in/g, ky, kx)
     conv.weight.resize(torch_weight.size());
     for (Index o = 0; o < shape.out_channels; ++o)
       for (Index c = 0; c < cin_per_group; ++c)

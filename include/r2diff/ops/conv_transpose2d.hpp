@@ -32,7 +32,7 @@ struct ConvTranspose2d {
     const Index k = shape.kernel, cin = shape.in_channels, cout = shape.out_channels;
     ConvTranspose2d conv;
     conv.shape = shape;
-    const auto torch_weight = file.read<T>(join(prefix, "weight"), {cin, cout, k, k});  // (in, out, ky, kx)
+    const auto torch_weight = load_parameter<T>(file, join(prefix, "weight"), {cin, cout, k, k});  // (in, out, ky, kx)
     Buffer<T> rows(torch_weight.size());
     for (Index i = 0; i < cin; ++i)
       for (Index o = 0; o < cout; ++o)

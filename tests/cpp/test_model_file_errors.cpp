@@ -1,0 +1,52 @@
+// Every malformed model file (tests/golden/make_malformed_models.py) raises r2diff::Error with a message
+// that names the problem; none crashes or reads out of bounds (the sanitizer build runs this too).
+#include <gtest/gtest.h>
+
+#include <string>
+
+#include "r2diff/model.hpp"
+
+namespace r2diff {
+namespace {
+
+struct Case {
+  const char* file;
+  const char* message;  // a part of the error message the user must see
+};
+
+class MalformedModelFile : public ::testing::TestWithParam<Case> {};
+
+TEST_P(MalformedModelFile, RaisesNamedError) {
+  const Case& c = GetParam();
+  const std::string path = std::string(R2DIFF_GOLDEN_DIR) + "/malformed/" + c.file + ".safetensors";
+  try {
+    Model<float> model(path);
+    FAIL() << c.file << ": loaded without error";
+  } catch (const Error& error) {
+    const std::string message = error.what();
+    std::printf("  %-22s -> %s\n", c.file, message.c_str());
+    EXPECT_NE(message.find(c.message), std::string::npos) << "message: " << message;
+  }
+}
+
+INSTANTIATE_TEST_SUITE_P(
+    Fixtures, MalformedModelFile,
+    ::testing::Values(Case{"truncated", "truncated"}, Case{"header_past_end", "runs past the end of the file"},
+                      Case{"header_over_cap", "exceeds the cap"}, Case{"invalid_json", "not valid JSON"},
+                      Case{"overlapping_tensors", "overlap"}, Case{"wrong_dtype", "dtype I32"},
+                      Case{"missing_tensor", "missing tensor 'denoiser."}, Case{"wrong_shape", "has shape"},
+                      Case{"nan_weight", "non-finite value"}, Case{"wrong_format_version", "format_version 2"},
+                      Case{"failed_selftest", "self-test failed"}),
+    [](const ::testing::TestParamInfo<Case>& info) { return std::string(info.param.file); });
+
+TEST(ModelFile, MissingFileIsNamed) {
+  try {
+    Model<float> model("/nonexistent/model.safetensors");
+    FAIL() << "loaded a file that does not exist";
+  } catch (const Error& error) {
+    EXPECT_NE(std::string(error.what()).find("/nonexistent/model.safetensors"), std::string::npos);
+  }
+}
+
+}  // namespace
+}  // namespace r2diff

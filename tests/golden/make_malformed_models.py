@@ -1,0 +1,114 @@
+"""Writes one broken variant of a valid model file per failure the loader must name.
+
+Usage: python tests/golden/make_malformed_models.py MODEL.safetensors OUT_DIR
+Each OUT_DIR/<case>.safetensors differs from the valid file in exactly one way (see CASES).
+"""
+
+from __future__ import annotations
+
+import json
+import struct
+import sys
+from pathlib import Path
+
+import numpy as np
+
+
+def split(raw: bytes) -> tuple[dict, bytes]:
+    (length,) = struct.unpack("<Q", raw[:8])
+    return json.loads(raw[8 : 8 + length]), raw[8 + length :]
+
+
+def join(header: dict, data: bytes) -> bytes:
+    text = json.dumps(header).encode()
+    text += b" " * (-len(text) % 8)  # keep the data section 8-byte aligned, as safetensors writes it
+    return struct.pack("<Q", len(text)) + text + data
+
+
+def first_weight(header: dict) -> str:
+    return sorted(k for k in header if k.startswith("denoiser.") and len(header[k]["shape"]) == 4)[0]
+
+
+def same_size_pair(header: dict) -> tuple[str, str]:
+    by_size: dict[int, list[str]] = {}
+    for name, entry in header.items():
+        if name != "__metadata__":
+            begin, end = entry["data_offsets"]
+            by_size.setdefault(end - begin, []).append(name)
+    pair = next(sorted(names)[:2] for size, names in sorted(by_size.items()) if size > 0 and len(names) >= 2)
+    return pair[0], pair[1]
+
+
+def truncated(raw, header, data):
+    return raw[: len(raw) // 2]
+
+
+def header_past_end(raw, header, data):
+    return struct.pack("<Q", len(raw)) + raw[8:]
+
+
+def header_over_cap(raw, header, data):
+    return struct.pack("<Q", 1 << 40) + raw[8:]
+
+
+def invalid_json(raw, header, data):
+    (length,) = struct.unpack("<Q", raw[:8])
+    return raw[:8] + b"{" + b"x" * (length - 1) + raw[8 + length :]
+
+
+def overlapping_tensors(raw, header, data):
+    a, b = same_size_pair(header)
+    header[a]["data_offsets"] = list(header[b]["data_offsets"])
+    return join(header, data)
+
+
+def wrong_dtype(raw, header, data):
+    header[first_weight(header)]["dtype"] = "I32"  # same width, so only the dtype check can catch it
+    return join(header, data)
+
+
+def missing_tensor(raw, header, data):
+    del header[first_weight(header)]
+    return join(header, data)
+
+
+def wrong_shape(raw, header, data):
+    entry = header[first_weight(header)]
+    entry["shape"] = [entry["shape"][1], entry["shape"][0], *entry["shape"][2:]]  # same element count
+    return join(header, data)
+
+
+def nan_weight(raw, header, data):
+    begin, _ = header[first_weight(header)]["data_offsets"]
+    patched = bytearray(data)
+    patched[begin : begin + 4] = np.array([np.nan], dtype="<f4").tobytes()
+    return join(header, bytes(patched))
+
+
+def wrong_format_version(raw, header, data):
+    header["__metadata__"]["format_version"] = "2"
+    return join(header, data)
+
+
+def failed_selftest(raw, header, data):
+    begin, end = header["selftest.expected"]["data_offsets"]
+    expected = np.frombuffer(data[begin:end], dtype="<f4") + np.float32(0.05)
+    return join(header, data[:begin] + expected.astype("<f4").tobytes() + data[end:])
+
+
+CASES = [truncated, header_past_end, header_over_cap, invalid_json, overlapping_tensors, wrong_dtype, missing_tensor,
+         wrong_shape, nan_weight, wrong_format_version, failed_selftest]
+
+
+def main() -> None:
+    source, out_dir = Path(sys.argv[1]), Path(sys.argv[2])
+    out_dir.mkdir(parents=True, exist_ok=True)
+    raw = source.read_bytes()
+    for case in CASES:
+        header, data = split(raw)
+        (out_dir / f"{case.__name__}.safetensors").write_bytes(case(raw, header, data))
+    print(f"wrote {len(CASES)} malformed model files to {out_dir}")
+
+
+if __name__ == "__main__":
+    main()
