@@ -7,9 +7,11 @@ most 1 cm a step), with the gripper commanded from g. Nothing observed during th
 plan: the only feedback is the hand-position servo. Success is info["success"] == 1 at any step.
 
 Controller (docs/data.md, "Executor"): the target at step k is the motion's hand path interpolated linearly
-at waypoint index (k + lead) / steps_per_waypoint, clamped to the last waypoint; the xyz action is
-clip(kp * (target - hand), -1, 1); the gripper action is 1 - 2 g at the same index. After the last
-waypoint the target is held for hold_steps steps. The run is cut at the task's horizon.
+at waypoint index k / steps_per_waypoint, clamped to the last waypoint; the xyz action is
+clip((target_k - target_{k-1}) / action_scale + kp * (target_k - hand), -1, 1): the planned displacement
+fed forward (the env moves the mocap by action * action_scale) plus a proportional correction. The
+gripper action is 1 - 2 g at the same index. After the last waypoint the target is held for hold_steps
+steps. The run is cut at the task's horizon.
 """
 
 from __future__ import annotations
@@ -26,16 +28,17 @@ from r2diff.data.camera import Camera, render_rgbd
 @dataclass(frozen=True)
 class Controller:
     # Tuned on the ground-truth motions (docs/data.md): one step per waypoint keeps the expert's pace for
-    # T = 100 and demos of 50-120 steps; slower tracking (2 steps a waypoint, kp 10) drops push-v3 to 0%.
+    # T = 100 and demos of 50-120 steps (two steps a waypoint drops push-v3 to 0%); the feed-forward term
+    # halves the tracking error and is what makes grasp-and-carry tasks (assembly, hammer) replay.
     kp: float = 25.0
     steps_per_waypoint: int = 1
-    lead: int = 1
     hold_steps: int = 50
+    feedforward: bool = True
 
     def __post_init__(self):
-        if self.kp <= 0 or self.steps_per_waypoint < 1 or self.lead < 0 or self.hold_steps < 0:
+        if self.kp <= 0 or self.steps_per_waypoint < 1 or self.hold_steps < 0:
             raise ValueError(f"invalid controller settings {self}: need kp > 0, steps_per_waypoint >= 1, "
-                             "lead >= 0, hold_steps >= 0")
+                             "hold_steps >= 0")
 
 
 @dataclass
@@ -70,7 +73,7 @@ class Executor:
         c = self.controller
         last = len(positions) - 1
         steps = last * c.steps_per_waypoint + c.hold_steps
-        index = np.minimum((np.arange(steps) + c.lead) / c.steps_per_waypoint, last)
+        index = np.minimum(np.arange(steps) / c.steps_per_waypoint, last)
         low = np.minimum(np.floor(index).astype(int), max(last - 1, 0))
         frac = (index - low)[:, None]
         high = np.minimum(low + 1, last)
@@ -90,7 +93,10 @@ class Executor:
         images = [render_rgbd(env, self.camera_name)[0]] if 0 in keep else []
         success_step, info = None, {}
         for k in range(steps):
-            xyz = np.clip(self.controller.kp * (targets[k] - sim.hand_pos(env)), -1.0, 1.0)
+            xyz = self.controller.kp * (targets[k] - sim.hand_pos(env))
+            if self.controller.feedforward and k > 0:
+                xyz = xyz + (targets[k] - targets[k - 1]) / env.action_scale
+            xyz = np.clip(xyz, -1.0, 1.0)
             obs, _, _, _, info = env.step(np.append(xyz, grips[k]).astype(np.float32))
             if success_step is None and info["success"] >= 1:
                 success_step = k + 1

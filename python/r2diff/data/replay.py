@@ -60,8 +60,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--kp", type=float, default=default.kp, help="hand position gain (default: %(default)s)")
     parser.add_argument("--steps-per-waypoint", type=int, default=default.steps_per_waypoint,
                         help="env steps per motion state (default: %(default)s)")
-    parser.add_argument("--lead", type=int, default=default.lead,
-                        help="steps the target runs ahead of the current step (default: %(default)s)")
+    parser.add_argument("--no-feedforward", action="store_true",
+                        help="drop the planned-displacement feed-forward term (proportional control only)")
     parser.add_argument("--hold-steps", type=int, default=default.hold_steps,
                         help="steps the last waypoint is held (default: %(default)s)")
     parser.add_argument("--strips", type=int, default=0, help="save frame strips of the first N episodes")
@@ -77,7 +77,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"error: no dataset at {args.path}")
         return 2
     try:
-        controller = Controller(args.kp, args.steps_per_waypoint, args.lead, args.hold_steps)
+        controller = Controller(args.kp, args.steps_per_waypoint, args.hold_steps, not args.no_feedforward)
         if args.strips:
             os.makedirs(args.strip_dir, exist_ok=True)
         result = replay(args.path, args.split, args.limit, controller, args.strip_dir, args.strips,
