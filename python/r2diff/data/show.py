@@ -27,10 +27,11 @@ def overlay(path: str, split: str, index: int, out: str) -> None:
     ax.imshow(rgb, extent=(-0.5, size - 0.5, size - 0.5, -0.5))
     time = np.linspace(0, 1, len(motion))
     ax.plot(motion[:, 0], motion[:, 1], color="white", linewidth=0.8, alpha=0.6)
-    points = ax.scatter(motion[:, 0], motion[:, 1], c=time, cmap="viridis", s=10, zorder=3)
+    # Rings behind the time-coloured dots, so that both stay visible.
     closed = motion[:, 9] < 0.5
-    ax.scatter(motion[closed, 0], motion[closed, 1], facecolors="none", edgecolors="red", s=40, linewidths=1.0,
-               zorder=4, label="gripper closed (g < 0.5)")
+    ax.scatter(motion[closed, 0], motion[closed, 1], facecolors="none", edgecolors="red", s=70, linewidths=0.8,
+               zorder=3, label="gripper closed (g < 0.5)")
+    points = ax.scatter(motion[:, 0], motion[:, 1], c=time, cmap="viridis", s=12, zorder=4)
     ax.scatter(*motion[0, :2], marker="s", color="white", edgecolors="black", s=50, zorder=5, label="start")
     ax.set_xlim(-0.5, size - 0.5)
     ax.set_ylim(size - 0.5, -0.5)
