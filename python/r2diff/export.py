@@ -40,8 +40,11 @@ def run(args: argparse.Namespace) -> int:
 
     from r2diff.model.export import export_run, run_selftest
 
-    mf = export_run(args.run_dir, args.data, args.out, args.selftest_episode, args.selftest_steps, args.seed)
-    err = run_selftest(mf)
+    try:
+        mf = export_run(args.run_dir, args.data, args.out, args.selftest_episode, args.selftest_steps, args.seed)
+        err = run_selftest(mf)
+    except (ValueError, FileNotFoundError) as error:
+        raise SystemExit(f"export: {error}")
     st = mf.selftest["meta"]
     print(f"wrote {args.out} ({os.path.getsize(args.out) / 1e6:.1f} MB): {mf.model.cfg.preset} preset, "
           f"{mf.index_motions.shape[0]} retrieval entries, alpha_bar_N {mf.schedule.alpha_bar_N:.6g}; "

@@ -83,6 +83,8 @@ def run(args: argparse.Namespace) -> int:
             torch.cuda.set_device(int(os.environ.get("LOCAL_RANK", 0)))
     try:
         result = train(opts)
+    except (ValueError, FileNotFoundError) as err:
+        raise SystemExit(f"train: {err}")
     finally:
         if distributed:
             dist.destroy_process_group()

@@ -7,6 +7,7 @@ split's min/max make the normaliser.
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 
 import h5py
@@ -52,6 +53,8 @@ class DatasetInfo:
 
 
 def read_info(path: str) -> DatasetInfo:
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"dataset {path} does not exist (write it with `r2diff collect`)")
     with h5py.File(path, "r") as f:
         for key in ("task", "image_size", "motion_length", "camera_name"):
             if key not in f.attrs:
