@@ -140,6 +140,21 @@ class Model {
     ddim_refine(denoiser_, coef_, feature_map_.data(), x, batch, n, sampling_steps, eps_.data(), taus_.data());
   }
 
+  // Rand mode (Basic diffusion): x = noise(0), then DDPM steps N..1 (noise(j) for j = 1..N).
+  template <typename Noise>
+  void refine_from_noise(T* x, Index batch, Noise&& noise) noexcept {
+    noise(0, x);
+    ddpm_refine(denoiser_, coef_, feature_map_.data(), x, batch, schedule_.steps(), noise, eps_.data(), noise_.data());
+  }
+
+  // Rand mode with DDIM: x = noise(0), then S deterministic steps from N.
+  template <typename Noise>
+  void refine_ddim_from_noise(T* x, Index batch, int sampling_steps, Noise&& noise) noexcept {
+    noise(0, x);
+    ddim_refine(denoiser_, coef_, feature_map_.data(), x, batch, schedule_.steps(), sampling_steps, eps_.data(),
+                taus_.data());
+  }
+
   // Normalised state -> pixels, metres, r6d, grasp (the dataset's units).
   void denormalise(const T* x, Index states, double* out) const noexcept {
     const Index D = config_.state_dim;

@@ -8,3 +8,4 @@
 #include "r2diff/rotation.hpp"
 #include "r2diff/schedule.hpp"
 #include "r2diff/model.hpp"
+#include "r2diff/predictor.hpp"

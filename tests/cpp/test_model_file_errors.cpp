@@ -37,7 +37,7 @@ INSTANTIATE_TEST_SUITE_P(
                       Case{"missing_tensor", "missing tensor 'denoiser."}, Case{"wrong_shape", "has shape"},
                       Case{"nan_weight", "non-finite value"}, Case{"wrong_format_version", "format_version 2"},
                       Case{"failed_selftest", "self-test failed"}),
-    [](const ::testing::TestParamInfo<Case>& info) { return std::string(info.param.file); });
+    [](const ::testing::TestParamInfo<Case>& param_info) { return std::string(param_info.param.file); });
 
 TEST(ModelFile, MissingFileIsNamed) {
   try {

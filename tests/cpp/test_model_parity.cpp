@@ -48,7 +48,9 @@ TYPED_TEST(ModelParity, SelfTestPassesAtLoad) {
   const SelfTestResult result = this->model().self_test();
   EXPECT_TRUE(result.retrieved_match);
   std::printf("  self-test max abs error %.3e (tolerance %.1e)\n", result.max_abs_error, result.tolerance);
-  if (sizeof(TypeParam) == 4) EXPECT_LE(result.max_abs_error, result.tolerance);
+  if (sizeof(TypeParam) == 4) {
+    EXPECT_LE(result.max_abs_error, result.tolerance);
+  }
 }
 
 TYPED_TEST(ModelParity, EncoderFeatureMap) {

@@ -79,7 +79,6 @@ TYPED_TEST(OpsParity, LayerNorm) {
 }
 
 TYPED_TEST(OpsParity, Activations) {
-  using T = TypeParam;
   const std::pair<const char*, ops::Activation> cases[] = {
       {"gelu", ops::Activation::kGelu}, {"silu", ops::Activation::kSilu}, {"relu", ops::Activation::kRelu}};
   for (const auto& [name, activation] : cases) {
@@ -90,7 +89,6 @@ TYPED_TEST(OpsParity, Activations) {
 }
 
 TYPED_TEST(OpsParity, Softmax) {
-  using T = TypeParam;
   auto x = this->input("softmax.x");
   ops::softmax_rows(x.data(), 5, 17);
   expect_close("softmax", x, this->expected("softmax"));

@@ -4,14 +4,16 @@
 #include <algorithm>
 #include <cmath>
 
-#include "r2diff/tensor.hpp"
+#include "r2diff/thread_pool.hpp"
 
 namespace r2diff::ops {
 
 template <typename T>
 void gelu(T* x, Index n) {
   const T inv_sqrt2 = T(0.70710678118654752440);
-  for (Index i = 0; i < n; ++i) x[i] = T(0.5) * x[i] * (T(1) + std::erf(x[i] * inv_sqrt2));
+  parallel_for(n, 16, [&](Index begin, Index end) {
+    for (Index i = begin; i < end; ++i) x[i] = T(0.5) * x[i] * (T(1) + std::erf(x[i] * inv_sqrt2));
+  });
 }
 
 template <typename T>

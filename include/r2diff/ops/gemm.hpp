@@ -7,7 +7,7 @@
 
 #include <algorithm>
 
-#include "r2diff/tensor.hpp"
+#include "r2diff/thread_pool.hpp"
 
 namespace r2diff::ops {
 
@@ -59,20 +59,37 @@ inline void gemm_block(const T* a, Index lda, const T* panel, Index k, const T* 
     for (Index j = 0; j < cols; ++j) c[r * ldc + j] = acc[r][j] + (bias != nullptr ? bias[j] : T(0));
 }
 
-// C = A * B (+ bias): A m x k (row stride lda), B packed (n columns, depth k), C m x n (row stride ldc).
-// Panels [panel_begin, panel_end) only, so callers can split the columns between threads.
+// C = A * B (+ bias) over rows [row_begin, row_end) and panels [panel_begin, panel_end).
 template <typename T>
-void gemm_packed(const T* a, Index lda, const T* packed, Index m, Index n, Index k, const T* bias, T* c, Index ldc,
-                 Index panel_begin = 0, Index panel_end = -1) {
-  if (panel_end < 0) panel_end = panel_count(n);
+void gemm_range(const T* a, Index lda, const T* packed, Index n, Index k, const T* bias, T* c, Index ldc,
+                Index row_begin, Index row_end, Index panel_begin, Index panel_end) {
   for (Index panel = panel_begin; panel < panel_end; ++panel) {
     const T* bp = packed + panel * k * kPanel;
     const Index col = panel * kPanel, cols = std::min(kPanel, n - col);
     const T* bias_panel = bias != nullptr ? bias + col : nullptr;
-    Index row = 0;
-    for (; row + kRows <= m; row += kRows)
+    Index row = row_begin;
+    for (; row + kRows <= row_end; row += kRows)
       gemm_block<T, kRows>(a + row * lda, lda, bp, k, bias_panel, c + row * ldc + col, ldc, cols);
-    for (; row < m; ++row) gemm_block<T, 1>(a + row * lda, lda, bp, k, bias_panel, c + row * ldc + col, ldc, cols);
+    for (; row < row_end; ++row) gemm_block<T, 1>(a + row * lda, lda, bp, k, bias_panel, c + row * ldc + col, ldc, cols);
+  }
+}
+
+// C = A * B (+ bias): A m x k (row stride lda), B packed (n columns, depth k), C m x n (row stride ldc).
+// On the current thread pool the columns (or, for narrow products, the rows) are split between threads;
+// each element is computed by the same instructions either way, so results do not depend on the count.
+template <typename T>
+void gemm_packed(const T* a, Index lda, const T* packed, Index m, Index n, Index k, const T* bias, T* c, Index ldc) {
+  const Index panels = panel_count(n);
+  ThreadPool* pool = ThreadPool::current();
+  if (pool != nullptr && panels < 2 * pool->size() && m >= 2 * kRows * pool->size()) {
+    const Index row_blocks = (m + kRows - 1) / kRows;
+    parallel_for(row_blocks, panels * k * kPanel * kRows, [&](Index begin, Index end) {
+      gemm_range(a, lda, packed, n, k, bias, c, ldc, begin * kRows, std::min(m, end * kRows), Index{0}, panels);
+    });
+  } else {
+    parallel_for(panels, m * k * kPanel, [&](Index begin, Index end) {
+      gemm_range(a, lda, packed, n, k, bias, c, ldc, Index{0}, m, begin, end);
+    });
   }
 }
 

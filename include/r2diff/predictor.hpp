@@ -1,0 +1,159 @@
+// What a controller calls: an RGB-D image in, k refined motions out, in the network's normalised units,
+// in the dataset's units (pixels, metres, r6d, grasp) and as world-frame poses. Everything is sized at
+// construction; predict() allocates nothing, throws nothing and reports bad input as a Status.
+#pragma once
+
+#include <chrono>
+#include <cstdint>
+#include <memory>
+#include <string>
+#include <vector>
+
+#include "r2diff/model.hpp"
+#include "r2diff/random.hpp"
+#include "r2diff/rotation.hpp"
+#include "r2diff/thread_pool.hpp"
+
+namespace r2diff {
+
+enum class Sampler { kDdpm, kDdim };
+enum class Start {
+  kRetrieved,  // R2-Diff: refine the retrieved motions from step n
+  kRandom,     // Basic diffusion: denoise pure noise from step N
+};
+
+struct PredictorOptions {
+  int threads = 1;             // threads working on one prediction, the caller's included
+  std::uint64_t seed = 0;      // each predict() reseeds, so one seed gives one motion per image
+  int start_step = -1;         // n; -1 takes the model file's refine_step (N / 2)
+  Sampler sampler = Sampler::kDdpm;
+  int ddim_steps = 10;         // S, for Sampler::kDdim
+  Index top_k = 1;             // retrieved candidates refined together as one batch
+  Start start = Start::kRetrieved;
+  DepthRange depth_range;      // accepted depth values, metres
+  bool run_self_test = true;   // run the model file's self-test at load
+};
+
+struct Timing {
+  double encode_ms = 0, retrieve_ms = 0, refine_ms = 0, total_ms = 0;
+};
+
+template <typename T>
+struct Prediction {
+  Status status = Status::kOk;
+  Index candidates = 0;  // k
+  Index states = 0;      // T
+  std::vector<Index> retrieved;    // k index entries, best first (empty order in random mode)
+  std::vector<T> distances;        // their STE distances
+  std::vector<T> start;            // k x T x 10, the normalised motions refinement started from
+  std::vector<T> normalised;       // k x T x 10, refined, normalised
+  std::vector<double> motion;      // k x T x 10 in pixels, metres, r6d, grasp
+  std::vector<double> position;    // k x T x 3, world frame (metres)
+  std::vector<double> quaternion;  // k x T x 4, world frame (w, x, y, z)
+  std::vector<double> grasp;       // k x T, 1 = open
+  Timing timing;
+};
+
+template <typename T>
+class Predictor {
+ public:
+  Predictor(const std::string& model_path, PredictorOptions options)
+      : options_(validated(options)),
+        model_(model_path, LoadOptions{options.top_k, options.run_self_test}),
+        pool_(options.threads) {
+    const int steps = model_.schedule().steps();
+    n_ = options_.start == Start::kRandom ? steps : (options_.start_step < 0 ? model_.refine_step() : options_.start_step);
+    if (n_ < 1 || n_ > steps)
+      throw Error("predictor: start_step " + std::to_string(n_) + " outside 1..N = " + std::to_string(steps));
+    if (options_.sampler == Sampler::kDdim && options_.ddim_steps > n_)
+      throw Error("predictor: ddim_steps " + std::to_string(options_.ddim_steps) + " exceeds the start step " +
+                  std::to_string(n_));
+    if (options_.top_k > model_.index().count)
+      throw Error("predictor: top_k " + std::to_string(options_.top_k) + " exceeds the index size " +
+                  std::to_string(model_.index().count));
+    const Index k = options_.top_k, T_ = model_.config().motion_length, D = model_.config().state_dim;
+    out_.candidates = k;
+    out_.states = T_;
+    out_.retrieved.assign(static_cast<std::size_t>(k), -1);
+    out_.distances.assign(static_cast<std::size_t>(k), T(0));
+    out_.start.assign(static_cast<std::size_t>(k * T_ * D), T(0));
+    out_.normalised.assign(static_cast<std::size_t>(k * T_ * D), T(0));
+    out_.motion.assign(static_cast<std::size_t>(k * T_ * D), 0.0);
+    out_.position.assign(static_cast<std::size_t>(k * T_ * 3), 0.0);
+    out_.quaternion.assign(static_cast<std::size_t>(k * T_ * 4), 0.0);
+    out_.grasp.assign(static_cast<std::size_t>(k * T_), 0.0);
+  }
+
+  const Model<T>& model() const { return model_; }
+  const PredictorOptions& options() const { return options_; }
+  int start_step() const { return n_; }
+
+  // rgb: height x width x 3 (uint8), depth: height x width (metres), the stored image size of the model.
+  const Prediction<T>& predict(const std::uint8_t* rgb, const float* depth, Index height, Index width) noexcept {
+    using Clock = std::chrono::steady_clock;
+    const auto t0 = Clock::now();
+    ThreadPool::Scope scope(&pool_);
+    out_.status = model_.encode(rgb, depth, height, width, options_.depth_range);
+    if (out_.status != Status::kOk) return out_;
+    const auto t1 = Clock::now();
+    const Index k = options_.top_k, count = out_.states * model_.config().state_dim;
+    if (options_.start == Start::kRetrieved) {
+      model_.retrieve(k, out_.retrieved.data(), out_.distances.data());
+      for (Index c = 0; c < k; ++c)
+        std::copy_n(model_.index().motion(out_.retrieved[static_cast<std::size_t>(c)]), count, &out_.start[c * count]);
+    }
+    const auto t2 = Clock::now();
+    rng_.reseed(options_.seed);
+    auto noise = [this, k, count](int, T* out) { rng_.fill(out, k * count); };
+    std::copy(out_.start.begin(), out_.start.end(), out_.normalised.begin());
+    T* x = out_.normalised.data();
+    if (options_.start == Start::kRandom) {
+      if (options_.sampler == Sampler::kDdim)
+        model_.refine_ddim_from_noise(x, k, options_.ddim_steps, noise);
+      else
+        model_.refine_from_noise(x, k, noise);
+    } else if (options_.sampler == Sampler::kDdim) {
+      model_.refine_ddim(x, k, n_, options_.ddim_steps, noise);
+    } else {
+      model_.refine(x, k, n_, noise);
+    }
+    to_world();
+    const auto t3 = Clock::now();
+    auto ms = [](auto a, auto b) { return std::chrono::duration<double, std::milli>(b - a).count(); };
+    out_.timing = {ms(t0, t1), ms(t1, t2), ms(t2, t3), ms(t0, t3)};
+    return out_;
+  }
+
+ private:
+  static PredictorOptions validated(PredictorOptions options) {
+    if (options.threads < 1) throw Error("predictor: threads must be at least 1");
+    if (options.top_k < 1) throw Error("predictor: top_k must be at least 1");
+    if (options.sampler == Sampler::kDdim && options.ddim_steps < 1) throw Error("predictor: ddim_steps must be at least 1");
+    if (!(options.depth_range.min <= options.depth_range.max)) throw Error("predictor: depth_range.min > depth_range.max");
+    return options;
+  }
+
+  void to_world() {
+    const Index D = model_.config().state_dim, states = out_.candidates * out_.states;
+    model_.denormalise(out_.normalised.data(), states, out_.motion.data());
+    const Camera& camera = model_.camera();
+    for (Index s = 0; s < states; ++s) {
+      const double* m = &out_.motion[static_cast<std::size_t>(s * D)];
+      const Eigen::Vector3d p = camera.unproject(m[0], m[1], m[2]);
+      const Eigen::Quaterniond q = quaternion_from_rotation(camera.rotation_to_world(rotation_from_6d(m + 3)));
+      for (int i = 0; i < 3; ++i) out_.position[static_cast<std::size_t>(s * 3 + i)] = p[i];
+      const double wxyz[4] = {q.w(), q.x(), q.y(), q.z()};
+      for (int i = 0; i < 4; ++i) out_.quaternion[static_cast<std::size_t>(s * 4 + i)] = wxyz[i];
+      out_.grasp[static_cast<std::size_t>(s)] = m[9];
+    }
+  }
+
+  PredictorOptions options_;
+  Model<T> model_;
+  ThreadPool pool_;
+  NormalGenerator rng_;
+  int n_ = 0;
+  Prediction<T> out_;
+};
+
+}  // namespace r2diff

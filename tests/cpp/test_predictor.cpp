@@ -1,0 +1,200 @@
+// The predictor's real-time rules: no heap allocation in predict(), bit-identical results for a seed,
+// independent of the thread count, and bad input reported as a status (tests on the golden model).
+#include <gtest/gtest.h>
+
+#include <atomic>
+#include <cmath>
+#include <cstdlib>
+#include <limits>
+#include <new>
+
+#include "golden.hpp"
+#include "r2diff/predictor.hpp"
+
+// Every heap allocation of this program is counted while `counting` is set.
+namespace {
+std::atomic<bool> counting{false};
+std::atomic<long> allocations{0};
+void note_allocation() {
+  if (counting.load(std::memory_order_relaxed)) allocations.fetch_add(1, std::memory_order_relaxed);
+}
+}  // namespace
+
+void* operator new(std::size_t size) {
+  note_allocation();
+  if (void* p = std::malloc(size == 0 ? 1 : size)) return p;
+  throw std::bad_alloc();
+}
+void* operator new[](std::size_t size) { return operator new(size); }
+void* operator new(std::size_t size, std::align_val_t align) {
+  note_allocation();
+  void* p = nullptr;
+  if (posix_memalign(&p, static_cast<std::size_t>(align), size == 0 ? 1 : size) != 0) throw std::bad_alloc();
+  return p;
+}
+void* operator new[](std::size_t size, std::align_val_t align) { return operator new(size, align); }
+void operator delete(void* p) noexcept { std::free(p); }
+void operator delete[](void* p) noexcept { std::free(p); }
+void operator delete(void* p, std::size_t) noexcept { std::free(p); }
+void operator delete[](void* p, std::size_t) noexcept { std::free(p); }
+void operator delete(void* p, std::align_val_t) noexcept { std::free(p); }
+void operator delete[](void* p, std::align_val_t) noexcept { std::free(p); }
+void operator delete(void* p, std::size_t, std::align_val_t) noexcept { std::free(p); }
+void operator delete[](void* p, std::size_t, std::align_val_t) noexcept { std::free(p); }
+
+#if !defined(__SANITIZE_ADDRESS__)
+// malloc itself too (Eigen and C code allocate with it); the sanitizer build keeps its own allocator.
+extern "C" void* __libc_malloc(std::size_t);
+extern "C" void* __libc_calloc(std::size_t, std::size_t);
+extern "C" void* __libc_realloc(void*, std::size_t);
+extern "C" void* malloc(std::size_t size) {
+  note_allocation();
+  return __libc_malloc(size);
+}
+extern "C" void* calloc(std::size_t n, std::size_t size) {
+  note_allocation();
+  return __libc_calloc(n, size);
+}
+extern "C" void* realloc(void* p, std::size_t size) {
+  note_allocation();
+  return __libc_realloc(p, size);
+}
+#endif
+
+namespace r2diff {
+namespace {
+
+struct Input {
+  std::vector<std::uint8_t> rgb;
+  std::vector<float> depth;
+  Index size = 0;
+};
+
+const Input& golden_input() {
+  static const Input input = [] {
+    const auto& g = testing::golden_file("layers_f32.safetensors");
+    Input in;
+    in.rgb = g.read<std::uint8_t>("input.rgb");
+    in.depth = g.read<float>("input.depth");
+    in.size = g.tensor("input.depth").shape[0];
+    return in;
+  }();
+  return input;
+}
+
+std::string model_path() { return std::string(R2DIFF_GOLDEN_DIR) + "/model.safetensors"; }
+
+PredictorOptions options(int threads, std::uint64_t seed, Sampler sampler = Sampler::kDdpm, Index top_k = 1) {
+  PredictorOptions o;
+  o.threads = threads;
+  o.seed = seed;
+  o.sampler = sampler;
+  o.ddim_steps = 3;
+  o.top_k = top_k;
+  return o;
+}
+
+std::vector<float> predict_once(Predictor<float>& predictor) {
+  const Input& in = golden_input();
+  const auto& out = predictor.predict(in.rgb.data(), in.depth.data(), in.size, in.size);
+  EXPECT_EQ(out.status, Status::kOk) << to_string(out.status);
+  return out.normalised;
+}
+
+TEST(Predictor, AllocationCounterSeesAllocations) {
+  allocations = 0;
+  counting = true;
+  std::vector<float> grown(1000);
+  counting = false;
+  EXPECT_GE(allocations.load(), 1);
+}
+
+TEST(Predictor, PredictAllocatesNothingAfterTheFirstCall) {
+  for (const int threads : {1, 2}) {
+    for (const Sampler sampler : {Sampler::kDdpm, Sampler::kDdim}) {
+      Predictor<float> predictor(model_path(), options(threads, 7, sampler, 3));
+      const Input& in = golden_input();
+      predictor.predict(in.rgb.data(), in.depth.data(), in.size, in.size);  // warm-up
+      allocations = 0;
+      counting = true;
+      Status status = Status::kOk;
+      for (int i = 0; i < 3; ++i)
+        status = predictor.predict(in.rgb.data(), in.depth.data(), in.size, in.size).status;
+      counting = false;
+      EXPECT_EQ(status, Status::kOk);
+      EXPECT_EQ(allocations.load(), 0) << threads << " threads";
+    }
+  }
+}
+
+TEST(Predictor, SameSeedGivesBitIdenticalMotions) {
+  Predictor<float> predictor(model_path(), options(1, 42));
+  const auto first = predict_once(predictor);
+  const auto second = predict_once(predictor);
+  EXPECT_EQ(first, second);
+  Predictor<float> other_seed(model_path(), options(1, 43));
+  EXPECT_NE(first, predict_once(other_seed));
+}
+
+// Threads split GEMM columns or rows and softmax/GELU rows: each value is computed by the same
+// instructions in the same order whatever the count, so the thread count changes nothing.
+TEST(Predictor, ThreadCountDoesNotChangeTheMotion) {
+  for (const Sampler sampler : {Sampler::kDdpm, Sampler::kDdim}) {
+    Predictor<float> one(model_path(), options(1, 5, sampler, 2));
+    Predictor<float> two(model_path(), options(2, 5, sampler, 2));
+    EXPECT_EQ(predict_once(one), predict_once(two));
+  }
+}
+
+TEST(Predictor, RetrievesTheSelfTestEntryAndReportsWorldPoses) {
+  Predictor<float> predictor(model_path(), options(1, 0, Sampler::kDdpm, 3));
+  const Input& in = golden_input();
+  const auto& out = predictor.predict(in.rgb.data(), in.depth.data(), in.size, in.size);
+  ASSERT_EQ(out.status, Status::kOk);
+  const auto& g = testing::golden_file("layers_f32.safetensors");
+  EXPECT_EQ(out.retrieved[0], static_cast<Index>(g.read<double>("e2e.retrieved")[0]));
+  EXPECT_LE(out.distances[0], out.distances[1]);
+  EXPECT_LE(out.distances[1], out.distances[2]);
+  const Camera& camera = predictor.model().camera();
+  for (Index s = 0; s < out.candidates * out.states; ++s) {
+    const Eigen::Vector3d p(out.position[s * 3], out.position[s * 3 + 1], out.position[s * 3 + 2]);
+    const Eigen::Vector3d uvz = camera.project(p);
+    for (int i = 0; i < 3; ++i) EXPECT_NEAR(uvz[i], out.motion[s * 10 + i], 1e-9);
+    const double norm = std::hypot(std::hypot(out.quaternion[s * 4], out.quaternion[s * 4 + 1]),
+                                   std::hypot(out.quaternion[s * 4 + 2], out.quaternion[s * 4 + 3]));
+    EXPECT_NEAR(norm, 1.0, 1e-12);
+  }
+}
+
+TEST(Predictor, RandomStartAndDdimRun) {
+  PredictorOptions o = options(1, 3, Sampler::kDdim);
+  o.start = Start::kRandom;
+  Predictor<float> predictor(model_path(), o);
+  const auto motion = predict_once(predictor);
+  for (const float v : motion) EXPECT_TRUE(std::isfinite(v));
+}
+
+TEST(Predictor, BadInputIsAStatus) {
+  Predictor<float> predictor(model_path(), options(1, 0));
+  Input in = golden_input();
+  EXPECT_EQ(predictor.predict(in.rgb.data(), in.depth.data(), in.size - 1, in.size).status, Status::kWrongImageSize);
+  EXPECT_EQ(predictor.predict(nullptr, in.depth.data(), in.size, in.size).status, Status::kInvalidArgument);
+  in.depth[17] = std::numeric_limits<float>::quiet_NaN();
+  EXPECT_EQ(predictor.predict(in.rgb.data(), in.depth.data(), in.size, in.size).status, Status::kNonFinitePixel);
+  in.depth[17] = -0.5f;
+  EXPECT_EQ(predictor.predict(in.rgb.data(), in.depth.data(), in.size, in.size).status, Status::kDepthOutOfRange);
+}
+
+TEST(Predictor, InvalidOptionsThrowAtConstruction) {
+  PredictorOptions o = options(1, 0);
+  o.top_k = 1000;
+  EXPECT_THROW(Predictor<float>(model_path(), o), Error);
+  o = options(0, 0);
+  EXPECT_THROW(Predictor<float>(model_path(), o), Error);
+  o = options(1, 0, Sampler::kDdim);
+  o.ddim_steps = 100000;
+  EXPECT_THROW(Predictor<float>(model_path(), o), Error);
+}
+
+}  // namespace
+}  // namespace r2diff
