@@ -85,6 +85,7 @@ class Predictor {
   }
 
   const Model<T>& model() const { return model_; }
+  Model<T>& model() { return model_; }
   const PredictorOptions& options() const { return options_; }
   int start_step() const { return n_; }
 

@@ -4,6 +4,7 @@
 
 #include <algorithm>
 #include <cstdint>
+#include <memory>
 #include <string>
 #include <vector>
 
@@ -130,8 +131,153 @@ void bind(py::module_& m) {
 }  // namespace schedule_bindings
 // ---------------------------------------------------------------------------------------------------
 
+// ---------------------------------------------------------------------------------------------------
+// Predictor (include/r2diff/predictor.hpp): load a model file, predict from NumPy images, and the
+// pipeline steps with injected noise, so that the PyTorch reference and the engine can be compared.
+// ---------------------------------------------------------------------------------------------------
+namespace predictor_bindings {
+
+using Predictor = r2diff::Predictor<float>;
+using FloatArray = py::array_t<float, py::array::c_style | py::array::forcecast>;
+using ByteArray = py::array_t<std::uint8_t, py::array::c_style | py::array::forcecast>;
+
+template <typename T>
+py::array_t<T> array(const std::vector<T>& values, std::vector<py::ssize_t> shape) {
+  py::array_t<T> out(shape);
+  std::copy(values.begin(), values.end(), out.mutable_data());
+  return out;
+}
+
+void check_image(const ByteArray& rgb, const FloatArray& depth) {
+  if (rgb.ndim() != 3 || rgb.shape(2) != 3) throw py::value_error("rgb must be (H, W, 3) uint8");
+  if (depth.ndim() != 2 || depth.shape(0) != rgb.shape(0) || depth.shape(1) != rgb.shape(1))
+    throw py::value_error("depth must be (H, W) float32 metres, the size of rgb");
+}
+
+void raise_on(r2diff::Status status) {
+  if (status != r2diff::Status::kOk) throw py::value_error(std::string("predict: ") + r2diff::to_string(status));
+}
+
+r2diff::Sampler parse_sampler(const std::string& name) {
+  if (name == "ddpm") return r2diff::Sampler::kDdpm;
+  if (name == "ddim") return r2diff::Sampler::kDdim;
+  throw py::value_error("sampler must be ddpm or ddim, got '" + name + "'");
+}
+
+r2diff::Start parse_start(const std::string& name) {
+  if (name == "retrieved") return r2diff::Start::kRetrieved;
+  if (name == "random") return r2diff::Start::kRandom;
+  throw py::value_error("start must be retrieved or random, got '" + name + "'");
+}
+
+py::dict predict(Predictor& predictor, const ByteArray& rgb, const FloatArray& depth) {
+  check_image(rgb, depth);
+  const r2diff::Prediction<float>* out = nullptr;
+  {
+    py::gil_scoped_release release;
+    out = &predictor.predict(rgb.data(), depth.data(), rgb.shape(0), rgb.shape(1));
+  }
+  raise_on(out->status);
+  const py::ssize_t k = out->candidates, T = out->states;
+  py::dict result;
+  result["normalised"] = array(out->normalised, {k, T, 10});
+  result["start"] = array(out->start, {k, T, 10});
+  result["motion"] = array(out->motion, {k, T, 10});
+  result["position"] = array(out->position, {k, T, 3});
+  result["quaternion"] = array(out->quaternion, {k, T, 4});
+  result["grasp"] = array(out->grasp, {k, T});
+  std::vector<std::int64_t> retrieved(out->retrieved.begin(), out->retrieved.end());
+  result["retrieved"] = array(retrieved, {k});
+  result["distances"] = array(out->distances, {k});
+  py::dict timing;
+  timing["encode_ms"] = out->timing.encode_ms;
+  timing["retrieve_ms"] = out->timing.retrieve_ms;
+  timing["refine_ms"] = out->timing.refine_ms;
+  timing["total_ms"] = out->timing.total_ms;
+  result["timing"] = timing;
+  return result;
+}
+
+// DDPM refinement of (b, T, 10) normalised motions from step n with injected noise (n + 1, b, T, 10),
+// on the image last passed to encode(): the engine's side of the parity test with PyTorch.
+py::array_t<float> refine(Predictor& predictor, const FloatArray& start, const FloatArray& noise, int n) {
+  auto& model = predictor.model();
+  const auto& config = model.config();
+  if (start.ndim() != 3 || start.shape(1) != config.motion_length || start.shape(2) != 10)
+    throw py::value_error("start must be (b, T, 10) with T = " + std::to_string(config.motion_length));
+  const py::ssize_t b = start.shape(0);
+  if (b > model.max_batch()) throw py::value_error("batch exceeds the predictor's top_k");
+  if (n < 0 || n > model.schedule().steps()) throw py::value_error("n outside 0..N");
+  if (noise.ndim() != 4 || noise.shape(0) != n + 1 || noise.shape(1) != b || noise.shape(2) != start.shape(1) ||
+      noise.shape(3) != 10)
+    throw py::value_error("noise must be (n + 1, b, T, 10)");
+  py::array_t<float> x({b, start.shape(1), py::ssize_t{10}});
+  std::copy(start.data(), start.data() + start.size(), x.mutable_data());
+  const py::ssize_t per_step = b * start.shape(1) * 10;
+  float* data = x.mutable_data();
+  const float* draws = noise.data();
+  {
+    py::gil_scoped_release release;
+    model.refine(data, b, n, [&](int j, float* out) { std::copy_n(draws + j * per_step, per_step, out); });
+  }
+  return x;
+}
+
+void bind(py::module_& m) {
+  using namespace pybind11::literals;
+  py::class_<Predictor>(m, "Predictor", "An r2diff model file loaded for prediction (float32).")
+      .def(py::init([](const std::string& path, int threads, std::uint64_t seed, int start_step,
+                       const std::string& sampler, int ddim_steps, r2diff::Index top_k, const std::string& start,
+                       double depth_min, double depth_max, bool self_test) {
+             r2diff::PredictorOptions o;
+             o.threads = threads;
+             o.seed = seed;
+             o.start_step = start_step;
+             o.sampler = parse_sampler(sampler);
+             o.ddim_steps = ddim_steps;
+             o.top_k = top_k;
+             o.start = parse_start(start);
+             o.depth_range = {depth_min, depth_max};
+             o.run_self_test = self_test;
+             return std::make_unique<Predictor>(path, o);
+           }),
+           "path"_a, "threads"_a = 1, "seed"_a = 0, "start_step"_a = -1, "sampler"_a = "ddpm", "ddim_steps"_a = 10,
+           "top_k"_a = 1, "start"_a = "retrieved", "depth_min"_a = 0.0, "depth_max"_a = 20.0, "self_test"_a = true)
+      .def("predict", &predict, "rgb"_a, "depth"_a,
+           "rgb (H, W, 3) uint8 and depth (H, W) metres -> dict of the k refined motions and their poses")
+      .def(
+          "encode",
+          [](Predictor& p, const ByteArray& rgb, const FloatArray& depth) {
+            check_image(rgb, depth);
+            raise_on(p.model().encode(rgb.data(), depth.data(), rgb.shape(0), rgb.shape(1), p.options().depth_range));
+          },
+          "rgb"_a, "depth"_a, "run the encoder on an image (the input of retrieve and refine)")
+      .def(
+          "retrieve",
+          [](Predictor& p, r2diff::Index k) {
+            if (k < 1 || k > p.model().index().count) throw py::value_error("k outside 1..J");
+            std::vector<r2diff::Index> indices(static_cast<std::size_t>(k));
+            std::vector<float> distances(static_cast<std::size_t>(k));
+            p.model().retrieve(k, indices.data(), distances.data());
+            return py::make_tuple(array(std::vector<std::int64_t>(indices.begin(), indices.end()), {k}),
+                                  array(distances, {k}));
+          },
+          "k"_a, "the k nearest index entries of the encoded image and their STE distances")
+      .def("refine", &refine, "start"_a, "noise"_a, "n"_a, "DDPM refinement with injected noise (engine-side parity)")
+      .def_property_readonly("start_step", &Predictor::start_step)
+      .def_property_readonly("steps", [](const Predictor& p) { return p.model().schedule().steps(); })
+      .def_property_readonly("stored_image_size", [](const Predictor& p) { return p.model().preprocessor().stored_size; })
+      .def_property_readonly("motion_length", [](const Predictor& p) { return p.model().config().motion_length; })
+      .def_property_readonly("index_size", [](const Predictor& p) { return p.model().index().count; });
+}
+
+}  // namespace predictor_bindings
+// ---------------------------------------------------------------------------------------------------
+
 PYBIND11_MODULE(_engine, m) {
   m.doc() = "r2diff C++ inference engine";
   m.attr("__version__") = r2diff::kVersionString;
+  py::register_exception<r2diff::Error>(m, "EngineError", PyExc_RuntimeError);
   schedule_bindings::bind(m);
+  predictor_bindings::bind(m);
 }

@@ -1,0 +1,59 @@
+"""The engine through its Python bindings, against the PyTorch reference on the golden model."""
+
+import numpy as np
+import pytest
+import torch
+from safetensors.numpy import load_file
+
+from r2diff import _engine
+from r2diff.model.golden import write_golden
+
+
+@pytest.fixture(scope="module")
+def golden(tmp_path_factory):
+    directory = tmp_path_factory.mktemp("golden")
+    write_golden(str(directory))
+    return directory
+
+
+def test_predict_returns_consistent_motions(golden):
+    layers = load_file(str(golden / "layers_f32.safetensors"))
+    predictor = _engine.Predictor(str(golden / "model.safetensors"), top_k=2, seed=3)
+    out = predictor.predict(layers["input.rgb"], layers["input.depth"])
+    T = predictor.motion_length
+    assert out["normalised"].shape == (2, T, 10)
+    assert out["position"].shape == (2, T, 3) and out["quaternion"].shape == (2, T, 4)
+    assert out["retrieved"][0] == layers["e2e.retrieved"][0]
+    np.testing.assert_allclose(np.linalg.norm(out["quaternion"], axis=-1), 1.0, atol=1e-12)
+    again = predictor.predict(layers["input.rgb"], layers["input.depth"])
+    np.testing.assert_array_equal(out["normalised"], again["normalised"])
+
+
+def test_refine_with_injected_noise_equals_pytorch(golden):
+    layers = load_file(str(golden / "layers_f32.safetensors"))
+    predictor = _engine.Predictor(str(golden / "model.safetensors"))
+    predictor.encode(layers["input.rgb"], layers["input.depth"])
+    indices, distances = predictor.retrieve(3)
+    np.testing.assert_allclose(distances, np.sort(layers["e2e.distances"])[:3], rtol=1e-5)
+    start = layers["e2e.index_motions"][indices[:1]]
+    n = layers["e2e.noise"].shape[0] - 1
+    motion = predictor.refine(start, layers["e2e.noise"][:, None], n)
+    assert np.abs(motion[0] - layers["e2e.output"]).max() <= 1e-4
+
+
+def test_bad_input_raises_value_error(golden):
+    layers = load_file(str(golden / "layers_f32.safetensors"))
+    predictor = _engine.Predictor(str(golden / "model.safetensors"))
+    depth = layers["input.depth"].copy()
+    depth[3, 3] = np.nan
+    with pytest.raises(ValueError, match="NaN"):
+        predictor.predict(layers["input.rgb"], depth)
+    with pytest.raises(ValueError, match="size"):
+        predictor.predict(layers["input.rgb"][:-1], layers["input.depth"][:-1])
+
+
+def test_corrupt_model_file_raises_engine_error(tmp_path):
+    path = tmp_path / "broken.safetensors"
+    path.write_bytes(b"\x10\x00\x00\x00\x00\x00\x00\x00{not json at all")
+    with pytest.raises(_engine.EngineError, match="not valid JSON"):
+        _engine.Predictor(str(path))
