@@ -2,7 +2,7 @@
 
 `Executor(task).run(motion, rand_vec, camera)` rebuilds the episode's start state from its rand_vec, maps
 each state (u, v, z) back to a world hand waypoint through the stored camera, and tracks the waypoints with
-a proportional controller on the hand position through the env's own action interface (mocap moves of at
+a feed-forward plus proportional controller on the hand position through the env's own action interface (mocap moves of at
 most 1 cm a step), with the gripper commanded from g. Nothing observed during the run feeds back into the
 plan: the only feedback is the hand-position servo. Success is info["success"] == 1 at any step.
 
