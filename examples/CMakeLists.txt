@@ -1,1 +1,70 @@
-# Example programs arrive with the Predictor; each is built and run by a test.
+# The example programs, each built and run by a test. minimal needs only the engine; predict and
+# controller_loop read images with OpenCV and are skipped without it.
+find_package(Threads REQUIRED)  # the engine's thread pool uses std::thread
+
+add_executable(minimal minimal.cpp)
+target_link_libraries(minimal PRIVATE r2diff::r2diff Threads::Threads)
+
+if(OpenCV_FOUND)
+  add_executable(predict predict.cpp)
+  target_link_libraries(predict PRIVATE r2diff::r2diff Threads::Threads ${OpenCV_LIBS})
+  add_executable(controller_loop controller_loop.cpp)
+  target_link_libraries(controller_loop PRIVATE r2diff::r2diff Threads::Threads ${OpenCV_LIBS})
+else()
+  message(STATUS "r2diff: OpenCV (core, imgproc, imgcodecs) not found, skipping the predict and controller_loop examples")
+endif()
+
+if(NOT R2DIFF_BUILD_TESTS)
+  return()
+endif()
+
+# docs/engine.md quotes minimal.cpp; the quote and the file must not drift apart.
+add_test(NAME docs_engine_example
+  COMMAND ${CMAKE_COMMAND} -DDOC=${PROJECT_SOURCE_DIR}/docs/engine.md -DSOURCE=${CMAKE_CURRENT_SOURCE_DIR}/minimal.cpp
+          -P ${CMAKE_CURRENT_SOURCE_DIR}/check_docs_quote.cmake)
+set(check ${R2DIFF_PYTHON} ${PROJECT_SOURCE_DIR}/tests/golden/check_example_outputs.py)
+add_test(NAME example_minimal
+  COMMAND ${check} succeeds "first waypoint \\([-0-9.]+, [-0-9.]+, [-0-9.]+\\) m"
+          -- $<TARGET_FILE:minimal> ${R2DIFF_GOLDEN_DIR}/model.safetensors)
+set_tests_properties(example_minimal PROPERTIES FIXTURES_REQUIRED golden TIMEOUT 60)
+
+if(NOT OpenCV_FOUND)
+  return()
+endif()
+
+# The golden model's input image as files: RGB PNG, 16-bit millimetre PNG, float TIFF, and a wrong size.
+set(images ${CMAKE_CURRENT_BINARY_DIR}/images)
+set(out ${CMAKE_CURRENT_BINARY_DIR}/out)
+set(model ${R2DIFF_GOLDEN_DIR}/model.safetensors)
+add_test(NAME example_images
+  COMMAND ${R2DIFF_PYTHON} ${PROJECT_SOURCE_DIR}/tests/golden/make_example_images.py
+          ${R2DIFF_GOLDEN_DIR}/layers_f32.safetensors ${images})
+set_tests_properties(example_images PROPERTIES FIXTURES_SETUP example_images FIXTURES_REQUIRED golden)
+
+set(predict_png $<TARGET_FILE:predict> --model ${model} --rgb ${images}/rgb.png --depth ${images}/depth_mm.png)
+add_test(NAME example_predict_csv
+  COMMAND ${check} csv ${out}/motion.csv ${model} -- ${predict_png} --top-k 3 --out ${out}/motion.csv)
+add_test(NAME example_predict_json
+  COMMAND ${check} json ${out}/motion.json ${model} ${R2DIFF_GOLDEN_DIR}/layers_f32.safetensors
+          -- ${predict_png} --out ${out}/motion.json)
+add_test(NAME example_predict_tiff_ddim
+  COMMAND ${check} json ${out}/motion_tiff.json ${model} ${R2DIFF_GOLDEN_DIR}/layers_f32.safetensors
+          -- $<TARGET_FILE:predict> --model ${model} --rgb ${images}/rgb.png --depth ${images}/depth_m.tiff
+             --sampler ddim --ddim-steps 2 --threads 2 --out ${out}/motion_tiff.json)
+add_test(NAME example_predict_overlay
+  COMMAND ${check} overlay ${out}/overlay.png ${model} ${images}/rgb.png -- ${predict_png} --overlay ${out}/overlay.png)
+add_test(NAME example_predict_wrong_size
+  COMMAND ${check} fails "the model expects 64x64" -- $<TARGET_FILE:predict> --model ${model}
+          --rgb ${images}/rgb_32.png --depth ${images}/depth_mm.png)
+add_test(NAME example_predict_bad_option
+  COMMAND ${check} fails "unknown option '--top_k'" -- ${predict_png} --top_k 2)
+add_test(NAME example_predict_bad_model
+  COMMAND ${check} fails "cannot open model file" -- $<TARGET_FILE:predict> --model ${out}/missing.safetensors
+          --rgb ${images}/rgb.png --depth ${images}/depth_mm.png)
+add_test(NAME example_controller_loop
+  COMMAND ${check} succeeds "motion of cycle 1 done" -- $<TARGET_FILE:controller_loop> --model ${model}
+          --rgb ${images}/rgb.png --depth ${images}/depth_mm.png
+          --rate-hz 1000 --duration-s 0.2 --cycles 2 --threads 2)
+set_tests_properties(example_predict_csv example_predict_json example_predict_tiff_ddim example_predict_overlay
+  example_predict_wrong_size example_predict_bad_option example_predict_bad_model example_controller_loop
+  PROPERTIES FIXTURES_REQUIRED "golden;example_images" TIMEOUT 60)

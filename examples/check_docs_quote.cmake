@@ -1,0 +1,18 @@
+# Fails unless the code block after the line "<!-- quoted from examples/NAME -->" in DOC equals SOURCE.
+# usage: cmake -DDOC=docs/engine.md -DSOURCE=examples/minimal.cpp -P check_docs_quote.cmake
+get_filename_component(name ${SOURCE} NAME)
+file(READ ${DOC} doc)
+file(READ ${SOURCE} source)
+set(marker "<!-- quoted from examples/${name} -->\n```cpp\n")
+string(FIND "${doc}" "${marker}" begin)
+if(begin EQUAL -1)
+  message(FATAL_ERROR "${DOC} has no line '<!-- quoted from examples/${name} -->' followed by a ```cpp block")
+endif()
+string(LENGTH "${marker}" marker_length)
+math(EXPR begin "${begin} + ${marker_length}")
+string(SUBSTRING "${doc}" ${begin} -1 rest)
+string(FIND "${rest}" "```" end)
+string(SUBSTRING "${rest}" 0 ${end} quoted)
+if(NOT quoted STREQUAL source)
+  message(FATAL_ERROR "the code block in ${DOC} differs from ${SOURCE}: copy the file into the block")
+endif()
