@@ -7,12 +7,22 @@
 
 #include <algorithm>
 
+#include <Eigen/Core>
+
 #include "r2diff/thread_pool.hpp"
 
 namespace r2diff::ops {
 
 inline constexpr Index kPanel = 16;
-inline constexpr Index kRows = 4;
+// Rows of C per block: enough independent accumulators to hide FMA latency, few enough to stay in
+// registers (a row is 1 zmm, 2 ymm or 4 xmm registers wide).
+#if defined(EIGEN_VECTORIZE_AVX512)
+inline constexpr Index kRows = 8;
+#elif defined(EIGEN_VECTORIZE_AVX)
+inline constexpr Index kRows = 6;
+#else
+inline constexpr Index kRows = 3;
+#endif
 
 inline Index panel_count(Index n) { return (n + kPanel - 1) / kPanel; }
 inline Index packed_size(Index n, Index k) { return panel_count(n) * k * kPanel; }
@@ -44,19 +54,21 @@ void pack(const T* b, Index k, Index n, Index ldb, T* packed) {
   }
 }
 
-// rows x cols block (rows <= kRows, cols <= kPanel) of C: A rows times one panel.
+// rows x cols block (rows <= kRows, cols <= kPanel) of C: A rows times one panel. Each accumulator row
+// is a fixed-size Eigen array so that it vectorises across the panel at whatever SIMD width is enabled.
 template <typename T, Index Rows>
 inline void gemm_block(const T* a, Index lda, const T* panel, Index k, const T* bias, T* c, Index ldc, Index cols) {
-  T acc[Rows][kPanel] = {};
+  using Row = Eigen::Array<T, kPanel, 1>;
+  Row acc[Rows];
+  for (Index r = 0; r < Rows; ++r) acc[r].setZero();
   for (Index p = 0; p < k; ++p) {
-    const T* bp = panel + p * kPanel;
-    for (Index r = 0; r < Rows; ++r) {
-      const T av = a[r * lda + p];
-      for (Index j = 0; j < kPanel; ++j) acc[r][j] += av * bp[j];
-    }
+    const Eigen::Map<const Row> b(panel + p * kPanel);
+    for (Index r = 0; r < Rows; ++r) acc[r] += a[r * lda + p] * b;
   }
-  for (Index r = 0; r < Rows; ++r)
-    for (Index j = 0; j < cols; ++j) c[r * ldc + j] = acc[r][j] + (bias != nullptr ? bias[j] : T(0));
+  for (Index r = 0; r < Rows; ++r) {
+    if (bias != nullptr) acc[r].head(cols) += Eigen::Map<const Eigen::Array<T, Eigen::Dynamic, 1>>(bias, cols);
+    Eigen::Map<Eigen::Array<T, Eigen::Dynamic, 1>>(c + r * ldc, cols) = acc[r].head(cols);
+  }
 }
 
 // C = A * B (+ bias) over rows [row_begin, row_end) and panels [panel_begin, panel_end).

@@ -1,0 +1,158 @@
+// Microbenchmarks of the engine on a model file (R2DIFF_BENCH_MODEL, default build/bench/cpu.safetensors,
+// written by benchmarks/make_benchmark_model.py): one denoise step (batch 1 and k), the encoder, STE
+// retrieval over synthetic indexes of 1e2..1e5 entries, a whole predict (DDIM 10), model load, and a
+// large GEMM of the engine's own kernel as its peak. Arguments name the thread count where it matters.
+#include <benchmark/benchmark.h>
+
+#include <cstdlib>
+#include <memory>
+#include <random>
+#include <string>
+
+#include "r2diff/predictor.hpp"
+
+namespace {
+
+std::string model_path() {
+  const char* env = std::getenv("R2DIFF_BENCH_MODEL");
+  return env != nullptr ? env : "build/bench/cpu.safetensors";
+}
+
+r2diff::Model<float>& model(r2diff::Index max_batch) {
+  static std::unique_ptr<r2diff::Model<float>> instance;
+  if (!instance || instance->max_batch() < max_batch)
+    instance = std::make_unique<r2diff::Model<float>>(model_path(), r2diff::LoadOptions{max_batch, false});
+  return *instance;
+}
+
+struct Image {
+  std::vector<std::uint8_t> rgb;
+  std::vector<float> depth;
+  r2diff::Index size = 0;
+};
+
+Image image(const r2diff::Model<float>& m) {
+  Image im;
+  im.size = m.preprocessor().stored_size;
+  std::mt19937 gen(1);
+  im.rgb.resize(static_cast<std::size_t>(im.size * im.size * 3));
+  for (auto& v : im.rgb) v = static_cast<std::uint8_t>(gen() & 255u);
+  im.depth.assign(static_cast<std::size_t>(im.size * im.size), 1.2f);
+  return im;
+}
+
+// Multiply-adds x 2 of one denoiser call on `batch` motions (docs/architecture.md).
+double denoise_flops(const r2diff::ModelConfig& c, r2diff::Index batch) {
+  const double T = double(c.motion_length), L = double(c.tokens()), d = double(c.feature_dim), ff = double(c.ff_dim);
+  const double h = double(c.head_hidden());
+  const double layer = L * d * 3 * d + 2 * L * L * d + L * d * d + 2 * L * d * ff;
+  const double embed = T * (10 * d + 2 * d * d + 2 * d * d);
+  const double heads = T * (4 * (d * h + h * h) + h * 10);
+  return 2.0 * double(batch) * (double(c.num_layers) * layer + embed + heads);
+}
+
+void BM_DenoiseStep(benchmark::State& state) {
+  const r2diff::Index batch = state.range(0);
+  auto& m = model(batch);
+  r2diff::ThreadPool pool(static_cast<int>(state.range(1)));
+  r2diff::ThreadPool::Scope scope(&pool);
+  const Image im = image(m);
+  m.encode(im.rgb.data(), im.depth.data(), im.size, im.size);
+  const r2diff::Index count = batch * m.config().motion_length * 10;
+  std::vector<float> x(static_cast<std::size_t>(count)), eps(x.size());
+  for (r2diff::Index b = 0; b < batch; ++b) std::copy_n(m.index().motion(b), count / batch, x.data() + b * count / batch);
+  for (auto _ : state) {
+    m.denoiser()(m.feature_map(), x.data(), batch, m.refine_step(), eps.data());
+    benchmark::DoNotOptimize(eps.data());
+  }
+  state.counters["GFLOP/s"] =
+      benchmark::Counter(denoise_flops(m.config(), batch) * 1e-9, benchmark::Counter::kIsIterationInvariantRate);
+}
+BENCHMARK(BM_DenoiseStep)->ArgNames({"batch", "threads"})->Args({1, 1})->Args({1, 2})->Args({4, 1})->Args({4, 2})
+    ->Unit(benchmark::kMillisecond);
+
+void BM_Encoder(benchmark::State& state) {
+  auto& m = model(1);
+  r2diff::ThreadPool pool(static_cast<int>(state.range(0)));
+  r2diff::ThreadPool::Scope scope(&pool);
+  const Image im = image(m);
+  for (auto _ : state) benchmark::DoNotOptimize(m.encode(im.rgb.data(), im.depth.data(), im.size, im.size));
+}
+BENCHMARK(BM_Encoder)->ArgName("threads")->Arg(1)->Arg(2)->Unit(benchmark::kMillisecond);
+
+// A synthetic index of J entries with the model's T and C, searched with the model's feature map layout.
+void BM_SteRetrieval(benchmark::State& state) {
+  const auto& c = model(1).config();
+  r2diff::RetrievalIndex<float> index;
+  index.count = state.range(0);
+  index.states = c.motion_length;
+  index.channels = c.feature_dim;
+  std::mt19937 gen(2);
+  std::uniform_real_distribution<float> uniform(-1.f, 1.f);
+  index.motions.resize(static_cast<std::size_t>(index.count * index.states * 10));
+  for (auto& v : index.motions) v = uniform(gen);
+  index.features.resize(static_cast<std::size_t>(index.count * index.states * index.channels));
+  for (auto& v : index.features) v = uniform(gen);
+  r2diff::SteSampler<float> sampler;
+  sampler.map_size = c.image_size;
+  sampler.channels = c.feature_dim;
+  std::vector<float> map(static_cast<std::size_t>(c.image_size * c.image_size * c.feature_dim));
+  for (auto& v : map) v = uniform(gen);
+  std::vector<float> scratch(static_cast<std::size_t>(index.states * index.channels));
+  r2diff::Index best[5];
+  float distance[5];
+  for (auto _ : state) {
+    index.search(sampler, map.data(), 5, best, distance, scratch.data());
+    benchmark::DoNotOptimize(best);
+  }
+  state.counters["ns/entry"] =
+      benchmark::Counter(double(index.count) * 1e-9, benchmark::Counter::kIsIterationInvariantRate | benchmark::Counter::kInvert);
+}
+BENCHMARK(BM_SteRetrieval)->ArgName("J")->Arg(100)->Arg(1000)->Arg(10000)->Arg(100000)->Unit(benchmark::kMillisecond);
+
+void BM_PredictDdim10(benchmark::State& state) {
+  r2diff::PredictorOptions o;
+  o.threads = static_cast<int>(state.range(0));
+  o.sampler = r2diff::Sampler::kDdim;
+  o.ddim_steps = 10;
+  o.run_self_test = false;
+  r2diff::Predictor<float> predictor(model_path(), o);
+  const Image im = image(predictor.model());
+  for (auto _ : state) {
+    const auto& out = predictor.predict(im.rgb.data(), im.depth.data(), im.size, im.size);
+    if (out.status != r2diff::Status::kOk) state.SkipWithError(r2diff::to_string(out.status));
+    state.counters["encode_ms"] = out.timing.encode_ms;
+    state.counters["retrieve_ms"] = out.timing.retrieve_ms;
+    state.counters["refine_ms"] = out.timing.refine_ms;
+  }
+}
+BENCHMARK(BM_PredictDdim10)->ArgName("threads")->Arg(1)->Arg(2)->Unit(benchmark::kMillisecond);
+
+void BM_ModelLoad(benchmark::State& state) {
+  const bool self_test = state.range(0) != 0;
+  for (auto _ : state) {
+    r2diff::Model<float> m(model_path(), r2diff::LoadOptions{1, self_test});
+    benchmark::DoNotOptimize(m.feature_map());
+  }
+}
+BENCHMARK(BM_ModelLoad)->ArgName("self_test")->Arg(0)->Arg(1)->Unit(benchmark::kMillisecond);
+
+// The engine's GEMM kernel on a large square product: the peak the denoise step is measured against.
+void BM_GemmPeak(benchmark::State& state) {
+  const r2diff::Index n = state.range(0);
+  r2diff::ThreadPool pool(static_cast<int>(state.range(1)));
+  r2diff::ThreadPool::Scope scope(&pool);
+  std::vector<float> a(static_cast<std::size_t>(n * n), 0.5f), b(a.size(), 0.25f), c(a.size());
+  const auto w = r2diff::ops::PackedWeight<float>::from_rows(b.data(), n, n);
+  for (auto _ : state) {
+    w.multiply(a.data(), n, nullptr, c.data());
+    benchmark::DoNotOptimize(c.data());
+  }
+  state.counters["GFLOP/s"] = benchmark::Counter(2.0 * double(n) * double(n) * double(n) * 1e-9,
+                                                 benchmark::Counter::kIsIterationInvariantRate);
+}
+BENCHMARK(BM_GemmPeak)->ArgNames({"n", "threads"})->Args({512, 1})->Args({512, 2})->Unit(benchmark::kMillisecond);
+
+}  // namespace
+
+BENCHMARK_MAIN();
