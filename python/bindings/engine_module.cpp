@@ -3,6 +3,7 @@
 #include <pybind11/pybind11.h>
 
 #include <algorithm>
+#include <chrono>
 #include <cstdint>
 #include <memory>
 #include <string>
@@ -223,6 +224,30 @@ py::array_t<float> refine(Predictor& predictor, const FloatArray& start, const F
   return x;
 }
 
+// Seconds of each of `iterations` denoiser calls on `batch` index motions, on the encoded image, with the
+// predictor's thread count: the engine's side of benchmarks/compare.py, timed without Python in the loop.
+py::array_t<double> time_denoise_step(Predictor& predictor, r2diff::Index batch, int step, int iterations) {
+  auto& model = predictor.model();
+  if (batch < 1 || batch > model.max_batch()) throw py::value_error("batch outside 1..top_k");
+  if (step < 0 || step > model.schedule().steps()) throw py::value_error("step outside 0..N");
+  const r2diff::Index count = model.config().motion_length * model.config().state_dim;
+  std::vector<float> x(static_cast<std::size_t>(batch * count)), eps(x.size());
+  for (r2diff::Index b = 0; b < batch; ++b)
+    std::copy_n(model.index().motion(b % model.index().count), count, x.data() + b * count);
+  std::vector<double> seconds(static_cast<std::size_t>(std::max(iterations, 0)));
+  {
+    py::gil_scoped_release release;
+    r2diff::ThreadPool pool(predictor.options().threads);
+    r2diff::ThreadPool::Scope scope(&pool);
+    for (auto& s : seconds) {
+      const auto t0 = std::chrono::steady_clock::now();
+      model.denoiser()(model.feature_map(), x.data(), batch, step, eps.data());
+      s = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+    }
+  }
+  return array(seconds, {static_cast<py::ssize_t>(seconds.size())});
+}
+
 void bind(py::module_& m) {
   using namespace pybind11::literals;
   py::class_<Predictor>(m, "Predictor", "An r2diff model file loaded for prediction (float32).")
@@ -264,6 +289,8 @@ void bind(py::module_& m) {
           },
           "k"_a, "the k nearest index entries of the encoded image and their STE distances")
       .def("refine", &refine, "start"_a, "noise"_a, "n"_a, "DDPM refinement with injected noise (engine-side parity)")
+      .def("time_denoise_step", &time_denoise_step, "batch"_a, "step"_a, "iterations"_a,
+           "seconds of each denoiser call on the encoded image (benchmarks)")
       .def_property_readonly("start_step", &Predictor::start_step)
       .def_property_readonly("steps", [](const Predictor& p) { return p.model().schedule().steps(); })
       .def_property_readonly("stored_image_size", [](const Predictor& p) { return p.model().preprocessor().stored_size; })

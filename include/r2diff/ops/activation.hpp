@@ -1,8 +1,10 @@
 // Element-wise activations, in place. GELU is the exact erf form, PyTorch's default.
 #pragma once
 
+#include <Eigen/Core>
 #include <algorithm>
 #include <cmath>
+#include <unsupported/Eigen/SpecialFunctions>
 
 #include "r2diff/thread_pool.hpp"
 
@@ -11,8 +13,10 @@ namespace r2diff::ops {
 template <typename T>
 void gelu(T* x, Index n) {
   const T inv_sqrt2 = T(0.70710678118654752440);
+  // Eigen's erf is vectorised for float (a rational approximation within a few ulp); double uses std::erf.
   parallel_for(n, 16, [&](Index begin, Index end) {
-    for (Index i = begin; i < end; ++i) x[i] = T(0.5) * x[i] * (T(1) + std::erf(x[i] * inv_sqrt2));
+    Eigen::Map<Eigen::Array<T, Eigen::Dynamic, 1>> v(x + begin, end - begin);
+    v = T(0.5) * v * (T(1) + (v * inv_sqrt2).erf());
   });
 }
 

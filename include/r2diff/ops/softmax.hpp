@@ -1,26 +1,20 @@
 // Numerically stable softmax over each row, in place.
 #pragma once
 
-#include <algorithm>
-#include <cmath>
+#include <Eigen/Core>
 
 #include "r2diff/thread_pool.hpp"
 
 namespace r2diff::ops {
 
+// The exponentials go through Eigen's vectorised exp: scalar std::exp dominated the attention.
 template <typename T>
 void softmax_rows(T* x, Index rows, Index cols) {
   parallel_for(rows, cols * 16, [&](Index begin, Index end) {
     for (Index r = begin; r < end; ++r) {
-      T* row = x + r * cols;
-      const T peak = *std::max_element(row, row + cols);
-      T sum = 0;
-      for (Index i = 0; i < cols; ++i) {
-        row[i] = std::exp(row[i] - peak);
-        sum += row[i];
-      }
-      const T inv = T(1) / sum;
-      for (Index i = 0; i < cols; ++i) row[i] *= inv;
+      Eigen::Map<Eigen::Array<T, Eigen::Dynamic, 1>> row(x + r * cols, cols);
+      row = (row - row.maxCoeff()).exp();
+      row *= T(1) / row.sum();
     }
   });
 }
