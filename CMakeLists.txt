@@ -14,6 +14,7 @@ include(CMakePackageConfigHelpers)
 
 find_package(Eigen3 3.3 REQUIRED NO_MODULE)
 find_package(nlohmann_json 3.9 REQUIRED)
+find_package(Threads REQUIRED)  # the predictor's worker threads
 
 # The engine: headers only. Consumers choose their own optimisation and SIMD flags.
 add_library(r2diff INTERFACE)
@@ -22,7 +23,7 @@ target_compile_features(r2diff INTERFACE cxx_std_17)
 target_include_directories(r2diff INTERFACE
   $<BUILD_INTERFACE:${PROJECT_SOURCE_DIR}/include>
   $<INSTALL_INTERFACE:${CMAKE_INSTALL_INCLUDEDIR}>)
-target_link_libraries(r2diff INTERFACE Eigen3::Eigen nlohmann_json::nlohmann_json)
+target_link_libraries(r2diff INTERFACE Eigen3::Eigen nlohmann_json::nlohmann_json Threads::Threads)
 
 # OpenCV is optional: only the adapter header (r2diff/opencv.hpp) and the examples use it.
 find_package(OpenCV QUIET COMPONENTS core imgproc imgcodecs)

@@ -22,6 +22,20 @@ namespace r2diff {
 
 inline constexpr int kModelFormatVersion = 1;
 
+// metadata[section][key] as V, or fallback when the key is absent; a value of the wrong type is an Error
+// that names the field.
+template <typename V>
+V metadata_field(const nlohmann::json& meta, const std::string& path, const char* section, const char* key, V fallback) {
+  const auto& object = meta.at(section);
+  if (!object.is_object()) throw Error(path + ": metadata field '" + section + "' is not a JSON object");
+  if (!object.contains(key)) return fallback;
+  try {
+    return object.at(key).get<V>();
+  } catch (const nlohmann::json::exception&) {
+    throw Error(path + ": metadata field '" + section + "." + key + "' has the wrong type");
+  }
+}
+
 struct LoadOptions {
   Index max_batch = 1;        // most motions refined together (top-k candidates)
   bool run_self_test = true;  // run the file's own prediction check at load
@@ -45,7 +59,7 @@ class Model {
         encoder_(file_, "denoiser", config_),
         denoiser_(file_, "denoiser", config_, schedule_.steps(), std::max<Index>(1, options.max_batch)) {
     const std::string& where = file_.path();
-    refine_step_ = meta_["schedule"].value("refine_step", schedule_.steps() / 2);
+    refine_step_ = metadata_field(meta_, where, "schedule", "refine_step", schedule_.steps() / 2);
     if (refine_step_ < 0 || refine_step_ > schedule_.steps())
       throw Error(where + ": schedule.refine_step " + std::to_string(refine_step_) + " outside 0..N");
     norm_min_ = to_buffer(file_.read<double>("normaliser.min", {config_.state_dim}));
@@ -58,13 +72,12 @@ class Model {
       for (int c = 0; c < 3; ++c) camera_.intrinsics(r, c) = K[static_cast<std::size_t>(r * 3 + c)];
     for (int r = 0; r < 4; ++r)
       for (int c = 0; c < 4; ++c) camera_.world_to_camera(r, c) = E[static_cast<std::size_t>(r * 4 + c)];
-    const auto& pre = meta_["preprocess"];
-    preprocessor_.stored_size = pre.value("stored_image_size", Index{0});
+    preprocessor_.stored_size = metadata_field(meta_, where, "preprocess", "stored_image_size", Index{0});
     preprocessor_.network_size = config_.image_size;
     if (preprocessor_.stored_size < config_.image_size || preprocessor_.stored_size % config_.image_size)
       throw Error(where + ": preprocess.stored_image_size " + std::to_string(preprocessor_.stored_size) +
                   " is not a positive multiple of the network image size " + std::to_string(config_.image_size));
-    index_ = RetrievalIndex<T>::load(file_, meta_["retrieval"].value("count", Index{0}), config_.motion_length,
+    index_ = RetrievalIndex<T>::load(file_, metadata_field(meta_, where, "retrieval", "count", Index{0}), config_.motion_length,
                                      config_.feature_dim);
     sampler_ = SteSampler<T>::load(file_, "denoiser", config_.image_size, config_.feature_dim);
     check_every_weight_used();
@@ -165,22 +178,21 @@ class Model {
 
   // The file's own check: preprocess selftest.rgb/depth, retrieve, refine with selftest.noise.
   SelfTestResult self_test() {
-    const auto& spec = meta_.at("selftest");
     const Index S = preprocessor_.stored_size, states = config_.motion_length * config_.state_dim;
-    const int n = spec.value("refine_step", refine_step_);
+    const int n = metadata_field(meta_, file_.path(), "selftest", "refine_step", refine_step_);
     if (n < 0 || n > schedule_.steps()) throw Error(file_.path() + ": selftest.refine_step outside 0..N");
     const auto rgb = file_.read<std::uint8_t>("selftest.rgb", {S, S, 3});
     const auto depth = file_.read<float>("selftest.depth", {S, S});
     const auto noise = file_.read<T>("selftest.noise", {n + 1, config_.motion_length, config_.state_dim});
     const auto expected = file_.read<double>("selftest.expected", {config_.motion_length, config_.state_dim});
     SelfTestResult result;
-    result.tolerance = spec.value("tolerance", 1e-4);
+    result.tolerance = metadata_field(meta_, file_.path(), "selftest", "tolerance", 1e-4);
     if (encode(rgb.data(), depth.data(), S, S, DepthRange{-1e30, 1e30}) != Status::kOk)
       throw Error(file_.path() + ": selftest image is not usable");
     Index best = -1;
     T distance = 0;
     retrieve(1, &best, &distance);
-    result.retrieved_match = best == spec.value("retrieved_index", Index{-2});
+    result.retrieved_match = best == metadata_field(meta_, file_.path(), "selftest", "retrieved_index", Index{-2});
     std::vector<T> x(index_.motion(std::max<Index>(best, 0)), index_.motion(std::max<Index>(best, 0)) + states);
     refine(x.data(), 1, n, [&](int j, T* out) { std::copy_n(noise.data() + j * states, states, out); });
     for (Index i = 0; i < states; ++i)
@@ -208,7 +220,7 @@ class Model {
   }
 
   static std::vector<double> read_betas(const SafetensorsFile& file, const nlohmann::json& meta) {
-    const int steps = meta["schedule"].value("steps", 0);
+    const int steps = metadata_field(meta, file.path(), "schedule", "steps", 0);
     if (steps < 1) throw Error(file.path() + ": schedule.steps must be at least 1");
     return file.read<double>("schedule.betas", {steps + 1});
   }

@@ -90,6 +90,13 @@ def wrong_format_version(raw, header, data):
     return join(header, data)
 
 
+def wrong_metadata_type(raw, header, data):
+    schedule = json.loads(header["__metadata__"]["schedule"])
+    schedule["refine_step"] = "half"
+    header["__metadata__"]["schedule"] = json.dumps(schedule)
+    return join(header, data)
+
+
 def failed_selftest(raw, header, data):
     begin, end = header["selftest.expected"]["data_offsets"]
     expected = np.frombuffer(data[begin:end], dtype="<f4") + np.float32(0.05)
@@ -97,7 +104,7 @@ def failed_selftest(raw, header, data):
 
 
 CASES = [truncated, header_past_end, header_over_cap, invalid_json, overlapping_tensors, wrong_dtype, missing_tensor,
-         wrong_shape, nan_weight, wrong_format_version, failed_selftest]
+         wrong_shape, nan_weight, wrong_format_version, wrong_metadata_type, failed_selftest]
 
 
 def main() -> None:
