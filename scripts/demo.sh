@@ -3,4 +3,5 @@
 set -euo pipefail
 source "$(dirname "$0")/bootstrap.sh"
 cd "$R2DIFF_ROOT"
-r2diff doctor "$@"
+r2diff doctor
+r2diff demo --model models/push-v3.safetensors "$@"

@@ -12,7 +12,7 @@ namespace r2diff {
 
 struct DepthRange {
   double min = 0.0;   // metres, inclusive
-  double max = 20.0;  // metres, inclusive
+  double max = 1000.0;  // metres, inclusive: simulators put the background at the far plane (80 m in Meta-World)
 };
 
 template <typename T>

@@ -267,7 +267,7 @@ void bind(py::module_& m) {
              return std::make_unique<Predictor>(path, o);
            }),
            "path"_a, "threads"_a = 1, "seed"_a = 0, "start_step"_a = -1, "sampler"_a = "ddpm", "ddim_steps"_a = 10,
-           "top_k"_a = 1, "start"_a = "retrieved", "depth_min"_a = 0.0, "depth_max"_a = 20.0, "self_test"_a = true)
+           "top_k"_a = 1, "start"_a = "retrieved", "depth_min"_a = 0.0, "depth_max"_a = 1000.0, "self_test"_a = true)
       .def("predict", &predict, "rgb"_a, "depth"_a,
            "rgb (H, W, 3) uint8 and depth (H, W) metres -> dict of the k refined motions and their poses")
       .def(
@@ -295,7 +295,22 @@ void bind(py::module_& m) {
       .def_property_readonly("steps", [](const Predictor& p) { return p.model().schedule().steps(); })
       .def_property_readonly("stored_image_size", [](const Predictor& p) { return p.model().preprocessor().stored_size; })
       .def_property_readonly("motion_length", [](const Predictor& p) { return p.model().config().motion_length; })
-      .def_property_readonly("index_size", [](const Predictor& p) { return p.model().index().count; });
+      .def_property_readonly("index_size", [](const Predictor& p) { return p.model().index().count; })
+      .def_property_readonly("camera_intrinsics",
+                             [](const Predictor& p) {
+                               const auto& K = p.model().camera().intrinsics;
+                               py::array_t<double> out({3, 3});
+                               for (int r = 0; r < 3; ++r)
+                                 for (int c = 0; c < 3; ++c) out.mutable_at(r, c) = K(r, c);
+                               return out;
+                             })
+      .def_property_readonly("camera_extrinsics", [](const Predictor& p) {
+        const auto& E = p.model().camera().world_to_camera;
+        py::array_t<double> out({4, 4});
+        for (int r = 0; r < 4; ++r)
+          for (int c = 0; c < 4; ++c) out.mutable_at(r, c) = E(r, c);
+        return out;
+      });
 }
 
 }  // namespace predictor_bindings

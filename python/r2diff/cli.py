@@ -17,6 +17,7 @@ SUBCOMMAND_MODULES = [
     "r2diff.schedule",
     "r2diff.train",
     "r2diff.export",
+    "r2diff.demo",
 ]
 
 

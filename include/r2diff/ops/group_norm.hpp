@@ -27,20 +27,11 @@ struct GroupNorm1 {
 
   // x, y: pixels x channels; y may alias x.
   void operator()(const T* x, Index pixels, T* y) const {
-    using Acc = Accumulator<T>;
-    const Index n = pixels * channels;
-    Acc mean = 0;
-    for (Index i = 0; i < n; ++i) mean += x[i];
-    mean /= Acc(n);
-    Acc var = 0;
-    for (Index i = 0; i < n; ++i) var += (x[i] - mean) * (x[i] - mean);
-    var /= Acc(n);
-    const T m = static_cast<T>(mean);
-    const T inv = static_cast<T>(1 / std::sqrt(var + eps));
+    const auto [mean, inv] = normalisation(x, pixels * channels, eps);
     for (Index p = 0; p < pixels; ++p)
       for (Index c = 0; c < channels; ++c) {
         const Index i = p * channels + c;
-        y[i] = (x[i] - m) * inv * weight[c] + bias[c];
+        y[i] = (x[i] - mean) * inv * weight[c] + bias[c];
       }
   }
 };

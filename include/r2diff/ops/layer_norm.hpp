@@ -5,6 +5,7 @@
 #include <cmath>
 #include <string>
 #include <type_traits>
+#include <utility>
 
 #include "r2diff/ops/parameters.hpp"
 
@@ -14,9 +15,21 @@ namespace r2diff::ops {
 template <typename T>
 using Accumulator = std::conditional_t<(sizeof(T) < sizeof(double)), double, T>;
 
+// Mean and 1 / sqrt(biased variance + eps) of n values.
+template <typename T>
+std::pair<T, T> normalisation(const T* x, Index n, T eps) {
+  using Acc = Accumulator<T>;
+  Acc mean = 0;
+  for (Index i = 0; i < n; ++i) mean += x[i];
+  mean /= Acc(n);
+  Acc var = 0;
+  for (Index i = 0; i < n; ++i) var += (x[i] - mean) * (x[i] - mean);
+  var /= Acc(n);
+  return {static_cast<T>(mean), static_cast<T>(1 / std::sqrt(var + eps))};
+}
+
 template <typename T>
 struct LayerNorm {
-  using Accumulator = ops::Accumulator<T>;
   Index channels = 0;
   T eps = T(1e-5);
   Buffer<T> weight;
@@ -37,15 +50,8 @@ struct LayerNorm {
     for (Index r = 0; r < rows; ++r) {
       const T* xr = x + r * c;
       T* yr = y + r * c;
-      Accumulator mean = 0;
-      for (Index i = 0; i < c; ++i) mean += xr[i];
-      mean /= Accumulator(c);
-      Accumulator var = 0;
-      for (Index i = 0; i < c; ++i) var += (xr[i] - mean) * (xr[i] - mean);
-      var /= Accumulator(c);
-      const T m = static_cast<T>(mean);
-      const T inv = static_cast<T>(1 / std::sqrt(var + eps));
-      for (Index i = 0; i < c; ++i) yr[i] = (xr[i] - m) * inv * weight[i] + bias[i];
+      const auto [mean, inv] = normalisation(xr, c, eps);
+      for (Index i = 0; i < c; ++i) yr[i] = (xr[i] - mean) * inv * weight[i] + bias[i];
     }
   }
 };
