@@ -29,7 +29,8 @@ class MappedFile {
     }
     size_ = static_cast<std::size_t>(info.st_size);
     if (size_ > 0) {
-      void* mapped = ::mmap(nullptr, size_, PROT_READ, MAP_PRIVATE, fd, 0);
+      // MAP_POPULATE faults the whole file in at once: the loader reads all of it anyway.
+      void* mapped = ::mmap(nullptr, size_, PROT_READ, MAP_PRIVATE | MAP_POPULATE, fd, 0);
       if (mapped == MAP_FAILED) {
         const int saved = errno;
         ::close(fd);

@@ -62,8 +62,8 @@ class Model {
     refine_step_ = metadata_field(meta_, where, "schedule", "refine_step", schedule_.steps() / 2);
     if (refine_step_ < 0 || refine_step_ > schedule_.steps())
       throw Error(where + ": schedule.refine_step " + std::to_string(refine_step_) + " outside 0..N");
-    norm_min_ = to_buffer(file_.read<double>("normaliser.min", {config_.state_dim}));
-    norm_max_ = to_buffer(file_.read<double>("normaliser.max", {config_.state_dim}));
+    norm_min_ = file_.read<double>("normaliser.min", {config_.state_dim});
+    norm_max_ = file_.read<double>("normaliser.max", {config_.state_dim});
     for (Index i = 0; i < config_.state_dim; ++i)
       if (norm_max_[i] < norm_min_[i]) throw Error(where + ": normaliser.max < normaliser.min in dimension " + std::to_string(i));
     const auto K = file_.read<double>("camera.intrinsics", {3, 3});
@@ -222,7 +222,8 @@ class Model {
   static std::vector<double> read_betas(const SafetensorsFile& file, const nlohmann::json& meta) {
     const int steps = metadata_field(meta, file.path(), "schedule", "steps", 0);
     if (steps < 1) throw Error(file.path() + ": schedule.steps must be at least 1");
-    return file.read<double>("schedule.betas", {steps + 1});
+    const auto betas = file.read<double>("schedule.betas", {steps + 1});
+    return std::vector<double>(betas.begin(), betas.end());
   }
 
   // A weight the engine does not consume means the file and the engine disagree about the architecture.

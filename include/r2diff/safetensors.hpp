@@ -12,10 +12,12 @@
 #include <set>
 #include <nlohmann/json.hpp>
 #include <string>
+#include <type_traits>
 #include <vector>
 
 #include "r2diff/error.hpp"
 #include "r2diff/mapped_file.hpp"
+#include "r2diff/tensor.hpp"
 
 namespace r2diff {
 
@@ -109,7 +111,7 @@ class SafetensorsFile {
 
   // The tensor converted to Scalar, after checking its shape. Integer and float dtypes both convert.
   template <typename Scalar>
-  std::vector<Scalar> read(const std::string& name, const std::vector<std::int64_t>& expected_shape) const {
+  Buffer<Scalar> read(const std::string& name, const std::vector<std::int64_t>& expected_shape) const {
     const TensorEntry& entry = tensor(name);
     if (entry.shape != expected_shape)
       throw Error(path_ + ": tensor '" + name + "' has shape " + shape_string(entry.shape) + ", expected " +
@@ -118,21 +120,32 @@ class SafetensorsFile {
   }
 
   template <typename Scalar>
-  std::vector<Scalar> read(const std::string& name) const {
+  Buffer<Scalar> read(const std::string& name) const {
     const TensorEntry& entry = tensor(name);
     read_.insert(name);
-    std::vector<Scalar> out(static_cast<std::size_t>(entry.numel()));
+    Buffer<Scalar> out(static_cast<std::size_t>(entry.numel()));
+    const bool same_type = (std::is_same_v<Scalar, float> && entry.dtype == DType::kF32) ||
+                           (std::is_same_v<Scalar, double> && entry.dtype == DType::kF64);
+    if (same_type) {  // the common case, a plain copy; most of a model file is its float32 index
+      if (!out.empty()) std::memcpy(out.data(), entry.data, out.size() * sizeof(Scalar));
+      for (std::size_t i = 0; i < out.size(); ++i)
+        if (!std::isfinite(out[i])) throw non_finite(name, i);
+      return out;
+    }
     for (std::size_t i = 0; i < out.size(); ++i) {
       const double value = element(entry, i);
-      // A NaN or inf anywhere in a model poisons every prediction: refuse it at load, by name.
-      if (!std::isfinite(value))
-        throw Error(path_ + ": tensor '" + name + "' holds a non-finite value at element " + std::to_string(i));
+      if (!std::isfinite(value)) throw non_finite(name, i);
       out[i] = static_cast<Scalar>(value);
     }
     return out;
   }
 
  private:
+  // A NaN or inf anywhere in a model poisons every prediction: refuse it at load, by name.
+  Error non_finite(const std::string& name, std::size_t i) const {
+    return Error(path_ + ": tensor '" + name + "' holds a non-finite value at element " + std::to_string(i));
+  }
+
   static double element(const TensorEntry& e, std::size_t i) {
     const std::byte* p = e.data + i * dtype_size(e.dtype);
     switch (e.dtype) {

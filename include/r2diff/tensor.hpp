@@ -25,9 +25,4 @@ using ConstVectorMap = Eigen::Map<const Eigen::Matrix<T, Eigen::Dynamic, 1>>;
 template <typename T>
 using Buffer = std::vector<T, Eigen::aligned_allocator<T>>;
 
-template <typename T>
-Buffer<T> to_buffer(const std::vector<T>& values) {
-  return Buffer<T>(values.begin(), values.end());
-}
-
 }  // namespace r2diff

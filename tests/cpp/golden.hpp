@@ -32,8 +32,8 @@ struct ErrorStats {
   double normalised_mse = 0;  // mean squared error / mean squared reference
 };
 
-template <typename T>
-ErrorStats compare(const std::vector<T>& got, const std::vector<double>& want) {
+template <typename Got, typename Want>
+ErrorStats compare(const Got& got, const Want& want) {
   EXPECT_EQ(got.size(), want.size());
   ErrorStats stats;
   double se = 0, ref = 0;
@@ -61,8 +61,9 @@ struct Tolerance<double> {
   static constexpr double normalised_mse = 1e-20;
 };
 
-template <typename T>
-void expect_close(const std::string& what, const std::vector<T>& got, const std::vector<double>& want) {
+template <typename Got, typename Want>
+void expect_close(const std::string& what, const Got& got, const Want& want) {
+  using T = typename Got::value_type;
   const ErrorStats stats = compare(got, want);
   ::testing::Test::RecordProperty(what + ".max_abs", std::to_string(stats.max_abs));
   std::printf("  parity %-28s %-6s max_abs %.3e  nmse %.3e\n", what.c_str(), sizeof(T) == 4 ? "float" : "double",

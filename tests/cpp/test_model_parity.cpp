@@ -13,7 +13,7 @@ using testing::expect_close;
 std::string golden_path(const std::string& name) { return std::string(R2DIFF_GOLDEN_DIR) + "/" + name; }
 
 // (B, C, H, W) batch b -> H x W x C.
-std::vector<double> to_channels_last(const std::vector<double>& nchw, const std::vector<std::int64_t>& shape, Index b) {
+std::vector<double> to_channels_last(const Buffer<double>& nchw, const std::vector<std::int64_t>& shape, Index b) {
   const Index C = shape[1], H = shape[2], W = shape[3];
   std::vector<double> out(static_cast<std::size_t>(C * H * W));
   for (Index c = 0; c < C; ++c)

@@ -23,8 +23,8 @@ const SafetensorsFile& ops_file() { return testing::golden_file("ops.safetensors
 template <typename T>
 class OpsParity : public ::testing::Test {
  protected:
-  std::vector<T> input(const std::string& name) { return ops_file().read<T>(name); }
-  std::vector<double> expected(const std::string& name) { return ops_file().read<double>(name + ".expected"); }
+  Buffer<T> input(const std::string& name) { return ops_file().read<T>(name); }
+  Buffer<double> expected(const std::string& name) { return ops_file().read<double>(name + ".expected"); }
 };
 
 using Scalars = ::testing::Types<float, double>;

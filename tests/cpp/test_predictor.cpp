@@ -65,8 +65,8 @@ namespace r2diff {
 namespace {
 
 struct Input {
-  std::vector<std::uint8_t> rgb;
-  std::vector<float> depth;
+  Buffer<std::uint8_t> rgb;
+  Buffer<float> depth;
   Index size = 0;
 };
 

@@ -16,7 +16,7 @@ Buffer<T> load_parameter(const SafetensorsFile& file, const std::string& name, s
   const DType dtype = file.tensor(name).dtype;
   if (dtype != DType::kF32 && dtype != DType::kF64 && dtype != DType::kF16 && dtype != DType::kBF16)
     throw Error(file.path() + ": tensor '" + name + "' has dtype " + dtype_name(dtype) + ", expected F32, F64, F16 or BF16");
-  return to_buffer(file.read<T>(name, shape));
+  return file.read<T>(name, shape);
 }
 
 inline std::string join(const std::string& prefix, const std::string& name) {
