@@ -90,6 +90,8 @@ class Denoiser {
   Index max_batch() const { return max_batch_; }
   int max_step() const { return max_step_; }
   const ModelConfig& config() const { return config_; }
+  // The STE sampler the image tokens use; retrieval samples the index motions with the same one.
+  const SteSampler<T>& sampler() const { return sampler_; }
 
   // feature_map: S x S x C of the image; x: batch x T x 10 (normalised noisy motions, all of that image);
   // step in [0, max_step]; epsilon: batch x T x 10. Preconditions are the caller's (the predictor checks).

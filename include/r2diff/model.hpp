@@ -79,7 +79,6 @@ class Model {
                   " is not a positive multiple of the network image size " + std::to_string(config_.image_size));
     index_ = RetrievalIndex<T>::load(file_, metadata_field(meta_, where, "retrieval", "count", Index{0}), config_.motion_length,
                                      config_.feature_dim);
-    sampler_ = SteSampler<T>::load(file_, "denoiser", config_.image_size, config_.feature_dim);
     check_every_weight_used();
 
     const Index S = config_.image_size, C = config_.feature_dim, states = config_.motion_length * config_.state_dim;
@@ -126,12 +125,12 @@ class Model {
 
   // Step 2: the k nearest index entries to the encoded image, best first.
   void retrieve(Index k, Index* indices, T* distances) noexcept {
-    index_.search(sampler_, feature_map_.data(), k, indices, distances, ste_scratch_.data());
+    index_.search(denoiser_.sampler(), feature_map_.data(), k, indices, distances, ste_scratch_.data());
   }
 
   // STE features of the encoded image along one normalised motion (T x 10 -> T x C).
   void sample(const T* motion, T* features) const noexcept {
-    sampler_(feature_map_.data(), motion, config_.motion_length, config_.state_dim, features);
+    denoiser_.sampler()(feature_map_.data(), motion, config_.motion_length, config_.state_dim, features);
   }
 
   // Step 3 (DDPM): noise `batch` motions x (normalised, batch x T x 10) to step n and refine them back to 0.
@@ -240,7 +239,6 @@ class Model {
   StepCoefficients<T> coef_;
   ImageEncoder<T> encoder_;
   Denoiser<T> denoiser_;
-  SteSampler<T> sampler_;
   RetrievalIndex<T> index_;
   Preprocessor<T> preprocessor_;
   Camera camera_;

@@ -21,6 +21,8 @@ struct Conv2dShape {
 
   Index out_size(Index in) const { return (in + 2 * padding - kernel) / stride + 1; }
   bool depthwise() const { return groups > 1; }
+  // A 1x1 stride-1 convolution needs no im2col: the map already is the matrix.
+  bool pointwise() const { return kernel == 1 && stride == 1 && padding == 0; }
 };
 
 template <typename T>
@@ -62,7 +64,7 @@ struct Conv2d {
 
   // Scratch the dense path needs for an h x w input (the im2col matrix); zero for depthwise.
   Index workspace_size(Index h, Index w) const {
-    if (shape.depthwise()) return 0;
+    if (shape.depthwise() || shape.pointwise()) return 0;
     return shape.out_size(h) * shape.out_size(w) * shape.kernel * shape.kernel * shape.in_channels;
   }
 
@@ -79,8 +81,7 @@ struct Conv2d {
     const Index k = shape.kernel, cin = shape.in_channels;
     const Index oh = shape.out_size(h), ow = shape.out_size(w);
     const Index row_len = k * k * cin;
-    // A 1x1 stride-1 convolution needs no im2col: the map already is the matrix.
-    if (k == 1 && shape.stride == 1 && shape.padding == 0) {
+    if (shape.pointwise()) {
       packed.multiply(x, oh * ow, bias.empty() ? nullptr : bias.data(), y);
       return;
     }
