@@ -1,0 +1,477 @@
+"""The Diffusion-Policy-style baseline (Chi et al., Diffusion Policy, CNN variant), trained from scratch.
+
+A ResNet-18 whose BatchNorms are GroupNorms (as Diffusion Policy does for its vision encoder, so that EMA
+weights and small batches behave) maps the RGB-D image to a 512-d feature; that feature, with an MLP of the
+diffusion step's sinusoidal embedding, FiLM-conditions a 1-D temporal U-Net (Diffusion Policy's
+ConditionalUnet1D) that predicts the noise of the WHOLE motion (T x 10, normalised to [-1, 1]). The
+schedule is the traditional one: squaredcos_cap_v2 over N = 100 steps, and prediction samples from pure
+noise through all N DDPM steps (fixed-small variance, predicted x_0 clipped to [-1, 1] as Diffusion
+Policy's DDPMScheduler does). Unlike R2-Diff there is no retrieval and no tuned schedule.
+
+Step n runs 1..N with n = 0 the clean motion, as r2diff.schedule's arrays (diffusers' t = n - 1).
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import csv
+import json
+import math
+import os
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+from tqdm import tqdm
+
+from r2diff import schedule as sched
+from r2diff.baselines import RUN_INFO
+from r2diff.model import data as data_io
+from r2diff.model.train import BatchOrder, _atomic_save, ema_update
+
+KIND = "dp"
+CHECKPOINT = "checkpoint.pt"
+LOG_CSV = "train.csv"
+CSV_FIELDS = ["iteration", "loss", "samples_per_s", "elapsed_s"]
+# Options that do not change the trained weights; everything else must match for a resume.
+_RUNTIME_OPTIONS = ("out", "iterations", "checkpoint_every", "max_minutes", "resume", "progress", "threads")
+
+
+@dataclass
+class DiffusionPolicyOptions:
+    data: str
+    out: str
+    iterations: int = 50000
+    batch_size: int = 64
+    lr: float = 1e-4
+    weight_decay: float = 1e-6
+    ema_decay: float = 0.999
+    seed: int = 0
+    diffusion_steps: int = 100
+    image_size: int = 64
+    # Architecture; the defaults are the CPU-sized model, smaller values are for tests.
+    encoder_width: int = 64  # ResNet-18 stem width; the feature has 8x as many channels (512)
+    down_dims: tuple[int, ...] = (64, 128, 256)
+    kernel_size: int = 5
+    n_groups: int = 8
+    step_embed_dim: int = 128
+    checkpoint_every: int = 100
+    max_minutes: float | None = None
+    limit_episodes: int | None = None
+    resume: bool = False
+    progress: bool = True
+    threads: int | None = None
+
+
+# --------------------------------------------------------------------------------------------------
+# Image encoder: ResNet-18 with GroupNorm
+# --------------------------------------------------------------------------------------------------
+
+
+def _group_norm(channels: int) -> nn.GroupNorm:
+    # Diffusion Policy's replace_bn_with_gn: 16 channels per group.
+    return nn.GroupNorm(max(1, channels // 16), channels)
+
+
+class BasicBlock(nn.Module):
+    def __init__(self, cin: int, cout: int, stride: int) -> None:
+        super().__init__()
+        self.conv1 = nn.Conv2d(cin, cout, 3, stride, 1, bias=False)
+        self.norm1 = _group_norm(cout)
+        self.conv2 = nn.Conv2d(cout, cout, 3, 1, 1, bias=False)
+        self.norm2 = _group_norm(cout)
+        self.shortcut = nn.Identity()
+        if stride != 1 or cin != cout:
+            self.shortcut = nn.Sequential(nn.Conv2d(cin, cout, 1, stride, bias=False), _group_norm(cout))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        y = F.relu(self.norm1(self.conv1(x)))
+        return F.relu(self.norm2(self.conv2(y)) + self.shortcut(x))
+
+
+class ResNet18GN(nn.Module):
+    """ResNet-18 (two basic blocks per stage, widths w, 2w, 4w, 8w) on (B, 4, S, S) RGB-D -> (B, 8w)."""
+
+    def __init__(self, in_channels: int = 4, width: int = 64) -> None:
+        super().__init__()
+        self.stem = nn.Sequential(nn.Conv2d(in_channels, width, 7, 2, 3, bias=False), _group_norm(width), nn.ReLU(),
+                                  nn.MaxPool2d(3, 2, 1))
+        stages, cin = [], width
+        for i, cout in enumerate(width * 2**k for k in range(4)):
+            stages += [BasicBlock(cin, cout, 1 if i == 0 else 2), BasicBlock(cout, cout, 1)]
+            cin = cout
+        self.stages = nn.Sequential(*stages)
+        self.feature_dim = cin
+
+    def forward(self, image: torch.Tensor) -> torch.Tensor:
+        return self.stages(self.stem(image)).mean(dim=(2, 3))
+
+
+# --------------------------------------------------------------------------------------------------
+# ConditionalUnet1D (Diffusion Policy), FiLM scale and bias from [step embedding, image feature]
+# --------------------------------------------------------------------------------------------------
+
+
+class SinusoidalStepEmbedding(nn.Module):
+    def __init__(self, dim: int) -> None:
+        super().__init__()
+        self.dim = dim
+
+    def forward(self, steps: torch.Tensor) -> torch.Tensor:
+        half = self.dim // 2
+        freqs = torch.exp(torch.arange(half, device=steps.device) * (-math.log(10000.0) / (half - 1)))
+        angles = steps.to(torch.float32)[:, None] * freqs[None]
+        return torch.cat([angles.sin(), angles.cos()], dim=-1)
+
+
+class Conv1dBlock(nn.Sequential):
+    def __init__(self, cin: int, cout: int, kernel: int, groups: int) -> None:
+        super().__init__(nn.Conv1d(cin, cout, kernel, padding=kernel // 2), nn.GroupNorm(groups, cout), nn.Mish())
+
+
+class ConditionalResidualBlock1D(nn.Module):
+    def __init__(self, cin: int, cout: int, cond_dim: int, kernel: int, groups: int) -> None:
+        super().__init__()
+        self.block1 = Conv1dBlock(cin, cout, kernel, groups)
+        self.block2 = Conv1dBlock(cout, cout, kernel, groups)
+        self.film = nn.Sequential(nn.Mish(), nn.Linear(cond_dim, 2 * cout))
+        self.residual = nn.Conv1d(cin, cout, 1) if cin != cout else nn.Identity()
+
+    def forward(self, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        scale, bias = self.film(cond)[..., None].chunk(2, dim=1)
+        return self.block2(scale * self.block1(x) + bias) + self.residual(x)
+
+
+class ConditionalUnet1D(nn.Module):
+    """(B, T, D) noisy motion, (B,) steps, (B, C) global condition -> (B, T, D) predicted noise.
+
+    Time is halved len(down_dims) - 1 times; T is padded at the end (repeating the last state) to a
+    multiple of that factor and the prediction cropped back, so any motion length works.
+    """
+
+    def __init__(self, state_dim: int, cond_dim: int, down_dims: tuple[int, ...], kernel: int, groups: int,
+                 step_embed_dim: int) -> None:
+        super().__init__()
+        self.step_encoder = nn.Sequential(SinusoidalStepEmbedding(step_embed_dim), nn.Linear(step_embed_dim, 4 * step_embed_dim),
+                                          nn.Mish(), nn.Linear(4 * step_embed_dim, step_embed_dim))
+        cond = step_embed_dim + cond_dim
+        dims = [state_dim, *down_dims]
+        pairs = list(zip(dims[:-1], dims[1:]))
+
+        def block(cin: int, cout: int) -> ConditionalResidualBlock1D:
+            return ConditionalResidualBlock1D(cin, cout, cond, kernel, groups)
+
+        self.down = nn.ModuleList(
+            nn.ModuleList([block(cin, cout), block(cout, cout),
+                           nn.Conv1d(cout, cout, 3, 2, 1) if i < len(pairs) - 1 else nn.Identity()])
+            for i, (cin, cout) in enumerate(pairs))
+        self.mid = nn.ModuleList([block(dims[-1], dims[-1]), block(dims[-1], dims[-1])])
+        self.up = nn.ModuleList(
+            nn.ModuleList([block(2 * cout, cin), block(cin, cin),
+                           nn.ConvTranspose1d(cin, cin, 4, 2, 1) if i < len(pairs) - 1 else nn.Identity()])
+            for i, (cin, cout) in enumerate(reversed(pairs[1:])))
+        self.final = nn.Sequential(Conv1dBlock(down_dims[0], down_dims[0], kernel, groups), nn.Conv1d(down_dims[0], state_dim, 1))
+        self.time_factor = 2 ** (len(down_dims) - 1)
+
+    def forward(self, x: torch.Tensor, steps: torch.Tensor, global_cond: torch.Tensor) -> torch.Tensor:
+        length = x.shape[1]
+        h = x.transpose(1, 2)
+        pad = -length % self.time_factor
+        if pad:
+            h = F.pad(h, (0, pad), mode="replicate")
+        cond = torch.cat([self.step_encoder(steps), global_cond], dim=-1)
+        skips = []
+        for res1, res2, down in self.down:
+            h = res2(res1(h, cond), cond)
+            skips.append(h)
+            h = down(h)
+        for res in self.mid:
+            h = res(h, cond)
+        for res1, res2, up in self.up:
+            h = up(res2(res1(torch.cat([h, skips.pop()], dim=1), cond), cond))
+        return self.final(h)[..., :length].transpose(1, 2)
+
+
+class DiffusionPolicyNet(nn.Module):
+    def __init__(self, arch: dict) -> None:
+        super().__init__()
+        self.encoder = ResNet18GN(4, arch["encoder_width"])
+        self.unet = ConditionalUnet1D(sched.STATE_DIM, self.encoder.feature_dim, tuple(arch["down_dims"]), arch["kernel_size"],
+                                      arch["n_groups"], arch["step_embed_dim"])
+
+    def forward(self, image: torch.Tensor, x: torch.Tensor, steps: torch.Tensor) -> torch.Tensor:
+        return self.unet(x, steps, self.encoder(image))
+
+
+def _arch(opts: DiffusionPolicyOptions) -> dict:
+    return {"encoder_width": opts.encoder_width, "down_dims": list(opts.down_dims), "kernel_size": opts.kernel_size,
+            "n_groups": opts.n_groups, "step_embed_dim": opts.step_embed_dim}
+
+
+def noise_schedule(steps: int) -> sched.Schedule:
+    """Diffusion Policy's training schedule: squaredcos_cap_v2 (betas capped at 0.999)."""
+    return sched.cosine_schedule(steps)
+
+
+# --------------------------------------------------------------------------------------------------
+# Training
+# --------------------------------------------------------------------------------------------------
+
+
+@dataclass
+class TrainResult:
+    iteration: int
+    last_loss: float
+    samples_per_s: float
+    wall_s: float
+
+
+def _weight_options(opts: DiffusionPolicyOptions) -> dict:
+    return {k: v for k, v in asdict(opts).items() if k not in _RUNTIME_OPTIONS} | {"down_dims": list(opts.down_dims)}
+
+
+def _append_csv(path: Path, rows: list[dict]) -> None:
+    new = not path.exists()
+    with path.open("a", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=CSV_FIELDS)
+        if new:
+            writer.writeheader()
+        writer.writerows(rows)
+
+
+def _truncate_csv(path: Path, iteration: int) -> None:
+    """Drop rows logged after the checkpoint a resumed run restarts from (or all of them for a fresh run)."""
+    if not path.exists():
+        return
+    with path.open(newline="") as f:
+        rows = [r for r in csv.DictReader(f) if int(r["iteration"]) <= iteration]
+    with path.open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=CSV_FIELDS)
+        writer.writeheader()
+        writer.writerows(rows)
+
+
+def train(opts: DiffusionPolicyOptions) -> TrainResult:
+    """Train into opts.out. A checkpoint there of the same settings that already reached opts.iterations is
+    kept and train returns at once (whether or not resume is set); otherwise resume=True continues from the
+    checkpoint and resume=False starts afresh."""
+    if opts.threads:
+        torch.set_num_threads(opts.threads)
+    out = Path(opts.out)
+    ckpt_path = out / CHECKPOINT
+    settings = _weight_options(opts)
+    ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=False) if ckpt_path.exists() else None
+    if ckpt is not None and ckpt["settings"] == settings and ckpt["iteration"] >= opts.iterations:
+        return TrainResult(ckpt["iteration"], ckpt["last_loss"], float("nan"), 0.0)
+    if opts.resume:
+        if ckpt is None:
+            raise FileNotFoundError(f"resume: no checkpoint at {ckpt_path}")
+        if ckpt["settings"] != settings:
+            changed = sorted(k for k in settings if ckpt["settings"].get(k) != settings[k])
+            raise ValueError(f"resume: {ckpt_path} was trained with other settings ({', '.join(changed)})")
+
+    info = data_io.read_info(opts.data)
+    split = data_io.read_split(opts.data, "train", opts.image_size, opts.limit_episodes)
+    normaliser = data_io.normaliser_for(split.motions)
+    motions = torch.from_numpy(normaliser.normalise(split.motions)).to(torch.float32)
+    images = split.images
+    schedule = noise_schedule(opts.diffusion_steps)
+    a = torch.from_numpy(schedule.sqrt_alpha_bars).to(torch.float32)
+    b = torch.from_numpy(schedule.sqrt_one_minus_alpha_bars).to(torch.float32)
+
+    torch.manual_seed(opts.seed)
+    model = DiffusionPolicyNet(_arch(opts))
+    ema = copy.deepcopy(model).eval().requires_grad_(False)
+    optimizer = torch.optim.AdamW(model.parameters(), lr=opts.lr, weight_decay=opts.weight_decay)
+    order = BatchOrder(len(motions), opts.batch_size, opts.seed)
+    noise_gen = torch.Generator().manual_seed(opts.seed * 1009 + 1)
+    iteration, last_loss = 0, float("nan")
+    if opts.resume:
+        model.load_state_dict(ckpt["model"])
+        ema.load_state_dict(ckpt["ema"])
+        optimizer.load_state_dict(ckpt["optimizer"])
+        order.load(ckpt["order"])
+        noise_gen.set_state(ckpt["noise_gen"])
+        iteration, last_loss = ckpt["iteration"], ckpt["last_loss"]
+    del ckpt  # a few hundred MB (weights, EMA and Adam moments) not needed while training
+
+    out.mkdir(parents=True, exist_ok=True)
+    _truncate_csv(out / LOG_CSV, iteration)
+    run_info = {
+        "kind": KIND, "options": asdict(opts), "arch": _arch(opts),
+        "normaliser": {"minimum": normaliser.minimum.tolist(), "maximum": normaliser.maximum.tolist()},
+        "image_size": opts.image_size, "motion_length": int(motions.shape[1]), "diffusion_steps": schedule.steps,
+        "schedule": "squaredcos_cap_v2", "sampler": "ddpm", "prediction": "epsilon",
+        "dataset": {"path": info.path, "task": info.task, "train_episodes": len(motions),
+                    "stored_image_size": info.stored_image_size},
+        "parameters": sum(p.numel() for p in model.parameters()),
+    }
+    (out / RUN_INFO).write_text(json.dumps(run_info, indent=2, default=str))
+
+    def checkpoint() -> None:
+        _atomic_save({"iteration": iteration, "last_loss": last_loss, "settings": settings, "arch": _arch(opts),
+                      "model": model.state_dict(), "ema": ema.state_dict(), "optimizer": optimizer.state_dict(),
+                      "order": order.state(), "noise_gen": noise_gen.get_state()}, ckpt_path)
+
+    start = time.perf_counter()
+    deadline = start + 60 * opts.max_minutes if opts.max_minutes else None
+    rows: list[dict] = []
+    samples_per_s = float("nan")
+    bar = tqdm(total=opts.iterations, initial=iteration, desc="dp", unit="it", disable=not opts.progress, dynamic_ncols=True)
+    model.train()
+    while iteration < opts.iterations:
+        t0 = time.perf_counter()
+        idx = order.next()
+        x0 = motions[idx]
+        steps = torch.randint(1, schedule.steps + 1, (len(idx),), generator=noise_gen)
+        eps = torch.randn(x0.shape, generator=noise_gen)
+        xn = a[steps][:, None, None] * x0 + b[steps][:, None, None] * eps
+        loss = F.mse_loss(model(images[idx], xn, steps), eps)
+        if not torch.isfinite(loss):
+            raise FloatingPointError(f"loss is {float(loss)} at iteration {iteration + 1}; lower lr (now {opts.lr:g})")
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        ema_update(ema, model, opts.ema_decay, iteration)
+        iteration += 1
+        last_loss = float(loss.detach())
+        now = time.perf_counter()
+        samples_per_s = len(idx) / max(now - t0, 1e-9)
+        rows.append({"iteration": iteration, "loss": f"{last_loss:.6g}", "samples_per_s": f"{samples_per_s:.2f}",
+                     "elapsed_s": f"{now - start:.1f}"})
+        bar.update(1)
+        bar.set_postfix(loss=f"{last_loss:.4f}", samples_s=f"{samples_per_s:.1f}")
+        stop = deadline is not None and now > deadline
+        if iteration % opts.checkpoint_every == 0 or iteration == opts.iterations or stop:
+            _append_csv(out / LOG_CSV, rows)
+            rows = []
+            checkpoint()
+        if stop:
+            break
+    bar.close()
+    return TrainResult(iteration, last_loss, samples_per_s, time.perf_counter() - start)
+
+
+# --------------------------------------------------------------------------------------------------
+# Inference
+# --------------------------------------------------------------------------------------------------
+
+
+def _f32(values: np.ndarray) -> torch.Tensor:
+    return torch.from_numpy(np.asarray(values, dtype=np.float64)).to(torch.float32)
+
+
+class DiffusionPolicy:
+    """The EMA weights of a run; predict() samples a whole normalised motion by DDPM from pure noise."""
+
+    def __init__(self, net: DiffusionPolicyNet, normaliser: sched.Normaliser, motion_length: int, steps: int) -> None:
+        self.net = net.eval().requires_grad_(False)
+        self.normaliser = normaliser
+        self.motion_length = motion_length
+        self.schedule = noise_schedule(steps)
+        s = self.schedule
+        ab_prev = np.concatenate([[1.0], s.alpha_bars[:-1]])
+        one_minus = 1.0 - s.alpha_bars
+        one_minus[0] = 1.0  # unused entry n = 0
+        # Posterior mean of x_{n-1} given x_0 and x_n (DDPM eq. 7), with x_0 clipped as diffusers' clip_sample.
+        self._c0 = _f32(np.sqrt(ab_prev) * s.betas / one_minus)
+        self._cn = _f32(np.sqrt(s.alphas) * (1.0 - ab_prev) / one_minus)
+        self._sigma = _f32(np.sqrt(s.posterior_variances))
+        self._a = _f32(s.sqrt_alpha_bars)
+        self._b = _f32(s.sqrt_one_minus_alpha_bars)
+
+    @torch.no_grad()
+    def predict(self, image: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+        if image.ndim != 4 or image.shape[0] != 1 or image.shape[1] != 4:
+            raise ValueError(f"image must be (1, 4, S, S), got {tuple(image.shape)}")
+        feature = self.net.encoder(image.to(torch.float32))  # the condition is the same at every step
+        x = torch.randn((1, self.motion_length, sched.STATE_DIM), generator=generator)
+        for n in range(self.schedule.steps, 0, -1):
+            eps = self.net.unet(x, torch.tensor([n]), feature)
+            x0 = ((x - self._b[n] * eps) / self._a[n]).clamp(-1.0, 1.0)
+            x = self._c0[n] * x0 + self._cn[n] * x
+            if n > 1:
+                x = x + self._sigma[n] * torch.randn(x.shape, generator=generator)
+        return x[0]
+
+
+def load(run_dir: str) -> DiffusionPolicy:
+    info_path, ckpt_path = os.path.join(run_dir, RUN_INFO), os.path.join(run_dir, CHECKPOINT)
+    for path in (info_path, ckpt_path):
+        if not os.path.isfile(path):
+            raise FileNotFoundError(f"{path} does not exist (train it with `r2diff baseline dp`)")
+    with open(info_path) as f:
+        info = json.load(f)
+    if info.get("kind") != KIND:
+        raise ValueError(f"{info_path}: kind {info.get('kind')!r} is not {KIND!r}")
+    ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+    net = DiffusionPolicyNet(ckpt["arch"])
+    net.load_state_dict(ckpt["ema"])
+    normaliser = sched.Normaliser(np.asarray(info["normaliser"]["minimum"]), np.asarray(info["normaliser"]["maximum"]))
+    return DiffusionPolicy(net, normaliser, int(info["motion_length"]), int(info["diffusion_steps"]))
+
+
+# --------------------------------------------------------------------------------------------------
+# CLI
+# --------------------------------------------------------------------------------------------------
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    d = DiffusionPolicyOptions(data="", out="")
+    p = subparsers.add_parser(
+        "dp",
+        help="train the Diffusion-Policy-style baseline (ResNet-18-GN + conditional 1-D U-Net, cosine schedule)",
+        description="Trains the Diffusion-Policy-style baseline end to end on the train split of DATASET: a "
+        "ResNet-18 with GroupNorm encodes the RGB-D image, a FiLM-conditioned 1-D temporal U-Net predicts the "
+        "noise of the whole normalised motion under the squaredcos_cap_v2 schedule (MSE, AdamW, EMA weights). "
+        "Writes RUN_DIR/checkpoint.pt, train.csv and baseline.json.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    p.add_argument("--data", required=True, help="dataset HDF5 file (r2diff collect)")
+    p.add_argument("--out", required=True, help="run directory for the checkpoint, train.csv and baseline.json")
+    p.add_argument("--iterations", type=int, default=d.iterations, help="total optimiser steps")
+    p.add_argument("--batch-size", type=int, default=d.batch_size, help="episodes per batch")
+    p.add_argument("--lr", type=float, default=d.lr, help="AdamW learning rate")
+    p.add_argument("--weight-decay", type=float, default=d.weight_decay, help="AdamW weight decay")
+    p.add_argument("--ema-decay", type=float, default=d.ema_decay, help="EMA decay of the weights that prediction uses")
+    p.add_argument("--seed", type=int, default=d.seed, help="seed of the initial weights, batch order and noise")
+    p.add_argument("--diffusion-steps", type=int, default=d.diffusion_steps, help="N, the diffusion steps of training and sampling")
+    p.add_argument("--image-size", type=int, default=d.image_size, help="network image side (divides the stored one)")
+    p.add_argument("--encoder-width", type=int, default=d.encoder_width, help="ResNet-18 stem channels (feature = 8x)")
+    p.add_argument("--down-dims", type=int, nargs="+", default=list(d.down_dims), help="U-Net channels per level")
+    p.add_argument("--kernel-size", type=int, default=d.kernel_size, help="U-Net temporal convolution kernel")
+    p.add_argument("--n-groups", type=int, default=d.n_groups, help="U-Net GroupNorm groups")
+    p.add_argument("--step-embed-dim", type=int, default=d.step_embed_dim, help="diffusion-step embedding size")
+    p.add_argument("--checkpoint-every", type=int, default=d.checkpoint_every, help="iterations between checkpoints")
+    p.add_argument("--max-minutes", type=float, default=None, help="stop (with a checkpoint) after this many minutes")
+    p.add_argument("--limit-episodes", type=int, default=None, help="use only the first E training episodes")
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
+    p.add_argument("--resume", action="store_true", help="continue from RUN_DIR/checkpoint.pt")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+
+
+def options_from_args(args: argparse.Namespace) -> DiffusionPolicyOptions:
+    return DiffusionPolicyOptions(
+        data=args.data, out=args.out, iterations=args.iterations, batch_size=args.batch_size, lr=args.lr,
+        weight_decay=args.weight_decay, ema_decay=args.ema_decay, seed=args.seed, diffusion_steps=args.diffusion_steps,
+        image_size=args.image_size, encoder_width=args.encoder_width, down_dims=tuple(args.down_dims),
+        kernel_size=args.kernel_size, n_groups=args.n_groups, step_embed_dim=args.step_embed_dim,
+        checkpoint_every=args.checkpoint_every, max_minutes=args.max_minutes, limit_episodes=args.limit_episodes,
+        resume=args.resume, progress=not args.no_progress, threads=args.threads,
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        result = train(options_from_args(args))
+    except (ValueError, FileNotFoundError, FloatingPointError) as err:
+        raise SystemExit(f"baseline dp: {err}")
+    print(f"trained to iteration {result.iteration}: loss {result.last_loss:.5g}; "
+          f"checkpoint {os.path.join(args.out, CHECKPOINT)}")
+    return 0
