@@ -1,0 +1,453 @@
+"""The VINN baseline (Pari et al., "The Surprising Effectiveness of Representation Learning for Visual
+Imitation"): a ResNet-18 image encoder learned with BYOL on the train split's images alone, then
+k-nearest-neighbour regression of the motion in its feature space.
+
+Choices, and why:
+
+- Encoder: ResNet-18 (4 input channels RGB-D, ImageNet stem, 512-d global average pool) with GroupNorm. An
+  image's feature then depends on that image alone, the same in a training batch, the index batch and a
+  one-image query, and no running statistics are fitted to augmented views. The projector and predictor
+  MLPs keep BYOL's BatchNorm, which BYOL relies on for stable, non-collapsing training.
+- BYOL: projector 512 -> 1024 -> 256, predictor 256 -> 1024 -> 256 (BYOL's 4096 hidden units cut for CPU);
+  target = EMA of encoder + projector with a fixed tau (0.99 by default) rather than BYOL's cosine ramp to
+  1, so that a finished run extended with more iterations continues exactly as one uninterrupted run;
+  loss = sum over both view orders of 2 - 2 cos(online prediction, target projection) (BYOL's L + L~);
+  Adam at a constant lr.
+- Views: random resized crop (area 0.7-1, aspect 3/4-4/3), colour jitter on RGB (p = 0.8), Gaussian noise on
+  depth. No flips: mirroring an image would pair it with the wrong side of the scene's motion.
+- Retrieval, VINN's released rule: Euclidean distance between raw (not L2-normalised) 512-d features, the k
+  nearest training episodes (k = 5), weights softmax(-d) over those k, prediction = the weighted mean of
+  their normalised motions.
+
+The run directory holds checkpoint.pt (online and target networks, optimiser, batch order and augmentation
+RNG state), train.csv, index.pt (the trained encoder, the features of all train images and their
+normalised motions) and baseline.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import csv
+import json
+import math
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+from tqdm import tqdm
+
+from r2diff.baselines import RUN_INFO
+from r2diff.model import data as data_io
+from r2diff.model.train import BatchOrder, _atomic_save
+from r2diff.schedule import Normaliser
+
+CHECKPOINT = "checkpoint.pt"
+INDEX = "index.pt"
+LOG_CSV = "train.csv"
+CSV_FIELDS = ["iteration", "loss", "s_per_it", "elapsed_s"]
+FEATURE_DIM = 512
+PROJECTION_HIDDEN, PROJECTION_DIM = 1024, 256
+# Options a resumed run must share with its checkpoint: they change the weights or the indexed episodes.
+RESUME_KEYS = ("batch_size", "lr", "tau", "seed", "image_size", "limit_episodes")
+CROP_AREA, CROP_ASPECT = (0.7, 1.0), (3 / 4, 4 / 3)  # random resized crop: area fraction, aspect ratio ranges
+JITTER = (0.4, 0.4, 0.2)  # brightness, contrast, saturation: factors drawn from 1 +- each
+
+
+@dataclass
+class VinnOptions:
+    data: str
+    out: str
+    iterations: int = 2000
+    batch_size: int = 64
+    lr: float = 3e-4
+    tau: float = 0.99
+    seed: int = 0
+    k: int = 5
+    image_size: int = 64
+    checkpoint_every: int = 100
+    max_minutes: float | None = None
+    limit_episodes: int | None = None
+    resume: bool = False
+    progress: bool = True
+    threads: int | None = None
+
+
+# --------------------------------------------------------------------------------------------------
+# Networks
+# --------------------------------------------------------------------------------------------------
+
+
+def _norm(channels: int) -> nn.GroupNorm:
+    return nn.GroupNorm(32, channels)
+
+
+class BasicBlock(nn.Module):
+    def __init__(self, cin: int, cout: int, stride: int) -> None:
+        super().__init__()
+        self.conv1 = nn.Conv2d(cin, cout, 3, stride, 1, bias=False)
+        self.norm1 = _norm(cout)
+        self.conv2 = nn.Conv2d(cout, cout, 3, 1, 1, bias=False)
+        self.norm2 = _norm(cout)
+        self.shortcut = nn.Identity()
+        if stride != 1 or cin != cout:
+            self.shortcut = nn.Sequential(nn.Conv2d(cin, cout, 1, stride, bias=False), _norm(cout))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        y = F.relu(self.norm1(self.conv1(x)))
+        return F.relu(self.norm2(self.conv2(y)) + self.shortcut(x))
+
+
+class ResNet18(nn.Module):
+    """(B, 4, S, S) RGB-D -> (B, 512): the ResNet-18 layout (7x7/2 stem, max pool, 4 stages of 2 blocks)."""
+
+    def __init__(self, in_channels: int = 4) -> None:
+        super().__init__()
+        self.stem = nn.Sequential(nn.Conv2d(in_channels, 64, 7, 2, 3, bias=False), _norm(64), nn.ReLU(inplace=True),
+                                  nn.MaxPool2d(3, 2, 1))
+        widths = [64, 128, 256, FEATURE_DIM]
+        stages, cin = [], 64
+        for i, w in enumerate(widths):
+            stages += [BasicBlock(cin, w, 1 if i == 0 else 2), BasicBlock(w, w, 1)]
+            cin = w
+        self.stages = nn.Sequential(*stages)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.stages(self.stem(x)).mean(dim=(2, 3))
+
+
+def _mlp(cin: int, hidden: int, cout: int) -> nn.Sequential:
+    return nn.Sequential(nn.Linear(cin, hidden), nn.BatchNorm1d(hidden), nn.ReLU(inplace=True), nn.Linear(hidden, cout))
+
+
+def make_online() -> nn.ModuleDict:
+    return nn.ModuleDict({
+        "encoder": ResNet18(),
+        "projector": _mlp(FEATURE_DIM, PROJECTION_HIDDEN, PROJECTION_DIM),
+        "predictor": _mlp(PROJECTION_DIM, PROJECTION_HIDDEN, PROJECTION_DIM),
+    })
+
+
+def make_target(online: nn.ModuleDict) -> nn.ModuleDict:
+    target = nn.ModuleDict({"encoder": copy.deepcopy(online["encoder"]), "projector": copy.deepcopy(online["projector"])})
+    return target.requires_grad_(False)
+
+
+@torch.no_grad()
+def ema_update(target: nn.ModuleDict, online: nn.ModuleDict, tau: float) -> None:
+    for name in ("encoder", "projector"):
+        for t, o in zip(target[name].parameters(), online[name].parameters()):
+            t.mul_(tau).add_(o.detach(), alpha=1.0 - tau)
+        for t, o in zip(target[name].buffers(), online[name].buffers()):
+            t.copy_(o)
+
+
+# --------------------------------------------------------------------------------------------------
+# BYOL
+# --------------------------------------------------------------------------------------------------
+
+
+def _gray(rgb: torch.Tensor) -> torch.Tensor:
+    return 0.299 * rgb[:, 0:1] + 0.587 * rgb[:, 1:2] + 0.114 * rgb[:, 2:3]
+
+
+def augment(images: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
+    """One random view per image of (B, 4, S, S): resized crop, colour jitter on RGB, noise on depth."""
+    b = images.shape[0]
+
+    def uniform(lo: float, hi: float) -> torch.Tensor:
+        return lo + (hi - lo) * torch.rand(b, generator=gen)
+
+    area = uniform(*CROP_AREA)
+    ratio = torch.exp(uniform(math.log(CROP_ASPECT[0]), math.log(CROP_ASPECT[1])))
+    w, h = (area * ratio).sqrt().clamp(max=1.0), (area / ratio).sqrt().clamp(max=1.0)
+    cx, cy = (1 - w) * uniform(-1.0, 1.0), (1 - h) * uniform(-1.0, 1.0)  # crop centres, in [-1, 1] grid units
+    zero = torch.zeros(b)
+    theta = torch.stack([torch.stack([w, zero, cx], 1), torch.stack([zero, h, cy], 1)], 1)
+    grid = F.affine_grid(theta, list(images.shape), align_corners=False)
+    view = F.grid_sample(images, grid, mode="bilinear", padding_mode="border", align_corners=False)
+
+    rgb, depth = view[:, :3], view[:, 3:]
+    jitter = (torch.rand(b, generator=gen) < 0.8).float()
+    bright, contrast, sat = ((1 + jitter * uniform(-s, s))[:, None, None, None] for s in JITTER)
+    rgb = (rgb * bright).clamp(0, 1)
+    mean = _gray(rgb).mean(dim=(2, 3), keepdim=True)
+    rgb = ((rgb - mean) * contrast + mean).clamp(0, 1)
+    gray = _gray(rgb)
+    rgb = (gray + (rgb - gray) * sat).clamp(0, 1)
+    depth = depth + 0.01 * torch.randn(depth.shape, generator=gen)  # metres
+    return torch.cat([rgb, depth], dim=1)
+
+
+def byol_loss(online: nn.ModuleDict, target: nn.ModuleDict, v1: torch.Tensor, v2: torch.Tensor) -> torch.Tensor:
+    """Batch mean of (2 - 2 cos(q(v1), z'(v2))) + (2 - 2 cos(q(v2), z'(v1))); both views in one pass each."""
+    views = torch.cat([v1, v2])
+    q = online["predictor"](online["projector"](online["encoder"](views)))
+    with torch.no_grad():
+        z = target["projector"](target["encoder"](views))
+    q1, q2 = q.chunk(2)
+    z1, z2 = z.chunk(2)
+    cos = F.cosine_similarity(q1, z2, dim=-1) + F.cosine_similarity(q2, z1, dim=-1)
+    return (4.0 - 2.0 * cos).mean()
+
+
+# --------------------------------------------------------------------------------------------------
+# Nearest neighbours
+# --------------------------------------------------------------------------------------------------
+
+
+def nearest(features: torch.Tensor, query: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The k rows of FEATURES (N, D) nearest to QUERY (D,) in Euclidean distance, nearest first:
+    (indices (k,), distances (k,), VINN's weights softmax(-distances))."""
+    if not 1 <= k <= len(features):
+        raise ValueError(f"k = {k} must be between 1 and the {len(features)} indexed episodes")
+    # Differences, not torch.cdist: its matrix-product form loses the exact 0 of an image against itself.
+    d = (features - query).pow(2).sum(dim=-1).sqrt()
+    dist, idx = torch.topk(d, k, largest=False, sorted=True)
+    return idx, dist, torch.softmax(-dist, dim=0)
+
+
+def knn_motion(features: torch.Tensor, motions: torch.Tensor, query: torch.Tensor, k: int) -> torch.Tensor:
+    """The softmax(-distance)-weighted mean of the k nearest episodes' motions (N, T, D) -> (T, D)."""
+    idx, _, weights = nearest(features, query, k)
+    return (weights[:, None, None] * motions[idx]).sum(dim=0)
+
+
+@torch.no_grad()
+def embed(encoder: nn.Module, images: torch.Tensor, chunk: int = 64) -> torch.Tensor:
+    encoder.eval()
+    return torch.cat([encoder(images[i : i + chunk]) for i in range(0, len(images), chunk)])
+
+
+class VinnPolicy:
+    """The trained baseline: encoder, index of train features and normalised motions, and the normaliser."""
+
+    def __init__(self, encoder: nn.Module, features: torch.Tensor, motions: torch.Tensor, k: int,
+                 normaliser: Normaliser, image_size: int) -> None:
+        self.encoder = encoder.eval()
+        self.features, self.motions, self.k = features, motions, k
+        self.normaliser, self.image_size = normaliser, image_size
+
+    def _feature(self, image: torch.Tensor) -> torch.Tensor:
+        expected = (1, 4, self.image_size, self.image_size)
+        if tuple(image.shape) != expected:
+            raise ValueError(f"image must be {expected} (r2diff.model.data.preprocess_images), got {tuple(image.shape)}")
+        return embed(self.encoder, image.to(torch.float32))[0]
+
+    def neighbours(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Indices of the k nearest train episodes and their feature distances, nearest first."""
+        idx, dist, _ = nearest(self.features, self._feature(image), self.k)
+        return idx, dist
+
+    def predict(self, image: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+        """(T, 10) normalised motion; GENERATOR is unused, VINN is deterministic."""
+        return knn_motion(self.features, self.motions, self._feature(image), self.k)
+
+
+def load(run_dir: str, k: int | None = None) -> VinnPolicy:
+    """The VINN policy of RUN_DIR, with its trained k unless K is given."""
+    run = Path(run_dir)
+    for name in (RUN_INFO, INDEX):
+        if not (run / name).exists():
+            raise FileNotFoundError(f"{run}: no {name} (train it with `r2diff baseline vinn --out {run_dir}`)")
+    info = json.loads((run / RUN_INFO).read_text())
+    index = torch.load(run / INDEX, map_location="cpu", weights_only=True)
+    encoder = ResNet18()
+    encoder.load_state_dict(index["encoder"])
+    normaliser = Normaliser(np.asarray(info["normaliser"]["minimum"]), np.asarray(info["normaliser"]["maximum"]))
+    return VinnPolicy(encoder, index["features"], index["motions"], k if k is not None else info["k"], normaliser,
+                      info["image_size"])
+
+
+# --------------------------------------------------------------------------------------------------
+# Training
+# --------------------------------------------------------------------------------------------------
+
+
+@dataclass
+class VinnResult:
+    iteration: int
+    last_loss: float
+    seconds_per_iteration: float
+    wall_s: float
+
+
+def _write_csv(path: Path, rows: list[dict], keep_until: int | None = None) -> None:
+    """Append ROWS; with KEEP_UNTIL, first drop rows logged after that iteration (a resumed run's restart)."""
+    old = []
+    if keep_until is not None and path.exists():
+        with path.open(newline="") as f:
+            old = [r for r in csv.DictReader(f) if int(r["iteration"]) <= keep_until]
+    new = keep_until is not None or not path.exists()
+    with path.open("w" if keep_until is not None else "a", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=CSV_FIELDS)
+        if new:
+            writer.writeheader()
+        writer.writerows(old + rows)
+
+
+def _build_index(out: Path, online: nn.ModuleDict, images: torch.Tensor, motions: torch.Tensor, iteration: int) -> None:
+    features = embed(online["encoder"], images)
+    if not torch.isfinite(features).all():
+        raise FloatingPointError(f"the encoder at iteration {iteration} gives non-finite features")
+    _atomic_save({"iteration": iteration, "encoder": online["encoder"].state_dict(), "features": features,
+                  "motions": motions}, out / INDEX)
+
+
+def _write_run_info(out: Path, opts: VinnOptions, normaliser: Normaliser, info: data_io.DatasetInfo, episodes: int) -> None:
+    (out / RUN_INFO).write_text(json.dumps({
+        "kind": "vinn", "options": asdict(opts),
+        "normaliser": {"minimum": normaliser.minimum.tolist(), "maximum": normaliser.maximum.tolist()},
+        "k": opts.k, "image_size": opts.image_size, "motion_length": info.motion_length,
+        "dataset": {"path": info.path, "task": info.task, "train_episodes": episodes},
+    }, indent=2))
+
+
+def _index_iteration(out: Path) -> int | None:
+    path = out / INDEX
+    return torch.load(path, map_location="cpu", weights_only=True)["iteration"] if path.exists() else None
+
+
+def train(opts: VinnOptions) -> VinnResult:
+    """BYOL on the train images into OPTS.out, then the kNN index of their features and motions."""
+    if opts.threads:
+        torch.set_num_threads(opts.threads)
+    info = data_io.read_info(opts.data)
+    out = Path(opts.out)
+    out.mkdir(parents=True, exist_ok=True)
+    split = data_io.read_split(opts.data, "train", opts.image_size, opts.limit_episodes)
+    normaliser = data_io.normaliser_for(split.motions)
+    motions = torch.from_numpy(normaliser.normalise(split.motions)).to(torch.float32)
+    if not 1 <= opts.k <= len(motions):
+        raise ValueError(f"k = {opts.k} must be between 1 and the {len(motions)} training episodes")
+
+    torch.manual_seed(opts.seed)
+    online = make_online()
+    target = make_target(online)
+    optimizer = torch.optim.Adam(online.parameters(), lr=opts.lr)
+    order = BatchOrder(len(motions), opts.batch_size, opts.seed)
+    aug_gen = torch.Generator().manual_seed(opts.seed * 1009 + 1)
+    iteration = 0
+    ckpt_path = out / CHECKPOINT
+    if opts.resume:
+        if not ckpt_path.exists():
+            raise FileNotFoundError(f"--resume: no checkpoint at {ckpt_path}")
+        ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+        differ = [key for key in RESUME_KEYS if ckpt["options"][key] != getattr(opts, key)]
+        if differ:
+            raise ValueError(f"--resume: {', '.join(differ)} differ from the checkpoint's ({ckpt_path})")
+        online.load_state_dict(ckpt["online"])
+        target.load_state_dict(ckpt["target"])
+        optimizer.load_state_dict(ckpt["optimizer"])
+        order.load(ckpt["order"])
+        aug_gen.set_state(ckpt["aug_gen"])
+        torch.set_rng_state(ckpt["torch_rng"])
+        iteration = ckpt["iteration"]
+    else:
+        (out / INDEX).unlink(missing_ok=True)  # a previous run's index must not outlive its weights
+    _write_run_info(out, opts, normaliser, info, len(motions))
+    if iteration >= opts.iterations:  # already trained (the evaluation suite calls train again after a restart)
+        if _index_iteration(out) != iteration:
+            _build_index(out, online, split.images, motions, iteration)
+        return VinnResult(iteration, float("nan"), float("nan"), 0.0)
+
+    def checkpoint() -> None:
+        _atomic_save({"iteration": iteration, "options": asdict(opts), "online": online.state_dict(),
+                      "target": target.state_dict(), "optimizer": optimizer.state_dict(), "order": order.state(),
+                      "aug_gen": aug_gen.get_state(), "torch_rng": torch.get_rng_state()}, ckpt_path)
+
+    start = time.perf_counter()
+    deadline = start + 60 * opts.max_minutes if opts.max_minutes else None
+    rows: list[dict] = []
+    first_write = iteration if opts.resume else 0  # drops rows of a previous run past this point
+    last_loss, step_times = float("nan"), []
+    bar = tqdm(total=opts.iterations, initial=iteration, desc="vinn byol", unit="it", disable=not opts.progress,
+               dynamic_ncols=True)
+    online.train()
+    target.train()
+    while iteration < opts.iterations:
+        t0 = time.perf_counter()
+        images = split.images[order.next()]
+        loss = byol_loss(online, target, augment(images, aug_gen), augment(images, aug_gen))
+        if not torch.isfinite(loss):
+            raise FloatingPointError(f"BYOL loss is {float(loss)} at iteration {iteration + 1}; try a lower --lr")
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        ema_update(target, online, opts.tau)
+        iteration += 1
+        last_loss = float(loss.detach())
+        now = time.perf_counter()
+        step_times.append(now - t0)
+        rows.append({"iteration": iteration, "loss": f"{last_loss:.6g}", "s_per_it": f"{now - t0:.3f}",
+                     "elapsed_s": f"{now - start:.1f}"})
+        bar.update(1)
+        bar.set_postfix(loss=f"{last_loss:.4f}")
+        stop = deadline is not None and now > deadline
+        if iteration % opts.checkpoint_every == 0 or iteration == opts.iterations or stop:
+            _write_csv(out / LOG_CSV, rows, first_write)
+            rows, first_write = [], None
+            checkpoint()
+        if stop:
+            break
+    bar.close()
+    _build_index(out, online, split.images, motions, iteration)
+    wall = time.perf_counter() - start
+    return VinnResult(iteration, last_loss, float(np.mean(step_times)) if step_times else float("nan"), wall)
+
+
+# --------------------------------------------------------------------------------------------------
+# Command line
+# --------------------------------------------------------------------------------------------------
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    d = VinnOptions(data="", out="")
+    p = subparsers.add_parser(
+        "vinn",
+        help="VINN: BYOL-trained ResNet-18 features, k-nearest-neighbour motion regression",
+        description="Trains a ResNet-18 RGB-D encoder with BYOL on the train images of DATASET, then indexes the "
+        "features of all train images with their normalised motions. A prediction is the softmax(-distance)-"
+        "weighted mean of the motions of the k nearest train episodes. Writes RUN_DIR/checkpoint.pt, train.csv, "
+        "index.pt and baseline.json.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    p.add_argument("--data", required=True, help="dataset HDF5 file (r2diff collect)")
+    p.add_argument("--out", required=True, help="run directory for the checkpoint, log and index")
+    p.add_argument("--iterations", type=int, default=d.iterations, help="total BYOL optimiser steps")
+    p.add_argument("--batch-size", type=int, default=d.batch_size, help="images per BYOL batch (two views each)")
+    p.add_argument("--lr", type=float, default=d.lr, help="Adam learning rate")
+    p.add_argument("--tau", type=float, default=d.tau, help="EMA decay of the target network")
+    p.add_argument("--seed", type=int, default=d.seed, help="seed of initial weights, batch order and augmentations")
+    p.add_argument("--k", type=int, default=d.k, help="neighbours averaged per prediction (load can override it)")
+    p.add_argument("--image-size", type=int, default=d.image_size, help="network image side in pixels")
+    p.add_argument("--checkpoint-every", type=int, default=d.checkpoint_every, help="iterations between checkpoints")
+    p.add_argument("--max-minutes", type=float, default=None, help="stop (with a checkpoint and index) after this many minutes")
+    p.add_argument("--limit-episodes", type=int, default=None, help="use only the first E training episodes")
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
+    p.add_argument("--resume", action="store_true", help="continue from RUN_DIR/checkpoint.pt (only index it when already trained)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+
+
+def options_from_args(args: argparse.Namespace) -> VinnOptions:
+    return VinnOptions(
+        data=args.data, out=args.out, iterations=args.iterations, batch_size=args.batch_size, lr=args.lr, tau=args.tau,
+        seed=args.seed, k=args.k, image_size=args.image_size, checkpoint_every=args.checkpoint_every,
+        max_minutes=args.max_minutes, limit_episodes=args.limit_episodes, resume=args.resume,
+        progress=not args.no_progress, threads=args.threads,
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        result = train(options_from_args(args))
+    except (ValueError, FileNotFoundError, FloatingPointError) as err:
+        raise SystemExit(f"baseline vinn: {err}")
+    print(f"vinn: trained to iteration {result.iteration}, loss {result.last_loss:.5g}, "
+          f"{result.seconds_per_iteration:.2f} s/iteration; index {Path(args.out) / INDEX}")
+    return 0
