@@ -17,7 +17,10 @@ SUBCOMMAND_MODULES = [
     "r2diff.schedule",
     "r2diff.train",
     "r2diff.export",
+    "r2diff.baselines.cli",
     "r2diff.demo",
+    "r2diff.evaluation.cli",
+    "r2diff.evaluation.suite",
 ]
 
 

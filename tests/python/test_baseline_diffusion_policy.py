@@ -86,7 +86,7 @@ def test_sampler_with_an_oracle_noise_predictor_returns_the_motion():
             self.encoder = lambda image: torch.zeros(1, 1)
             self.unet = lambda x, n, feature: (x - a[n] * x0) / b[n]
 
-    policy = dp.DiffusionPolicy(Oracle(), normaliser=None, motion_length=length, steps=steps)
+    policy = dp.DiffusionPolicy(Oracle(), normaliser=None, motion_length=length, steps=steps, image_size=32)
     out = policy.predict(torch.zeros(1, 4, 8, 8), torch.Generator().manual_seed(0))
     torch.testing.assert_close(out, x0[0], atol=1e-4, rtol=0)
 

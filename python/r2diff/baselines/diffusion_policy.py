@@ -369,10 +369,12 @@ def _f32(values: np.ndarray) -> torch.Tensor:
 class DiffusionPolicy:
     """The EMA weights of a run; predict() samples a whole normalised motion by DDPM from pure noise."""
 
-    def __init__(self, net: DiffusionPolicyNet, normaliser: sched.Normaliser, motion_length: int, steps: int) -> None:
+    def __init__(self, net: DiffusionPolicyNet, normaliser: sched.Normaliser, motion_length: int, steps: int,
+                 image_size: int) -> None:
         self.net = net.eval().requires_grad_(False)
         self.normaliser = normaliser
         self.motion_length = motion_length
+        self.image_size = image_size  # side of the preprocessed image predict() takes
         self.schedule = noise_schedule(steps)
         s = self.schedule
         ab_prev = np.concatenate([[1.0], s.alpha_bars[:-1]])
@@ -413,7 +415,7 @@ def load(run_dir: str) -> DiffusionPolicy:
     net = DiffusionPolicyNet(ckpt["arch"])
     net.load_state_dict(ckpt["ema"])
     normaliser = sched.Normaliser(np.asarray(info["normaliser"]["minimum"]), np.asarray(info["normaliser"]["maximum"]))
-    return DiffusionPolicy(net, normaliser, int(info["motion_length"]), int(info["diffusion_steps"]))
+    return DiffusionPolicy(net, normaliser, int(info["motion_length"]), int(info["diffusion_steps"]), int(info["image_size"]))
 
 
 # --------------------------------------------------------------------------------------------------
