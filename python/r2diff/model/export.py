@@ -130,7 +130,8 @@ def export_run(run_dir: str, data: str, out: str, selftest_episode: int = 0, sel
     camera = {"name": info.camera_name, "intrinsics": info.intrinsics, "extrinsics": info.extrinsics,
               "stored_image_size": info.stored_image_size}
     training = {"task": info.task, "dataset": info.path, "iteration": ckpt["iteration"], "seed": opts.get("seed"),
-                "loss": opts.get("loss"), "ema_decay": opts.get("ema_decay"), "preset": cfg.preset}
+                "loss": opts.get("loss"), "ema_decay": opts.get("ema_decay"), "preset": cfg.preset,
+                "limit_episodes": opts.get("limit_episodes"), "schedule": ckpt["schedule"]["kind"]}
     write_model_file(out, model, schedule, ckpt["schedule"], normaliser, camera, index_motions, feats, selftest, training)
     return load_model_file(out)
 

@@ -1,0 +1,1 @@
+"""Evaluation on Meta-World: predicted motions executed open-loop, success rates per method, the suite."""

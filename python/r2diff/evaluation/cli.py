@@ -1,0 +1,89 @@
+"""`r2diff eval`: predict a motion for every test start with each method, execute it, record success."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shlex
+import sys
+
+from r2diff.evaluation.methods import METHODS
+
+DEFAULT_METHODS = "replay,r2diff-ret,r2diff-rand,ste,mse,cheat,cheat-refine"
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    listing = "; ".join(f"{name}: {text}" for name, (_, text) in METHODS.items())
+    p = subparsers.add_parser(
+        "eval",
+        help="evaluate R2-Diff and baselines on a dataset's test starts in Meta-World",
+        description="For every test start of DATASET: predict a motion from the stored first frame with each "
+        "method, execute it open-loop with the data toolchain's executor, and record success, the task's final "
+        "distance and the prediction latency. Results are written after each episode and resumed on restart. "
+        f"Methods: {listing}.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    p.add_argument("--model", help="R2-Diff model file (r2diff export), for r2diff-*, ste, mse, cheat*")
+    p.add_argument("--basic-model", help="Basic-diffusion model file (trained with --schedule linear), for basic-*")
+    p.add_argument("--dp-run", help="Diffusion-Policy-style run directory (r2diff baseline dp), for dp")
+    p.add_argument("--vinn-run", help="VINN run directory (r2diff baseline vinn), for vinn")
+    p.add_argument("--data", required=True, help="dataset HDF5 (r2diff collect); its test split is evaluated")
+    p.add_argument("--methods", default=DEFAULT_METHODS, help="comma-separated methods")
+    p.add_argument("--out", required=True, help="results JSON (resumed if it exists with the same settings)")
+    p.add_argument("--engine", choices=["cpp", "torch"], default="cpp",
+                   help="run R2-Diff / Basic diffusion through the C++ engine (bindings) or the PyTorch reference")
+    p.add_argument("--episodes", type=int, default=None, help="evaluate the first E test starts (default: all)")
+    p.add_argument("--start-step", type=int, default=None,
+                   help="noising step n of r2diff-ret and cheat-refine (default: the model file's N/2)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the injected noise (per episode and method)")
+    p.add_argument("--threads", type=int, default=1, help="engine and torch threads")
+    p.add_argument("--overlays", default=None, help="directory for overlay PNGs of the first test episodes")
+    p.add_argument("--overlay-count", type=int, default=3, help="test episodes with an overlay PNG")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    import torch
+
+    from r2diff.evaluation.harness import EvalSettings, evaluate
+    from r2diff.evaluation.methods import DiffusionModel, MethodRunner
+
+    torch.set_num_threads(args.threads)
+    methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+    unknown = [m for m in methods if m not in METHODS]
+    if unknown or not methods:
+        raise SystemExit(f"eval: unknown method(s) {', '.join(unknown) or '(none given)'}; known: {', '.join(METHODS)}")
+    paths = {"model": args.model, "basic_model": args.basic_model, "dp_run": args.dp_run, "vinn_run": args.vinn_run}
+    needed = {METHODS[m][0] for m in methods} - {None}
+    for key in sorted(needed):
+        if not paths[key]:
+            raise SystemExit(f"eval: methods {', '.join(m for m in methods if METHODS[m][0] == key)} need --{key.replace('_', '-')}")
+        if not os.path.exists(paths[key]):
+            raise SystemExit(f"eval: --{key.replace('_', '-')} {paths[key]} does not exist")
+    if not os.path.isfile(args.data):
+        raise SystemExit(f"eval: dataset {args.data} does not exist (write it with `r2diff collect`)")
+    models = {}
+    for key in needed:
+        if key in ("model", "basic_model"):
+            models[key] = DiffusionModel(paths[key], args.engine, args.threads)
+        else:
+            from r2diff import baselines
+
+            models[key] = baselines.load(paths[key])
+    settings = EvalSettings(data=os.path.abspath(args.data), methods=methods, engine=args.engine, episodes=args.episodes,
+                            start_step=args.start_step, seed=args.seed,
+                            models={k: os.path.abspath(v) for k, v in paths.items() if k in needed})
+    runner = MethodRunner(models, args.data, args.start_step, args.seed)
+    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+    command = "r2diff " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    try:
+        results = evaluate(settings, runner, args.out, args.overlays, args.overlay_count, not args.no_progress, command)
+    except (ValueError, FileNotFoundError) as err:
+        raise SystemExit(f"eval: {err}")
+    print(f"{results['task']}: {results['methods'][methods[0]]['episodes']} test starts, engine {args.engine}")
+    for m in methods:
+        r = results["methods"][m]
+        print(f"  {m:13s} success {r['successes']:3d}/{r['episodes']} = {100 * r['success_rate']:5.1f}%  "
+              f"final distance {r['mean_final_distance']:.4f}  latency {r['latency_ms_median']:.1f} ms")
+    return 0

@@ -1,0 +1,119 @@
+"""`r2diff eval`'s loop: every test start, every method, executed open-loop; results saved after each episode.
+
+The results file is rewritten atomically after each test episode, so a killed evaluation resumes where it
+stopped (same settings required) and a finished one is not run again.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+from tqdm import tqdm
+
+from r2diff.evaluation.methods import METHODS, MethodOutput, MethodRunner, Query
+
+RESULTS_VERSION = 1
+
+
+@dataclass
+class EvalSettings:
+    """What determines the numbers: a results file is resumed only under the same settings."""
+
+    data: str
+    methods: list[str]
+    engine: str = "cpp"
+    episodes: int | None = None  # first E test episodes (None: all)
+    start_step: int | None = None  # n of the refining R2-Diff methods (None: the model file's N/2)
+    seed: int = 0
+    models: dict = field(default_factory=dict)  # model, basic_model, dp_run, vinn_run -> path
+
+
+def summarise(records: list[dict]) -> dict:
+    success = [r["success"] for r in records]
+    return {
+        "episodes": len(records),
+        "successes": int(sum(success)),
+        "success_rate": float(np.mean(success)) if records else float("nan"),
+        "mean_final_distance": float(np.nanmean([r["final_distance"] for r in records])) if records else float("nan"),
+        "latency_ms_median": float(np.median([r["latency_ms"] for r in records])) if records else float("nan"),
+    }
+
+
+def _write_atomic(path: str, obj: dict) -> None:
+    tmp = f"{path}.tmp"
+    with open(tmp, "w") as f:
+        json.dump(obj, f, indent=1)
+    os.replace(tmp, path)
+
+
+def load_results(path: str, settings: EvalSettings) -> dict:
+    if not os.path.exists(path):
+        return {}
+    with open(path) as f:
+        results = json.load(f)
+    if results.get("settings") != asdict(settings):
+        raise ValueError(f"{path} holds results of other settings ({results.get('settings')}); "
+                         "use another --out or delete it")
+    return results
+
+
+def evaluate(settings: EvalSettings, runner: MethodRunner, out: str, overlay_dir: str | None = None,
+             overlay_count: int = 0, progress: bool = True, command: str = "") -> dict:
+    """Run every method on every test start; returns (and writes to `out`) the results document."""
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    from r2diff.data import storage
+    from r2diff.data.executor import Executor
+    from r2diff.model.data import read_info
+
+    for method in settings.methods:
+        if method not in METHODS:
+            raise ValueError(f"unknown method {method!r}; known: {', '.join(METHODS)}")
+    info = read_info(settings.data)
+    test = storage.read_split(settings.data, "test")
+    count = len(test.seed) if settings.episodes is None else min(settings.episodes, len(test.seed))
+    results = load_results(out, settings) or {
+        "version": RESULTS_VERSION, "task": info.task, "command": command, "settings": asdict(settings),
+        "methods": {m: {"description": METHODS[m][1], "records": []} for m in settings.methods},
+    }
+    done = min(len(results["methods"][m]["records"]) for m in settings.methods)
+    camera = storage.read_camera(settings.data)
+    import h5py
+
+    executor = Executor(info.task, camera_name=info.camera_name, image_size=info.stored_image_size)
+    try:
+        with h5py.File(settings.data, "r") as f:
+            bar = tqdm(range(done, count), initial=done, total=count, unit="episode", desc=info.task, disable=not progress)
+            for episode in bar:
+                query = Query(np.asarray(f["test/rgb"][episode]), np.asarray(f["test/depth"][episode], dtype=np.float32),
+                              np.asarray(test.motion[episode], dtype=np.float64), int(test.seed[episode]))
+                outputs = {}
+                for method in settings.methods:
+                    records = results["methods"][method]["records"]
+                    if len(records) > episode:
+                        continue
+                    output = runner.run(method, query)
+                    outputs[method] = output
+                    result = executor.run(output.motion, test.rand_vec[episode], camera)
+                    records.append({"episode": episode, "seed": query.seed, "success": bool(result.success),
+                                    "final_distance": result.final_distance, "latency_ms": output.latency_ms,
+                                    "retrieved": output.index})
+                for method in settings.methods:
+                    results["methods"][method].update(summarise(results["methods"][method]["records"]))
+                _write_atomic(out, results)
+                if overlay_dir and episode < overlay_count:
+                    from r2diff.evaluation.overlay import save_overlay
+
+                    save_overlay(os.path.join(overlay_dir, f"{info.task}-test-{episode}.png"), query, outputs,
+                                 f"{info.task}, test episode {episode}")
+                bar.set_postfix({m: f"{results['methods'][m]['successes']}" for m in settings.methods[:4]})
+    finally:
+        executor.close()
+    for method in settings.methods:
+        results["methods"][method].update(summarise(results["methods"][method]["records"]))
+    results["finished"] = time.strftime("%Y-%m-%dT%H:%M:%S")
+    _write_atomic(out, results)
+    return results

@@ -1,0 +1,189 @@
+"""The methods `r2diff eval` compares, each turning one test image into one motion in the dataset's units.
+
+R2-Diff and Basic diffusion run through the C++ engine (bindings) or the PyTorch reference with the same
+injected noise, so the two engines give the same motions. MSE retrieval needs every training image's feature
+map, which the model file does not hold: it always runs in PyTorch, with the model file's weights.
+"""
+
+from __future__ import annotations
+
+import time
+import zlib
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from r2diff.model import data as data_io
+from r2diff.model.export import load_model_file
+from r2diff.model.predict import Coefficients, cheat_distances, ddpm_refine, noise_to, ste_distances, top_k
+
+# name -> (model the method needs, one-line description)
+METHODS = {
+    "replay": (None, "the demonstration's own motion (the executor's ceiling, not a prediction)"),
+    "r2diff-ret": ("model", "R2-Diff: STE-retrieved motion noised to n and refined by DDPM (tuned schedule)"),
+    "r2diff-rand": ("model", "R2-Diff's denoiser from pure noise at N, no retrieval"),
+    "basic-rand": ("basic_model", "Basic diffusion: same architecture, linear schedule, from pure noise at N"),
+    "basic-ret": ("basic_model", "Basic diffusion refining its own STE-retrieved motion from n = N/2"),
+    "ste": ("model", "retrieval only: the training motion of the smallest STE distance"),
+    "mse": ("model", "retrieval only: the training image of the smallest feature-map MSE"),
+    "cheat": ("model", "retrieval only: the training motion nearest the ground truth (oracle)"),
+    "cheat-refine": ("model", "Cheat retrieval, then R2-Diff's refinement from n"),
+    "dp": ("dp_run", "Diffusion-Policy-style: ResNet-18 (GroupNorm) global condition, 1-D U-Net, cosine schedule"),
+    "vinn": ("vinn_run", "VINN: BYOL image features, distance-weighted k nearest training motions"),
+}
+
+
+@dataclass
+class Query:
+    """One test start: the stored first frame and the ground-truth motion (for Cheat only)."""
+
+    rgb: np.ndarray  # (H, W, 3) uint8
+    depth: np.ndarray  # (H, W) float32 metres
+    truth: np.ndarray  # (T, 10) raw
+    seed: int
+
+
+@dataclass
+class MethodOutput:
+    motion: np.ndarray  # (T, 10) raw: pixels, metres, r6d, grasp
+    normalised: np.ndarray  # (T, 10), in the producing model's normalisation
+    retrieved: np.ndarray | None  # (T, 10) raw start motion of the retrieving methods
+    index: int | None  # retrieved training episode
+    latency_ms: float
+
+
+def noise_seed(seed: int, episode_seed: int, method: str) -> int:
+    """A seed per (run seed, test episode, method): methods draw independent noise, runs repeat exactly."""
+    return zlib.crc32(f"{seed}:{episode_seed}:{method}".encode())
+
+
+class DiffusionModel:
+    """A model file's denoiser and index, run by the C++ engine ("cpp") or the PyTorch reference ("torch")."""
+
+    def __init__(self, path: str, engine: str, threads: int = 1):
+        if engine not in ("cpp", "torch"):
+            raise ValueError(f"engine must be cpp or torch, got {engine!r}")
+        self.path, self.engine = path, engine
+        self.file = load_model_file(path)
+        self.model = self.file.model.eval()
+        self.coef = Coefficients.from_schedule(self.file.schedule)
+        self.normaliser = self.file.normaliser
+        self.index_motions = self.file.index_motions
+        if engine == "cpp":
+            from r2diff import _engine
+
+            self.predictor = _engine.Predictor(path, threads=threads, self_test=False)
+        self._image = self._feature_map = self._train_maps = None
+
+    @property
+    def steps(self) -> int:
+        return self.coef.steps
+
+    @property
+    def refine_step(self) -> int:
+        return self.file.refine_step
+
+    def encode(self, query: Query) -> None:
+        """Encode the query image; PyTorch's feature map is computed only when a step needs it."""
+        if self.engine == "cpp":
+            self.predictor.encode(query.rgb, query.depth)
+        self._image = data_io.preprocess_images(query.rgb[None], query.depth[None], self.model.cfg.image_size)
+        self._feature_map = None
+
+    def _torch_feature_map(self) -> torch.Tensor:
+        if self._feature_map is None:
+            with torch.no_grad():
+                self._feature_map = self.model.encode(self._image)
+        return self._feature_map
+
+    def retrieve_ste(self) -> int:
+        if self.engine == "cpp":
+            indices, _ = self.predictor.retrieve(1)
+            return int(indices[0])
+        distances = ste_distances(self.model, self._torch_feature_map(), self.index_motions, self.file.index_features)
+        return int(top_k(distances, 1)[0])
+
+    def retrieve_mse(self, train_images: torch.Tensor) -> int:
+        """The paper's MSE retrieval: mean squared difference of feature maps, train maps encoded once."""
+        if self._train_maps is None:
+            with torch.no_grad():
+                self._train_maps = torch.cat([self.model.encode(train_images[i : i + 32]) for i in range(0, len(train_images), 32)])
+        distances = ((self._train_maps - self._torch_feature_map()) ** 2).mean(dim=(1, 2, 3))
+        return int(top_k(distances, 1)[0])
+
+    def retrieve_cheat(self, truth: np.ndarray) -> int:
+        truth_n = torch.from_numpy(self.normaliser.normalise(truth)).to(self.index_motions.dtype)
+        return int(top_k(cheat_distances(truth_n, self.index_motions), 1)[0])
+
+    def refine(self, start: torch.Tensor | None, n: int, noise: torch.Tensor) -> np.ndarray:
+        """DDPM from `start` (T, 10) noised to n, or from pure noise at N when start is None; noise (n + 1, 1, T, 10)."""
+        if self.engine == "cpp":
+            first = None if start is None else start[None].numpy()
+            return np.asarray(self.predictor.refine(first, noise.numpy(), n))[0]
+        with torch.no_grad():
+            x = noise[0] if start is None else noise_to(start[None], n, self.coef, noise[0])
+            return ddpm_refine(self.model, self._torch_feature_map(), x, n, self.coef, noise[1:])[0].numpy()
+
+
+class MethodRunner:
+    """Runs any method of METHODS on a query, given the models the chosen methods need."""
+
+    def __init__(self, models: dict, train_images_path: str | None = None, start_step: int | None = None, seed: int = 0):
+        self.models = models  # "model" / "basic_model": DiffusionModel, "dp_run" / "vinn_run": baseline policy
+        self.start_step = start_step
+        self.seed = seed
+        self._train_images_path = train_images_path
+        self._train_images: torch.Tensor | None = None
+
+    def _train_images_for(self, model: DiffusionModel) -> torch.Tensor:
+        if self._train_images is None:
+            if self._train_images_path is None:
+                raise ValueError("MSE retrieval needs the dataset's training images")
+            # The index holds the first J training episodes (r2diff export, --limit-episodes of the run).
+            count = len(model.index_motions)
+            self._train_images = data_io.read_split(self._train_images_path, "train", model.model.cfg.image_size, count).images
+            if len(self._train_images) != count:
+                raise ValueError(f"the dataset has {len(self._train_images)} training images, the model's index "
+                                 f"{count} motions: not the dataset the model was exported from")
+        return self._train_images
+
+    def run(self, method: str, query: Query) -> MethodOutput:
+        if method not in METHODS:
+            raise ValueError(f"unknown method {method!r}; known: {', '.join(METHODS)}")
+        needs = METHODS[method][0]
+        if method == "replay":
+            normalised = np.full_like(query.truth, np.nan)  # in no model's normalisation
+            return MethodOutput(query.truth, normalised, None, None, 0.0)
+        if self.models.get(needs) is None:
+            raise ValueError(f"method {method} needs --{needs.replace('_', '-')}")
+        generator = torch.Generator().manual_seed(noise_seed(self.seed, query.seed, method))
+        start_time = time.perf_counter()
+        if needs in ("dp_run", "vinn_run"):
+            policy = self.models[needs]
+            image = data_io.preprocess_images(query.rgb[None], query.depth[None], policy.image_size)
+            normalised = policy.predict(image, generator).detach().numpy().astype(np.float64)
+            latency = (time.perf_counter() - start_time) * 1e3
+            return MethodOutput(policy.normaliser.denormalise(normalised), normalised, None, None, latency)
+        model: DiffusionModel = self.models[needs]
+        model.encode(query)
+        index = None
+        if method in ("r2diff-ret", "basic-ret", "ste"):
+            index = model.retrieve_ste()
+        elif method == "mse":
+            index = model.retrieve_mse(self._train_images_for(model))
+        elif method in ("cheat", "cheat-refine"):
+            index = model.retrieve_cheat(query.truth)
+        t, d = model.index_motions.shape[1:]
+        if method in ("ste", "mse", "cheat"):
+            normalised = model.index_motions[index].numpy().astype(np.float64)
+        elif method in ("r2diff-rand", "basic-rand"):
+            noise = torch.randn((model.steps + 1, 1, t, d), generator=generator)
+            normalised = model.refine(None, model.steps, noise).astype(np.float64)
+        else:
+            n = model.refine_step if self.start_step is None or method == "basic-ret" else self.start_step
+            noise = torch.randn((n + 1, 1, t, d), generator=generator)
+            normalised = model.refine(model.index_motions[index], n, noise).astype(np.float64)
+        latency = (time.perf_counter() - start_time) * 1e3
+        retrieved = None if index is None else model.normaliser.denormalise(model.index_motions[index].numpy())
+        return MethodOutput(model.normaliser.denormalise(normalised), normalised, retrieved, index, latency)

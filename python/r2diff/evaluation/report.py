@@ -1,0 +1,183 @@
+"""The suite's report: markdown tables in the paper's layout, the JSON behind them, PNG charts."""
+
+from __future__ import annotations
+
+import json
+import os
+
+import numpy as np
+
+from r2diff.evaluation.methods import METHODS
+
+# Rows of the main table, in the paper's order: baselines first, R2-Diff last; replay is the ceiling.
+TABLE_ROWS = [
+    ("basic-rand", "Basic diffusion (rand)"), ("basic-ret", "Basic diffusion (ret)"), ("dp", "Diffusion-Policy-style"),
+    ("vinn", "VINN"), ("mse", "Retrieval only (MSE)"), ("ste", "Retrieval only (STE)"), ("r2diff-rand", "R2-Diff (rand)"),
+    ("r2diff-ret", "R2-Diff (ret)"), ("cheat", "Cheat retrieval"), ("cheat-refine", "Cheat + R2-Diff refinement"),
+    ("replay", "Ground-truth replay (ceiling)"),
+]
+
+
+def _load(path: str) -> dict | None:
+    if not os.path.isfile(path):
+        return None
+    with open(path) as f:
+        return json.load(f)
+
+
+def _pct(x: float) -> str:
+    return "–" if x is None or not np.isfinite(x) else f"{100 * x:.0f}"
+
+
+def alpha_bar_table(tasks: list[str], data_dir: str, train_episodes: int) -> dict:
+    """alpha_bar_N of each task's training motions, rank 1 / 5 / 10 (paper formula, max statistic)."""
+    from r2diff import schedule as sched
+    from r2diff.model import data as data_io
+
+    out = {}
+    for task in tasks:
+        path = os.path.join(data_dir, f"{task}.h5")
+        if not os.path.isfile(path):
+            continue
+        import h5py
+
+        with h5py.File(path, "r") as f:
+            motions = np.asarray(f["train/motion"][:train_episodes], dtype=np.float64)
+        normalised = data_io.normaliser_for(motions).normalise(motions)
+        out[task] = {}
+        for rank in (r for r in (1, 5, 10) if r < len(motions)):
+            stats = sched.nearest_neighbours(normalised, rank)
+            distance = sched.reduce_statistic(sched.statistic_values(stats, "paper"), "max")
+            out[task][rank] = sched.target_alpha_bar(distance, "paper")
+    return out
+
+
+def write_report(opts, command: str) -> dict:
+    os.makedirs(opts.results, exist_ok=True)
+    evals = {t: r for t in opts.tasks if (r := _load(os.path.join(opts.out, t, "eval.json")))}
+    for task, result in evals.items():
+        baselines = _load(os.path.join(opts.out, task, "eval-baselines.json"))
+        if baselines:
+            result["methods"].update(baselines["methods"])
+            result["baseline_command"] = baselines.get("command")
+    summary = {"command": command, "tasks": {}, "sweeps": {}, "alpha_bar_N": {}}
+    for task, result in evals.items():
+        summary["tasks"][task] = {m: {k: v for k, v in r.items() if k not in ("records", "description")}
+                                  for m, r in result["methods"].items()}
+        summary["tasks"][task]["eval_command"] = result.get("command")
+        if result.get("baseline_command"):
+            summary["tasks"][task]["baseline_eval_command"] = result["baseline_command"]
+    lines = [
+        "# Evaluation on Meta-World (cpu preset)", "",
+        "Produced by:", "", "```bash", command, "```", "",
+        "Each task: R2-Diff (tuned schedule) and Basic diffusion (linear schedule, same architecture) trained at the "
+        f"cpu preset for {opts.iterations} iterations on {opts.train_episodes} demonstrations, exported, and evaluated "
+        f"by `r2diff eval` on the first {opts.eval_episodes or 'all'} test starts through the C++ engine (DDPM, "
+        "n = N/2 for the refining methods). The per-task eval commands are in results.json. Success rate in %.", "",
+    ]
+    present = [m for m, _ in TABLE_ROWS if any(m in r["methods"] for r in evals.values())]
+    if not evals:
+        lines += ["No task has finished its evaluation yet.", ""]
+    header = "| method | " + " | ".join(evals) + " | average |"
+    lines += [header, "|" + "---|" * (len(evals) + 2)] if evals else []
+    averages = {}
+    for method, label in TABLE_ROWS:
+        if method not in present:
+            continue
+        cells, values = [], []
+        for task, result in evals.items():
+            r = result["methods"].get(method)
+            cells.append(_pct(r["success_rate"]) if r else "–")
+            if r:
+                values.append(r["success_rate"])
+        # Averages only over tasks where the method ran on every one, so rows are comparable.
+        average = float(np.mean(values)) if len(values) == len(evals) else None
+        averages[method] = average
+        lines.append(f"| {label} | " + " | ".join(cells) + f" | {_pct(average)}{'' if average is not None else ' (not all tasks)'} |")
+    summary["averages"] = averages
+    for method in ("dp", "vinn"):
+        values = [r["methods"][method]["success_rate"] for r in evals.values() if method in r["methods"]]
+        if values:
+            tasks_with = [t for t, r in evals.items() if method in r["methods"]]
+            ref = {m: float(np.mean([evals[t]["methods"][m]["success_rate"] for t in tasks_with if m in evals[t]["methods"]]))
+                   for m in ("r2diff-ret", "ste", "basic-rand")}
+            summary.setdefault("baseline_subsets", {})[method] = {"tasks": tasks_with, "average": float(np.mean(values)), **ref}
+            lines += ["", f"{METHODS[method][1]}: average {_pct(float(np.mean(values)))} % over {', '.join(tasks_with)} "
+                      f"(same tasks: R2-Diff (ret) {_pct(ref['r2diff-ret'])}, STE {_pct(ref['ste'])}, Basic (rand) {_pct(ref['basic-rand'])})."]
+    lines += [] if not evals else ["", "Mean final distance (the task's own obj_to_target at the last step) and median prediction latency "
+              "(one thread, through the bindings):", "", "| method | " + " | ".join(evals) + " | latency ms |",
+              "|" + "---|" * (len(evals) + 2)]
+    for method, label in TABLE_ROWS:
+        if method not in present:
+            continue
+        cells = [f"{r['methods'][method]['mean_final_distance']:.3f}" if method in r["methods"] else "–" for r in evals.values()]
+        latency = [r["methods"][method]["latency_ms_median"] for r in evals.values() if method in r["methods"]]
+        lines.append(f"| {label} | " + " | ".join(cells) + f" | {np.median(latency):.0f} |")
+    # Sweeps
+    sweep_lines = []
+    for task in opts.sweep_n_tasks:
+        rows = []
+        for name in sorted(os.listdir(os.path.join(opts.out, task))) if os.path.isdir(os.path.join(opts.out, task)) else []:
+            if name.startswith("sweep-n-") and name.endswith(".json"):
+                r = _load(os.path.join(opts.out, task, name))
+                if r:
+                    rows.append((int(name[8:-5]), r["methods"]["r2diff-ret"]))
+        if rows:
+            rows.sort()
+            summary["sweeps"][f"{task} n"] = {n: r["success_rate"] for n, r in rows}
+            sweep_lines += [f"| {task} | " + " | ".join(f"n = {n}: {_pct(r['success_rate'])}" for n, r in rows) + " |"]
+    if sweep_lines:
+        lines += ["", "## Start step n of R2-Diff (ret)", "", "n = 0 executes the retrieved motion; n = N starts from "
+                  "the retrieved motion noised to alpha_bar_N. Success %:", "", "| task | | | | | |", "|---|---|---|---|---|---|", *sweep_lines]
+    task = opts.sweep_schedule_task
+    if task:
+        rows = []
+        base = evals.get(task, {}).get("methods", {}).get("r2diff-ret")
+        if base:
+            rows.append(("N = 1000, rank 1 (main)", base["success_rate"]))
+        for name, label in (("N100", "N = 100, rank 1"), ("N500", "N = 500, rank 1"), ("rank5", "N = 1000, rank 5"),
+                            ("rank10", "N = 1000, rank 10")):
+            r = _load(os.path.join(opts.out, task, f"sweep-{name}.json"))
+            if r:
+                rows.append((label, r["methods"]["r2diff-ret"]["success_rate"]))
+        if rows:
+            summary["sweeps"][f"{task} schedule"] = dict(rows)
+            lines += ["", f"## Diffusion steps N and neighbour rank k, {task}, R2-Diff (ret)", "", "| variant | success % |",
+                      "|---|---|", *[f"| {label} | {_pct(v)} |" for label, v in rows]]
+    alpha = alpha_bar_table(opts.tasks, opts.data_dir, opts.train_episodes)
+    summary["alpha_bar_N"] = alpha
+    if alpha:
+        lines += ["", f"## alpha_bar_N of the tuned schedule ({opts.train_episodes} training motions, paper formula, max)", "",
+                  "| task | rank 1 | rank 5 | rank 10 |", "|---|---|---|---|",
+                  *[f"| {t} | " + " | ".join(f"{a[r]:.4f}" if r in a else "–" for r in (1, 5, 10)) + " |" for t, a in alpha.items()]]
+    if evals:
+        _chart(evals, [m for m, _ in TABLE_ROWS if m in present], os.path.join(opts.results, "success.png"))
+        lines += ["", "![success per task and method](success.png)", "",
+                  "Overlays of the first test episodes (first frame; ground truth, retrieved, refined): `overlays/`."]
+    with open(os.path.join(opts.results, "README.md"), "w") as f:
+        f.write("\n".join(lines) + "\n")
+    with open(os.path.join(opts.results, "results.json"), "w") as f:
+        json.dump(summary, f, indent=1, default=str)
+    return summary
+
+
+def _chart(evals: dict, methods: list[str], path: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tasks = list(evals)
+    width = 0.8 / len(methods)
+    fig, ax = plt.subplots(figsize=(max(8, 1.3 * len(tasks)), 4.5), dpi=110)
+    for i, method in enumerate(methods):
+        values = [100 * evals[t]["methods"][method]["success_rate"] if method in evals[t]["methods"] else 0 for t in tasks]
+        ax.bar(np.arange(len(tasks)) + i * width - 0.4 + width / 2, values, width, label=dict(TABLE_ROWS)[method])
+    ax.set_xticks(np.arange(len(tasks)), [t.replace("-v3", "") for t in tasks], rotation=20, fontsize=8)
+    ax.set_ylabel("success %")
+    ax.set_ylim(0, 105)
+    ax.legend(fontsize=6, ncol=3)
+    ax.set_title("Meta-World success per task (cpu preset)")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)

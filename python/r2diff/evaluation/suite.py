@@ -1,0 +1,221 @@
+"""`r2diff suite`: collect -> train -> export -> eval for each task, then the tables and charts of the results.
+
+Every stage is an `r2diff` command that is idempotent and resumable by itself (collect --resume, train
+--resume to a fixed iteration count, export skipped when newer than its checkpoint, eval resuming its results
+file), so after a kill at any point the same suite command continues where it stopped. Tasks run in
+parallel (--jobs), one single-threaded process each; a lock per task directory keeps two suites apart.
+"""
+
+from __future__ import annotations
+
+import argparse
+import fcntl
+import json
+import os
+import shlex
+import subprocess
+import sys
+import threading
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+
+PAPER_TASKS = ("reach-v3,push-v3,pick-place-v3,drawer-open-v3,drawer-close-v3,button-press-topdown-v3,"
+               "door-open-v3,window-open-v3")
+MAIN_METHODS = ["replay", "r2diff-ret", "r2diff-rand", "basic-rand", "basic-ret", "ste", "mse", "cheat", "cheat-refine"]
+
+
+@dataclass
+class SuiteOptions:
+    tasks: list[str]
+    out: str
+    data_dir: str
+    results: str
+    train_episodes: int = 400
+    test_episodes: int = 100
+    eval_episodes: int | None = 50
+    iterations: int = 1000
+    batch_size: int = 64
+    lr: float = 1e-3
+    baseline_tasks: tuple[str, ...] = ()
+    dp_iterations: int = 150
+    vinn_iterations: int = 60
+    sweep_n_tasks: tuple[str, ...] = ()
+    sweep_schedule_task: str | None = None
+    jobs: int = 2
+    collect_workers: int = 1
+
+
+def r2diff_command() -> list[str]:
+    return [sys.executable, "-m", "r2diff.cli"]
+
+
+class Stage:
+    """Runs one command of the suite, logging to a file; fails loudly with the log's tail."""
+
+    lock = threading.Lock()
+
+    def __init__(self, log_dir: str):
+        self.log_dir = log_dir
+
+    def __call__(self, name: str, args: list[str]) -> None:
+        log = os.path.join(self.log_dir, f"{name}.log")
+        with Stage.lock:
+            print(f"[suite] {os.path.basename(self.log_dir)}: {name}: r2diff {' '.join(shlex.quote(a) for a in args)}", flush=True)
+        with open(log, "a") as f:
+            f.write(f"$ r2diff {' '.join(shlex.quote(a) for a in args)}\n")
+            f.flush()
+            code = subprocess.call(r2diff_command() + args, stdout=f, stderr=subprocess.STDOUT,
+                                   env=dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl")))
+        if code != 0:
+            with open(log) as f:
+                tail = f.read()[-2000:]
+            raise RuntimeError(f"{name} failed (exit {code}); log {log}:\n{tail}")
+
+
+def dataset_ready(path: str, train: int, test: int) -> bool:
+    if not os.path.isfile(path):
+        return False
+    import h5py
+
+    with h5py.File(path, "r") as f:
+        return f["train/motion"].shape[0] >= train and f["test/motion"].shape[0] >= test
+
+
+def train_args(data: str, out: str, schedule: str, opts: SuiteOptions, extra: list[str] = ()) -> list[str]:
+    args = ["train", "--data", data, "--preset", "cpu", "--schedule", schedule, "--lr", str(opts.lr),
+            "--iterations", str(opts.iterations), "--batch-size", str(opts.batch_size), "--limit-episodes", str(opts.train_episodes), "--threads", "1",
+            "--checkpoint-every", "100", "--no-progress", "--out", out, *extra]
+    return args + (["--resume"] if os.path.isfile(os.path.join(out, "checkpoint.pt")) else [])
+
+
+def export_if_stale(stage: Stage, run_dir: str, data: str, model: str) -> None:
+    checkpoint = os.path.join(run_dir, "checkpoint.pt")
+    if os.path.isfile(model) and os.path.getmtime(model) >= os.path.getmtime(checkpoint):
+        return
+    stage(f"export-{os.path.basename(run_dir)}", ["export", run_dir, "--data", data, "--out", model])
+
+
+def run_task(task: str, opts: SuiteOptions) -> None:
+    task_dir = os.path.join(opts.out, task)
+    os.makedirs(task_dir, exist_ok=True)
+    with open(os.path.join(task_dir, ".lock"), "w") as lock:
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise RuntimeError(f"{task_dir} is in use by another r2diff suite")
+        stage = Stage(task_dir)
+        data = os.path.join(opts.data_dir, f"{task}.h5")
+        if not dataset_ready(data, opts.train_episodes, opts.test_episodes):
+            if os.path.isfile(data):
+                raise RuntimeError(f"{data} holds fewer than {opts.train_episodes}/{opts.test_episodes} episodes; "
+                                   "collect it again or lower --train-episodes/--test-episodes")
+            resume = ["--resume"] if os.path.exists(data + ".partial") else []
+            stage("collect", ["collect", "--task", task, "--out", data, "--train", str(opts.train_episodes),
+                              "--test", str(opts.test_episodes), "--workers", str(opts.collect_workers), "--no-progress", *resume])
+        models = {}
+        for name, schedule in (("r2diff", "tuned"), ("basic", "linear")):
+            run_dir = os.path.join(task_dir, name)
+            stage(f"train-{name}", train_args(data, run_dir, schedule, opts))
+            models[name] = os.path.join(task_dir, f"{name}.safetensors")
+            export_if_stale(stage, run_dir, data, models[name])
+        episodes = [] if opts.eval_episodes is None else ["--episodes", str(opts.eval_episodes)]
+        stage("eval", ["eval", "--model", models["r2diff"], "--basic-model", models["basic"], "--data", data,
+                       "--methods", ",".join(MAIN_METHODS), *episodes, "--out", os.path.join(task_dir, "eval.json"),
+                       "--overlays", os.path.join(opts.results, "overlays"), "--overlay-count", "3", "--no-progress"])
+        if task in opts.baseline_tasks:
+            # A results file of their own: adding baselines later does not invalidate the main evaluation.
+            runs = []
+            for kind in ("dp", "vinn"):
+                run_dir = os.path.join(task_dir, kind)
+                resume = ["--resume"] if os.path.isfile(os.path.join(run_dir, "checkpoint.pt")) else []
+                iterations = opts.dp_iterations if kind == "dp" else opts.vinn_iterations
+                stage(f"train-{kind}", ["baseline", kind, "--data", data, "--out", run_dir, "--iterations", str(iterations), "--limit-episodes", str(opts.train_episodes),
+                                        "--threads", "1", "--no-progress", *resume])
+                runs += [f"--{kind}-run", run_dir]
+            stage("eval-baselines", ["eval", *runs, "--data", data, "--methods", "dp,vinn", *episodes,
+                                     "--out", os.path.join(task_dir, "eval-baselines.json"), "--no-progress"])
+        if task in opts.sweep_n_tasks:
+            from r2diff.model.export import load_model_file
+
+            steps = load_model_file(models["r2diff"]).schedule.steps
+            for n in sorted({0, steps // 4, steps // 2, 3 * steps // 4, steps}):
+                stage(f"sweep-n-{n}", ["eval", "--model", models["r2diff"], "--data", data, "--methods", "r2diff-ret",
+                                       "--start-step", str(n), *episodes, "--out", os.path.join(task_dir, f"sweep-n-{n}.json"),
+                                       "--no-progress"])
+        if task == opts.sweep_schedule_task:
+            for name, flags in (("N100", ["--diffusion-steps", "100"]), ("N500", ["--diffusion-steps", "500"]),
+                                ("rank5", ["--rank", "5"]), ("rank10", ["--rank", "10"])):
+                run_dir = os.path.join(task_dir, f"r2diff-{name}")
+                stage(f"train-r2diff-{name}", train_args(data, run_dir, "tuned", opts, flags))
+                model = os.path.join(task_dir, f"r2diff-{name}.safetensors")
+                export_if_stale(stage, run_dir, data, model)
+                stage(f"sweep-{name}", ["eval", "--model", model, "--data", data, "--methods", "r2diff-ret", *episodes,
+                                        "--out", os.path.join(task_dir, f"sweep-{name}.json"), "--no-progress"])
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "suite",
+        help="collect, train, export and evaluate several tasks; write the result tables and charts",
+        description="For each task: collect the dataset (kept if DATA_DIR/<task>.h5 already holds enough episodes), "
+        "train R2-Diff (tuned schedule) and Basic diffusion (linear schedule) at the cpu preset, export both, "
+        "optionally train the Diffusion-Policy-style and VINN baselines, and run `r2diff eval`; then write "
+        "RESULTS/README.md (tables in the paper's layout), RESULTS/results.json and PNG charts. Resumable: "
+        "run the same command again after a kill.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    p.add_argument("--tasks", default=PAPER_TASKS, help="comma-separated Meta-World v3 tasks")
+    p.add_argument("--out", default="runs/suite", help="work directory: runs, model files, eval results, logs")
+    p.add_argument("--data-dir", default="data", help="datasets DATA_DIR/<task>.h5 (collected when missing)")
+    p.add_argument("--results", default="docs/results", help="where the tables, JSON and charts go")
+    p.add_argument("--train-episodes", type=int, default=400, help="training demonstrations per task")
+    p.add_argument("--test-episodes", type=int, default=100, help="test starts collected per task")
+    p.add_argument("--eval-episodes", type=int, default=50, help="test starts evaluated per task (0: all)")
+    p.add_argument("--iterations", type=int, default=1000, help="training iterations of each diffusion model")
+    p.add_argument("--batch-size", type=int, default=64, help="batch size of the diffusion models")
+    p.add_argument("--lr", type=float, default=1e-3, help="learning rate of the diffusion models")
+    p.add_argument("--baseline-tasks", default="", help="tasks that also train and evaluate dp and vinn")
+    p.add_argument("--dp-iterations", type=int, default=150, help="training iterations of the Diffusion-Policy-style model")
+    p.add_argument("--vinn-iterations", type=int, default=60, help="BYOL training iterations of VINN's encoder")
+    p.add_argument("--sweep-n-tasks", default="", help="tasks whose r2diff-ret is swept over n = 0, N/4, N/2, 3N/4, N")
+    p.add_argument("--sweep-schedule-task", default=None, help="task that trains N = 100, 500 and rank 5, 10 variants")
+    p.add_argument("--jobs", type=int, default=2, help="tasks processed in parallel (one process each)")
+    p.add_argument("--collect-workers", type=int, default=1, help="simulator workers of each collection")
+    p.add_argument("--report-only", action="store_true", help="only rewrite the tables and charts from finished results")
+    p.set_defaults(func=run)
+
+
+def split(text: str) -> tuple[str, ...]:
+    return tuple(t.strip() for t in text.split(",") if t.strip())
+
+
+def run(args: argparse.Namespace) -> int:
+    from r2diff.evaluation.report import write_report
+
+    opts = SuiteOptions(tasks=list(split(args.tasks)), out=args.out, data_dir=args.data_dir, results=args.results,
+                        train_episodes=args.train_episodes, test_episodes=args.test_episodes,
+                        eval_episodes=args.eval_episodes or None, iterations=args.iterations, batch_size=args.batch_size, lr=args.lr,
+                        baseline_tasks=split(args.baseline_tasks), dp_iterations=args.dp_iterations, vinn_iterations=args.vinn_iterations,
+                        sweep_n_tasks=split(args.sweep_n_tasks), sweep_schedule_task=args.sweep_schedule_task,
+                        jobs=args.jobs, collect_workers=args.collect_workers)
+    if not opts.tasks:
+        raise SystemExit("suite: --tasks is empty")
+    os.makedirs(opts.out, exist_ok=True)
+    command = "r2diff " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    with open(os.path.join(opts.out, "suite.json"), "w") as f:
+        json.dump({"command": command, "options": opts.__dict__}, f, indent=1, default=list)
+    failures = {}
+    if not args.report_only:
+        with ThreadPoolExecutor(max_workers=max(1, opts.jobs)) as pool:
+            futures = {task: pool.submit(run_task, task, opts) for task in opts.tasks}
+            for task, future in futures.items():
+                try:
+                    future.result()
+                    print(f"[suite] {task}: done", flush=True)
+                except Exception as err:  # one task's failure must not lose the others' results
+                    failures[task] = str(err)
+                    print(f"[suite] {task}: FAILED: {err}", file=sys.stderr, flush=True)
+    write_report(opts, command)
+    if failures:
+        raise SystemExit(f"suite: {len(failures)} task(s) failed: {', '.join(failures)} (rerun the same command to resume)")
+    return 0

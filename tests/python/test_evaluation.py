@@ -1,0 +1,161 @@
+"""`r2diff eval` and `r2diff suite` on a small real Meta-World dataset and tiny trained models.
+
+The C++ engine and the PyTorch reference get the same injected noise, so they must give the same motions
+(within the parity tolerance) and therefore the same retrievals and successes in the simulator.
+"""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from r2diff.evaluation.harness import EvalSettings, evaluate
+from r2diff.evaluation.methods import DiffusionModel, MethodRunner, Query
+from r2diff.model.export import export_run
+from r2diff.model.train import TrainOptions, train
+
+TINY = {"image_size": 32, "dims": [8, 16, 32, 64], "feature_dim": 16, "num_layers": 1, "num_heads": 2, "ff_dim": 32}
+DIFFUSION_METHODS = ["r2diff-ret", "r2diff-rand", "basic-rand", "basic-ret", "ste", "mse", "cheat", "cheat-refine"]
+R2DIFF = [sys.executable, "-m", "r2diff.cli"]
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory):
+    root = tmp_path_factory.mktemp("evaluation")
+    data = str(root / "reach.h5")
+    subprocess.run(R2DIFF + ["collect", "--task", "reach-v3", "--out", data, "--train", "8", "--test", "3",
+                             "--image-size", "64", "--no-progress"], check=True, capture_output=True,
+                   env=dict(os.environ, MUJOCO_GL="egl"), timeout=600)
+    models = {}
+    for name, schedule in (("model", "tuned"), ("basic_model", "linear")):
+        run = str(root / name)
+        train(TrainOptions(data=data, out=run, schedule=schedule, iterations=4, batch_size=4, checkpoint_every=4,
+                           diffusion_steps=30, progress=False, model_overrides=TINY, lower_beta0=True))
+        models[name] = str(root / f"{name}.safetensors")
+        export_run(run, data, models[name])
+    return root, data, models
+
+
+def runner(models: dict, engine: str, data: str, start_step=None) -> MethodRunner:
+    return MethodRunner({k: DiffusionModel(v, engine) for k, v in models.items()}, data, start_step, seed=7)
+
+
+def queries(data: str):
+    import h5py
+
+    with h5py.File(data, "r") as f:
+        for i in range(f["test/rgb"].shape[0]):
+            yield Query(f["test/rgb"][i], f["test/depth"][i].astype(np.float32), f["test/motion"][i].astype(np.float64),
+                        int(f["test/seed"][i]))
+
+
+def test_cpp_and_torch_give_the_same_motions(setup):
+    _, data, models = setup
+    cpp, torch_ = runner(models, "cpp", data), runner(models, "torch", data)
+    for query in queries(data):
+        for method in DIFFUSION_METHODS:
+            a, b = cpp.run(method, query), torch_.run(method, query)
+            assert a.index == b.index, method
+            np.testing.assert_allclose(a.normalised, b.normalised, atol=1e-4, rtol=0, err_msg=method)
+            assert np.all(np.isfinite(a.motion))
+
+
+def test_methods_differ_where_they_should(setup):
+    _, data, models = setup
+    run = runner(models, "cpp", data)
+    query = next(queries(data))
+    ste, cheat = run.run("ste", query), run.run("cheat", query)
+    refined = run.run("r2diff-ret", query)
+    # Retrieval only returns the index motion itself; refinement changes it; Cheat is the oracle's pick.
+    np.testing.assert_allclose(ste.motion, ste.retrieved)
+    assert np.abs(refined.normalised - run.models["model"].index_motions[refined.index].numpy()).max() > 1e-3
+    truth_n = run.models["model"].normaliser.normalise(query.truth)
+    index = run.models["model"].index_motions.numpy()
+    weights = np.ones(10)
+    weights[3:9], weights[9] = 0.01, 0.0
+    assert cheat.index == int(np.argmin((((index - truth_n) ** 2) * weights).sum(axis=(1, 2))))
+    # start step 0 refines nothing: the retrieved motion comes back unchanged.
+    unchanged = runner(models, "cpp", data, start_step=0).run("r2diff-ret", query)
+    np.testing.assert_allclose(unchanged.normalised, index[unchanged.index], atol=1e-6)
+
+
+def test_cpp_and_torch_evaluations_agree_and_resume(setup, tmp_path):
+    _, data, models = setup
+    methods = ["replay", "r2diff-ret", "r2diff-rand", "ste", "cheat-refine"]
+    docs = {}
+    for engine in ("cpp", "torch"):
+        settings = EvalSettings(data=data, methods=methods, engine=engine, seed=7, models=models)
+        out = str(tmp_path / f"{engine}.json")
+        docs[engine] = evaluate(settings, runner(models, engine, data), out, progress=False)
+    for method in methods:
+        a, b = (docs[e]["methods"][method]["records"] for e in ("cpp", "torch"))
+        assert [r["success"] for r in a] == [r["success"] for r in b], method
+        assert [r["retrieved"] for r in a] == [r["retrieved"] for r in b], method
+        np.testing.assert_allclose([r["final_distance"] for r in a], [r["final_distance"] for r in b], atol=1e-3)
+    # The demonstrations themselves succeed (the ceiling): every kept expert episode was a success.
+    assert docs["cpp"]["methods"]["replay"]["success_rate"] == 1.0
+
+    # A run killed after the first episode resumes to the same records.
+    out = str(tmp_path / "cpp.json")
+    full = json.loads(Path(out).read_text())
+    partial = json.loads(Path(out).read_text())
+    for method in methods:
+        partial["methods"][method]["records"] = partial["methods"][method]["records"][:1]
+    Path(out).write_text(json.dumps(partial))
+    settings = EvalSettings(data=data, methods=methods, engine="cpp", seed=7, models=models)
+    resumed = evaluate(settings, runner(models, "cpp", data), out, progress=False)
+    for method in methods:
+        strip = lambda records: [{k: v for k, v in r.items() if k != "latency_ms"} for r in records]
+        assert strip(resumed["methods"][method]["records"]) == strip(full["methods"][method]["records"])
+    with pytest.raises(ValueError, match="other settings"):
+        evaluate(EvalSettings(data=data, methods=methods, engine="cpp", seed=8, models=models),
+                 runner(models, "cpp", data), out, progress=False)
+
+
+def test_eval_command_names_bad_input(setup, tmp_path):
+    _, data, models = setup
+    base = R2DIFF + ["eval", "--data", data, "--out", str(tmp_path / "r.json")]
+    cases = [
+        (["--model", models["model"], "--methods", "r2diff-ret,nope"], "unknown method"),
+        (["--model", models["model"], "--methods", "basic-rand"], "need --basic-model"),
+        (["--model", str(tmp_path / "none.safetensors"), "--methods", "ste"], "does not exist"),
+    ]
+    for extra, message in cases:
+        result = subprocess.run(base + extra, capture_output=True, text=True)
+        assert result.returncode != 0 and message in result.stderr, (extra, result.stderr[-500:])
+    result = subprocess.run(R2DIFF + ["eval", "--data", str(tmp_path / "none.h5"), "--model", models["model"],
+                                      "--methods", "ste", "--out", str(tmp_path / "r.json")], capture_output=True, text=True)
+    assert result.returncode != 0 and "does not exist" in result.stderr
+
+
+def test_suite_runs_every_stage_writes_tables_and_resumes(setup, tmp_path):
+    root, data, _ = setup
+    data_dir = tmp_path / "data"
+    data_dir.mkdir()
+    os.symlink(data, data_dir / "reach-v3.h5")
+    command = R2DIFF + ["suite", "--tasks", "reach-v3", "--out", str(tmp_path / "work"), "--data-dir", str(data_dir),
+                        "--results", str(tmp_path / "results"), "--train-episodes", "8", "--test-episodes", "3",
+                        "--eval-episodes", "2", "--iterations", "2", "--batch-size", "4", "--jobs", "1"]
+    env = dict(os.environ, MUJOCO_GL="egl")
+    first = subprocess.run(command, capture_output=True, text=True, env=env, timeout=900)
+    assert first.returncode == 0, first.stderr[-3000:]
+    result = json.loads((tmp_path / "work" / "reach-v3" / "eval.json").read_text())
+    assert result["methods"]["replay"]["episodes"] == 2
+    table = (tmp_path / "results" / "README.md").read_text()
+    rate = 100 * result["methods"]["r2diff-ret"]["success_rate"]
+    assert f"| R2-Diff (ret) | {rate:.0f} | {rate:.0f} |" in table
+    assert (tmp_path / "results" / "success.png").stat().st_size > 0
+    assert len(list((tmp_path / "results" / "overlays").glob("reach-v3-test-*.png"))) == 2
+    summary = json.loads((tmp_path / "results" / "results.json").read_text())
+    assert summary["tasks"]["reach-v3"]["r2diff-ret"]["success_rate"] == result["methods"]["r2diff-ret"]["success_rate"]
+    # Resume: a second run finds every stage done (no new export, eval results untouched).
+    model = tmp_path / "work" / "reach-v3" / "r2diff.safetensors"
+    stamp = model.stat().st_mtime
+    second = subprocess.run(command, capture_output=True, text=True, env=env, timeout=900)
+    assert second.returncode == 0, second.stderr[-3000:]
+    assert "export" not in second.stdout and model.stat().st_mtime == stamp
+    assert json.loads((tmp_path / "work" / "reach-v3" / "eval.json").read_text())["methods"] == result["methods"]
