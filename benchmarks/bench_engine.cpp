@@ -80,35 +80,39 @@ void BM_Encoder(benchmark::State& state) {
 }
 BENCHMARK(BM_Encoder)->ArgName("threads")->Arg(1)->Arg(2)->Unit(benchmark::kMillisecond);
 
-// A synthetic index of J entries with the model's T and C, searched with the model's feature map layout.
+// A synthetic index of J entries with the model's T and C, searched with the model's feature map layout,
+// its features stored in float32 or float16, on 1 or 2 threads.
 void BM_SteRetrieval(benchmark::State& state) {
   const auto& c = model(1).config();
-  r2diff::RetrievalIndex<float> index;
-  index.count = state.range(0);
-  index.states = c.motion_length;
-  index.channels = c.feature_dim;
+  const r2diff::Index J = state.range(0), T = c.motion_length, C = c.feature_dim;
+  const auto precision = state.range(1) != 0 ? r2diff::IndexPrecision::kFloat16 : r2diff::IndexPrecision::kScalar;
+  const int threads = static_cast<int>(state.range(2));
   std::mt19937 gen(2);
   std::uniform_real_distribution<float> uniform(-1.f, 1.f);
-  index.motions.resize(static_cast<std::size_t>(index.count * index.states * 10));
-  for (auto& v : index.motions) v = uniform(gen);
-  index.features.resize(static_cast<std::size_t>(index.count * index.states * index.channels));
-  for (auto& v : index.features) v = uniform(gen);
+  std::vector<float> motions(static_cast<std::size_t>(J * T * 10)), features(static_cast<std::size_t>(J * T * C));
+  for (auto& v : motions) v = uniform(gen);
+  for (auto& v : features) v = uniform(gen);
+  const auto index = r2diff::RetrievalIndex<float>::from_arrays(motions.data(), features.data(), J, T, C, precision);
+  auto workspace = index.workspace(threads);
   r2diff::SteSampler<float> sampler;
   sampler.map_size = c.image_size;
-  sampler.channels = c.feature_dim;
-  std::vector<float> map(static_cast<std::size_t>(c.image_size * c.image_size * c.feature_dim));
+  sampler.channels = C;
+  std::vector<float> map(static_cast<std::size_t>(c.image_size * c.image_size * C));
   for (auto& v : map) v = uniform(gen);
-  std::vector<float> scratch(static_cast<std::size_t>(index.states * index.channels));
+  r2diff::ThreadPool pool(threads);
+  r2diff::ThreadPool::Scope scope(&pool);
   r2diff::Index best[5];
   float distance[5];
   for (auto _ : state) {
-    index.search(sampler, map.data(), 5, best, distance, scratch.data());
+    index.search(sampler, map.data(), 5, best, distance, workspace);
     benchmark::DoNotOptimize(best);
   }
   state.counters["ns/entry"] =
-      benchmark::Counter(double(index.count) * 1e-9, benchmark::Counter::kIsIterationInvariantRate | benchmark::Counter::kInvert);
+      benchmark::Counter(double(J) * 1e-9, benchmark::Counter::kIsIterationInvariantRate | benchmark::Counter::kInvert);
 }
-BENCHMARK(BM_SteRetrieval)->ArgName("J")->Arg(100)->Arg(1000)->Arg(10000)->Arg(100000)->Unit(benchmark::kMillisecond);
+BENCHMARK(BM_SteRetrieval)->ArgNames({"J", "fp16", "threads"})
+    ->ArgsProduct({{100, 1000, 10000, 100000}, {0, 1}, {1}})->Args({1000, 0, 2})->Args({1000, 1, 2})
+    ->Args({100000, 0, 2})->Args({100000, 1, 2})->Unit(benchmark::kMillisecond);
 
 void BM_PredictDdim10(benchmark::State& state) {
   r2diff::PredictorOptions o;

@@ -50,7 +50,7 @@ add_test(NAME example_predict_json
 add_test(NAME example_predict_tiff_ddim
   COMMAND ${check} json ${out}/motion_tiff.json ${model} ${R2DIFF_GOLDEN_DIR}/layers_f32.safetensors
           -- $<TARGET_FILE:predict> --model ${model} --rgb ${images}/rgb.png --depth ${images}/depth_m.tiff
-             --sampler ddim --ddim-steps 2 --threads 2 --out ${out}/motion_tiff.json)
+             --sampler ddim --ddim-steps 2 --threads 2 --index-fp16 --out ${out}/motion_tiff.json)
 add_test(NAME example_predict_overlay
   COMMAND ${check} overlay ${out}/overlay.png ${model} ${images}/rgb.png -- ${predict_png} --overlay ${out}/overlay.png)
 add_test(NAME example_predict_wrong_size

@@ -32,6 +32,7 @@ constexpr const char* kUsage = R"(usage: predict --model MODEL.safetensors --rgb
   --out PATH          write the motion as .csv or .json (default: none)
   --overlay PATH      draw the retrieved and the refined motion on the colour image, PNG (default: none)
   --no-self-test      skip the model file's self-test at load
+  --index-fp16        store the retrieval index features as float16 (half the memory; see docs/engine.md)
   --help              print this help
 )";
 
@@ -61,6 +62,10 @@ bool parse(int argc, char** argv, Options& o) {
     if (arg == "--help") return false;
     if (arg == "--no-self-test") {
       o.predictor.run_self_test = false;
+      continue;
+    }
+    if (arg == "--index-fp16") {
+      o.predictor.index_precision = r2diff::IndexPrecision::kFloat16;
       continue;
     }
     static const std::set<std::string> kWithValue = {"--model", "--rgb", "--depth", "--out", "--overlay",

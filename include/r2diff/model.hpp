@@ -39,6 +39,8 @@ V metadata_field(const nlohmann::json& meta, const std::string& path, const char
 struct LoadOptions {
   Index max_batch = 1;        // most motions refined together (top-k candidates)
   bool run_self_test = true;  // run the file's own prediction check at load
+  int threads = 1;            // threads of the pool retrieve() runs on: the index is searched in this many blocks
+  IndexPrecision index_precision = IndexPrecision::kScalar;  // storage of the retrieval index features
 };
 
 struct SelfTestResult {
@@ -78,13 +80,13 @@ class Model {
       throw Error(where + ": preprocess.stored_image_size " + std::to_string(preprocessor_.stored_size) +
                   " is not a positive multiple of the network image size " + std::to_string(config_.image_size));
     index_ = RetrievalIndex<T>::load(file_, metadata_field(meta_, where, "retrieval", "count", Index{0}), config_.motion_length,
-                                     config_.feature_dim);
+                                     config_.feature_dim, options.index_precision);
     check_every_weight_used();
 
     const Index S = config_.image_size, C = config_.feature_dim, states = config_.motion_length * config_.state_dim;
     image_.resize(static_cast<std::size_t>(S * S * 4));
     feature_map_.resize(static_cast<std::size_t>(S * S * C));
-    ste_scratch_.resize(static_cast<std::size_t>(config_.motion_length * C));
+    retrieval_ = index_.workspace(std::max(options.threads, 1));
     eps_.resize(static_cast<std::size_t>(denoiser_.max_batch() * states));
     noise_.resize(static_cast<std::size_t>(denoiser_.max_batch() * states));
     taus_.resize(static_cast<std::size_t>(schedule_.steps() + 1));
@@ -123,9 +125,9 @@ class Model {
     return Status::kOk;
   }
 
-  // Step 2: the k nearest index entries to the encoded image, best first.
+  // Step 2: the k nearest index entries to the encoded image, best first (on the current thread pool).
   void retrieve(Index k, Index* indices, T* distances) noexcept {
-    index_.search(denoiser_.sampler(), feature_map_.data(), k, indices, distances, ste_scratch_.data());
+    index_.search(denoiser_.sampler(), feature_map_.data(), k, indices, distances, retrieval_);
   }
 
   // STE features of the encoded image along one normalised motion (T x 10 -> T x C).
@@ -191,7 +193,16 @@ class Model {
     Index best = -1;
     T distance = 0;
     retrieve(1, &best, &distance);
-    result.retrieved_match = best == metadata_field(meta_, file_.path(), "selftest", "retrieved_index", Index{-2});
+    const Index expected_index = metadata_field(meta_, file_.path(), "selftest", "retrieved_index", Index{-2});
+    result.retrieved_match = best == expected_index;
+    if (!result.retrieved_match && best >= 0 && expected_index >= 0 && expected_index < index_.count) {
+      // A float16 index may swap entries whose distances lie within its rounding bound of each other.
+      sample(index_.motion(expected_index), retrieval_.samples.data());
+      const double d_expected = double(index_.distance(expected_index, retrieval_.samples.data()));
+      result.retrieved_match = d_expected - double(distance) <=
+                               index_.rounding_bound(expected_index, d_expected) + index_.rounding_bound(best, distance);
+      if (result.retrieved_match) best = expected_index;  // refine what the exporter refined
+    }
     std::vector<T> x(index_.motion(std::max<Index>(best, 0)), index_.motion(std::max<Index>(best, 0)) + states);
     refine(x.data(), 1, n, [&](int j, T* out) { std::copy_n(noise.data() + j * states, states, out); });
     for (Index i = 0; i < states; ++i)
@@ -244,7 +255,8 @@ class Model {
   Camera camera_;
   Buffer<double> norm_min_, norm_max_;
   int refine_step_ = 0;
-  Buffer<T> image_, feature_map_, ste_scratch_, eps_, noise_;
+  Buffer<T> image_, feature_map_, eps_, noise_;
+  RetrievalWorkspace<T> retrieval_;
   std::vector<int> taus_;
 };
 

@@ -1,62 +1,164 @@
 // STE retrieval (paper §STE retrieval): the training motions and their STE features; a query image's
 // feature map is sampled along every stored motion and compared with that motion's own features.
-// Cost is linear in the number of entries J; one T x C scratch row is all it needs.
+// Cost is linear in the number of entries J. The features are stored in the scalar type T or, on request,
+// as IEEE half (half the memory and the memory traffic of float32), converted back in the distance loop.
 #pragma once
 
+#include <Eigen/Core>
+#include <algorithm>
 #include <cmath>
 #include <limits>
 #include <string>
 
 #include "r2diff/ste_sampler.hpp"
+#include "r2diff/thread_pool.hpp"
 
 namespace r2diff {
 
-template <typename T>
-struct RetrievalIndex {
-  Index count = 0;    // J
-  Index states = 0;   // T
-  Index channels = 0; // C
-  Buffer<T> motions;  // J x T x 10, normalised
-  Buffer<T> features; // J x T x C
+// How the index stores its STE features. kFloat16 rounds each value to 11 significant bits, so an entry's
+// distance moves by at most 2^-11 ||f_j|| + 2^-25 sqrt(T C) (docs/engine.md); values beyond the half range
+// (65504) refuse to load.
+enum class IndexPrecision { kScalar, kFloat16 };
 
-  static RetrievalIndex load(const SafetensorsFile& file, Index count, Index states, Index channels) {
-    RetrievalIndex index;
-    index.count = count;
-    index.states = states;
-    index.channels = channels;
+// What one search writes besides its results, sized once by RetrievalIndex::workspace.
+template <typename T>
+struct RetrievalWorkspace {
+  Index blocks = 1;     // contiguous slices of the J entries, searched in parallel
+  Buffer<T> samples;    // blocks x T x C: the query's STE features along the entry being compared
+  Buffer<T> distances;  // J: every entry's distance, before the serial top-k
+};
+
+template <typename T>
+class RetrievalIndex {
+ public:
+  using Half = Eigen::half;
+
+  Index count = 0;     // J
+  Index states = 0;    // T
+  Index channels = 0;  // C
+
+  RetrievalIndex() = default;
+  RetrievalIndex(RetrievalIndex&&) noexcept = default;
+  RetrievalIndex& operator=(RetrievalIndex&&) noexcept = default;
+  RetrievalIndex(const RetrievalIndex&) = delete;  // the views below point into this object's buffers
+  RetrievalIndex& operator=(const RetrievalIndex&) = delete;
+
+  static RetrievalIndex load(const SafetensorsFile& file, Index count, Index states, Index channels,
+                             IndexPrecision precision = IndexPrecision::kScalar) {
     if (count < 1) throw Error(file.path() + ": the retrieval index is empty");
-    index.motions = ops::load_parameter<T>(file, "retrieval.motions", {count, states, 10});
-    index.features = ops::load_parameter<T>(file, "retrieval.features", {count, states, channels});
+    RetrievalIndex index(count, states, channels);
+    index.own_motions_ = ops::load_parameter<T>(file, "retrieval.motions", {count, states, 10});
+    index.own_features_ = ops::load_parameter<T>(file, "retrieval.features", {count, states, channels});
+    index.finish(precision, file.path() + ": tensor 'retrieval.features'");
     return index;
   }
 
-  const T* motion(Index j) const { return motions.data() + j * states * 10; }
+  // An index over copies of caller-owned arrays (J x T x 10 motions, J x T x C features): benchmarks, tests.
+  static RetrievalIndex from_arrays(const T* motions, const T* features, Index count, Index states, Index channels,
+                                    IndexPrecision precision = IndexPrecision::kScalar) {
+    if (count < 1) throw Error("retrieval index: no entries");
+    RetrievalIndex index(count, states, channels);
+    index.own_motions_.assign(motions, motions + count * states * 10);
+    index.own_features_.assign(features, features + count * states * channels);
+    index.finish(precision, "retrieval index features");
+    return index;
+  }
 
-  // The k nearest entries, best first (ties to the lower index). scratch: T x C.
+  IndexPrecision precision() const { return half_ != nullptr ? IndexPrecision::kFloat16 : IndexPrecision::kScalar; }
+  const T* motion(Index j) const { return motions_ + j * states * 10; }
+
+  RetrievalWorkspace<T> workspace(Index blocks) const {
+    RetrievalWorkspace<T> w;
+    w.blocks = std::max<Index>(1, std::min(blocks, count));
+    w.samples.resize(static_cast<std::size_t>(w.blocks * states * channels));
+    w.distances.resize(static_cast<std::size_t>(count));
+    return w;
+  }
+
+  // The k nearest entries, best first, ties to the lower index. Each block of entries computes its
+  // distances on whichever thread of the current pool takes it; an entry's distance is the same
+  // instructions on the same data wherever it runs, and the top-k is picked serially afterwards, so the
+  // result is bit-identical for any thread count and any block count.
   void search(const SteSampler<T>& sampler, const T* feature_map, Index k, Index* indices, T* distances,
-              T* scratch) const {
+              RetrievalWorkspace<T>& w) const noexcept {
+    const Index n = states * channels, blocks = w.blocks;
+    parallel_for(blocks, (count / blocks + 1) * n, [&](Index first, Index last) {
+      for (Index b = first; b < last; ++b) {
+        T* sample = w.samples.data() + b * n;
+        for (Index j = count * b / blocks; j < count * (b + 1) / blocks; ++j) {
+          sampler(feature_map, motion(j), states, 10, sample);
+          w.distances[static_cast<std::size_t>(j)] = distance(j, sample);
+        }
+      }
+    });
     for (Index i = 0; i < k; ++i) {
       indices[i] = -1;
       distances[i] = std::numeric_limits<T>::infinity();
     }
-    const Index n = states * channels;
     for (Index j = 0; j < count; ++j) {
-      sampler(feature_map, motion(j), states, 10, scratch);
-      const T* stored = features.data() + j * n;
-      T sum = 0;
-      for (Index i = 0; i < n; ++i) sum += (stored[i] - scratch[i]) * (stored[i] - scratch[i]);
-      const T distance = std::sqrt(sum);
-      if (!(distance < distances[k - 1])) continue;
+      const T d = w.distances[static_cast<std::size_t>(j)];
+      if (!(d < distances[k - 1])) continue;
       Index slot = k - 1;  // insertion keeps the list sorted; equal distances stay behind earlier entries
-      while (slot > 0 && distance < distances[slot - 1]) {
+      while (slot > 0 && d < distances[slot - 1]) {
         distances[slot] = distances[slot - 1];
         indices[slot] = indices[slot - 1];
         --slot;
       }
-      distances[slot] = distance;
+      distances[slot] = d;
       indices[slot] = j;
     }
   }
+
+  // How far float16 storage can move entry j's distance d from its float32 value (0 in full precision):
+  // each value moves by at most 2^-11 |f| (normal) or 2^-25 (subnormal), so by the triangle inequality the
+  // distance by 2^-11 ||f_j|| + 2^-25 sqrt(T C); n 2^-24 d covers the rounding of the float32 sums.
+  double rounding_bound(Index j, double d) const noexcept {
+    if (half_ == nullptr) return 0;
+    const double n = double(states * channels);
+    return std::ldexp(norms_[static_cast<std::size_t>(j)], -11) + std::ldexp(std::sqrt(n), -25) + n * std::ldexp(d, -24);
+  }
+
+  // Euclidean distance between entry j's stored features and the query's sample (T x C).
+  T distance(Index j, const T* sample) const noexcept {
+    const Index n = states * channels;
+    const ConstVectorMap<T> query(sample, n);
+    if (half_ != nullptr)
+      return std::sqrt((Eigen::Map<const Eigen::Matrix<Half, Eigen::Dynamic, 1>>(half_ + j * n, n).template cast<T>() -
+                        query).squaredNorm());
+    return std::sqrt((ConstVectorMap<T>(features_ + j * n, n) - query).squaredNorm());
+  }
+
+ private:
+  RetrievalIndex(Index count_, Index states_, Index channels_) : count(count_), states(states_), channels(channels_) {}
+
+  // Points the views at the loaded buffers; for kFloat16, converts the features and drops the T copy.
+  void finish(IndexPrecision precision, const std::string& what) {
+    motions_ = own_motions_.data();
+    if (precision == IndexPrecision::kFloat16) {
+      const Index n = states * channels;
+      norms_.resize(static_cast<std::size_t>(count));
+      for (Index j = 0; j < count; ++j)
+        norms_[static_cast<std::size_t>(j)] = ConstVectorMap<T>(own_features_.data() + j * n, n).template cast<double>().norm();
+      own_half_.resize(own_features_.size());
+      for (std::size_t i = 0; i < own_features_.size(); ++i) {
+        own_half_[i] = Half(static_cast<float>(own_features_[i]));
+        if (!Eigen::numext::isfinite(own_half_[i]))
+          throw Error(what + ": value " + std::to_string(double(own_features_[i])) + " at element " +
+                      std::to_string(i) + " is outside the float16 range; load the index in full precision");
+      }
+      own_features_ = Buffer<T>();
+      half_ = own_half_.data();
+    } else {
+      features_ = own_features_.data();
+    }
+  }
+
+  const T* motions_ = nullptr;
+  const T* features_ = nullptr;  // J x T x C in T, or null when half_ holds them
+  const Half* half_ = nullptr;
+  Buffer<T> own_motions_, own_features_;
+  Buffer<Half> own_half_;
+  Buffer<double> norms_;  // ||f_j|| of the float32 features, for rounding_bound (float16 only)
 };
 
 }  // namespace r2diff

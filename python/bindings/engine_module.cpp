@@ -165,6 +165,12 @@ r2diff::Sampler parse_sampler(const std::string& name) {
   throw py::value_error("sampler must be ddpm or ddim, got '" + name + "'");
 }
 
+r2diff::IndexPrecision parse_precision(const std::string& name) {
+  if (name == "float32") return r2diff::IndexPrecision::kScalar;
+  if (name == "float16") return r2diff::IndexPrecision::kFloat16;
+  throw py::value_error("index_precision must be float32 or float16, got '" + name + "'");
+}
+
 r2diff::Start parse_start(const std::string& name) {
   if (name == "retrieved") return r2diff::Start::kRetrieved;
   if (name == "random") return r2diff::Start::kRandom;
@@ -253,7 +259,7 @@ void bind(py::module_& m) {
   py::class_<Predictor>(m, "Predictor", "An r2diff model file loaded for prediction (float32).")
       .def(py::init([](const std::string& path, int threads, std::uint64_t seed, int start_step,
                        const std::string& sampler, int ddim_steps, r2diff::Index top_k, const std::string& start,
-                       double depth_min, double depth_max, bool self_test) {
+                       double depth_min, double depth_max, bool self_test, const std::string& index_precision) {
              r2diff::PredictorOptions o;
              o.threads = threads;
              o.seed = seed;
@@ -264,10 +270,12 @@ void bind(py::module_& m) {
              o.start = parse_start(start);
              o.depth_range = {depth_min, depth_max};
              o.run_self_test = self_test;
+             o.index_precision = parse_precision(index_precision);
              return std::make_unique<Predictor>(path, o);
            }),
            "path"_a, "threads"_a = 1, "seed"_a = 0, "start_step"_a = -1, "sampler"_a = "ddpm", "ddim_steps"_a = 10,
-           "top_k"_a = 1, "start"_a = "retrieved", "depth_min"_a = 0.0, "depth_max"_a = 1000.0, "self_test"_a = true)
+           "top_k"_a = 1, "start"_a = "retrieved", "depth_min"_a = 0.0, "depth_max"_a = 1000.0, "self_test"_a = true,
+           "index_precision"_a = "float32")
       .def("predict", &predict, "rgb"_a, "depth"_a,
            "rgb (H, W, 3) uint8 and depth (H, W) metres -> dict of the k refined motions and their poses")
       .def(

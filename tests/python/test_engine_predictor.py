@@ -57,3 +57,16 @@ def test_corrupt_model_file_raises_engine_error(tmp_path):
     path.write_bytes(b"\x10\x00\x00\x00\x00\x00\x00\x00{not json at all")
     with pytest.raises(_engine.EngineError, match="not valid JSON"):
         _engine.Predictor(str(path))
+
+
+def test_float16_index_keeps_the_separated_top1(golden):
+    layers = load_file(str(golden / "layers_f32.safetensors"))
+    full = _engine.Predictor(str(golden / "model.safetensors"))
+    half = _engine.Predictor(str(golden / "model.safetensors"), index_precision="float16")
+    out32 = full.predict(layers["input.rgb"], layers["input.depth"])
+    out16 = half.predict(layers["input.rgb"], layers["input.depth"])
+    assert out16["retrieved"][0] == out32["retrieved"][0] == layers["e2e.retrieved"][0]
+    assert out16["distances"][0] != out32["distances"][0]  # the features really were rounded
+    np.testing.assert_allclose(out16["distances"], out32["distances"], rtol=1e-2)
+    with pytest.raises(ValueError, match="float16"):
+        _engine.Predictor(str(golden / "model.safetensors"), index_precision="half")
