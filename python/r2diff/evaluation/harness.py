@@ -32,9 +32,24 @@ class EvalSettings:
     models: dict = field(default_factory=dict)  # model, basic_model, dp_run, vinn_run -> path
 
 
+def motion_errors(motion: np.ndarray, truth: np.ndarray, camera) -> dict:
+    """How far the executed motion is from the demonstration, and how rough it is (world frame, metres).
+
+    position_error: mean hand-position distance to the ground truth over the T states; roughness: mean
+    norm of the second difference of positions (a jittery motion is tracked badly by the executor).
+    """
+    from r2diff.data import motion as motion_lib
+
+    positions, true_positions = motion_lib.decode(camera, motion)[0], motion_lib.decode(camera, truth)[0]
+    return {"position_error": float(np.linalg.norm(positions - true_positions, axis=1).mean()),
+            "roughness": float(np.linalg.norm(np.diff(positions, 2, axis=0), axis=1).mean())}
+
+
 def summarise(records: list[dict]) -> dict:
     success = [r["success"] for r in records]
     return {
+        "mean_position_error": float(np.mean([r["position_error"] for r in records])) if records else float("nan"),
+        "mean_roughness": float(np.mean([r["roughness"] for r in records])) if records else float("nan"),
         "episodes": len(records),
         "successes": int(sum(success)),
         "success_rate": float(np.mean(success)) if records else float("nan"),
@@ -100,7 +115,7 @@ def evaluate(settings: EvalSettings, runner: MethodRunner, out: str, overlay_dir
                     result = executor.run(output.motion, test.rand_vec[episode], camera)
                     records.append({"episode": episode, "seed": query.seed, "success": bool(result.success),
                                     "final_distance": result.final_distance, "latency_ms": output.latency_ms,
-                                    "retrieved": output.index})
+                                    "retrieved": output.index, **motion_errors(output.motion, query.truth, camera)})
                 for method in settings.methods:
                     results["methods"][method].update(summarise(results["methods"][method]["records"]))
                 _write_atomic(out, results)

@@ -113,6 +113,18 @@ def write_report(opts, command: str) -> dict:
         cells = [f"{r['methods'][method]['mean_final_distance']:.3f}" if method in r["methods"] else "–" for r in evals.values()]
         latency = [r["methods"][method]["latency_ms_median"] for r in evals.values() if method in r["methods"]]
         lines.append(f"| {label} | " + " | ".join(cells) + f" | {np.median(latency):.0f} |")
+    if evals:
+        lines += ["", "Mean hand-position distance of the predicted motion to the demonstration (cm) / mean norm of its "
+                  "second difference, the roughness the executor has to track (mm per step^2):", "",
+                  "| method | " + " | ".join(evals) + " |", "|" + "---|" * (len(evals) + 1)]
+        for method, label in TABLE_ROWS:
+            if method in present and method != "replay":
+                cells = [f"{100 * r['methods'][method]['mean_position_error']:.1f} / {1000 * r['methods'][method]['mean_roughness']:.2f}"
+                         if method in r["methods"] and "mean_roughness" in r["methods"][method] else "–" for r in evals.values()]
+                lines.append(f"| {label} | " + " | ".join(cells) + " |")
+        replay = [f"{1000 * r['methods']['replay']['mean_roughness']:.2f}" if "replay" in r["methods"] and "mean_roughness" in r["methods"]["replay"]
+                  else "–" for r in evals.values()]
+        lines.append("| Ground truth (roughness only) | " + " | ".join(f"0 / {c}" for c in replay) + " |")
     # Sweeps
     sweep_lines = []
     for task in opts.sweep_n_tasks:

@@ -13,6 +13,7 @@ import fcntl
 import json
 import os
 import shlex
+import shutil
 import subprocess
 import sys
 import threading
@@ -42,6 +43,8 @@ class SuiteOptions:
     sweep_n_tasks: tuple[str, ...] = ()
     sweep_schedule_task: str | None = None
     jobs: int = 2
+    ship: tuple[str, ...] = ()
+    ship_dir: str = "models"
     collect_workers: int = 1
 
 
@@ -181,6 +184,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--sweep-schedule-task", default=None, help="task that trains N = 100, 500 and rank 5, 10 variants")
     p.add_argument("--jobs", type=int, default=2, help="tasks processed in parallel (one process each)")
     p.add_argument("--collect-workers", type=int, default=1, help="simulator workers of each collection")
+    p.add_argument("--ship", default="", help="tasks whose R2-Diff model file is copied to SHIP_DIR/<task>.safetensors")
+    p.add_argument("--ship-dir", default="models", help="where --ship puts the model files (the README's default model)")
     p.add_argument("--report-only", action="store_true", help="only rewrite the tables and charts from finished results")
     p.set_defaults(func=run)
 
@@ -197,7 +202,7 @@ def run(args: argparse.Namespace) -> int:
                         eval_episodes=args.eval_episodes or None, iterations=args.iterations, batch_size=args.batch_size, lr=args.lr,
                         baseline_tasks=split(args.baseline_tasks), dp_iterations=args.dp_iterations, vinn_iterations=args.vinn_iterations,
                         sweep_n_tasks=split(args.sweep_n_tasks), sweep_schedule_task=args.sweep_schedule_task,
-                        jobs=args.jobs, collect_workers=args.collect_workers)
+                        jobs=args.jobs, collect_workers=args.collect_workers, ship=split(args.ship), ship_dir=args.ship_dir)
     if not opts.tasks:
         raise SystemExit("suite: --tasks is empty")
     os.makedirs(opts.out, exist_ok=True)
@@ -216,6 +221,14 @@ def run(args: argparse.Namespace) -> int:
                     failures[task] = str(err)
                     print(f"[suite] {task}: FAILED: {err}", file=sys.stderr, flush=True)
     write_report(opts, command)
+    for task in opts.ship:
+        model = os.path.join(opts.out, task, "r2diff.safetensors")
+        if task in failures or not os.path.isfile(model):
+            print(f"[suite] not shipping {task}: no finished model", file=sys.stderr)
+            continue
+        os.makedirs(opts.ship_dir, exist_ok=True)
+        shutil.copyfile(model, os.path.join(opts.ship_dir, f"{task}.safetensors"))
+        print(f"[suite] shipped {model} -> {os.path.join(opts.ship_dir, f'{task}.safetensors')}")
     if failures:
         raise SystemExit(f"suite: {len(failures)} task(s) failed: {', '.join(failures)} (rerun the same command to resume)")
     return 0
