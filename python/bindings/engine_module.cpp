@@ -1,11 +1,13 @@
 // Python bindings of the header-only engine: the toolchain calls the same C++ code a controller does.
 #include <pybind11/numpy.h>
+#include <pybind11/stl.h>
 #include <pybind11/pybind11.h>
 
 #include <algorithm>
 #include <chrono>
 #include <cstdint>
 #include <memory>
+#include <optional>
 #include <string>
 #include <vector>
 
@@ -205,27 +207,33 @@ py::dict predict(Predictor& predictor, const ByteArray& rgb, const FloatArray& d
   return result;
 }
 
-// DDPM refinement of (b, T, 10) normalised motions from step n with injected noise (n + 1, b, T, 10),
-// on the image last passed to encode(): the engine's side of the parity test with PyTorch.
-py::array_t<float> refine(Predictor& predictor, const FloatArray& start, const FloatArray& noise, int n) {
+// DDPM refinement with injected noise (n + 1, b, T, 10) on the image last passed to encode(): the
+// (b, T, 10) normalised `start` noised to step n, or with start = None rand mode (x = noise[0], n = N).
+// The engine's side of the parity tests and of `r2diff eval --engine cpp`.
+py::array_t<float> refine(Predictor& predictor, const std::optional<FloatArray>& start, const FloatArray& noise, int n) {
   auto& model = predictor.model();
   const auto& config = model.config();
-  if (start.ndim() != 3 || start.shape(1) != config.motion_length || start.shape(2) != 10)
-    throw py::value_error("start must be (b, T, 10) with T = " + std::to_string(config.motion_length));
-  const py::ssize_t b = start.shape(0);
-  if (b > model.max_batch()) throw py::value_error("batch exceeds the predictor's top_k");
+  const py::ssize_t T = config.motion_length;
+  if (start && (start->ndim() != 3 || start->shape(1) != T || start->shape(2) != 10))
+    throw py::value_error("start must be (b, T, 10) with T = " + std::to_string(T));
+  if (!start && n != model.schedule().steps()) throw py::value_error("rand mode (start = None) refines from n = N");
   if (n < 0 || n > model.schedule().steps()) throw py::value_error("n outside 0..N");
-  if (noise.ndim() != 4 || noise.shape(0) != n + 1 || noise.shape(1) != b || noise.shape(2) != start.shape(1) ||
-      noise.shape(3) != 10)
+  const py::ssize_t b = start ? start->shape(0) : (noise.ndim() == 4 ? noise.shape(1) : 0);
+  if (b < 1 || b > model.max_batch()) throw py::value_error("batch outside 1..top_k");
+  if (noise.ndim() != 4 || noise.shape(0) != n + 1 || noise.shape(1) != b || noise.shape(2) != T || noise.shape(3) != 10)
     throw py::value_error("noise must be (n + 1, b, T, 10)");
-  py::array_t<float> x({b, start.shape(1), py::ssize_t{10}});
-  std::copy(start.data(), start.data() + start.size(), x.mutable_data());
-  const py::ssize_t per_step = b * start.shape(1) * 10;
+  py::array_t<float> x({b, T, py::ssize_t{10}});
   float* data = x.mutable_data();
+  if (start) std::copy(start->data(), start->data() + start->size(), data);
+  const py::ssize_t per_step = b * T * 10;
   const float* draws = noise.data();
   {
     py::gil_scoped_release release;
-    model.refine(data, b, n, [&](int j, float* out) { std::copy_n(draws + j * per_step, per_step, out); });
+    auto injected = [&](int j, float* out) { std::copy_n(draws + j * per_step, per_step, out); };
+    if (start)
+      model.refine(data, b, n, injected);
+    else
+      model.refine_from_noise(data, b, injected);
   }
   return x;
 }
@@ -296,7 +304,7 @@ void bind(py::module_& m) {
                                   array(distances, {k}));
           },
           "k"_a, "the k nearest index entries of the encoded image and their STE distances")
-      .def("refine", &refine, "start"_a, "noise"_a, "n"_a, "DDPM refinement with injected noise (engine-side parity)")
+      .def("refine", &refine, "start"_a, "noise"_a, "n"_a, "DDPM refinement with injected noise; start None = rand mode from N")
       .def("time_denoise_step", &time_denoise_step, "batch"_a, "step"_a, "iterations"_a,
            "seconds of each denoiser call on the encoded image (benchmarks)")
       .def_property_readonly("start_step", &Predictor::start_step)
