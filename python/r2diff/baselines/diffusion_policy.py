@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import copy
-import csv
 import json
 import math
 import os
@@ -32,7 +31,7 @@ from tqdm import tqdm
 from r2diff import schedule as sched
 from r2diff.baselines import RUN_INFO
 from r2diff.model import data as data_io
-from r2diff.model.train import BatchOrder, _atomic_save, ema_update
+from r2diff.model.train import BatchOrder, append_csv, atomic_save, ema_update, truncate_csv
 
 KIND = "dp"
 CHECKPOINT = "checkpoint.pt"
@@ -235,27 +234,6 @@ def _weight_options(opts: DiffusionPolicyOptions) -> dict:
     return {k: v for k, v in asdict(opts).items() if k not in _RUNTIME_OPTIONS} | {"down_dims": list(opts.down_dims)}
 
 
-def _append_csv(path: Path, rows: list[dict]) -> None:
-    new = not path.exists()
-    with path.open("a", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=CSV_FIELDS)
-        if new:
-            writer.writeheader()
-        writer.writerows(rows)
-
-
-def _truncate_csv(path: Path, iteration: int) -> None:
-    """Drop rows logged after the checkpoint a resumed run restarts from (or all of them for a fresh run)."""
-    if not path.exists():
-        return
-    with path.open(newline="") as f:
-        rows = [r for r in csv.DictReader(f) if int(r["iteration"]) <= iteration]
-    with path.open("w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=CSV_FIELDS)
-        writer.writeheader()
-        writer.writerows(rows)
-
-
 def train(opts: DiffusionPolicyOptions) -> TrainResult:
     """Train into opts.out. A checkpoint there of the same settings that already reached opts.iterations is
     kept and train returns at once (whether or not resume is set); otherwise resume=True continues from the
@@ -301,7 +279,7 @@ def train(opts: DiffusionPolicyOptions) -> TrainResult:
     del ckpt  # a few hundred MB (weights, EMA and Adam moments) not needed while training
 
     out.mkdir(parents=True, exist_ok=True)
-    _truncate_csv(out / LOG_CSV, iteration)
+    truncate_csv(out / LOG_CSV, iteration, CSV_FIELDS)
     run_info = {
         "kind": KIND, "options": asdict(opts), "arch": _arch(opts),
         "normaliser": {"minimum": normaliser.minimum.tolist(), "maximum": normaliser.maximum.tolist()},
@@ -314,7 +292,7 @@ def train(opts: DiffusionPolicyOptions) -> TrainResult:
     (out / RUN_INFO).write_text(json.dumps(run_info, indent=2, default=str))
 
     def checkpoint() -> None:
-        _atomic_save({"iteration": iteration, "last_loss": last_loss, "settings": settings, "arch": _arch(opts),
+        atomic_save({"iteration": iteration, "last_loss": last_loss, "settings": settings, "arch": _arch(opts),
                       "model": model.state_dict(), "ema": ema.state_dict(), "optimizer": optimizer.state_dict(),
                       "order": order.state(), "noise_gen": noise_gen.get_state()}, ckpt_path)
 
@@ -348,7 +326,7 @@ def train(opts: DiffusionPolicyOptions) -> TrainResult:
         bar.set_postfix(loss=f"{last_loss:.4f}", samples_s=f"{samples_per_s:.1f}")
         stop = deadline is not None and now > deadline
         if iteration % opts.checkpoint_every == 0 or iteration == opts.iterations or stop:
-            _append_csv(out / LOG_CSV, rows)
+            append_csv(out / LOG_CSV, rows, CSV_FIELDS)
             rows = []
             checkpoint()
         if stop:

@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import argparse
 import copy
-import csv
 import json
 import math
 import time
@@ -43,7 +42,7 @@ from tqdm import tqdm
 
 from r2diff.baselines import RUN_INFO
 from r2diff.model import data as data_io
-from r2diff.model.train import BatchOrder, _atomic_save
+from r2diff.model.train import BatchOrder, append_csv, atomic_save, truncate_csv
 from r2diff.schedule import Normaliser
 
 CHECKPOINT = "checkpoint.pt"
@@ -276,25 +275,11 @@ class VinnResult:
     wall_s: float
 
 
-def _write_csv(path: Path, rows: list[dict], keep_until: int | None = None) -> None:
-    """Append ROWS; with KEEP_UNTIL, first drop rows logged after that iteration (a resumed run's restart)."""
-    old = []
-    if keep_until is not None and path.exists():
-        with path.open(newline="") as f:
-            old = [r for r in csv.DictReader(f) if int(r["iteration"]) <= keep_until]
-    new = keep_until is not None or not path.exists()
-    with path.open("w" if keep_until is not None else "a", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=CSV_FIELDS)
-        if new:
-            writer.writeheader()
-        writer.writerows(old + rows)
-
-
 def _build_index(out: Path, online: nn.ModuleDict, images: torch.Tensor, motions: torch.Tensor, iteration: int) -> None:
     features = embed(online["encoder"], images)
     if not torch.isfinite(features).all():
         raise FloatingPointError(f"the encoder at iteration {iteration} gives non-finite features")
-    _atomic_save({"iteration": iteration, "encoder": online["encoder"].state_dict(), "features": features,
+    atomic_save({"iteration": iteration, "encoder": online["encoder"].state_dict(), "features": features,
                   "motions": motions}, out / INDEX)
 
 
@@ -356,14 +341,14 @@ def train(opts: VinnOptions) -> VinnResult:
         return VinnResult(iteration, float("nan"), float("nan"), 0.0)
 
     def checkpoint() -> None:
-        _atomic_save({"iteration": iteration, "options": asdict(opts), "online": online.state_dict(),
+        atomic_save({"iteration": iteration, "options": asdict(opts), "online": online.state_dict(),
                       "target": target.state_dict(), "optimizer": optimizer.state_dict(), "order": order.state(),
                       "aug_gen": aug_gen.get_state(), "torch_rng": torch.get_rng_state()}, ckpt_path)
 
     start = time.perf_counter()
     deadline = start + 60 * opts.max_minutes if opts.max_minutes else None
     rows: list[dict] = []
-    first_write = iteration if opts.resume else 0  # drops rows of a previous run past this point
+    truncate_csv(out / LOG_CSV, iteration, CSV_FIELDS)  # rows of a previous run past this point (all, when fresh)
     last_loss, step_times = float("nan"), []
     bar = tqdm(total=opts.iterations, initial=iteration, desc="vinn byol", unit="it", disable=not opts.progress,
                dynamic_ncols=True)
@@ -389,8 +374,8 @@ def train(opts: VinnOptions) -> VinnResult:
         bar.set_postfix(loss=f"{last_loss:.4f}")
         stop = deadline is not None and now > deadline
         if iteration % opts.checkpoint_every == 0 or iteration == opts.iterations or stop:
-            _write_csv(out / LOG_CSV, rows, first_write)
-            rows, first_write = [], None
+            append_csv(out / LOG_CSV, rows, CSV_FIELDS)
+            rows = []
             checkpoint()
         if stop:
             break

@@ -134,7 +134,7 @@ class BatchOrder:
         self.perm, self.pos = state["perm"].clone(), state["pos"]
 
 
-def _atomic_save(obj, path: Path) -> None:
+def atomic_save(obj, path: Path) -> None:
     tmp = path.with_name(path.name + ".tmp")
     torch.save(obj, tmp)
     os.replace(tmp, path)
@@ -146,23 +146,23 @@ def _dist_info() -> tuple[int, int]:
     return 0, 1
 
 
-def _append_csv(path: Path, rows: list[dict]) -> None:
+def append_csv(path: Path, rows: list[dict], fields: list[str] = CSV_FIELDS) -> None:
     new = not path.exists()
     with path.open("a", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=CSV_FIELDS)
+        writer = csv.DictWriter(f, fieldnames=fields)
         if new:
             writer.writeheader()
         writer.writerows(rows)
 
 
-def _truncate_csv(path: Path, iteration: int) -> None:
-    """Drop rows logged after the checkpoint a resumed run restarts from."""
+def truncate_csv(path: Path, iteration: int, fields: list[str] = CSV_FIELDS) -> None:
+    """Drop rows logged after the checkpoint a resumed run restarts from (all of them for a fresh run)."""
     if not path.exists():
         return
     with path.open(newline="") as f:
         rows = [r for r in csv.DictReader(f) if int(r["iteration"]) <= iteration]
     with path.open("w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=CSV_FIELDS)
+        writer = csv.DictWriter(f, fieldnames=fields)
         writer.writeheader()
         writer.writerows(rows)
 
@@ -227,7 +227,7 @@ def train(opts: TrainOptions) -> TrainResult:
         torch.set_rng_state(ckpt["torch_rng"][rank])
         iteration = ckpt["iteration"]
         if rank == 0:
-            _truncate_csv(out / LOG_CSV, iteration)
+            truncate_csv(out / LOG_CSV, iteration)
 
     net = model
     if world > 1:
@@ -253,7 +253,7 @@ def train(opts: TrainOptions) -> TrainResult:
         else:
             states, rng = [noise_gen.get_state()], [torch.get_rng_state()]
         if rank == 0:
-            _atomic_save({
+            atomic_save({
                 "iteration": it, "config": cfg.to_dict(), "model": model.state_dict(), "ema": ema.state_dict(),
                 "optimizer": optimizer.state_dict(), "lr_scheduler": lr_sched.state_dict(), "order": order.state(),
                 "noise_gen": states, "torch_rng": rng, "schedule": schedule_info,
@@ -327,7 +327,7 @@ def train(opts: TrainOptions) -> TrainResult:
             bar.set_postfix(loss=f"{last_loss:.4f}", samples_s=f"{samples_per_s:.1f}")
         if is_ckpt:
             if rank == 0:
-                _append_csv(out / LOG_CSV, rows)
+                append_csv(out / LOG_CSV, rows)
                 rows = []
             checkpoint(iteration)
         if stop:
