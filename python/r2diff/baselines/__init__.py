@@ -12,6 +12,7 @@ Every baseline module offers the same three things, so `r2diff eval` treats them
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 
@@ -33,3 +34,30 @@ def load(run_dir: str):
     else:
         raise ValueError(f"{path}: unknown baseline kind {kind!r}; known: {', '.join(KINDS)}")
     return module.load(run_dir)
+
+
+# Options every baseline trainer takes, with the names `r2diff train` uses; the kind adds its own.
+COMMON_OPTIONS = ("data", "out", "iterations", "batch_size", "lr", "seed", "image_size", "checkpoint_every",
+                  "max_minutes", "limit_episodes", "resume", "threads")
+
+
+def add_common_arguments(parser: argparse.ArgumentParser, defaults) -> None:
+    """The shared training options; `defaults` is the kind's options dataclass with its defaults."""
+    parser.add_argument("--data", required=True, help="dataset HDF5 file (r2diff collect)")
+    parser.add_argument("--out", required=True, help="run directory: checkpoint.pt, train.csv, baseline.json")
+    parser.add_argument("--iterations", type=int, default=defaults.iterations, help="total optimiser steps")
+    parser.add_argument("--batch-size", type=int, default=defaults.batch_size, help="training episodes per batch")
+    parser.add_argument("--lr", type=float, default=defaults.lr, help="learning rate")
+    parser.add_argument("--seed", type=int, default=defaults.seed, help="seed of initial weights, batch order and random draws")
+    parser.add_argument("--image-size", type=int, default=defaults.image_size, help="network image side (divides the stored one)")
+    parser.add_argument("--checkpoint-every", type=int, default=defaults.checkpoint_every, help="iterations between checkpoints")
+    parser.add_argument("--max-minutes", type=float, default=None, help="stop (with a checkpoint) after this many minutes")
+    parser.add_argument("--limit-episodes", type=int, default=None, help="use only the first E training episodes")
+    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
+    parser.add_argument("--resume", action="store_true", help="continue from RUN_DIR/checkpoint.pt")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def common_options(args: argparse.Namespace) -> dict:
+    """The shared options of parsed arguments, as keyword arguments of an options dataclass."""
+    return {name: getattr(args, name) for name in COMMON_OPTIONS} | {"progress": not args.no_progress}

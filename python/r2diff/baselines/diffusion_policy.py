@@ -31,6 +31,7 @@ from tqdm import tqdm
 from r2diff import schedule as sched
 from r2diff.baselines import RUN_INFO
 from r2diff.model import data as data_io
+from r2diff.baselines import add_common_arguments, common_options
 from r2diff.model.train import BatchOrder, append_csv, atomic_save, ema_update, truncate_csv
 
 KIND = "dp"
@@ -412,38 +413,23 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "Writes RUN_DIR/checkpoint.pt, train.csv and baseline.json.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
-    p.add_argument("--data", required=True, help="dataset HDF5 file (r2diff collect)")
-    p.add_argument("--out", required=True, help="run directory for the checkpoint, train.csv and baseline.json")
-    p.add_argument("--iterations", type=int, default=d.iterations, help="total optimiser steps")
-    p.add_argument("--batch-size", type=int, default=d.batch_size, help="episodes per batch")
-    p.add_argument("--lr", type=float, default=d.lr, help="AdamW learning rate")
+    add_common_arguments(p, d)
     p.add_argument("--weight-decay", type=float, default=d.weight_decay, help="AdamW weight decay")
     p.add_argument("--ema-decay", type=float, default=d.ema_decay, help="EMA decay of the weights that prediction uses")
-    p.add_argument("--seed", type=int, default=d.seed, help="seed of the initial weights, batch order and noise")
     p.add_argument("--diffusion-steps", type=int, default=d.diffusion_steps, help="N, the diffusion steps of training and sampling")
-    p.add_argument("--image-size", type=int, default=d.image_size, help="network image side (divides the stored one)")
     p.add_argument("--encoder-width", type=int, default=d.encoder_width, help="ResNet-18 stem channels (feature = 8x)")
     p.add_argument("--down-dims", type=int, nargs="+", default=list(d.down_dims), help="U-Net channels per level")
     p.add_argument("--kernel-size", type=int, default=d.kernel_size, help="U-Net temporal convolution kernel")
     p.add_argument("--n-groups", type=int, default=d.n_groups, help="U-Net GroupNorm groups")
     p.add_argument("--step-embed-dim", type=int, default=d.step_embed_dim, help="diffusion-step embedding size")
-    p.add_argument("--checkpoint-every", type=int, default=d.checkpoint_every, help="iterations between checkpoints")
-    p.add_argument("--max-minutes", type=float, default=None, help="stop (with a checkpoint) after this many minutes")
-    p.add_argument("--limit-episodes", type=int, default=None, help="use only the first E training episodes")
-    p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
-    p.add_argument("--resume", action="store_true", help="continue from RUN_DIR/checkpoint.pt")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
 
 def options_from_args(args: argparse.Namespace) -> DiffusionPolicyOptions:
     return DiffusionPolicyOptions(
-        data=args.data, out=args.out, iterations=args.iterations, batch_size=args.batch_size, lr=args.lr,
-        weight_decay=args.weight_decay, ema_decay=args.ema_decay, seed=args.seed, diffusion_steps=args.diffusion_steps,
-        image_size=args.image_size, encoder_width=args.encoder_width, down_dims=tuple(args.down_dims),
+        **common_options(args), weight_decay=args.weight_decay, ema_decay=args.ema_decay,
+        diffusion_steps=args.diffusion_steps, encoder_width=args.encoder_width, down_dims=tuple(args.down_dims),
         kernel_size=args.kernel_size, n_groups=args.n_groups, step_embed_dim=args.step_embed_dim,
-        checkpoint_every=args.checkpoint_every, max_minutes=args.max_minutes, limit_episodes=args.limit_episodes,
-        resume=args.resume, progress=not args.no_progress, threads=args.threads,
     )
 
 

@@ -42,6 +42,7 @@ from tqdm import tqdm
 
 from r2diff.baselines import RUN_INFO
 from r2diff.model import data as data_io
+from r2diff.baselines import add_common_arguments, common_options
 from r2diff.model.train import BatchOrder, append_csv, atomic_save, truncate_csv
 from r2diff.schedule import Normaliser
 
@@ -401,31 +402,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "index.pt and baseline.json.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
-    p.add_argument("--data", required=True, help="dataset HDF5 file (r2diff collect)")
-    p.add_argument("--out", required=True, help="run directory for the checkpoint, log and index")
-    p.add_argument("--iterations", type=int, default=d.iterations, help="total BYOL optimiser steps")
-    p.add_argument("--batch-size", type=int, default=d.batch_size, help="images per BYOL batch (two views each)")
-    p.add_argument("--lr", type=float, default=d.lr, help="Adam learning rate")
+    add_common_arguments(p, d)
     p.add_argument("--tau", type=float, default=d.tau, help="EMA decay of the target network")
-    p.add_argument("--seed", type=int, default=d.seed, help="seed of initial weights, batch order and augmentations")
     p.add_argument("--k", type=int, default=d.k, help="neighbours averaged per prediction (load can override it)")
-    p.add_argument("--image-size", type=int, default=d.image_size, help="network image side in pixels")
-    p.add_argument("--checkpoint-every", type=int, default=d.checkpoint_every, help="iterations between checkpoints")
-    p.add_argument("--max-minutes", type=float, default=None, help="stop (with a checkpoint and index) after this many minutes")
-    p.add_argument("--limit-episodes", type=int, default=None, help="use only the first E training episodes")
-    p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
-    p.add_argument("--resume", action="store_true", help="continue from RUN_DIR/checkpoint.pt (only index it when already trained)")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
 
 def options_from_args(args: argparse.Namespace) -> VinnOptions:
-    return VinnOptions(
-        data=args.data, out=args.out, iterations=args.iterations, batch_size=args.batch_size, lr=args.lr, tau=args.tau,
-        seed=args.seed, k=args.k, image_size=args.image_size, checkpoint_every=args.checkpoint_every,
-        max_minutes=args.max_minutes, limit_episodes=args.limit_episodes, resume=args.resume,
-        progress=not args.no_progress, threads=args.threads,
-    )
+    return VinnOptions(**common_options(args), tau=args.tau, k=args.k)
 
 
 def run(args: argparse.Namespace) -> int:
