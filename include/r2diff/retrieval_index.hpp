@@ -9,6 +9,11 @@
 #include <cmath>
 #include <limits>
 #include <string>
+#include <type_traits>
+
+#if defined(__F16C__) && defined(__AVX__)
+#include <immintrin.h>
+#endif
 
 #include "r2diff/ste_sampler.hpp"
 #include "r2diff/thread_pool.hpp"
@@ -118,14 +123,23 @@ class RetrievalIndex {
     return std::ldexp(norms_[static_cast<std::size_t>(j)], -11) + std::ldexp(std::sqrt(n), -25) + n * std::ldexp(d, -24);
   }
 
-  // Euclidean distance between entry j's stored features and the query's sample (T x C).
-  T distance(Index j, const T* sample) const noexcept {
+  // Euclidean distance between entry j's stored features and the query's sample (T x C); a float16 entry
+  // overwrites the sample with the difference.
+  T distance(Index j, T* sample) const noexcept {
     const Index n = states * channels;
-    const ConstVectorMap<T> query(sample, n);
-    if (half_ != nullptr)
-      return std::sqrt((Eigen::Map<const Eigen::Matrix<Half, Eigen::Dynamic, 1>>(half_ + j * n, n).template cast<T>() -
-                        query).squaredNorm());
-    return std::sqrt((ConstVectorMap<T>(features_ + j * n, n) - query).squaredNorm());
+    if (half_ == nullptr) return std::sqrt((ConstVectorMap<T>(features_ + j * n, n) - ConstVectorMap<T>(sample, n)).squaredNorm());
+    const Half* stored = half_ + j * n;
+    Index i = 0;
+#if defined(__F16C__) && defined(__AVX__)
+    // Eigen 3.4 converts half to float one value at a time; F16C converts eight per instruction.
+    if constexpr (std::is_same_v<T, float>)
+      for (; i + 8 <= n; i += 8) {
+        const __m256 f = _mm256_cvtph_ps(_mm_loadu_si128(reinterpret_cast<const __m128i*>(stored + i)));
+        _mm256_storeu_ps(sample + i, _mm256_sub_ps(f, _mm256_loadu_ps(sample + i)));
+      }
+#endif
+    for (; i < n; ++i) sample[i] = T(static_cast<float>(stored[i])) - sample[i];
+    return std::sqrt(ConstVectorMap<T>(sample, n).squaredNorm());
   }
 
  private:
