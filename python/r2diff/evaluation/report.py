@@ -52,6 +52,27 @@ def alpha_bar_table(tasks: list[str], data_dir: str, train_episodes: int) -> dic
     return out
 
 
+def refinement_effect(evals: dict) -> dict:
+    """Per task: what refining a retrieved motion changed, episode by episode (same test starts)."""
+    out = {}
+    for task, result in evals.items():
+        methods = result["methods"]
+        for before, after in (("ste", "r2diff-ret"), ("cheat", "cheat-refine")):
+            if before not in methods or after not in methods:
+                continue
+            a, b = methods[before]["records"], methods[after]["records"]
+            count = min(len(a), len(b))
+            if not count or "position_error" not in a[0]:
+                continue
+            out.setdefault(task, {})[before] = {
+                "lost": sum(a[i]["success"] and not b[i]["success"] for i in range(count)),
+                "gained": sum(b[i]["success"] and not a[i]["success"] for i in range(count)),
+                "error_before": float(np.mean([a[i]["position_error"] for i in range(count)])),
+                "error_after": float(np.mean([b[i]["position_error"] for i in range(count)])),
+            }
+    return out
+
+
 def write_report(opts, command: str) -> dict:
     os.makedirs(opts.results, exist_ok=True)
     evals = {t: r for t in opts.tasks if (r := _load(os.path.join(opts.out, t, "eval.json")))}
@@ -125,6 +146,19 @@ def write_report(opts, command: str) -> dict:
         replay = [f"{1000 * r['methods']['replay']['mean_roughness']:.2f}" if "replay" in r["methods"] and "mean_roughness" in r["methods"]["replay"]
                   else "–" for r in evals.values()]
         lines.append("| Ground truth (roughness only) | " + " | ".join(f"0 / {c}" for c in replay) + " |")
+    effect = refinement_effect(evals)
+    if effect:
+        summary["refinement_effect"] = effect
+        lines += ["", "## What refinement does", "",
+                  "Per test start, the retrieved motion executed as it is (STE, Cheat) against the same retrieval refined "
+                  "by R2-Diff from n: successes only without refinement / only with it, and the mean hand-position "
+                  "distance to the demonstration (cm) before -> after.", "",
+                  "| task | STE: lost / gained by refining | STE position error -> R2-Diff (ret) | Cheat: lost / gained | Cheat -> Cheat+refine error |",
+                  "|---|---|---|---|---|"]
+        for task, e in effect.items():
+            lines.append(f"| {task} | {e['ste']['lost']} / {e['ste']['gained']} | {100 * e['ste']['error_before']:.1f} -> "
+                         f"{100 * e['ste']['error_after']:.1f} | " + (f"{e['cheat']['lost']} / {e['cheat']['gained']} | "
+                         f"{100 * e['cheat']['error_before']:.1f} -> {100 * e['cheat']['error_after']:.1f} |" if "cheat" in e else "– | – |"))
     # Sweeps
     sweep_lines = []
     for task in opts.sweep_n_tasks:
