@@ -108,9 +108,20 @@ def test_cpp_and_torch_evaluations_agree_and_resume(setup, tmp_path):
     Path(out).write_text(json.dumps(partial))
     settings = EvalSettings(data=data, methods=methods, engine="cpp", seed=7, models=models)
     resumed = evaluate(settings, runner(models, "cpp", data), out, progress=False)
+
+    def strip(records):
+        return [{k: v for k, v in r.items() if k != "latency_ms"} for r in records]
+
     for method in methods:
-        strip = lambda records: [{k: v for k, v in r.items() if k != "latency_ms"} for r in records]
         assert strip(resumed["methods"][method]["records"]) == strip(full["methods"][method]["records"])
+    # Fewer episodes keep the first records; more extend them again to the same records.
+    settings.episodes = 1
+    first = evaluate(settings, runner(models, "cpp", data), out, progress=False)
+    assert all(len(first["methods"][m]["records"]) == 1 for m in methods)
+    settings.episodes = None
+    extended = evaluate(settings, runner(models, "cpp", data), out, progress=False)
+    for method in methods:
+        assert strip(extended["methods"][method]["records"]) == strip(full["methods"][method]["records"])
     with pytest.raises(ValueError, match="other settings"):
         evaluate(EvalSettings(data=data, methods=methods, engine="cpp", seed=8, models=models),
                  runner(models, "cpp", data), out, progress=False)

@@ -66,13 +66,25 @@ def _write_atomic(path: str, obj: dict) -> None:
 
 
 def load_results(path: str, settings: EvalSettings) -> dict:
+    """The results file to resume, keeping the records of the first `settings.episodes` test starts.
+
+    Episodes run in order with noise seeded per episode, so the records of a run over more (or fewer)
+    episodes are those of this one: only the episode count may differ.
+    """
     if not os.path.exists(path):
         return {}
     with open(path) as f:
         results = json.load(f)
-    if results.get("settings") != asdict(settings):
+    stored = dict(results.get("settings") or {})
+    wanted = asdict(settings)
+    if {k: v for k, v in stored.items() if k != "episodes"} != {k: v for k, v in wanted.items() if k != "episodes"}:
         raise ValueError(f"{path} holds results of other settings ({results.get('settings')}); "
                          "use another --out or delete it")
+    results["settings"] = wanted
+    results.pop("finished", None)
+    if settings.episodes is not None:
+        for method in results["methods"].values():
+            del method["records"][settings.episodes:]
     return results
 
 
