@@ -64,18 +64,19 @@ class Denoiser {
     // both depend on nothing but the step, so they are computed once here instead of on every call.
     positions_.resize(static_cast<std::size_t>((T_ + 1) * d));
     for (Index t = 0; t <= T_; ++t) ops::position_encoding(double(t), d, config.pos_max_period, &positions_[t * d]);
-    step_tokens_.resize(static_cast<std::size_t>((max_step + 1) * d));
-    Buffer<T> e(static_cast<std::size_t>(d)), h1(static_cast<std::size_t>(2 * d)), h2(static_cast<std::size_t>(2 * d));
-    for (int n = 0; n <= max_step; ++n) {
-      ops::step_embedding(double(n), d, config.step_max_period, e.data());
-      step_embed[0](e.data(), 1, h1.data());
-      ops::gelu(h1.data(), d);
-      step_embed[1](h1.data(), 1, h2.data());
-      ops::gelu(h2.data(), 2 * d);
-      T* token = &step_tokens_[static_cast<std::size_t>(n * d)];
-      step_embed[2](h2.data(), 1, token);
-      for (Index i = 0; i < d; ++i) token[i] += positions_[static_cast<std::size_t>(T_ * d + i)];
-    }
+    // All N + 1 steps go through the step MLP as the rows of three matrix products (a third of model load
+    // went to 3 (N + 1) single-row products and per-step frequencies).
+    const Index steps = max_step + 1;
+    step_tokens_.resize(static_cast<std::size_t>(steps * d));
+    Buffer<T> e(static_cast<std::size_t>(steps * d)), h1(e.size()), h2(static_cast<std::size_t>(steps * 2 * d));
+    ops::step_embeddings(steps, d, config.step_max_period, e.data());
+    step_embed[0](e.data(), steps, h1.data());
+    ops::gelu(h1.data(), steps * d);
+    step_embed[1](h1.data(), steps, h2.data());
+    ops::gelu(h2.data(), steps * 2 * d);
+    step_embed[2](h2.data(), steps, step_tokens_.data());
+    for (Index n = 0; n < steps; ++n)
+      for (Index i = 0; i < d; ++i) step_tokens_[static_cast<std::size_t>(n * d + i)] += positions_[static_cast<std::size_t>(T_ * d + i)];
 
     const Index rows = max_batch * T_, tokens = max_batch * config.tokens();
     tokens_.resize(static_cast<std::size_t>(tokens * d));

@@ -41,6 +41,9 @@ struct LoadOptions {
   bool run_self_test = true;  // run the file's own prediction check at load
   int threads = 1;            // threads of the pool retrieve() runs on: the index is searched in this many blocks
   IndexPrecision index_precision = IndexPrecision::kScalar;  // storage of the retrieval index features
+  // Read a float32 index straight from the file's mapping (fast load) instead of copying it: then predict
+  // reads file-backed pages, which the kernel may evict under memory pressure (docs/engine.md).
+  bool index_in_place = true;
 };
 
 struct SelfTestResult {
@@ -80,7 +83,7 @@ class Model {
       throw Error(where + ": preprocess.stored_image_size " + std::to_string(preprocessor_.stored_size) +
                   " is not a positive multiple of the network image size " + std::to_string(config_.image_size));
     index_ = RetrievalIndex<T>::load(file_, metadata_field(meta_, where, "retrieval", "count", Index{0}), config_.motion_length,
-                                     config_.feature_dim, options.index_precision);
+                                     config_.feature_dim, options.index_precision, options.index_in_place);
     check_every_weight_used();
 
     const Index S = config_.image_size, C = config_.feature_dim, states = config_.motion_length * config_.state_dim;

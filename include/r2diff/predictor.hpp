@@ -33,6 +33,7 @@ struct PredictorOptions {
   DepthRange depth_range;      // accepted depth values, metres
   bool run_self_test = true;   // run the model file's self-test at load
   IndexPrecision index_precision = IndexPrecision::kScalar;  // kFloat16 halves the index's memory
+  bool index_in_place = true;  // read a float32 index from the file's mapping instead of copying it
 };
 
 struct Timing {
@@ -60,7 +61,8 @@ class Predictor {
  public:
   Predictor(const std::string& model_path, PredictorOptions options)
       : options_(validated(options)),
-        model_(model_path, LoadOptions{options.top_k, options.run_self_test, options.threads, options.index_precision}),
+        model_(model_path, LoadOptions{options.top_k, options.run_self_test, options.threads, options.index_precision,
+                                      options.index_in_place}),
         pool_(options.threads) {
     const int steps = model_.schedule().steps();
     n_ = options_.start == Start::kRandom ? steps : (options_.start_step < 0 ? model_.refine_step() : options_.start_step);

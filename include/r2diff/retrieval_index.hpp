@@ -8,8 +8,10 @@
 #include <algorithm>
 #include <cmath>
 #include <limits>
+#include <cstdint>
 #include <string>
 #include <type_traits>
+#include <vector>
 
 #if defined(__F16C__) && defined(__AVX__)
 #include <immintrin.h>
@@ -48,13 +50,26 @@ class RetrievalIndex {
   RetrievalIndex(const RetrievalIndex&) = delete;  // the views below point into this object's buffers
   RetrievalIndex& operator=(const RetrievalIndex&) = delete;
 
+  // in_place: read float32 motions and features straight from the file's mapping when the file stores T
+  // (no copy; the index then lives only as long as `file`), else copy them out of it.
   static RetrievalIndex load(const SafetensorsFile& file, Index count, Index states, Index channels,
-                             IndexPrecision precision = IndexPrecision::kScalar) {
+                             IndexPrecision precision = IndexPrecision::kScalar, bool in_place = true) {
     if (count < 1) throw Error(file.path() + ": the retrieval index is empty");
     RetrievalIndex index(count, states, channels);
-    index.own_motions_ = ops::load_parameter<T>(file, "retrieval.motions", {count, states, 10});
-    index.own_features_ = ops::load_parameter<T>(file, "retrieval.features", {count, states, channels});
-    index.finish(precision, file.path() + ": tensor 'retrieval.features'");
+    const std::vector<std::int64_t> motion_shape{count, states, 10}, feature_shape{count, states, channels};
+    index.motions_ = in_place ? file.view<T>("retrieval.motions", motion_shape) : nullptr;
+    if (index.motions_ == nullptr) {
+      index.own_motions_ = ops::load_parameter<T>(file, "retrieval.motions", motion_shape);
+      index.motions_ = index.own_motions_.data();
+    }
+    // A float16 index converts straight from the mapping, so it never holds a float32 copy.
+    const T* features = in_place || precision == IndexPrecision::kFloat16 ? file.view<T>("retrieval.features", feature_shape)
+                                                                          : nullptr;
+    if (features == nullptr) {
+      index.own_features_ = ops::load_parameter<T>(file, "retrieval.features", feature_shape);
+      features = index.own_features_.data();
+    }
+    index.finish(precision, features, file.path() + ": tensor 'retrieval.features'");
     return index;
   }
 
@@ -64,8 +79,12 @@ class RetrievalIndex {
     if (count < 1) throw Error("retrieval index: no entries");
     RetrievalIndex index(count, states, channels);
     index.own_motions_.assign(motions, motions + count * states * 10);
-    index.own_features_.assign(features, features + count * states * channels);
-    index.finish(precision, "retrieval index features");
+    index.motions_ = index.own_motions_.data();
+    if (precision == IndexPrecision::kScalar) {
+      index.own_features_.assign(features, features + count * states * channels);
+      features = index.own_features_.data();
+    }
+    index.finish(precision, features, "retrieval index features");
     return index;
   }
 
@@ -145,30 +164,30 @@ class RetrievalIndex {
  private:
   RetrievalIndex(Index count_, Index states_, Index channels_) : count(count_), states(states_), channels(channels_) {}
 
-  // Points the views at the loaded buffers; for kFloat16, converts the features and drops the T copy.
-  void finish(IndexPrecision precision, const std::string& what) {
-    motions_ = own_motions_.data();
-    if (precision == IndexPrecision::kFloat16) {
-      const Index n = states * channels;
-      norms_.resize(static_cast<std::size_t>(count));
-      for (Index j = 0; j < count; ++j)
-        norms_[static_cast<std::size_t>(j)] = ConstVectorMap<T>(own_features_.data() + j * n, n).template cast<double>().norm();
-      own_half_.resize(own_features_.size());
-      for (std::size_t i = 0; i < own_features_.size(); ++i) {
-        own_half_[i] = Half(static_cast<float>(own_features_[i]));
-        if (!Eigen::numext::isfinite(own_half_[i]))
-          throw Error(what + ": value " + std::to_string(double(own_features_[i])) + " at element " +
-                      std::to_string(i) + " is outside the float16 range; load the index in full precision");
-      }
-      own_features_ = Buffer<T>();
-      half_ = own_half_.data();
-    } else {
-      features_ = own_features_.data();
+  // Points the feature view at `features` (the mapping or own_features_), or for kFloat16 converts them into
+  // own_half_ and drops any T copy.
+  void finish(IndexPrecision precision, const T* features, const std::string& what) {
+    if (precision == IndexPrecision::kScalar) {
+      features_ = features;
+      return;
     }
+    const Index n = states * channels;
+    norms_.resize(static_cast<std::size_t>(count));
+    for (Index j = 0; j < count; ++j)
+      norms_[static_cast<std::size_t>(j)] = ConstVectorMap<T>(features + j * n, n).template cast<double>().norm();
+    own_half_.resize(static_cast<std::size_t>(count * n));
+    for (std::size_t i = 0; i < own_half_.size(); ++i) {
+      own_half_[i] = Half(static_cast<float>(features[i]));
+      if (!Eigen::numext::isfinite(own_half_[i]))
+        throw Error(what + ": value " + std::to_string(double(features[i])) + " at element " + std::to_string(i) +
+                    " is outside the float16 range; load the index in full precision");
+    }
+    own_features_ = Buffer<T>();
+    half_ = own_half_.data();
   }
 
-  const T* motions_ = nullptr;
-  const T* features_ = nullptr;  // J x T x C in T, or null when half_ holds them
+  const T* motions_ = nullptr;    // J x T x 10, in the file's mapping or own_motions_
+  const T* features_ = nullptr;  // J x T x C in T (mapping or own_features_), or null when half_ holds them
   const Half* half_ = nullptr;
   Buffer<T> own_motions_, own_features_;
   Buffer<Half> own_half_;

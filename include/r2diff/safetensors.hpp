@@ -112,11 +112,21 @@ class SafetensorsFile {
   // The tensor converted to Scalar, after checking its shape. Integer and float dtypes both convert.
   template <typename Scalar>
   Buffer<Scalar> read(const std::string& name, const std::vector<std::int64_t>& expected_shape) const {
-    const TensorEntry& entry = tensor(name);
-    if (entry.shape != expected_shape)
-      throw Error(path_ + ": tensor '" + name + "' has shape " + shape_string(entry.shape) + ", expected " +
-                  shape_string(expected_shape));
+    check_shape(name, expected_shape);
     return read<Scalar>(name);
+  }
+
+  // The tensor in place inside the mapping, validated like read() (shape, finite values), when it is
+  // stored as Scalar at an address aligned for Scalar; otherwise null (then read() copies and converts).
+  // The pointer lives as long as this object: no copy, and no fresh pages to fault in.
+  template <typename Scalar>
+  const Scalar* view(const std::string& name, const std::vector<std::int64_t>& expected_shape) const {
+    check_shape(name, expected_shape);
+    const TensorEntry& entry = tensor(name);
+    if (!same_type<Scalar>(entry) || reinterpret_cast<std::uintptr_t>(entry.data) % alignof(Scalar) != 0) return nullptr;
+    read_.insert(name);
+    check_finite<Scalar>(entry);
+    return reinterpret_cast<const Scalar*>(entry.data);
   }
 
   template <typename Scalar>
@@ -124,12 +134,9 @@ class SafetensorsFile {
     const TensorEntry& entry = tensor(name);
     read_.insert(name);
     Buffer<Scalar> out(static_cast<std::size_t>(entry.numel()));
-    const bool same_type = (std::is_same_v<Scalar, float> && entry.dtype == DType::kF32) ||
-                           (std::is_same_v<Scalar, double> && entry.dtype == DType::kF64);
-    if (same_type) {  // the common case, a plain copy; most of a model file is its float32 index
+    if (same_type<Scalar>(entry)) {  // the common case, a plain copy
+      check_finite<Scalar>(entry);
       if (!out.empty()) std::memcpy(out.data(), entry.data, out.size() * sizeof(Scalar));
-      for (std::size_t i = 0; i < out.size(); ++i)
-        if (!std::isfinite(out[i])) throw non_finite(name, i);
       return out;
     }
     for (std::size_t i = 0; i < out.size(); ++i) {
@@ -141,9 +148,42 @@ class SafetensorsFile {
   }
 
  private:
+  void check_shape(const std::string& name, const std::vector<std::int64_t>& expected_shape) const {
+    const TensorEntry& entry = tensor(name);
+    if (entry.shape != expected_shape)
+      throw Error(path_ + ": tensor '" + name + "' has shape " + shape_string(entry.shape) + ", expected " +
+                  shape_string(expected_shape));
+  }
+
+  template <typename Scalar>
+  static bool same_type(const TensorEntry& entry) {
+    return (std::is_same_v<Scalar, float> && entry.dtype == DType::kF32) ||
+           (std::is_same_v<Scalar, double> && entry.dtype == DType::kF64);
+  }
+
   // A NaN or inf anywhere in a model poisons every prediction: refuse it at load, by name.
   Error non_finite(const std::string& name, std::size_t i) const {
     return Error(path_ + ": tensor '" + name + "' holds a non-finite value at element " + std::to_string(i));
+  }
+
+  // Throws non_finite for the first NaN or inf of a float tensor stored as Scalar. NaN and inf are the
+  // values whose magnitude bits reach the all-ones exponent, so one branch-free max over the magnitudes
+  // decides (a reduction the compiler vectorises); the element is searched for only on failure.
+  template <typename Scalar>
+  void check_finite(const TensorEntry& entry) const {
+    using Bits = std::conditional_t<sizeof(Scalar) == 4, std::uint32_t, std::uint64_t>;
+    constexpr Bits kMagnitude = ~Bits{0} >> 1;
+    constexpr Bits kInfinity = static_cast<Bits>(sizeof(Scalar) == 4 ? 0x7f800000u : 0x7ff0000000000000u);
+    const std::size_t n = static_cast<std::size_t>(entry.numel());
+    Bits largest = 0;
+    for (std::size_t i = 0; i < n; ++i) {
+      Bits bits;
+      std::memcpy(&bits, entry.data + i * sizeof(Bits), sizeof(Bits));
+      largest = std::max<Bits>(largest, bits & kMagnitude);
+    }
+    if (largest < kInfinity) return;
+    for (std::size_t i = 0; i < n; ++i)
+      if (!std::isfinite(load<Scalar>(entry.data + i * sizeof(Scalar)))) throw non_finite(entry.name, i);
   }
 
   static double element(const TensorEntry& e, std::size_t i) {

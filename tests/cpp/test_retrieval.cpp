@@ -5,6 +5,10 @@
 
 #include <algorithm>
 #include <cmath>
+#include <cstring>
+#include <fstream>
+#include <iterator>
+#include <limits>
 #include <numeric>
 #include <random>
 #include <vector>
@@ -157,6 +161,62 @@ TEST(Retrieval, Float16DistancesStayWithinTheRoundingBoundAndKeepASeparatedTop1)
   }
   EXPECT_GE(separated, 5) << "too few queries exercise the top-1 guarantee";
   EXPECT_GT(changed, 0) << "float16 storage changed no distance: the features were not rounded";
+}
+
+std::string golden_model() { return std::string(R2DIFF_GOLDEN_DIR) + "/model.safetensors"; }
+
+// A copy of the fixture model with one float32 value of `tensor` replaced.
+std::string patched_model(const std::string& tensor, std::size_t element, float value) {
+  std::ifstream in(golden_model(), std::ios::binary);
+  std::vector<char> bytes((std::istreambuf_iterator<char>(in)), std::istreambuf_iterator<char>());
+  std::uint64_t header = 0;
+  std::memcpy(&header, bytes.data(), 8);  // little-endian, as on every machine the engine runs on
+  const std::size_t at = 8 + header + SafetensorsFile(golden_model()).tensor(tensor).begin + element * 4;
+  std::memcpy(bytes.data() + at, &value, 4);
+  const std::string path = ::testing::TempDir() + "patched_" + tensor + ".safetensors";
+  std::ofstream(path, std::ios::binary).write(bytes.data(), static_cast<std::streamsize>(bytes.size()));
+  return path;
+}
+
+TEST(Retrieval, TheIndexIsReadInPlaceFromTheMapping) {
+  const SafetensorsFile file(golden_model());
+  const auto& entry = file.tensor("retrieval.features");
+  const Index J = entry.shape[0], T = entry.shape[1], C = entry.shape[2];
+  EXPECT_EQ(file.view<float>("retrieval.features", {J, T, C}), reinterpret_cast<const float*>(entry.data));
+  EXPECT_EQ(file.view<double>("retrieval.features", {J, T, C}), nullptr);  // stored as F32: read() converts
+  EXPECT_THROW(file.view<float>("retrieval.features", {J, T, C + 1}), Error);
+  const auto in_place = RetrievalIndex<float>::load(file, J, T, C);
+  const auto copied = RetrievalIndex<float>::load(file, J, T, C, IndexPrecision::kScalar, false);
+  const auto motions = file.read<float>("retrieval.motions");
+  EXPECT_EQ(in_place.motion(0), reinterpret_cast<const float*>(file.tensor("retrieval.motions").data));
+  EXPECT_NE(copied.motion(0), in_place.motion(0));
+  EXPECT_TRUE(std::equal(motions.begin(), motions.end(), copied.motion(0)));
+}
+
+// The finite-value check of a tensor read in place is the same validation as that of a copied one.
+TEST(Retrieval, ANonFiniteIndexValueRefusesToLoadInPlaceOrCopied) {
+  struct Case {
+    const char* tensor;
+    std::size_t element;
+    float value;
+  };
+  for (const Case c : {Case{"retrieval.features", 77, std::numeric_limits<float>::quiet_NaN()},
+                       Case{"retrieval.motions", 5, -std::numeric_limits<float>::infinity()}}) {
+    const std::string path = patched_model(c.tensor, c.element, c.value);
+    for (const bool in_place : {true, false})
+      for (const auto precision : {IndexPrecision::kScalar, IndexPrecision::kFloat16}) {
+        LoadOptions options{1, false, 1, precision, in_place};
+        try {
+          Model<float> model(path, options);
+          ADD_FAILURE() << c.tensor << " loaded with a non-finite value";
+        } catch (const Error& e) {
+          EXPECT_NE(std::string(e.what()).find(std::string("tensor '") + c.tensor + "' holds a non-finite value at element " +
+                                               std::to_string(c.element)),
+                    std::string::npos)
+              << e.what();
+        }
+      }
+  }
 }
 
 }  // namespace

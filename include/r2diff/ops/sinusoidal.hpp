@@ -20,6 +20,20 @@ void step_embedding(double n, Index d, double max_period, T* out) {
   }
 }
 
+// The step embeddings of steps 0..count-1 as count rows of d, each equal to step_embedding(n, ...); the
+// frequencies are computed once instead of once per step.
+template <typename T>
+void step_embeddings(Index count, Index d, double max_period, T* out) {
+  const Index half = d / 2;
+  for (Index i = 0; i < half; ++i) {
+    const double w = std::exp(-static_cast<double>(i) * std::log(max_period) / static_cast<double>(half - 1));
+    for (Index n = 0; n < count; ++n) {
+      out[n * d + i] = static_cast<T>(std::sin(static_cast<double>(n) * w));
+      out[n * d + half + i] = static_cast<T>(std::cos(static_cast<double>(n) * w));
+    }
+  }
+}
+
 // Position encoding of position p, d values, interleaved: pe[2i] = sin(p v_i), pe[2i+1] = cos(p v_i),
 // v_i = exp(-2i ln(max_period) / d).
 template <typename T>
