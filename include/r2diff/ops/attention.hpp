@@ -33,37 +33,47 @@ struct SelfAttention {
     return attention;
   }
 
+  // Scratch of one (sequence, head) pair: its scores and its packed K and V, rounded up to 64 bytes so
+  // that every pair's scores start equally aligned.
+  Index head_scratch(Index length) const {
+    const Index dh = dim / heads;
+    return (length * length + packed_size(length, dh) + packed_size(dh, length) + 15) / 16 * 16;
+  }
+
   // Scratch for one call on `batch` sequences of `length` tokens.
   Index workspace_size(Index batch, Index length) const {
-    const Index dh = dim / heads;
-    return batch * length * 3 * dim + length * length + batch * length * dim + packed_size(length, dh) +
-           packed_size(dh, length);
+    return batch * length * 3 * dim + batch * length * dim + batch * heads * head_scratch(length);
   }
 
   // x, y: (batch * length) x dim, sequence-major; y must not alias x.
   void operator()(const T* x, Index batch, Index length, T* y, T* workspace) const {
     const Index d = dim, dh = dim / heads;
     T* qkv = workspace;                        // (batch*length) x 3d
-    T* scores = qkv + batch * length * 3 * d;  // length x length
-    T* context = scores + length * length;     // (batch*length) x d
-    T* keys = context + batch * length * d;    // K_h packed as the B of q K^T
-    T* values = keys + packed_size(length, dh);  // V_h packed as the B of P V
+    T* context = qkv + batch * length * 3 * d;  // (batch*length) x d
+    T* pairs = context + batch * length * d;    // batch * heads x head_scratch
     in_proj(x, batch * length, qkv);
     const T scale = T(1) / std::sqrt(T(dh));
-    for (Index b = 0; b < batch; ++b) {
-      T* base = qkv + b * length * 3 * d;
-      for (Index r = 0; r < length; ++r)
-        for (Index i = 0; i < d; ++i) base[r * 3 * d + i] *= scale;
-      for (Index h = 0; h < heads; ++h) {
-        const T* q = base + h * dh;
+    for (Index r = 0; r < batch * length; ++r)
+      for (Index i = 0; i < d; ++i) qkv[r * 3 * d + i] *= scale;
+    // The (sequence, head) pairs are independent: the pool splits them, one fork-join per call instead of
+    // three per head (a fork-join costs about as much as a whole pair here). Each pair runs its products
+    // serially, with the same instructions as when they were split, so results do not change.
+    parallel_for(batch * heads, length * length * dh * 4, [&](Index first, Index last) {
+      ThreadPool::Scope serial(nullptr);
+      for (Index pair = first; pair < last; ++pair) {
+        const Index b = pair / heads, h = pair % heads;
+        const T* base = qkv + b * length * 3 * d;
+        T* scores = pairs + pair * head_scratch(length);  // length x length
+        T* keys = scores + length * length;                // K_h packed as the B of q K^T
+        T* values = keys + packed_size(length, dh);        // V_h packed as the B of P V
         pack_transposed(base + d + h * dh, length, dh, 3 * d, keys);
         pack(base + 2 * d + h * dh, length, dh, 3 * d, values);
-        gemm_packed(q, 3 * d, keys, length, length, dh, static_cast<const T*>(nullptr), scores, length);
+        gemm_packed(base + h * dh, 3 * d, keys, length, length, dh, static_cast<const T*>(nullptr), scores, length);
         softmax_rows(scores, length, length);
         gemm_packed(scores, length, values, length, dh, length, static_cast<const T*>(nullptr),
                     context + b * length * d + h * dh, d);
       }
-    }
+    });
     out_proj(context, batch * length, y);
   }
 };
