@@ -118,7 +118,9 @@ def run_task(task: str, opts: SuiteOptions) -> None:
         models = {}
         for name, schedule in (("r2diff", "tuned"), ("basic", "linear")):
             run_dir = os.path.join(task_dir, name)
-            stage(f"train-{name}", train_args(data, run_dir, schedule, opts))
+            # Tasks whose demonstrations nearly repeat need a lower beta_0 to reach their tuned alpha_bar_N;
+            # train reports the lowering and the model file records it.
+            stage(f"train-{name}", train_args(data, run_dir, schedule, opts, ["--lower-beta0"] if schedule == "tuned" else []))
             models[name] = os.path.join(task_dir, f"{name}.safetensors")
             export_if_stale(stage, run_dir, data, models[name])
         episodes = [] if opts.eval_episodes is None else ["--episodes", str(opts.eval_episodes)]
@@ -149,7 +151,7 @@ def run_task(task: str, opts: SuiteOptions) -> None:
             for name, flags in (("N100", ["--diffusion-steps", "100"]), ("N500", ["--diffusion-steps", "500"]),
                                 ("rank5", ["--rank", "5"]), ("rank10", ["--rank", "10"])):
                 run_dir = os.path.join(task_dir, f"r2diff-{name}")
-                stage(f"train-r2diff-{name}", train_args(data, run_dir, "tuned", opts, flags))
+                stage(f"train-r2diff-{name}", train_args(data, run_dir, "tuned", opts, [*flags, "--lower-beta0"]))
                 model = os.path.join(task_dir, f"r2diff-{name}.safetensors")
                 export_if_stale(stage, run_dir, data, model)
                 stage(f"sweep-{name}", ["eval", "--model", model, "--data", data, "--methods", "r2diff-ret", *episodes,
