@@ -171,10 +171,11 @@ def write_report(opts, command: str) -> dict:
         if rows:
             rows.sort()
             summary["sweeps"][f"{task} n"] = {n: r["success_rate"] for n, r in rows}
-            sweep_lines += [f"| {task} | " + " | ".join(f"n = {n}: {_pct(r['success_rate'])}" for n, r in rows) + " |"]
+            sweep_lines += [f"| {task} | " + " | ".join(f"{_pct(r['success_rate'])} (n = {n})" for n, r in rows) + " |"]
     if sweep_lines:
         lines += ["", "## Start step n of R2-Diff (ret)", "", "n = 0 executes the retrieved motion; n = N starts from "
-                  "the retrieved motion noised to alpha_bar_N. Success %:", "", "| task | | | | | |", "|---|---|---|---|---|---|", *sweep_lines]
+                  "the retrieved motion noised to alpha_bar_N. Success %:", "", "| task | n = 0 | N/4 | N/2 | 3N/4 | N |",
+                  "|---|---|---|---|---|---|", *sweep_lines]
     task = opts.sweep_schedule_task
     if task:
         rows = []
