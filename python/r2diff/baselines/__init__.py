@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+from dataclasses import dataclass, fields
 
 KINDS = ("dp", "vinn")
 RUN_INFO = "baseline.json"
@@ -36,9 +37,24 @@ def load(run_dir: str):
     return module.load(run_dir)
 
 
-# Options every baseline trainer takes, with the names `r2diff train` uses; the kind adds its own.
-COMMON_OPTIONS = ("data", "out", "iterations", "batch_size", "lr", "seed", "image_size", "checkpoint_every",
-                  "max_minutes", "limit_episodes", "resume", "threads")
+@dataclass
+class BaselineOptions:
+    """Options every baseline trainer takes, named as in `r2diff train`; each kind subclasses it, overriding
+    the defaults that differ (iterations, lr) and adding its own."""
+
+    data: str
+    out: str
+    iterations: int = 1000
+    batch_size: int = 64
+    lr: float = 1e-4
+    seed: int = 0
+    image_size: int = 64
+    checkpoint_every: int = 100
+    max_minutes: float | None = None
+    limit_episodes: int | None = None
+    resume: bool = False
+    progress: bool = True
+    threads: int | None = None
 
 
 def add_common_arguments(parser: argparse.ArgumentParser, defaults) -> None:
@@ -60,4 +76,5 @@ def add_common_arguments(parser: argparse.ArgumentParser, defaults) -> None:
 
 def common_options(args: argparse.Namespace) -> dict:
     """The shared options of parsed arguments, as keyword arguments of an options dataclass."""
-    return {name: getattr(args, name) for name in COMMON_OPTIONS} | {"progress": not args.no_progress}
+    shared = {f.name for f in fields(BaselineOptions)} - {"progress"}
+    return {name: getattr(args, name) for name in shared} | {"progress": not args.no_progress}

@@ -29,9 +29,8 @@ import torch.nn.functional as F
 from tqdm import tqdm
 
 from r2diff import schedule as sched
-from r2diff.baselines import RUN_INFO
+from r2diff.baselines import RUN_INFO, BaselineOptions, add_common_arguments, common_options
 from r2diff.model import data as data_io
-from r2diff.baselines import add_common_arguments, common_options
 from r2diff.model.train import BatchOrder, append_csv, atomic_save, ema_update, truncate_csv
 
 KIND = "dp"
@@ -43,29 +42,17 @@ _RUNTIME_OPTIONS = ("out", "iterations", "checkpoint_every", "max_minutes", "res
 
 
 @dataclass
-class DiffusionPolicyOptions:
-    data: str
-    out: str
+class DiffusionPolicyOptions(BaselineOptions):
     iterations: int = 50000
-    batch_size: int = 64
-    lr: float = 1e-4
     weight_decay: float = 1e-6
     ema_decay: float = 0.999
-    seed: int = 0
     diffusion_steps: int = 100
-    image_size: int = 64
     # Architecture; the defaults are the CPU-sized model, smaller values are for tests.
     encoder_width: int = 64  # ResNet-18 stem width; the feature has 8x as many channels (512)
     down_dims: tuple[int, ...] = (64, 128, 256)
     kernel_size: int = 5
     n_groups: int = 8
     step_embed_dim: int = 128
-    checkpoint_every: int = 100
-    max_minutes: float | None = None
-    limit_episodes: int | None = None
-    resume: bool = False
-    progress: bool = True
-    threads: int | None = None
 
 
 # --------------------------------------------------------------------------------------------------

@@ -40,9 +40,8 @@ import torch.nn.functional as F
 from torch import nn
 from tqdm import tqdm
 
-from r2diff.baselines import RUN_INFO
+from r2diff.baselines import RUN_INFO, BaselineOptions, add_common_arguments, common_options
 from r2diff.model import data as data_io
-from r2diff.baselines import add_common_arguments, common_options
 from r2diff.model.train import BatchOrder, append_csv, atomic_save, truncate_csv
 from r2diff.schedule import Normaliser
 
@@ -59,22 +58,11 @@ JITTER = (0.4, 0.4, 0.2)  # brightness, contrast, saturation: factors drawn from
 
 
 @dataclass
-class VinnOptions:
-    data: str
-    out: str
+class VinnOptions(BaselineOptions):
     iterations: int = 2000
-    batch_size: int = 64
     lr: float = 3e-4
     tau: float = 0.99
-    seed: int = 0
     k: int = 5
-    image_size: int = 64
-    checkpoint_every: int = 100
-    max_minutes: float | None = None
-    limit_episodes: int | None = None
-    resume: bool = False
-    progress: bool = True
-    threads: int | None = None
 
 
 # --------------------------------------------------------------------------------------------------
