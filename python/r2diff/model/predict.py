@@ -131,11 +131,15 @@ def index_features(model: Denoiser, images: torch.Tensor, motions: torch.Tensor,
     return torch.cat([model.ste(model.encode(images[i : i + batch]), motions[i : i + batch]) for i in range(0, len(images), batch)])
 
 
+def feature_map_mse(maps: torch.Tensor, feature_map: torch.Tensor) -> torch.Tensor:
+    """Mean squared difference of the query's whole feature map F to each of `maps` (B, C, S, S): the paper's MSE."""
+    return ((maps - feature_map) ** 2).mean(dim=(1, 2, 3))
+
+
 @torch.no_grad()
 def mse_distances(model: Denoiser, feature_map: torch.Tensor, images: torch.Tensor, batch: int = 32) -> torch.Tensor:
-    """Mean squared difference of the whole feature map F to each training image's F (the paper's MSE)."""
-    out = [((model.encode(images[i : i + batch]) - feature_map) ** 2).mean(dim=(1, 2, 3)) for i in range(0, len(images), batch)]
-    return torch.cat(out)
+    """MSE retrieval distances to each training image, encoded in batches."""
+    return torch.cat([feature_map_mse(model.encode(images[i : i + batch]), feature_map) for i in range(0, len(images), batch)])
 
 
 def cheat_distances(truth: torch.Tensor, motions: torch.Tensor, w_rot: float = 0.01, w_grasp: float = 0.0) -> torch.Tensor:
