@@ -29,6 +29,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--max-minutes", type=float, default=None, help="stop (with a checkpoint) after this many minutes")
     p.add_argument("--batch-size", type=int, default=d.batch_size, help="global batch size (split over processes)")
     p.add_argument("--lr", type=float, default=d.lr, help="Adam learning rate")
+    p.add_argument("--lr-schedule", default=d.lr_schedule, choices=["step", "cosine"],
+                   help="step: the authors' StepLR (--lr-step, --lr-gamma); cosine: annealed from --lr to 0 over --iterations")
     p.add_argument("--lr-step", type=int, default=d.lr_step, help="StepLR period in iterations")
     p.add_argument("--lr-gamma", type=float, default=d.lr_gamma, help="StepLR factor per period")
     p.add_argument("--loss", default=d.loss, choices=["l1", "l2"], help="l1: sum of per-group mean |error| (authors' code); l2: MSE (paper)")
@@ -69,7 +71,7 @@ def run(args: argparse.Namespace) -> int:
         raise SystemExit("--model must be a JSON object")
     opts = TrainOptions(
         data=args.data, out=args.out, preset=args.preset, schedule=args.schedule, iterations=args.iterations,
-        batch_size=args.batch_size, lr=args.lr, lr_step=args.lr_step, lr_gamma=args.lr_gamma, loss=args.loss,
+        batch_size=args.batch_size, lr=args.lr, lr_schedule=args.lr_schedule, lr_step=args.lr_step, lr_gamma=args.lr_gamma, loss=args.loss,
         ema_decay=args.ema_decay, seed=args.seed, diffusion_steps=args.diffusion_steps, rank=args.rank,
         formula=args.formula, statistic=args.statistic, sigma=args.sigma, w_rot=args.w_rot, w_grasp=args.w_grasp,
         beta0=args.beta0, lower_beta0=args.lower_beta0, checkpoint_every=args.checkpoint_every,

@@ -63,3 +63,37 @@ def test_killed_and_resumed_run_matches_uninterrupted(dataset, tmp_path):
 def test_resume_without_checkpoint_is_a_clear_error(dataset, tmp_path):
     result = subprocess.run(_train_cmd(dataset, tmp_path / "none", 5, "--resume"), capture_output=True, text=True)
     assert result.returncode != 0 and "no checkpoint" in result.stderr
+
+
+def _lr_column(run):
+    with open(run / "train.csv", newline="") as f:
+        return {int(r["iteration"]): float(r["lr"]) for r in csv.DictReader(f)}
+
+
+def test_cosine_schedule_resumes_to_the_same_weights_and_follows_the_formula(dataset, tmp_path):
+    import math
+
+    stopped, fresh = tmp_path / "stopped", tmp_path / "fresh"
+    cosine = ["--lr-schedule", "cosine", "--lr", "0.002"]
+    # A deadline that has passed after the first step stops the run there, with a checkpoint.
+    subprocess.run(_train_cmd(dataset, stopped, 8, *cosine, "--max-minutes", "1e-9"), check=True, capture_output=True)
+    assert _load(stopped)["iteration"] == 1
+    subprocess.run(_train_cmd(dataset, stopped, 8, *cosine, "--resume"), check=True, capture_output=True)
+    subprocess.run(_train_cmd(dataset, fresh, 8, *cosine), check=True, capture_output=True)
+    a, b = _load(stopped), _load(fresh)
+    for part in ("model", "ema"):
+        for key in a[part]:
+            assert torch.equal(a[part][key], b[part][key]), f"{part}.{key} differs after resume"
+    lrs = _lr_column(fresh)
+    assert lrs == _lr_column(stopped)
+    for i, lr in lrs.items():  # the lr logged after step i is the one the next step uses
+        assert lr == pytest.approx(0.002 * (1 + math.cos(math.pi * i / 8)) / 2, rel=1e-5, abs=1e-12)
+
+
+def test_cosine_run_refuses_a_changed_budget_or_schedule(dataset, tmp_path):
+    run = tmp_path / "run"
+    subprocess.run(_train_cmd(dataset, run, 3, "--lr-schedule", "cosine"), check=True, capture_output=True)
+    longer = subprocess.run(_train_cmd(dataset, run, 6, "--lr-schedule", "cosine", "--resume"), capture_output=True, text=True)
+    assert longer.returncode != 0 and "spans the run's --iterations" in longer.stderr
+    other = subprocess.run(_train_cmd(dataset, run, 3, "--resume"), capture_output=True, text=True)
+    assert other.returncode != 0 and "--lr-schedule cosine" in other.stderr

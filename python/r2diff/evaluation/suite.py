@@ -37,6 +37,7 @@ class SuiteOptions:
     iterations: int = 1000
     batch_size: int = 64
     lr: float = 1e-3
+    lr_schedule: str = "step"
     baseline_tasks: tuple[str, ...] = ()
     dp_iterations: int = 150
     vinn_iterations: int = 60
@@ -85,7 +86,7 @@ def dataset_ready(path: str, train: int, test: int) -> bool:
 
 
 def train_args(data: str, out: str, schedule: str, opts: SuiteOptions, extra: list[str] = ()) -> list[str]:
-    args = ["train", "--data", data, "--preset", "cpu", "--schedule", schedule, "--lr", str(opts.lr),
+    args = ["train", "--data", data, "--preset", "cpu", "--schedule", schedule, "--lr", str(opts.lr), "--lr-schedule", opts.lr_schedule,
             "--iterations", str(opts.iterations), "--batch-size", str(opts.batch_size), "--limit-episodes", str(opts.train_episodes), "--threads", "1",
             "--checkpoint-every", "100", "--no-progress", "--out", out, *extra]
     return args + (["--resume"] if os.path.isfile(os.path.join(out, "checkpoint.pt")) else [])
@@ -179,6 +180,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--iterations", type=int, default=1000, help="training iterations of each diffusion model")
     p.add_argument("--batch-size", type=int, default=64, help="batch size of the diffusion models")
     p.add_argument("--lr", type=float, default=1e-3, help="learning rate of the diffusion models")
+    p.add_argument("--lr-schedule", default="step", choices=["step", "cosine"],
+                   help="learning-rate schedule of the diffusion models (see r2diff train --help)")
     p.add_argument("--baseline-tasks", default="", help="tasks that also train and evaluate dp and vinn")
     p.add_argument("--dp-iterations", type=int, default=150, help="training iterations of the Diffusion-Policy-style model")
     p.add_argument("--vinn-iterations", type=int, default=60, help="BYOL training iterations of VINN's encoder")
@@ -201,7 +204,7 @@ def run(args: argparse.Namespace) -> int:
 
     opts = SuiteOptions(tasks=list(split(args.tasks)), out=args.out, data_dir=args.data_dir, results=args.results,
                         train_episodes=args.train_episodes, test_episodes=args.test_episodes,
-                        eval_episodes=args.eval_episodes or None, iterations=args.iterations, batch_size=args.batch_size, lr=args.lr,
+                        eval_episodes=args.eval_episodes or None, iterations=args.iterations, batch_size=args.batch_size, lr=args.lr, lr_schedule=args.lr_schedule,
                         baseline_tasks=split(args.baseline_tasks), dp_iterations=args.dp_iterations, vinn_iterations=args.vinn_iterations,
                         sweep_n_tasks=split(args.sweep_n_tasks), sweep_schedule_task=args.sweep_schedule_task,
                         jobs=args.jobs, collect_workers=args.collect_workers, ship=split(args.ship), ship_dir=args.ship_dir)

@@ -41,6 +41,7 @@ class TrainOptions:
     iterations: int = 50000
     batch_size: int = 64
     lr: float = 1e-4
+    lr_schedule: str = "step"  # step (the authors' StepLR) | cosine (annealed to 0 over `iterations`)
     lr_step: int = 5000
     lr_gamma: float = 0.99
     loss: str = "l1"  # l1 (authors' code) | l2 (paper)
@@ -85,6 +86,26 @@ def make_schedule(opts: TrainOptions, normalised_motions: np.ndarray) -> tuple[s
         raise ValueError(f"unknown schedule {opts.schedule!r}; use tuned, linear or cosine")
     info.update(steps=s.steps, alpha_bar_N=s.alpha_bar_N)
     return s, info
+
+
+def make_lr_scheduler(optimizer: torch.optim.Optimizer, opts: TrainOptions) -> torch.optim.lr_scheduler.LRScheduler:
+    if opts.lr_schedule == "step":
+        return torch.optim.lr_scheduler.StepLR(optimizer, step_size=opts.lr_step, gamma=opts.lr_gamma)
+    if opts.lr_schedule == "cosine":
+        # A fixed budget annealed to zero: the run ends at the plateau its iteration count can reach.
+        return torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=opts.iterations, eta_min=0.0)
+    raise ValueError(f"unknown lr schedule {opts.lr_schedule!r}; use step or cosine")
+
+
+def check_lr_schedule_resumable(saved: dict, opts: TrainOptions, ckpt_path) -> None:
+    """A resumed run continues the checkpoint's learning-rate curve or refuses: a cosine curve is shaped by the
+    iteration count, so extending such a run would silently restart the decay from a different curve."""
+    kind = saved.get("lr_schedule", "step")
+    if kind != opts.lr_schedule:
+        raise ValueError(f"--resume: the checkpoint was trained with --lr-schedule {kind}, this run asks for {opts.lr_schedule} ({ckpt_path})")
+    if kind == "cosine" and saved["iterations"] != opts.iterations:
+        raise ValueError(f"--resume: a cosine learning-rate schedule spans the run's --iterations ({saved['iterations']} in the "
+                         f"checkpoint, {opts.iterations} now); train a new run to change the budget ({ckpt_path})")
 
 
 def noise_loss(pred: torch.Tensor, target: torch.Tensor, kind: str) -> torch.Tensor:
@@ -205,7 +226,7 @@ def train(opts: TrainOptions) -> TrainResult:
     model.to(device)
     ema = copy.deepcopy(model).eval().requires_grad_(False)
     optimizer = torch.optim.Adam(model.parameters(), lr=opts.lr)
-    lr_sched = torch.optim.lr_scheduler.StepLR(optimizer, step_size=opts.lr_step, gamma=opts.lr_gamma)
+    lr_sched = make_lr_scheduler(optimizer, opts)
     order = BatchOrder(len(motions), opts.batch_size, opts.seed)
     noise_gen = torch.Generator().manual_seed(opts.seed * 1009 + 1 + rank)
     torch.manual_seed(opts.seed * 1009 + 7 + rank)  # drop-path draws
@@ -218,6 +239,7 @@ def train(opts: TrainOptions) -> TrainResult:
         ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=False)
         if ckpt["config"] != cfg.to_dict():
             raise ValueError(f"--resume: the checkpoint's model config differs from this run's ({ckpt_path})")
+        check_lr_schedule_resumable(ckpt["options"], opts, ckpt_path)
         model.load_state_dict(ckpt["model"])
         ema.load_state_dict(ckpt["ema"])
         optimizer.load_state_dict(ckpt["optimizer"])
