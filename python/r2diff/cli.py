@@ -20,6 +20,7 @@ SUBCOMMAND_MODULES = [
     "r2diff.baselines.cli",
     "r2diff.demo",
     "r2diff.evaluation.cli",
+    "r2diff.evaluation.denoise_check",
     "r2diff.evaluation.suite",
 ]
 

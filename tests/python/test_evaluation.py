@@ -27,7 +27,8 @@ R2DIFF = [sys.executable, "-m", "r2diff.cli"]
 def setup(tmp_path_factory):
     root = tmp_path_factory.mktemp("evaluation")
     data = str(root / "reach.h5")
-    subprocess.run(R2DIFF + ["collect", "--task", "reach-v3", "--out", data, "--train", "8", "--test", "3",
+    # 11 training motions: the suite test trains a rank-10 tuned schedule.
+    subprocess.run(R2DIFF + ["collect", "--task", "reach-v3", "--out", data, "--train", "11", "--test", "3",
                              "--image-size", "64", "--no-progress"], check=True, capture_output=True,
                    env=dict(os.environ, MUJOCO_GL="egl"), timeout=600)
     models = {}
@@ -149,8 +150,9 @@ def test_suite_runs_every_stage_writes_tables_and_resumes(setup, tmp_path):
     data_dir.mkdir()
     os.symlink(data, data_dir / "reach-v3.h5")
     command = R2DIFF + ["suite", "--tasks", "reach-v3", "--out", str(tmp_path / "work"), "--data-dir", str(data_dir),
-                        "--results", str(tmp_path / "results"), "--train-episodes", "8", "--test-episodes", "3",
-                        "--eval-episodes", "2", "--iterations", "2", "--batch-size", "4", "--jobs", "1"]
+                        "--results", str(tmp_path / "results"), "--train-episodes", "11", "--test-episodes", "3",
+                        "--eval-episodes", "2", "--iterations", "2", "--batch-size", "4", "--jobs", "1",
+                        "--sweep-n-tasks", "reach-v3", "--sweep-schedule-task", "reach-v3"]
     env = dict(os.environ, MUJOCO_GL="egl")
     first = subprocess.run(command, capture_output=True, text=True, env=env, timeout=900)
     assert first.returncode == 0, first.stderr[-3000:]
@@ -163,6 +165,16 @@ def test_suite_runs_every_stage_writes_tables_and_resumes(setup, tmp_path):
     assert len(list((tmp_path / "results" / "overlays").glob("reach-v3-test-*.png"))) == 2
     summary = json.loads((tmp_path / "results" / "results.json").read_text())
     assert summary["tasks"]["reach-v3"]["r2diff-ret"]["success_rate"] == result["methods"]["r2diff-ret"]["success_rate"]
+    # Both sweeps ran: n at 0, N/4, N/2, 3N/4, N, and the four N / rank variants, each in its table.
+    assert list(summary["sweeps"]["reach-v3 n"]) == ["0", "250", "500", "750", "1000"]
+    variants = summary["sweeps"]["reach-v3 schedule"]
+    assert list(variants) == ["N = 1000, rank 1 (main)", "N = 100, rank 1", "N = 500, rank 1", "N = 1000, rank 5", "N = 1000, rank 10"]
+    n100 = json.loads((tmp_path / "work" / "reach-v3" / "sweep-N100.json").read_text())["methods"]["r2diff-ret"]
+    assert variants["N = 100, rank 1"]["success_rate"] == n100["success_rate"]
+    assert f"| N = 100, rank 1 | {variants['N = 100, rank 1']['alpha_bar_N']:.4f} | {100 * n100['success_rate']:.0f} |" in table
+    from r2diff.model.export import load_model_file
+
+    assert load_model_file(str(tmp_path / "work" / "reach-v3" / "r2diff-N100.safetensors")).schedule.steps == 100
     # Resume: a second run finds every stage done (no new export, eval results untouched).
     model = tmp_path / "work" / "reach-v3" / "r2diff.safetensors"
     stamp = model.stat().st_mtime
@@ -170,3 +182,35 @@ def test_suite_runs_every_stage_writes_tables_and_resumes(setup, tmp_path):
     assert second.returncode == 0, second.stderr[-3000:]
     assert "export" not in second.stdout and model.stat().st_mtime == stamp
     assert json.loads((tmp_path / "work" / "reach-v3" / "eval.json").read_text())["methods"] == result["methods"]
+
+
+@pytest.mark.parametrize("steps", [1, 2, 7, 30, 1000])
+def test_denoise_check_bands_partition_the_steps(steps):
+    from r2diff.evaluation.denoise_check import noise_bands
+
+    covered = [n for lo, hi in noise_bands(steps) for n in range(lo, hi + 1)]
+    assert covered == list(range(1, steps + 1))
+
+
+def test_denoise_check_refines_ground_truth_and_names_bad_input(setup, tmp_path):
+    _, data, models = setup
+    out = tmp_path / "check.json"
+    result = subprocess.run(R2DIFF + ["denoise-check", models["model"], "--data", data, "--start-steps", "1,30",
+                                      "--out", str(out)], capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr
+    assert "ground truth noised to n and refined" in result.stdout
+    r = json.loads(out.read_text())
+    assert r["episodes"] == 3 and r["steps"] == 30
+    assert [b["steps"] for b in r["bands"]][0][0] == 1 and r["bands"][-1]["steps"][1] == 30
+    assert all(np.isfinite(b["eps_abs_error"]) and b["eps_abs_error"] > 0 for b in r["bands"])
+    one, full = r["round_trips"]
+    # One step of noise and refinement keeps the ground truth near (an untrained tiny denoiser moves it by
+    # about sqrt(beta_1) per coordinate); thirty steps of it move it much further.
+    assert one["start_step"] == 1 and one["position_error_m"] < 0.02
+    assert full["position_error_m"] > 5 * one["position_error_m"]
+    bad = subprocess.run(R2DIFF + ["denoise-check", models["model"], "--data", data, "--start-steps", "31"],
+                         capture_output=True, text=True)
+    assert bad.returncode != 0 and "outside 1..N = 30" in bad.stderr
+    missing = subprocess.run(R2DIFF + ["denoise-check", str(tmp_path / "none.safetensors"), "--data", data],
+                             capture_output=True, text=True)
+    assert missing.returncode != 0 and "none.safetensors" in missing.stderr

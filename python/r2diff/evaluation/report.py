@@ -179,18 +179,22 @@ def write_report(opts, command: str) -> dict:
     task = opts.sweep_schedule_task
     if task:
         rows = []
-        base = evals.get(task, {}).get("methods", {}).get("r2diff-ret")
-        if base:
-            rows.append(("N = 1000, rank 1 (main)", base["success_rate"]))
-        for name, label in (("N100", "N = 100, rank 1"), ("N500", "N = 500, rank 1"), ("rank5", "N = 1000, rank 5"),
-                            ("rank10", "N = 1000, rank 10")):
-            r = _load(os.path.join(opts.out, task, f"sweep-{name}.json"))
-            if r:
-                rows.append((label, r["methods"]["r2diff-ret"]["success_rate"]))
+        variants = [("r2diff", "N = 1000, rank 1 (main)", evals.get(task))]
+        variants += [(f"r2diff-{name}", label, _load(os.path.join(opts.out, task, f"sweep-{name}.json")))
+                     for name, label in (("N100", "N = 100, rank 1"), ("N500", "N = 500, rank 1"),
+                                         ("rank5", "N = 1000, rank 5"), ("rank10", "N = 1000, rank 10"))]
+        for model, label, r in variants:
+            result = (r or {}).get("methods", {}).get("r2diff-ret")
+            if result:
+                rows.append((label, result, _alpha_bar_N(os.path.join(opts.out, task, f"{model}.safetensors"))))
         if rows:
-            summary["sweeps"][f"{task} schedule"] = dict(rows)
-            lines += ["", f"## Diffusion steps N and neighbour rank k, {task}, R2-Diff (ret)", "", "| variant | success % |",
-                      "|---|---|", *[f"| {label} | {_pct(v)} |" for label, v in rows]]
+            summary["sweeps"][f"{task} schedule"] = {label: {"success_rate": r["success_rate"], "alpha_bar_N": a,
+                                                             "mean_position_error": r["mean_position_error"],
+                                                             "mean_roughness": r["mean_roughness"]} for label, r, a in rows}
+            lines += ["", f"## Diffusion steps N and neighbour rank k, {task}, R2-Diff (ret)", "",
+                      "| variant | alpha_bar_N | success % | position error (mm) | roughness (mm) |", "|---|---|---|---|---|",
+                      *[f"| {label} | {a:.4f} | {_pct(r['success_rate'])} | {1000 * r['mean_position_error']:.1f} | "
+                        f"{1000 * r['mean_roughness']:.1f} |" for label, r, a in rows]]
     alpha = alpha_bar_table(opts.tasks, opts.data_dir, opts.train_episodes)
     summary["alpha_bar_N"] = alpha
     if alpha:
@@ -206,6 +210,13 @@ def write_report(opts, command: str) -> dict:
     with open(os.path.join(opts.results, "results.json"), "w") as f:
         json.dump(summary, f, indent=1, default=str)
     return summary
+
+
+def _alpha_bar_N(model_path: str) -> float:
+    from safetensors import safe_open
+
+    with safe_open(model_path, "np") as f:
+        return float(np.prod(1.0 - f.get_tensor("schedule.betas").astype(np.float64)))
 
 
 def _chart(evals: dict, methods: list[str], path: str) -> None:
