@@ -165,6 +165,8 @@ def test_suite_runs_every_stage_writes_tables_and_resumes(setup, tmp_path):
     assert len(list((tmp_path / "results" / "overlays").glob("reach-v3-test-*.png"))) == 2
     summary = json.loads((tmp_path / "results" / "results.json").read_text())
     assert summary["tasks"]["reach-v3"]["r2diff-ret"]["success_rate"] == result["methods"]["r2diff-ret"]["success_rate"]
+    check = json.loads((tmp_path / "work" / "reach-v3" / "denoise-check.json").read_text())
+    assert summary["denoise_check"]["reach-v3"] == check and "## Refining the ground truth" in table
     # Both sweeps ran: n at 0, N/4, N/2, 3N/4, N, and the four N / rank variants, each in its table.
     assert list(summary["sweeps"]["reach-v3 n"]) == ["0", "250", "500", "750", "1000"]
     variants = summary["sweeps"]["reach-v3 schedule"]
@@ -180,7 +182,7 @@ def test_suite_runs_every_stage_writes_tables_and_resumes(setup, tmp_path):
     stamp = model.stat().st_mtime
     second = subprocess.run(command, capture_output=True, text=True, env=env, timeout=900)
     assert second.returncode == 0, second.stderr[-3000:]
-    assert "export" not in second.stdout and model.stat().st_mtime == stamp
+    assert "export" not in second.stdout and "denoise-check" not in second.stdout and model.stat().st_mtime == stamp
     assert json.loads((tmp_path / "work" / "reach-v3" / "eval.json").read_text())["methods"] == result["methods"]
 
 

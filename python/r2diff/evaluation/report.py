@@ -159,6 +159,19 @@ def write_report(opts, command: str) -> dict:
             lines.append(f"| {task} | {e['ste']['lost']} / {e['ste']['gained']} | {100 * e['ste']['error_before']:.1f} -> "
                          f"{100 * e['ste']['error_after']:.1f} | " + (f"{e['cheat']['lost']} / {e['cheat']['gained']} | "
                          f"{100 * e['cheat']['error_before']:.1f} -> {100 * e['cheat']['error_after']:.1f} |" if "cheat" in e else "– | – |"))
+    checks = {task: c for task in opts.tasks if (c := _load(os.path.join(opts.out, task, "denoise-check.json")))}
+    if checks:
+        summary["denoise_check"] = checks
+        lines += ["", "## Refining the ground truth (r2diff denoise-check)", "",
+                  "R2-Diff with a perfect retrieval: the first test motions noised to n and refined by DDPM (PyTorch, seeded), "
+                  "against the demonstration; and the mean |eps error| of the noise prediction on the smallest-noise band "
+                  "(n up to N/10) and the largest (from 3N/4).", "",
+                  "| task | ground-truth roughness (mm) | n | position error (mm) | roughness (mm) | eps error, small n | eps error, large n |",
+                  "|---|---|---|---|---|---|---|"]
+        for task, c in checks.items():
+            for trip in c["round_trips"]:
+                lines.append(f"| {task} | {1000 * c['truth_roughness_m']:.2f} | {trip['start_step']} | {1000 * trip['position_error_m']:.1f} | "
+                             f"{1000 * trip['roughness_m']:.1f} | {c['bands'][0]['eps_abs_error']:.3f} | {c['bands'][-1]['eps_abs_error']:.3f} |")
     # Sweeps
     sweep_lines = []
     for task in opts.sweep_n_tasks:

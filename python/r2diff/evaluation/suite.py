@@ -128,6 +128,9 @@ def run_task(task: str, opts: SuiteOptions) -> None:
         stage("eval", ["eval", "--model", models["r2diff"], "--basic-model", models["basic"], "--data", data,
                        "--methods", ",".join(MAIN_METHODS), *episodes, "--out", os.path.join(task_dir, "eval.json"),
                        "--overlays", os.path.join(opts.results, "overlays"), "--overlay-count", "3", "--no-progress"])
+        check = os.path.join(task_dir, "denoise-check.json")
+        if not os.path.isfile(check) or os.path.getmtime(check) < os.path.getmtime(models["r2diff"]):
+            stage("denoise-check", ["denoise-check", models["r2diff"], "--data", data, "--out", check])
         if task in opts.baseline_tasks:
             # A results file of their own: adding baselines later does not invalidate the main evaluation.
             runs = []
@@ -165,7 +168,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="collect, train, export and evaluate several tasks; write the result tables and charts",
         description="For each task: collect the dataset (kept if DATA_DIR/<task>.h5 already holds enough episodes), "
         "train R2-Diff (tuned schedule) and Basic diffusion (linear schedule) at the cpu preset, export both, "
-        "optionally train the Diffusion-Policy-style and VINN baselines, and run `r2diff eval`; then write "
+        "measure R2-Diff's denoising of ground-truth motions (r2diff denoise-check), optionally train the Diffusion-Policy-style and VINN baselines, and run `r2diff eval`; then write "
         "RESULTS/README.md (tables in the paper's layout), RESULTS/results.json and PNG charts. Resumable: "
         "run the same command again after a kill.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
