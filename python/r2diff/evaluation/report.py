@@ -149,31 +149,38 @@ def write_report(opts, command: str) -> dict:
     effect = refinement_effect(evals)
     if effect:
         summary["refinement_effect"] = effect
-        lines += ["", "## What refinement does", "",
-                  "Per test start, the retrieved motion executed as it is (STE, Cheat) against the same retrieval refined "
-                  "by R2-Diff from n: successes only without refinement / only with it, and the mean hand-position "
-                  "distance to the demonstration (cm) before -> after.", "",
-                  "| task | STE: lost / gained by refining | STE position error -> R2-Diff (ret) | Cheat: lost / gained | Cheat -> Cheat+refine error |",
-                  "|---|---|---|---|---|"]
-        for task, e in effect.items():
-            lines.append(f"| {task} | {e['ste']['lost']} / {e['ste']['gained']} | {100 * e['ste']['error_before']:.1f} -> "
-                         f"{100 * e['ste']['error_after']:.1f} | " + (f"{e['cheat']['lost']} / {e['cheat']['gained']} | "
-                         f"{100 * e['cheat']['error_before']:.1f} -> {100 * e['cheat']['error_after']:.1f} |" if "cheat" in e else "– | – |"))
+
+        def cheat_cells(e):
+            if "cheat" not in e:
+                return ["–", "–"]
+            return [f"{e['cheat']['lost']} / {e['cheat']['gained']}",
+                    f"{100 * e['cheat']['error_before']:.1f} -> {100 * e['cheat']['error_after']:.1f}"]
+
+        lines += _section(
+            "What refinement does",
+            "Per test start, the retrieved motion executed as it is (STE, Cheat) against the same retrieval refined "
+            "by R2-Diff from n: successes only without refinement / only with it, and the mean hand-position "
+            "distance to the demonstration (cm) before -> after.",
+            ["task", "STE: lost / gained by refining", "STE position error -> R2-Diff (ret)", "Cheat: lost / gained",
+             "Cheat -> Cheat+refine error"],
+            [[task, f"{e['ste']['lost']} / {e['ste']['gained']}",
+              f"{100 * e['ste']['error_before']:.1f} -> {100 * e['ste']['error_after']:.1f}", *cheat_cells(e)]
+             for task, e in effect.items()])
     checks = {task: c for task in opts.tasks if (c := _load(os.path.join(opts.out, task, "denoise-check.json")))}
     if checks:
         summary["denoise_check"] = checks
-        lines += ["", "## Refining the ground truth (r2diff denoise-check)", "",
-                  "R2-Diff with a perfect retrieval: the first test motions noised to n and refined by DDPM (PyTorch, seeded), "
-                  "against the demonstration; and the mean |eps error| of the noise prediction on the smallest-noise band "
-                  "(n up to N/10) and the largest (from 3N/4).", "",
-                  "| task | ground-truth roughness (mm) | n | position error (mm) | roughness (mm) | eps error, small n | eps error, large n |",
-                  "|---|---|---|---|---|---|---|"]
-        for task, c in checks.items():
-            for trip in c["round_trips"]:
-                lines.append(f"| {task} | {1000 * c['truth_roughness_m']:.2f} | {trip['start_step']} | {1000 * trip['position_error_m']:.1f} | "
-                             f"{1000 * trip['roughness_m']:.1f} | {c['bands'][0]['eps_abs_error']:.3f} | {c['bands'][-1]['eps_abs_error']:.3f} |")
+        lines += _section(
+            "Refining the ground truth (r2diff denoise-check)",
+            "R2-Diff with a perfect retrieval: the first test motions noised to n and refined by DDPM (PyTorch, seeded), "
+            "against the demonstration; and the mean |eps error| of the noise prediction on the smallest-noise band "
+            "(n up to N/10) and the largest (from 3N/4).",
+            ["task", "ground-truth roughness (mm)", "n", "position error (mm)", "roughness (mm)", "eps error, small n",
+             "eps error, large n"],
+            [[task, f"{1000 * c['truth_roughness_m']:.2f}", str(trip["start_step"]), f"{1000 * trip['position_error_m']:.1f}",
+              f"{1000 * trip['roughness_m']:.1f}", f"{c['bands'][0]['eps_abs_error']:.3f}", f"{c['bands'][-1]['eps_abs_error']:.3f}"]
+             for task, c in checks.items() for trip in c["round_trips"]])
     # Sweeps
-    sweep_lines = []
+    sweep_rows = []
     for task in opts.sweep_n_tasks:
         rows = []
         for name in sorted(os.listdir(os.path.join(opts.out, task))) if os.path.isdir(os.path.join(opts.out, task)) else []:
@@ -184,11 +191,11 @@ def write_report(opts, command: str) -> dict:
         if rows:
             rows.sort()
             summary["sweeps"][f"{task} n"] = {n: r["success_rate"] for n, r in rows}
-            sweep_lines += [f"| {task} | " + " | ".join(f"{_pct(r['success_rate'])} (n = {n})" for n, r in rows) + " |"]
-    if sweep_lines:
-        lines += ["", "## Start step n of R2-Diff (ret)", "", "n = 0 executes the retrieved motion; n = N starts from "
-                  "the retrieved motion noised to alpha_bar_N. Success %:", "", "| task | n = 0 | N/4 | N/2 | 3N/4 | N |",
-                  "|---|---|---|---|---|---|", *sweep_lines]
+            sweep_rows.append([task, *(f"{_pct(r['success_rate'])} (n = {n})" for n, r in rows)])
+    if sweep_rows:
+        lines += _section("Start step n of R2-Diff (ret)", "n = 0 executes the retrieved motion; n = N starts from "
+                          "the retrieved motion noised to alpha_bar_N. Success %:",
+                          ["task", "n = 0", "N/4", "N/2", "3N/4", "N"], sweep_rows)
     task = opts.sweep_schedule_task
     if task:
         rows = []
@@ -204,16 +211,16 @@ def write_report(opts, command: str) -> dict:
             summary["sweeps"][f"{task} schedule"] = {label: {"success_rate": r["success_rate"], "alpha_bar_N": a,
                                                              "mean_position_error": r["mean_position_error"],
                                                              "mean_roughness": r["mean_roughness"]} for label, r, a in rows}
-            lines += ["", f"## Diffusion steps N and neighbour rank k, {task}, R2-Diff (ret)", "",
-                      "| variant | alpha_bar_N | success % | position error (mm) | roughness (mm) |", "|---|---|---|---|---|",
-                      *[f"| {label} | {a:.4f} | {_pct(r['success_rate'])} | {1000 * r['mean_position_error']:.1f} | "
-                        f"{1000 * r['mean_roughness']:.1f} |" for label, r, a in rows]]
+            lines += _section(f"Diffusion steps N and neighbour rank k, {task}, R2-Diff (ret)", None,
+                              ["variant", "alpha_bar_N", "success %", "position error (mm)", "roughness (mm)"],
+                              [[label, f"{a:.4f}", _pct(r["success_rate"]), f"{1000 * r['mean_position_error']:.1f}",
+                                f"{1000 * r['mean_roughness']:.1f}"] for label, r, a in rows])
     alpha = alpha_bar_table(opts.tasks, opts.data_dir, opts.train_episodes)
     summary["alpha_bar_N"] = alpha
     if alpha:
-        lines += ["", f"## alpha_bar_N of the tuned schedule ({opts.train_episodes} training motions, paper formula, max)", "",
-                  "| task | rank 1 | rank 5 | rank 10 |", "|---|---|---|---|",
-                  *[f"| {t} | " + " | ".join(f"{a[r]:.4f}" if r in a else "–" for r in (1, 5, 10)) + " |" for t, a in alpha.items()]]
+        lines += _section(f"alpha_bar_N of the tuned schedule ({opts.train_episodes} training motions, paper formula, max)", None,
+                          ["task", "rank 1", "rank 5", "rank 10"],
+                          [[t, *(f"{a[r]:.4f}" if r in a else "–" for r in (1, 5, 10))] for t, a in alpha.items()])
     if evals:
         _chart(evals, [m for m, _ in TABLE_ROWS if m in present], os.path.join(opts.results, "success.png"))
         lines += ["", "![success per task and method](success.png)", "",
@@ -223,6 +230,12 @@ def write_report(opts, command: str) -> dict:
     with open(os.path.join(opts.results, "results.json"), "w") as f:
         json.dump(summary, f, indent=1, default=str)
     return summary
+
+
+def _section(title: str, intro: str | None, columns: list[str], rows: list[list[str]]) -> list[str]:
+    """Markdown lines of one report section: heading, optional intro paragraph, one table."""
+    return ["", f"## {title}", "", *([intro, ""] if intro else []), "| " + " | ".join(columns) + " |",
+            "|" + "---|" * len(columns), *("| " + " | ".join(cells) + " |" for cells in rows)]
 
 
 def _alpha_bar_N(model_path: str) -> float:
