@@ -8,6 +8,7 @@ import os
 import numpy as np
 
 from r2diff.evaluation.methods import METHODS
+from r2diff.evaluation.suite import SCHEDULE_VARIANTS
 
 # Rows of the main table, in the paper's order: baselines first, R2-Diff last; replay is the ceiling.
 TABLE_ROWS = [
@@ -201,8 +202,7 @@ def write_report(opts, command: str) -> dict:
         rows = []
         variants = [("r2diff", "N = 1000, rank 1 (main)", evals.get(task))]
         variants += [(f"r2diff-{name}", label, _load(os.path.join(opts.out, task, f"sweep-{name}.json")))
-                     for name, label in (("N100", "N = 100, rank 1"), ("N500", "N = 500, rank 1"),
-                                         ("rank5", "N = 1000, rank 5"), ("rank10", "N = 1000, rank 10"))]
+                     for name, _, label in SCHEDULE_VARIANTS]
         for model, label, r in variants:
             result = (r or {}).get("methods", {}).get("r2diff-ret")
             if result:

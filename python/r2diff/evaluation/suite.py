@@ -22,6 +22,11 @@ from dataclasses import dataclass
 
 PAPER_TASKS = ("reach-v3,push-v3,pick-place-v3,drawer-open-v3,drawer-close-v3,button-press-topdown-v3,"
                "door-open-v3,window-open-v3")
+# The N / rank sweep of --sweep-schedule-task: run name, train flags, table label.
+SCHEDULE_VARIANTS = (("N100", ["--diffusion-steps", "100"], "N = 100, rank 1"),
+                     ("N500", ["--diffusion-steps", "500"], "N = 500, rank 1"),
+                     ("rank5", ["--rank", "5"], "N = 1000, rank 5"),
+                     ("rank10", ["--rank", "10"], "N = 1000, rank 10"))
 MAIN_METHODS = ["replay", "r2diff-ret", "r2diff-rand", "basic-rand", "basic-ret", "ste", "mse", "cheat", "cheat-refine"]
 
 
@@ -92,9 +97,13 @@ def train_args(data: str, out: str, schedule: str, opts: SuiteOptions, extra: li
     return args + (["--resume"] if os.path.isfile(os.path.join(out, "checkpoint.pt")) else [])
 
 
+def is_stale(output: str, source: str) -> bool:
+    """True when `output` is missing or older than the `source` it is made from."""
+    return not os.path.isfile(output) or os.path.getmtime(output) < os.path.getmtime(source)
+
+
 def export_if_stale(stage: Stage, run_dir: str, data: str, model: str) -> None:
-    checkpoint = os.path.join(run_dir, "checkpoint.pt")
-    if os.path.isfile(model) and os.path.getmtime(model) >= os.path.getmtime(checkpoint):
+    if not is_stale(model, os.path.join(run_dir, "checkpoint.pt")):
         return
     stage(f"export-{os.path.basename(run_dir)}", ["export", run_dir, "--data", data, "--out", model])
 
@@ -129,7 +138,7 @@ def run_task(task: str, opts: SuiteOptions) -> None:
                        "--methods", ",".join(MAIN_METHODS), *episodes, "--out", os.path.join(task_dir, "eval.json"),
                        "--overlays", os.path.join(opts.results, "overlays"), "--overlay-count", "3", "--no-progress"])
         check = os.path.join(task_dir, "denoise-check.json")
-        if not os.path.isfile(check) or os.path.getmtime(check) < os.path.getmtime(models["r2diff"]):
+        if is_stale(check, models["r2diff"]):
             stage("denoise-check", ["denoise-check", models["r2diff"], "--data", data, "--out", check])
         if task in opts.baseline_tasks:
             # A results file of their own: adding baselines later does not invalidate the main evaluation.
@@ -152,8 +161,7 @@ def run_task(task: str, opts: SuiteOptions) -> None:
                                        "--start-step", str(n), *episodes, "--out", os.path.join(task_dir, f"sweep-n-{n}.json"),
                                        "--no-progress"])
         if task == opts.sweep_schedule_task:
-            for name, flags in (("N100", ["--diffusion-steps", "100"]), ("N500", ["--diffusion-steps", "500"]),
-                                ("rank5", ["--rank", "5"]), ("rank10", ["--rank", "10"])):
+            for name, flags, _ in SCHEDULE_VARIANTS:
                 run_dir = os.path.join(task_dir, f"r2diff-{name}")
                 stage(f"train-r2diff-{name}", train_args(data, run_dir, "tuned", opts, [*flags, "--lower-beta0"]))
                 model = os.path.join(task_dir, f"r2diff-{name}.safetensors")
