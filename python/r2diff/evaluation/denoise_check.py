@@ -30,7 +30,7 @@ def check(model_path: str, data: str, episodes: int, start_steps: list[int] | No
     from r2diff.evaluation.harness import motion_errors
     from r2diff.model.data import read_split
     from r2diff.model.export import load_model_file
-    from r2diff.model.predict import Coefficients, ddpm_refine, noise_to
+    from r2diff.model.predict import Coefficients, ddpm_refine, feature_maps, noise_to
 
     mf = load_model_file(model_path)
     model, coef = mf.model, Coefficients.from_schedule(mf.schedule)
@@ -48,7 +48,7 @@ def check(model_path: str, data: str, episodes: int, start_steps: list[int] | No
     result = {"model": model_path, "data": data, "episodes": count, "steps": steps,
               "alpha_bar_N": float(coef.alpha_bar[-1]), "bands": [], "round_trips": []}
     with torch.no_grad():
-        maps = torch.cat([model.encode(test.images[i : i + 8]) for i in range(0, count, 8)])
+        maps = feature_maps(model, test.images, batch=8)
         for lo, hi in noise_bands(steps):
             n = torch.randint(lo, hi + 1, (count,), generator=gen)
             eps = torch.randn(x0.shape, generator=gen)

@@ -16,8 +16,8 @@ import torch
 
 from r2diff.model import data as data_io
 from r2diff.model.export import load_model_file
-from r2diff.model.predict import (Coefficients, cheat_distances, ddpm_refine, feature_map_mse, noise_to, ste_distances,
-                                  top_k)
+from r2diff.model.predict import (Coefficients, cheat_distances, ddpm_refine, feature_map_mse, feature_maps, noise_to,
+                                  ste_distances, top_k)
 
 # name -> (model the method needs, one-line description)
 METHODS = {
@@ -108,8 +108,7 @@ class DiffusionModel:
     def retrieve_mse(self, train_images: torch.Tensor) -> int:
         """MSE retrieval, the training images' feature maps encoded once and kept for every query."""
         if self._train_maps is None:
-            with torch.no_grad():
-                self._train_maps = torch.cat([self.model.encode(train_images[i : i + 32]) for i in range(0, len(train_images), 32)])
+            self._train_maps = feature_maps(self.model, train_images)
         return int(top_k(feature_map_mse(self._train_maps, self._torch_feature_map()), 1)[0])
 
     def retrieve_cheat(self, truth: np.ndarray) -> int:

@@ -126,6 +126,12 @@ def top_k(distances: torch.Tensor, k: int) -> torch.Tensor:
 
 
 @torch.no_grad()
+def feature_maps(model: Denoiser, images: torch.Tensor, batch: int = 32) -> torch.Tensor:
+    """Feature maps (B, C, S, S) of an image stack, encoded `batch` images at a time."""
+    return torch.cat([model.encode(images[i : i + batch]) for i in range(0, len(images), batch)])
+
+
+@torch.no_grad()
 def index_features(model: Denoiser, images: torch.Tensor, motions: torch.Tensor, batch: int = 32) -> torch.Tensor:
     """STE features (J, T, C) of each training image along its own motion."""
     return torch.cat([model.ste(model.encode(images[i : i + batch]), motions[i : i + batch]) for i in range(0, len(images), batch)])
