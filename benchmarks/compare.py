@@ -62,7 +62,7 @@ class Step(torch.nn.Module):
         self.model = model
 
     def forward(self, feature_map, x, steps):
-        return self.model.predict_noise(feature_map, x, steps)
+        return self.model.model_output(feature_map, x, steps)
 
 
 def main() -> None:
@@ -103,7 +103,7 @@ def main() -> None:
     for threads in args.threads:
         torch.set_num_threads(threads)
         with torch.inference_mode():
-            torch_s = time_calls(lambda: model.predict_noise(feature_map, x, steps), args.iterations)
+            torch_s = time_calls(lambda: model.model_output(feature_map, x, steps), args.iterations)
         options = ort.SessionOptions()
         options.intra_op_num_threads = threads
         options.inter_op_num_threads = 1

@@ -1,5 +1,6 @@
-// The noise predictor epsilon(F, x_n, n) of docs/architecture.md: motion tokens, one step token and STE
-// image tokens with sinusoidal positions, a post-norm transformer encoder, and per-group residual heads.
+// The network of docs/architecture.md, output(F, x_n, n) = r_n x_n + heads: motion tokens, one step token and
+// STE image tokens with sinusoidal positions, a post-norm transformer encoder, and per-group heads. The
+// output is the noise, the clean motion or v, as the config's prediction type says (scheduler.hpp).
 // Buffers are sized at load for up to `max_batch` motions refined together; calls do not allocate.
 #pragma once
 
@@ -9,6 +10,7 @@
 #include <vector>
 
 #include "r2diff/model_config.hpp"
+#include "r2diff/motion_basis.hpp"
 #include "r2diff/ops/sinusoidal.hpp"
 #include "r2diff/ops/transformer_encoder_layer.hpp"
 #include "r2diff/ste_sampler.hpp"
@@ -27,9 +29,14 @@ class Denoiser {
   static constexpr std::array<HeadGroup, 4> kHeadGroups = {
       HeadGroup{"uv", 0, 2}, HeadGroup{"z", 2, 1}, HeadGroup{"rotation", 3, 6}, HeadGroup{"grasp_state", 9, 1}};
 
-  Denoiser(const SafetensorsFile& file, const std::string& prefix, const ModelConfig& config, int max_step,
-           Index max_batch)
-      : config_(config), max_step_(max_step), max_batch_(max_batch) {
+  // residual_scales: the multiple r_n of x_n added to the heads at step n = 0..N (Scheduler::residual_scales).
+  Denoiser(const SafetensorsFile& file, const std::string& prefix, const ModelConfig& config,
+           const Buffer<T>& residual_scales, Index max_batch)
+      : config_(config),
+        max_step_(static_cast<int>(residual_scales.size()) - 1),
+        max_batch_(max_batch),
+        residual_scales_(residual_scales),
+        basis_(config.motion_length, config.motion_basis, config.state_dim) {
     using ops::join;
     const Index d = config.feature_dim, T_ = config.motion_length;
     const std::string p = join(prefix, "predictor");
@@ -66,7 +73,7 @@ class Denoiser {
     for (Index t = 0; t <= T_; ++t) ops::position_encoding(double(t), d, config.pos_max_period, &positions_[t * d]);
     // All N + 1 steps go through the step MLP as the rows of three matrix products (a third of model load
     // went to 3 (N + 1) single-row products and per-step frequencies).
-    const Index steps = max_step + 1;
+    const Index steps = max_step_ + 1;
     step_tokens_.resize(static_cast<std::size_t>(steps * d));
     Buffer<T> e(static_cast<std::size_t>(steps * d)), h1(e.size()), h2(static_cast<std::size_t>(steps * 2 * d));
     ops::step_embeddings(steps, d, config.step_max_period, e.data());
@@ -93,10 +100,13 @@ class Denoiser {
   const ModelConfig& config() const { return config_; }
   // The STE sampler the image tokens use; retrieval samples the index motions with the same one.
   const SteSampler<T>& sampler() const { return sampler_; }
+  // Motions (batch x T x 10) onto the config's motion basis, in place; the identity without one.
+  void project(T* x, Index batch) noexcept { basis_.project(x, batch); }
 
   // feature_map: S x S x C of the image; x: batch x T x 10 (normalised noisy motions, all of that image);
-  // step in [0, max_step]; epsilon: batch x T x 10. Preconditions are the caller's (the predictor checks).
-  void operator()(const T* feature_map, const T* x, Index batch, int step, T* epsilon) {
+  // step in [0, max_step]; output: batch x T x 10, projected onto the motion basis. Preconditions are the
+  // caller's (the predictor checks).
+  void operator()(const T* feature_map, const T* x, Index batch, int step, T* output) {
     const Index d = config_.feature_dim, T_ = config_.motion_length, L = config_.tokens(), D = config_.state_dim;
     const Index rows = batch * T_;
     // Motion MLP over all states of all motions at once.
@@ -122,7 +132,12 @@ class Denoiser {
     for (Index b = 0; b < batch; ++b)
       std::copy(&tokens_[static_cast<std::size_t>(b * L * d)], &tokens_[static_cast<std::size_t>((b * L + T_) * d)],
                 &motion_rows_[static_cast<std::size_t>(b * T_ * d)]);
-    std::copy(x, x + rows * D, epsilon);
+    if (config_.prediction_type == PredictionType::kEpsilon) {
+      std::copy(x, x + rows * D, output);
+    } else {
+      const T r = residual_scales_[static_cast<std::size_t>(step)];
+      for (Index i = 0; i < rows * D; ++i) output[i] = r * x[i];
+    }
     const Index hidden = config_.head_hidden();
     for (std::size_t g = 0; g < kHeadGroups.size(); ++g) {
       const auto& head = heads_[g];
@@ -136,8 +151,9 @@ class Denoiser {
       head[2].linear(hidden_b_.data(), rows, hidden_a_.data());
       ops::prelu(hidden_a_.data(), rows * width, head[2].slope);
       for (Index r = 0; r < rows; ++r)
-        for (Index i = 0; i < width; ++i) epsilon[r * D + begin + i] += hidden_a_[static_cast<std::size_t>(r * width + i)];
+        for (Index i = 0; i < width; ++i) output[r * D + begin + i] += hidden_a_[static_cast<std::size_t>(r * width + i)];
     }
+    basis_.project(output, batch);
   }
 
  private:
@@ -153,6 +169,8 @@ class Denoiser {
   std::array<ops::Linear<T>, 3> motion_embed_;
   std::vector<ops::TransformerEncoderLayer<T>> layers_;
   std::array<std::array<HeadLinear, 3>, 4> heads_;
+  Buffer<T> residual_scales_;
+  MotionBasis<T> basis_;
   Buffer<T> positions_, step_tokens_;
   Buffer<T> tokens_, hidden_a_, hidden_b_, motion_rows_, layer_scratch_;
 };

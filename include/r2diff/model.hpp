@@ -15,12 +15,18 @@
 #include "r2diff/image_encoder.hpp"
 #include "r2diff/preprocess.hpp"
 #include "r2diff/retrieval_index.hpp"
-#include "r2diff/sampler.hpp"
+#include "r2diff/refinement.hpp"
 #include "r2diff/schedule.hpp"
+#include "r2diff/scheduler.hpp"
 
 namespace r2diff {
 
 inline constexpr int kModelFormatVersion = 1;
+
+enum class Start {
+  kRetrieved,  // R2-Diff: refine the retrieved motions from step n
+  kRandom,     // Basic diffusion: denoise pure noise from step N
+};
 
 // metadata[section][key] as V, or fallback when the key is absent; a value of the wrong type is an Error
 // that names the field.
@@ -60,9 +66,9 @@ class Model {
         meta_(parse_metadata(file_)),
         config_(ModelConfig::from_json(file_.metadata_value("config"))),
         schedule_(read_betas(file_, meta_)),
-        coef_(schedule_),
+        scheduler_(schedule_, config_.prediction_type),
         encoder_(file_, "denoiser", config_),
-        denoiser_(file_, "denoiser", config_, schedule_.steps(), std::max<Index>(1, options.max_batch)) {
+        denoiser_(file_, "denoiser", config_, scheduler_.residual_scales(), std::max<Index>(1, options.max_batch)) {
     const std::string& where = file_.path();
     refine_step_ = metadata_field(meta_, where, "schedule", "refine_step", schedule_.steps() / 2);
     if (refine_step_ < 0 || refine_step_ > schedule_.steps())
@@ -90,9 +96,9 @@ class Model {
     image_.resize(static_cast<std::size_t>(S * S * 4));
     feature_map_.resize(static_cast<std::size_t>(S * S * C));
     retrieval_ = index_.workspace(std::max(options.threads, 1));
-    eps_.resize(static_cast<std::size_t>(denoiser_.max_batch() * states));
-    noise_.resize(static_cast<std::size_t>(denoiser_.max_batch() * states));
-    taus_.resize(static_cast<std::size_t>(schedule_.steps() + 1));
+    work_.output.resize(static_cast<std::size_t>(denoiser_.max_batch() * states));
+    work_.noise.resize(static_cast<std::size_t>(denoiser_.max_batch() * states));
+    work_.taus.resize(static_cast<std::size_t>(schedule_.steps() + 1));
     if (options.run_self_test) {
       const SelfTestResult result = self_test();
       if (!result.retrieved_match || !(result.max_abs_error <= result.tolerance))
@@ -108,7 +114,7 @@ class Model {
 
   const ModelConfig& config() const { return config_; }
   const DdpmSchedule<double>& schedule() const { return schedule_; }
-  const StepCoefficients<T>& coefficients() const { return coef_; }
+  const Scheduler<T>& scheduler() const { return scheduler_; }
   const Camera& camera() const { return camera_; }
   const RetrievalIndex<T>& index() const { return index_; }
   const Preprocessor<T>& preprocessor() const { return preprocessor_; }
@@ -138,38 +144,22 @@ class Model {
     denoiser_.sampler()(feature_map_.data(), motion, config_.motion_length, config_.state_dim, features);
   }
 
-  // Step 3 (DDPM): noise `batch` motions x (normalised, batch x T x 10) to step n and refine them back to 0.
-  // noise(j, out) fills batch x T x 10 draws: j = 0 for the noising, j = 1..n for the steps.
+  // Step 3: refine `batch` normalised motions x (batch x T x 10) to step 0. From a retrieved start, x is
+  // noised to step n with noise(0, ...); from random, x = noise(0, ...) at n = N. noise(j, out) fills
+  // batch x T x 10 draws, j = 1.. for the steps (refinement.hpp). Preconditions: 0 <= n <= N, batch <=
+  // max_batch, for DDIM 1 <= ddim_steps <= n.
   template <typename Noise>
-  void refine(T* x, Index batch, int n, Noise&& noise) noexcept {
+  void refine(T* x, Index batch, int n, Start start, Sampler sampler, int ddim_steps, Noise&& noise) noexcept {
     const Index count = batch * config_.motion_length * config_.state_dim;
-    noise(0, noise_.data());
-    noise_to(coef_, n, x, noise_.data(), count, x);
-    ddpm_refine(denoiser_, coef_, feature_map_.data(), x, batch, n, noise, eps_.data(), noise_.data());
-  }
-
-  // Step 3 (DDIM, eta = 0): noise to n with noise(0, ...), then S deterministic steps.
-  template <typename Noise>
-  void refine_ddim(T* x, Index batch, int n, int sampling_steps, Noise&& noise) noexcept {
-    const Index count = batch * config_.motion_length * config_.state_dim;
-    noise(0, noise_.data());
-    noise_to(coef_, n, x, noise_.data(), count, x);
-    ddim_refine(denoiser_, coef_, feature_map_.data(), x, batch, n, sampling_steps, eps_.data(), taus_.data());
-  }
-
-  // Rand mode (Basic diffusion): x = noise(0), then DDPM steps N..1 (noise(j) for j = 1..N).
-  template <typename Noise>
-  void refine_from_noise(T* x, Index batch, Noise&& noise) noexcept {
-    noise(0, x);
-    ddpm_refine(denoiser_, coef_, feature_map_.data(), x, batch, schedule_.steps(), noise, eps_.data(), noise_.data());
-  }
-
-  // Rand mode with DDIM: x = noise(0), then S deterministic steps from N.
-  template <typename Noise>
-  void refine_ddim_from_noise(T* x, Index batch, int sampling_steps, Noise&& noise) noexcept {
-    noise(0, x);
-    ddim_refine(denoiser_, coef_, feature_map_.data(), x, batch, schedule_.steps(), sampling_steps, eps_.data(),
-                taus_.data());
+    if (start == Start::kRandom) {
+      n = schedule_.steps();
+      noise(0, x);
+    } else {
+      noise(0, work_.noise.data());
+      scheduler_.add_noise(x, work_.noise.data(), n, count, x);
+    }
+    denoiser_.project(x, batch);
+    r2diff::refine(denoiser_, scheduler_, feature_map_.data(), x, batch, n, sampler, ddim_steps, noise, work_);
   }
 
   // Normalised state -> pixels, metres, r6d, grasp (the dataset's units).
@@ -207,7 +197,8 @@ class Model {
       if (result.retrieved_match) best = expected_index;  // refine what the exporter refined
     }
     std::vector<T> x(index_.motion(std::max<Index>(best, 0)), index_.motion(std::max<Index>(best, 0)) + states);
-    refine(x.data(), 1, n, [&](int j, T* out) { std::copy_n(noise.data() + j * states, states, out); });
+    refine(x.data(), 1, n, Start::kRetrieved, Sampler::kDdpm, 0,
+           [&](int j, T* out) { std::copy_n(noise.data() + j * states, states, out); });
     for (Index i = 0; i < states; ++i)
       result.max_abs_error = std::max(result.max_abs_error, std::abs(static_cast<double>(x[i]) - expected[i]));
     return result;
@@ -250,7 +241,7 @@ class Model {
   nlohmann::json meta_;
   ModelConfig config_;
   DdpmSchedule<double> schedule_;
-  StepCoefficients<T> coef_;
+  Scheduler<T> scheduler_;
   ImageEncoder<T> encoder_;
   Denoiser<T> denoiser_;
   RetrievalIndex<T> index_;
@@ -258,9 +249,9 @@ class Model {
   Camera camera_;
   Buffer<double> norm_min_, norm_max_;
   int refine_step_ = 0;
-  Buffer<T> image_, feature_map_, eps_, noise_;
+  Buffer<T> image_, feature_map_;
   RetrievalWorkspace<T> retrieval_;
-  std::vector<int> taus_;
+  RefinementWorkspace<T> work_;
 };
 
 }  // namespace r2diff

@@ -6,6 +6,7 @@
 #include <vector>
 
 #include "r2diff/error.hpp"
+#include "r2diff/scheduler.hpp"
 #include "r2diff/tensor.hpp"
 
 namespace r2diff {
@@ -26,6 +27,8 @@ struct ModelConfig {
   double block_norm_eps = 1e-6;
   double group_norm_eps = 1e-5;
   double transformer_norm_eps = 1e-5;
+  PredictionType prediction_type = PredictionType::kEpsilon;  // what the network outputs (scheduler.hpp)
+  Index motion_basis = 0;  // K > 0: diffusion within the first K DCT-II vectors over the T states (motion_basis.hpp)
 
   Index levels() const { return static_cast<Index>(dims.size()); }
   Index head_hidden() const { return feature_dim / 2; }
@@ -62,6 +65,13 @@ struct ModelConfig {
     get("block_norm_eps", c.block_norm_eps);
     get("group_norm_eps", c.group_norm_eps);
     get("transformer_norm_eps", c.transformer_norm_eps);
+    // Both absent in files written before the options: the paper's raw states and epsilon.
+    if (json.contains("motion_basis")) get("motion_basis", c.motion_basis);
+    if (json.contains("prediction_type")) {
+      std::string name;
+      get("prediction_type", name);
+      c.prediction_type = prediction_type_from_string(name);
+    }
     c.validate();
     return c;
   }
@@ -81,6 +91,8 @@ struct ModelConfig {
       fail("feature_dim must be a multiple of 4 and of num_heads");
     if (num_layers < 0 || ff_dim <= 0) fail("num_layers must be >= 0 and ff_dim > 0");
     if (motion_length < 2) fail("motion_length must be at least 2");
+    if (motion_basis < 0 || motion_basis > motion_length)
+      fail("motion_basis must lie in 0..motion_length, got " + std::to_string(motion_basis));
   }
 };
 

@@ -16,11 +16,6 @@
 
 namespace r2diff {
 
-enum class Sampler { kDdpm, kDdim };
-enum class Start {
-  kRetrieved,  // R2-Diff: refine the retrieved motions from step n
-  kRandom,     // Basic diffusion: denoise pure noise from step N
-};
 
 struct PredictorOptions {
   int threads = 1;             // threads working on one prediction, the caller's included
@@ -66,8 +61,9 @@ class Predictor {
         pool_(options.threads) {
     const int steps = model_.schedule().steps();
     n_ = options_.start == Start::kRandom ? steps : (options_.start_step < 0 ? model_.refine_step() : options_.start_step);
-    if (n_ < 1 || n_ > steps)
-      throw Error("predictor: start_step " + std::to_string(n_) + " outside 1..N = " + std::to_string(steps));
+    // n = 0 executes the retrieved motions unrefined (the paper's n = 0 column).
+    if (n_ < 0 || n_ > steps)
+      throw Error("predictor: start_step " + std::to_string(n_) + " outside 0..N = " + std::to_string(steps));
     if (options_.sampler == Sampler::kDdim && options_.ddim_steps > n_)
       throw Error("predictor: ddim_steps " + std::to_string(options_.ddim_steps) + " exceeds the start step " +
                   std::to_string(n_));
@@ -110,17 +106,7 @@ class Predictor {
     rng_.reseed(options_.seed);
     auto noise = [this, k, count](int, T* out) { rng_.fill(out, k * count); };
     std::copy(out_.start.begin(), out_.start.end(), out_.normalised.begin());
-    T* x = out_.normalised.data();
-    if (options_.start == Start::kRandom) {
-      if (options_.sampler == Sampler::kDdim)
-        model_.refine_ddim_from_noise(x, k, options_.ddim_steps, noise);
-      else
-        model_.refine_from_noise(x, k, noise);
-    } else if (options_.sampler == Sampler::kDdim) {
-      model_.refine_ddim(x, k, n_, options_.ddim_steps, noise);
-    } else {
-      model_.refine(x, k, n_, noise);
-    }
+    model_.refine(out_.normalised.data(), k, n_, options_.start, options_.sampler, options_.ddim_steps, noise);
     to_world();
     const auto t3 = Clock::now();
     auto ms = [](auto a, auto b) { return std::chrono::duration<double, std::milli>(b - a).count(); };

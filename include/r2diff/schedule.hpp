@@ -80,6 +80,8 @@ class DdpmSchedule {
   const std::vector<Scalar>& betas() const { return betas_; }
   const std::vector<Scalar>& alphas() const { return alphas_; }
   const std::vector<Scalar>& alpha_bars() const { return alpha_bars_; }
+  // 1 - alpha_bar_n, from expm1 without cancellation.
+  const std::vector<Scalar>& one_minus_alpha_bars() const { return one_minus_alpha_bars_; }
   // beta_tilde_n = beta_n (1 - alpha_bar_{n-1}) / (1 - alpha_bar_n) (Ho et al.); 0 at n = 0 and n = 1.
   const std::vector<Scalar>& posterior_variances() const { return posterior_variances_; }
   const std::vector<Scalar>& sqrt_alpha_bars() const { return sqrt_alpha_bars_; }

@@ -230,10 +230,8 @@ py::array_t<float> refine(Predictor& predictor, const std::optional<FloatArray>&
   {
     py::gil_scoped_release release;
     auto injected = [&](int j, float* out) { std::copy_n(draws + j * per_step, per_step, out); };
-    if (start)
-      model.refine(data, b, n, injected);
-    else
-      model.refine_from_noise(data, b, injected);
+    model.refine(data, b, n, start ? r2diff::Start::kRetrieved : r2diff::Start::kRandom, r2diff::Sampler::kDdpm, 0,
+                 injected);
   }
   return x;
 }

@@ -13,7 +13,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     d = TrainOptions(data="", out="")
     p = subparsers.add_parser(
         "train",
-        help="train the denoiser (epsilon prediction) under a tuned, linear or cosine schedule",
+        help="train the denoiser under a tuned, linear or cosine schedule",
         description="Trains the R2-Diff denoiser on the train split of DATASET and writes RUN_DIR/checkpoint.pt "
         "(weights, EMA weights, optimiser, RNG state, schedule, normaliser), train.csv, TensorBoard logs, "
         "run.json and loss.png. Multi-GPU / multi-node: launch under torchrun "
@@ -34,6 +34,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--lr-step", type=int, default=d.lr_step, help="StepLR period in iterations")
     p.add_argument("--lr-gamma", type=float, default=d.lr_gamma, help="StepLR factor per period")
     p.add_argument("--loss", default=d.loss, choices=["l1", "l2"], help="l1: sum of per-group mean |error| (authors' code); l2: MSE (paper)")
+    p.add_argument("--snr-gamma", type=float, default=None,
+                   help="weigh each step's loss by min-SNR-gamma (e.g. 5); default: every step weighs 1 (the paper)")
+    p.add_argument("--prediction-type", default=None, choices=["epsilon", "sample", "v_prediction"],
+                   help="what the network outputs: the noise (the paper), the clean motion or v (default: the preset's, epsilon)")
+    p.add_argument("--motion-basis", type=int, default=None,
+                   help="K > 0: diffuse within the first K DCT-II vectors over the T states, so refinement cannot leave "
+                   "per-state noise (docs/architecture.md); 0: the T raw states (the paper; the preset's default)")
     p.add_argument("--ema-decay", type=float, default=d.ema_decay, help="EMA decay of the exported weights")
     p.add_argument("--seed", type=int, default=d.seed, help="seed of initial weights, batch order and noise")
     p.add_argument("--diffusion-steps", type=int, default=d.diffusion_steps, help="N, the number of diffusion steps")
@@ -48,6 +55,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--checkpoint-every", type=int, default=d.checkpoint_every, help="iterations between checkpoints (and test losses)")
     p.add_argument("--log-every", type=int, default=d.log_every, help="iterations between CSV / TensorBoard rows")
     p.add_argument("--limit-episodes", type=int, default=None, help="use only the first E training episodes")
+    p.add_argument("--val-episodes", type=int, default=d.val_episodes,
+                   help="hold out the V train episodes after the first E as validation (logged loss, denoise-check); "
+                   "0: log the loss on the first 64 test motions")
     p.add_argument("--model", default="{}", help='JSON object of ModelConfig overrides, e.g. \'{"num_layers": 2}\'')
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
     p.add_argument("--resume", action="store_true", help="continue from RUN_DIR/checkpoint.pt")
@@ -69,14 +79,17 @@ def run(args: argparse.Namespace) -> int:
         raise SystemExit(f"--model is not a JSON object: {err}")
     if not isinstance(overrides, dict):
         raise SystemExit("--model must be a JSON object")
+    for key in ("prediction_type", "motion_basis"):
+        if getattr(args, key) is not None:
+            overrides[key] = getattr(args, key)
     opts = TrainOptions(
         data=args.data, out=args.out, preset=args.preset, schedule=args.schedule, iterations=args.iterations,
-        batch_size=args.batch_size, lr=args.lr, lr_schedule=args.lr_schedule, lr_step=args.lr_step, lr_gamma=args.lr_gamma, loss=args.loss,
+        batch_size=args.batch_size, lr=args.lr, lr_schedule=args.lr_schedule, lr_step=args.lr_step, lr_gamma=args.lr_gamma, loss=args.loss, snr_gamma=args.snr_gamma,
         ema_decay=args.ema_decay, seed=args.seed, diffusion_steps=args.diffusion_steps, rank=args.rank,
         formula=args.formula, statistic=args.statistic, sigma=args.sigma, w_rot=args.w_rot, w_grasp=args.w_grasp,
         beta0=args.beta0, lower_beta0=args.lower_beta0, checkpoint_every=args.checkpoint_every,
         log_every=args.log_every, max_minutes=args.max_minutes, limit_episodes=args.limit_episodes,
-        resume=args.resume, progress=not args.no_progress, model_overrides=overrides,
+        val_episodes=args.val_episodes, resume=args.resume, progress=not args.no_progress, model_overrides=overrides,
     )
     distributed = int(os.environ.get("WORLD_SIZE", "1")) > 1
     if distributed:

@@ -102,7 +102,8 @@ TYPED_TEST(ModelParity, RetrievalAndRefinement) {
   const auto noise = g.template read<T>("e2e.noise");
   std::vector<T> x(motions.begin() + retrieved * states, motions.begin() + (retrieved + 1) * states);
   const int n = std::stoi(g.metadata_value("refine_step"));
-  m.refine(x.data(), 1, n, [&](int j, T* out) { std::copy_n(noise.data() + j * states, states, out); });
+  m.refine(x.data(), 1, n, Start::kRetrieved, Sampler::kDdpm, 0,
+           [&](int j, T* out) { std::copy_n(noise.data() + j * states, states, out); });
   const auto want = g.template read<double>("e2e.output");
   const auto stats = testing::compare(x, want);
   std::printf("  parity %-28s %-6s max_abs %.3e  nmse %.3e\n", "refinement (DDPM)", sizeof(T) == 4 ? "float" : "double",

@@ -83,6 +83,11 @@ const Input& golden_input() {
 }
 
 std::string model_path() { return std::string(R2DIFF_GOLDEN_DIR) + "/model.safetensors"; }
+// The same weights under the options that change no weight (VARIANTS of python/r2diff/model/golden.py):
+// a motion basis of 3 DCT terms, and the output read as the clean motion or as v.
+std::string basis_model_path() { return std::string(R2DIFF_GOLDEN_DIR) + "/model_basis.safetensors"; }
+std::string sample_model_path() { return std::string(R2DIFF_GOLDEN_DIR) + "/model_sample.safetensors"; }
+std::string v_model_path() { return std::string(R2DIFF_GOLDEN_DIR) + "/model_v.safetensors"; }
 
 PredictorOptions options(int threads, std::uint64_t seed, Sampler sampler = Sampler::kDdpm, Index top_k = 1) {
   PredictorOptions o;
@@ -110,9 +115,10 @@ TEST(Predictor, AllocationCounterSeesAllocations) {
 }
 
 TEST(Predictor, PredictAllocatesNothingAfterTheFirstCall) {
+  for (const auto& path : {model_path(), basis_model_path(), sample_model_path(), v_model_path()}) {
   for (const int threads : {1, 2}) {
     for (const Sampler sampler : {Sampler::kDdpm, Sampler::kDdim}) {
-      Predictor<float> predictor(model_path(), options(threads, 7, sampler, 3));
+      Predictor<float> predictor(path, options(threads, 7, sampler, 3));
       const Input& in = golden_input();
       predictor.predict(in.rgb.data(), in.depth.data(), in.size, in.size);  // warm-up
       allocations = 0;
@@ -122,9 +128,60 @@ TEST(Predictor, PredictAllocatesNothingAfterTheFirstCall) {
         status = predictor.predict(in.rgb.data(), in.depth.data(), in.size, in.size).status;
       counting = false;
       EXPECT_EQ(status, Status::kOk);
-      EXPECT_EQ(allocations.load(), 0) << threads << " threads";
+      EXPECT_EQ(allocations.load(), 0) << path << ", " << threads << " threads";
     }
   }
+  }
+}
+
+// Each prediction type's file loads with its self-test (its DDPM refinement equals PyTorch's to 1e-4) and
+// reads the same weights differently: three different motions from one seed.
+TEST(Predictor, PredictionTypesPassTheirSelfTestsAndDiffer) {
+  std::vector<std::vector<float>> motions;
+  for (const auto& path : {model_path(), sample_model_path(), v_model_path()}) {
+    Predictor<float> predictor(path, options(1, 4));
+    motions.push_back(predict_once(predictor));
+    for (const float v : motions.back()) ASSERT_TRUE(std::isfinite(v)) << path;
+  }
+  EXPECT_NE(motions[0], motions[1]);
+  EXPECT_NE(motions[0], motions[2]);
+  EXPECT_NE(motions[1], motions[2]);
+}
+
+// Largest |DCT-II coefficient| of order k over the 10 dimensions of candidate c (unnormalised cosines).
+double dct_coefficient(const std::vector<float>& motions, Index states, std::size_t c, Index k) {
+  double largest = 0;
+  for (Index d = 0; d < 10; ++d) {
+    double sum = 0;
+    for (Index t = 0; t < states; ++t)
+      sum += std::cos(std::acos(-1.0) * (double(t) + 0.5) * double(k) / double(states)) *
+             motions[c * static_cast<std::size_t>(states * 10) + static_cast<std::size_t>(t * 10 + d)];
+    largest = std::max(largest, std::abs(sum));
+  }
+  return largest;
+}
+
+// Loading runs the file's self-test: the engine's refinement within the basis equals PyTorch's to 1e-4.
+// Every refined motion lies in the span of the first 3 DCT-II vectors: its coefficients of order 3 and
+// above vanish, in DDPM, DDIM and random-start mode.
+TEST(Predictor, MotionBasisKeepsEveryMotionInTheSpan) {
+  for (const Start start : {Start::kRetrieved, Start::kRandom}) {
+    for (const Sampler sampler : {Sampler::kDdpm, Sampler::kDdim}) {
+      PredictorOptions o = options(1, 11, sampler, start == Start::kRandom ? 1 : 2);
+      o.start = start;
+      Predictor<float> predictor(basis_model_path(), o);
+      ASSERT_EQ(predictor.model().config().motion_basis, 3);
+      const auto motion = predict_once(predictor);
+      const Index T_ = predictor.model().config().motion_length;
+      for (std::size_t c = 0; c < static_cast<std::size_t>(o.top_k); ++c) {
+        EXPECT_GT(dct_coefficient(motion, T_, c, 1), 1e-2);
+        for (Index k = 3; k < T_; ++k) EXPECT_LT(dct_coefficient(motion, T_, c, k), 1e-5) << "order " << k;
+      }
+    }
+  }
+  // The plain file's motions have components outside that span: the basis is what removes them.
+  Predictor<float> plain(model_path(), options(1, 11));
+  EXPECT_GT(dct_coefficient(predict_once(plain), plain.model().config().motion_length, 0, 4), 1e-3);
 }
 
 TEST(Predictor, SameSeedGivesBitIdenticalMotions) {

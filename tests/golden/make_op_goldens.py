@@ -110,6 +110,27 @@ def grid_sample_case(name: str, padding: str) -> None:
              map=hwc(feature), grid=grid[0, 0], expected=out[0, :, 0, :].T)
 
 
+def scheduler_cases() -> None:
+    """Scheduler.step (held to diffusers in tests/python/test_scheduler.py) for each prediction type and
+    sampler, on a tuned schedule of 40 steps: a plain step, a strided one, and the last one (to 0)."""
+    from r2diff.model.scheduler import PREDICTION_TYPES, Scheduler
+    from r2diff.schedule import tuned_schedule
+
+    schedule = tuned_schedule(0.4, steps=40)
+    tensors["scheduler.betas"] = torch.from_numpy(schedule.betas)
+    for kind in PREDICTION_TYPES:
+        scheduler = Scheduler(schedule, kind, torch.float64)
+        for sampler in ("ddpm", "ddim"):
+            for t, prev in ((17, 16), (33, 25), (4, 0)):
+                output, x, z = torch.randn(3, 6, 10), torch.randn(3, 6, 10), torch.randn(3, 6, 10)
+                add_case(f"scheduler_{kind}_{sampler}_{t}_{prev}",
+                         {"prediction_type": kind, "sampler": sampler, "t": t, "t_prev": prev, "count": 180},
+                         output=output, x=x, z=z, expected=scheduler.step(output, t, prev, x, z, sampler))
+    x0, z = torch.randn(2, 6, 10), torch.randn(2, 6, 10)
+    add_case("scheduler_add_noise", {"n": 23, "count": 120}, x0=x0, z=z,
+             expected=Scheduler(schedule, "epsilon", torch.float64).add_noise(x0, z, 23))
+
+
 def main() -> None:
     out_dir = Path(sys.argv[1] if len(sys.argv) > 1 else "build/golden")
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -126,6 +147,7 @@ def main() -> None:
     encoder_layer_case("encoder_pre_norm", True, "relu")
     grid_sample_case("grid_sample_zeros", "zeros")
     grid_sample_case("grid_sample_border", "border")
+    scheduler_cases()
     save_file(tensors, str(out_dir / "ops.safetensors"), metadata=metadata)
     print(f"wrote {len(metadata)} op cases to {out_dir / 'ops.safetensors'}")
 

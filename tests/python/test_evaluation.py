@@ -197,8 +197,8 @@ def test_denoise_check_bands_partition_the_steps(steps):
 def test_denoise_check_refines_ground_truth_and_names_bad_input(setup, tmp_path):
     _, data, models = setup
     out = tmp_path / "check.json"
-    result = subprocess.run(R2DIFF + ["denoise-check", models["model"], "--data", data, "--start-steps", "1,30",
-                                      "--out", str(out)], capture_output=True, text=True)
+    result = subprocess.run(R2DIFF + ["denoise-check", models["model"], "--data", data, "--split", "test",
+                                      "--start-steps", "1,30", "--out", str(out)], capture_output=True, text=True)
     assert result.returncode == 0, result.stderr
     assert "ground truth noised to n and refined" in result.stdout
     r = json.loads(out.read_text())
@@ -210,9 +210,32 @@ def test_denoise_check_refines_ground_truth_and_names_bad_input(setup, tmp_path)
     # about sqrt(beta_1) per coordinate); thirty steps of it move it much further.
     assert one["start_step"] == 1 and one["position_error_m"] < 0.02
     assert full["position_error_m"] > 5 * one["position_error_m"]
-    bad = subprocess.run(R2DIFF + ["denoise-check", models["model"], "--data", data, "--start-steps", "31"],
+    assert "STE-retrieved motion against the demonstration" in result.stdout
+    assert r["retrieval"]["start_step"] == 15 and r["retrieval"]["retrieved"]["position_error_m"] > 0
+    bad = subprocess.run(R2DIFF + ["denoise-check", models["model"], "--data", data, "--split", "test", "--start-steps", "31"],
                          capture_output=True, text=True)
     assert bad.returncode != 0 and "outside 1..N = 30" in bad.stderr
     missing = subprocess.run(R2DIFF + ["denoise-check", str(tmp_path / "none.safetensors"), "--data", data],
                              capture_output=True, text=True)
     assert missing.returncode != 0 and "none.safetensors" in missing.stderr
+    # A model trained on the whole train split has no validation episodes, and says so.
+    no_val = subprocess.run(R2DIFF + ["denoise-check", models["model"], "--data", data], capture_output=True, text=True)
+    assert no_val.returncode != 0 and "no validation episodes" in no_val.stderr
+
+
+def test_denoise_check_on_the_held_out_validation_episodes(setup, tmp_path):
+    _, data, _ = setup
+    run, model = str(tmp_path / "run"), str(tmp_path / "val.safetensors")
+    train(TrainOptions(data=data, out=run, iterations=2, batch_size=4, checkpoint_every=2, diffusion_steps=30,
+                       progress=False, model_overrides=dict(TINY, motion_basis=20), lower_beta0=True, val_episodes=3))
+    export_run(run, data, model)
+    out = tmp_path / "val.json"
+    result = subprocess.run(R2DIFF + ["denoise-check", model, "--data", data, "--out", str(out)], capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr
+    r = json.loads(out.read_text())
+    # Trained on the first 8 train episodes; the last 3 are the validation split.
+    assert r["split"] == "validation" and r["episodes"] == 3 and r["motion_basis"] == 20
+    assert "demonstrations projected onto the basis" in result.stdout
+    assert 0 < r["basis"]["position_error_m"] < 0.005  # 20 DCT terms hold a reach motion to millimetres
+    for trip in r["round_trips"]:
+        assert np.isfinite(trip["position_error_m"]) and np.isfinite(trip["roughness_m"])

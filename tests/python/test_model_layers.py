@@ -95,7 +95,7 @@ def test_denoiser_shapes_and_one_encoding_for_many_motions():
     with torch.no_grad():
         fmap = model.encode(image)
         assert fmap.shape == (1, 16, 32, 32)
-        batched = model.predict_noise(fmap, motions, steps)
+        batched = model.model_output(fmap, motions, steps)
         single = torch.cat([model(image, motions[i : i + 1], steps[i : i + 1]) for i in range(5)])
     assert batched.shape == (5, 6, 10)
     torch.testing.assert_close(batched, single, atol=1e-5, rtol=1e-5)
@@ -156,7 +156,7 @@ def test_patch_conv_transpose_equals_torch_conv_transpose():
 
 
 def test_training_path_equals_dense_feature_map_path():
-    # forward() samples the last transposed conv only at the STE points; predict_noise(encode()) builds all of F.
+    # forward() samples the last transposed conv only at the STE points; model_output(encode()) builds all of F.
     torch.manual_seed(4)
     model = Denoiser(_small_cfg()).eval()
     model.set_grid_transform([1.1, 0.9], [0.05, -0.1])  # some points fall outside the image (zero padding)
@@ -164,7 +164,7 @@ def test_training_path_equals_dense_feature_map_path():
     motion = torch.rand(3, 6, 10) * 2.2 - 1.1
     steps = torch.tensor([1, 50, 999])
     with torch.no_grad():
-        dense = model.predict_noise(model.encode(image), motion, steps)
+        dense = model.model_output(model.encode(image), motion, steps)
         sparse = model(image, motion, steps)
     torch.testing.assert_close(sparse, dense, atol=1e-5, rtol=1e-5)
     from r2diff.model.ste import sample_patch_expanded

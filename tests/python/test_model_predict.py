@@ -7,8 +7,9 @@ from diffusers import DDIMScheduler, DDPMScheduler
 
 from r2diff.model.config import preset
 from r2diff.model.denoiser import Denoiser
-from r2diff.model.predict import (Coefficients, cheat_distances, ddim_refine, ddpm_refine, index_features,
-                                  mse_distances, noise_to, predict, top_k)
+from r2diff.model.motion_basis import dct_basis
+from r2diff.model.predict import cheat_distances, index_features, mse_distances, predict, refine, top_k
+from r2diff.model.scheduler import Scheduler
 from r2diff.schedule import linear_schedule, tuned_schedule
 
 T = 6
@@ -24,7 +25,7 @@ def _model(seed=0):
 def test_ddpm_refine_equals_diffusers_ancestral_steps():
     model = _model()
     schedule = tuned_schedule(0.3, steps=40)
-    coef = Coefficients.from_schedule(schedule)
+    scheduler = Scheduler(schedule)
     ref = DDPMScheduler(num_train_timesteps=40, trained_betas=schedule.betas[1:], variance_type="fixed_small",
                         clip_sample=False, prediction_type="epsilon")
     ref.set_timesteps(40)
@@ -32,16 +33,16 @@ def test_ddpm_refine_equals_diffusers_ancestral_steps():
     start = torch.rand(2, T, 10) * 2 - 1
     n = 7
     eps0 = torch.randn(2, T, 10)
-    x_n = noise_to(start, n, coef, eps0)
+    x_n = scheduler.add_noise(start, eps0, n)
     torch.testing.assert_close(x_n, ref.add_noise(start, eps0, torch.tensor([n - 1])), atol=1e-6, rtol=1e-6)
     # diffusers draws its variance noise with torch.randn(generator=...) once per step; replay the same draws.
     g_ours, g_ref = torch.Generator().manual_seed(5), torch.Generator().manual_seed(5)
     noise = torch.stack([torch.randn((2, T, 10), generator=g_ours) for _ in range(n)])
-    ours = ddpm_refine(model, fmap, x_n, n, coef, noise)
+    ours = refine(model, fmap, x_n, scheduler, n, noise=noise)
     x = x_n
     with torch.no_grad():
         for k in range(n, 0, -1):
-            eps = model.predict_noise(fmap, x, torch.full((2,), k))
+            eps = model.model_output(fmap, x, torch.full((2,), k))
             x = ref.step(eps, k - 1, x, generator=g_ref).prev_sample
     torch.testing.assert_close(ours, x, atol=2e-5, rtol=1e-5)
 
@@ -49,19 +50,36 @@ def test_ddpm_refine_equals_diffusers_ancestral_steps():
 def test_ddim_refine_equals_diffusers_ddim():
     model = _model(1)
     schedule = linear_schedule(20, 1e-3, 0.2)
-    coef = Coefficients.from_schedule(schedule)
     ref = DDIMScheduler(num_train_timesteps=20, trained_betas=schedule.betas[1:], clip_sample=False,
                         set_alpha_to_one=True, prediction_type="epsilon")
     ref.set_timesteps(4)  # spacing 20 // 4 = 5: our n = 20, 15, 10, 5 -> 0 are diffusers' t = 19, 14, 9, 4 -> -1
     fmap = model.encode(torch.rand(1, 4, 32, 32))
     x_n = torch.randn(1, T, 10)
-    ours = ddim_refine(model, fmap, x_n, 20, 4, coef)
+    ours = refine(model, fmap, x_n, Scheduler(schedule), 20, "ddim", 4)
     x = x_n
     with torch.no_grad():
         for n in (20, 15, 10, 5):
-            eps = model.predict_noise(fmap, x, torch.tensor([n]))
+            eps = model.model_output(fmap, x, torch.tensor([n]))
             x = ref.step(eps, n - 1, x, eta=0.0).prev_sample
     torch.testing.assert_close(ours, x, atol=2e-5, rtol=1e-5)
+
+
+def test_motion_basis_keeps_the_refinement_in_its_span():
+    torch.manual_seed(0)
+    cfg = preset("cpu", image_size=32, dims=(8, 16, 32, 64), feature_dim=16, num_layers=1, num_heads=2, ff_dim=32,
+                 motion_length=12, motion_basis=4)
+    model = Denoiser(cfg).eval()
+    images, motions = torch.rand(3, 4, 32, 32), torch.rand(3, 12, 10) * 2 - 1
+    feats = index_features(model, images, motions)
+    basis = torch.from_numpy(dct_basis(12, 12)).to(torch.float32)
+    for sampler in ("ddpm", "ddim"):
+        pred = predict(model, images[:1], Scheduler(linear_schedule(20)), n=10, index_motions=motions, index_feats=feats,
+                       sampler=sampler, ddim_steps=3, generator=torch.Generator().manual_seed(1))
+        coefficients = basis.T @ pred.motion[0]  # all 12 DCT-II coefficients per dimension
+        assert coefficients[:4].abs().max() > 1e-2
+        assert coefficients[4:].abs().max() < 1e-5
+        # The retrieved motion itself is reported unprojected.
+        torch.testing.assert_close(pred.retrieved[0], motions[int(pred.indices[0])])
 
 
 def _index(model, j=5, seed=3):
@@ -74,9 +92,9 @@ def _index(model, j=5, seed=3):
 def test_ste_retrieval_of_a_training_image_finds_itself():
     model = _model(2)
     images, motions, feats = _index(model)
-    coef = Coefficients.from_schedule(linear_schedule(10))
+    scheduler = Scheduler(linear_schedule(10))
     for i in range(len(images)):
-        pred = predict(model, images[i : i + 1], coef, mode="ste", n=0, index_motions=motions, index_feats=feats, k=2)
+        pred = predict(model, images[i : i + 1], scheduler, mode="ste", n=0, index_motions=motions, index_feats=feats, k=2)
         assert int(pred.indices[0]) == i
         assert float(pred.distances[i]) == pytest.approx(0.0, abs=1e-5)
         assert float(pred.distances[pred.indices[1]]) >= float(pred.distances[i])
@@ -108,7 +126,7 @@ def test_top_k_order_and_ties():
 def test_injected_noise_reproduces_and_is_checked():
     model = _model(4)
     images, motions, feats = _index(model)
-    coef = Coefficients.from_schedule(linear_schedule(30))
+    coef = Scheduler(linear_schedule(30))
     noise = torch.randn(6, 1, T, 10)
     a = predict(model, images[:1], coef, n=5, index_motions=motions, index_feats=feats, noise=noise).motion
     b = predict(model, images[:1], coef, n=5, index_motions=motions, index_feats=feats, noise=noise.clone()).motion
@@ -121,7 +139,7 @@ def test_injected_noise_reproduces_and_is_checked():
 
 def test_rand_mode_starts_from_noise_at_N():
     model = _model(5)
-    coef = Coefficients.from_schedule(linear_schedule(8))
+    coef = Scheduler(linear_schedule(8))
     noise = torch.randn(9, 1, T, 10)
     pred = predict(model, torch.rand(1, 4, 32, 32), coef, mode="rand", noise=noise)
     assert pred.retrieved is None and pred.motion.shape == (1, T, 10)
@@ -130,4 +148,4 @@ def test_rand_mode_starts_from_noise_at_N():
     with pytest.raises(ValueError, match="unknown prediction mode"):
         predict(model, torch.rand(1, 4, 32, 32), coef, mode="vinn", index_motions=torch.zeros(1, T, 10))
     with pytest.raises(ValueError, match="outside"):
-        ddpm_refine(model, fmap, noise[0], 9, coef, noise[1:])
+        refine(model, fmap, noise[0], coef, 9, noise=noise[1:])

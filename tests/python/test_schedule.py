@@ -3,7 +3,6 @@
 import json
 import math
 import statistics
-import types
 
 import h5py
 import numpy as np
@@ -246,35 +245,12 @@ def test_ddpm_schedule_rejects_bad_betas():
 # --- traditional schedules against diffusers ------------------------------------------------------
 
 
-class _Float64Torch(types.ModuleType):
-    """torch as diffusers' scheduler module sees it, with float32 meaning float64: runs diffusers' own
-    schedule code in double precision so that it can be compared at 1e-12."""
-
-    def __init__(self):
-        super().__init__("torch")
-        self.float32 = torch.float64
-
-    def __getattr__(self, name):
-        return getattr(torch, name)
-
-
-def _diffusers_scheduler(kind, steps, float64, monkeypatch):
+def _diffusers_scheduler(kind, steps, make_float64=None):
     from diffusers import DDPMScheduler
-    from diffusers.schedulers import scheduling_ddpm
 
-    schedule_name = "linear" if kind == "linear" else "squaredcos_cap_v2"
-    if not float64:
-        return DDPMScheduler(num_train_timesteps=steps, beta_start=1e-4, beta_end=0.02, beta_schedule=schedule_name)
-    monkeypatch.setattr(scheduling_ddpm, "torch", _Float64Torch())
-    previous = torch.get_default_dtype()
-    torch.set_default_dtype(torch.float64)  # the scalars diffusers creates without a dtype
-    try:
-        scheduler = DDPMScheduler(num_train_timesteps=steps, beta_start=1e-4, beta_end=0.02,
-                                  beta_schedule=schedule_name)
-    finally:
-        torch.set_default_dtype(previous)
-    assert scheduler.betas.dtype == torch.float64 and scheduler.alphas_cumprod.dtype == torch.float64
-    return scheduler
+    config = dict(num_train_timesteps=steps, beta_start=1e-4, beta_end=0.02,
+                  beta_schedule="linear" if kind == "linear" else "squaredcos_cap_v2")
+    return DDPMScheduler(**config) if make_float64 is None else make_float64(DDPMScheduler, **config)
 
 
 def _diffusers_variances(scheduler, steps):
@@ -284,10 +260,10 @@ def _diffusers_variances(scheduler, steps):
 
 
 @pytest.mark.parametrize("kind", ["linear", "cosine"])
-def test_traditional_schedules_equal_diffusers_in_double(kind, monkeypatch):
+def test_traditional_schedules_equal_diffusers_in_double(kind, float64_diffusers):
     steps = 1000
     ours = sch.linear_schedule(steps) if kind == "linear" else sch.cosine_schedule(steps)
-    scheduler = _diffusers_scheduler(kind, steps, True, monkeypatch)
+    scheduler = _diffusers_scheduler(kind, steps, float64_diffusers)
     np.testing.assert_allclose(ours.betas[1:], scheduler.betas.numpy(), rtol=1e-12, atol=0)
     np.testing.assert_allclose(ours.alphas[1:], scheduler.alphas.numpy(), rtol=1e-12, atol=0)
     np.testing.assert_allclose(ours.alpha_bars[1:], scheduler.alphas_cumprod.numpy(), rtol=1e-12, atol=1e-300)
@@ -297,12 +273,12 @@ def test_traditional_schedules_equal_diffusers_in_double(kind, monkeypatch):
 
 
 @pytest.mark.parametrize("kind", ["linear", "cosine"])
-def test_traditional_schedules_equal_stock_diffusers_to_float32_precision(kind, monkeypatch):
+def test_traditional_schedules_equal_stock_diffusers_to_float32_precision(kind):
     # Stock diffusers computes in float32: betas agree to float32 rounding, alpha_bars to accumulated
     # float32 rounding over 1000 products.
     steps = 1000
     ours = sch.linear_schedule(steps) if kind == "linear" else sch.cosine_schedule(steps)
-    scheduler = _diffusers_scheduler(kind, steps, False, monkeypatch)
+    scheduler = _diffusers_scheduler(kind, steps)
     assert scheduler.betas.dtype == torch.float32
     np.testing.assert_allclose(ours.betas[1:], scheduler.betas.double().numpy(), rtol=2.4e-7, atol=0)
     np.testing.assert_allclose(ours.alpha_bars[1:], scheduler.alphas_cumprod.double().numpy(), rtol=1e-4, atol=1e-9)

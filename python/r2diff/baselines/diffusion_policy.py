@@ -31,6 +31,7 @@ from tqdm import tqdm
 from r2diff import schedule as sched
 from r2diff.baselines import RUN_INFO, BaselineOptions, add_common_arguments, common_options
 from r2diff.model import data as data_io
+from r2diff.model.scheduler import Scheduler
 from r2diff.model.train import BatchOrder, append_csv, atomic_save, ema_update, truncate_csv
 
 KIND = "dp"
@@ -247,8 +248,7 @@ def train(opts: DiffusionPolicyOptions) -> TrainResult:
     motions = torch.from_numpy(normaliser.normalise(split.motions)).to(torch.float32)
     images = split.images
     schedule = noise_schedule(opts.diffusion_steps)
-    a = torch.from_numpy(schedule.sqrt_alpha_bars).to(torch.float32)
-    b = torch.from_numpy(schedule.sqrt_one_minus_alpha_bars).to(torch.float32)
+    scheduler = Scheduler(schedule)
 
     torch.manual_seed(opts.seed)
     model = DiffusionPolicyNet(_arch(opts))
@@ -296,7 +296,7 @@ def train(opts: DiffusionPolicyOptions) -> TrainResult:
         x0 = motions[idx]
         steps = torch.randint(1, schedule.steps + 1, (len(idx),), generator=noise_gen)
         eps = torch.randn(x0.shape, generator=noise_gen)
-        xn = a[steps][:, None, None] * x0 + b[steps][:, None, None] * eps
+        xn = scheduler.add_noise(x0, eps, steps)
         loss = F.mse_loss(model(images[idx], xn, steps), eps)
         if not torch.isfinite(loss):
             raise FloatingPointError(f"loss is {float(loss)} at iteration {iteration + 1}; lower lr (now {opts.lr:g})")
@@ -328,10 +328,6 @@ def train(opts: DiffusionPolicyOptions) -> TrainResult:
 # --------------------------------------------------------------------------------------------------
 
 
-def _f32(values: np.ndarray) -> torch.Tensor:
-    return torch.from_numpy(np.asarray(values, dtype=np.float64)).to(torch.float32)
-
-
 class DiffusionPolicy:
     """The EMA weights of a run; predict() samples a whole normalised motion by DDPM from pure noise."""
 
@@ -342,16 +338,8 @@ class DiffusionPolicy:
         self.motion_length = motion_length
         self.image_size = image_size  # side of the preprocessed image predict() takes
         self.schedule = noise_schedule(steps)
-        s = self.schedule
-        ab_prev = np.concatenate([[1.0], s.alpha_bars[:-1]])
-        one_minus = 1.0 - s.alpha_bars
-        one_minus[0] = 1.0  # unused entry n = 0
-        # Posterior mean of x_{n-1} given x_0 and x_n (DDPM eq. 7), with x_0 clipped as diffusers' clip_sample.
-        self._c0 = _f32(np.sqrt(ab_prev) * s.betas / one_minus)
-        self._cn = _f32(np.sqrt(s.alphas) * (1.0 - ab_prev) / one_minus)
-        self._sigma = _f32(np.sqrt(s.posterior_variances))
-        self._a = _f32(s.sqrt_alpha_bars)
-        self._b = _f32(s.sqrt_one_minus_alpha_bars)
+        # DDPM's posterior given the x_0 estimate, clipped to [-1, 1] as diffusers' clip_sample.
+        self.scheduler = Scheduler(self.schedule, clip_sample=1.0)
 
     @torch.no_grad()
     def predict(self, image: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
@@ -361,10 +349,8 @@ class DiffusionPolicy:
         x = torch.randn((1, self.motion_length, sched.STATE_DIM), generator=generator)
         for n in range(self.schedule.steps, 0, -1):
             eps = self.net.unet(x, torch.tensor([n]), feature)
-            x0 = ((x - self._b[n] * eps) / self._a[n]).clamp(-1.0, 1.0)
-            x = self._c0[n] * x0 + self._cn[n] * x
-            if n > 1:
-                x = x + self._sigma[n] * torch.randn(x.shape, generator=generator)
+            z = torch.randn(x.shape, generator=generator) if n > 1 else None  # step 1 adds no noise
+            x = self.scheduler.step(eps, n, n - 1, x, z)
         return x[0]
 
 

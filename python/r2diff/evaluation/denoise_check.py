@@ -1,12 +1,15 @@
 """`r2diff denoise-check`: how well a model file's denoiser removes noise, without the simulator.
 
-Two measurements on a dataset's test motions, each from the PyTorch reference with seeded noise:
+Three measurements on a split's motions (by default the validation episodes the run held out of its train
+split), each from the PyTorch reference with seeded noise:
 - the noise-prediction error per band of steps n (mean |eps_theta - eps|, and the error of the clean motion
   it implies, x0_hat = (m_n - sqrt(1 - alpha_bar_n) eps_theta) / sqrt(alpha_bar_n), in normalised units);
 - the round trip: the ground-truth motion noised to n and refined back to 0 by DDPM, i.e. R2-Diff with a
   perfect retrieval. Its hand-position error and roughness (metres, as `r2diff eval` records them) against
   the ground truth's own roughness show whether refining can only degrade a good motion at this training
-  budget: a denoiser that has not learnt the small-noise steps leaves white per-state residuals.
+  budget: a denoiser that has not learnt the small-noise steps leaves white per-state residuals;
+- R2-Diff as deployed: the STE-retrieved motion's distance to the demonstration before and after refinement
+  from the model file's n. Refinement pays for itself only where "after" is the smaller.
 """
 
 from __future__ import annotations
@@ -23,66 +26,105 @@ def noise_bands(steps: int) -> list[tuple[int, int]]:
     return [(lo + 1, hi) for lo, hi in zip(edges[:-1], edges[1:])]
 
 
-def check(model_path: str, data: str, episodes: int, start_steps: list[int] | None, seed: int) -> dict:
+def check(model_path: str, data: str, episodes: int, start_steps: list[int] | None, seed: int,
+          split: str = "validation", retrieval_step: int | None = None) -> dict:
     import torch
 
     from r2diff.data import storage
     from r2diff.evaluation.harness import motion_errors
-    from r2diff.model.data import read_split
+    from r2diff.model.data import read_split, read_validation
     from r2diff.model.export import load_model_file
-    from r2diff.model.predict import Coefficients, ddpm_refine, feature_maps, noise_to
+    from r2diff.model.predict import feature_maps, refine, ste_distances
 
     mf = load_model_file(model_path)
-    model, coef = mf.model, Coefficients.from_schedule(mf.schedule)
-    steps = coef.steps
-    test = read_split(data, "test", model.cfg.image_size, episodes)
-    if len(test.motions) == 0:
-        raise ValueError(f"{data}: the test split is empty")
-    if test.motions.shape[1:] != (model.cfg.motion_length, model.cfg.state_dim):
-        raise ValueError(f"{data}: motions {test.motions.shape[1:]} do not match the model's "
+    model, scheduler = mf.model, mf.scheduler()
+    steps = scheduler.steps
+    if split == "validation":
+        # Episodes after the ones the run trained on; a file of a run with --limit-episodes but no
+        # --val-episodes (older ones) never saw them either.
+        training = mf.metadata.get("training", {})
+        trained = training.get("train_episodes", training.get("limit_episodes"))
+        if trained is None:
+            raise ValueError(f"{model_path} trained on the whole train split: it has no validation episodes "
+                             "(train with --val-episodes, or use --split test)")
+        motions = read_validation(data, model.cfg.image_size, int(trained), episodes)
+    elif split == "test":
+        motions = read_split(data, "test", model.cfg.image_size, episodes)
+    else:
+        raise ValueError(f"unknown split {split!r}; use validation or test")
+    if len(motions.motions) == 0:
+        raise ValueError(f"{data}: the {split} split is empty")
+    if motions.motions.shape[1:] != (model.cfg.motion_length, model.cfg.state_dim):
+        raise ValueError(f"{data}: motions {motions.motions.shape[1:]} do not match the model's "
                          f"({model.cfg.motion_length}, {model.cfg.state_dim})")
     camera = storage.read_camera(data)
-    x0 = torch.from_numpy(mf.normaliser.normalise(test.motions)).to(torch.float32)
+    x0 = model.project(torch.from_numpy(mf.normaliser.normalise(motions.motions)).to(torch.float32))
     count = len(x0)
     gen = torch.Generator().manual_seed(seed)
-    result = {"model": model_path, "data": data, "episodes": count, "steps": steps,
-              "alpha_bar_N": float(coef.alpha_bar[-1]), "bands": [], "round_trips": []}
+
+    def errors(normalised: torch.Tensor) -> dict:
+        raw = mf.normaliser.denormalise(normalised.numpy().astype(np.float64))
+        e = [motion_errors(m, t, camera) for m, t in zip(raw, motions.motions)]
+        return {"position_error_m": float(np.mean([x["position_error"] for x in e])),
+                "roughness_m": float(np.mean([x["roughness"] for x in e]))}
+
+    result = {"model": model_path, "data": data, "split": split, "episodes": count, "steps": steps,
+              "alpha_bar_N": float(scheduler.alpha_bars[-1]), "motion_basis": model.cfg.motion_basis,
+              "prediction_type": model.cfg.prediction_type, "bands": [],
+              "round_trips": []}
     with torch.no_grad():
-        maps = feature_maps(model, test.images, batch=8)
+        maps = feature_maps(model, motions.images, batch=8)
         for lo, hi in noise_bands(steps):
             n = torch.randint(lo, hi + 1, (count,), generator=gen)
-            eps = torch.randn(x0.shape, generator=gen)
-            a, b = coef.a[n][:, None, None], coef.b[n][:, None, None]
-            xn = a * x0 + b * eps
-            pred = model.predict_noise(maps, xn, n)
-            x0_hat = (xn - b * pred) / a
-            result["bands"].append({"steps": [lo, hi], "eps_abs_error": float((pred - eps).abs().mean()),
+            eps = model.project(torch.randn(x0.shape, generator=gen))
+            xn = scheduler.add_noise(x0, eps, n)
+            x0_hat, eps_hat = scheduler.estimates(model.model_output(maps, xn, n), n, xn)
+            # Predicting zero noise is the trivial reference: a denoiser must do better to remove anything.
+            result["bands"].append({"steps": [lo, hi], "eps_abs_error": float((eps_hat - eps).abs().mean()),
+                                    "zero_eps_abs_error": float(eps.abs().mean()),
                                     "x0_abs_error": float((x0_hat - x0).abs().mean())})
-        truth = [motion_errors(m, m, camera)["roughness"] for m in test.motions]
+        truth = [motion_errors(m, m, camera)["roughness"] for m in motions.motions]
         result["truth_roughness_m"] = float(np.mean(truth))
+        # What the basis itself cannot represent of the demonstrations (0 without a basis).
+        result["basis"] = errors(x0)
         for n in start_steps if start_steps is not None else [steps // 4, steps // 2]:
             if not 0 < n <= steps:
                 raise ValueError(f"start step {n} outside 1..N = {steps}")
-            xn = noise_to(x0, n, coef, torch.randn(x0.shape, generator=gen))
-            refined = ddpm_refine(model, maps, xn, n, coef, torch.randn((n, *x0.shape), generator=gen))
-            motions = mf.normaliser.denormalise(refined.numpy().astype(np.float64))
-            errors = [motion_errors(m, t, camera) for m, t in zip(motions, test.motions)]
-            result["round_trips"].append({"start_step": n,
-                                          "position_error_m": float(np.mean([e["position_error"] for e in errors])),
-                                          "roughness_m": float(np.mean([e["roughness"] for e in errors]))})
+            xn = model.project(scheduler.add_noise(x0, torch.randn(x0.shape, generator=gen), n))
+            refined = refine(model, maps, xn, scheduler, n, noise=torch.randn((n, *x0.shape), generator=gen))
+            result["round_trips"].append({"start_step": n, **errors(refined)})
+        # R2-Diff as deployed: the STE-retrieved motion, and the same motion refined from n.
+        n = mf.refine_step if retrieval_step is None else retrieval_step
+        if not 0 < n <= steps:
+            raise ValueError(f"retrieval refine step {n} outside 1..N = {steps}")
+        best = torch.stack([ste_distances(model, maps[i : i + 1], mf.index_motions, mf.index_features).argmin()
+                            for i in range(count)])
+        retrieved = mf.index_motions[best]
+        xn = model.project(scheduler.add_noise(retrieved, torch.randn(x0.shape, generator=gen), n))
+        refined = refine(model, maps, xn, scheduler, n, noise=torch.randn((n, *x0.shape), generator=gen))
+        result["retrieval"] = {"start_step": n, "retrieved": errors(retrieved), "refined": errors(refined)}
     return result
 
 
 def format_result(r: dict) -> str:
-    lines = [f"{r['model']} on {r['episodes']} test motions of {r['data']} (N = {r['steps']}, alpha_bar_N = {r['alpha_bar_N']:.4g})",
-             "noise prediction per band of steps (normalised units):"]
+    def mm(e: dict) -> str:
+        return f"position error {1000 * e['position_error_m']:.1f} mm, roughness {1000 * e['roughness_m']:.2f} mm"
+
+    lines = [f"{r['model']} on {r['episodes']} {r['split']} motions of {r['data']} (N = {r['steps']}, "
+             f"alpha_bar_N = {r['alpha_bar_N']:.4g}, motion basis {r['motion_basis'] or 'none'})",
+             "noise prediction per band of steps (normalised units; predicting zero scores the second figure):"]
     for band in r["bands"]:
         lo, hi = band["steps"]
-        lines.append(f"  n {lo:>5}..{hi:<5}  mean |eps error| {band['eps_abs_error']:.3f}   mean |x0_hat error| {band['x0_abs_error']:.4f}")
+        lines.append(f"  n {lo:>5}..{hi:<5}  mean |eps error| {band['eps_abs_error']:.3f} (zero {band['zero_eps_abs_error']:.3f})"
+                     f"   mean |x0_hat error| {band['x0_abs_error']:.4f}")
+    if r["motion_basis"]:
+        lines.append(f"demonstrations projected onto the basis: {mm(r['basis'])}")
     lines.append(f"ground truth noised to n and refined by DDPM (ground-truth roughness {1000 * r['truth_roughness_m']:.2f} mm):")
     for trip in r["round_trips"]:
-        lines.append(f"  n = {trip['start_step']:>5}: position error {1000 * trip['position_error_m']:.1f} mm, "
-                     f"roughness {1000 * trip['roughness_m']:.2f} mm")
+        lines.append(f"  n = {trip['start_step']:>5}: {mm(trip)}")
+    ret = r["retrieval"]
+    lines.append(f"STE-retrieved motion against the demonstration: {mm(ret['retrieved'])}")
+    lines.append(f"  refined by DDPM from n = {ret['start_step']}:        {mm(ret['refined'])}")
     return "\n".join(lines)
 
 
@@ -94,8 +136,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     p.add_argument("model", help="model file (r2diff export)")
-    p.add_argument("--data", required=True, help="dataset HDF5 (r2diff collect); its first test motions are used")
-    p.add_argument("--episodes", type=int, default=16, help="test motions to use")
+    p.add_argument("--data", required=True, help="dataset HDF5 (r2diff collect) the model was trained on")
+    p.add_argument("--split", default="validation", choices=["validation", "test"],
+                   help="validation: the train episodes the run held out (train --val-episodes), for choosing recipes; "
+                   "test: the first test motions")
+    p.add_argument("--episodes", type=int, default=16, help="motions of the split to use")
+    p.add_argument("--refine-step", type=int, default=None, help="n of the retrieved-motion refinement (default: the model file's)")
     p.add_argument("--start-steps", default=None, help="comma-separated n of the round trips (default: N/4,N/2)")
     p.add_argument("--seed", type=int, default=0, help="seed of the noise")
     p.add_argument("--threads", type=int, default=1, help="torch threads")
@@ -114,7 +160,7 @@ def run(args: argparse.Namespace) -> int:
     except ValueError:
         raise SystemExit(f"denoise-check: --start-steps must be comma-separated integers, got {args.start_steps!r}")
     try:
-        result = check(args.model, args.data, args.episodes, starts, args.seed)
+        result = check(args.model, args.data, args.episodes, starts, args.seed, args.split, args.refine_step)
     except (OSError, ValueError) as err:
         raise SystemExit(f"denoise-check: {err}")
     print(format_result(result))

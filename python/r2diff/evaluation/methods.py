@@ -16,8 +16,7 @@ import torch
 
 from r2diff.model import data as data_io
 from r2diff.model.export import load_model_file
-from r2diff.model.predict import (Coefficients, cheat_distances, ddpm_refine, feature_map_mse, feature_maps, noise_to,
-                                  ste_distances, top_k)
+from r2diff.model.predict import cheat_distances, feature_map_mse, feature_maps, refine, ste_distances, top_k
 
 # name -> (model the method needs, one-line description)
 METHODS = {
@@ -68,7 +67,7 @@ class DiffusionModel:
         self.path, self.engine = path, engine
         self.file = load_model_file(path)
         self.model = self.file.model.eval()
-        self.coef = Coefficients.from_schedule(self.file.schedule)
+        self.scheduler = self.file.scheduler()
         self.normaliser = self.file.normaliser
         self.index_motions = self.file.index_motions
         if engine == "cpp":
@@ -79,7 +78,7 @@ class DiffusionModel:
 
     @property
     def steps(self) -> int:
-        return self.coef.steps
+        return self.scheduler.steps
 
     @property
     def refine_step(self) -> int:
@@ -121,8 +120,8 @@ class DiffusionModel:
             first = None if start is None else start[None].numpy()
             return np.asarray(self.predictor.refine(first, noise.numpy(), n))[0]
         with torch.no_grad():
-            x = noise[0] if start is None else noise_to(start[None], n, self.coef, noise[0])
-            return ddpm_refine(self.model, self._torch_feature_map(), x, n, self.coef, noise[1:])[0].numpy()
+            x = self.model.project(noise[0] if start is None else self.scheduler.add_noise(start[None], noise[0], n))
+            return refine(self.model, self._torch_feature_map(), x, self.scheduler, n, noise=noise[1:])[0].numpy()
 
 
 class MethodRunner:

@@ -37,6 +37,9 @@ class SuiteOptions:
     data_dir: str
     results: str
     train_episodes: int = 400
+    # Train episodes after the first train_episodes, held out: denoise-check runs on them (on the test
+    # split when 0).
+    val_episodes: int = 0
     test_episodes: int = 100
     eval_episodes: int | None = 50
     iterations: int = 1000
@@ -92,8 +95,8 @@ def dataset_ready(path: str, train: int, test: int) -> bool:
 
 def train_args(data: str, out: str, schedule: str, opts: SuiteOptions, extra: list[str] = ()) -> list[str]:
     args = ["train", "--data", data, "--preset", "cpu", "--schedule", schedule, "--lr", str(opts.lr), "--lr-schedule", opts.lr_schedule,
-            "--iterations", str(opts.iterations), "--batch-size", str(opts.batch_size), "--limit-episodes", str(opts.train_episodes), "--threads", "1",
-            "--checkpoint-every", "100", "--no-progress", "--out", out, *extra]
+            "--iterations", str(opts.iterations), "--batch-size", str(opts.batch_size), "--limit-episodes", str(opts.train_episodes),
+            "--val-episodes", str(opts.val_episodes), "--threads", "1", "--checkpoint-every", "100", "--no-progress", "--out", out, *extra]
     return args + (["--resume"] if os.path.isfile(os.path.join(out, "checkpoint.pt")) else [])
 
 
@@ -118,12 +121,13 @@ def run_task(task: str, opts: SuiteOptions) -> None:
             raise RuntimeError(f"{task_dir} is in use by another r2diff suite")
         stage = Stage(task_dir)
         data = os.path.join(opts.data_dir, f"{task}.h5")
-        if not dataset_ready(data, opts.train_episodes, opts.test_episodes):
+        collected = opts.train_episodes + opts.val_episodes
+        if not dataset_ready(data, collected, opts.test_episodes):
             if os.path.isfile(data):
-                raise RuntimeError(f"{data} holds fewer than {opts.train_episodes}/{opts.test_episodes} episodes; "
-                                   "collect it again or lower --train-episodes/--test-episodes")
+                raise RuntimeError(f"{data} holds fewer than {collected}/{opts.test_episodes} train/test episodes; "
+                                   "collect it again or lower --train-episodes/--val-episodes/--test-episodes")
             resume = ["--resume"] if os.path.exists(data + ".partial") else []
-            stage("collect", ["collect", "--task", task, "--out", data, "--train", str(opts.train_episodes),
+            stage("collect", ["collect", "--task", task, "--out", data, "--train", str(collected),
                               "--test", str(opts.test_episodes), "--workers", str(opts.collect_workers), "--no-progress", *resume])
         models = {}
         for name, schedule in (("r2diff", "tuned"), ("basic", "linear")):
@@ -139,7 +143,8 @@ def run_task(task: str, opts: SuiteOptions) -> None:
                        "--overlays", os.path.join(opts.results, "overlays"), "--overlay-count", "3", "--no-progress"])
         check = os.path.join(task_dir, "denoise-check.json")
         if is_stale(check, models["r2diff"]):
-            stage("denoise-check", ["denoise-check", models["r2diff"], "--data", data, "--out", check])
+            split = "validation" if opts.val_episodes else "test"
+            stage("denoise-check", ["denoise-check", models["r2diff"], "--data", data, "--split", split, "--out", check])
         if task in opts.baseline_tasks:
             # A results file of their own: adding baselines later does not invalidate the main evaluation.
             runs = []
@@ -186,6 +191,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--data-dir", default="data", help="datasets DATA_DIR/<task>.h5 (collected when missing)")
     p.add_argument("--results", default="docs/results", help="where the tables, JSON and charts go")
     p.add_argument("--train-episodes", type=int, default=400, help="training demonstrations per task")
+    p.add_argument("--val-episodes", type=int, default=0,
+                   help="demonstrations after those held out for validation (denoise-check; collected as part of the train split)")
     p.add_argument("--test-episodes", type=int, default=100, help="test starts collected per task")
     p.add_argument("--eval-episodes", type=int, default=50, help="test starts evaluated per task (0: all)")
     p.add_argument("--iterations", type=int, default=1000, help="training iterations of each diffusion model")
@@ -214,7 +221,7 @@ def run(args: argparse.Namespace) -> int:
     from r2diff.evaluation.report import write_report
 
     opts = SuiteOptions(tasks=list(split(args.tasks)), out=args.out, data_dir=args.data_dir, results=args.results,
-                        train_episodes=args.train_episodes, test_episodes=args.test_episodes,
+                        train_episodes=args.train_episodes, val_episodes=args.val_episodes, test_episodes=args.test_episodes,
                         eval_episodes=args.eval_episodes or None, iterations=args.iterations, batch_size=args.batch_size, lr=args.lr, lr_schedule=args.lr_schedule,
                         baseline_tasks=split(args.baseline_tasks), dp_iterations=args.dp_iterations, vinn_iterations=args.vinn_iterations,
                         sweep_n_tasks=split(args.sweep_n_tasks), sweep_schedule_task=args.sweep_schedule_task,

@@ -48,6 +48,11 @@ class ModelConfig:
     block_norm_eps: float = 1e-6  # LayerNorm over channels inside ConvNeXt blocks
     group_norm_eps: float = 1e-5  # GroupNorm(1, C) of the down/up-sampling layers
     transformer_norm_eps: float = 1e-5  # LayerNorm of the transformer layers
+    # K > 0: diffuse in the span of the first K DCT-II vectors over the T states (model/motion_basis.py), so that
+    # a refinement cannot leave per-state white residuals; 0: the T raw states (the paper).
+    motion_basis: int = 0
+    # What the network outputs (model/scheduler.py): "epsilon" (the paper), "sample" (x_0) or "v_prediction".
+    prediction_type: str = "epsilon"
     notes: str = ""
 
     def __post_init__(self) -> None:
@@ -65,6 +70,10 @@ class ModelConfig:
             raise ValueError(f"config: dims {self.dims} must be even (the decoder halves them)")
         if self.motion_length < 2:
             raise ValueError(f"config: motion_length must be at least 2, got {self.motion_length}")
+        if self.prediction_type not in ("epsilon", "sample", "v_prediction"):
+            raise ValueError(f"config: prediction_type must be epsilon, sample or v_prediction, got {self.prediction_type!r}")
+        if not 0 <= self.motion_basis <= self.motion_length:
+            raise ValueError(f"config: motion_basis must lie in 0..motion_length = {self.motion_length}, got {self.motion_basis}")
 
     @property
     def head_hidden(self) -> int:

@@ -72,7 +72,8 @@ def read_info(path: str) -> DatasetInfo:
         )
 
 
-def read_split(path: str, split: str, image_size: int, limit: int | None = None) -> Split:
+def read_split(path: str, split: str, image_size: int, limit: int | None = None, offset: int = 0) -> Split:
+    """Episodes offset .. offset + limit of /split (fewer where the split ends sooner; to its end when limit is None)."""
     with h5py.File(path, "r") as f:
         if split not in f:
             raise ValueError(f"{path}: no /{split} group")
@@ -80,15 +81,41 @@ def read_split(path: str, split: str, image_size: int, limit: int | None = None)
         for key in ("rgb", "depth", "motion", "seed"):
             if key not in group:
                 raise ValueError(f"{path}: /{split}/{key} missing")
-        stop = limit if limit is not None else group["motion"].shape[0]
-        motions = np.asarray(group["motion"][:stop], dtype=np.float64)
+        total = group["motion"].shape[0]
+        if not 0 <= offset <= total:
+            raise ValueError(f"{path}: /{split} holds {total} episodes, offset {offset} is past its end")
+        stop = total if limit is None else min(total, offset + limit)
+        motions = np.asarray(group["motion"][offset:stop], dtype=np.float64)
         if motions.ndim != 3 or motions.shape[2] != STATE_DIM:
             raise ValueError(f"{path}: /{split}/motion must be (E, T, {STATE_DIM}), got {motions.shape}")
         # In chunks: the full-resolution float copy of a whole split would not fit in memory.
         images = torch.cat([preprocess_images(group["rgb"][i : min(i + 64, stop)], group["depth"][i : min(i + 64, stop)], image_size)
-                            for i in range(0, stop, 64)])
-        seeds = np.asarray(group["seed"][:stop], dtype=np.int64)
+                            for i in range(offset, stop, 64)]) if stop > offset else torch.zeros((0, 4, image_size, image_size))
+        seeds = np.asarray(group["seed"][offset:stop], dtype=np.int64)
     return Split(images, motions, seeds)
+
+
+def training_episodes(path: str, limit: int | None, val_episodes: int = 0) -> int:
+    """How many leading train episodes a run trains on: `limit`, or all but the validation ones."""
+    with h5py.File(path, "r") as f:
+        total = f["train/motion"].shape[0] if "train/motion" in f else 0
+    count = min(total, limit) if limit is not None else total - val_episodes
+    if count < 1:
+        raise ValueError(f"{path}: the train split holds {total} episodes, none left for training "
+                         f"(--limit-episodes {limit}, --val-episodes {val_episodes})")
+    return count
+
+
+def read_validation(path: str, image_size: int, train_episodes: int, episodes: int | None = None) -> Split:
+    """The validation part of the train split: up to `episodes` (all when None) of those after the first
+    `train_episodes`, which a run trained on. Recipes are chosen on it; the test split stays for the
+    reported success."""
+    with h5py.File(path, "r") as f:
+        total = f["train/motion"].shape[0] if "train/motion" in f else 0
+    if total <= train_episodes:
+        raise ValueError(f"{path}: the train split holds {total} episodes, all of them trained on ({train_episodes}): "
+                         "no validation episodes (collect with a larger --train and train with --val-episodes)")
+    return read_split(path, "train", image_size, episodes, offset=train_episodes)
 
 
 def normaliser_for(motions: np.ndarray) -> Normaliser:

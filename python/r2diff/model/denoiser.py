@@ -1,7 +1,9 @@
-"""The R2-Diff denoiser: epsilon = x_n + Head(Transformer([motion tokens, step token, image tokens])).
+"""The R2-Diff denoiser: output = r_n x_n + Head(Transformer([motion tokens, step token, image tokens])).
 
-`encode` runs the U-Net once per image; `predict_noise` samples the STE features along the current (noisy)
-motion and runs the transformer, once per denoising step. docs/architecture.md is the op-by-op spec.
+The output is the noise (the paper, r_n = 1), the clean motion (r_n = 1 / sqrt(alpha_bar_n)) or v (r_n = 0),
+as the config's prediction_type says (model/scheduler.py). `encode` runs the U-Net once per image;
+`model_output` samples the STE features along the current (noisy) motion and runs the transformer, once per
+denoising step. docs/architecture.md is the op-by-op spec.
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ from torch import nn
 
 from r2diff.model.config import HEAD_GROUPS, ModelConfig
 from r2diff.model.encoder import Decoder, Encoder
+from r2diff.model.motion_basis import dct_basis, project
 from r2diff.model.ste import sample_features, sample_patch_expanded
 
 
@@ -94,7 +97,7 @@ def _head(dim: int, hidden: int, out_dim: int) -> nn.Sequential:
 
 
 class Predictor(nn.Module):
-    """Tokens -> transformer -> per-group heads; the noise is predicted as a residual of the noisy motion."""
+    """Tokens -> transformer -> per-group heads, added to a multiple of the noisy motion (its residual)."""
 
     def __init__(self, cfg: ModelConfig) -> None:
         super().__init__()
@@ -107,7 +110,9 @@ class Predictor(nn.Module):
         )
         self.heads = nn.ModuleDict({name: _head(d, cfg.head_hidden, stop - start) for name, start, stop in HEAD_GROUPS})
 
-    def forward(self, image_tokens: torch.Tensor, motion: torch.Tensor, steps: torch.Tensor) -> torch.Tensor:
+    def forward(self, image_tokens: torch.Tensor, motion: torch.Tensor, steps: torch.Tensor,
+                residual_scale: torch.Tensor | None = None) -> torch.Tensor:
+        """residual_scale: (B,) multiples of the noisy motion added to the heads' output; None for 1 (epsilon)."""
         t, d = motion.shape[1], self.cfg.feature_dim
         # Both tables are computed in float64 and rounded to the model's dtype (never stored).
         pe = position_encoding(t + 1, d, self.cfg.pos_max_period, motion.dtype).to(motion.device)
@@ -119,12 +124,15 @@ class Predictor(nn.Module):
         for layer in self.layers:
             x = layer(x)
         out = x[:, :t]
-        residual = torch.cat([self.heads[name](out) for name, _, _ in HEAD_GROUPS], dim=-1)
-        return motion + residual
+        heads = torch.cat([self.heads[name](out) for name, _, _ in HEAD_GROUPS], dim=-1)
+        if residual_scale is None:
+            return motion + heads
+        return residual_scale.to(motion.dtype)[:, None, None] * motion + heads
 
 
 class Denoiser(nn.Module):
-    """The whole network: image (B, 4, S, S) and noisy normalised motion (B, T, 10) at step n -> epsilon (B, T, 10)."""
+    """The whole network: image (B, 4, S, S) and noisy normalised motion (B, T, 10) at step n -> its output
+    (B, T, 10) of the config's prediction type, projected onto the motion basis when the config has one."""
 
     def __init__(self, cfg: ModelConfig) -> None:
         super().__init__()
@@ -135,6 +143,25 @@ class Denoiser(nn.Module):
         # Normalised (u, v) -> grid_sample coordinates (see ste.grid_transform); identity until set from data.
         self.register_buffer("grid_scale", torch.ones(2))
         self.register_buffer("grid_offset", torch.zeros(2))
+        # Derived from the config alone, in float64 and rounded to the motion's dtype at use (as the engine does);
+        # never stored in a checkpoint or model file.
+        self._basis64 = torch.from_numpy(dct_basis(cfg.motion_length, cfg.motion_basis)) if cfg.motion_basis else None
+        # r_n per step n = 0..N (Scheduler.residual_scales), set by use_scheduler; epsilon needs none (r_n = 1).
+        self.residual_scales: torch.Tensor | None = None
+
+    def use_scheduler(self, scheduler) -> "Denoiser":
+        """Take the residual multiples r_n of the scheduler the network is trained or sampled with."""
+        if scheduler.prediction_type != self.cfg.prediction_type:
+            raise ValueError(f"the scheduler predicts {scheduler.prediction_type}, the network {self.cfg.prediction_type}")
+        self.residual_scales = None if self.cfg.prediction_type == "epsilon" else scheduler.residual_scales.clone()
+        return self
+
+    def _residual_scale(self, steps: torch.Tensor) -> torch.Tensor | None:
+        if self.cfg.prediction_type == "epsilon":
+            return None
+        if self.residual_scales is None:
+            raise RuntimeError(f"a {self.cfg.prediction_type} denoiser needs use_scheduler() before it runs")
+        return self.residual_scales.to(steps.device)[steps]
 
     def set_grid_transform(self, scale, offset) -> None:
         self.grid_scale.copy_(torch.as_tensor(scale, dtype=torch.float32))
@@ -158,22 +185,29 @@ class Denoiser(nn.Module):
         self._check_image(image)
         return self.dec(self.enc(image))
 
+    def project(self, motion: torch.Tensor) -> torch.Tensor:
+        """Motions (..., T, 10) onto the config's motion basis; unchanged without one."""
+        if not self.cfg.motion_basis:
+            return motion
+        return project(motion, self._basis64.to(motion.dtype).to(motion.device))
+
     def ste(self, feature_map: torch.Tensor, motion: torch.Tensor) -> torch.Tensor:
         """STE features (B, T, C) of F along the (u, v) of a normalised motion (B, T, 10)."""
         grid = motion[..., 0:2] * self.grid_scale + self.grid_offset
         return sample_features(feature_map, grid)
 
-    def predict_noise(self, feature_map: torch.Tensor, motion: torch.Tensor, steps: torch.Tensor) -> torch.Tensor:
-        """Epsilon (B, T, 10) from a feature map of encode() (batch B, or 1 shared by all motions)."""
+    def model_output(self, feature_map: torch.Tensor, motion: torch.Tensor, steps: torch.Tensor) -> torch.Tensor:
+        """The output (B, T, 10) from a feature map of encode() (batch B, or 1 shared by all motions)."""
         self._check(motion, steps)
-        return self.predictor(self.ste(feature_map, motion), motion, steps)
+        return self.project(self.predictor(self.ste(feature_map, motion), motion, steps, self._residual_scale(steps)))
 
     def forward(self, image: torch.Tensor, motion: torch.Tensor, steps: torch.Tensor) -> torch.Tensor:
-        """Training path: the same epsilon as predict_noise(encode(image), ...), but F is only evaluated at the
+        """Training path: the same output as model_output(encode(image), ...), but F is only evaluated at the
         STE sample points (ste.sample_patch_expanded), never materialised at full resolution."""
         self._check(motion, steps)
         self._check_image(image)
         coarse = self.dec.coarse(self.enc(image))
         last = self.dec.last_upsample[0]
         grid = motion[..., 0:2] * self.grid_scale + self.grid_offset
-        return self.predictor(sample_patch_expanded(coarse, last.weight, last.bias, grid), motion, steps)
+        return self.project(self.predictor(sample_patch_expanded(coarse, last.weight, last.bias, grid), motion, steps,
+                                           self._residual_scale(steps)))

@@ -14,7 +14,8 @@ from r2diff import __version__
 from r2diff.model import data as data_io
 from r2diff.model.config import ModelConfig
 from r2diff.model.denoiser import Denoiser
-from r2diff.model.predict import Coefficients, index_features, predict
+from r2diff.model.predict import index_features, predict
+from r2diff.model.scheduler import Scheduler
 from r2diff.schedule import Normaliser, Schedule, ddpm_schedule
 
 FORMAT_VERSION = "1"
@@ -35,6 +36,9 @@ class ModelFile:
     selftest: dict  # rgb, depth, noise, distances, expected, expected_motion, meta
     metadata: dict
 
+    def scheduler(self, dtype: torch.dtype = torch.float32) -> Scheduler:
+        return Scheduler(self.schedule, self.model.cfg.prediction_type, dtype)
+
     @property
     def refine_step(self) -> int:
         return int(self.schedule_info["refine_step"])
@@ -46,8 +50,7 @@ def make_selftest(model: Denoiser, schedule: Schedule, normaliser: Normaliser, r
     image = data_io.preprocess_images(rgb[None], depth[None], model.cfg.image_size)
     t, d = model.cfg.motion_length, model.cfg.state_dim
     noise = torch.randn((refine_step + 1, 1, t, d), generator=torch.Generator().manual_seed(seed))
-    coef = Coefficients.from_schedule(schedule)
-    pred = predict(model, image, coef, mode="ste", n=refine_step, index_motions=index_motions, index_feats=index_feats,
+    pred = predict(model, image, Scheduler(schedule, model.cfg.prediction_type), mode="ste", n=refine_step, index_motions=index_motions, index_feats=index_feats,
                    k=1, noise=noise)
     ranked = torch.sort(pred.distances, stable=True).indices[:top_k]
     expected = pred.motion[0]
@@ -106,19 +109,20 @@ def export_run(run_dir: str, data: str, out: str, selftest_episode: int = 0, sel
 
     ckpt = load_checkpoint(run_dir)
     cfg = ModelConfig.from_dict(ckpt["config"])
-    model = Denoiser(cfg)
+    schedule = ddpm_schedule(ckpt["betas"].numpy(), ckpt["schedule"]["kind"])
+    model = Denoiser(cfg).use_scheduler(Scheduler(schedule, cfg.prediction_type))
     model.load_state_dict(ckpt["ema"])
     model.eval()
     info = data_io.read_info(data)
     if info.motion_length != cfg.motion_length:
         raise ValueError(f"{data}: motion length {info.motion_length} differs from the model's {cfg.motion_length}")
     opts = ckpt["options"]
-    train = data_io.read_split(data, "train", cfg.image_size, opts.get("limit_episodes"))
+    train_count = data_io.training_episodes(data, opts.get("limit_episodes"), opts.get("val_episodes", 0))
+    train = data_io.read_split(data, "train", cfg.image_size, train_count)
     normaliser = Normaliser(ckpt["normaliser_min"].numpy(), ckpt["normaliser_max"].numpy())
     check = data_io.normaliser_for(train.motions)
     if not (np.array_equal(check.minimum, normaliser.minimum) and np.array_equal(check.maximum, normaliser.maximum)):
         raise ValueError(f"{data}: its train motions do not give the run's normaliser; is it the dataset the run trained on?")
-    schedule = ddpm_schedule(ckpt["betas"].numpy(), ckpt["schedule"]["kind"])
     index_motions = torch.from_numpy(normaliser.normalise(train.motions)).to(torch.float32)
     feats = index_features(model, train.images, index_motions, batch)
     with __import__("h5py").File(data, "r") as f:
@@ -131,7 +135,8 @@ def export_run(run_dir: str, data: str, out: str, selftest_episode: int = 0, sel
               "stored_image_size": info.stored_image_size}
     training = {"task": info.task, "dataset": info.path, "iteration": ckpt["iteration"], "seed": opts.get("seed"),
                 "loss": opts.get("loss"), "ema_decay": opts.get("ema_decay"), "preset": cfg.preset,
-                "limit_episodes": opts.get("limit_episodes"), "schedule": ckpt["schedule"]["kind"]}
+                "limit_episodes": opts.get("limit_episodes"), "train_episodes": train_count,
+                "val_episodes": opts.get("val_episodes", 0), "schedule": ckpt["schedule"]["kind"]}
     write_model_file(out, model, schedule, ckpt["schedule"], normaliser, camera, index_motions, feats, selftest, training)
     return load_model_file(out)
 
@@ -144,13 +149,14 @@ def load_model_file(path: str) -> ModelFile:
         raise ValueError(f"{path}: format_version {raw_meta.get('format_version')!r}, this reader knows {FORMAT_VERSION!r}")
     meta = {k: json.loads(v) if k != "format_version" else v for k, v in raw_meta.items()}
     cfg = ModelConfig.from_dict(meta["config"])
-    model = Denoiser(cfg)
+    schedule = ddpm_schedule(tensors["schedule.betas"], meta["schedule"]["kind"])
+    model = Denoiser(cfg).use_scheduler(Scheduler(schedule, cfg.prediction_type))
     state = {k[len("denoiser."):]: torch.from_numpy(v.copy()) for k, v in tensors.items() if k.startswith("denoiser.")}
     model.load_state_dict(state, strict=True)
     model.eval()
     return ModelFile(
         model=model,
-        schedule=ddpm_schedule(tensors["schedule.betas"], meta["schedule"]["kind"]),
+        schedule=schedule,
         schedule_info=meta["schedule"],
         normaliser=Normaliser(tensors["normaliser.min"], tensors["normaliser.max"]),
         camera=dict(meta["camera"], intrinsics=tensors["camera.intrinsics"], extrinsics=tensors["camera.extrinsics"]),
@@ -166,7 +172,7 @@ def run_selftest(mf: ModelFile) -> float:
     st = mf.selftest
     n = int(st["meta"]["refine_step"])
     image = data_io.preprocess_images(st["rgb"][None], st["depth"][None], mf.model.cfg.image_size)
-    pred = predict(mf.model, image, Coefficients.from_schedule(mf.schedule), mode="ste", n=n, index_motions=mf.index_motions,
+    pred = predict(mf.model, image, mf.scheduler(), mode="ste", n=n, index_motions=mf.index_motions,
                    index_feats=mf.index_features, k=1, noise=torch.from_numpy(st["noise"].copy())[:, None])
     if int(pred.indices[0]) != int(st["meta"]["retrieved_index"]):
         raise ValueError(f"self-test: retrieved {int(pred.indices[0])}, the file expects {st['meta']['retrieved_index']}")

@@ -4,6 +4,8 @@
   DIR/model.safetensors        a complete model file (docs/model-format.md) of the small model, with self-test
   DIR/layers_f32.safetensors   inputs and the output of every layer, float32
   DIR/layers_f64.safetensors   the same computation in float64 (same weights, widened), for the double build
+  DIR/model_<variant>.safetensors  the same weights under each of VARIANTS (a motion basis of 3 DCT terms, the
+                               sample and v prediction types), each with its own self-test
 Tensor names: `input.*`, `layer.<module path>` (PyTorch layouts: feature maps NCHW, tokens (B, L, d)),
 `ste`, `tokens` (the transformer's input), `eps`, and `e2e.*` (retrieval and DDPM refinement). The
 `order` metadata lists the layer tensors in execution order.
@@ -23,7 +25,8 @@ from r2diff.model import data as data_io
 from r2diff.model.config import ModelConfig
 from r2diff.model.denoiser import Denoiser
 from r2diff.model.export import make_selftest, write_model_file
-from r2diff.model.predict import Coefficients, index_features, predict
+from r2diff.model.predict import index_features, predict
+from r2diff.model.scheduler import Scheduler
 from r2diff.model.ste import grid_transform
 from r2diff.schedule import Normaliser, tune
 
@@ -36,6 +39,9 @@ STORED_SIZE = 64
 INDEX_SIZE = 8
 REFINE_STEP = 4
 DIFFUSION_STEPS = 50
+# Model files of the same weights under the options that change no weight: name -> config change.
+VARIANTS = {"model_basis": {"motion_basis": 3}, "model_sample": {"prediction_type": "sample"},
+            "model_v": {"prediction_type": "v_prediction"}}
 
 
 def golden_model(seed: int) -> Denoiser:
@@ -75,7 +81,7 @@ def _layer_outputs(model: Denoiser, image: torch.Tensor, motion: torch.Tensor, s
     with torch.no_grad():
         fmap = model.encode(image)
         out["ste"] = model.ste(fmap, motion)
-        out["eps"] = model.predict_noise(fmap, motion, steps)
+        out["eps"] = model.model_output(fmap, motion, steps)
     for h in hooks:
         h.remove()
     return out
@@ -117,7 +123,7 @@ def write_golden(directory: str, seed: int = 0) -> list[Path]:
         tensors.update(layers)
         feats = index_features(net, images[:-1], index_motions)
         noise = torch.randn((REFINE_STEP + 1, 1, GOLDEN_CONFIG.motion_length, 10), generator=torch.Generator().manual_seed(seed + 2))
-        pred = predict(net, images[-1:], Coefficients.from_schedule(schedule, dtype), mode="ste", n=REFINE_STEP,
+        pred = predict(net, images[-1:], Scheduler(schedule, "epsilon", dtype), mode="ste", n=REFINE_STEP,
                        index_motions=index_motions, index_feats=feats, noise=noise.to(dtype))
         tensors.update({"e2e.index_motions": index_motions, "e2e.index_features": feats, "e2e.noise": noise[:, 0].to(dtype),
                         "e2e.distances": pred.distances, "e2e.retrieved": pred.indices, "e2e.output": pred.motion[0],
@@ -137,4 +143,16 @@ def write_golden(directory: str, seed: int = 0) -> list[Path]:
             write_model_file(str(path), net, schedule, schedule_info, normaliser, camera, index_motions, feats, selftest,
                              {"golden_seed": seed})
             written.append(path)
+            # The options that change no weight: the same network under a motion basis, and read as
+            # predicting the clean motion or v; each file's self-test holds the engine to PyTorch.
+            for name, change in VARIANTS.items():
+                variant = Denoiser(GOLDEN_CONFIG.replace(**change)).use_scheduler(Scheduler(schedule, change.get("prediction_type", "epsilon")))
+                variant.load_state_dict(net.state_dict())
+                variant.eval()
+                selftest = make_selftest(variant, schedule, normaliser, rgb[-1], depth[-1], index_motions, feats, REFINE_STEP,
+                                         seed + 2)
+                path = out_dir / f"{name}.safetensors"
+                write_model_file(str(path), variant, schedule, schedule_info, normaliser, camera, index_motions, feats,
+                                 selftest, {"golden_seed": seed})
+                written.append(path)
     return written

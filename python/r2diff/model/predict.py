@@ -1,7 +1,7 @@
 """Prediction with the PyTorch denoiser: the reference the C++ engine must equal.
 
-Retrieval (STE, MSE, Cheat), noising a motion to step n, DDPM ancestral refinement n -> 0, rand mode
-(from pure noise at N) and a DDIM sampler with S steps. Every random draw can be passed in (`noise`), so a
+Retrieval (STE, MSE, Cheat), noising a motion to step n and refining it to 0 by DDPM or DDIM with S steps
+(the steps are the Scheduler's), and rand mode (from pure noise at N). Every random draw can be passed in (`noise`), so a
 prediction is reproduced exactly elsewhere; docs/model-format.md fixes the order of operations.
 """
 
@@ -13,42 +13,8 @@ import numpy as np
 import torch
 
 from r2diff.model.denoiser import Denoiser
-from r2diff.schedule import Schedule, dimension_weights
-
-
-@dataclass(frozen=True)
-class Coefficients:
-    """Per-step factors (index n = 0..N), derived in float64 from the schedule and rounded once to the dtype."""
-
-    a: torch.Tensor  # sqrt(alpha_bar_n)
-    b: torch.Tensor  # sqrt(1 - alpha_bar_n)
-    c: torch.Tensor  # 1 / sqrt(alpha_n)
-    e: torch.Tensor  # beta_n / sqrt(1 - alpha_bar_n)
-    s: torch.Tensor  # posterior std sqrt(beta_tilde_n)
-    alpha_bar: np.ndarray  # float64, for DDIM's derived factors
-
-    @classmethod
-    def from_schedule(cls, schedule: Schedule, dtype: torch.dtype = torch.float32) -> "Coefficients":
-        def cast(x):
-            return torch.from_numpy(np.asarray(x, dtype=np.float64)).to(dtype)
-
-        return cls(
-            a=cast(schedule.sqrt_alpha_bars),
-            b=cast(schedule.sqrt_one_minus_alpha_bars),
-            c=cast(schedule.sqrt_recip_alphas),
-            e=cast(schedule.eps_coefs),
-            s=cast(np.sqrt(schedule.posterior_variances)),
-            alpha_bar=np.asarray(schedule.alpha_bars, dtype=np.float64),
-        )
-
-    @property
-    def steps(self) -> int:
-        return len(self.a) - 1
-
-
-def _check_step(n: int, coef: Coefficients) -> None:
-    if not 0 <= n <= coef.steps:
-        raise ValueError(f"noise step n = {n} outside 0..N = {coef.steps}")
+from r2diff.model.scheduler import Scheduler, timesteps
+from r2diff.schedule import dimension_weights
 
 
 def _noise(noise: torch.Tensor | None, shape: tuple, generator: torch.Generator | None, dtype: torch.dtype) -> torch.Tensor:
@@ -59,49 +25,19 @@ def _noise(noise: torch.Tensor | None, shape: tuple, generator: torch.Generator 
     return noise.to(dtype)
 
 
-def noise_to(motion: torch.Tensor, n: int, coef: Coefficients, eps: torch.Tensor) -> torch.Tensor:
-    """m_n = sqrt(alpha_bar_n) m_0 + sqrt(1 - alpha_bar_n) eps (the forward process in one jump)."""
-    _check_step(n, coef)
-    return coef.a[n] * motion + coef.b[n] * eps
-
-
 @torch.no_grad()
-def ddpm_refine(model: Denoiser, feature_map: torch.Tensor, x: torch.Tensor, n: int, coef: Coefficients,
-                noise: torch.Tensor) -> torch.Tensor:
-    """Ancestral steps k = n..1: x <- c_k (x - e_k eps_theta(x, k)) + s_k noise[n - k]; noise (n, B, T, 10)."""
-    _check_step(n, coef)
-    for j, k in enumerate(range(n, 0, -1)):
-        steps = torch.full((x.shape[0],), k, dtype=torch.long)
-        eps = model.predict_noise(feature_map, x, steps)
-        x = coef.c[k] * (x - coef.e[k] * eps) + coef.s[k] * noise[j]
-    return x
-
-
-def ddim_timesteps(n: int, sampling_steps: int) -> list[int]:
-    """S + 1 strictly decreasing steps from n to 0, evenly spaced (rounded): n = tau_S > ... > tau_0 = 0."""
-    if sampling_steps < 1 or sampling_steps > n:
-        raise ValueError(f"DDIM needs 1 <= S <= n, got S = {sampling_steps}, n = {n}")
-    taus = np.round(np.linspace(n, 0, sampling_steps + 1)).astype(int)
-    return [int(t) for t in taus]
-
-
-@torch.no_grad()
-def ddim_refine(model: Denoiser, feature_map: torch.Tensor, x: torch.Tensor, n: int, sampling_steps: int,
-                coef: Coefficients, eta: float = 0.0, noise: torch.Tensor | None = None) -> torch.Tensor:
-    """DDIM (Song et al.) from step n to 0 in S steps; with eta > 0, `noise` is (S, B, T, 10)."""
-    _check_step(n, coef)
-    taus = ddim_timesteps(n, sampling_steps)
-    if eta > 0 and noise is None:
-        raise ValueError("DDIM with eta > 0 needs noise (S, B, T, 10)")
+def refine(model: Denoiser, feature_map: torch.Tensor, x: torch.Tensor, scheduler: Scheduler, n: int,
+           sampler: str = "ddpm", ddim_steps: int = 10, eta: float = 0.0, noise: torch.Tensor | None = None) -> torch.Tensor:
+    """The reverse process from x at step n to 0 over timesteps(n, sampler, S), each result projected onto the
+    model's motion basis. noise: one (B, T, 10) draw per step, (n, ...) for DDPM or (S, ...) for DDIM with eta > 0."""
+    scheduler.check_step(n)
+    taus = timesteps(n, sampler, ddim_steps if sampler == "ddim" else None)
+    stochastic = sampler == "ddpm" or eta > 0
+    if stochastic and (noise is None or noise.shape[0] < len(taus) - 1):
+        raise ValueError(f"{sampler} from n = {n} needs noise with {len(taus) - 1} draws")
     for j, (t, prev) in enumerate(zip(taus[:-1], taus[1:])):
-        ab_t, ab_prev = coef.alpha_bar[t], coef.alpha_bar[prev]
-        sigma = eta * np.sqrt((1 - ab_prev) / (1 - ab_t) * (1 - ab_t / ab_prev))
-        steps = torch.full((x.shape[0],), t, dtype=torch.long)
-        eps = model.predict_noise(feature_map, x, steps)
-        x0 = (x - float(np.sqrt(1 - ab_t)) * eps) / float(np.sqrt(ab_t))
-        x = float(np.sqrt(ab_prev)) * x0 + float(np.sqrt(max(1 - ab_prev - sigma**2, 0.0))) * eps
-        if eta > 0:
-            x = x + float(sigma) * noise[j]
+        out = model.model_output(feature_map, x, torch.full((x.shape[0],), t, dtype=torch.long))
+        x = model.project(scheduler.step(out, t, prev, x, noise[j] if stochastic else None, sampler, eta))
     return x
 
 
@@ -163,7 +99,7 @@ class Prediction:
 
 
 @torch.no_grad()
-def predict(model: Denoiser, image: torch.Tensor, coef: Coefficients, *, mode: str = "ste", n: int | None = None,
+def predict(model: Denoiser, image: torch.Tensor, scheduler: Scheduler, *, mode: str = "ste", n: int | None = None,
             index_motions: torch.Tensor | None = None, index_feats: torch.Tensor | None = None,
             index_images: torch.Tensor | None = None, truth: torch.Tensor | None = None, k: int = 1,
             sampler: str = "ddpm", ddim_steps: int = 10, eta: float = 0.0, noise: torch.Tensor | None = None,
@@ -179,11 +115,11 @@ def predict(model: Denoiser, image: torch.Tensor, coef: Coefficients, *, mode: s
     t, d = model.cfg.motion_length, model.cfg.state_dim
     distances = indices = start = None
     if mode == "rand":
-        n = coef.steps
+        n = scheduler.steps
         if k != 1:
             raise ValueError("rand mode draws one motion per call (k = 1)")
     else:
-        n = coef.steps // 2 if n is None else n
+        n = scheduler.steps // 2 if n is None else n
         if index_motions is None:
             raise ValueError(f"{mode} retrieval needs the index motions")
         if mode == "ste":
@@ -203,15 +139,10 @@ def predict(model: Denoiser, image: torch.Tensor, coef: Coefficients, *, mode: s
         indices = top_k(distances, k)
         start = index_motions[indices]
     count = 1 if start is None else start.shape[0]
-    if sampler == "ddpm":
-        noise = _noise(noise, (n + 1, count, t, d), generator, coef.a.dtype)
-    elif sampler == "ddim":
-        noise = _noise(noise, (1 + ddim_steps, count, t, d), generator, coef.a.dtype)
-    else:
+    if sampler not in ("ddpm", "ddim"):
         raise ValueError(f"unknown sampler {sampler!r}; use ddpm or ddim")
-    x = noise[0] if start is None else noise_to(start, n, coef, noise[0])
-    if sampler == "ddpm":
-        out = ddpm_refine(model, feature_map, x, n, coef, noise[1:])
-    else:
-        out = ddim_refine(model, feature_map, x, n, ddim_steps, coef, eta, noise[1:])
+    draws = n if sampler == "ddpm" else ddim_steps
+    noise = _noise(noise, (1 + draws, count, t, d), generator, scheduler.dtype)
+    x = model.project(noise[0] if start is None else scheduler.add_noise(start, noise[0], n))
+    out = refine(model, feature_map, x, scheduler, n, sampler, ddim_steps, eta, noise[1:])
     return Prediction(out, start, indices, distances)

@@ -1,4 +1,4 @@
-"""Training the R2-Diff denoiser: epsilon prediction under a tuned, linear or cosine DDPM schedule.
+"""Training the R2-Diff denoiser under a tuned, linear or cosine DDPM schedule, for the config's prediction type.
 
 The authors' defaults (Adam, lr 1e-4, batch 64, StepLR every 5000 iterations by 0.99, L1 loss summed over
 the state groups), an EMA of the weights for export, atomic checkpoints that resume to the same weights as
@@ -24,6 +24,7 @@ from tqdm import tqdm
 from r2diff.model import data as data_io
 from r2diff.model.config import HEAD_GROUPS, ModelConfig, preset
 from r2diff.model.denoiser import Denoiser
+from r2diff.model.scheduler import Scheduler
 from r2diff.model.ste import grid_transform
 from r2diff import schedule as sched
 
@@ -45,6 +46,8 @@ class TrainOptions:
     lr_step: int = 5000
     lr_gamma: float = 0.99
     loss: str = "l1"  # l1 (authors' code) | l2 (paper)
+    # Min-SNR-gamma loss weighting over steps (Scheduler.loss_weights); None: every step weighs 1 (the paper).
+    snr_gamma: float | None = None
     ema_decay: float = 0.999
     seed: int = 0
     diffusion_steps: int = sched.DEFAULT_STEPS
@@ -60,6 +63,9 @@ class TrainOptions:
     log_every: int = 10
     max_minutes: float | None = None
     limit_episodes: int | None = None
+    # Train episodes after the first `limit_episodes` held out for choosing recipes (r2diff denoise-check
+    # --split validation) and for the logged validation loss; 0 logs the loss on the first test motions.
+    val_episodes: int = 0
     resume: bool = False
     progress: bool = True
     model_overrides: dict = field(default_factory=dict)
@@ -108,14 +114,17 @@ def check_lr_schedule_resumable(saved: dict, opts: TrainOptions, ckpt_path) -> N
                          f"checkpoint, {opts.iterations} now); train a new run to change the budget ({ckpt_path})")
 
 
-def noise_loss(pred: torch.Tensor, target: torch.Tensor, kind: str) -> torch.Tensor:
+def noise_loss(pred: torch.Tensor, target: torch.Tensor, kind: str, weights: torch.Tensor | None = None) -> torch.Tensor:
     """l1: sum over the state groups (uv, z, rotation, grasp) of each group's mean |error| (the authors');
-    l2: mean squared error over all values (the paper's ||eps - eps_theta||^2)."""
+    l2: mean squared error over all values (the paper's ||eps - eps_theta||^2). weights: one per motion
+    (min-SNR), multiplying its share of the mean; None weighs every motion 1."""
     if kind == "l1":
-        return sum((pred[..., a:b] - target[..., a:b]).abs().mean() for _, a, b in HEAD_GROUPS)
-    if kind == "l2":
-        return ((pred - target) ** 2).mean()
-    raise ValueError(f"unknown loss {kind!r}; use l1 or l2")
+        per_motion = sum((pred[..., a:b] - target[..., a:b]).abs().mean(dim=(1, 2)) for _, a, b in HEAD_GROUPS)
+    elif kind == "l2":
+        per_motion = ((pred - target) ** 2).mean(dim=(1, 2))
+    else:
+        raise ValueError(f"unknown loss {kind!r}; use l1 or l2")
+    return per_motion.mean() if weights is None else (weights * per_motion).mean()
 
 
 @torch.no_grad()
@@ -210,17 +219,23 @@ def train(opts: TrainOptions) -> TrainResult:
     info = data_io.read_info(opts.data)
     base = preset(opts.preset, motion_length=info.motion_length, **opts.model_overrides)
     cfg: ModelConfig = base
-    train_split = data_io.read_split(opts.data, "train", cfg.image_size, opts.limit_episodes)
+    train_count = data_io.training_episodes(opts.data, opts.limit_episodes, opts.val_episodes)
+    train_split = data_io.read_split(opts.data, "train", cfg.image_size, train_count)
     normaliser = data_io.normaliser_for(train_split.motions)
     motions = torch.from_numpy(normaliser.normalise(train_split.motions)).to(torch.float32)
-    test_split = data_io.read_split(opts.data, "test", cfg.image_size, 64)
-    val_motions = torch.from_numpy(normaliser.normalise(test_split.motions)).to(torch.float32)
+    if opts.val_episodes:
+        val_split = data_io.read_validation(opts.data, cfg.image_size, len(train_split.motions), opts.val_episodes)
+        if len(val_split.motions) < opts.val_episodes:
+            raise ValueError(f"{opts.data}: --val-episodes {opts.val_episodes} after the {len(train_split.motions)} training "
+                             f"episodes, but the train split holds only {len(val_split.motions)} more")
+    else:
+        val_split = data_io.read_split(opts.data, "test", cfg.image_size, 64)
+    val_motions = torch.from_numpy(normaliser.normalise(val_split.motions)).to(torch.float32)
     schedule, schedule_info = make_schedule(opts, normaliser.normalise(train_split.motions))
-    a = torch.from_numpy(schedule.sqrt_alpha_bars).to(torch.float32).to(device)
-    b = torch.from_numpy(schedule.sqrt_one_minus_alpha_bars).to(torch.float32).to(device)
+    scheduler = Scheduler(schedule, cfg.prediction_type)
 
     torch.manual_seed(opts.seed)  # the same initial weights on every rank
-    model = Denoiser(cfg)
+    model = Denoiser(cfg).use_scheduler(scheduler)
     scale, offset = grid_transform(normaliser.minimum[:2], normaliser.maximum[:2], info.stored_image_size, cfg.image_size)
     model.set_grid_transform(scale, offset)
     model.to(device)
@@ -262,7 +277,7 @@ def train(opts: TrainOptions) -> TrainResult:
         writer = SummaryWriter(str(out / "tensorboard"), purge_step=iteration + 1)
         (out / "run.json").write_text(json.dumps({
             "options": asdict(opts), "config": cfg.to_dict(), "schedule": schedule_info, "world_size": world,
-            "dataset": {"path": info.path, "task": info.task, "train_episodes": len(motions),
+            "dataset": {"path": info.path, "task": info.task, "train_episodes": len(motions), "val_episodes": opts.val_episodes,
                         "stored_image_size": info.stored_image_size, "motion_length": info.motion_length},
         }, indent=2, default=str))
 
@@ -285,14 +300,15 @@ def train(opts: TrainOptions) -> TrainResult:
 
     val_gen = torch.Generator().manual_seed(12345)
     val_steps = torch.randint(1, schedule.steps + 1, (len(val_motions),), generator=val_gen)
-    val_eps = torch.randn(val_motions.shape, generator=val_gen)
+    val_motions, val_eps = model.project(val_motions), model.project(torch.randn(val_motions.shape, generator=val_gen))
 
     @torch.no_grad()
     def val_loss() -> float:
-        x = a[val_steps].cpu()[:, None, None] * val_motions + b[val_steps].cpu()[:, None, None] * val_eps
-        pred = torch.cat([ema(test_split.images[i : i + 32].to(device), x[i : i + 32].to(device), val_steps[i : i + 32].to(device)).cpu()
+        x = scheduler.add_noise(val_motions, val_eps, val_steps)
+        pred = torch.cat([ema(val_split.images[i : i + 32].to(device), x[i : i + 32].to(device), val_steps[i : i + 32].to(device)).cpu()
                           for i in range(0, len(x), 32)])
-        return float(noise_loss(pred, val_eps, opts.loss))
+        return float(noise_loss(pred, scheduler.target(val_motions, val_eps, val_steps), opts.loss,
+                                scheduler.loss_weights(val_steps, opts.snr_gamma)))
 
     per_rank = opts.batch_size // world
     start_time = time.perf_counter()
@@ -305,13 +321,14 @@ def train(opts: TrainOptions) -> TrainResult:
     model.train()
     while iteration < opts.iterations:
         idx = order.next()[rank * per_rank : (rank + 1) * per_rank]
-        x0 = motions[idx]
+        # With a motion basis, the motion and its noise are projected onto it: diffusion within its span.
+        x0 = model.project(motions[idx])
         steps = torch.randint(1, schedule.steps + 1, (per_rank,), generator=noise_gen)
-        eps = torch.randn(x0.shape, generator=noise_gen)
+        eps = model.project(torch.randn(x0.shape, generator=noise_gen))
         x0, eps, steps = x0.to(device), eps.to(device), steps.to(device)
-        xn = a[steps][:, None, None] * x0 + b[steps][:, None, None] * eps
+        xn = scheduler.add_noise(x0, eps, steps)
         pred = net(train_split.images[idx].to(device), xn, steps)
-        loss = noise_loss(pred, eps, opts.loss)
+        loss = noise_loss(pred, scheduler.target(x0, eps, steps), opts.loss, scheduler.loss_weights(steps, opts.snr_gamma))
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
