@@ -53,6 +53,14 @@ class ImageEncoder {
     }
     last_upsample_ = ops::ConvTranspose2d<T>::load(file, join(dec, "last_upsample.0"),
                                                    {dims[0], config.feature_dim, 4, 4, 0, 0});
+    if (config.center_image) {
+      // Stored (C, S, S) as the PyTorch buffer; held channels-last like the image.
+      const Index C = config.in_channels;
+      const auto mean = ops::load_parameter<T>(file, join(prefix, "image_mean"), {C, S, S});
+      image_mean_.resize(static_cast<std::size_t>(S * S * C));
+      for (Index c = 0; c < C; ++c)
+        for (Index p = 0; p < S * S; ++p) image_mean_[static_cast<std::size_t>(p * C + c)] = mean[static_cast<std::size_t>(c * S * S + p)];
+    }
 
     // Buffer sizes: the largest map any step writes, and the largest scratch any op asks for.
     Index largest_map = S * S * dims[0], scratch = stem_.workspace_size(S, S);
@@ -74,7 +82,13 @@ class ImageEncoder {
     scratch_.resize(static_cast<std::size_t>(scratch));
   }
 
-  // image: S x S x 4 (RGB in [0, 1], depth in metres), feature_map: S x S x C. No allocation.
+  // The network's input from a preprocessed image (S x S x 4), in place: minus the training images' mean
+  // when the config centres images, else unchanged.
+  void centre(T* image) const noexcept {
+    for (std::size_t i = 0; i < image_mean_.size(); ++i) image[i] -= image_mean_[i];
+  }
+
+  // image: S x S x 4, centred (RGB in [0, 1], depth in metres), feature_map: S x S x C. No allocation.
   void operator()(const T* image, T* feature_map) {
     const Index levels = config_.levels(), S = config_.image_size;
     const auto& dims = config_.dims;
@@ -140,7 +154,7 @@ class ImageEncoder {
   std::vector<Up> decoder_;
   ops::ConvTranspose2d<T> last_upsample_;
   std::vector<Buffer<T>> skips_;
-  Buffer<T> map_a_, map_b_, scratch_;
+  Buffer<T> map_a_, map_b_, scratch_, image_mean_;
 };
 
 }  // namespace r2diff

@@ -130,6 +130,7 @@ class Model {
     const Status status = preprocessor_.validate(rgb, depth, height, width, range);
     if (status != Status::kOk) return status;
     preprocessor_(rgb, depth, image_.data());
+    encoder_.centre(image_.data());
     encoder_(image_.data(), feature_map_.data());
     return Status::kOk;
   }

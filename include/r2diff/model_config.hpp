@@ -28,6 +28,7 @@ struct ModelConfig {
   double group_norm_eps = 1e-5;
   double transformer_norm_eps = 1e-5;
   PredictionType prediction_type = PredictionType::kEpsilon;  // what the network outputs (scheduler.hpp)
+  bool center_image = false;  // subtract the training images' per-pixel mean (denoiser.image_mean) first
   Index motion_basis = 0;  // K > 0: diffusion within the first K DCT-II vectors over the T states (motion_basis.hpp)
 
   Index levels() const { return static_cast<Index>(dims.size()); }
@@ -65,8 +66,9 @@ struct ModelConfig {
     get("block_norm_eps", c.block_norm_eps);
     get("group_norm_eps", c.group_norm_eps);
     get("transformer_norm_eps", c.transformer_norm_eps);
-    // Both absent in files written before the options: the paper's raw states and epsilon.
+    // Absent in files written before the options: raw states, epsilon, the image as it is.
     if (json.contains("motion_basis")) get("motion_basis", c.motion_basis);
+    if (json.contains("center_image")) get("center_image", c.center_image);
     if (json.contains("prediction_type")) {
       std::string name;
       get("prediction_type", name);

@@ -88,6 +88,7 @@ std::string model_path() { return std::string(R2DIFF_GOLDEN_DIR) + "/model.safet
 std::string basis_model_path() { return std::string(R2DIFF_GOLDEN_DIR) + "/model_basis.safetensors"; }
 std::string sample_model_path() { return std::string(R2DIFF_GOLDEN_DIR) + "/model_sample.safetensors"; }
 std::string v_model_path() { return std::string(R2DIFF_GOLDEN_DIR) + "/model_v.safetensors"; }
+std::string centred_model_path() { return std::string(R2DIFF_GOLDEN_DIR) + "/model_centred.safetensors"; }
 
 PredictorOptions options(int threads, std::uint64_t seed, Sampler sampler = Sampler::kDdpm, Index top_k = 1) {
   PredictorOptions o;
@@ -115,7 +116,7 @@ TEST(Predictor, AllocationCounterSeesAllocations) {
 }
 
 TEST(Predictor, PredictAllocatesNothingAfterTheFirstCall) {
-  for (const auto& path : {model_path(), basis_model_path(), sample_model_path(), v_model_path()}) {
+  for (const auto& path : {model_path(), basis_model_path(), sample_model_path(), v_model_path(), centred_model_path()}) {
   for (const int threads : {1, 2}) {
     for (const Sampler sampler : {Sampler::kDdpm, Sampler::kDdim}) {
       Predictor<float> predictor(path, options(threads, 7, sampler, 3));
@@ -134,18 +135,18 @@ TEST(Predictor, PredictAllocatesNothingAfterTheFirstCall) {
   }
 }
 
-// Each prediction type's file loads with its self-test (its DDPM refinement equals PyTorch's to 1e-4) and
-// reads the same weights differently: three different motions from one seed.
-TEST(Predictor, PredictionTypesPassTheirSelfTestsAndDiffer) {
+// Each prediction type's file, and the one on centred images, loads with its self-test (its DDPM
+// refinement equals PyTorch's to 1e-4) and reads the same weights differently: different motions from
+// one seed.
+TEST(Predictor, VariantsPassTheirSelfTestsAndDiffer) {
   std::vector<std::vector<float>> motions;
-  for (const auto& path : {model_path(), sample_model_path(), v_model_path()}) {
+  for (const auto& path : {model_path(), sample_model_path(), v_model_path(), centred_model_path()}) {
     Predictor<float> predictor(path, options(1, 4));
     motions.push_back(predict_once(predictor));
     for (const float v : motions.back()) ASSERT_TRUE(std::isfinite(v)) << path;
   }
-  EXPECT_NE(motions[0], motions[1]);
-  EXPECT_NE(motions[0], motions[2]);
-  EXPECT_NE(motions[1], motions[2]);
+  for (std::size_t i = 0; i < motions.size(); ++i)
+    for (std::size_t j = i + 1; j < motions.size(); ++j) EXPECT_NE(motions[i], motions[j]) << i << " vs " << j;
 }
 
 // Largest |DCT-II coefficient| of order k over the 10 dimensions of candidate c (unnormalised cosines).

@@ -175,3 +175,34 @@ def test_training_path_equals_dense_feature_map_path():
     with torch.no_grad():
         torch.testing.assert_close(sample_patch_expanded(coarse, last.weight, last.bias, grid),
                                    sample_features(last(coarse), grid), atol=1e-6, rtol=1e-5)
+
+
+def test_centred_images_and_residual_of_each_prediction_type():
+    from r2diff.model.scheduler import Scheduler
+    from r2diff.schedule import linear_schedule
+
+    torch.manual_seed(3)
+    cfg = preset("cpu", image_size=32, dims=(8, 16, 32, 64), feature_dim=16, num_layers=1, num_heads=2, ff_dim=32,
+                 motion_length=6)
+    plain = Denoiser(cfg).eval()
+    centred = Denoiser(cfg.replace(center_image=True))
+    centred.load_state_dict({**centred.state_dict(), **plain.state_dict()})
+    images = torch.rand(5, 4, 32, 32)
+    centred.set_image_mean(images)
+    torch.testing.assert_close(centred.image_mean, images.mean(dim=0))
+    # A centred network sees image - mean: the mean image itself encodes as the plain network's zero image.
+    with torch.no_grad():
+        torch.testing.assert_close(centred.encode(images.mean(dim=0, keepdim=True)), plain.encode(torch.zeros(1, 4, 32, 32)))
+    # r_n x_n + heads: the heads are the same weights, so outputs differ by exactly (r_n - 1) x_n.
+    schedule = linear_schedule(20)
+    x, steps = torch.randn(2, 6, 10), torch.tensor([3, 17])
+    with torch.no_grad():
+        fmap = plain.encode(images[:1])
+        eps = plain.model_output(fmap, x, steps)
+        for kind in ("sample", "v_prediction"):
+            other = Denoiser(cfg.replace(prediction_type=kind)).use_scheduler(Scheduler(schedule, kind)).eval()
+            other.load_state_dict(plain.state_dict())
+            r = torch.from_numpy(Scheduler(schedule, kind).residual_scale_table()).to(torch.float32)[steps][:, None, None]
+            torch.testing.assert_close(other.model_output(fmap, x, steps) - eps, (r - 1) * x, atol=1e-5, rtol=1e-5)
+        with pytest.raises(RuntimeError, match="use_scheduler"):
+            Denoiser(cfg.replace(prediction_type="sample")).model_output(fmap, x, steps)

@@ -8,6 +8,8 @@ split), each from the PyTorch reference with seeded noise:
   perfect retrieval. Its hand-position error and roughness (metres, as `r2diff eval` records them) against
   the ground truth's own roughness show whether refining can only degrade a good motion at this training
   budget: a denoiser that has not learnt the small-noise steps leaves white per-state residuals;
+- with each band, the x0 error when the denoiser is given another scene's image: equal to the first, the
+  denoiser ignores the image and refinement cannot move a motion toward its scene's demonstration;
 - R2-Diff as deployed: the STE-retrieved motion's distance to the demonstration before and after refinement
   from the model file's n. Refinement pays for itself only where "after" is the smaller.
 """
@@ -27,7 +29,7 @@ def noise_bands(steps: int) -> list[tuple[int, int]]:
 
 
 def check(model_path: str, data: str, episodes: int, start_steps: list[int] | None, seed: int,
-          split: str = "validation", retrieval_step: int | None = None) -> dict:
+          split: str = "validation", retrieval_step: int | None = None, sampler: str = "ddpm", ddim_steps: int = 10) -> dict:
     import torch
 
     from r2diff.data import storage
@@ -70,7 +72,8 @@ def check(model_path: str, data: str, episodes: int, start_steps: list[int] | No
 
     result = {"model": model_path, "data": data, "split": split, "episodes": count, "steps": steps,
               "alpha_bar_N": float(scheduler.alpha_bars[-1]), "motion_basis": model.cfg.motion_basis,
-              "prediction_type": model.cfg.prediction_type, "bands": [],
+              "prediction_type": model.cfg.prediction_type, "sampler": sampler,
+              "ddim_steps": ddim_steps if sampler == "ddim" else None, "bands": [],
               "round_trips": []}
     with torch.no_grad():
         maps = feature_maps(model, motions.images, batch=8)
@@ -79,10 +82,13 @@ def check(model_path: str, data: str, episodes: int, start_steps: list[int] | No
             eps = model.project(torch.randn(x0.shape, generator=gen))
             xn = scheduler.add_noise(x0, eps, n)
             x0_hat, eps_hat = scheduler.estimates(model.model_output(maps, xn, n), n, xn)
+            # The same inputs with the next motion's image: equal errors mean the denoiser ignores the image.
+            x0_other = scheduler.estimates(model.model_output(maps.roll(1, 0), xn, n), n, xn)[0]
             # Predicting zero noise is the trivial reference: a denoiser must do better to remove anything.
             result["bands"].append({"steps": [lo, hi], "eps_abs_error": float((eps_hat - eps).abs().mean()),
                                     "zero_eps_abs_error": float(eps.abs().mean()),
-                                    "x0_abs_error": float((x0_hat - x0).abs().mean())})
+                                    "x0_abs_error": float((x0_hat - x0).abs().mean()),
+                                    "x0_abs_error_other_image": float((x0_other - x0).abs().mean())})
         truth = [motion_errors(m, m, camera)["roughness"] for m in motions.motions]
         result["truth_roughness_m"] = float(np.mean(truth))
         # What the basis itself cannot represent of the demonstrations (0 without a basis).
@@ -91,7 +97,7 @@ def check(model_path: str, data: str, episodes: int, start_steps: list[int] | No
             if not 0 < n <= steps:
                 raise ValueError(f"start step {n} outside 1..N = {steps}")
             xn = model.project(scheduler.add_noise(x0, torch.randn(x0.shape, generator=gen), n))
-            refined = refine(model, maps, xn, scheduler, n, noise=torch.randn((n, *x0.shape), generator=gen))
+            refined = refine(model, maps, xn, scheduler, n, sampler, ddim_steps, noise=torch.randn((n, *x0.shape), generator=gen))
             result["round_trips"].append({"start_step": n, **errors(refined)})
         # R2-Diff as deployed: the STE-retrieved motion, and the same motion refined from n.
         n = mf.refine_step if retrieval_step is None else retrieval_step
@@ -101,7 +107,7 @@ def check(model_path: str, data: str, episodes: int, start_steps: list[int] | No
                             for i in range(count)])
         retrieved = mf.index_motions[best]
         xn = model.project(scheduler.add_noise(retrieved, torch.randn(x0.shape, generator=gen), n))
-        refined = refine(model, maps, xn, scheduler, n, noise=torch.randn((n, *x0.shape), generator=gen))
+        refined = refine(model, maps, xn, scheduler, n, sampler, ddim_steps, noise=torch.randn((n, *x0.shape), generator=gen))
         result["retrieval"] = {"start_step": n, "retrieved": errors(retrieved), "refined": errors(refined)}
     return result
 
@@ -112,19 +118,21 @@ def format_result(r: dict) -> str:
 
     lines = [f"{r['model']} on {r['episodes']} {r['split']} motions of {r['data']} (N = {r['steps']}, "
              f"alpha_bar_N = {r['alpha_bar_N']:.4g}, motion basis {r['motion_basis'] or 'none'})",
-             "noise prediction per band of steps (normalised units; predicting zero scores the second figure):"]
+             "noise prediction per band of steps (normalised units; predicting zero scores the second figure; "
+             "the last, the x0 error given another scene's image)"]
     for band in r["bands"]:
         lo, hi = band["steps"]
         lines.append(f"  n {lo:>5}..{hi:<5}  mean |eps error| {band['eps_abs_error']:.3f} (zero {band['zero_eps_abs_error']:.3f})"
-                     f"   mean |x0_hat error| {band['x0_abs_error']:.4f}")
+                     f"   mean |x0_hat error| {band['x0_abs_error']:.4f} (other image {band['x0_abs_error_other_image']:.4f})")
     if r["motion_basis"]:
         lines.append(f"demonstrations projected onto the basis: {mm(r['basis'])}")
-    lines.append(f"ground truth noised to n and refined by DDPM (ground-truth roughness {1000 * r['truth_roughness_m']:.2f} mm):")
+    how = "DDPM" if r["sampler"] == "ddpm" else f"DDIM-{r['ddim_steps']}"
+    lines.append(f"ground truth noised to n and refined by {how} (ground-truth roughness {1000 * r['truth_roughness_m']:.2f} mm):")
     for trip in r["round_trips"]:
         lines.append(f"  n = {trip['start_step']:>5}: {mm(trip)}")
     ret = r["retrieval"]
     lines.append(f"STE-retrieved motion against the demonstration: {mm(ret['retrieved'])}")
-    lines.append(f"  refined by DDPM from n = {ret['start_step']}:        {mm(ret['refined'])}")
+    lines.append(f"  refined by {how} from n = {ret['start_step']}:{' ' * (8 - len(how))}{mm(ret['refined'])}")
     return "\n".join(lines)
 
 
@@ -143,6 +151,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--episodes", type=int, default=16, help="motions of the split to use")
     p.add_argument("--refine-step", type=int, default=None, help="n of the retrieved-motion refinement (default: the model file's)")
     p.add_argument("--start-steps", default=None, help="comma-separated n of the round trips (default: N/4,N/2)")
+    p.add_argument("--sampler", default="ddpm", choices=["ddpm", "ddim"], help="reverse process of the round trips and the refinement")
+    p.add_argument("--ddim-steps", type=int, default=10, help="S, for --sampler ddim")
     p.add_argument("--seed", type=int, default=0, help="seed of the noise")
     p.add_argument("--threads", type=int, default=1, help="torch threads")
     p.add_argument("--out", default=None, help="also write the figures as JSON here")
@@ -160,7 +170,8 @@ def run(args: argparse.Namespace) -> int:
     except ValueError:
         raise SystemExit(f"denoise-check: --start-steps must be comma-separated integers, got {args.start_steps!r}")
     try:
-        result = check(args.model, args.data, args.episodes, starts, args.seed, args.split, args.refine_step)
+        result = check(args.model, args.data, args.episodes, starts, args.seed, args.split, args.refine_step,
+                       args.sampler, args.ddim_steps)
     except (OSError, ValueError) as err:
         raise SystemExit(f"denoise-check: {err}")
     print(format_result(result))

@@ -53,6 +53,9 @@ class ModelConfig:
     motion_basis: int = 0
     # What the network outputs (model/scheduler.py): "epsilon" (the paper), "sample" (x_0) or "v_prediction".
     prediction_type: str = "epsilon"
+    # Subtract the training images' per-pixel mean (the `image_mean` buffer) before the encoder: the scenes of
+    # one task share their background, so what is left is what differs between them (objects, their places).
+    center_image: bool = False
     notes: str = ""
 
     def __post_init__(self) -> None:

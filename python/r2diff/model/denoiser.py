@@ -143,6 +143,8 @@ class Denoiser(nn.Module):
         # Normalised (u, v) -> grid_sample coordinates (see ste.grid_transform); identity until set from data.
         self.register_buffer("grid_scale", torch.ones(2))
         self.register_buffer("grid_offset", torch.zeros(2))
+        if cfg.center_image:
+            self.register_buffer("image_mean", torch.zeros(cfg.in_channels, cfg.image_size, cfg.image_size))
         # Derived from the config alone, in float64 and rounded to the motion's dtype at use (as the engine does);
         # never stored in a checkpoint or model file.
         self._basis64 = torch.from_numpy(dct_basis(cfg.motion_length, cfg.motion_basis)) if cfg.motion_basis else None
@@ -183,7 +185,14 @@ class Denoiser(nn.Module):
     def encode(self, image: torch.Tensor) -> torch.Tensor:
         """Feature map F (B, feature_dim, S, S) of an image batch (B, 4, S, S)."""
         self._check_image(image)
-        return self.dec(self.enc(image))
+        return self.dec(self.enc(self._centre(image)))
+
+    def set_image_mean(self, images: torch.Tensor) -> None:
+        """The per-pixel mean (4, S, S) of the training images (B, 4, S, S), for center_image."""
+        self.image_mean.copy_(images.to(torch.float64).mean(dim=0).to(self.image_mean.dtype))
+
+    def _centre(self, image: torch.Tensor) -> torch.Tensor:
+        return image - self.image_mean if self.cfg.center_image else image
 
     def project(self, motion: torch.Tensor) -> torch.Tensor:
         """Motions (..., T, 10) onto the config's motion basis; unchanged without one."""
@@ -206,7 +215,7 @@ class Denoiser(nn.Module):
         STE sample points (ste.sample_patch_expanded), never materialised at full resolution."""
         self._check(motion, steps)
         self._check_image(image)
-        coarse = self.dec.coarse(self.enc(image))
+        coarse = self.dec.coarse(self.enc(self._centre(image)))
         last = self.dec.last_upsample[0]
         grid = motion[..., 0:2] * self.grid_scale + self.grid_offset
         return self.project(self.predictor(sample_patch_expanded(coarse, last.weight, last.bias, grid), motion, steps,

@@ -41,7 +41,7 @@ REFINE_STEP = 4
 DIFFUSION_STEPS = 50
 # Model files of the same weights under the options that change no weight: name -> config change.
 VARIANTS = {"model_basis": {"motion_basis": 3}, "model_sample": {"prediction_type": "sample"},
-            "model_v": {"prediction_type": "v_prediction"}}
+            "model_v": {"prediction_type": "v_prediction"}, "model_centred": {"center_image": True}}
 
 
 def golden_model(seed: int) -> Denoiser:
@@ -143,11 +143,13 @@ def write_golden(directory: str, seed: int = 0) -> list[Path]:
             write_model_file(str(path), net, schedule, schedule_info, normaliser, camera, index_motions, feats, selftest,
                              {"golden_seed": seed})
             written.append(path)
-            # The options that change no weight: the same network under a motion basis, and read as
-            # predicting the clean motion or v; each file's self-test holds the engine to PyTorch.
+            # The options that change no weight: the same network under a motion basis, read as predicting
+            # the clean motion or v, and on centred images; each file's self-test holds the engine to PyTorch.
             for name, change in VARIANTS.items():
                 variant = Denoiser(GOLDEN_CONFIG.replace(**change)).use_scheduler(Scheduler(schedule, change.get("prediction_type", "epsilon")))
-                variant.load_state_dict(net.state_dict())
+                variant.load_state_dict({**variant.state_dict(), **net.state_dict()})
+                if variant.cfg.center_image:
+                    variant.set_image_mean(images[:-1])
                 variant.eval()
                 selftest = make_selftest(variant, schedule, normaliser, rgb[-1], depth[-1], index_motions, feats, REFINE_STEP,
                                          seed + 2)

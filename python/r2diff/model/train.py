@@ -238,6 +238,8 @@ def train(opts: TrainOptions) -> TrainResult:
     model = Denoiser(cfg).use_scheduler(scheduler)
     scale, offset = grid_transform(normaliser.minimum[:2], normaliser.maximum[:2], info.stored_image_size, cfg.image_size)
     model.set_grid_transform(scale, offset)
+    if cfg.center_image:
+        model.set_image_mean(train_split.images)
     model.to(device)
     ema = copy.deepcopy(model).eval().requires_grad_(False)
     optimizer = torch.optim.Adam(model.parameters(), lr=opts.lr)
