@@ -22,6 +22,7 @@ SUBCOMMAND_MODULES = [
     "r2diff.evaluation.cli",
     "r2diff.evaluation.denoise_check",
     "r2diff.evaluation.suite",
+    "r2diff.evaluation.ablation",
 ]
 
 

@@ -41,6 +41,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--motion-basis", type=int, default=None,
                    help="K > 0: diffuse within the first K DCT-II vectors over the T states, so refinement cannot leave "
                    "per-state noise (docs/architecture.md); 0: the T raw states (the paper; the preset's default)")
+    p.add_argument("--center-image", action="store_true", default=None,
+                   help="subtract the training images' per-pixel mean before the encoder, so that it sees what differs "
+                   "between scenes (docs/architecture.md)")
     p.add_argument("--ema-decay", type=float, default=d.ema_decay, help="EMA decay of the exported weights")
     p.add_argument("--seed", type=int, default=d.seed, help="seed of initial weights, batch order and noise")
     p.add_argument("--diffusion-steps", type=int, default=d.diffusion_steps, help="N, the number of diffusion steps")
@@ -79,7 +82,7 @@ def run(args: argparse.Namespace) -> int:
         raise SystemExit(f"--model is not a JSON object: {err}")
     if not isinstance(overrides, dict):
         raise SystemExit("--model must be a JSON object")
-    for key in ("prediction_type", "motion_basis"):
+    for key in ("prediction_type", "motion_basis", "center_image"):
         if getattr(args, key) is not None:
             overrides[key] = getattr(args, key)
     opts = TrainOptions(

@@ -150,7 +150,7 @@ def test_suite_runs_every_stage_writes_tables_and_resumes(setup, tmp_path):
     data_dir.mkdir()
     os.symlink(data, data_dir / "reach-v3.h5")
     command = R2DIFF + ["suite", "--tasks", "reach-v3", "--out", str(tmp_path / "work"), "--data-dir", str(data_dir),
-                        "--results", str(tmp_path / "results"), "--train-episodes", "11", "--test-episodes", "3",
+                        "--results", str(tmp_path / "results"), "--train-episodes", "11", "--val-episodes", "0", "--test-episodes", "3",
                         "--eval-episodes", "2", "--iterations", "2", "--batch-size", "4", "--jobs", "1",
                         "--sweep-n-tasks", "reach-v3", "--sweep-schedule-task", "reach-v3"]
     env = dict(os.environ, MUJOCO_GL="egl")

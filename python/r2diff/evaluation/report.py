@@ -222,7 +222,8 @@ def write_report(opts, command: str) -> dict:
                           ["task", "rank 1", "rank 5", "rank 10"],
                           [[t, *(f"{a[r]:.4f}" if r in a else "–" for r in (1, 5, 10))] for t, a in alpha.items()])
     if evals:
-        _chart(evals, [m for m, _ in TABLE_ROWS if m in present], os.path.join(opts.results, "success.png"))
+        success_chart(evals, [(m, label) for m, label in TABLE_ROWS if m in present], os.path.join(opts.results, "success.png"),
+                      "Meta-World success per task (cpu preset)")
         lines += ["", "![success per task and method](success.png)", "",
                   "Overlays of the first test episodes (first frame; ground truth, retrieved, refined): `overlays/`."]
     with open(os.path.join(opts.results, "README.md"), "w") as f:
@@ -245,23 +246,34 @@ def _alpha_bar_N(model_path: str) -> float:
         return float(np.prod(1.0 - f.get_tensor("schedule.betas").astype(np.float64)))
 
 
-def _chart(evals: dict, methods: list[str], path: str) -> None:
+def success_chart(evals: dict, methods: list[tuple[str, str]], path: str, title: str) -> None:
+    """Grouped bars of success per task and method (method key, label), each with its binomial standard
+    error; the ground-truth replay ceiling, where evaluated, is a mark per task rather than a bar."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     tasks = list(evals)
-    width = 0.8 / len(methods)
-    fig, ax = plt.subplots(figsize=(max(8, 1.3 * len(tasks)), 4.5), dpi=110)
-    for i, method in enumerate(methods):
-        values = [100 * evals[t]["methods"][method]["success_rate"] if method in evals[t]["methods"] else 0 for t in tasks]
-        ax.bar(np.arange(len(tasks)) + i * width - 0.4 + width / 2, values, width, label=dict(TABLE_ROWS)[method])
-    ax.set_xticks(np.arange(len(tasks)), [t.replace("-v3", "") for t in tasks], rotation=20, fontsize=8)
-    ax.set_ylabel("success %")
+    bars = [(m, label) for m, label in methods if m != "replay"]
+    width = 0.8 / max(len(bars), 1)
+    colours = plt.get_cmap("tab10" if len(bars) <= 10 else "tab20").colors
+    fig, ax = plt.subplots(figsize=(max(7, 1.3 * len(tasks) + 3), 4.8), dpi=110)
+    x = np.arange(len(tasks))
+    for i, (method, label) in enumerate(bars):
+        rates = np.array([evals[t]["methods"][method]["success_rate"] if method in evals[t]["methods"] else np.nan for t in tasks])
+        counts = np.array([evals[t]["methods"][method]["episodes"] if method in evals[t]["methods"] else 0 for t in tasks])
+        stderr = np.sqrt(rates * (1 - rates) / np.maximum(counts, 1))
+        ax.bar(x + i * width - 0.4 + width / 2, 100 * rates, width, yerr=100 * stderr, capsize=1.5,
+               color=colours[i % len(colours)], label=label, error_kw={"elinewidth": 0.6})
+    if any("replay" in evals[t]["methods"] for t in tasks):
+        replay = [100 * evals[t]["methods"]["replay"]["success_rate"] if "replay" in evals[t]["methods"] else np.nan for t in tasks]
+        ax.scatter(x, replay, marker="_", s=900, color="black", linewidths=1.5, zorder=3, label="ground-truth replay (ceiling)")
+    ax.set_xticks(x, [t.replace("-v3", "") for t in tasks], rotation=20, fontsize=8)
+    ax.set_ylabel("success %  (bars: ± one binomial standard error)")
     ax.set_ylim(0, 105)
-    ax.legend(fontsize=6, ncol=3)
-    ax.set_title("Meta-World success per task (cpu preset)")
+    ax.set_title(title)
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False)
     fig.tight_layout()
-    fig.savefig(path)
+    fig.savefig(path, bbox_inches="tight")
     plt.close(fig)

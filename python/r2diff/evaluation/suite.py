@@ -39,7 +39,7 @@ class SuiteOptions:
     train_episodes: int = 400
     # Train episodes after the first train_episodes, held out: denoise-check runs on them (on the test
     # split when 0).
-    val_episodes: int = 0
+    val_episodes: int = 100
     test_episodes: int = 100
     eval_episodes: int | None = 50
     iterations: int = 1000
@@ -191,8 +191,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--data-dir", default="data", help="datasets DATA_DIR/<task>.h5 (collected when missing)")
     p.add_argument("--results", default="docs/results", help="where the tables, JSON and charts go")
     p.add_argument("--train-episodes", type=int, default=400, help="training demonstrations per task")
-    p.add_argument("--val-episodes", type=int, default=0,
-                   help="demonstrations after those held out for validation (denoise-check; collected as part of the train split)")
+    p.add_argument("--val-episodes", type=int, default=100,
+                   help="demonstrations after the training ones, held out for validation (denoise-check; collected into the train split)")
     p.add_argument("--test-episodes", type=int, default=100, help="test starts collected per task")
     p.add_argument("--eval-episodes", type=int, default=50, help="test starts evaluated per task (0: all)")
     p.add_argument("--iterations", type=int, default=1000, help="training iterations of each diffusion model")

@@ -127,8 +127,14 @@ PRESETS = {
         num_layers=2,
         num_heads=4,
         ff_dim=128,
-        notes="cpu preset: 64 px input (box down-sampled), dims 8/16/32/64, depths 1/1/1/1 and 1/1/1, "
-        "feature_dim 32, 2 transformer layers of 4 heads, ff 128, no drop-path",
+        # Chosen on validation (docs/results/refinement/README.md): without them the encoder ignored the scene
+        # and refinement made retrieved motions worse. 24 DCT terms, whatever T: a motion is resampled to T
+        # states, so its content in cycles per motion does not grow with T.
+        center_image=True,
+        motion_basis=24,
+        notes="cpu preset: 64 px input (box down-sampled), centred on the training images' mean, dims 8/16/32/64, "
+        "depths 1/1/1/1 and 1/1/1, feature_dim 32, 2 transformer layers of 4 heads, ff 128, no drop-path, "
+        "diffusion within 24 DCT terms over the states",
     ),
 }
 
@@ -136,4 +142,8 @@ PRESETS = {
 def preset(name: str, **overrides) -> ModelConfig:
     if name not in PRESETS:
         raise ValueError(f"unknown preset {name!r}; choose one of {sorted(PRESETS)}")
-    return PRESETS[name].replace(**overrides)
+    base = PRESETS[name]
+    if "motion_basis" not in overrides and "motion_length" in overrides:
+        # A basis of as many terms as the motion has states would project onto everything: none is the same.
+        overrides["motion_basis"] = base.motion_basis if base.motion_basis < overrides["motion_length"] else 0
+    return base.replace(**overrides)

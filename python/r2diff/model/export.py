@@ -134,7 +134,8 @@ def export_run(run_dir: str, data: str, out: str, selftest_episode: int = 0, sel
     camera = {"name": info.camera_name, "intrinsics": info.intrinsics, "extrinsics": info.extrinsics,
               "stored_image_size": info.stored_image_size}
     training = {"task": info.task, "dataset": info.path, "iteration": ckpt["iteration"], "seed": opts.get("seed"),
-                "loss": opts.get("loss"), "ema_decay": opts.get("ema_decay"), "preset": cfg.preset,
+                "loss": opts.get("loss"), "snr_gamma": opts.get("snr_gamma"), "lr_schedule": opts.get("lr_schedule"),
+                "iterations": opts.get("iterations"), "ema_decay": opts.get("ema_decay"), "preset": cfg.preset,
                 "limit_episodes": opts.get("limit_episodes"), "train_episodes": train_count,
                 "val_episodes": opts.get("val_episodes", 0), "schedule": ckpt["schedule"]["kind"]}
     write_model_file(out, model, schedule, ckpt["schedule"], normaliser, camera, index_motions, feats, selftest, training)

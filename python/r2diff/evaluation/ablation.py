@@ -1,0 +1,87 @@
+"""`r2diff ablation`: the table and chart of a recipe ablation, from its denoise-check and eval results.
+
+A manifest (JSON) lists one row per (task, recipe): the command that trained it, its `r2diff denoise-check`
+result on the validation episodes (what recipes are chosen on) and its `r2diff eval` result on the test
+starts (what is reported). Paths are relative to the manifest's folder.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+from r2diff.evaluation.report import success_chart
+
+SUCCESS_COLUMNS = [("r2diff-ret", "R2-Diff (ret)"), ("ste", "STE"), ("mse", "MSE"), ("cheat", "Cheat"),
+                   ("cheat-refine", "Cheat + ref.")]
+
+
+def _mm(metres: float) -> str:
+    return f"{1000 * metres:.1f}"
+
+
+def _band(check: dict, lo: int) -> dict:
+    return next(b for b in check["bands"] if b["steps"][0] == lo)
+
+
+def table(manifest: dict, root: str) -> tuple[list[str], dict]:
+    """Markdown lines of the ablation and the eval results keyed by row label (for the chart)."""
+    head = ["task", "recipe", "retrieved -> refined, mm", "round trip from N/2: error, roughness (demo), mm",
+            "x0 error n 251-500 (other image)", *(label for _, label in SUCCESS_COLUMNS)]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    evals = {}
+    for row in manifest["rows"]:
+        with open(os.path.join(root, row["check"])) as f:
+            check = json.load(f)
+        with open(os.path.join(root, row["eval"])) as f:
+            ev = json.load(f)
+        ret, trip, band = check["retrieval"], check["round_trips"][-1], _band(check, check["steps"] // 4 + 1)
+        success = [f"{100 * ev['methods'][m]['success_rate']:.0f}" if m in ev["methods"] else "-" for m, _ in SUCCESS_COLUMNS]
+        lines.append("| " + " | ".join([
+            row["task"], row["recipe"],
+            f"{_mm(ret['retrieved']['position_error_m'])} -> {_mm(ret['refined']['position_error_m'])}",
+            f"{_mm(trip['position_error_m'])}, {1000 * trip['roughness_m']:.2f} ({1000 * check['truth_roughness_m']:.2f})",
+            f"{band['x0_abs_error']:.4f} ({band['x0_abs_error_other_image']:.4f})", *success]) + " |")
+        evals[f"{row['task'].replace('-v3', '')}: {row['recipe']}"] = ev
+    return lines, evals
+
+
+def write(manifest_path: str, out: str, chart: str | None) -> None:
+    with open(manifest_path) as f:
+        manifest = json.load(f)
+    root = os.path.dirname(os.path.abspath(manifest_path))
+    lines, evals = table(manifest, root)
+    text = [f"# {manifest['title']}", "", *manifest.get("intro", []), "", *lines, ""]
+    if chart:
+        success_chart(evals, SUCCESS_COLUMNS, chart, manifest["title"])
+        text += [f"![success per recipe]({os.path.relpath(chart, os.path.dirname(os.path.abspath(out)))})", ""]
+    text += ["## Commands", "", "```bash", *(f"# {r['task']}, {r['recipe']}\n{r['train']}" for r in manifest["rows"]), "```", "",
+             *manifest.get("notes", [])]
+    with open(out, "w") as f:
+        f.write("\n".join(text).rstrip() + "\n")
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser("ablation", help="write the table and chart of a recipe ablation from its results",
+                              description=__doc__.split("\n\n", 1)[1], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("manifest", help="manifest JSON: title, intro (lines), rows (task, recipe, train, check, eval), notes")
+    p.add_argument("--out", required=True, help="markdown file to write")
+    p.add_argument("--chart", default=None, help="also draw the success per row and method to this PNG")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        write(args.manifest, args.out, args.chart)
+    except OSError as err:
+        print(f"ablation: {err}", file=sys.stderr)
+        return 2
+    except (KeyError, StopIteration) as err:
+        print(f"ablation: {args.manifest}: a row or result lacks the field {err}", file=sys.stderr)
+        return 2
+    except ValueError as err:  # json.JSONDecodeError included
+        print(f"ablation: {args.manifest}: {err}", file=sys.stderr)
+        return 2
+    return 0
