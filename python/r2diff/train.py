@@ -37,13 +37,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--snr-gamma", type=float, default=None,
                    help="weigh each step's loss by min-SNR-gamma (e.g. 5); default: every step weighs 1 (the paper)")
     p.add_argument("--prediction-type", default=None, choices=["epsilon", "sample", "v_prediction"],
-                   help="what the network outputs: the noise (the paper), the clean motion or v (default: the preset's, epsilon)")
+                   help="what the network outputs: the noise (the paper, the presets' default), the clean motion or v")
     p.add_argument("--motion-basis", type=int, default=None,
                    help="K > 0: diffuse within the first K DCT-II vectors over the T states, so refinement cannot leave "
-                   "per-state noise (docs/architecture.md); 0: the T raw states (the paper; the preset's default)")
-    p.add_argument("--center-image", action="store_true", default=None,
+                   "per-state noise (docs/architecture.md); 0: the T raw states (the paper); default: the preset's "
+                   "(24 for cpu, 0 for paper)")
+    p.add_argument("--center-image", action=argparse.BooleanOptionalAction, default=None,
                    help="subtract the training images' per-pixel mean before the encoder, so that it sees what differs "
-                   "between scenes (docs/architecture.md)")
+                   "between scenes (docs/architecture.md; default: the preset's, on for cpu)")
     p.add_argument("--ema-decay", type=float, default=d.ema_decay, help="EMA decay of the exported weights")
     p.add_argument("--seed", type=int, default=d.seed, help="seed of initial weights, batch order and noise")
     p.add_argument("--diffusion-steps", type=int, default=d.diffusion_steps, help="N, the number of diffusion steps")
