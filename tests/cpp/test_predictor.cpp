@@ -232,6 +232,19 @@ TEST(Predictor, RandomStartAndDdimRun) {
   for (const float v : motion) EXPECT_TRUE(std::isfinite(v));
 }
 
+// n = 0 (the paper's n = 0 column) executes the retrieved motions unrefined.
+TEST(Predictor, StartStepZeroReturnsTheRetrievedMotions) {
+  PredictorOptions o = options(1, 9, Sampler::kDdpm, 2);
+  o.start_step = 0;
+  Predictor<float> predictor(model_path(), o);
+  const Input& in = golden_input();
+  const auto& out = predictor.predict(in.rgb.data(), in.depth.data(), in.size, in.size);
+  ASSERT_EQ(out.status, Status::kOk);
+  EXPECT_EQ(out.normalised, out.start);
+  o.sampler = Sampler::kDdim;  // DDIM needs 1 <= S <= n
+  EXPECT_THROW(Predictor<float>(model_path(), o), Error);
+}
+
 TEST(Predictor, BadInputIsAStatus) {
   Predictor<float> predictor(model_path(), options(1, 0));
   Input in = golden_input();

@@ -44,7 +44,7 @@ def table(manifest: dict, root: str) -> tuple[list[str], dict]:
             f"{_mm(ret['retrieved']['position_error_m'])} -> {_mm(ret['refined']['position_error_m'])}",
             f"{_mm(trip['position_error_m'])}, {1000 * trip['roughness_m']:.2f} ({1000 * check['truth_roughness_m']:.2f})",
             f"{band['x0_abs_error']:.4f} ({band['x0_abs_error_other_image']:.4f})", *success]) + " |")
-        evals[f"{row['task'].replace('-v3', '')}: {row['recipe']}"] = ev
+        evals[f"{row['task'].replace('-v3', '')}: {row.get('short', row['recipe'])}"] = ev
     return lines, evals
 
 
@@ -66,7 +66,8 @@ def write(manifest_path: str, out: str, chart: str | None) -> None:
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser("ablation", help="write the table and chart of a recipe ablation from its results",
                               description=__doc__.split("\n\n", 1)[1], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("manifest", help="manifest JSON: title, intro (lines), rows (task, recipe, train, check, eval), notes")
+    p.add_argument("manifest", help="manifest JSON: title, intro (lines), rows (task, recipe, train, check, eval, and "
+                   "optionally short, the chart's label), notes")
     p.add_argument("--out", required=True, help="markdown file to write")
     p.add_argument("--chart", default=None, help="also draw the success per row and method to this PNG")
     p.set_defaults(func=run)
