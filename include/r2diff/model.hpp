@@ -149,9 +149,11 @@ class Model {
   // noised to step n with noise(0, ...); from random, x = noise(0, ...) at n = N. noise(j, out) fills
   // batch x T x 10 draws, j = 1.. for the steps (refinement.hpp). Preconditions: 0 <= n <= N, batch <=
   // max_batch, for DDIM 1 <= ddim_steps <= n.
+  // n = 0 from a retrieved start leaves x as it is: the retrieved motion, not even projected onto the basis.
   template <typename Noise>
   void refine(T* x, Index batch, int n, Start start, Sampler sampler, int ddim_steps, Noise&& noise) noexcept {
     const Index count = batch * config_.motion_length * config_.state_dim;
+    if (start == Start::kRetrieved && n == 0) return;
     if (start == Start::kRandom) {
       n = schedule_.steps();
       noise(0, x);

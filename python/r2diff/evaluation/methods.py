@@ -119,6 +119,8 @@ class DiffusionModel:
         if self.engine == "cpp":
             first = None if start is None else start[None].numpy()
             return np.asarray(self.predictor.refine(first, noise.numpy(), n))[0]
+        if start is not None and n == 0:  # retrieval only, as the engine
+            return start.numpy().copy()
         with torch.no_grad():
             x = self.model.project(noise[0] if start is None else self.scheduler.add_noise(start[None], noise[0], n))
             return refine(self.model, self._torch_feature_map(), x, self.scheduler, n, noise=noise[1:])[0].numpy()

@@ -143,6 +143,8 @@ def predict(model: Denoiser, image: torch.Tensor, scheduler: Scheduler, *, mode:
         raise ValueError(f"unknown sampler {sampler!r}; use ddpm or ddim")
     draws = n if sampler == "ddpm" else ddim_steps
     noise = _noise(noise, (1 + draws, count, t, d), generator, scheduler.dtype)
+    if start is not None and n == 0:  # retrieval only: the motion as retrieved, not projected onto a basis
+        return Prediction(start.clone(), start, indices, distances)
     x = model.project(noise[0] if start is None else scheduler.add_noise(start, noise[0], n))
     out = refine(model, feature_map, x, scheduler, n, sampler, ddim_steps, eta, noise[1:])
     return Prediction(out, start, indices, distances)
