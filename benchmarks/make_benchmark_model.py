@@ -9,6 +9,7 @@ The file is complete (config, schedule, normaliser, camera, index, self-test) an
 from __future__ import annotations
 
 import argparse
+import json
 
 import numpy as np
 import torch
@@ -29,11 +30,12 @@ def main() -> None:
     parser.add_argument("--stored-size", type=int, default=256, help="side of the stored image (default: %(default)s)")
     parser.add_argument("--steps", type=int, default=1000, help="diffusion steps N (default: %(default)s)")
     parser.add_argument("--seed", type=int, default=0, help="seed of weights, index and self-test (default: %(default)s)")
+    parser.add_argument("--model", default="{}", help='JSON object of ModelConfig overrides, e.g. \'{"motion_basis": 0}\'')
     args = parser.parse_args()
 
     torch.manual_seed(args.seed)
     rng = np.random.default_rng(args.seed)
-    cfg = preset(args.preset, motion_length=args.motion_length)
+    cfg = preset(args.preset, motion_length=args.motion_length, **json.loads(args.model))
     model = Denoiser(cfg).eval()
     t, s = args.motion_length, args.stored_size
     raw = np.concatenate([rng.uniform(0, s - 1, (args.index_size, t, 2)), rng.uniform(0.5, 2.0, (args.index_size, t, 1)),
