@@ -36,7 +36,7 @@ def check(model_path: str, data: str, episodes: int, start_steps: list[int] | No
     from r2diff.evaluation.harness import motion_errors
     from r2diff.model.data import read_split, read_validation
     from r2diff.model.export import load_model_file
-    from r2diff.model.predict import feature_maps, refine, ste_distances
+    from r2diff.model.predict import feature_maps, noise_and_refine, ste_distances
 
     mf = load_model_file(model_path)
     model, scheduler = mf.model, mf.scheduler()
@@ -96,8 +96,8 @@ def check(model_path: str, data: str, episodes: int, start_steps: list[int] | No
         for n in start_steps if start_steps is not None else [steps // 4, steps // 2]:
             if not 0 < n <= steps:
                 raise ValueError(f"start step {n} outside 1..N = {steps}")
-            xn = model.project(scheduler.add_noise(x0, torch.randn(x0.shape, generator=gen), n))
-            refined = refine(model, maps, xn, scheduler, n, sampler, ddim_steps, noise=torch.randn((n, *x0.shape), generator=gen))
+            noise = torch.cat([torch.randn((1, *x0.shape), generator=gen), torch.randn((n, *x0.shape), generator=gen)])
+            refined = noise_and_refine(model, maps, x0, scheduler, n, noise, sampler, ddim_steps)
             result["round_trips"].append({"start_step": n, **errors(refined)})
         # R2-Diff as deployed: the STE-retrieved motion, and the same motion refined from n.
         n = mf.refine_step if retrieval_step is None else retrieval_step
@@ -106,8 +106,8 @@ def check(model_path: str, data: str, episodes: int, start_steps: list[int] | No
         best = torch.stack([ste_distances(model, maps[i : i + 1], mf.index_motions, mf.index_features).argmin()
                             for i in range(count)])
         retrieved = mf.index_motions[best]
-        xn = model.project(scheduler.add_noise(retrieved, torch.randn(x0.shape, generator=gen), n))
-        refined = refine(model, maps, xn, scheduler, n, sampler, ddim_steps, noise=torch.randn((n, *x0.shape), generator=gen))
+        noise = torch.cat([torch.randn((1, *x0.shape), generator=gen), torch.randn((n, *x0.shape), generator=gen)])
+        refined = noise_and_refine(model, maps, retrieved, scheduler, n, noise, sampler, ddim_steps)
         result["retrieval"] = {"start_step": n, "retrieved": errors(retrieved), "refined": errors(refined)}
     return result
 

@@ -16,7 +16,7 @@ import torch
 
 from r2diff.model import data as data_io
 from r2diff.model.export import load_model_file
-from r2diff.model.predict import cheat_distances, feature_map_mse, feature_maps, refine, ste_distances, top_k
+from r2diff.model.predict import cheat_distances, feature_map_mse, feature_maps, noise_and_refine, ste_distances, top_k
 
 # name -> (model the method needs, one-line description)
 METHODS = {
@@ -119,11 +119,8 @@ class DiffusionModel:
         if self.engine == "cpp":
             first = None if start is None else start[None].numpy()
             return np.asarray(self.predictor.refine(first, noise.numpy(), n))[0]
-        if start is not None and n == 0:  # retrieval only, as the engine
-            return start.numpy().copy()
-        with torch.no_grad():
-            x = self.model.project(noise[0] if start is None else self.scheduler.add_noise(start[None], noise[0], n))
-            return refine(self.model, self._torch_feature_map(), x, self.scheduler, n, noise=noise[1:])[0].numpy()
+        first = None if start is None else start[None]
+        return noise_and_refine(self.model, self._torch_feature_map(), first, self.scheduler, n, noise)[0].numpy()
 
 
 class MethodRunner:

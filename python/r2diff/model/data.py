@@ -95,10 +95,14 @@ def read_split(path: str, split: str, image_size: int, limit: int | None = None,
     return Split(images, motions, seeds)
 
 
+def _train_size(path: str) -> int:
+    with h5py.File(path, "r") as f:
+        return f["train/motion"].shape[0] if "train/motion" in f else 0
+
+
 def training_episodes(path: str, limit: int | None, val_episodes: int = 0) -> int:
     """How many leading train episodes a run trains on: `limit`, or all but the validation ones."""
-    with h5py.File(path, "r") as f:
-        total = f["train/motion"].shape[0] if "train/motion" in f else 0
+    total = _train_size(path)
     count = min(total, limit) if limit is not None else total - val_episodes
     if count < 1:
         raise ValueError(f"{path}: the train split holds {total} episodes, none left for training "
@@ -110,8 +114,7 @@ def read_validation(path: str, image_size: int, train_episodes: int, episodes: i
     """The validation part of the train split: up to `episodes` (all when None) of those after the first
     `train_episodes`, which a run trained on. Recipes are chosen on it; the test split stays for the
     reported success."""
-    with h5py.File(path, "r") as f:
-        total = f["train/motion"].shape[0] if "train/motion" in f else 0
+    total = _train_size(path)
     if total <= train_episodes:
         raise ValueError(f"{path}: the train split holds {total} episodes, all of them trained on ({train_episodes}): "
                          "no validation episodes (collect with a larger --train and train with --val-episodes)")

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import torch
 
 from r2diff.model.denoiser import Denoiser
-from r2diff.model.scheduler import Scheduler, timesteps
+from r2diff.model.scheduler import SAMPLERS, Scheduler, timesteps
 from r2diff.schedule import dimension_weights
 
 
@@ -38,6 +38,18 @@ def refine(model: Denoiser, feature_map: torch.Tensor, x: torch.Tensor, schedule
         out = model.model_output(feature_map, x, torch.full((x.shape[0],), t, dtype=torch.long))
         x = model.project(scheduler.step(out, t, prev, x, noise[j] if stochastic else None, sampler, eta))
     return x
+
+
+@torch.no_grad()
+def noise_and_refine(model: Denoiser, feature_map: torch.Tensor, start: torch.Tensor | None, scheduler: Scheduler, n: int,
+                     noise: torch.Tensor, sampler: str = "ddpm", ddim_steps: int = 10, eta: float = 0.0) -> torch.Tensor:
+    """R2-Diff's refinement as the engine's Model::refine runs it: `start` (B, T, 10) noised to n with noise[0],
+    then refined to 0 with noise[1:]; start None (rand mode) begins at x = noise[0]. From a start with n = 0
+    the result is the start itself (retrieval only, not projected onto the motion basis)."""
+    if start is not None and n == 0:
+        return start.clone()
+    x = model.project(noise[0] if start is None else scheduler.add_noise(start, noise[0], n))
+    return refine(model, feature_map, x, scheduler, n, sampler, ddim_steps, eta, noise[1:])
 
 
 @torch.no_grad()
@@ -138,12 +150,9 @@ def predict(model: Denoiser, image: torch.Tensor, scheduler: Scheduler, *, mode:
         indices = top_k(distances, k)
         start = index_motions[indices]
     count = 1 if start is None else start.shape[0]
-    if sampler not in ("ddpm", "ddim"):
+    if sampler not in SAMPLERS:
         raise ValueError(f"unknown sampler {sampler!r}; use ddpm or ddim")
     draws = n if sampler == "ddpm" else ddim_steps
     noise = _noise(noise, (1 + draws, count, t, d), generator, scheduler.dtype)
-    if start is not None and n == 0:  # retrieval only: the motion as retrieved, not projected onto a basis
-        return Prediction(start.clone(), start, indices, distances)
-    x = model.project(noise[0] if start is None else scheduler.add_noise(start, noise[0], n))
-    out = refine(model, feature_map, x, scheduler, n, sampler, ddim_steps, eta, noise[1:])
+    out = noise_and_refine(model, feature_map, start, scheduler, n, noise, sampler, ddim_steps, eta)
     return Prediction(out, start, indices, distances)
