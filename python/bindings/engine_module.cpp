@@ -207,10 +207,14 @@ py::dict predict(Predictor& predictor, const ByteArray& rgb, const FloatArray& d
   return result;
 }
 
-// DDPM refinement with injected noise (n + 1, b, T, 10) on the image last passed to encode(): the
-// (b, T, 10) normalised `start` noised to step n, or with start = None rand mode (x = noise[0], n = N).
+// Refinement with injected noise (n + 1, b, T, 10) on the image last passed to encode(): the (b, T, 10)
+// normalised `start` noised to step n, or with start = None rand mode (x = noise[0], n = N); DDPM uses
+// every draw, DDIM (eta 0) over `ddim_steps` steps only noise[0].
 // The engine's side of the parity tests and of `r2diff eval --engine cpp`.
-py::array_t<float> refine(Predictor& predictor, const std::optional<FloatArray>& start, const FloatArray& noise, int n) {
+py::array_t<float> refine(Predictor& predictor, const std::optional<FloatArray>& start, const FloatArray& noise, int n,
+                          const std::string& sampler, int ddim_steps) {
+  const r2diff::Sampler kind = parse_sampler(sampler);
+  if (kind == r2diff::Sampler::kDdim && ddim_steps < 1) throw py::value_error("ddim_steps must be >= 1");
   auto& model = predictor.model();
   const auto& config = model.config();
   const py::ssize_t T = config.motion_length;
@@ -218,6 +222,8 @@ py::array_t<float> refine(Predictor& predictor, const std::optional<FloatArray>&
     throw py::value_error("start must be (b, T, 10) with T = " + std::to_string(T));
   if (!start && n != model.schedule().steps()) throw py::value_error("rand mode (start = None) refines from n = N");
   if (n < 0 || n > model.schedule().steps()) throw py::value_error("n outside 0..N");
+  if (kind == r2diff::Sampler::kDdim && n > 0 && ddim_steps > n)
+    throw py::value_error("ddim_steps " + std::to_string(ddim_steps) + " exceeds the start step " + std::to_string(n));
   const py::ssize_t b = start ? start->shape(0) : (noise.ndim() == 4 ? noise.shape(1) : 0);
   if (b < 1 || b > model.max_batch()) throw py::value_error("batch outside 1..top_k");
   if (noise.ndim() != 4 || noise.shape(0) != n + 1 || noise.shape(1) != b || noise.shape(2) != T || noise.shape(3) != 10)
@@ -230,8 +236,7 @@ py::array_t<float> refine(Predictor& predictor, const std::optional<FloatArray>&
   {
     py::gil_scoped_release release;
     auto injected = [&](int j, float* out) { std::copy_n(draws + j * per_step, per_step, out); };
-    model.refine(data, b, n, start ? r2diff::Start::kRetrieved : r2diff::Start::kRandom, r2diff::Sampler::kDdpm, 0,
-                 injected);
+    model.refine(data, b, n, start ? r2diff::Start::kRetrieved : r2diff::Start::kRandom, kind, ddim_steps, injected);
   }
   return x;
 }
@@ -302,7 +307,8 @@ void bind(py::module_& m) {
                                   array(distances, {k}));
           },
           "k"_a, "the k nearest index entries of the encoded image and their STE distances")
-      .def("refine", &refine, "start"_a, "noise"_a, "n"_a, "DDPM refinement with injected noise; start None = rand mode from N")
+      .def("refine", &refine, "start"_a, "noise"_a, "n"_a, "sampler"_a = "ddpm", "ddim_steps"_a = 10,
+           "refinement with injected noise (DDPM, or DDIM over ddim_steps); start None = rand mode from N")
       .def("time_denoise_step", &time_denoise_step, "batch"_a, "step"_a, "iterations"_a,
            "seconds of each denoiser call on the encoded image (benchmarks)")
       .def_property_readonly("start_step", &Predictor::start_step)

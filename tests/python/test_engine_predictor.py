@@ -70,3 +70,26 @@ def test_float16_index_keeps_the_separated_top1(golden):
     np.testing.assert_allclose(out16["distances"], out32["distances"], rtol=1e-2)
     with pytest.raises(ValueError, match="float16"):
         _engine.Predictor(str(golden / "model.safetensors"), index_precision="half")
+
+
+@pytest.mark.parametrize("sampler", ["ddpm", "ddim"])
+def test_eval_refinement_of_both_engines_agrees(golden, sampler):
+    """`r2diff eval`'s refine through the bindings and through PyTorch, same start, noise and sampler."""
+    from types import SimpleNamespace
+
+    from r2diff.evaluation.methods import DiffusionModel
+
+    layers = load_file(str(golden / "layers_f32.safetensors"))
+    query = SimpleNamespace(rgb=layers["input.rgb"], depth=layers["input.depth"])
+    engines = {name: DiffusionModel(str(golden / "model.safetensors"), name) for name in ("cpp", "torch")}
+    start = torch.from_numpy(layers["e2e.index_motions"][0])
+    n = engines["cpp"].refine_step
+    noise = torch.randn((n + 1, 1, *start.shape), generator=torch.Generator().manual_seed(5))
+    motions = {}
+    for name, model in engines.items():
+        model.encode(query)
+        motions[name] = model.refine(start, n, noise, sampler, ddim_steps=4)
+    assert np.abs(motions["cpp"] - motions["torch"]).max() <= 1e-4
+    assert np.abs(motions["cpp"] - start.numpy()).max() > 1e-3  # the start really was refined
+    with pytest.raises(ValueError, match="exceeds the start step"):
+        engines["cpp"].refine(start, 2, noise[:3], "ddim", ddim_steps=4)

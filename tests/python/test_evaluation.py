@@ -184,6 +184,33 @@ def test_suite_runs_every_stage_writes_tables_and_resumes(setup, tmp_path):
     assert second.returncode == 0, second.stderr[-3000:]
     assert "export" not in second.stdout and "denoise-check" not in second.stdout and model.stat().st_mtime == stamp
     assert json.loads((tmp_path / "work" / "reach-v3" / "eval.json").read_text())["methods"] == result["methods"]
+    # DDIM-10 against DDPM for R2-Diff (ret): its own results file and table.
+    ddim = json.loads((tmp_path / "work" / "reach-v3" / "ddim-10.json").read_text())
+    assert ddim["settings"]["sampler"] == "ddim" and ddim["settings"]["ddim_steps"] == 10
+    assert summary["sampler"]["reach-v3"]["ddim-10"]["success_rate"] == ddim["methods"]["r2diff-ret"]["success_rate"]
+    assert "## DDPM against DDIM-10, R2-Diff (ret)" in table
+    # Another machine that has only the results directory (no datasets, no work directory) takes the
+    # finished task from its record and writes the same tables.
+    records = tmp_path / "results" / "runs" / "reach-v3"
+    assert (records / "task.json").is_file() and (records / "eval.json").is_file()
+    elsewhere = [str(tmp_path / "other") if a in (str(tmp_path / "work"), str(data_dir)) else a for a in command]
+    third = subprocess.run(elsewhere, capture_output=True, text=True, env=env, timeout=900)
+    assert third.returncode == 0, third.stderr[-3000:]
+    assert "finished earlier" in third.stdout and "train" not in third.stdout and not (tmp_path / "other" / "reach-v3.h5").exists()
+    def without_command(text):
+        return [line for line in text.splitlines() if not line.startswith("r2diff suite")]
+
+    assert without_command((tmp_path / "results" / "README.md").read_text()) == without_command(table)
+    # A record made under other options is not reused.
+    from r2diff.evaluation.suite import SuiteOptions, restore_record
+
+    opts = SuiteOptions(tasks=["reach-v3"], out=str(tmp_path / "x"), data_dir="", results=str(tmp_path / "results"),
+                        train_episodes=11, val_episodes=0, test_episodes=3, eval_episodes=2, iterations=2, batch_size=4,
+                        sweep_n_tasks=("reach-v3",), sweep_schedule_task="reach-v3")
+    (tmp_path / "x").mkdir()
+    assert restore_record("reach-v3", opts, str(tmp_path / "x"))
+    opts.iterations = 3
+    assert not restore_record("reach-v3", opts, str(tmp_path / "x"))
 
 
 @pytest.mark.parametrize("steps", [1, 2, 7, 30, 1000])

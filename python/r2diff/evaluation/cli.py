@@ -36,6 +36,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--start-step", type=int, default=None,
                    help="noising step n of r2diff-ret and cheat-refine (default: the model file's N/2)")
     p.add_argument("--seed", type=int, default=0, help="seed of the injected noise (per episode and method)")
+    p.add_argument("--sampler", choices=["ddpm", "ddim"], default="ddpm",
+                   help="sampler of every R2-Diff / Basic-diffusion method: DDPM over every step, or DDIM (eta 0)")
+    p.add_argument("--ddim-steps", type=int, default=10,
+                   help="DDIM steps S (capped at the start step n of a refining method)")
     p.add_argument("--threads", type=int, default=1, help="engine and torch threads")
     p.add_argument("--overlays", default=None, help="directory for overlay PNGs of the first test episodes")
     p.add_argument("--overlay-count", type=int, default=3, help="test episodes with an overlay PNG")
@@ -61,6 +65,8 @@ def run(args: argparse.Namespace) -> int:
             raise SystemExit(f"eval: methods {', '.join(m for m in methods if METHODS[m][0] == key)} need --{key.replace('_', '-')}")
         if not os.path.exists(paths[key]):
             raise SystemExit(f"eval: --{key.replace('_', '-')} {paths[key]} does not exist")
+    if args.ddim_steps < 1:
+        raise SystemExit(f"eval: --ddim-steps must be at least 1, got {args.ddim_steps}")
     if not os.path.isfile(args.data):
         raise SystemExit(f"eval: dataset {args.data} does not exist (write it with `r2diff collect`)")
     models = {}
@@ -73,8 +79,9 @@ def run(args: argparse.Namespace) -> int:
             models[key] = baselines.load(paths[key])
     settings = EvalSettings(data=os.path.abspath(args.data), methods=methods, engine=args.engine, episodes=args.episodes,
                             start_step=args.start_step, seed=args.seed,
+                            sampler=args.sampler, ddim_steps=args.ddim_steps,
                             models={k: os.path.abspath(v) for k, v in paths.items() if k in needed})
-    runner = MethodRunner(models, args.data, args.start_step, args.seed)
+    runner = MethodRunner(models, args.data, args.start_step, args.seed, args.sampler, args.ddim_steps)
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
     command = "r2diff " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     try:

@@ -29,6 +29,8 @@ class EvalSettings:
     episodes: int | None = None  # first E test episodes (None: all)
     start_step: int | None = None  # n of the refining R2-Diff methods (None: the model file's N/2)
     seed: int = 0
+    sampler: str = "ddpm"  # of the diffusion methods: ddpm, or ddim over ddim_steps (eta 0)
+    ddim_steps: int = 10
     models: dict = field(default_factory=dict)  # model, basic_model, dp_run, vinn_run -> path
 
 

@@ -114,22 +114,27 @@ class DiffusionModel:
         truth_n = torch.from_numpy(self.normaliser.normalise(truth)).to(self.index_motions.dtype)
         return int(top_k(cheat_distances(truth_n, self.index_motions), 1)[0])
 
-    def refine(self, start: torch.Tensor | None, n: int, noise: torch.Tensor) -> np.ndarray:
-        """DDPM from `start` (T, 10) noised to n, or from pure noise at N when start is None; noise (n + 1, 1, T, 10)."""
+    def refine(self, start: torch.Tensor | None, n: int, noise: torch.Tensor, sampler: str = "ddpm",
+               ddim_steps: int = 10) -> np.ndarray:
+        """DDPM (or DDIM over ddim_steps) from `start` (T, 10) noised to n, or from pure noise at N when start
+        is None; noise (n + 1, 1, T, 10)."""
         if self.engine == "cpp":
             first = None if start is None else start[None].numpy()
-            return np.asarray(self.predictor.refine(first, noise.numpy(), n))[0]
+            return np.asarray(self.predictor.refine(first, noise.numpy(), n, sampler, ddim_steps))[0]
         first = None if start is None else start[None]
-        return noise_and_refine(self.model, self._torch_feature_map(), first, self.scheduler, n, noise)[0].numpy()
+        return noise_and_refine(self.model, self._torch_feature_map(), first, self.scheduler, n, noise, sampler,
+                                ddim_steps)[0].numpy()
 
 
 class MethodRunner:
     """Runs any method of METHODS on a query, given the models the chosen methods need."""
 
-    def __init__(self, models: dict, train_images_path: str | None = None, start_step: int | None = None, seed: int = 0):
+    def __init__(self, models: dict, train_images_path: str | None = None, start_step: int | None = None, seed: int = 0,
+                 sampler: str = "ddpm", ddim_steps: int = 10):
         self.models = models  # "model" / "basic_model": DiffusionModel, "dp_run" / "vinn_run": baseline policy
         self.start_step = start_step
         self.seed = seed
+        self.sampler, self.ddim_steps = sampler, ddim_steps  # of every diffusion method (not the dp baseline)
         self._train_images_path = train_images_path
         self._train_images: torch.Tensor | None = None
 
@@ -176,11 +181,12 @@ class MethodRunner:
             normalised = model.index_motions[index].numpy().astype(np.float64)
         elif method in ("r2diff-rand", "basic-rand"):
             noise = torch.randn((model.steps + 1, 1, t, d), generator=generator)
-            normalised = model.refine(None, model.steps, noise).astype(np.float64)
+            normalised = model.refine(None, model.steps, noise, self.sampler, self.ddim_steps).astype(np.float64)
         else:
             n = model.refine_step if self.start_step is None or method == "basic-ret" else self.start_step
             noise = torch.randn((n + 1, 1, t, d), generator=generator)
-            normalised = model.refine(model.index_motions[index], n, noise).astype(np.float64)
+            normalised = model.refine(model.index_motions[index], n, noise, self.sampler,
+                                      min(self.ddim_steps, max(n, 1))).astype(np.float64)
         latency = (time.perf_counter() - start_time) * 1e3
         retrieved = None if index is None else model.normaliser.denormalise(model.index_motions[index].numpy())
         return MethodOutput(model.normaliser.denormalise(normalised), normalised, retrieved, index, latency)

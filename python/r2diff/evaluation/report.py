@@ -30,26 +30,34 @@ def _pct(x: float) -> str:
     return "–" if x is None or not np.isfinite(x) else f"{100 * x:.0f}"
 
 
-def alpha_bar_table(tasks: list[str], data_dir: str, train_episodes: int) -> dict:
-    """alpha_bar_N of each task's training motions, rank 1 / 5 / 10 (paper formula, max statistic)."""
+def alpha_bar_of(data: str, train_episodes: int) -> dict:
+    """alpha_bar_N of a dataset's training motions, rank 1 / 5 / 10 (paper formula, max statistic)."""
+    import h5py
+
     from r2diff import schedule as sched
     from r2diff.model import data as data_io
 
+    with h5py.File(data, "r") as f:
+        motions = np.asarray(f["train/motion"][:train_episodes], dtype=np.float64)
+    normalised = data_io.normaliser_for(motions).normalise(motions)
     out = {}
-    for task in tasks:
-        path = os.path.join(data_dir, f"{task}.h5")
-        if not os.path.isfile(path):
-            continue
-        import h5py
+    for rank in (r for r in (1, 5, 10) if r < len(motions)):
+        stats = sched.nearest_neighbours(normalised, rank)
+        distance = sched.reduce_statistic(sched.statistic_values(stats, "paper"), "max")
+        out[str(rank)] = sched.target_alpha_bar(distance, "paper")
+    return out
 
-        with h5py.File(path, "r") as f:
-            motions = np.asarray(f["train/motion"][:train_episodes], dtype=np.float64)
-        normalised = data_io.normaliser_for(motions).normalise(motions)
-        out[task] = {}
-        for rank in (r for r in (1, 5, 10) if r < len(motions)):
-            stats = sched.nearest_neighbours(normalised, rank)
-            distance = sched.reduce_statistic(sched.statistic_values(stats, "paper"), "max")
-            out[task][rank] = sched.target_alpha_bar(distance, "paper")
+
+def alpha_bar_table(opts) -> dict:
+    """Per task: alpha_bar_N by rank, as the finished task recorded it, else from its dataset."""
+    out = {}
+    for task in opts.tasks:
+        recorded = (_load(os.path.join(opts.out, task, "alpha-bar.json")) or {}).get("by_rank")
+        data = os.path.join(opts.data_dir, f"{task}.h5")
+        if recorded is None and os.path.isfile(data):
+            recorded = alpha_bar_of(data, opts.train_episodes)
+        if recorded is not None:
+            out[task] = {int(rank): value for rank, value in recorded.items()}
     return out
 
 
@@ -197,6 +205,19 @@ def write_report(opts, command: str) -> dict:
         lines += _section("Start step n of R2-Diff (ret)", "n = 0 executes the retrieved motion; n = N starts from "
                           "the retrieved motion noised to alpha_bar_N. Success %:",
                           ["task", "n = 0", "N/4", "N/2", "3N/4", "N"], sweep_rows)
+    ddim = {task: r["methods"]["r2diff-ret"] for task in evals
+            if (r := _load(os.path.join(opts.out, task, f"ddim-{opts.ddim_steps}.json")))}
+    if ddim:
+        summary["sampler"] = {task: {"ddpm": {k: evals[task]["methods"]["r2diff-ret"][k] for k in ("success_rate", "latency_ms_median")},
+                                     f"ddim-{opts.ddim_steps}": {k: r[k] for k in ("success_rate", "latency_ms_median")}}
+                              for task, r in ddim.items()}
+        lines += _section(f"DDPM against DDIM-{opts.ddim_steps}, R2-Diff (ret)",
+                          f"The same model, retrieval and start step; DDIM (eta 0) over {opts.ddim_steps} steps instead of "
+                          "every step from n. Success % / median prediction latency (ms, one thread, through the bindings):",
+                          ["task", "DDPM", f"DDIM-{opts.ddim_steps}"],
+                          [[task, f"{_pct(evals[task]['methods']['r2diff-ret']['success_rate'])} / "
+                                  f"{evals[task]['methods']['r2diff-ret']['latency_ms_median']:.0f}",
+                            f"{_pct(r['success_rate'])} / {r['latency_ms_median']:.0f}"] for task, r in ddim.items()])
     task = opts.sweep_schedule_task
     if task:
         rows = []
@@ -206,7 +227,7 @@ def write_report(opts, command: str) -> dict:
         for model, label, r in variants:
             result = (r or {}).get("methods", {}).get("r2diff-ret")
             if result:
-                rows.append((label, result, _alpha_bar_N(os.path.join(opts.out, task, f"{model}.safetensors"))))
+                rows.append((label, result, _alpha_bar_N(opts.out, task, model)))
         if rows:
             summary["sweeps"][f"{task} schedule"] = {label: {"success_rate": r["success_rate"], "alpha_bar_N": a,
                                                              "mean_position_error": r["mean_position_error"],
@@ -215,7 +236,7 @@ def write_report(opts, command: str) -> dict:
                               ["variant", "alpha_bar_N", "success %", "position error (mm)", "roughness (mm)"],
                               [[label, f"{a:.4f}", _pct(r["success_rate"]), f"{1000 * r['mean_position_error']:.1f}",
                                 f"{1000 * r['mean_roughness']:.1f}"] for label, r, a in rows])
-    alpha = alpha_bar_table(opts.tasks, opts.data_dir, opts.train_episodes)
+    alpha = alpha_bar_table(opts)
     summary["alpha_bar_N"] = alpha
     if alpha:
         lines += _section(f"alpha_bar_N of the tuned schedule ({opts.train_episodes} training motions, paper formula, max)", None,
@@ -239,11 +260,21 @@ def _section(title: str, intro: str | None, columns: list[str], rows: list[list[
             "|" + "---|" * len(columns), *("| " + " | ".join(cells) + " |" for cells in rows)]
 
 
-def _alpha_bar_N(model_path: str) -> float:
+def model_alpha_bar(model_path: str) -> float:
+    """alpha_bar_N of a model file's schedule."""
     from safetensors import safe_open
 
     with safe_open(model_path, "np") as f:
         return float(np.prod(1.0 - f.get_tensor("schedule.betas").astype(np.float64)))
+
+
+def _alpha_bar_N(out: str, task: str, model: str) -> float:
+    """A task's model's alpha_bar_N: from its model file, else as the task's record stored it."""
+    path = os.path.join(out, task, f"{model}.safetensors")
+    if os.path.isfile(path):
+        return model_alpha_bar(path)
+    recorded = (_load(os.path.join(out, task, "alpha-bar.json")) or {}).get("models", {})
+    return recorded.get(model, float("nan"))
 
 
 def success_chart(evals: dict, methods: list[tuple[str, str]], path: str, title: str) -> None:

@@ -4,6 +4,11 @@ Every stage is an `r2diff` command that is idempotent and resumable by itself (c
 --resume to a fixed iteration count, export skipped when newer than its checkpoint, eval resuming its results
 file), so after a kill at any point the same suite command continues where it stopped. Tasks run in
 parallel (--jobs), one single-threaded process each; a lock per task directory keeps two suites apart.
+
+A finished task's results (the small JSON files the report reads) are also recorded in RESULTS/runs/<task>/
+with the options that produced them. A later suite with the same options takes them from there instead of
+running the task again, so a suite longer than one machine's lifetime finishes across machines that share
+only the results directory (e.g. through version control), without its datasets, checkpoints or model files.
 """
 
 from __future__ import annotations
@@ -27,6 +32,10 @@ SCHEDULE_VARIANTS = (("N100", ["--diffusion-steps", "100"], "N = 100, rank 1"),
                      ("N500", ["--diffusion-steps", "500"], "N = 500, rank 1"),
                      ("rank5", ["--rank", "5"], "N = 1000, rank 5"),
                      ("rank10", ["--rank", "10"], "N = 1000, rank 10"))
+# What a task leaves for the report; the record of a finished task is these files and RECORD_FILE.
+RESULT_FILES = ("eval.json", "eval-baselines.json", "denoise-check.json", "alpha-bar.json")
+RESULT_PREFIXES = ("sweep-", "ddim-")
+RECORD_FILE = "task.json"
 MAIN_METHODS = ["replay", "r2diff-ret", "r2diff-rand", "basic-rand", "basic-ret", "ste", "mse", "cheat", "cheat-refine"]
 
 
@@ -51,6 +60,7 @@ class SuiteOptions:
     vinn_iterations: int = 60
     sweep_n_tasks: tuple[str, ...] = ()
     sweep_schedule_task: str | None = None
+    ddim_steps: int = 10  # R2-Diff (ret) is also evaluated with DDIM over this many steps (0: not)
     jobs: int = 2
     ship: tuple[str, ...] = ()
     ship_dir: str = "models"
@@ -111,6 +121,60 @@ def export_if_stale(stage: Stage, run_dir: str, data: str, model: str) -> None:
     stage(f"export-{os.path.basename(run_dir)}", ["export", run_dir, "--data", data, "--out", model])
 
 
+def task_options(task: str, opts: SuiteOptions) -> dict:
+    """The options that decide one task's numbers: its record is reused only under the same ones."""
+    baselines = task in opts.baseline_tasks
+    return {"train_episodes": opts.train_episodes, "val_episodes": opts.val_episodes, "test_episodes": opts.test_episodes,
+            "eval_episodes": opts.eval_episodes, "iterations": opts.iterations, "batch_size": opts.batch_size,
+            "lr": opts.lr, "lr_schedule": opts.lr_schedule, "ddim_steps": opts.ddim_steps, "baselines": baselines,
+            "dp_iterations": opts.dp_iterations if baselines else None,
+            "vinn_iterations": opts.vinn_iterations if baselines else None,
+            "sweep_n": task in opts.sweep_n_tasks, "sweep_schedule": task == opts.sweep_schedule_task}
+
+
+def is_result_file(name: str) -> bool:
+    return name.endswith(".json") and (name in RESULT_FILES or name.startswith(RESULT_PREFIXES))
+
+
+def restore_record(task: str, opts: SuiteOptions, task_dir: str) -> bool:
+    """Copy a finished task's recorded results into its work directory; False when there is no record
+    made under the same options."""
+    record_dir = os.path.join(opts.results, "runs", task)
+    try:
+        with open(os.path.join(record_dir, RECORD_FILE)) as f:
+            record = json.load(f)
+    except (OSError, ValueError):
+        return False
+    if record.get("options") != task_options(task, opts):
+        return False
+    for name in os.listdir(record_dir):
+        if is_result_file(name) and not os.path.isfile(os.path.join(task_dir, name)):
+            shutil.copyfile(os.path.join(record_dir, name), os.path.join(task_dir, name))
+    return True
+
+
+def write_record(task: str, opts: SuiteOptions, task_dir: str, data: str) -> None:
+    """Record a finished task's results; RECORD_FILE is written last, so a half-copied record is ignored."""
+    from r2diff.evaluation.report import alpha_bar_of, model_alpha_bar
+
+    # alpha_bar_N of the dataset by neighbour rank and of each model file's schedule: the report needs
+    # both and a record holds neither the dataset nor the model files.
+    models = {name[: -len(".safetensors")]: model_alpha_bar(os.path.join(task_dir, name))
+              for name in sorted(os.listdir(task_dir)) if name.endswith(".safetensors")}
+    with open(os.path.join(task_dir, "alpha-bar.json"), "w") as f:
+        json.dump({"by_rank": alpha_bar_of(data, opts.train_episodes), "models": models}, f, indent=1)
+    record_dir = os.path.join(opts.results, "runs", task)
+    os.makedirs(record_dir, exist_ok=True)
+    stale = os.path.join(record_dir, RECORD_FILE)
+    if os.path.exists(stale):
+        os.remove(stale)
+    for name in sorted(os.listdir(task_dir)):
+        if is_result_file(name):
+            shutil.copyfile(os.path.join(task_dir, name), os.path.join(record_dir, name))
+    with open(stale, "w") as f:
+        json.dump({"task": task, "options": task_options(task, opts)}, f, indent=1)
+
+
 def run_task(task: str, opts: SuiteOptions) -> None:
     task_dir = os.path.join(opts.out, task)
     os.makedirs(task_dir, exist_ok=True)
@@ -119,6 +183,10 @@ def run_task(task: str, opts: SuiteOptions) -> None:
             fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             raise RuntimeError(f"{task_dir} is in use by another r2diff suite")
+        if restore_record(task, opts, task_dir):
+            with Stage.lock:
+                print(f"[suite] {task}: finished earlier, results taken from {os.path.join(opts.results, 'runs', task)}", flush=True)
+            return
         stage = Stage(task_dir)
         data = os.path.join(opts.data_dir, f"{task}.h5")
         collected = opts.train_episodes + opts.val_episodes
@@ -141,6 +209,10 @@ def run_task(task: str, opts: SuiteOptions) -> None:
         stage("eval", ["eval", "--model", models["r2diff"], "--basic-model", models["basic"], "--data", data,
                        "--methods", ",".join(MAIN_METHODS), *episodes, "--out", os.path.join(task_dir, "eval.json"),
                        "--overlays", os.path.join(opts.results, "overlays"), "--overlay-count", "3", "--no-progress"])
+        if opts.ddim_steps:
+            stage(f"eval-ddim-{opts.ddim_steps}", ["eval", "--model", models["r2diff"], "--data", data, "--methods", "r2diff-ret",
+                                                   "--sampler", "ddim", "--ddim-steps", str(opts.ddim_steps), *episodes,
+                                                   "--out", os.path.join(task_dir, f"ddim-{opts.ddim_steps}.json"), "--no-progress"])
         check = os.path.join(task_dir, "denoise-check.json")
         if is_stale(check, models["r2diff"]):
             split = "validation" if opts.val_episodes else "test"
@@ -173,6 +245,7 @@ def run_task(task: str, opts: SuiteOptions) -> None:
                 export_if_stale(stage, run_dir, data, model)
                 stage(f"sweep-{name}", ["eval", "--model", model, "--data", data, "--methods", "r2diff-ret", *episodes,
                                         "--out", os.path.join(task_dir, f"sweep-{name}.json"), "--no-progress"])
+        write_record(task, opts, task_dir, data)
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -183,7 +256,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "train R2-Diff (tuned schedule) and Basic diffusion (linear schedule) at the cpu preset, export both, "
         "measure R2-Diff's denoising of ground-truth motions (r2diff denoise-check), optionally train the Diffusion-Policy-style and VINN baselines, and run `r2diff eval`; then write "
         "RESULTS/README.md (tables in the paper's layout), RESULTS/results.json and PNG charts. Resumable: "
-        "run the same command again after a kill.",
+        "run the same command again after a kill. A finished task's results are recorded in RESULTS/runs/<task>/ "
+        "and reused by a later suite with the same options, on this machine or another one.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     p.add_argument("--tasks", default=PAPER_TASKS, help="comma-separated Meta-World v3 tasks")
@@ -205,6 +279,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--vinn-iterations", type=int, default=60, help="BYOL training iterations of VINN's encoder")
     p.add_argument("--sweep-n-tasks", default="", help="tasks whose r2diff-ret is swept over n = 0, N/4, N/2, 3N/4, N")
     p.add_argument("--sweep-schedule-task", default=None, help="task that trains N = 100, 500 and rank 5, 10 variants")
+    p.add_argument("--ddim-steps", type=int, default=10,
+                   help="also evaluate R2-Diff (ret) with DDIM over this many steps (success and latency; 0: not)")
     p.add_argument("--jobs", type=int, default=2, help="tasks processed in parallel (one process each)")
     p.add_argument("--collect-workers", type=int, default=1, help="simulator workers of each collection")
     p.add_argument("--ship", default="", help="tasks whose R2-Diff model file is copied to SHIP_DIR/<task>.safetensors")
@@ -224,7 +300,7 @@ def run(args: argparse.Namespace) -> int:
                         train_episodes=args.train_episodes, val_episodes=args.val_episodes, test_episodes=args.test_episodes,
                         eval_episodes=args.eval_episodes or None, iterations=args.iterations, batch_size=args.batch_size, lr=args.lr, lr_schedule=args.lr_schedule,
                         baseline_tasks=split(args.baseline_tasks), dp_iterations=args.dp_iterations, vinn_iterations=args.vinn_iterations,
-                        sweep_n_tasks=split(args.sweep_n_tasks), sweep_schedule_task=args.sweep_schedule_task,
+                        sweep_n_tasks=split(args.sweep_n_tasks), sweep_schedule_task=args.sweep_schedule_task, ddim_steps=args.ddim_steps,
                         jobs=args.jobs, collect_workers=args.collect_workers, ship=split(args.ship), ship_dir=args.ship_dir)
     if not opts.tasks:
         raise SystemExit("suite: --tasks is empty")
