@@ -1,5 +1,6 @@
 # The example programs, each built and run by a test. minimal needs only the engine; predict and
-# controller_loop read images with OpenCV and are skipped without it.
+# controller_loop read images with OpenCV and predict through its adapter (r2diff/opencv.hpp); they are
+# skipped without it.
 find_package(Threads REQUIRED)  # the engine's thread pool uses std::thread
 
 add_executable(minimal minimal.cpp)
@@ -32,7 +33,8 @@ if(NOT OpenCV_FOUND)
   return()
 endif()
 
-# The golden model's input image as files: RGB PNG, 16-bit millimetre PNG, float TIFF, and a wrong size.
+# The golden model's input image as files: RGB PNG, 16-bit millimetre PNG, float TIFF, twice the size, and
+# another aspect.
 set(images ${CMAKE_CURRENT_BINARY_DIR}/images)
 set(out ${CMAKE_CURRENT_BINARY_DIR}/out)
 set(model ${R2DIFF_GOLDEN_DIR}/model.safetensors)
@@ -53,9 +55,20 @@ add_test(NAME example_predict_tiff_ddim
              --sampler ddim --ddim-steps 2 --threads 2 --index-fp16 --out ${out}/motion_tiff.json)
 add_test(NAME example_predict_overlay
   COMMAND ${check} overlay ${out}/overlay.png ${model} ${images}/rgb.png -- ${predict_png} --overlay ${out}/overlay.png)
-add_test(NAME example_predict_wrong_size
-  COMMAND ${check} fails "the model expects 64x64" -- $<TARGET_FILE:predict> --model ${model}
-          --rgb ${images}/rgb_32.png --depth ${images}/depth_mm.png)
+add_test(NAME example_predict_large_frame
+  COMMAND ${check} json ${out}/motion_x2.json ${model} ${R2DIFF_GOLDEN_DIR}/layers_f32.safetensors
+          -- $<TARGET_FILE:predict> --model ${model} --rgb ${images}/rgb_x2.png --depth ${images}/depth_mm_x2.png
+             --out ${out}/motion_x2.json)
+add_test(NAME example_predict_large_frame_overlay
+  COMMAND ${check} overlay ${out}/overlay_x2.png ${model} ${images}/rgb_x2.png
+          -- $<TARGET_FILE:predict> --model ${model} --rgb ${images}/rgb_x2.png --depth ${images}/depth_mm_x2.png
+             --overlay ${out}/overlay_x2.png)
+add_test(NAME example_predict_wrong_aspect
+  COMMAND ${check} fails "image aspect differs" -- $<TARGET_FILE:predict> --model ${model}
+          --rgb ${images}/rgb_wide.png --depth ${images}/depth_mm_wide.png)
+add_test(NAME example_predict_depth_size
+  COMMAND ${check} fails "not the size of the colour image" -- $<TARGET_FILE:predict> --model ${model}
+          --rgb ${images}/rgb_x2.png --depth ${images}/depth_mm.png)
 add_test(NAME example_predict_bad_option
   COMMAND ${check} fails "unknown option '--top_k'" -- ${predict_png} --top_k 2)
 add_test(NAME example_predict_bad_model
@@ -66,5 +79,6 @@ add_test(NAME example_controller_loop
           --rgb ${images}/rgb.png --depth ${images}/depth_mm.png
           --rate-hz 1000 --duration-s 0.2 --cycles 2 --threads 2)
 set_tests_properties(example_predict_csv example_predict_json example_predict_tiff_ddim example_predict_overlay
-  example_predict_wrong_size example_predict_bad_option example_predict_bad_model example_controller_loop
+  example_predict_large_frame example_predict_large_frame_overlay example_predict_wrong_aspect example_predict_depth_size
+  example_predict_bad_option example_predict_bad_model example_controller_loop
   PROPERTIES FIXTURES_REQUIRED "golden;example_images" TIMEOUT 60)

@@ -16,6 +16,7 @@
 #include <thread>
 #include <vector>
 
+#include "r2diff/opencv.hpp"
 #include "r2diff/r2diff.hpp"
 #include "rgbd_image.hpp"
 
@@ -102,14 +103,15 @@ int run(const Options& o) {
   r2diff::PredictorOptions options;
   options.threads = o.threads;
   r2diff::Predictor<float> predictor(o.model, options);  // throws r2diff::Error on a bad file
-  const int side = static_cast<int>(predictor.model().preprocessor().stored_size);
-  const examples::RgbdImage image = examples::read_rgbd(o.rgb, o.depth, 0, side);
+  r2diff::OpenCvPredictor<float> adapter(predictor);      // camera frames of any (square) size
+  const examples::RgbdFrame frame = examples::read_rgbd(o.rgb, o.depth, 0);
   const r2diff::Index states = predictor.model().config().motion_length;
   if (states < 2) throw std::runtime_error("the model's motions have fewer than two waypoints");
 
-  // Warm-up: the first prediction touches every buffer and weight once, so later ones run at steady speed.
-  if (predictor.predict(image.rgb.data(), image.depth.data(), side, side).status != r2diff::Status::kOk)
-    throw std::runtime_error("the image is not usable: wrong size, NaN or depth out of range");
+  // Warm-up: the first prediction sizes the adapter's tables for this frame size and touches every buffer
+  // and weight once, so later ones run at steady speed without allocating.
+  if (const r2diff::Status status = adapter.predict(frame.bgr, frame.depth).status; status != r2diff::Status::kOk)
+    throw std::runtime_error(std::string("the image is not usable: ") + r2diff::to_string(status));
 
   Mailbox mailbox(states);
   std::atomic<bool> worker_done{false};
@@ -117,7 +119,7 @@ int run(const Options& o) {
     for (int cycle = 0; cycle < o.cycles; ++cycle) {
       // Stands in for waiting on the camera: here the same image arrives once per motion duration.
       if (cycle > 0) std::this_thread::sleep_for(std::chrono::duration<double>(o.duration_s));
-      const auto& p = predictor.predict(image.rgb.data(), image.depth.data(), side, side);
+      const auto& p = adapter.predict(frame.bgr, frame.depth);
       if (p.status != r2diff::Status::kOk) {
         std::printf("worker: cycle %d: %s, motion kept\n", cycle, r2diff::to_string(p.status));
         continue;

@@ -12,6 +12,7 @@
 #include <string>
 #include <vector>
 
+#include "r2diff/opencv.hpp"
 #include "r2diff/r2diff.hpp"
 #include "rgbd_image.hpp"
 
@@ -20,7 +21,7 @@ namespace {
 constexpr const char* kUsage = R"(usage: predict --model MODEL.safetensors --rgb RGB.png --depth DEPTH.(png|tiff|exr) [options]
 
   --model PATH        model file written by `r2diff export` (required)
-  --rgb PATH          colour image, the model's stored image size (required)
+  --rgb PATH          colour image, square (resampled to the model's stored image size) (required)
   --depth PATH        depth image of the same size: 16-bit PNG or 32-bit float TIFF/EXR (required)
   --depth-scale S     metres per depth unit (default: 0.001 for 16-bit images, 1 for float images)
   --top-k K           retrieved candidates refined together; the best is written (default 1)
@@ -30,7 +31,7 @@ constexpr const char* kUsage = R"(usage: predict --model MODEL.safetensors --rgb
   --start-step N      noising step n of the retrieved motion (default: the model's, N / 2)
   --threads N         threads working on the prediction (default 1)
   --out PATH          write the motion as .csv or .json (default: none)
-  --overlay PATH      draw the retrieved and the refined motion on the colour image, PNG (default: none)
+  --overlay PATH      draw the retrieved (dim) and the refined motion on the colour image, PNG (default: none)
   --no-self-test      skip the model file's self-test at load
   --index-fp16        store the retrieval index features as float16 (half the memory; see docs/engine.md)
   --help              print this help
@@ -112,40 +113,46 @@ Waypoint waypoint(const r2diff::Prediction<float>& p, r2diff::Index t) {
   return {&p.motion[t * 10], &p.position[t * 3], &p.quaternion[t * 4]};
 }
 
-// CSV columns and JSON fields: time step, the state in dataset units, the world position and orientation.
+// CSV columns and JSON fields: time step, the state in dataset units with (u, v) in pixels of the input
+// colour image, the world position and orientation.
 const char* const kColumns[] = {"t",     "u",     "v",     "z",     "r6d_0", "r6d_1", "r6d_2", "r6d_3", "r6d_4",
                                 "r6d_5", "g",     "x",     "y",     "z_world", "qw", "qx",    "qy",    "qz"};
 
-std::vector<double> row(const r2diff::Prediction<float>& p, r2diff::Index t) {
+using Adapter = r2diff::OpenCvPredictor<float>;
+
+std::vector<double> row(const Adapter& adapter, const r2diff::Prediction<float>& p, r2diff::Index t) {
   const Waypoint w = waypoint(p, t);
   std::vector<double> values{static_cast<double>(t)};
   values.insert(values.end(), w.state, w.state + 10);
+  const cv::Point2d frame = adapter.to_frame(w.state[0], w.state[1]);
+  values[1] = frame.x;
+  values[2] = frame.y;
   values.insert(values.end(), w.position, w.position + 3);
   values.insert(values.end(), w.quaternion, w.quaternion + 4);
   return values;
 }
 
-void write_csv(const std::string& path, const r2diff::Prediction<float>& p) {
+void write_csv(const std::string& path, const Adapter& adapter, const r2diff::Prediction<float>& p) {
   std::ofstream out(path);
   if (!out) throw std::runtime_error("cannot write '" + path + "'");
   out << std::setprecision(9);
   for (std::size_t c = 0; c < std::size(kColumns); ++c) out << (c ? "," : "") << kColumns[c];
   out << "\n";
   for (r2diff::Index t = 0; t < p.states; ++t) {
-    const std::vector<double> values = row(p, t);
+    const std::vector<double> values = row(adapter, p, t);
     for (std::size_t c = 0; c < values.size(); ++c) out << (c ? "," : "") << values[c];
     out << "\n";
   }
   if (!out) throw std::runtime_error("cannot write '" + path + "'");
 }
 
-void write_json(const std::string& path, const r2diff::Prediction<float>& p) {
+void write_json(const std::string& path, const Adapter& adapter, const r2diff::Prediction<float>& p) {
   nlohmann::ordered_json doc;  // keeps the fields in the CSV column order
   doc["retrieved"] = p.retrieved[0];
   doc["distance"] = p.distances[0];
   doc["motion"] = nlohmann::ordered_json::array();
   for (r2diff::Index t = 0; t < p.states; ++t) {
-    const std::vector<double> values = row(p, t);
+    const std::vector<double> values = row(adapter, p, t);
     nlohmann::ordered_json state;
     for (std::size_t c = 0; c < values.size(); ++c) state[kColumns[c]] = values[c];
     state["t"] = t;
@@ -156,56 +163,25 @@ void write_json(const std::string& path, const r2diff::Prediction<float>& p) {
   if (!out) throw std::runtime_error("cannot write '" + path + "'");
 }
 
-// Colour of time s in [0, 1]: blue at the start, red at the end (BGR).
-cv::Scalar time_colour(double s, double brightness) {
-  return cv::Scalar(255 * (1 - s), 64, 255 * s) * brightness;
-}
-
-// A motion's (u, v) as a polyline coloured by time; grasp changes marked (cross: closes, ring: opens).
-void draw_motion(cv::Mat& image, const double* states, r2diff::Index count, double brightness) {
-  constexpr int kShift = 4;  // sub-pixel precision: coordinates in 1/16 pixel
-  auto point = [&](r2diff::Index t) {
-    return cv::Point(static_cast<int>(std::lround(states[t * 10] * (1 << kShift))),
-                     static_cast<int>(std::lround(states[t * 10 + 1] * (1 << kShift))));
-  };
-  for (r2diff::Index t = 0; t + 1 < count; ++t) {
-    const double s = count > 1 ? static_cast<double>(t) / static_cast<double>(count - 1) : 0.0;
-    cv::line(image, point(t), point(t + 1), time_colour(s, brightness), 1, cv::LINE_AA, kShift);
-  }
-  for (r2diff::Index t = 1; t < count; ++t) {
-    const bool was_open = states[(t - 1) * 10 + 9] >= 0.5, is_open = states[t * 10 + 9] >= 0.5;
-    if (was_open == is_open) continue;
-    const cv::Point at(static_cast<int>(std::lround(states[t * 10])), static_cast<int>(std::lround(states[t * 10 + 1])));
-    cv::drawMarker(image, at, cv::Scalar(255, 255, 255) * brightness,
-                   is_open ? cv::MARKER_SQUARE : cv::MARKER_TILTED_CROSS, 5, 1);
-  }
-}
-
-void write_overlay(const std::string& path, const examples::RgbdImage& image, r2diff::Predictor<float>& predictor,
-                   const r2diff::Prediction<float>& p) {
-  const r2diff::Index count = p.states;
-  // Prediction::start is normalised; the overlay needs it in pixels like the refined motion.
-  std::vector<double> start(static_cast<std::size_t>(count * 10));
-  predictor.model().denormalise(p.start.data(), count, start.data());
-  cv::Mat canvas = image.bgr.clone();
-  draw_motion(canvas, start.data(), count, 0.5);  // the retrieved start, dimmed
-  draw_motion(canvas, p.motion.data(), count, 1.0);
-  if (!cv::imwrite(path, canvas)) throw std::runtime_error("cannot write the overlay '" + path + "'");
-}
-
 int run(const Options& o) {
   r2diff::Predictor<float> predictor(o.model, o.predictor);
-  const int side = static_cast<int>(predictor.model().preprocessor().stored_size);
-  const examples::RgbdImage image = examples::read_rgbd(o.rgb, o.depth, o.depth_scale, side);
+  Adapter adapter(predictor);
+  const examples::RgbdFrame frame = examples::read_rgbd(o.rgb, o.depth, o.depth_scale);
 
-  const r2diff::Prediction<float>& p = predictor.predict(image.rgb.data(), image.depth.data(), image.rows, image.cols);
+  const r2diff::Prediction<float>& p = adapter.predict(frame.bgr, frame.depth);
   if (p.status != r2diff::Status::kOk) {
-    std::fprintf(stderr, "predict: %s\n", r2diff::to_string(p.status));
+    const int side = static_cast<int>(predictor.model().preprocessor().stored_size);
+    std::fprintf(stderr, "predict: %s (the frame is %dx%d, the model's image %dx%d)\n", r2diff::to_string(p.status),
+                 frame.bgr.cols, frame.bgr.rows, side, side);
     return 1;
   }
-  if (ends_with(o.out, ".csv")) write_csv(o.out, p);
-  else if (ends_with(o.out, ".json")) write_json(o.out, p);
-  if (!o.overlay.empty()) write_overlay(o.overlay, image, predictor, p);
+  if (ends_with(o.out, ".csv")) write_csv(o.out, adapter, p);
+  else if (ends_with(o.out, ".json")) write_json(o.out, adapter, p);
+  if (!o.overlay.empty()) {
+    cv::Mat canvas = frame.bgr.clone();
+    r2diff::draw_prediction(canvas, adapter, p);
+    if (!cv::imwrite(o.overlay, canvas)) throw std::runtime_error("cannot write the overlay '" + o.overlay + "'");
+  }
 
   const Waypoint first = waypoint(p, 0), last = waypoint(p, p.states - 1);
   std::printf("retrieved index entry %lld (STE distance %.6g), refined from step %d\n",

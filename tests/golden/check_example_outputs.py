@@ -88,10 +88,9 @@ def main(argv: list[str]) -> None:
         produced(out, command)
         from PIL import Image
 
-        side = model_meta(model)["preprocess"]["stored_image_size"]
         with Image.open(out) as image, Image.open(args[2]) as rgb:
-            if image.format != "PNG" or image.size != (side, side):
-                fail(f"overlay is {image.format} {image.size}, expected PNG ({side}, {side})")
+            if image.format != "PNG" or image.size != rgb.size:
+                fail(f"overlay is {image.format} {image.size}, expected PNG {rgb.size} (the colour image's size)")
             if image.convert("RGB").tobytes() == rgb.convert("RGB").tobytes():
                 fail("overlay is the colour image unchanged: no motion was drawn")
     elif kind in ("succeeds", "fails"):
