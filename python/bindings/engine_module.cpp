@@ -11,6 +11,7 @@
 #include <string>
 #include <vector>
 
+#include "r2diff/frame_resampler.hpp"
 #include "r2diff/r2diff.hpp"
 #include "r2diff/schedule.hpp"
 
@@ -241,6 +242,31 @@ py::array_t<float> refine(Predictor& predictor, const std::optional<FloatArray>&
   return x;
 }
 
+// A camera frame of any square size -> the stored size (r2diff/frame_resampler.hpp, as the OpenCV adapter
+// does): rgb (H, W, 3) uint8, depth (H, W) float32 metres or uint16 millimetres.
+py::tuple resample_frame(const ByteArray& rgb, const py::array& depth, r2diff::Index side) {
+  if (rgb.ndim() != 3 || rgb.shape(2) != 3) throw py::value_error("rgb must be (H, W, 3) uint8");
+  if (depth.ndim() != 2 || depth.shape(0) != rgb.shape(0) || depth.shape(1) != rgb.shape(1))
+    throw py::value_error("depth must be (H, W), the size of rgb");
+  if (side < 1) throw py::value_error("side must be at least 1");
+  const bool millimetres = py::isinstance<py::array_t<std::uint16_t>>(depth);
+  const py::array contiguous = millimetres ? py::array(py::array_t<std::uint16_t, py::array::c_style | py::array::forcecast>(depth))
+                                           : py::array(FloatArray(depth));
+  r2diff::FrameView frame;
+  frame.colour = rgb.data();
+  frame.colour_stride = static_cast<std::size_t>(rgb.shape(1) * 3);
+  frame.order = r2diff::ColourOrder::kRgb;
+  frame.depth = contiguous.data();
+  frame.unit = millimetres ? r2diff::DepthUnit::kMillimetres16 : r2diff::DepthUnit::kMetres32;
+  frame.depth_stride = static_cast<std::size_t>(rgb.shape(1)) * (millimetres ? 2 : 4);
+  frame.rows = static_cast<int>(rgb.shape(0));
+  frame.cols = static_cast<int>(rgb.shape(1));
+  r2diff::FrameResampler resampler(side);
+  const r2diff::Status status = resampler.resample(frame);
+  if (status != r2diff::Status::kOk) throw py::value_error(std::string("resample_frame: ") + r2diff::to_string(status));
+  return py::make_tuple(array(resampler.rgb(), {side, side, 3}), array(resampler.depth(), {side, side}));
+}
+
 // Seconds of each of `iterations` denoiser calls on `batch` index motions, on the encoded image, with the
 // predictor's thread count: the engine's side of benchmarks/compare.py, timed without Python in the loop.
 py::array_t<double> time_denoise_step(Predictor& predictor, r2diff::Index batch, int step, int iterations) {
@@ -267,6 +293,8 @@ py::array_t<double> time_denoise_step(Predictor& predictor, r2diff::Index batch,
 
 void bind(py::module_& m) {
   using namespace pybind11::literals;
+  m.def("resample_frame", &resample_frame, "rgb"_a, "depth"_a, "side"_a,
+        "a square frame of any size -> (rgb, depth metres) at side x side: colour area-averaged, depth nearest");
   py::class_<Predictor>(m, "Predictor", "An r2diff model file loaded for prediction (float32).")
       .def(py::init([](const std::string& path, int threads, std::uint64_t seed, int start_step,
                        const std::string& sampler, int ddim_steps, r2diff::Index top_k, const std::string& start,
@@ -311,6 +339,15 @@ void bind(py::module_& m) {
            "refinement with injected noise (DDPM, or DDIM over ddim_steps); start None = rand mode from N")
       .def("time_denoise_step", &time_denoise_step, "batch"_a, "step"_a, "iterations"_a,
            "seconds of each denoiser call on the encoded image (benchmarks)")
+      .def(
+          "denormalise",
+          [](const Predictor& p, const FloatArray& x) {
+            if (x.ndim() != 2 || x.shape(1) != 10) throw py::value_error("x must be (T, 10) normalised states");
+            std::vector<double> out(static_cast<std::size_t>(x.size()));
+            p.model().denormalise(x.data(), x.shape(0), out.data());
+            return array(out, {x.shape(0), 10});
+          },
+          "x"_a, "normalised states (T, 10) -> pixels, metres, r6d, grasp (the dataset's units)")
       .def_property_readonly("start_step", &Predictor::start_step)
       .def_property_readonly("steps", [](const Predictor& p) { return p.model().schedule().steps(); })
       .def_property_readonly("stored_image_size", [](const Predictor& p) { return p.model().preprocessor().stored_size; })

@@ -7,6 +7,7 @@ import importlib
 import sys
 
 from r2diff import __version__
+from r2diff.errors import InputError
 
 # One module per subcommand family, in the order of the data flow: data -> train -> export -> engine -> eval.
 SUBCOMMAND_MODULES = [
@@ -18,6 +19,7 @@ SUBCOMMAND_MODULES = [
     "r2diff.train",
     "r2diff.export",
     "r2diff.baselines.cli",
+    "r2diff.predict_cli",
     "r2diff.demo",
     "r2diff.evaluation.cli",
     "r2diff.evaluation.denoise_check",
@@ -45,7 +47,11 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
-    return int(args.func(args) or 0)
+    try:
+        return int(args.func(args) or 0)
+    except InputError as err:
+        print(f"r2diff {args.command}: {err}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

@@ -9,6 +9,9 @@ import time
 
 import numpy as np
 
+from r2diff.errors import InputError
+from r2diff.predict_cli import open_predictor
+
 # Seeds of the demo's scenes start here: far above the seeds `r2diff collect` gives its train and test
 # splits (seed_base + 2k and + 2k + 1), so the scenes are new to the model.
 FRESH_SEED_BASE = 10_000_000
@@ -40,17 +43,14 @@ def run(args: argparse.Namespace) -> int:
     os.environ.setdefault("MUJOCO_GL", "egl")
     from tqdm import tqdm
 
-    from r2diff import _engine
     from r2diff.data import sim
     from r2diff.data.camera import Camera, render_rgbd
     from r2diff.data.executor import Executor
 
     if args.episodes < 1:
-        raise SystemExit("demo: --episodes must be at least 1")
-    if not os.path.exists(args.model):
-        raise SystemExit(f"demo: no model file at {args.model} (r2diff export writes one)")
-    predictor = _engine.Predictor(args.model, threads=args.threads, seed=args.noise_seed, start_step=args.start_step,
-                                  sampler=args.sampler, ddim_steps=args.ddim_steps)
+        raise InputError("--episodes must be at least 1")
+    predictor = open_predictor(args.model, threads=args.threads, seed=args.noise_seed, start_step=args.start_step,
+                               sampler=args.sampler, ddim_steps=args.ddim_steps)
     meta = _metadata(args.model)
     task, camera_meta = meta["training"]["task"], meta["camera"]
     camera = Camera(predictor.camera_intrinsics, predictor.camera_extrinsics, predictor.stored_image_size,

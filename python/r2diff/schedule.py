@@ -24,6 +24,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from r2diff.errors import InputError
+
 STATE_DIM = 10
 POSITION_DIMS = (0, 1, 2)  # u, v, z
 UV_DIMS = (0, 1)
@@ -411,9 +413,9 @@ def cosine_schedule(steps: int = DEFAULT_STEPS, max_beta: float = 0.999) -> Sche
 
 def load_train_motions(path: str) -> np.ndarray:
     """The train split's motions (E, T, 10) as float64, from a dataset HDF5 file."""
-    import h5py
+    from r2diff.data.storage import open_dataset
 
-    with h5py.File(path, "r") as f:
+    with open_dataset(path) as f:
         if "train" not in f or "motion" not in f["train"]:
             raise ValueError(f"{path}: no /train/motion dataset (is this an r2diff dataset file?)")
         motions = np.asarray(f["train/motion"][...], dtype=np.float64)
@@ -502,8 +504,7 @@ def run(args: argparse.Namespace) -> int:
         result = tune(motions, args.rank, args.w_rot, args.w_grasp, args.formula, args.statistic, args.sigma,
                       args.steps, args.beta0, args.lower_beta0, progress=not args.json)
     except (OSError, ValueError) as error:
-        print(f"r2diff schedule: error: {error}", file=sys.stderr)
-        return 1
+        raise InputError(str(error)) from None
     stats, schedule = result.stats, result.schedule
     report = {
         "dataset": args.dataset,

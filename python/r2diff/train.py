@@ -6,6 +6,9 @@ import argparse
 import json
 import os
 
+from r2diff.data.storage import open_dataset
+from r2diff.errors import InputError
+
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     from r2diff.model.train import TrainOptions
@@ -80,9 +83,10 @@ def run(args: argparse.Namespace) -> int:
     try:
         overrides = json.loads(args.model)
     except json.JSONDecodeError as err:
-        raise SystemExit(f"--model is not a JSON object: {err}")
+        raise InputError(f"--model is not a JSON object: {err}") from None
     if not isinstance(overrides, dict):
-        raise SystemExit("--model must be a JSON object")
+        raise InputError("--model must be a JSON object")
+    open_dataset(args.data).close()  # a bad dataset is named before the run directory is made
     for key in ("prediction_type", "motion_basis", "center_image"):
         if getattr(args, key) is not None:
             overrides[key] = getattr(args, key)
@@ -103,7 +107,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         result = train(opts)
     except (ValueError, FileNotFoundError) as err:
-        raise SystemExit(f"train: {err}")
+        raise InputError(str(err)) from None
     finally:
         if distributed:
             dist.destroy_process_group()

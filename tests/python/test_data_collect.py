@@ -173,10 +173,46 @@ def test_dataset_and_replay_commands(dataset, tmp_path, capsys):
     assert cli.main(["dataset", "show", path, "--split", "test", "--index", "1", "--out", str(png)]) == 0
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert cli.main(["dataset", "show", path, "--index", "9", "--out", str(png)]) == 2
-    assert "index 9 is outside train (0..3)" in capsys.readouterr().out
+    assert "index 9 is outside train (0..3)" in capsys.readouterr().err
     # T = 20 is coarse for the default pace; reach still succeeds at one step per waypoint.
     assert cli.main(["replay", path, "--split", "test", "--no-progress", "--strips", "1",
                      "--strip-dir", str(tmp_path)]) == 0
     out = capsys.readouterr().out
     assert "reach-v3 test: replay success 100.0% of 2 episodes" in out
     assert (tmp_path / "reach-v3-test-0.png").exists()
+
+
+def test_bad_files_are_one_line_and_exit_2(dataset, tmp_path, capsys):
+    """Every command that reads a dataset or writes a file, given what a new user might give it."""
+    path, _ = dataset
+    not_hdf5 = tmp_path / "notes.h5"
+    not_hdf5.write_text("not a dataset")
+    old = tmp_path / "old.h5"
+    with h5py.File(old, "w") as f:
+        f.attrs["schema_version"] = 0
+    foreign = tmp_path / "foreign.h5"
+    with h5py.File(foreign, "w") as f:
+        f["x"] = np.zeros(3)
+    a_file = tmp_path / "a-file"
+    a_file.write_text("")
+    readers = [["dataset", "info"], ["dataset", "show", "--out", str(tmp_path / "x.png")], ["replay", "--no-progress"],
+               ["schedule"], ["train", "--out", str(tmp_path / "run"), "--iterations", "1", "--data"]]
+    bad = [(str(tmp_path), "is a directory"), (str(tmp_path / "missing.h5"), "no such dataset"),
+           (str(not_hdf5), "not an HDF5 file"), (str(old), "dataset schema 0"), (str(foreign), "not an r2diff dataset")]
+    cases = [(command + [bad_path], message) for command in readers for bad_path, message in bad]
+    cases += [
+        (["dataset", "check", str(tmp_path)], "is a directory"),
+        (["dataset", "show", path, "--out", str(tmp_path / "no" / "x.png")], "does not exist"),
+        (["dataset", "show", path, "--out", str(a_file / "x.png")], "is a file, not a folder"),
+        (["dataset", "show", path, "--out", str(tmp_path)], "is a directory"),
+        (["collect", "--task", "reach-v3", "--out", str(a_file / "x.h5"), "--train", "1", "--test", "1"], "is a file, not a folder"),
+        (["collect", "--task", "reach-v3", "--out", path, "--train", "1", "--test", "1"], "exists"),
+        (["eval", "--data", str(not_hdf5), "--methods", "replay", "--out", str(tmp_path / "e.json")], "not an HDF5 file"),
+    ]
+    from r2diff import cli
+
+    for args, message in cases:
+        code = cli.main(args)  # an uncaught exception (a traceback for the user) fails the test here
+        err = capsys.readouterr().err
+        assert code == 2 and len(err.strip().splitlines()) == 1 and message in err, (args, err[-1500:])
+    assert not (tmp_path / "x.png").exists() and not (tmp_path / "run").exists() and not (tmp_path / "e.json").exists()

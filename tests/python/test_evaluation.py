@@ -141,7 +141,7 @@ def test_eval_command_names_bad_input(setup, tmp_path):
         assert result.returncode != 0 and message in result.stderr, (extra, result.stderr[-500:])
     result = subprocess.run(R2DIFF + ["eval", "--data", str(tmp_path / "none.h5"), "--model", models["model"],
                                       "--methods", "ste", "--out", str(tmp_path / "r.json")], capture_output=True, text=True)
-    assert result.returncode != 0 and "does not exist" in result.stderr
+    assert result.returncode != 0 and "no such dataset" in result.stderr
 
 
 def test_suite_runs_every_stage_writes_tables_and_resumes(setup, tmp_path):

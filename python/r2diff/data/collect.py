@@ -16,6 +16,7 @@ from collections import deque
 from concurrent.futures import Future, ProcessPoolExecutor
 
 from r2diff.data import storage
+from r2diff.errors import InputError, check_output_path
 
 SEED_STRIDE = 2
 SPLIT_OFFSET = {"train": 0, "test": 1}
@@ -170,13 +171,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    check_output_path(args.out, "dataset", create_parents=True)
     try:
         result = collect(args.task, args.out, args.train, args.test, args.image_size, args.camera,
                          args.motion_length, args.seed_base, args.workers, args.post_success_steps,
                          args.resume, args.overwrite, progress=not args.no_progress)
     except (ValueError, FileExistsError) as error:
-        print(f"error: {error}")
-        return 2
+        raise InputError(str(error)) from None
     for split in storage.SPLITS:
         c = result[split]
         rate = c["episodes"] / max(c["candidates"], 1)

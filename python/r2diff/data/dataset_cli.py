@@ -6,6 +6,7 @@ import argparse
 import os
 
 from r2diff.data import storage
+from r2diff.errors import InputError, check_output_path
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -30,23 +31,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run_show)
 
 
-def _exists(path: str) -> bool:
-    if not os.path.exists(path):
-        print(f"error: no dataset at {path}")
-        return False
-    return True
-
-
 def run_info(args: argparse.Namespace) -> int:
-    if not _exists(args.path):
-        return 2
     print(storage.info(args.path))
     return 0
 
 
 def run_check(args: argparse.Namespace) -> int:
-    if not _exists(args.path):
-        return 2
+    if not os.path.isfile(args.path):
+        raise InputError(f"{args.path}: {'is a directory, not' if os.path.isdir(args.path) else 'no such'} dataset file")
     problems = storage.check(args.path)
     for problem in problems:
         print(f"problem: {problem}")
@@ -59,12 +51,10 @@ def run_check(args: argparse.Namespace) -> int:
 def run_show(args: argparse.Namespace) -> int:
     from r2diff.data.show import overlay
 
-    if not _exists(args.path):
-        return 2
+    check_output_path(args.out, "overlay PNG")
     try:
         overlay(args.path, args.split, args.index, args.out)
     except ValueError as error:
-        print(f"error: {error}")
-        return 2
+        raise InputError(str(error)) from None
     print(f"wrote {args.out}")
     return 0

@@ -9,16 +9,16 @@ import time
 import numpy as np
 
 from r2diff.data import storage
+from r2diff.errors import InputError
 
 
 def replay(path: str, split: str = "test", limit: int | None = None, controller=None, strip_dir: str | None = None,
            strips: int = 0, progress: bool = True) -> dict:
-    import h5py
     from tqdm import tqdm
 
     from r2diff.data.executor import Controller, Executor, frame_strip
 
-    with h5py.File(path, "r") as f:
+    with storage.open_dataset(path) as f:
         task, camera_name, size = f.attrs["task"], f.attrs["camera_name"], int(f.attrs["image_size"])
     data = storage.read_split(path, split)
     camera = storage.read_camera(path)
@@ -73,18 +73,17 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from r2diff.data.executor import Controller
 
-    if not os.path.exists(args.path):
-        print(f"error: no dataset at {args.path}")
-        return 2
+    if args.strips and os.path.exists(args.strip_dir) and not os.path.isdir(args.strip_dir):
+        raise InputError(f"--strip-dir {args.strip_dir}: is a file, not a folder")
     try:
         controller = Controller(args.kp, args.steps_per_waypoint, args.hold_steps, not args.no_feedforward)
+        storage.open_dataset(args.path).close()  # a bad path is named before the simulator starts
         if args.strips:
             os.makedirs(args.strip_dir, exist_ok=True)
         result = replay(args.path, args.split, args.limit, controller, args.strip_dir, args.strips,
                         not args.no_progress)
     except ValueError as error:
-        print(f"error: {error}")
-        return 2
+        raise InputError(str(error)) from None
     print(f"{result['task']} {result['split']}: replay success {result['success_rate']:.1%} of "
           f"{result['episodes']} episodes, mean final obj_to_target {result['mean_final_distance']:.4f} m, "
           f"object-goal {result['mean_object_goal_distance']:.4f} m, "

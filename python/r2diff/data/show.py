@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
-import h5py
 import numpy as np
+
+from r2diff.data.storage import open_dataset
 
 
 def overlay(path: str, split: str, index: int, out: str) -> None:
@@ -12,7 +13,7 @@ def overlay(path: str, split: str, index: int, out: str) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    with h5py.File(path, "r") as f:
+    with open_dataset(path) as f:
         if split not in f:
             raise ValueError(f"{path} has no split {split!r}")
         n = f[split]["seed"].shape[0]

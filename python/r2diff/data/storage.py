@@ -21,6 +21,8 @@ from importlib import metadata
 import h5py
 import numpy as np
 
+from r2diff.errors import InputError
+
 SCHEMA_VERSION = 1
 SPLITS = ("train", "test")
 # Per-episode arrays: name -> (dtype, shape after the episode axis given the file's sizes).
@@ -171,16 +173,34 @@ class Split:
     length: np.ndarray
 
 
+def open_dataset(path: str) -> h5py.File:
+    """A dataset file opened for reading. A path that is missing, a folder, not HDF5, or a dataset of another
+    schema is an InputError naming the path and the problem."""
+    if os.path.isdir(path):
+        raise InputError(f"{path}: is a directory, not a dataset file")
+    if not os.path.exists(path):
+        raise InputError(f"{path}: no such dataset (write one with `r2diff collect`)")
+    if not h5py.is_hdf5(path):
+        raise InputError(f"{path}: not an HDF5 file (r2diff datasets are written by `r2diff collect`)")
+    f = h5py.File(path, "r")
+    version = f.attrs.get("schema_version")
+    if version is None or int(version) != SCHEMA_VERSION:
+        f.close()
+        found = "no schema_version attribute: not an r2diff dataset" if version is None else f"dataset schema {version}"
+        raise InputError(f"{path}: {found}; this r2diff reads schema {SCHEMA_VERSION} (collect it again)")
+    return f
+
+
 def read_camera(path: str):
     from r2diff.data.camera import Camera
 
-    with h5py.File(path, "r") as f:
+    with open_dataset(path) as f:
         size = int(f.attrs["image_size"])
         return Camera(f["camera/intrinsics"][()], f["camera/extrinsics"][()], size, size)
 
 
 def read_split(path: str, split: str) -> Split:
-    with h5py.File(path, "r") as f:
+    with open_dataset(path) as f:
         if split not in f:
             raise ValueError(f"{path} has no split {split!r}; it has {', '.join(k for k in f if k in SPLITS)}")
         g = f[split]
@@ -190,7 +210,7 @@ def read_split(path: str, split: str) -> Split:
 def info(path: str) -> str:
     """A human-readable summary of a dataset file."""
     lines = [f"{path}"]
-    with h5py.File(path, "r") as f:
+    with open_dataset(path) as f:
         a = f.attrs
         lines.append(f"  schema {a['schema_version']}  task {a['task']}  camera {a['camera_name']}  "
                      f"image {a['image_size']}x{a['image_size']}  T {a['motion_length']}  seed base {a['seed_base']}"

@@ -7,6 +7,7 @@ import os
 import shlex
 import sys
 
+from r2diff.errors import InputError, check_output_path
 from r2diff.evaluation.methods import METHODS
 
 DEFAULT_METHODS = "replay,r2diff-ret,r2diff-rand,ste,mse,cheat,cheat-refine"
@@ -57,26 +58,35 @@ def run(args: argparse.Namespace) -> int:
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     unknown = [m for m in methods if m not in METHODS]
     if unknown or not methods:
-        raise SystemExit(f"eval: unknown method(s) {', '.join(unknown) or '(none given)'}; known: {', '.join(METHODS)}")
+        raise InputError(f"unknown method(s) {', '.join(unknown) or '(none given)'}; known: {', '.join(METHODS)}")
     paths = {"model": args.model, "basic_model": args.basic_model, "dp_run": args.dp_run, "vinn_run": args.vinn_run}
     needed = {METHODS[m][0] for m in methods} - {None}
     for key in sorted(needed):
         if not paths[key]:
-            raise SystemExit(f"eval: methods {', '.join(m for m in methods if METHODS[m][0] == key)} need --{key.replace('_', '-')}")
+            raise InputError(f"methods {', '.join(m for m in methods if METHODS[m][0] == key)} need --{key.replace('_', '-')}")
         if not os.path.exists(paths[key]):
-            raise SystemExit(f"eval: --{key.replace('_', '-')} {paths[key]} does not exist")
+            raise InputError(f"--{key.replace('_', '-')} {paths[key]} does not exist")
     if args.ddim_steps < 1:
-        raise SystemExit(f"eval: --ddim-steps must be at least 1, got {args.ddim_steps}")
-    if not os.path.isfile(args.data):
-        raise SystemExit(f"eval: dataset {args.data} does not exist (write it with `r2diff collect`)")
+        raise InputError(f"--ddim-steps must be at least 1, got {args.ddim_steps}")
+    from r2diff.data.storage import open_dataset
+
+    open_dataset(args.data).close()
+    check_output_path(args.out, "results JSON", create_parents=True)
+    if args.threads < 1:
+        raise InputError(f"--threads must be at least 1, got {args.threads}")
     models = {}
     for key in needed:
         if key in ("model", "basic_model"):
-            models[key] = DiffusionModel(paths[key], args.engine, args.threads)
+            try:
+                models[key] = DiffusionModel(paths[key], args.engine, args.threads)
+            except (RuntimeError, ValueError) as err:  # the engine's EngineError is a RuntimeError
+                raise InputError(f"--{key.replace('_', '-')} {paths[key]}: {str(err).splitlines()[0]}") from None
         else:
             from r2diff import baselines
 
             models[key] = baselines.load(paths[key])
+    if args.start_step is not None and "model" in models and not 0 <= args.start_step <= models["model"].steps:
+        raise InputError(f"--start-step {args.start_step} outside 0..N = {models['model'].steps} of {args.model}")
     settings = EvalSettings(data=os.path.abspath(args.data), methods=methods, engine=args.engine, episodes=args.episodes,
                             start_step=args.start_step, seed=args.seed,
                             sampler=args.sampler, ddim_steps=args.ddim_steps,
@@ -87,7 +97,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         results = evaluate(settings, runner, args.out, args.overlays, args.overlay_count, not args.no_progress, command)
     except (ValueError, FileNotFoundError) as err:
-        raise SystemExit(f"eval: {err}")
+        raise InputError(f"{err}")
     print(f"{results['task']}: {results['methods'][methods[0]]['episodes']} test starts, engine {args.engine}")
     for m in methods:
         r = results["methods"][m]

@@ -7,14 +7,13 @@ split's min/max make the normaliser.
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass
 
-import h5py
 import numpy as np
 import torch
 import torch.nn.functional as F
 
+from r2diff.data.storage import open_dataset
 from r2diff.schedule import STATE_DIM, Normaliser
 
 
@@ -53,9 +52,7 @@ class DatasetInfo:
 
 
 def read_info(path: str) -> DatasetInfo:
-    if not os.path.isfile(path):
-        raise FileNotFoundError(f"dataset {path} does not exist (write it with `r2diff collect`)")
-    with h5py.File(path, "r") as f:
+    with open_dataset(path) as f:
         for key in ("task", "image_size", "motion_length", "camera_name"):
             if key not in f.attrs:
                 raise ValueError(f"{path}: root attribute {key!r} missing (is this an r2diff dataset file?)")
@@ -74,7 +71,7 @@ def read_info(path: str) -> DatasetInfo:
 
 def read_split(path: str, split: str, image_size: int, limit: int | None = None, offset: int = 0) -> Split:
     """Episodes offset .. offset + limit of /split (fewer where the split ends sooner; to its end when limit is None)."""
-    with h5py.File(path, "r") as f:
+    with open_dataset(path) as f:
         if split not in f:
             raise ValueError(f"{path}: no /{split} group")
         group = f[split]
@@ -96,7 +93,7 @@ def read_split(path: str, split: str, image_size: int, limit: int | None = None,
 
 
 def _train_size(path: str) -> int:
-    with h5py.File(path, "r") as f:
+    with open_dataset(path) as f:
         return f["train/motion"].shape[0] if "train/motion" in f else 0
 
 

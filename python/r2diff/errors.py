@@ -1,0 +1,22 @@
+"""The error a command raises for bad input the user can fix: `r2diff` prints its one line and exits 2."""
+
+
+class InputError(Exception):
+    """A missing or unreadable file, a value the engine refuses, an output path that cannot be written."""
+
+
+def check_output_path(path: str, what: str = "output", create_parents: bool = False) -> None:
+    """An output file can be written at `path`: it is not a folder, and its folder exists (or, with
+    `create_parents`, can be made: the nearest existing ancestor is a folder)."""
+    import os
+
+    if os.path.isdir(path):
+        raise InputError(f"{path}: is a directory; the {what} is a file")
+    parent = os.path.dirname(os.path.abspath(path))
+    ancestor = parent
+    while not os.path.exists(ancestor):
+        ancestor = os.path.dirname(ancestor)
+    if not os.path.isdir(ancestor):
+        raise InputError(f"{path}: {ancestor} is a file, not a folder")
+    if ancestor != parent and not create_parents:
+        raise InputError(f"{path}: the folder {parent} does not exist")
