@@ -6,6 +6,7 @@
 #include <vector>
 
 #include "r2diff/error.hpp"
+#include "r2diff/motion_state.hpp"
 #include "r2diff/scheduler.hpp"
 #include "r2diff/tensor.hpp"
 
@@ -21,7 +22,7 @@ struct ModelConfig {
   Index num_heads = 0;
   Index ff_dim = 0;
   Index motion_length = 0;  // T
-  Index state_dim = 10;
+  Index state_dim = kStateDim;
   double step_max_period = 5000;
   double pos_max_period = 10000;
   double block_norm_eps = 1e-6;
@@ -80,7 +81,7 @@ struct ModelConfig {
 
   void validate() const {
     auto fail = [](const std::string& what) { throw Error("config: " + what); };
-    if (state_dim != 10) fail("state_dim must be 10 ([u, v, z, r6d, g]), got " + std::to_string(state_dim));
+    if (state_dim != kStateDim) fail("state_dim must be " + std::to_string(kStateDim) + " ([u, v, z, r6d, g]), got " + std::to_string(state_dim));
     if (in_channels != 4) fail("in_channels must be 4 (RGB + depth), got " + std::to_string(in_channels));
     if (dims.empty() || dims.size() != enc_depths.size() || dec_depths.size() + 1 != dims.size())
       fail("dims, enc_depths and dec_depths must have n, n and n - 1 entries");

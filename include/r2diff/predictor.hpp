@@ -56,8 +56,7 @@ class Predictor {
  public:
   Predictor(const std::string& model_path, PredictorOptions options)
       : options_(validated(options)),
-        model_(model_path, LoadOptions{options.top_k, options.run_self_test, options.threads, options.index_precision,
-                                      options.index_in_place}),
+        model_(model_path, load_options(options)),
         pool_(options.threads) {
     const int steps = model_.schedule().steps();
     n_ = options_.start == Start::kRandom ? steps : (options_.start_step < 0 ? model_.refine_step() : options_.start_step);
@@ -115,6 +114,17 @@ class Predictor {
   }
 
  private:
+  // What loading needs of the options, field by field.
+  static LoadOptions load_options(const PredictorOptions& options) {
+    LoadOptions load;
+    load.max_batch = options.top_k;
+    load.run_self_test = options.run_self_test;
+    load.threads = options.threads;
+    load.index_precision = options.index_precision;
+    load.index_in_place = options.index_in_place;
+    return load;
+  }
+
   static PredictorOptions validated(PredictorOptions options) {
     if (options.threads < 1) throw Error("predictor: threads must be at least 1");
     if (options.top_k < 1) throw Error("predictor: top_k must be at least 1");

@@ -4,6 +4,7 @@
 #include "r2diff/version.hpp"
 #include "r2diff/error.hpp"
 #include "r2diff/status.hpp"
+#include "r2diff/motion_state.hpp"
 #include "r2diff/camera.hpp"
 #include "r2diff/rotation.hpp"
 #include "r2diff/schedule.hpp"

@@ -17,6 +17,7 @@
 #include <immintrin.h>
 #endif
 
+#include "r2diff/motion_state.hpp"
 #include "r2diff/ste_sampler.hpp"
 #include "r2diff/thread_pool.hpp"
 
@@ -56,7 +57,7 @@ class RetrievalIndex {
                              IndexPrecision precision = IndexPrecision::kScalar, bool in_place = true) {
     if (count < 1) throw Error(file.path() + ": the retrieval index is empty");
     RetrievalIndex index(count, states, channels);
-    const std::vector<std::int64_t> motion_shape{count, states, 10}, feature_shape{count, states, channels};
+    const std::vector<std::int64_t> motion_shape{count, states, kStateDim}, feature_shape{count, states, channels};
     index.motions_ = in_place ? file.view<T>("retrieval.motions", motion_shape) : nullptr;
     if (index.motions_ == nullptr) {
       index.own_motions_ = ops::load_parameter<T>(file, "retrieval.motions", motion_shape);
@@ -78,7 +79,7 @@ class RetrievalIndex {
                                     IndexPrecision precision = IndexPrecision::kScalar) {
     if (count < 1) throw Error("retrieval index: no entries");
     RetrievalIndex index(count, states, channels);
-    index.own_motions_.assign(motions, motions + count * states * 10);
+    index.own_motions_.assign(motions, motions + count * states * kStateDim);
     index.motions_ = index.own_motions_.data();
     if (precision == IndexPrecision::kScalar) {
       index.own_features_.assign(features, features + count * states * channels);
@@ -89,7 +90,7 @@ class RetrievalIndex {
   }
 
   IndexPrecision precision() const { return half_ != nullptr ? IndexPrecision::kFloat16 : IndexPrecision::kScalar; }
-  const T* motion(Index j) const { return motions_ + j * states * 10; }
+  const T* motion(Index j) const { return motions_ + j * states * kStateDim; }
 
   RetrievalWorkspace<T> workspace(Index blocks) const {
     RetrievalWorkspace<T> w;
@@ -110,7 +111,7 @@ class RetrievalIndex {
       for (Index b = first; b < last; ++b) {
         T* sample = w.samples.data() + b * n;
         for (Index j = count * b / blocks; j < count * (b + 1) / blocks; ++j) {
-          sampler(feature_map, motion(j), states, 10, sample);
+          sampler(feature_map, motion(j), states, kStateDim, sample);
           w.distances[static_cast<std::size_t>(j)] = distance(j, sample);
         }
       }

@@ -18,10 +18,10 @@
 #include <vector>
 
 #include "r2diff/error.hpp"
+#include "r2diff/motion_state.hpp"
 
 namespace r2diff {
 
-inline constexpr int kStateDim = 10;
 
 // ---------------------------------------------------------------------------------------------------
 // DDPM quantities

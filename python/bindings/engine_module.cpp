@@ -190,9 +190,9 @@ py::dict predict(Predictor& predictor, const ByteArray& rgb, const FloatArray& d
   raise_on(out->status);
   const py::ssize_t k = out->candidates, T = out->states;
   py::dict result;
-  result["normalised"] = array(out->normalised, {k, T, 10});
-  result["start"] = array(out->start, {k, T, 10});
-  result["motion"] = array(out->motion, {k, T, 10});
+  result["normalised"] = array(out->normalised, {k, T, r2diff::kStateDim});
+  result["start"] = array(out->start, {k, T, r2diff::kStateDim});
+  result["motion"] = array(out->motion, {k, T, r2diff::kStateDim});
   result["position"] = array(out->position, {k, T, 3});
   result["quaternion"] = array(out->quaternion, {k, T, 4});
   result["grasp"] = array(out->grasp, {k, T});
@@ -219,7 +219,7 @@ py::array_t<float> refine(Predictor& predictor, const std::optional<FloatArray>&
   auto& model = predictor.model();
   const auto& config = model.config();
   const py::ssize_t T = config.motion_length;
-  if (start && (start->ndim() != 3 || start->shape(1) != T || start->shape(2) != 10))
+  if (start && (start->ndim() != 3 || start->shape(1) != T || start->shape(2) != r2diff::kStateDim))
     throw py::value_error("start must be (b, T, 10) with T = " + std::to_string(T));
   if (!start && n != model.schedule().steps()) throw py::value_error("rand mode (start = None) refines from n = N");
   if (n < 0 || n > model.schedule().steps()) throw py::value_error("n outside 0..N");
@@ -227,9 +227,9 @@ py::array_t<float> refine(Predictor& predictor, const std::optional<FloatArray>&
     throw py::value_error("ddim_steps " + std::to_string(ddim_steps) + " exceeds the start step " + std::to_string(n));
   const py::ssize_t b = start ? start->shape(0) : (noise.ndim() == 4 ? noise.shape(1) : 0);
   if (b < 1 || b > model.max_batch()) throw py::value_error("batch outside 1..top_k");
-  if (noise.ndim() != 4 || noise.shape(0) != n + 1 || noise.shape(1) != b || noise.shape(2) != T || noise.shape(3) != 10)
+  if (noise.ndim() != 4 || noise.shape(0) != n + 1 || noise.shape(1) != b || noise.shape(2) != T || noise.shape(3) != r2diff::kStateDim)
     throw py::value_error("noise must be (n + 1, b, T, 10)");
-  py::array_t<float> x({b, T, py::ssize_t{10}});
+  py::array_t<float> x({b, T, py::ssize_t{r2diff::kStateDim}});
   float* data = x.mutable_data();
   if (start) std::copy(start->data(), start->data() + start->size(), data);
   const py::ssize_t per_step = b * T * 10;
@@ -342,10 +342,10 @@ void bind(py::module_& m) {
       .def(
           "denormalise",
           [](const Predictor& p, const FloatArray& x) {
-            if (x.ndim() != 2 || x.shape(1) != 10) throw py::value_error("x must be (T, 10) normalised states");
+            if (x.ndim() != 2 || x.shape(1) != r2diff::kStateDim) throw py::value_error("x must be (T, 10) normalised states");
             std::vector<double> out(static_cast<std::size_t>(x.size()));
             p.model().denormalise(x.data(), x.shape(0), out.data());
-            return array(out, {x.shape(0), 10});
+            return array(out, {x.shape(0), r2diff::kStateDim});
           },
           "x"_a, "normalised states (T, 10) -> pixels, metres, r6d, grasp (the dataset's units)")
       .def_property_readonly("start_step", &Predictor::start_step)

@@ -25,8 +25,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from r2diff.errors import InputError
+from r2diff.motion_state import STATE_DIM
 
-STATE_DIM = 10
 POSITION_DIMS = (0, 1, 2)  # u, v, z
 UV_DIMS = (0, 1)
 Z_DIM = 2

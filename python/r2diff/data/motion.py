@@ -15,8 +15,7 @@ import numpy as np
 
 from r2diff.data.camera import Camera, rot6d, rot6d_to_matrix
 
-STATE_DIM = 10
-UV, Z, ROT, GRIP = slice(0, 2), 2, slice(3, 9), 9
+from r2diff.motion_state import GRIP, ROT, STATE_DIM, UV, Z  # noqa: F401 (the layout, re-exported)
 
 
 def resample(values: np.ndarray, length: int) -> np.ndarray:

@@ -10,7 +10,7 @@ import json
 from dataclasses import dataclass, field
 
 # Per-state layout of a motion (the dataset contract): [u, v, z, r6d(6), g].
-STATE_DIM = 10
+from r2diff.motion_state import STATE_DIM
 # Output head groups of the authors' model, each predicting a slice of the state, in state order.
 HEAD_GROUPS = (("uv", 0, 2), ("z", 2, 3), ("rotation", 3, 9), ("grasp_state", 9, 10))
 
