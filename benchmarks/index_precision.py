@@ -22,8 +22,8 @@ from r2diff import _engine
 def compare(model: str, dataset: str, limit: int | None) -> dict:
     if not os.path.exists(dataset):
         raise FileNotFoundError(f"dataset not found: {dataset}")
-    full = _engine.Predictor(model, index_precision="float32")
-    half = _engine.Predictor(model, index_precision="float16")
+    full = _engine.Predictor(model, index_precision=_engine.IndexPrecision.float32)
+    half = _engine.Predictor(model, index_precision=_engine.IndexPrecision.float16)
     J = full.index_size
     with safe_open(model, "numpy") as f:
         features = f.get_tensor("retrieval.features").astype(np.float64)

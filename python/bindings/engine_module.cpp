@@ -36,20 +36,6 @@ std::vector<double> to_vector(const DoubleArray& values) {
   return std::vector<double>(values.data(), values.data() + values.size());
 }
 
-r2diff::TargetFormula parse_formula(const std::string& name) {
-  if (name == "paper") return r2diff::TargetFormula::kPaper;
-  if (name == "code") return r2diff::TargetFormula::kCode;
-  throw r2diff::Error("schedule: formula must be paper or code, got '" + name + "'");
-}
-
-r2diff::TargetStatistic parse_statistic(const std::string& name) {
-  if (name == "max") return r2diff::TargetStatistic::kMax;
-  if (name == "mean") return r2diff::TargetStatistic::kMean;
-  if (name == "median") return r2diff::TargetStatistic::kMedian;
-  if (name == "mean+2std") return r2diff::TargetStatistic::kMeanPlus2Std;
-  throw r2diff::Error("schedule: statistic must be max, mean, median or mean+2std, got '" + name + "'");
-}
-
 py::dict ddpm_dict(const r2diff::DdpmSchedule<double>& ddpm) {
   py::dict out;
   out["betas"] = to_array(ddpm.betas());
@@ -112,10 +98,8 @@ void bind(py::module_& m) {
         "rank-k nearest other motion of each normalised (J, T, 10) motion and the per-motion maxima");
   m.def(
       "schedule_target",
-      [](const DoubleArray& motions, int rank, double w_rot, double w_grasp, const std::string& formula,
-         const std::string& statistic, double sigma) {
-        const auto which = parse_formula(formula);
-        const auto reduce = parse_statistic(statistic);
+      [](const DoubleArray& motions, int rank, double w_rot, double w_grasp, r2diff::TargetFormula which,
+         r2diff::TargetStatistic reduce, double sigma) {
         const auto stats = neighbours(motions, rank, w_rot, w_grasp);
         const double distance = r2diff::reduce_statistic(r2diff::statistic_values(stats, which), reduce);
         py::dict out;
@@ -123,11 +107,12 @@ void bind(py::module_& m) {
         out["alpha_bar_N"] = r2diff::target_alpha_bar(distance, which, sigma);
         return out;
       },
-      "motions"_a, "rank"_a = 1, "w_rot"_a = 0.01, "w_grasp"_a = 0.0, "formula"_a = "paper", "statistic"_a = "max",
+      "motions"_a, "rank"_a = 1, "w_rot"_a = 0.01, "w_grasp"_a = 0.0, "formula"_a = r2diff::TargetFormula::kPaper,
+      "statistic"_a = r2diff::TargetStatistic::kMax,
       "sigma"_a = 2.0, "target distance D and alpha_bar_N of normalised (J, T, 10) motions");
   m.def("schedule_reduce_statistic",
-        [](const DoubleArray& values, const std::string& statistic) {
-          return r2diff::reduce_statistic(to_vector(values), parse_statistic(statistic));
+        [](const DoubleArray& values, r2diff::TargetStatistic statistic) {
+          return r2diff::reduce_statistic(to_vector(values), statistic);
         },
         "values"_a, "statistic"_a, "max, mean, median or mean+2std of values");
 }
@@ -160,24 +145,6 @@ void check_image(const ByteArray& rgb, const FloatArray& depth) {
 
 void raise_on(r2diff::Status status) {
   if (status != r2diff::Status::kOk) throw py::value_error(std::string("predict: ") + r2diff::to_string(status));
-}
-
-r2diff::Sampler parse_sampler(const std::string& name) {
-  if (name == "ddpm") return r2diff::Sampler::kDdpm;
-  if (name == "ddim") return r2diff::Sampler::kDdim;
-  throw py::value_error("sampler must be ddpm or ddim, got '" + name + "'");
-}
-
-r2diff::IndexPrecision parse_precision(const std::string& name) {
-  if (name == "float32") return r2diff::IndexPrecision::kScalar;
-  if (name == "float16") return r2diff::IndexPrecision::kFloat16;
-  throw py::value_error("index_precision must be float32 or float16, got '" + name + "'");
-}
-
-r2diff::Start parse_start(const std::string& name) {
-  if (name == "retrieved") return r2diff::Start::kRetrieved;
-  if (name == "random") return r2diff::Start::kRandom;
-  throw py::value_error("start must be retrieved or random, got '" + name + "'");
 }
 
 py::dict predict(Predictor& predictor, const ByteArray& rgb, const FloatArray& depth) {
@@ -213,8 +180,7 @@ py::dict predict(Predictor& predictor, const ByteArray& rgb, const FloatArray& d
 // every draw, DDIM (eta 0) over `ddim_steps` steps only noise[0].
 // The engine's side of the parity tests and of `r2diff eval --engine cpp`.
 py::array_t<float> refine(Predictor& predictor, const std::optional<FloatArray>& start, const FloatArray& noise, int n,
-                          const std::string& sampler, int ddim_steps) {
-  const r2diff::Sampler kind = parse_sampler(sampler);
+                          r2diff::Sampler kind, int ddim_steps) {
   if (kind == r2diff::Sampler::kDdim && ddim_steps < 1) throw py::value_error("ddim_steps must be >= 1");
   auto& model = predictor.model();
   const auto& config = model.config();
@@ -297,24 +263,24 @@ void bind(py::module_& m) {
         "a square frame of any size -> (rgb, depth metres) at side x side: colour area-averaged, depth nearest");
   py::class_<Predictor>(m, "Predictor", "An r2diff model file loaded for prediction (float32).")
       .def(py::init([](const std::string& path, int threads, std::uint64_t seed, int start_step,
-                       const std::string& sampler, int ddim_steps, r2diff::Index top_k, const std::string& start,
-                       double depth_min, double depth_max, bool self_test, const std::string& index_precision) {
+                       r2diff::Sampler sampler, int ddim_steps, r2diff::Index top_k, r2diff::Start start,
+                       double depth_min, double depth_max, bool self_test, r2diff::IndexPrecision index_precision) {
              r2diff::PredictorOptions o;
              o.threads = threads;
              o.seed = seed;
              o.start_step = start_step;
-             o.sampler = parse_sampler(sampler);
+             o.sampler = sampler;
              o.ddim_steps = ddim_steps;
              o.top_k = top_k;
-             o.start = parse_start(start);
+             o.start = start;
              o.depth_range = {depth_min, depth_max};
              o.run_self_test = self_test;
-             o.index_precision = parse_precision(index_precision);
+             o.index_precision = index_precision;
              return std::make_unique<Predictor>(path, o);
            }),
-           "path"_a, "threads"_a = 1, "seed"_a = 0, "start_step"_a = -1, "sampler"_a = "ddpm", "ddim_steps"_a = 10,
-           "top_k"_a = 1, "start"_a = "retrieved", "depth_min"_a = 0.0, "depth_max"_a = 1000.0, "self_test"_a = true,
-           "index_precision"_a = "float32")
+           "path"_a, "threads"_a = 1, "seed"_a = 0, "start_step"_a = -1, "sampler"_a = r2diff::Sampler::kDdpm,
+           "ddim_steps"_a = 10, "top_k"_a = 1, "start"_a = r2diff::Start::kRetrieved, "depth_min"_a = 0.0, "depth_max"_a = 1000.0, "self_test"_a = true,
+           "index_precision"_a = r2diff::IndexPrecision::kScalar)
       .def("predict", &predict, "rgb"_a, "depth"_a,
            "rgb (H, W, 3) uint8 and depth (H, W) metres -> dict of the k refined motions and their poses")
       .def(
@@ -335,7 +301,7 @@ void bind(py::module_& m) {
                                   array(distances, {k}));
           },
           "k"_a, "the k nearest index entries of the encoded image and their STE distances")
-      .def("refine", &refine, "start"_a, "noise"_a, "n"_a, "sampler"_a = "ddpm", "ddim_steps"_a = 10,
+      .def("refine", &refine, "start"_a, "noise"_a, "n"_a, "sampler"_a = r2diff::Sampler::kDdpm, "ddim_steps"_a = 10,
            "refinement with injected noise (DDPM, or DDIM over ddim_steps); start None = rand mode from N")
       .def("time_denoise_step", &time_denoise_step, "batch"_a, "step"_a, "iterations"_a,
            "seconds of each denoiser call on the encoded image (benchmarks)")
@@ -377,6 +343,24 @@ PYBIND11_MODULE(_engine, m) {
   m.doc() = "r2diff C++ inference engine";
   m.attr("__version__") = r2diff::kVersionString;
   py::register_exception<r2diff::Error>(m, "EngineError", PyExc_RuntimeError);
+  // The engine's option enums, by the names the command line uses (getattr(_engine.Sampler, "ddim")).
+  py::enum_<r2diff::Sampler>(m, "Sampler", "reverse process of the refinement")
+      .value("ddpm", r2diff::Sampler::kDdpm)
+      .value("ddim", r2diff::Sampler::kDdim);
+  py::enum_<r2diff::Start>(m, "Start", "what refinement starts from")
+      .value("retrieved", r2diff::Start::kRetrieved)
+      .value("random", r2diff::Start::kRandom);
+  py::enum_<r2diff::IndexPrecision>(m, "IndexPrecision", "storage of the retrieval index features")
+      .value("float32", r2diff::IndexPrecision::kScalar)
+      .value("float16", r2diff::IndexPrecision::kFloat16);
+  py::enum_<r2diff::TargetFormula>(m, "TargetFormula", "alpha_bar_N from the neighbour distance (docs/schedule.md)")
+      .value("paper", r2diff::TargetFormula::kPaper)
+      .value("code", r2diff::TargetFormula::kCode);
+  py::enum_<r2diff::TargetStatistic>(m, "TargetStatistic", "reduction of the per-motion maxima")
+      .value("max", r2diff::TargetStatistic::kMax)
+      .value("mean", r2diff::TargetStatistic::kMean)
+      .value("median", r2diff::TargetStatistic::kMedian)
+      .value("mean_plus_2std", r2diff::TargetStatistic::kMeanPlus2Std);
   schedule_bindings::bind(m);
   predictor_bindings::bind(m);
 }

@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import time
 
 import numpy as np
 
 from r2diff.errors import InputError
+from r2diff.model.model_file import read_metadata
 from r2diff.predict_cli import open_predictor
 
 # Seeds of the demo's scenes start here: far above the seeds `r2diff collect` gives its train and test
@@ -51,7 +51,7 @@ def run(args: argparse.Namespace) -> int:
         raise InputError("--episodes must be at least 1")
     predictor = open_predictor(args.model, threads=args.threads, seed=args.noise_seed, start_step=args.start_step,
                                sampler=args.sampler, ddim_steps=args.ddim_steps)
-    meta = _metadata(args.model)
+    meta = read_metadata(args.model)
     task, camera_meta = meta["training"]["task"], meta["camera"]
     camera = Camera(predictor.camera_intrinsics, predictor.camera_extrinsics, predictor.stored_image_size,
                     predictor.stored_image_size)
@@ -76,9 +76,3 @@ def run(args: argparse.Namespace) -> int:
           f"{np.median(latencies):.1f} ms, p90 {np.percentile(latencies, 90):.1f} ms per prediction")
     return 0
 
-
-def _metadata(path: str) -> dict:
-    from safetensors import safe_open
-
-    with safe_open(path, "np") as f:
-        return {k: (json.loads(v) if k != "format_version" else v) for k, v in (f.metadata() or {}).items()}

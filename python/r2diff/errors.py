@@ -1,7 +1,7 @@
 """The error a command raises for bad input the user can fix: `r2diff` prints its one line and exits 2."""
 
 
-class InputError(Exception):
+class InputError(ValueError):
     """A missing or unreadable file, a value the engine refuses, an output path that cannot be written."""
 
 

@@ -223,14 +223,14 @@ def write_overlay(path: str, rgb: np.ndarray, start: np.ndarray, motion: np.ndar
     os.replace(tmp, path)
 
 
-def open_predictor(path: str, **options):
-    """The engine's Predictor; a file or an option it refuses is an InputError naming the file."""
+def open_predictor(path: str, sampler: str = "ddpm", **options):
+    """The engine's Predictor (sampler by name); a file or an option it refuses is an InputError naming the file."""
     from r2diff import _engine
 
     if not os.path.isfile(path):
         raise InputError(f"{path}: no such model file (r2diff export writes one)")
     try:
-        return _engine.Predictor(path, **options)
+        return _engine.Predictor(path, sampler=getattr(_engine.Sampler, sampler), **options)
     except (_engine.EngineError, ValueError) as err:
         raise InputError(f"{path}: {str(err).splitlines()[0]}") from None
 

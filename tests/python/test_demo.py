@@ -22,5 +22,5 @@ def test_demo_names_a_missing_model(tmp_path):
     script = Path(sys.executable).with_name("r2diff")
     result = subprocess.run([str(script), "demo", "--model", str(tmp_path / "none.safetensors")],
                             capture_output=True, text=True)
-    assert result.returncode != 0
-    assert "no model file" in result.stderr
+    assert result.returncode == 2
+    assert "no such model file" in result.stderr and len(result.stderr.strip().splitlines()) == 1

@@ -62,14 +62,14 @@ def test_corrupt_model_file_raises_engine_error(tmp_path):
 def test_float16_index_keeps_the_separated_top1(golden):
     layers = load_file(str(golden / "layers_f32.safetensors"))
     full = _engine.Predictor(str(golden / "model.safetensors"))
-    half = _engine.Predictor(str(golden / "model.safetensors"), index_precision="float16")
+    half = _engine.Predictor(str(golden / "model.safetensors"), index_precision=_engine.IndexPrecision.float16)
     out32 = full.predict(layers["input.rgb"], layers["input.depth"])
     out16 = half.predict(layers["input.rgb"], layers["input.depth"])
     assert out16["retrieved"][0] == out32["retrieved"][0] == layers["e2e.retrieved"][0]
     assert out16["distances"][0] != out32["distances"][0]  # the features really were rounded
     np.testing.assert_allclose(out16["distances"], out32["distances"], rtol=1e-2)
-    with pytest.raises(ValueError, match="float16"):
-        _engine.Predictor(str(golden / "model.safetensors"), index_precision="half")
+    with pytest.raises(TypeError):
+        _engine.Predictor(str(golden / "model.safetensors"), index_precision="float16")
 
 
 @pytest.mark.parametrize("sampler", ["ddpm", "ddim"])

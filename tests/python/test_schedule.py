@@ -338,12 +338,12 @@ def test_cli_reports_unreachable_targets_and_lowering(tmp_path, capsys):
     raw[1, 0, :] = -1.0
     path = tmp_path / "tight.h5"
     write_dataset(path, raw)
-    assert cli.main(["schedule", str(path), "--steps", "1000", "--beta0", "0.01"]) == 1
+    assert cli.main(["schedule", str(path), "--steps", "1000", "--beta0", "0.01"]) == 2
     assert "no linear schedule" in capsys.readouterr().err
     assert cli.main(["schedule", str(path), "--steps", "1000", "--beta0", "0.01", "--lower-beta0"]) == 0
     assert "lowered to" in capsys.readouterr().out
 
 
 def test_cli_names_a_missing_dataset(tmp_path, capsys):
-    assert cli.main(["schedule", str(tmp_path / "missing.h5")]) == 1
+    assert cli.main(["schedule", str(tmp_path / "missing.h5")]) == 2
     assert "missing.h5" in capsys.readouterr().err

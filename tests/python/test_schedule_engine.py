@@ -10,6 +10,11 @@ DDPM_FIELDS = ("betas", "alphas", "alpha_bars", "posterior_variances", "sqrt_alp
                "sqrt_one_minus_alpha_bars", "sqrt_recip_alphas", "eps_coefs")
 
 
+def engine_statistic(name: str):
+    """The bindings' enum value of a statistic name of r2diff.schedule ("mean+2std" -> mean_plus_2std)."""
+    return getattr(_engine.TargetStatistic, name.replace("+2std", "_plus_2std"))
+
+
 def assert_ddpm_equal(cpp, py_schedule, tol=1e-10):
     for field in DDPM_FIELDS:
         np.testing.assert_allclose(cpp[field], getattr(py_schedule, field), rtol=tol, atol=1e-300, err_msg=field)
@@ -44,7 +49,8 @@ def test_tuned_schedules_equal(seed, formula, statistic):
     rank = 1 + seed % 3
     steps = (10, 100, 1000)[seed % 3]
     ours = sch.tune(motions, rank=rank, formula=formula, statistic=statistic, steps=steps, lower_beta0=True)
-    target = _engine.schedule_target(motions, rank, 0.01, 0.0, formula, statistic, 2.0)
+    target = _engine.schedule_target(motions, rank, 0.01, 0.0, getattr(_engine.TargetFormula, formula),
+                                     engine_statistic(statistic), 2.0)
     assert target["distance"] == pytest.approx(ours.distance, rel=1e-10, abs=1e-300)
     assert target["alpha_bar_N"] == pytest.approx(ours.schedule.target_alpha_bar, rel=1e-10)
     cpp = _engine.schedule_tuned(target["alpha_bar_N"], steps, sch.DEFAULT_BETA0, True)
@@ -77,7 +83,7 @@ def test_traditional_schedules_equal():
 @pytest.mark.parametrize("size", [2, 7, 40])
 def test_statistics_equal(statistic, size):
     values = np.random.default_rng(size).exponential(size=size)
-    assert _engine.schedule_reduce_statistic(values, statistic) == pytest.approx(
+    assert _engine.schedule_reduce_statistic(values, engine_statistic(statistic)) == pytest.approx(
         sch.reduce_statistic(values, statistic), rel=1e-12)
 
 
@@ -88,5 +94,7 @@ def test_cpp_errors_name_the_problem():
         _engine.schedule_nearest_neighbours(np.zeros((4, 3, 10)), 4)
     with pytest.raises(RuntimeError, match="betas\\[0\\] stands for the clean motion"):
         _engine.schedule_ddpm(np.array([0.5, 0.1]))
-    with pytest.raises(RuntimeError, match="statistic must be"):
-        _engine.schedule_reduce_statistic(np.ones(3), "mode")
+    with pytest.raises(TypeError):  # an option is one of the enum's values, never free text
+        _engine.schedule_reduce_statistic(np.ones(3), "max")
+    assert sorted(_engine.TargetStatistic.__members__) == sorted(s.replace("+2std", "_plus_2std") for s in sch.STATISTICS)
+    assert sorted(_engine.TargetFormula.__members__) == sorted(sch.FORMULAS)

@@ -120,7 +120,9 @@ class DiffusionModel:
         is None; noise (n + 1, 1, T, 10)."""
         if self.engine == "cpp":
             first = None if start is None else start[None].numpy()
-            return np.asarray(self.predictor.refine(first, noise.numpy(), n, sampler, ddim_steps))[0]
+            from r2diff import _engine
+
+            return np.asarray(self.predictor.refine(first, noise.numpy(), n, getattr(_engine.Sampler, sampler), ddim_steps))[0]
         first = None if start is None else start[None]
         return noise_and_refine(self.model, self._torch_feature_map(), first, self.scheduler, n, noise, sampler,
                                 ddim_steps)[0].numpy()

@@ -9,6 +9,7 @@ import numpy as np
 
 from r2diff.evaluation.methods import METHODS
 from r2diff.evaluation.suite import SCHEDULE_VARIANTS
+from r2diff.model import model_file
 
 # Rows of the main table, in the paper's order: baselines first, R2-Diff last; replay is the ceiling.
 TABLE_ROWS = [
@@ -260,19 +261,11 @@ def _section(title: str, intro: str | None, columns: list[str], rows: list[list[
             "|" + "---|" * len(columns), *("| " + " | ".join(cells) + " |" for cells in rows)]
 
 
-def model_alpha_bar(model_path: str) -> float:
-    """alpha_bar_N of a model file's schedule."""
-    from safetensors import safe_open
-
-    with safe_open(model_path, "np") as f:
-        return float(np.prod(1.0 - f.get_tensor("schedule.betas").astype(np.float64)))
-
-
 def _alpha_bar_N(out: str, task: str, model: str) -> float:
     """A task's model's alpha_bar_N: from its model file, else as the task's record stored it."""
     path = os.path.join(out, task, f"{model}.safetensors")
     if os.path.isfile(path):
-        return model_alpha_bar(path)
+        return model_file.alpha_bar_N(path)
     recorded = (_load(os.path.join(out, task, "alpha-bar.json")) or {}).get("models", {})
     return recorded.get(model, float("nan"))
 

@@ -155,11 +155,12 @@ def restore_record(task: str, opts: SuiteOptions, task_dir: str) -> bool:
 
 def write_record(task: str, opts: SuiteOptions, task_dir: str, data: str) -> None:
     """Record a finished task's results; RECORD_FILE is written last, so a half-copied record is ignored."""
-    from r2diff.evaluation.report import alpha_bar_of, model_alpha_bar
+    from r2diff.evaluation.report import alpha_bar_of
+    from r2diff.model.model_file import alpha_bar_N
 
     # alpha_bar_N of the dataset by neighbour rank and of each model file's schedule: the report needs
     # both and a record holds neither the dataset nor the model files.
-    models = {name[: -len(".safetensors")]: model_alpha_bar(os.path.join(task_dir, name))
+    models = {name[: -len(".safetensors")]: alpha_bar_N(os.path.join(task_dir, name))
               for name in sorted(os.listdir(task_dir)) if name.endswith(".safetensors")}
     with open(os.path.join(task_dir, "alpha-bar.json"), "w") as f:
         json.dump({"by_rank": alpha_bar_of(data, opts.train_episodes), "models": models}, f, indent=1)

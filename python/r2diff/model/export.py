@@ -14,11 +14,11 @@ from r2diff import __version__
 from r2diff.model import data as data_io
 from r2diff.model.config import ModelConfig
 from r2diff.model.denoiser import Denoiser
+from r2diff.model.model_file import FORMAT_VERSION, read_metadata
 from r2diff.model.predict import index_features, predict
 from r2diff.model.scheduler import Scheduler
 from r2diff.schedule import Normaliser, Schedule, ddpm_schedule
 
-FORMAT_VERSION = "1"
 SELFTEST_TOLERANCE = 1e-4
 
 
@@ -143,12 +143,9 @@ def export_run(run_dir: str, data: str, out: str, selftest_episode: int = 0, sel
 
 
 def load_model_file(path: str) -> ModelFile:
+    meta = read_metadata(path)
     with safe_open(path, "np") as f:
-        raw_meta = f.metadata() or {}
         tensors = {k: f.get_tensor(k) for k in f.keys()}
-    if raw_meta.get("format_version") != FORMAT_VERSION:
-        raise ValueError(f"{path}: format_version {raw_meta.get('format_version')!r}, this reader knows {FORMAT_VERSION!r}")
-    meta = {k: json.loads(v) if k != "format_version" else v for k, v in raw_meta.items()}
     cfg = ModelConfig.from_dict(meta["config"])
     schedule = ddpm_schedule(tensors["schedule.betas"], meta["schedule"]["kind"])
     model = Denoiser(cfg).use_scheduler(Scheduler(schedule, cfg.prediction_type))
