@@ -94,7 +94,7 @@ void BM_SteRetrieval(benchmark::State& state) {
   for (auto& v : features) v = uniform(gen);
   const auto index = r2diff::RetrievalIndex<float>::from_arrays(motions.data(), features.data(), J, T, C, precision);
   auto workspace = index.workspace(threads);
-  r2diff::SteSampler<float> sampler;
+  r2diff::SteEncoding<float> sampler;
   sampler.map_size = c.image_size;
   sampler.channels = C;
   std::vector<float> map(static_cast<std::size_t>(c.image_size * c.image_size * C));

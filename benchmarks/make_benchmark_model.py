@@ -15,7 +15,7 @@ import numpy as np
 import torch
 
 from r2diff.model.config import preset
-from r2diff.model.denoiser import Denoiser
+from r2diff.model.network import R2DiffNetwork
 from r2diff.model.export import make_selftest, write_model_file
 from r2diff.model.ste import grid_transform
 from r2diff.schedule import Normaliser, linear_schedule
@@ -36,7 +36,7 @@ def main() -> None:
     torch.manual_seed(args.seed)
     rng = np.random.default_rng(args.seed)
     cfg = preset(args.preset, motion_length=args.motion_length, **json.loads(args.model))
-    model = Denoiser(cfg).eval()
+    model = R2DiffNetwork(cfg).eval()
     t, s = args.motion_length, args.stored_size
     raw = np.concatenate([rng.uniform(0, s - 1, (args.index_size, t, 2)), rng.uniform(0.5, 2.0, (args.index_size, t, 1)),
                           rng.uniform(-1, 1, (args.index_size, t, 6)), rng.uniform(0, 1, (args.index_size, t, 1))], axis=-1)

@@ -13,7 +13,7 @@
 #include "r2diff/motion_basis.hpp"
 #include "r2diff/ops/sinusoidal.hpp"
 #include "r2diff/ops/transformer_encoder_layer.hpp"
-#include "r2diff/ste_sampler.hpp"
+#include "r2diff/ste.hpp"
 
 namespace r2diff {
 
@@ -40,7 +40,7 @@ class Denoiser {
     using ops::join;
     const Index d = config.feature_dim, T_ = config.motion_length;
     const std::string p = join(prefix, "predictor");
-    sampler_ = SteSampler<T>::load(file, prefix, config.image_size, d);
+    ste_ = SteEncoding<T>::load(file, prefix, config.image_size, d);
     motion_embed_ = {ops::Linear<T>::load(file, join(p, "motion_embed.0"), config.state_dim, d),
                      ops::Linear<T>::load(file, join(p, "motion_embed.2"), d, 2 * d),
                      ops::Linear<T>::load(file, join(p, "motion_embed.4"), 2 * d, d)};
@@ -99,7 +99,7 @@ class Denoiser {
   int max_step() const { return max_step_; }
   const ModelConfig& config() const { return config_; }
   // The STE sampler the image tokens use; retrieval samples the index motions with the same one.
-  const SteSampler<T>& sampler() const { return sampler_; }
+  const SteEncoding<T>& ste() const { return ste_; }
   // Motions (batch x T x 10) onto the config's motion basis, in place; the identity without one.
   void project(T* x, Index batch) noexcept { basis_.project(x, batch); }
 
@@ -123,7 +123,7 @@ class Denoiser {
           seq[t * d + i] = motion_rows_[static_cast<std::size_t>((b * T_ + t) * d + i)] + positions_[t * d + i];
       std::copy(step_token, step_token + d, seq + T_ * d);
       T* image_tokens = seq + (T_ + 1) * d;
-      sampler_(feature_map, x + b * T_ * D, T_, D, image_tokens);
+      ste_(feature_map, x + b * T_ * D, T_, D, image_tokens);
       for (Index t = 0; t < T_; ++t)
         for (Index i = 0; i < d; ++i) image_tokens[t * d + i] += positions_[t * d + i];
     }
@@ -165,7 +165,7 @@ class Denoiser {
   ModelConfig config_;
   int max_step_ = 0;
   Index max_batch_ = 1;
-  SteSampler<T> sampler_;
+  SteEncoding<T> ste_;
   std::array<ops::Linear<T>, 3> motion_embed_;
   std::vector<ops::TransformerEncoderLayer<T>> layers_;
   std::array<std::array<HeadLinear, 3>, 4> heads_;

@@ -137,12 +137,12 @@ class Model {
 
   // Step 2: the k nearest index entries to the encoded image, best first (on the current thread pool).
   void retrieve(Index k, Index* indices, T* distances) noexcept {
-    index_.search(denoiser_.sampler(), feature_map_.data(), k, indices, distances, retrieval_);
+    index_.search(denoiser_.ste(), feature_map_.data(), k, indices, distances, retrieval_);
   }
 
   // STE features of the encoded image along one normalised motion (T x 10 -> T x C).
   void sample(const T* motion, T* features) const noexcept {
-    denoiser_.sampler()(feature_map_.data(), motion, config_.motion_length, config_.state_dim, features);
+    denoiser_.ste()(feature_map_.data(), motion, config_.motion_length, config_.state_dim, features);
   }
 
   // Step 3: refine `batch` normalised motions x (batch x T x 10) to step 0. From a retrieved start, x is

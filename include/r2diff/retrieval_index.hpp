@@ -18,7 +18,7 @@
 #endif
 
 #include "r2diff/motion_state.hpp"
-#include "r2diff/ste_sampler.hpp"
+#include "r2diff/ste.hpp"
 #include "r2diff/thread_pool.hpp"
 
 namespace r2diff {
@@ -104,14 +104,14 @@ class RetrievalIndex {
   // distances on whichever thread of the current pool takes it; an entry's distance is the same
   // instructions on the same data wherever it runs, and the top-k is picked serially afterwards, so the
   // result is bit-identical for any thread count and any block count.
-  void search(const SteSampler<T>& sampler, const T* feature_map, Index k, Index* indices, T* distances,
+  void search(const SteEncoding<T>& ste, const T* feature_map, Index k, Index* indices, T* distances,
               RetrievalWorkspace<T>& w) const noexcept {
     const Index n = states * channels, blocks = w.blocks;
     parallel_for(blocks, (count / blocks + 1) * n, [&](Index first, Index last) {
       for (Index b = first; b < last; ++b) {
         T* sample = w.samples.data() + b * n;
         for (Index j = count * b / blocks; j < count * (b + 1) / blocks; ++j) {
-          sampler(feature_map, motion(j), states, kStateDim, sample);
+          ste(feature_map, motion(j), states, kStateDim, sample);
           w.distances[static_cast<std::size_t>(j)] = distance(j, sample);
         }
       }

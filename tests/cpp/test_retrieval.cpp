@@ -26,7 +26,7 @@ struct Results {
 struct Synthetic {
   static constexpr Index J = 1000, T = 20, C = 16, map_size = 16;
   std::vector<float> motions, features, map;
-  SteSampler<float> sampler;
+  SteEncoding<float> sampler;
 
   Synthetic() {
     std::mt19937 gen(11);

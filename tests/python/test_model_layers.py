@@ -8,7 +8,7 @@ import torch
 import torch.nn.functional as F
 
 from r2diff.model.config import ModelConfig, preset
-from r2diff.model.denoiser import Denoiser, TransformerLayer, position_encoding, step_embedding
+from r2diff.model.network import R2DiffNetwork, TransformerLayer, position_encoding, step_embedding
 from r2diff.model.ste import grid_transform, sample_features
 
 
@@ -88,7 +88,7 @@ def _small_cfg(**kw) -> ModelConfig:
 def test_denoiser_shapes_and_one_encoding_for_many_motions():
     torch.manual_seed(2)
     cfg = _small_cfg()
-    model = Denoiser(cfg).eval()
+    model = R2DiffNetwork(cfg).eval()
     image = torch.randn(1, 4, 32, 32)
     motions = torch.rand(5, 6, 10) * 2 - 1
     steps = torch.tensor([1, 2, 3, 4, 5])
@@ -102,7 +102,7 @@ def test_denoiser_shapes_and_one_encoding_for_many_motions():
 
 
 def test_denoiser_rejects_wrong_shapes():
-    model = Denoiser(_small_cfg())
+    model = R2DiffNetwork(_small_cfg())
     with pytest.raises(ValueError, match="expected images"):
         model.encode(torch.zeros(1, 3, 32, 32))
     with pytest.raises(ValueError, match="expected motions"):
@@ -111,7 +111,7 @@ def test_denoiser_rejects_wrong_shapes():
 
 def test_noise_is_a_residual_of_the_motion():
     # With the last head layer zeroed (weights, bias, PReLU input 0 -> 0) the prediction is the input motion.
-    model = Denoiser(_small_cfg()).eval()
+    model = R2DiffNetwork(_small_cfg()).eval()
     with torch.no_grad():
         for head in model.predictor.heads.values():
             head[4].linear.weight.zero_()
@@ -122,7 +122,7 @@ def test_noise_is_a_residual_of_the_motion():
 
 def test_paper_preset_has_the_authors_sizes():
     cfg = preset("paper")
-    model = Denoiser(cfg)
+    model = R2DiffNetwork(cfg)
     assert cfg.dims == (96, 192, 384, 768) and cfg.enc_depths == (3, 3, 9, 3) and cfg.dec_depths == (3, 3, 3)
     assert (cfg.feature_dim, cfg.num_layers, cfg.num_heads, cfg.ff_dim, cfg.image_size) == (128, 8, 4, 1024, 256)
     sd = model.state_dict()
@@ -158,7 +158,7 @@ def test_patch_conv_transpose_equals_torch_conv_transpose():
 def test_training_path_equals_dense_feature_map_path():
     # forward() samples the last transposed conv only at the STE points; model_output(encode()) builds all of F.
     torch.manual_seed(4)
-    model = Denoiser(_small_cfg()).eval()
+    model = R2DiffNetwork(_small_cfg()).eval()
     model.set_grid_transform([1.1, 0.9], [0.05, -0.1])  # some points fall outside the image (zero padding)
     image = torch.randn(3, 4, 32, 32)
     motion = torch.rand(3, 6, 10) * 2.2 - 1.1
@@ -184,8 +184,8 @@ def test_centred_images_and_residual_of_each_prediction_type():
     torch.manual_seed(3)
     cfg = preset("cpu", image_size=32, dims=(8, 16, 32, 64), feature_dim=16, num_layers=1, num_heads=2, ff_dim=32,
                  motion_length=6)
-    plain = Denoiser(cfg).eval()
-    centred = Denoiser(cfg.replace(center_image=True))
+    plain = R2DiffNetwork(cfg).eval()
+    centred = R2DiffNetwork(cfg.replace(center_image=True))
     centred.load_state_dict({**centred.state_dict(), **plain.state_dict()})
     images = torch.rand(5, 4, 32, 32)
     centred.set_image_mean(images)
@@ -200,9 +200,9 @@ def test_centred_images_and_residual_of_each_prediction_type():
         fmap = plain.encode(images[:1])
         eps = plain.model_output(fmap, x, steps)
         for kind in ("sample", "v_prediction"):
-            other = Denoiser(cfg.replace(prediction_type=kind)).use_scheduler(Scheduler(schedule, kind)).eval()
+            other = R2DiffNetwork(cfg.replace(prediction_type=kind)).use_scheduler(Scheduler(schedule, kind)).eval()
             other.load_state_dict(plain.state_dict())
             r = torch.from_numpy(Scheduler(schedule, kind).residual_scale_table()).to(torch.float32)[steps][:, None, None]
             torch.testing.assert_close(other.model_output(fmap, x, steps) - eps, (r - 1) * x, atol=1e-5, rtol=1e-5)
         with pytest.raises(RuntimeError, match="use_scheduler"):
-            Denoiser(cfg.replace(prediction_type="sample")).model_output(fmap, x, steps)
+            R2DiffNetwork(cfg.replace(prediction_type="sample")).model_output(fmap, x, steps)

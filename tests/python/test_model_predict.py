@@ -6,7 +6,7 @@ import torch
 from diffusers import DDIMScheduler, DDPMScheduler
 
 from r2diff.model.config import preset
-from r2diff.model.denoiser import Denoiser
+from r2diff.model.network import R2DiffNetwork
 from r2diff.model.motion_basis import dct_basis
 from r2diff.model.predict import cheat_distances, index_features, mse_distances, predict, refine, top_k
 from r2diff.model.scheduler import Scheduler
@@ -19,7 +19,7 @@ def _model(seed=0):
     torch.manual_seed(seed)
     cfg = preset("cpu", image_size=32, dims=(8, 16, 32, 64), feature_dim=16, num_layers=1, num_heads=2, ff_dim=32,
                  motion_length=T)
-    return Denoiser(cfg).eval()
+    return R2DiffNetwork(cfg).eval()
 
 
 def test_ddpm_refine_equals_diffusers_ancestral_steps():
@@ -68,7 +68,7 @@ def test_motion_basis_keeps_the_refinement_in_its_span():
     torch.manual_seed(0)
     cfg = preset("cpu", image_size=32, dims=(8, 16, 32, 64), feature_dim=16, num_layers=1, num_heads=2, ff_dim=32,
                  motion_length=12, motion_basis=4)
-    model = Denoiser(cfg).eval()
+    model = R2DiffNetwork(cfg).eval()
     images, motions = torch.rand(3, 4, 32, 32), torch.rand(3, 12, 10) * 2 - 1
     feats = index_features(model, images, motions)
     basis = torch.from_numpy(dct_basis(12, 12)).to(torch.float32)

@@ -46,8 +46,8 @@ def test_two_gloo_replicas_stay_identical(tmp_path):
     assert ckpt["iteration"] == 5
     torch.manual_seed(1)
     from r2diff.model.config import preset
-    from r2diff.model.denoiser import Denoiser
+    from r2diff.model.network import R2DiffNetwork
 
-    init = torch.cat([p.flatten() for p in Denoiser(preset("cpu", motion_length=8, **{k: tuple(v) if isinstance(v, list) else v for k, v in TINY.items()})).parameters()])
+    init = torch.cat([p.flatten() for p in R2DiffNetwork(preset("cpu", motion_length=8, **{k: tuple(v) if isinstance(v, list) else v for k, v in TINY.items()})).parameters()])
     assert not torch.equal(init, r0["params"])
     assert json.loads((tmp_path / "run" / "run.json").read_text())["world_size"] == 2

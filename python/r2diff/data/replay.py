@@ -20,7 +20,7 @@ def replay(path: str, split: str = "test", limit: int | None = None, controller=
 
     with storage.open_dataset(path) as f:
         task, camera_name, size = f.attrs["task"], f.attrs["camera_name"], int(f.attrs["image_size"])
-    data = storage.read_split(path, split)
+    data = storage.read_stored_split(path, split)
     camera = storage.read_camera(path)
     n = len(data.seed) if limit is None else min(limit, len(data.seed))
     executor = Executor(task, controller or Controller(), camera_name if strips else None, size)

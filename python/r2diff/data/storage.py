@@ -164,8 +164,9 @@ class Writer:
 
 
 @dataclass
-class Split:
-    """One split read into memory (without the images unless asked)."""
+class StoredSplit:
+    """What replay and evaluation need of one split, as stored (no images: r2diff.model.data.read_split
+    gives the network's inputs)."""
 
     seed: np.ndarray
     rand_vec: np.ndarray
@@ -199,12 +200,12 @@ def read_camera(path: str):
         return Camera(f["camera/intrinsics"][()], f["camera/extrinsics"][()], size, size)
 
 
-def read_split(path: str, split: str) -> Split:
+def read_stored_split(path: str, split: str) -> StoredSplit:
     with open_dataset(path) as f:
         if split not in f:
             raise ValueError(f"{path} has no split {split!r}; it has {', '.join(k for k in f if k in SPLITS)}")
         g = f[split]
-        return Split(g["seed"][()], g["rand_vec"][()], g["motion"][()], g["length"][()])
+        return StoredSplit(g["seed"][()], g["rand_vec"][()], g["motion"][()], g["length"][()])
 
 
 def info(path: str) -> str:

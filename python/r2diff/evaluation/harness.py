@@ -102,7 +102,7 @@ def evaluate(settings: EvalSettings, runner: MethodRunner, out: str, overlay_dir
         if method not in METHODS:
             raise ValueError(f"unknown method {method!r}; known: {', '.join(METHODS)}")
     info = read_info(settings.data)
-    test = storage.read_split(settings.data, "test")
+    test = storage.read_stored_split(settings.data, "test")
     count = len(test.seed) if settings.episodes is None else min(settings.episodes, len(test.seed))
     results = load_results(out, settings) or {
         "version": RESULTS_VERSION, "task": info.task, "command": command, "settings": asdict(settings),

@@ -107,6 +107,10 @@ def write_report(opts, command: str) -> dict:
         "n = N/2 for the refining methods). The per-task eval commands are in results.json. Success rate in %.", "",
     ]
     present = [m for m, _ in TABLE_ROWS if any(m in r["methods"] for r in evals.values())]
+    pending = [t for t in opts.tasks if t not in evals]
+    if evals and pending:
+        lines += [f"**Partial: {len(evals)} of {len(opts.tasks)} tasks finished**; still to run: {', '.join(pending)} "
+                  "(the same command resumes them). Averages are over the finished tasks only.", ""]
     if not evals:
         lines += ["No task has finished its evaluation yet.", ""]
     header = "| method | " + " | ".join(evals) + " | average |"

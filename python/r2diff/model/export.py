@@ -13,7 +13,7 @@ from safetensors.numpy import save_file
 from r2diff import __version__
 from r2diff.model import data as data_io
 from r2diff.model.config import ModelConfig
-from r2diff.model.denoiser import Denoiser
+from r2diff.model.network import R2DiffNetwork
 from r2diff.model.model_file import FORMAT_VERSION, read_metadata
 from r2diff.model.predict import index_features, predict
 from r2diff.model.scheduler import Scheduler
@@ -26,7 +26,7 @@ SELFTEST_TOLERANCE = 1e-4
 class ModelFile:
     """Everything a model file holds, as PyTorch / numpy objects."""
 
-    model: Denoiser
+    model: R2DiffNetwork
     schedule: Schedule
     schedule_info: dict
     normaliser: Normaliser
@@ -44,7 +44,7 @@ class ModelFile:
         return int(self.schedule_info["refine_step"])
 
 
-def make_selftest(model: Denoiser, schedule: Schedule, normaliser: Normaliser, rgb: np.ndarray, depth: np.ndarray,
+def make_selftest(model: R2DiffNetwork, schedule: Schedule, normaliser: Normaliser, rgb: np.ndarray, depth: np.ndarray,
                   index_motions: torch.Tensor, index_feats: torch.Tensor, refine_step: int, seed: int, top_k: int = 3) -> dict:
     """STE retrieval and DDPM refinement of one stored image with recorded noise (docs/model-format.md)."""
     image = data_io.preprocess_images(rgb[None], depth[None], model.cfg.image_size)
@@ -66,7 +66,7 @@ def make_selftest(model: Denoiser, schedule: Schedule, normaliser: Normaliser, r
     }
 
 
-def write_model_file(path: str, model: Denoiser, schedule: Schedule, schedule_info: dict, normaliser: Normaliser,
+def write_model_file(path: str, model: R2DiffNetwork, schedule: Schedule, schedule_info: dict, normaliser: Normaliser,
                      camera: dict, index_motions: torch.Tensor, index_feats: torch.Tensor, selftest: dict,
                      training: dict) -> None:
     cfg = model.cfg
@@ -110,7 +110,7 @@ def export_run(run_dir: str, data: str, out: str, selftest_episode: int = 0, sel
     ckpt = load_checkpoint(run_dir)
     cfg = ModelConfig.from_dict(ckpt["config"])
     schedule = ddpm_schedule(ckpt["betas"].numpy(), ckpt["schedule"]["kind"])
-    model = Denoiser(cfg).use_scheduler(Scheduler(schedule, cfg.prediction_type))
+    model = R2DiffNetwork(cfg).use_scheduler(Scheduler(schedule, cfg.prediction_type))
     model.load_state_dict(ckpt["ema"])
     model.eval()
     info = data_io.read_info(data)
@@ -148,7 +148,7 @@ def load_model_file(path: str) -> ModelFile:
         tensors = {k: f.get_tensor(k) for k in f.keys()}
     cfg = ModelConfig.from_dict(meta["config"])
     schedule = ddpm_schedule(tensors["schedule.betas"], meta["schedule"]["kind"])
-    model = Denoiser(cfg).use_scheduler(Scheduler(schedule, cfg.prediction_type))
+    model = R2DiffNetwork(cfg).use_scheduler(Scheduler(schedule, cfg.prediction_type))
     state = {k[len("denoiser."):]: torch.from_numpy(v.copy()) for k, v in tensors.items() if k.startswith("denoiser.")}
     model.load_state_dict(state, strict=True)
     model.eval()

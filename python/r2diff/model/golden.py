@@ -23,7 +23,7 @@ from safetensors.numpy import save_file
 
 from r2diff.model import data as data_io
 from r2diff.model.config import ModelConfig
-from r2diff.model.denoiser import Denoiser
+from r2diff.model.network import R2DiffNetwork
 from r2diff.model.export import make_selftest, write_model_file
 from r2diff.model.predict import index_features, predict
 from r2diff.model.scheduler import Scheduler
@@ -44,10 +44,10 @@ VARIANTS = {"model_basis": {"motion_basis": 3}, "model_sample": {"prediction_typ
             "model_v": {"prediction_type": "v_prediction"}, "model_centred": {"center_image": True}}
 
 
-def golden_model(seed: int) -> Denoiser:
+def golden_model(seed: int) -> R2DiffNetwork:
     """The random model, with every norm, layer scale and slope moved away from its identity-like init."""
     torch.manual_seed(seed)
-    model = Denoiser(GOLDEN_CONFIG)
+    model = R2DiffNetwork(GOLDEN_CONFIG)
     gen = torch.Generator().manual_seed(seed + 1)
     with torch.no_grad():
         for module in model.modules():
@@ -73,7 +73,7 @@ def _scene(seed: int):
     return rgb, depth, motions
 
 
-def _layer_outputs(model: Denoiser, image: torch.Tensor, motion: torch.Tensor, steps: torch.Tensor) -> dict:
+def _layer_outputs(model: R2DiffNetwork, image: torch.Tensor, motion: torch.Tensor, steps: torch.Tensor) -> dict:
     names = [n for n, _ in model.named_modules() if _captured(n)]
     out: dict[str, torch.Tensor] = {}
     hooks = [model.get_submodule(n).register_forward_hook(lambda m, i, o, n=n: out.__setitem__(f"layer.{n}", o)) for n in names]
@@ -146,7 +146,7 @@ def write_golden(directory: str, seed: int = 0) -> list[Path]:
             # The options that change no weight: the same network under a motion basis, read as predicting
             # the clean motion or v, and on centred images; each file's self-test holds the engine to PyTorch.
             for name, change in VARIANTS.items():
-                variant = Denoiser(GOLDEN_CONFIG.replace(**change)).use_scheduler(Scheduler(schedule, change.get("prediction_type", "epsilon")))
+                variant = R2DiffNetwork(GOLDEN_CONFIG.replace(**change)).use_scheduler(Scheduler(schedule, change.get("prediction_type", "epsilon")))
                 variant.load_state_dict({**variant.state_dict(), **net.state_dict()})
                 if variant.cfg.center_image:
                     variant.set_image_mean(images[:-1])

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import torch
 
-from r2diff.model.denoiser import Denoiser
+from r2diff.model.network import R2DiffNetwork
 from r2diff.model.scheduler import SAMPLERS, Scheduler, timesteps
 from r2diff.schedule import dimension_weights
 
@@ -25,7 +25,7 @@ def _noise(noise: torch.Tensor | None, shape: tuple, generator: torch.Generator 
 
 
 @torch.no_grad()
-def refine(model: Denoiser, feature_map: torch.Tensor, x: torch.Tensor, scheduler: Scheduler, n: int,
+def refine(model: R2DiffNetwork, feature_map: torch.Tensor, x: torch.Tensor, scheduler: Scheduler, n: int,
            sampler: str = "ddpm", ddim_steps: int = 10, eta: float = 0.0, noise: torch.Tensor | None = None) -> torch.Tensor:
     """The reverse process from x at step n to 0 over timesteps(n, sampler, S), each result projected onto the
     model's motion basis. noise: one (B, T, 10) draw per step, (n, ...) for DDPM or (S, ...) for DDIM with eta > 0."""
@@ -41,7 +41,7 @@ def refine(model: Denoiser, feature_map: torch.Tensor, x: torch.Tensor, schedule
 
 
 @torch.no_grad()
-def noise_and_refine(model: Denoiser, feature_map: torch.Tensor, start: torch.Tensor | None, scheduler: Scheduler, n: int,
+def noise_and_refine(model: R2DiffNetwork, feature_map: torch.Tensor, start: torch.Tensor | None, scheduler: Scheduler, n: int,
                      noise: torch.Tensor, sampler: str = "ddpm", ddim_steps: int = 10, eta: float = 0.0) -> torch.Tensor:
     """R2-Diff's refinement as the engine's Model::refine runs it: `start` (B, T, 10) noised to n with noise[0],
     then refined to 0 with noise[1:]; start None (rand mode) begins at x = noise[0]. From a start with n = 0
@@ -53,7 +53,7 @@ def noise_and_refine(model: Denoiser, feature_map: torch.Tensor, start: torch.Te
 
 
 @torch.no_grad()
-def ste_distances(model: Denoiser, feature_map: torch.Tensor, motions: torch.Tensor, features: torch.Tensor,
+def ste_distances(model: R2DiffNetwork, feature_map: torch.Tensor, motions: torch.Tensor, features: torch.Tensor,
                   chunk: int = 256) -> torch.Tensor:
     """d_i = || features[i] - STE(F, motions[i]) || over (T, C) for every index entry; F is (1, C, S, S)."""
     if feature_map.shape[0] != 1:
@@ -73,13 +73,13 @@ def top_k(distances: torch.Tensor, k: int) -> torch.Tensor:
 
 
 @torch.no_grad()
-def feature_maps(model: Denoiser, images: torch.Tensor, batch: int = 32) -> torch.Tensor:
+def feature_maps(model: R2DiffNetwork, images: torch.Tensor, batch: int = 32) -> torch.Tensor:
     """Feature maps (B, C, S, S) of an image stack, encoded `batch` images at a time."""
     return torch.cat([model.encode(images[i : i + batch]) for i in range(0, len(images), batch)])
 
 
 @torch.no_grad()
-def index_features(model: Denoiser, images: torch.Tensor, motions: torch.Tensor, batch: int = 32) -> torch.Tensor:
+def index_features(model: R2DiffNetwork, images: torch.Tensor, motions: torch.Tensor, batch: int = 32) -> torch.Tensor:
     """STE features (J, T, C) of each training image along its own motion."""
     return torch.cat([model.ste(model.encode(images[i : i + batch]), motions[i : i + batch]) for i in range(0, len(images), batch)])
 
@@ -90,7 +90,7 @@ def feature_map_mse(maps: torch.Tensor, feature_map: torch.Tensor) -> torch.Tens
 
 
 @torch.no_grad()
-def mse_distances(model: Denoiser, feature_map: torch.Tensor, images: torch.Tensor, batch: int = 32) -> torch.Tensor:
+def mse_distances(model: R2DiffNetwork, feature_map: torch.Tensor, images: torch.Tensor, batch: int = 32) -> torch.Tensor:
     """MSE retrieval distances to each training image, encoded in batches."""
     return torch.cat([feature_map_mse(model.encode(images[i : i + batch]), feature_map) for i in range(0, len(images), batch)])
 
@@ -110,7 +110,7 @@ class Prediction:
 
 
 @torch.no_grad()
-def predict(model: Denoiser, image: torch.Tensor, scheduler: Scheduler, *, mode: str = "ste", n: int | None = None,
+def predict(model: R2DiffNetwork, image: torch.Tensor, scheduler: Scheduler, *, mode: str = "ste", n: int | None = None,
             index_motions: torch.Tensor | None = None, index_feats: torch.Tensor | None = None,
             index_images: torch.Tensor | None = None, truth: torch.Tensor | None = None, k: int = 1,
             sampler: str = "ddpm", ddim_steps: int = 10, eta: float = 0.0, noise: torch.Tensor | None = None,

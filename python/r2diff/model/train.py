@@ -23,7 +23,7 @@ from tqdm import tqdm
 
 from r2diff.model import data as data_io
 from r2diff.model.config import HEAD_GROUPS, ModelConfig, preset
-from r2diff.model.denoiser import Denoiser
+from r2diff.model.network import R2DiffNetwork
 from r2diff.model.scheduler import Scheduler
 from r2diff.model.ste import grid_transform
 from r2diff import schedule as sched
@@ -199,8 +199,8 @@ def truncate_csv(path: Path, iteration: int, fields: list[str] = CSV_FIELDS) -> 
 
 @dataclass
 class TrainResult:
-    model: Denoiser
-    ema: Denoiser
+    model: R2DiffNetwork
+    ema: R2DiffNetwork
     iteration: int
     last_loss: float
     samples_per_s: float
@@ -235,7 +235,7 @@ def train(opts: TrainOptions) -> TrainResult:
     scheduler = Scheduler(schedule, cfg.prediction_type)
 
     torch.manual_seed(opts.seed)  # the same initial weights on every rank
-    model = Denoiser(cfg).use_scheduler(scheduler)
+    model = R2DiffNetwork(cfg).use_scheduler(scheduler)
     scale, offset = grid_transform(normaliser.minimum[:2], normaliser.maximum[:2], info.stored_image_size, cfg.image_size)
     model.set_grid_transform(scale, offset)
     if cfg.center_image:

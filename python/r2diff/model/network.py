@@ -1,4 +1,9 @@
-"""The R2-Diff denoiser: output = r_n x_n + Head(Transformer([motion tokens, step token, image tokens])).
+"""The R2-Diff network (R2DiffNetwork): the image encoder and the Denoiser,
+output = r_n x_n + Head(Transformer([motion tokens, step token, image tokens])).
+
+Names as in the engine: Denoiser is the transformer and heads (C++ r2diff::Denoiser, state-dict prefix
+"predictor." as in the authors' code); R2DiffNetwork is the whole network (the engine's Model without the
+retrieval index), stored in a model file under the prefix "denoiser." (docs/model-format.md).
 
 The output is the noise (the paper, r_n = 1), the clean motion (r_n = 1 / sqrt(alpha_bar_n)) or v (r_n = 0),
 as the config's prediction_type says (model/scheduler.py). `encode` runs the U-Net once per image;
@@ -96,7 +101,7 @@ def _head(dim: int, hidden: int, out_dim: int) -> nn.Sequential:
     return nn.Sequential(HeadLinear(dim, hidden), nn.GELU(), HeadLinear(hidden, hidden), nn.GELU(), HeadLinear(hidden, out_dim))
 
 
-class Predictor(nn.Module):
+class Denoiser(nn.Module):
     """Tokens -> transformer -> per-group heads, added to a multiple of the noisy motion (its residual)."""
 
     def __init__(self, cfg: ModelConfig) -> None:
@@ -130,7 +135,7 @@ class Predictor(nn.Module):
         return residual_scale.to(motion.dtype)[:, None, None] * motion + heads
 
 
-class Denoiser(nn.Module):
+class R2DiffNetwork(nn.Module):
     """The whole network: image (B, 4, S, S) and noisy normalised motion (B, T, 10) at step n -> its output
     (B, T, 10) of the config's prediction type, projected onto the motion basis when the config has one."""
 
@@ -139,7 +144,7 @@ class Denoiser(nn.Module):
         self.cfg = cfg
         self.enc = Encoder(cfg)
         self.dec = Decoder(cfg)
-        self.predictor = Predictor(cfg)
+        self.predictor = Denoiser(cfg)
         # Normalised (u, v) -> grid_sample coordinates (see ste.grid_transform); identity until set from data.
         self.register_buffer("grid_scale", torch.ones(2))
         self.register_buffer("grid_offset", torch.zeros(2))
@@ -151,7 +156,7 @@ class Denoiser(nn.Module):
         # r_n per step n = 0..N (Scheduler.residual_scales), set by use_scheduler; epsilon needs none (r_n = 1).
         self.residual_scales: torch.Tensor | None = None
 
-    def use_scheduler(self, scheduler) -> "Denoiser":
+    def use_scheduler(self, scheduler) -> "R2DiffNetwork":
         """Take the residual multiples r_n of the scheduler the network is trained or sampled with."""
         if scheduler.prediction_type != self.cfg.prediction_type:
             raise ValueError(f"the scheduler predicts {scheduler.prediction_type}, the network {self.cfg.prediction_type}")
@@ -172,15 +177,15 @@ class Denoiser(nn.Module):
     def _check_image(self, image: torch.Tensor) -> None:
         expected = (self.cfg.in_channels, self.cfg.image_size, self.cfg.image_size)
         if image.dim() != 4 or tuple(image.shape[1:]) != expected:
-            raise ValueError(f"Denoiser: expected images (B, {expected[0]}, {expected[1]}, {expected[2]}), got {tuple(image.shape)}")
+            raise ValueError(f"R2DiffNetwork: expected images (B, {expected[0]}, {expected[1]}, {expected[2]}), got {tuple(image.shape)}")
 
     def _check(self, motion: torch.Tensor, steps: torch.Tensor) -> None:
         if motion.dim() != 3 or motion.shape[1:] != (self.cfg.motion_length, self.cfg.state_dim):
             raise ValueError(
-                f"Denoiser: expected motions (B, {self.cfg.motion_length}, {self.cfg.state_dim}), got {tuple(motion.shape)}"
+                f"R2DiffNetwork: expected motions (B, {self.cfg.motion_length}, {self.cfg.state_dim}), got {tuple(motion.shape)}"
             )
         if steps.shape != (motion.shape[0],):
-            raise ValueError(f"Denoiser: expected one step per motion ({motion.shape[0]},), got {tuple(steps.shape)}")
+            raise ValueError(f"R2DiffNetwork: expected one step per motion ({motion.shape[0]},), got {tuple(steps.shape)}")
 
     def encode(self, image: torch.Tensor) -> torch.Tensor:
         """Feature map F (B, feature_dim, S, S) of an image batch (B, 4, S, S)."""

@@ -11,23 +11,23 @@
 namespace r2diff {
 
 template <typename T>
-struct SteSampler {
+struct SteEncoding {
   Index map_size = 0;  // F is map_size x map_size x channels
   Index channels = 0;
   T scale[2] = {T(1), T(1)};
   T offset[2] = {T(0), T(0)};
 
-  static SteSampler load(const SafetensorsFile& file, const std::string& prefix, Index map_size, Index channels) {
-    SteSampler sampler;
-    sampler.map_size = map_size;
-    sampler.channels = channels;
+  static SteEncoding load(const SafetensorsFile& file, const std::string& prefix, Index map_size, Index channels) {
+    SteEncoding ste;
+    ste.map_size = map_size;
+    ste.channels = channels;
     const auto scale = ops::load_parameter<T>(file, ops::join(prefix, "grid_scale"), {2});
     const auto offset = ops::load_parameter<T>(file, ops::join(prefix, "grid_offset"), {2});
     for (int i = 0; i < 2; ++i) {
-      sampler.scale[i] = scale[static_cast<std::size_t>(i)];
-      sampler.offset[i] = offset[static_cast<std::size_t>(i)];
+      ste.scale[i] = scale[static_cast<std::size_t>(i)];
+      ste.offset[i] = offset[static_cast<std::size_t>(i)];
     }
-    return sampler;
+    return ste;
   }
 
   // motion: states x 10 (normalised; u, v first), features: states x channels.
