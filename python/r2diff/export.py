@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from r2diff.errors import InputError
+
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
@@ -28,14 +30,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     if args.golden:
         if args.run_dir:
-            raise SystemExit("export: give either RUN_DIR or --golden DIR, not both")
+            raise InputError("give either RUN_DIR or --golden DIR, not both")
         from r2diff.model.golden import write_golden
 
         for path in write_golden(args.golden, args.seed):
             print(f"wrote {path}")
         return 0
     if not (args.run_dir and args.data and args.out):
-        raise SystemExit("export: RUN_DIR, --data and --out are required (or --golden DIR)")
+        raise InputError("RUN_DIR, --data and --out are required (or --golden DIR)")
     import os
 
     from r2diff.model.export import export_run, run_selftest
@@ -44,7 +46,7 @@ def run(args: argparse.Namespace) -> int:
         mf = export_run(args.run_dir, args.data, args.out, args.selftest_episode, args.selftest_steps, args.seed)
         err = run_selftest(mf)
     except (ValueError, FileNotFoundError) as error:
-        raise SystemExit(f"export: {error}")
+        raise InputError(f"{error}")
     st = mf.selftest["meta"]
     print(f"wrote {args.out} ({os.path.getsize(args.out) / 1e6:.1f} MB): {mf.model.cfg.preset} preset, "
           f"{mf.index_motions.shape[0]} retrieval entries, alpha_bar_N {mf.schedule.alpha_bar_N:.6g}; "

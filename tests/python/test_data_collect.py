@@ -196,7 +196,9 @@ def test_bad_files_are_one_line_and_exit_2(dataset, tmp_path, capsys):
     a_file = tmp_path / "a-file"
     a_file.write_text("")
     readers = [["dataset", "info"], ["dataset", "show", "--out", str(tmp_path / "x.png")], ["replay", "--no-progress"],
-               ["schedule"], ["train", "--out", str(tmp_path / "run"), "--iterations", "1", "--data"]]
+               ["schedule"], ["train", "--out", str(tmp_path / "run"), "--iterations", "1", "--data"],
+               ["baseline", "dp", "--out", str(tmp_path / "dp"), "--iterations", "1", "--data"],
+               ["baseline", "vinn", "--out", str(tmp_path / "vinn"), "--iterations", "1", "--data"]]
     bad = [(str(tmp_path), "is a directory"), (str(tmp_path / "missing.h5"), "no such dataset"),
            (str(not_hdf5), "not an HDF5 file"), (str(old), "dataset schema 0"), (str(foreign), "not an r2diff dataset")]
     cases = [(command + [bad_path], message) for command in readers for bad_path, message in bad]
@@ -215,4 +217,4 @@ def test_bad_files_are_one_line_and_exit_2(dataset, tmp_path, capsys):
         code = cli.main(args)  # an uncaught exception (a traceback for the user) fails the test here
         err = capsys.readouterr().err
         assert code == 2 and len(err.strip().splitlines()) == 1 and message in err, (args, err[-1500:])
-    assert not (tmp_path / "x.png").exists() and not (tmp_path / "run").exists() and not (tmp_path / "e.json").exists()
+    assert not any((tmp_path / name).exists() for name in ("x.png", "run", "e.json", "dp", "vinn"))

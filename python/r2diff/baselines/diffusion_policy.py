@@ -30,6 +30,7 @@ from tqdm import tqdm
 
 from r2diff import schedule as sched
 from r2diff.baselines import RUN_INFO, BaselineOptions, add_common_arguments, common_options
+from r2diff.errors import InputError
 from r2diff.model import data as data_io
 from r2diff.model.scheduler import Scheduler
 from r2diff.model.train import BatchOrder, append_csv, atomic_save, ema_update, truncate_csv
@@ -410,7 +411,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         result = train(options_from_args(args))
     except (ValueError, FileNotFoundError, FloatingPointError) as err:
-        raise SystemExit(f"baseline dp: {err}")
+        raise InputError(f"{err}")
     print(f"trained to iteration {result.iteration}: loss {result.last_loss:.5g}; "
           f"checkpoint {os.path.join(args.out, CHECKPOINT)}")
     return 0

@@ -41,6 +41,7 @@ from torch import nn
 from tqdm import tqdm
 
 from r2diff.baselines import RUN_INFO, BaselineOptions, add_common_arguments, common_options
+from r2diff.errors import InputError
 from r2diff.model import data as data_io
 from r2diff.model.train import BatchOrder, append_csv, atomic_save, truncate_csv
 from r2diff.schedule import Normaliser
@@ -404,7 +405,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         result = train(options_from_args(args))
     except (ValueError, FileNotFoundError, FloatingPointError) as err:
-        raise SystemExit(f"baseline vinn: {err}")
+        raise InputError(f"{err}")
     print(f"vinn: trained to iteration {result.iteration}, loss {result.last_loss:.5g}, "
           f"{result.seconds_per_iteration:.2f} s/iteration; index {Path(args.out) / INDEX}")
     return 0

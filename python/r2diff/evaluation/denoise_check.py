@@ -21,6 +21,8 @@ import json
 
 import numpy as np
 
+from r2diff.errors import InputError
+
 
 def noise_bands(steps: int) -> list[tuple[int, int]]:
     """Contiguous bands (first, last) covering 1..N: up to N/10, N/4, N/2, 3N/4, N (the small-noise end first)."""
@@ -164,16 +166,16 @@ def run(args: argparse.Namespace) -> int:
 
     torch.set_num_threads(args.threads)
     if args.episodes < 1:
-        raise SystemExit("denoise-check: --episodes must be at least 1")
+        raise InputError("--episodes must be at least 1")
     try:
         starts = [int(s) for s in args.start_steps.split(",")] if args.start_steps else None
     except ValueError:
-        raise SystemExit(f"denoise-check: --start-steps must be comma-separated integers, got {args.start_steps!r}")
+        raise InputError(f"--start-steps must be comma-separated integers, got {args.start_steps!r}")
     try:
         result = check(args.model, args.data, args.episodes, starts, args.seed, args.split, args.refine_step,
                        args.sampler, args.ddim_steps)
     except (OSError, ValueError) as err:
-        raise SystemExit(f"denoise-check: {err}")
+        raise InputError(f"{err}")
     print(format_result(result))
     if args.out:
         with open(args.out, "w") as f:

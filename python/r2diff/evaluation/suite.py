@@ -25,6 +25,8 @@ import threading
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
+from r2diff.errors import InputError
+
 PAPER_TASKS = ("reach-v3,push-v3,pick-place-v3,drawer-open-v3,drawer-close-v3,button-press-topdown-v3,"
                "door-open-v3,window-open-v3")
 # The N / rank sweep of --sweep-schedule-task: run name, train flags, table label.
@@ -304,7 +306,7 @@ def run(args: argparse.Namespace) -> int:
                         sweep_n_tasks=split(args.sweep_n_tasks), sweep_schedule_task=args.sweep_schedule_task, ddim_steps=args.ddim_steps,
                         jobs=args.jobs, collect_workers=args.collect_workers, ship=split(args.ship), ship_dir=args.ship_dir)
     if not opts.tasks:
-        raise SystemExit("suite: --tasks is empty")
+        raise InputError("--tasks is empty")
     os.makedirs(opts.out, exist_ok=True)
     command = "r2diff " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     with open(os.path.join(opts.out, "suite.json"), "w") as f:
