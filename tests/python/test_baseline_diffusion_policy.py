@@ -12,6 +12,7 @@ import torch
 import torch.nn as nn
 
 from r2diff.baselines import diffusion_policy as dp
+from r2diff.errors import InputError
 from r2diff.model.synthetic import write_synthetic_dataset
 
 TINY = dict(image_size=32, encoder_width=8, down_dims=(32, 64), n_groups=8, step_embed_dim=32, diffusion_steps=20,
@@ -144,7 +145,7 @@ def test_training_lowers_the_loss_and_predictions_are_reproducible(dataset, tmp_
 
 
 def test_missing_dataset_names_the_path(tmp_path):
-    with pytest.raises(FileNotFoundError, match="nowhere.h5"):
+    with pytest.raises(InputError, match="nowhere.h5: no such dataset"):
         dp.train(dp.DiffusionPolicyOptions(str(tmp_path / "nowhere.h5"), str(tmp_path / "run"), **TINY))
 
 

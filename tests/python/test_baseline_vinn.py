@@ -10,6 +10,7 @@ import torch
 
 from r2diff.baselines import load as load_baseline
 from r2diff.baselines import vinn
+from r2diff.errors import InputError
 from r2diff.model.data import read_split
 from r2diff.model.synthetic import write_synthetic_dataset
 
@@ -122,7 +123,7 @@ def test_register_parses_every_option():
 
 
 def test_bad_inputs_are_clear_errors(dataset, tmp_path):
-    with pytest.raises(FileNotFoundError, match="nope.h5"):
+    with pytest.raises(InputError, match="nope.h5: no such dataset"):
         vinn.train(_opts(str(tmp_path / "nope.h5"), tmp_path / "run", 1))
     with pytest.raises(ValueError, match="k = 13 .* 12 training episodes"):
         vinn.train(vinn.VinnOptions(**{**vars(_opts(dataset, tmp_path / "run", 1)), "k": 13}))
