@@ -103,7 +103,7 @@ def write_report(opts, command: str) -> dict:
         "Produced by:", "", "```bash", command, "```", "",
         "Each task: R2-Diff (tuned schedule) and Basic diffusion (linear schedule, same architecture) trained at the "
         f"cpu preset for {opts.iterations} iterations on {opts.train_episodes} demonstrations, exported, and evaluated "
-        f"by `r2diff eval` on the first {opts.eval_episodes or 'all'} test starts through the C++ engine (DDPM, "
+        f"by `r2diff eval` on {f'the first {opts.eval_episodes}' if opts.eval_episodes else 'all'} test starts through the C++ engine (DDPM, "
         "n = N/2 for the refining methods). The per-task eval commands are in results.json. Success rate in %.", "",
     ]
     present = [m for m, _ in TABLE_ROWS if any(m in r["methods"] for r in evals.values())]
@@ -140,7 +140,9 @@ def write_report(opts, command: str) -> dict:
             lines += ["", f"{METHODS[method][1]}: average {_pct(float(np.mean(values)))} % over {', '.join(tasks_with)} "
                       f"(same tasks: R2-Diff (ret) {_pct(ref['r2diff-ret'])}, STE {_pct(ref['ste'])}, Basic (rand) {_pct(ref['basic-rand'])})."]
     lines += [] if not evals else ["", "Mean final distance (the task's own obj_to_target at the last step) and median prediction latency "
-              "(one thread, through the bindings):", "", "| method | " + " | ".join(evals) + " | latency ms |",
+              f"(one thread, through the bindings, while the suite ran {opts.jobs} tasks at once on this machine: "
+              "for comparing methods with each other, not as the engine's speed, which benchmarks/ measures):",
+              "", "| method | " + " | ".join(evals) + " | latency ms |",
               "|" + "---|" * (len(evals) + 2)]
     for method, label in TABLE_ROWS:
         if method not in present:
@@ -185,7 +187,8 @@ def write_report(opts, command: str) -> dict:
         summary["denoise_check"] = checks
         lines += _section(
             "Refining the ground truth (r2diff denoise-check)",
-            "R2-Diff with a perfect retrieval: the first test motions noised to n and refined by DDPM (PyTorch, seeded), "
+            "R2-Diff with a perfect retrieval: the checked motions (the held-out validation episodes, or the first test "
+            "episodes when the suite holds none out) noised to n and refined by DDPM (PyTorch, seeded), "
             "against the demonstration; and the mean |eps error| of the noise prediction on the smallest-noise band "
             "(n up to N/10) and the largest (from 3N/4).",
             ["task", "ground-truth roughness (mm)", "n", "position error (mm)", "roughness (mm)", "eps error, small n",
@@ -193,6 +196,18 @@ def write_report(opts, command: str) -> dict:
             [[task, f"{1000 * c['truth_roughness_m']:.2f}", str(trip["start_step"]), f"{1000 * trip['position_error_m']:.1f}",
               f"{1000 * trip['roughness_m']:.1f}", f"{c['bands'][0]['eps_abs_error']:.3f}", f"{c['bands'][-1]['eps_abs_error']:.3f}"]
              for task, c in checks.items() for trip in c["round_trips"]])
+        retrieval = {task: c["retrieval"] for task, c in checks.items() if c.get("retrieval")}
+        if retrieval:
+            lines += _section(
+                "Refining the retrieved motion, on the checked motions (r2diff denoise-check)",
+                "The STE-retrieved training motion of each checked image before and after R2-Diff's refinement from n: "
+                "mean hand-position distance to the demonstration and roughness (mm). The validation target: refinement "
+                "lowers the distance.",
+                ["task", "n", "distance retrieved -> refined (mm)", "roughness retrieved -> refined (mm)", "lowered"],
+                [[task, str(r["start_step"]), f"{1000 * r['retrieved']['position_error_m']:.1f} -> {1000 * r['refined']['position_error_m']:.1f}",
+                  f"{1000 * r['retrieved']['roughness_m']:.2f} -> {1000 * r['refined']['roughness_m']:.2f}",
+                  "yes" if r["refined"]["position_error_m"] < r["retrieved"]["position_error_m"] else "no"]
+                 for task, r in retrieval.items()])
     # Sweeps
     sweep_rows = []
     for task in opts.sweep_n_tasks:

@@ -308,7 +308,8 @@ def run(args: argparse.Namespace) -> int:
     if not opts.tasks:
         raise InputError("--tasks is empty")
     os.makedirs(opts.out, exist_ok=True)
-    command = "r2diff " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    # The tables are those of the suite command itself, also when --report-only rewrites them.
+    command = "r2diff " + " ".join(shlex.quote(a) for a in sys.argv[1:] if a != "--report-only")
     with open(os.path.join(opts.out, "suite.json"), "w") as f:
         json.dump({"command": command, "options": opts.__dict__}, f, indent=1, default=list)
     failures = {}
