@@ -16,7 +16,7 @@ import time
 
 import numpy as np
 
-from r2diff.errors import InputError
+from r2diff.errors import InputError, check_output_path
 
 COLOUR_SUFFIXES = (".png", ".jpg", ".jpeg")
 DEPTH_SUFFIXES = (".png", ".npy", ".exr")
@@ -148,18 +148,20 @@ def pairs(rgb: str, depth: str) -> list[tuple[str, str, str]]:
 
 
 def check_output(path: str | None, many: bool, suffixes: tuple[str, ...], option: str) -> None:
+    """--out / --overlay: a file with one of `suffixes`, or with directories of images a directory (made
+    here if missing); either way in a folder that exists."""
     if path is None:
         return
     if many:
-        if os.path.exists(path) and not os.path.isdir(path):
+        if os.path.isdir(path):
+            return
+        if os.path.exists(path):
             raise InputError(f"{option} {path}: with directories of images this must be a directory")
-        parent = os.path.dirname(os.path.abspath(path))
+        check_output_path(path, f"{option} directory")  # its folder must exist
     else:
         if not path.lower().endswith(suffixes):
             raise InputError(f"{option} {path}: must end in {' or '.join(suffixes)}")
-        parent = os.path.dirname(os.path.abspath(path))
-    if not os.path.isdir(parent):
-        raise InputError(f"{option} {path}: the folder {parent} does not exist")
+        check_output_path(path, option)
 
 
 def world_poses(motion: np.ndarray, camera: tuple[np.ndarray, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
@@ -235,10 +237,12 @@ def open_predictor(path: str, sampler: str = "ddpm", **options):
         raise InputError(f"{path}: {str(err).splitlines()[0]}") from None
 
 
-def predict_pair(predictor, side: int, rgb_path: str, depth_path: str, camera) -> tuple[dict, np.ndarray]:
+def predict_pair(predictor, side: int, rgb: np.ndarray, rgb_path: str, depth_path: str, camera) -> tuple[dict, np.ndarray]:
+    """The engine's best motion for one image pair (rgb already read), in the frame's pixels, and its
+    retrieved start in the same pixels."""
     from r2diff import _engine
 
-    rgb, depth = read_colour(rgb_path), read_depth(depth_path)
+    depth = read_depth(depth_path)
     if depth.shape != rgb.shape[:2]:
         raise InputError(f"{depth_path}: depth is {depth.shape[1]}x{depth.shape[0]}, the colour image {rgb.shape[1]}x{rgb.shape[0]}")
     if rgb.shape[0] != rgb.shape[1]:
@@ -261,15 +265,12 @@ def predict_pair(predictor, side: int, rgb_path: str, depth_path: str, camera) -
     motion = to_frame(out["motion"][0])
     positions, quaternions = (out["position"][0], out["quaternion"][0]) if camera is None else world_poses(motion, camera)
     result = {"motion": motion, "position": positions, "quaternion": quaternions, "retrieved": int(out["retrieved"][0]),
-              "distance": float(out["distances"][0]), "start_step": predictor.start_step, "latency_ms": latency,
-              "engine_ms": out["timing"]["total_ms"]}
+              "distance": float(out["distances"][0]), "start_step": predictor.start_step, "latency_ms": latency}
     return result, to_frame(predictor.denormalise(out["start"][0]))  # the retrieved start, in the same pixels
 
 
 def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
-
-    from r2diff import _engine
 
     found = pairs(args.rgb, args.depth)
     many = os.path.isdir(args.rgb)
@@ -284,12 +285,12 @@ def run(args: argparse.Namespace) -> int:
             os.makedirs(directory, exist_ok=True)
     latencies = []
     for stem, rgb_path, depth_path in tqdm(found, unit="image", disable=args.no_progress or not many):
-        result, start = predict_pair(predictor, side, rgb_path, depth_path, camera)
+        rgb = read_colour(rgb_path)
+        result, start = predict_pair(predictor, side, rgb, rgb_path, depth_path, camera)
         latencies.append(result["latency_ms"])
         if args.out:
             write_motion(os.path.join(args.out, f"{stem}.json") if many else args.out, result)
         if args.overlay:
-            rgb = read_colour(rgb_path)
             write_overlay(os.path.join(args.overlay, f"{stem}.png") if many else args.overlay, rgb, start,
                           result["motion"], f"{stem}: retrieved {result['retrieved']}, n = {result['start_step']}")
         if not many:

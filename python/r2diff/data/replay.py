@@ -77,7 +77,6 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"--strip-dir {args.strip_dir}: is a file, not a folder")
     try:
         controller = Controller(args.kp, args.steps_per_waypoint, args.hold_steps, not args.no_feedforward)
-        storage.open_dataset(args.path).close()  # a bad path is named before the simulator starts
         if args.strips:
             os.makedirs(args.strip_dir, exist_ok=True)
         result = replay(args.path, args.split, args.limit, controller, args.strip_dir, args.strips,
