@@ -15,6 +15,7 @@
 #include "r2diff/image_encoder.hpp"
 #include "r2diff/preprocess.hpp"
 #include "r2diff/retrieval_index.hpp"
+#include "r2diff/rotation.hpp"
 #include "r2diff/refinement.hpp"
 #include "r2diff/schedule.hpp"
 #include "r2diff/scheduler.hpp"
@@ -165,12 +166,14 @@ class Model {
     r2diff::refine(denoiser_, scheduler_, feature_map_.data(), x, batch, n, sampler, ddim_steps, noise, work_);
   }
 
-  // Normalised state -> pixels, metres, r6d, grasp (the dataset's units).
+  // Normalised state -> pixels, metres, r6d (columns, whatever the network reads), grasp (the dataset's units).
   void denormalise(const T* x, Index states, double* out) const noexcept {
     const Index D = config_.state_dim;
-    for (Index t = 0; t < states; ++t)
+    for (Index t = 0; t < states; ++t) {
       for (Index i = 0; i < D; ++i)
         out[t * D + i] = (static_cast<double>(x[t * D + i]) + 1.0) / 2.0 * (norm_max_[i] - norm_min_[i]) + norm_min_[i];
+      if (config_.rotation_6d == Rotation6d::kRows) rotation_6d_transposed(out + t * D + kStateRotation, out + t * D + kStateRotation);
+    }
   }
 
   // The file's own check: preprocess selftest.rgb/depth, retrieve, refine with selftest.noise.

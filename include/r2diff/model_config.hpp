@@ -31,6 +31,7 @@ struct ModelConfig {
   PredictionType prediction_type = PredictionType::kEpsilon;  // what the network outputs (scheduler.hpp)
   bool center_image = false;  // subtract the training images' per-pixel mean (denoiser.image_mean) first
   Index motion_basis = 0;  // K > 0: diffusion within the first K DCT-II vectors over the T states (motion_basis.hpp)
+  Rotation6d rotation_6d = Rotation6d::kColumns;  // how the network reads the 6-D rotation (motion_state.hpp)
 
   Index levels() const { return static_cast<Index>(dims.size()); }
   Index head_hidden() const { return feature_dim / 2; }
@@ -70,6 +71,13 @@ struct ModelConfig {
     // Absent in files written before the options: raw states, epsilon, the image as it is.
     if (json.contains("motion_basis")) get("motion_basis", c.motion_basis);
     if (json.contains("center_image")) get("center_image", c.center_image);
+    if (json.contains("rotation_6d")) {
+      std::string name;
+      get("rotation_6d", name);
+      if (name == "columns") c.rotation_6d = Rotation6d::kColumns;
+      else if (name == "rows") c.rotation_6d = Rotation6d::kRows;
+      else throw Error("config: rotation_6d must be 'columns' or 'rows', got '" + name + "'");
+    }
     if (json.contains("prediction_type")) {
       std::string name;
       get("prediction_type", name);

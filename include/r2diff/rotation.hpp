@@ -27,6 +27,13 @@ void rotation_to_6d(const Eigen::Matrix<T, 3, 3>& r, T* r6d) {
   }
 }
 
+// The 6-D form of the transposed rotation (rows <-> columns), after Gram-Schmidt; `in` may equal `out`.
+template <typename T>
+void rotation_6d_transposed(const T* in, T* out) {
+  const Eigen::Matrix<T, 3, 3> transposed = rotation_from_6d(in).transpose();
+  rotation_to_6d(transposed, out);
+}
+
 // Unit quaternion (w, x, y, z) with w >= 0.
 template <typename T>
 Eigen::Quaternion<T> quaternion_from_rotation(const Eigen::Matrix<T, 3, 3>& r) {

@@ -17,6 +17,7 @@ SUBCOMMAND_MODULES = [
     "r2diff.data.replay",
     "r2diff.schedule",
     "r2diff.train",
+    "r2diff.import_checkpoint",
     "r2diff.export",
     "r2diff.baselines.cli",
     "r2diff.predict_cli",

@@ -168,7 +168,8 @@ def world_poses(motion: np.ndarray, camera: tuple[np.ndarray, np.ndarray]) -> tu
     """Frame-pixel motion (T, 10) -> world positions (T, 3) and quaternions (T, 4, w x y z) with a user camera."""
     from scipy.spatial.transform import Rotation
 
-    from r2diff.data.camera import Camera, rot6d_to_matrix
+    from r2diff.data.camera import Camera
+    from r2diff.motion_state import rot6d_to_matrix
 
     intrinsics, extrinsics = camera
     user = Camera(intrinsics, extrinsics, 0, 0)

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from r2diff.errors import InputError
-from r2diff.motion_state import STATE_DIM
+from r2diff.motion_state import ROT, ROTATION_COLUMNS, ROTATION_CONVENTIONS, STATE_DIM, rot6d_transposed
 
 POSITION_DIMS = (0, 1, 2)  # u, v, z
 UV_DIMS = (0, 1)
@@ -54,10 +54,25 @@ class Normaliser:
     """Per-dimension affine map to [-1, 1]: ``x_norm = 2 * (x - min) / (max - min) - 1``.
 
     A dimension whose min equals its max carries no information; it maps to 0 and back to min.
+    With ``rotation_6d = "rows"`` (a network trained on the authors' convention, motion_state.py) the
+    dataset's column 6-D rotation is turned into rows before the map and back after the inverse, so the
+    dataset side always speaks columns.
     """
 
     minimum: np.ndarray  # (D,) float64
     maximum: np.ndarray  # (D,) float64
+    rotation_6d: str = ROTATION_COLUMNS
+
+    def __post_init__(self) -> None:
+        if self.rotation_6d not in ROTATION_CONVENTIONS:
+            raise ValueError(f"normaliser: rotation_6d must be one of {ROTATION_CONVENTIONS}, got {self.rotation_6d!r}")
+
+    def _rotation_swapped(self, x: np.ndarray) -> np.ndarray:
+        if self.rotation_6d == ROTATION_COLUMNS:
+            return x
+        x = x.copy()
+        x[..., ROT] = rot6d_transposed(x[..., ROT])
+        return x
 
     @classmethod
     def from_motions(cls, motions: np.ndarray) -> "Normaliser":
@@ -76,11 +91,12 @@ class Normaliser:
         x = np.asarray(x, dtype=np.float64)
         span = self._range()
         safe = np.where(span > 0, span, 1.0)
+        x = self._rotation_swapped(x)
         return np.where(span > 0, 2.0 * (x - self.minimum) / safe - 1.0, 0.0)
 
     def denormalise(self, x: np.ndarray) -> np.ndarray:
         x = np.asarray(x, dtype=np.float64)
-        return (x + 1.0) * 0.5 * self._range() + self.minimum
+        return self._rotation_swapped((x + 1.0) * 0.5 * self._range() + self.minimum)
 
 
 # --------------------------------------------------------------------------------------------------

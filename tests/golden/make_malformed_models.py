@@ -97,6 +97,13 @@ def wrong_metadata_type(raw, header, data):
     return join(header, data)
 
 
+def unknown_rotation(raw, header, data):
+    config = json.loads(header["__metadata__"]["config"])
+    config["rotation_6d"] = "quaternion"
+    header["__metadata__"]["config"] = json.dumps(config)
+    return join(header, data)
+
+
 def failed_selftest(raw, header, data):
     begin, end = header["selftest.expected"]["data_offsets"]
     expected = np.frombuffer(data[begin:end], dtype="<f4") + np.float32(0.05)
@@ -104,7 +111,7 @@ def failed_selftest(raw, header, data):
 
 
 CASES = [truncated, header_past_end, header_over_cap, invalid_json, overlapping_tensors, wrong_dtype, missing_tensor,
-         wrong_shape, nan_weight, wrong_format_version, wrong_metadata_type, failed_selftest]
+         wrong_shape, nan_weight, wrong_format_version, wrong_metadata_type, unknown_rotation, failed_selftest]
 
 
 def main() -> None:

@@ -132,14 +132,6 @@ def test_stored_depth_is_camera_z_in_metres(camera_name):
         env.close()
 
 
-def test_rot6d_round_trip():
-    rng = np.random.default_rng(0)
-    q, _ = np.linalg.qr(rng.normal(size=(5, 3, 3)))
-    q *= np.sign(np.linalg.det(q))[:, None, None]
-    np.testing.assert_allclose(C.rot6d_to_matrix(C.rot6d(q)), q, atol=1e-12)
-    assert C.rot6d(q)[0].tolist() == [q[0, 0, 0], q[0, 1, 0], q[0, 2, 0], q[0, 0, 1], q[0, 1, 1], q[0, 2, 1]]
-
-
 def test_unknown_camera_is_named(scene):
     env, _ = scene
     with pytest.raises(ValueError, match="no camera named 'nope'.*corner"):

@@ -124,20 +124,3 @@ def render_rgbd(env, name: str) -> tuple[np.ndarray, np.ndarray]:
     if is_upside_down(env.data, camera_id(env.model, name)):
         rgb, depth = rgb[::-1, ::-1], depth[::-1, ::-1]
     return np.ascontiguousarray(rgb, dtype=np.uint8), np.ascontiguousarray(depth, dtype=np.float32)
-
-
-def rot6d(rotations: np.ndarray) -> np.ndarray:
-    """(..., 3, 3) -> (..., 6): the first two columns, [R00, R10, R20, R01, R11, R21]."""
-    rotations = np.asarray(rotations)
-    return np.concatenate([rotations[..., :, 0], rotations[..., :, 1]], axis=-1)
-
-
-def rot6d_to_matrix(r6: np.ndarray) -> np.ndarray:
-    """(..., 6) -> (..., 3, 3) by Gram-Schmidt on the two stored columns."""
-    r6 = np.asarray(r6, dtype=np.float64)
-    a, b = r6[..., :3], r6[..., 3:]
-    x = a / np.linalg.norm(a, axis=-1, keepdims=True)
-    b = b - np.sum(x * b, axis=-1, keepdims=True) * x
-    y = b / np.linalg.norm(b, axis=-1, keepdims=True)
-    z = np.cross(x, y)
-    return np.stack([x, y, z], axis=-1)

@@ -13,9 +13,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from r2diff.data.camera import Camera, rot6d, rot6d_to_matrix
-
-from r2diff.motion_state import GRIP, ROT, STATE_DIM, UV, Z  # noqa: F401 (the layout, re-exported)
+from r2diff.data.camera import Camera
+from r2diff.motion_state import GRIP, ROT, STATE_DIM, UV, Z, rot6d, rot6d_to_matrix  # noqa: F401 (the layout, re-exported)
 
 
 def resample(values: np.ndarray, length: int) -> np.ndarray:

@@ -10,7 +10,7 @@ import json
 from dataclasses import dataclass, field
 
 # Per-state layout of a motion (the dataset contract): [u, v, z, r6d(6), g].
-from r2diff.motion_state import STATE_DIM
+from r2diff.motion_state import ROTATION_COLUMNS, ROTATION_CONVENTIONS, STATE_DIM
 # Output head groups of the authors' model, each predicting a slice of the state, in state order.
 HEAD_GROUPS = (("uv", 0, 2), ("z", 2, 3), ("rotation", 3, 9), ("grasp_state", 9, 10))
 
@@ -56,6 +56,9 @@ class ModelConfig:
     # Subtract the training images' per-pixel mean (the `image_mean` buffer) before the encoder: the scenes of
     # one task share their background, so what is left is what differs between them (objects, their places).
     center_image: bool = False
+    # How the network reads the 6-D rotation (motion_state.py): "columns", as our datasets store it, or "rows",
+    # a network trained by the authors' code (r2diff import-checkpoint). The normaliser converts at the boundary.
+    rotation_6d: str = ROTATION_COLUMNS
     notes: str = ""
 
     def __post_init__(self) -> None:
@@ -75,6 +78,8 @@ class ModelConfig:
             raise ValueError(f"config: motion_length must be at least 2, got {self.motion_length}")
         if self.prediction_type not in ("epsilon", "sample", "v_prediction"):
             raise ValueError(f"config: prediction_type must be epsilon, sample or v_prediction, got {self.prediction_type!r}")
+        if self.rotation_6d not in ROTATION_CONVENTIONS:
+            raise ValueError(f"config: rotation_6d must be one of {ROTATION_CONVENTIONS}, got {self.rotation_6d!r}")
         if not 0 <= self.motion_basis <= self.motion_length:
             raise ValueError(f"config: motion_basis must lie in 0..motion_length = {self.motion_length}, got {self.motion_basis}")
 

@@ -117,12 +117,18 @@ def export_run(run_dir: str, data: str, out: str, selftest_episode: int = 0, sel
     if info.motion_length != cfg.motion_length:
         raise ValueError(f"{data}: motion length {info.motion_length} differs from the model's {cfg.motion_length}")
     opts = ckpt["options"]
+    imported = ckpt.get("imported")  # r2diff import-checkpoint: a fixed normaliser, no training options
     train_count = data_io.training_episodes(data, opts.get("limit_episodes"), opts.get("val_episodes", 0))
     train = data_io.read_split(data, "train", cfg.image_size, train_count)
-    normaliser = Normaliser(ckpt["normaliser_min"].numpy(), ckpt["normaliser_max"].numpy())
-    check = data_io.normaliser_for(train.motions)
-    if not (np.array_equal(check.minimum, normaliser.minimum) and np.array_equal(check.maximum, normaliser.maximum)):
-        raise ValueError(f"{data}: its train motions do not give the run's normaliser; is it the dataset the run trained on?")
+    normaliser = Normaliser(ckpt["normaliser_min"].numpy(), ckpt["normaliser_max"].numpy(), cfg.rotation_6d)
+    if imported:
+        if info.stored_image_size != imported["stored_image_size"]:
+            raise ValueError(f"{data}: stored images of {info.stored_image_size} px, the run was imported for "
+                             f"{imported['stored_image_size']} px (r2diff import-checkpoint --data {data})")
+    else:
+        check = data_io.normaliser_for(train.motions)
+        if not (np.array_equal(check.minimum, normaliser.minimum) and np.array_equal(check.maximum, normaliser.maximum)):
+            raise ValueError(f"{data}: its train motions do not give the run's normaliser; is it the dataset the run trained on?")
     index_motions = torch.from_numpy(normaliser.normalise(train.motions)).to(torch.float32)
     feats = index_features(model, train.images, index_motions, batch)
     with __import__("h5py").File(data, "r") as f:
@@ -138,6 +144,8 @@ def export_run(run_dir: str, data: str, out: str, selftest_episode: int = 0, sel
                 "iterations": opts.get("iterations"), "ema_decay": opts.get("ema_decay"), "preset": cfg.preset,
                 "limit_episodes": opts.get("limit_episodes"), "train_episodes": train_count,
                 "val_episodes": opts.get("val_episodes", 0), "schedule": ckpt["schedule"]["kind"]}
+    if imported:
+        training["imported"] = imported
     write_model_file(out, model, schedule, ckpt["schedule"], normaliser, camera, index_motions, feats, selftest, training)
     return load_model_file(out)
 
@@ -156,7 +164,7 @@ def load_model_file(path: str) -> ModelFile:
         model=model,
         schedule=schedule,
         schedule_info=meta["schedule"],
-        normaliser=Normaliser(tensors["normaliser.min"], tensors["normaliser.max"]),
+        normaliser=Normaliser(tensors["normaliser.min"], tensors["normaliser.max"], cfg.rotation_6d),
         camera=dict(meta["camera"], intrinsics=tensors["camera.intrinsics"], extrinsics=tensors["camera.extrinsics"]),
         index_motions=torch.from_numpy(tensors["retrieval.motions"].copy()),
         index_features=torch.from_numpy(tensors["retrieval.features"].copy()),

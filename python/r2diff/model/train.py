@@ -254,7 +254,9 @@ def train(opts: TrainOptions) -> TrainResult:
         if not ckpt_path.exists():
             raise FileNotFoundError(f"--resume: no checkpoint at {ckpt_path}")
         ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=False)
-        if ckpt["config"] != cfg.to_dict():
+        if "optimizer" not in ckpt:
+            raise ValueError(f"--resume: {ckpt_path} holds an imported network (r2diff import-checkpoint), not a training state")
+        if ModelConfig.from_dict(ckpt["config"]).to_dict() != cfg.to_dict():  # fields added since read as their defaults
             raise ValueError(f"--resume: the checkpoint's model config differs from this run's ({ckpt_path})")
         check_lr_schedule_resumable(ckpt["options"], opts, ckpt_path)
         model.load_state_dict(ckpt["model"])
