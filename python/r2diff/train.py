@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+from dataclasses import fields
 
 from r2diff.data.storage import open_dataset
 from r2diff.errors import InputError
@@ -29,7 +30,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--schedule", default=d.schedule, choices=["tuned", "linear", "cosine"],
                    help="DDPM schedule: R2-Diff's tuned one, or linear 1e-4..0.02 / squaredcos_cap_v2 for the baselines")
     p.add_argument("--iterations", type=int, default=d.iterations, help="total optimiser steps (the authors' MAX_ITER)")
-    p.add_argument("--max-minutes", type=float, default=None, help="stop (with a checkpoint) after this many minutes")
+    p.add_argument("--max-minutes", type=float, default=d.max_minutes, help="stop (with a checkpoint) after this many minutes")
     p.add_argument("--batch-size", type=int, default=d.batch_size, help="global batch size (split over processes)")
     p.add_argument("--lr", type=float, default=d.lr, help="Adam learning rate")
     p.add_argument("--lr-schedule", default=d.lr_schedule, choices=["step", "cosine"],
@@ -37,7 +38,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--lr-step", type=int, default=d.lr_step, help="StepLR period in iterations")
     p.add_argument("--lr-gamma", type=float, default=d.lr_gamma, help="StepLR factor per period")
     p.add_argument("--loss", default=d.loss, choices=["l1", "l2"], help="l1: sum of per-group mean |error| (authors' code); l2: MSE (paper)")
-    p.add_argument("--snr-gamma", type=float, default=None,
+    p.add_argument("--snr-gamma", type=float, default=d.snr_gamma,
                    help="weigh each step's loss by min-SNR-gamma (e.g. 5); default: every step weighs 1 (the paper)")
     p.add_argument("--prediction-type", default=None, choices=["epsilon", "sample", "v_prediction"],
                    help="what the network outputs: the noise (the paper, the presets' default), the clean motion or v")
@@ -61,7 +62,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--lower-beta0", action="store_true", help="tuned schedule: lower beta_0 (reported) when no schedule reaches the target")
     p.add_argument("--checkpoint-every", type=int, default=d.checkpoint_every, help="iterations between checkpoints (and test losses)")
     p.add_argument("--log-every", type=int, default=d.log_every, help="iterations between CSV / TensorBoard rows")
-    p.add_argument("--limit-episodes", type=int, default=None, help="use only the first E training episodes")
+    p.add_argument("--limit-episodes", type=int, default=d.limit_episodes, help="use only the first E training episodes")
     p.add_argument("--val-episodes", type=int, default=d.val_episodes,
                    help="hold out the V train episodes after the first E as validation (logged loss, denoise-check); "
                    "0: log the loss on the first 64 test motions")
@@ -72,11 +73,21 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
+def options_from_args(args: argparse.Namespace, model_overrides: dict):
+    """TrainOptions of parsed arguments: every field is the option of its name (defaults come from the
+    dataclass in register), so a new field needs only its add_argument line."""
+    from r2diff.model.train import TrainOptions
+
+    named = {f.name for f in fields(TrainOptions)} - {"progress", "model_overrides"}
+    return TrainOptions(**{name: getattr(args, name) for name in named}, progress=not args.no_progress,
+                        model_overrides=model_overrides)
+
+
 def run(args: argparse.Namespace) -> int:
     import torch
     import torch.distributed as dist
 
-    from r2diff.model.train import LOG_CSV, TrainOptions, plot_losses, train
+    from r2diff.model.train import LOG_CSV, plot_losses, train
 
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -90,15 +101,7 @@ def run(args: argparse.Namespace) -> int:
     for key in ("prediction_type", "motion_basis", "center_image"):
         if getattr(args, key) is not None:
             overrides[key] = getattr(args, key)
-    opts = TrainOptions(
-        data=args.data, out=args.out, preset=args.preset, schedule=args.schedule, iterations=args.iterations,
-        batch_size=args.batch_size, lr=args.lr, lr_schedule=args.lr_schedule, lr_step=args.lr_step, lr_gamma=args.lr_gamma, loss=args.loss, snr_gamma=args.snr_gamma,
-        ema_decay=args.ema_decay, seed=args.seed, diffusion_steps=args.diffusion_steps, rank=args.rank,
-        formula=args.formula, statistic=args.statistic, sigma=args.sigma, w_rot=args.w_rot, w_grasp=args.w_grasp,
-        beta0=args.beta0, lower_beta0=args.lower_beta0, checkpoint_every=args.checkpoint_every,
-        log_every=args.log_every, max_minutes=args.max_minutes, limit_episodes=args.limit_episodes,
-        val_episodes=args.val_episodes, resume=args.resume, progress=not args.no_progress, model_overrides=overrides,
-    )
+    opts = options_from_args(args, overrides)
     distributed = int(os.environ.get("WORLD_SIZE", "1")) > 1
     if distributed:
         dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")

@@ -37,3 +37,17 @@ def test_console_script_answers():
 def test_no_subcommand_prints_help_and_fails(capsys):
     assert cli.main([]) == 2
     assert "usage: r2diff" in capsys.readouterr().out
+
+
+def test_train_options_come_from_the_dataclass():
+    """`r2diff train` with no options gives TrainOptions' defaults, and each option lands in its field."""
+    from r2diff.model.train import TrainOptions
+    from r2diff.train import options_from_args
+
+    parser = cli.build_parser()
+    assert options_from_args(parser.parse_args(["train", "--data", "d.h5", "--out", "run"]), {}) == TrainOptions(data="d.h5", out="run")
+    args = parser.parse_args(["train", "--data", "d.h5", "--out", "run", "--lr-schedule", "cosine", "--w-rot", "0.5",
+                              "--limit-episodes", "7", "--lower-beta0", "--no-progress"])
+    opts = options_from_args(args, {"num_layers": 1})
+    assert (opts.lr_schedule, opts.w_rot, opts.limit_episodes, opts.lower_beta0, opts.progress, opts.model_overrides) == \
+        ("cosine", 0.5, 7, True, False, {"num_layers": 1})
