@@ -15,6 +15,7 @@ APT_PACKAGES=(
   libeigen3-dev nlohmann-json3-dev          # the engine's two header-only dependencies
   libgtest-dev libgmock-dev libbenchmark-dev  # C++ tests and benchmarks
   libopencv-dev                             # optional OpenCV adapter and the examples
+  clang libclang-rt-14-dev                  # libFuzzer for the loader's fuzz test (preset fuzz)
   libegl1 libegl-mesa0 libgl1-mesa-dri libopengl0  # headless MuJoCo rendering
 )
 

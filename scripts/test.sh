@@ -1,11 +1,12 @@
 #!/usr/bin/env bash
-# All tests: installs what is missing, then runs ctest (release and sanitizer builds) and pytest.
+# All tests: installs what is missing, then runs ctest (release, ASan + UBSan, ThreadSanitizer on the
+# concurrency test, a minute of fuzzing the model-file loader) and pytest.
 set -uo pipefail
-R2DIFF_PRESETS="release sanitize" source "$(dirname "$0")/bootstrap.sh" || exit 1
+R2DIFF_PRESETS="release sanitize tsan fuzz" source "$(dirname "$0")/bootstrap.sh" || exit 1
 cd "$R2DIFF_ROOT"
 
 status=0
-for preset in release sanitize; do
+for preset in release sanitize tsan fuzz; do
   echo "== ctest ($preset)"
   ctest --preset "$preset" -j2 || status=1
 done

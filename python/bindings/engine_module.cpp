@@ -342,6 +342,9 @@ void bind(py::module_& m) {
 PYBIND11_MODULE(_engine, m) {
   m.doc() = "r2diff C++ inference engine";
   m.attr("__version__") = r2diff::kVersionString;
+  // What the module was compiled for (python/bindings/CMakeLists.txt): the flags, and Eigen's vector units.
+  m.attr("simd_flags") = R2DIFF_SIMD_FLAGS;
+  m.attr("simd") = Eigen::SimdInstructionSetsInUse();
   py::register_exception<r2diff::Error>(m, "EngineError", PyExc_RuntimeError);
   // The engine's option enums, by the names the command line uses (getattr(_engine.Sampler, "ddim")).
   py::enum_<r2diff::Sampler>(m, "Sampler", "reverse process of the refinement")

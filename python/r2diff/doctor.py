@@ -35,7 +35,7 @@ def run(args: argparse.Namespace) -> int:
     def engine():
         from r2diff import _engine
 
-        return f"engine {_engine.__version__}"
+        return f"engine {_engine.__version__}, built with {_engine.simd_flags or 'default flags'} ({_engine.simd})"
 
     def torch_version():
         import torch

@@ -1,0 +1,72 @@
+// Predictors share nothing: two of them predicting on two threads at once (each with its own worker pool)
+// give the motions each gives alone. Run under ThreadSanitizer by the tsan preset, where a shared static
+// written by both would be reported.
+#include <gtest/gtest.h>
+
+#include <thread>
+#include <vector>
+
+#include "golden.hpp"
+#include "r2diff/predictor.hpp"
+
+namespace r2diff {
+namespace {
+
+struct Scene {
+  Buffer<std::uint8_t> rgb;
+  Buffer<float> depth;
+  Index size = 0;
+};
+
+Scene golden_scene() {
+  const auto& g = testing::golden_file("layers_f32.safetensors");
+  return {g.read<std::uint8_t>("input.rgb"), g.read<float>("input.depth"), g.tensor("input.depth").shape[0]};
+}
+
+PredictorOptions options(std::uint64_t seed, Sampler sampler) {
+  PredictorOptions o;
+  o.threads = 2;
+  o.seed = seed;
+  o.sampler = sampler;
+  o.ddim_steps = 3;
+  o.top_k = 2;
+  return o;
+}
+
+std::vector<std::vector<float>> predictions(Predictor<float>& predictor, const Scene& scene, int count) {
+  std::vector<std::vector<float>> out;
+  for (int i = 0; i < count; ++i) {
+    const auto& result = predictor.predict(scene.rgb.data(), scene.depth.data(), scene.size, scene.size);
+    EXPECT_EQ(result.status, Status::kOk) << to_string(result.status);
+    out.push_back(result.normalised);
+  }
+  return out;
+}
+
+TEST(Concurrency, TwoPredictorsOnTwoThreadsMatchEachAlone) {
+  const std::string path = std::string(R2DIFF_GOLDEN_DIR) + "/model.safetensors";
+  const Scene scene = golden_scene();
+  constexpr int kCalls = 4;
+  Predictor<float> alone_a(path, options(7, Sampler::kDdpm)), alone_b(path, options(8, Sampler::kDdim));
+  const auto expected_a = predictions(alone_a, scene, kCalls), expected_b = predictions(alone_b, scene, kCalls);
+
+  Predictor<float> a(path, options(7, Sampler::kDdpm)), b(path, options(8, Sampler::kDdim));
+  std::vector<std::vector<float>> got_a, got_b;
+  std::thread first([&] { got_a = predictions(a, scene, kCalls); });
+  std::thread second([&] { got_b = predictions(b, scene, kCalls); });
+  first.join();
+  second.join();
+  EXPECT_EQ(got_a, expected_a);
+  EXPECT_EQ(got_b, expected_b);
+  EXPECT_NE(got_a, got_b);
+}
+
+TEST(Concurrency, TwoModelsLoadAtOnce) {
+  const std::string path = std::string(R2DIFF_GOLDEN_DIR) + "/model.safetensors";
+  std::vector<std::thread> loaders;
+  for (int i = 0; i < 2; ++i) loaders.emplace_back([&] { Model<float> model(path); });
+  for (auto& t : loaders) t.join();
+}
+
+}  // namespace
+}  // namespace r2diff
