@@ -86,6 +86,9 @@ class Predictor {
   Model<T>& model() { return model_; }
   const PredictorOptions& options() const { return options_; }
   int start_step() const { return n_; }
+  // The worker pool predict() runs on. A caller that runs the model's stages itself (encode, retrieve,
+  // refine) installs it around them with ThreadPool::Scope to get the same threads.
+  ThreadPool& pool() { return pool_; }
 
   // rgb: height x width x 3 (uint8), depth: height x width (metres), the stored image size of the model.
   const Prediction<T>& predict(const std::uint8_t* rgb, const float* depth, Index height, Index width) noexcept {

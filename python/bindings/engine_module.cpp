@@ -202,6 +202,7 @@ py::array_t<float> refine(Predictor& predictor, const std::optional<FloatArray>&
   const float* draws = noise.data();
   {
     py::gil_scoped_release release;
+    r2diff::ThreadPool::Scope scope(&predictor.pool());
     auto injected = [&](int j, float* out) { std::copy_n(draws + j * per_step, per_step, out); };
     model.refine(data, b, n, start ? r2diff::Start::kRetrieved : r2diff::Start::kRandom, kind, ddim_steps, injected);
   }
@@ -246,8 +247,7 @@ py::array_t<double> time_denoise_step(Predictor& predictor, r2diff::Index batch,
   std::vector<double> seconds(static_cast<std::size_t>(std::max(iterations, 0)));
   {
     py::gil_scoped_release release;
-    r2diff::ThreadPool pool(predictor.options().threads);
-    r2diff::ThreadPool::Scope scope(&pool);
+    r2diff::ThreadPool::Scope scope(&predictor.pool());
     for (auto& s : seconds) {
       const auto t0 = std::chrono::steady_clock::now();
       model.denoiser()(model.feature_map(), x.data(), batch, step, eps.data());
@@ -287,7 +287,13 @@ void bind(py::module_& m) {
           "encode",
           [](Predictor& p, const ByteArray& rgb, const FloatArray& depth) {
             check_image(rgb, depth);
-            raise_on(p.model().encode(rgb.data(), depth.data(), rgb.shape(0), rgb.shape(1), p.options().depth_range));
+            r2diff::Status status;
+            {
+              py::gil_scoped_release release;
+              r2diff::ThreadPool::Scope scope(&p.pool());
+              status = p.model().encode(rgb.data(), depth.data(), rgb.shape(0), rgb.shape(1), p.options().depth_range);
+            }
+            raise_on(status);
           },
           "rgb"_a, "depth"_a, "run the encoder on an image (the input of retrieve and refine)")
       .def(
@@ -296,7 +302,11 @@ void bind(py::module_& m) {
             if (k < 1 || k > p.model().index().count) throw py::value_error("k outside 1..J");
             std::vector<r2diff::Index> indices(static_cast<std::size_t>(k));
             std::vector<float> distances(static_cast<std::size_t>(k));
-            p.model().retrieve(k, indices.data(), distances.data());
+            {
+              py::gil_scoped_release release;
+              r2diff::ThreadPool::Scope scope(&p.pool());
+              p.model().retrieve(k, indices.data(), distances.data());
+            }
             return py::make_tuple(array(std::vector<std::int64_t>(indices.begin(), indices.end()), {k}),
                                   array(distances, {k}));
           },

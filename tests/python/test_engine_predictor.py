@@ -93,3 +93,22 @@ def test_eval_refinement_of_both_engines_agrees(golden, sampler):
     assert np.abs(motions["cpp"] - start.numpy()).max() > 1e-3  # the start really was refined
     with pytest.raises(ValueError, match="exceeds the start step"):
         engines["cpp"].refine(start, 2, noise[:3], "ddim", ddim_steps=4)
+
+
+def test_stage_calls_run_on_the_predictors_threads_and_agree_with_one(golden):
+    """encode / retrieve / refine install the predictor's pool (as predict does): two threads give the
+    one-thread results bit for bit."""
+    layers = load_file(str(golden / "layers_f32.safetensors"))
+    results = []
+    for threads in (1, 2):
+        predictor = _engine.Predictor(str(golden / "model.safetensors"), threads=threads, top_k=2)
+        predictor.encode(layers["input.rgb"], layers["input.depth"])
+        indices, distances = predictor.retrieve(2)
+        start = layers["e2e.index_motions"][indices]
+        noise = np.repeat(layers["e2e.noise"][:, None], 2, axis=1)
+        motion = predictor.refine(start, noise, layers["e2e.noise"].shape[0] - 1)
+        steps = predictor.time_denoise_step(2, 3, 2)
+        assert steps.shape == (2,) and np.all(steps > 0)
+        results.append((indices, distances, motion))
+    for one, two in zip(*results):
+        np.testing.assert_array_equal(one, two)
