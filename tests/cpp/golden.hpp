@@ -23,6 +23,21 @@ inline const SafetensorsFile& golden_file(const std::string& name) {
   return *slot;
 }
 
+// The golden scene (the stored RGB-D image every predictor test feeds), read once.
+struct GoldenScene {
+  Buffer<std::uint8_t> rgb;
+  Buffer<float> depth;
+  Index size = 0;
+};
+
+inline const GoldenScene& golden_scene() {
+  static const GoldenScene scene = [] {
+    const auto& g = golden_file("layers_f32.safetensors");
+    return GoldenScene{g.read<std::uint8_t>("input.rgb"), g.read<float>("input.depth"), g.tensor("input.depth").shape[0]};
+  }();
+  return scene;
+}
+
 inline nlohmann::json case_params(const SafetensorsFile& file, const std::string& name) {
   return nlohmann::json::parse(file.metadata_value(name));
 }

@@ -12,17 +12,6 @@
 namespace r2diff {
 namespace {
 
-struct Scene {
-  Buffer<std::uint8_t> rgb;
-  Buffer<float> depth;
-  Index size = 0;
-};
-
-Scene golden_scene() {
-  const auto& g = testing::golden_file("layers_f32.safetensors");
-  return {g.read<std::uint8_t>("input.rgb"), g.read<float>("input.depth"), g.tensor("input.depth").shape[0]};
-}
-
 PredictorOptions options(std::uint64_t seed, Sampler sampler) {
   PredictorOptions o;
   o.threads = 2;
@@ -33,7 +22,7 @@ PredictorOptions options(std::uint64_t seed, Sampler sampler) {
   return o;
 }
 
-std::vector<std::vector<float>> predictions(Predictor<float>& predictor, const Scene& scene, int count) {
+std::vector<std::vector<float>> predictions(Predictor<float>& predictor, const testing::GoldenScene& scene, int count) {
   std::vector<std::vector<float>> out;
   for (int i = 0; i < count; ++i) {
     const auto& result = predictor.predict(scene.rgb.data(), scene.depth.data(), scene.size, scene.size);
@@ -45,7 +34,7 @@ std::vector<std::vector<float>> predictions(Predictor<float>& predictor, const S
 
 TEST(Concurrency, TwoPredictorsOnTwoThreadsMatchEachAlone) {
   const std::string path = std::string(R2DIFF_GOLDEN_DIR) + "/model.safetensors";
-  const Scene scene = golden_scene();
+  const auto& scene = testing::golden_scene();
   constexpr int kCalls = 4;
   Predictor<float> alone_a(path, options(7, Sampler::kDdpm)), alone_b(path, options(8, Sampler::kDdim));
   const auto expected_a = predictions(alone_a, scene, kCalls), expected_b = predictions(alone_b, scene, kCalls);

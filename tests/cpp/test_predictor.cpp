@@ -13,24 +13,6 @@
 namespace r2diff {
 namespace {
 
-struct Input {
-  Buffer<std::uint8_t> rgb;
-  Buffer<float> depth;
-  Index size = 0;
-};
-
-const Input& golden_input() {
-  static const Input input = [] {
-    const auto& g = testing::golden_file("layers_f32.safetensors");
-    Input in;
-    in.rgb = g.read<std::uint8_t>("input.rgb");
-    in.depth = g.read<float>("input.depth");
-    in.size = g.tensor("input.depth").shape[0];
-    return in;
-  }();
-  return input;
-}
-
 std::string model_path() { return std::string(R2DIFF_GOLDEN_DIR) + "/model.safetensors"; }
 // The same weights under the options that change no weight (VARIANTS of python/r2diff/model/golden.py):
 // a motion basis of 3 DCT terms, and the output read as the clean motion or as v.
@@ -50,7 +32,7 @@ PredictorOptions options(int threads, std::uint64_t seed, Sampler sampler = Samp
 }
 
 std::vector<float> predict_once(Predictor<float>& predictor) {
-  const Input& in = golden_input();
+  const auto& in = testing::golden_scene();
   const auto& out = predictor.predict(in.rgb.data(), in.depth.data(), in.size, in.size);
   EXPECT_EQ(out.status, Status::kOk) << to_string(out.status);
   return out.normalised;
@@ -69,7 +51,7 @@ TEST(Predictor, PredictAllocatesNothingAfterTheFirstCall) {
   for (const int threads : {1, 2}) {
     for (const Sampler sampler : {Sampler::kDdpm, Sampler::kDdim}) {
       Predictor<float> predictor(path, options(threads, 7, sampler, 3));
-      const Input& in = golden_input();
+      const auto& in = testing::golden_scene();
       predictor.predict(in.rgb.data(), in.depth.data(), in.size, in.size);  // warm-up
       allocations = 0;
       counting = true;
@@ -155,7 +137,7 @@ TEST(Predictor, ThreadCountDoesNotChangeTheMotion) {
 
 TEST(Predictor, RetrievesTheSelfTestEntryAndReportsWorldPoses) {
   Predictor<float> predictor(model_path(), options(1, 0, Sampler::kDdpm, 3));
-  const Input& in = golden_input();
+  const auto& in = testing::golden_scene();
   const auto& out = predictor.predict(in.rgb.data(), in.depth.data(), in.size, in.size);
   ASSERT_EQ(out.status, Status::kOk);
   const auto& g = testing::golden_file("layers_f32.safetensors");
@@ -186,7 +168,7 @@ TEST(Predictor, StartStepZeroReturnsTheRetrievedMotions) {
   PredictorOptions o = options(1, 9, Sampler::kDdpm, 2);
   o.start_step = 0;
   Predictor<float> predictor(model_path(), o);
-  const Input& in = golden_input();
+  const auto& in = testing::golden_scene();
   const auto& out = predictor.predict(in.rgb.data(), in.depth.data(), in.size, in.size);
   ASSERT_EQ(out.status, Status::kOk);
   EXPECT_EQ(out.normalised, out.start);
@@ -196,7 +178,7 @@ TEST(Predictor, StartStepZeroReturnsTheRetrievedMotions) {
 
 TEST(Predictor, BadInputIsAStatus) {
   Predictor<float> predictor(model_path(), options(1, 0));
-  Input in = golden_input();
+  testing::GoldenScene in = testing::golden_scene();
   EXPECT_EQ(predictor.predict(in.rgb.data(), in.depth.data(), in.size - 1, in.size).status, Status::kWrongImageSize);
   EXPECT_EQ(predictor.predict(nullptr, in.depth.data(), in.size, in.size).status, Status::kInvalidArgument);
   in.depth[17] = std::numeric_limits<float>::quiet_NaN();
