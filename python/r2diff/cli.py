@@ -15,6 +15,7 @@ SUBCOMMAND_MODULES = [
     "r2diff.data.collect",
     "r2diff.data.dataset_cli",
     "r2diff.data.replay",
+    "r2diff.data.replay_table",
     "r2diff.schedule",
     "r2diff.train",
     "r2diff.import_checkpoint",

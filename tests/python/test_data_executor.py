@@ -71,3 +71,29 @@ def test_bad_motion_and_controller_are_refused():
         M.decode(cam, bad)
     with pytest.raises(ValueError, match="kp > 0"):
         Controller(kp=0)
+
+
+def test_replay_table_records_resumes_and_replays_again_under_other_settings(tmp_path, capsys):
+    """Each task leaves a record; a rerun with the same settings takes it (no simulator), other executor
+    settings replay the same dataset again. Tracking error is the executor's own measure."""
+    import json
+
+    from r2diff.cli import main
+
+    args = ["replay-table", "--tasks", "reach-v3", "--train", "1", "--test", "2", "--image-size", "32", "--jobs", "1",
+            "--data-dir", str(tmp_path / "data"), "--records", str(tmp_path / "records"), "--out", str(tmp_path / "table.md")]
+    assert main(args) == 0
+    record = json.loads((tmp_path / "records" / "reach-v3.json").read_text())
+    assert record["expert_kept"] == 3 and record["replay"]["episodes"] == 2
+    assert record["replay"]["success_rate"] == 1.0 and 0 < record["replay"]["mean_tracking_error"] < 0.05
+    table = (tmp_path / "table.md").read_text()
+    assert "| reach-v3 | 3 / 3 | 100% of 2 |" in table and "1 of 1 tasks replay at >= 95 %" in table
+    stamp = (tmp_path / "records" / "reach-v3.json").stat().st_mtime_ns
+    assert main(args) == 0
+    assert (tmp_path / "records" / "reach-v3.json").stat().st_mtime_ns == stamp  # restored, not rerun
+    assert main(args + ["--kp", "5"]) == 0
+    again = json.loads((tmp_path / "records" / "reach-v3.json").read_text())
+    assert again["settings"]["controller"]["kp"] == 5.0
+    assert json.loads((tmp_path / "table.json").read_text())["settings"]["controller"]["kp"] == 5.0
+    assert main(args[:2] + ["nope-v3"] + args[3:]) == 2
+    assert "not among the" in capsys.readouterr().err

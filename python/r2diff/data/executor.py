@@ -51,6 +51,8 @@ class Result:
     # whose object never moves).
     object_goal_distance: float
     steps: int
+    # Mean over the run's steps of ||target - hand|| after the step, metres: how closely the hand followed.
+    tracking_error: float
     frames: list[np.ndarray] = field(default_factory=list)
 
 
@@ -91,19 +93,20 @@ class Executor:
         steps = min(len(targets), env.max_path_length)
         keep = set(np.linspace(0, steps, frames).round().astype(int).tolist()) if frames else set()
         images = [render_rgbd(env, self.camera_name)[0]] if 0 in keep else []
-        success_step, info = None, {}
+        success_step, info, tracking = None, {}, 0.0
         for k in range(steps):
             xyz = self.controller.kp * (targets[k] - sim.hand_pos(env))
             if self.controller.feedforward and k > 0:
                 xyz = xyz + (targets[k] - targets[k - 1]) / env.action_scale
             xyz = np.clip(xyz, -1.0, 1.0)
             obs, _, _, _, info = env.step(np.append(xyz, grips[k]).astype(np.float32))
+            tracking += float(np.linalg.norm(targets[k] - sim.hand_pos(env)))
             if success_step is None and info["success"] >= 1:
                 success_step = k + 1
             if k + 1 in keep:
                 images.append(render_rgbd(env, self.camera_name)[0])
         return Result(success_step is not None, success_step, float(info.get("obj_to_target", np.nan)),
-                      float(np.linalg.norm(sim.object_pos(obs) - sim.goal_pos(env))), steps, images)
+                      float(np.linalg.norm(sim.object_pos(obs) - sim.goal_pos(env))), steps, tracking / max(steps, 1), images)
 
 
 def frame_strip(frames: list[np.ndarray]) -> np.ndarray:

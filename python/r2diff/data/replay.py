@@ -41,42 +41,53 @@ def replay(path: str, split: str = "test", limit: int | None = None, controller=
                 failed_indices=np.nonzero(~success)[0].tolist(),
                 mean_final_distance=float(np.mean([r.final_distance for r in results])),
                 mean_object_goal_distance=float(np.mean([r.object_goal_distance for r in results])),
+                mean_tracking_error=float(np.mean([r.tracking_error for r in results])),
                 wall_s=time.perf_counter() - start)
 
 
-def register(subparsers: argparse._SubParsersAction) -> None:
+def add_controller_arguments(parser: argparse.ArgumentParser) -> None:
+    """The executor's options (data/executor.py Controller), shared by replay and replay-table."""
     from r2diff.data.executor import Controller
 
     default = Controller()
+    parser.add_argument("--kp", type=float, default=default.kp, help="hand position gain")
+    parser.add_argument("--steps-per-waypoint", type=int, default=default.steps_per_waypoint,
+                        help="env steps per motion state")
+    parser.add_argument("--no-feedforward", action="store_true",
+                        help="drop the planned-displacement feed-forward term (proportional control only)")
+    parser.add_argument("--hold-steps", type=int, default=default.hold_steps,
+                        help="steps the last waypoint is held")
+
+
+def controller_from_args(args: argparse.Namespace):
+    from r2diff.data.executor import Controller
+
+    return Controller(args.kp, args.steps_per_waypoint, args.hold_steps, not args.no_feedforward)
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
         "replay",
         help="replay a dataset's ground-truth motions open-loop and print the success rate",
         description="Rebuilds each episode's start state, maps its stored motion (u, v, z) back to world "
         "waypoints through the stored camera and tracks them with the open-loop executor (docs/data.md).",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     parser.add_argument("path", help="dataset file (.h5)")
-    parser.add_argument("--split", default="test", choices=storage.SPLITS, help="split (default: %(default)s)")
+    parser.add_argument("--split", default="test", choices=storage.SPLITS, help="split")
     parser.add_argument("--limit", type=int, help="replay only the first LIMIT episodes")
-    parser.add_argument("--kp", type=float, default=default.kp, help="hand position gain (default: %(default)s)")
-    parser.add_argument("--steps-per-waypoint", type=int, default=default.steps_per_waypoint,
-                        help="env steps per motion state (default: %(default)s)")
-    parser.add_argument("--no-feedforward", action="store_true",
-                        help="drop the planned-displacement feed-forward term (proportional control only)")
-    parser.add_argument("--hold-steps", type=int, default=default.hold_steps,
-                        help="steps the last waypoint is held (default: %(default)s)")
+    add_controller_arguments(parser)
     parser.add_argument("--strips", type=int, default=0, help="save frame strips of the first N episodes")
-    parser.add_argument("--strip-dir", default=".", help="folder for the frame strip PNGs (default: %(default)s)")
+    parser.add_argument("--strip-dir", default=".", help="folder for the frame strip PNGs")
     parser.add_argument("--no-progress", action="store_true", help="do not show the progress bar")
     parser.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    from r2diff.data.executor import Controller
-
     if args.strips and os.path.exists(args.strip_dir) and not os.path.isdir(args.strip_dir):
         raise InputError(f"--strip-dir {args.strip_dir}: is a file, not a folder")
     try:
-        controller = Controller(args.kp, args.steps_per_waypoint, args.hold_steps, not args.no_feedforward)
+        controller = controller_from_args(args)
         if args.strips:
             os.makedirs(args.strip_dir, exist_ok=True)
         result = replay(args.path, args.split, args.limit, controller, args.strip_dir, args.strips,
@@ -86,6 +97,7 @@ def run(args: argparse.Namespace) -> int:
     print(f"{result['task']} {result['split']}: replay success {result['success_rate']:.1%} of "
           f"{result['episodes']} episodes, mean final obj_to_target {result['mean_final_distance']:.4f} m, "
           f"object-goal {result['mean_object_goal_distance']:.4f} m, "
+          f"tracking error {1000 * result['mean_tracking_error']:.1f} mm, "
           f"{result['wall_s']:.1f} s")
     if result["failed_indices"]:
         print(f"failed indices: {result['failed_indices']}")

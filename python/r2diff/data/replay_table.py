@@ -1,0 +1,172 @@
+"""`r2diff replay-table`: which Meta-World tasks the system can do at all.
+
+For every task with a scripted policy: collect a small dataset, replay its test split open-loop with the
+executor, and tabulate expert yield, replay success, final distance and tracking error. Each finished task
+leaves RECORDS/<task>.json with the settings that decide its numbers; a rerun with the same settings takes
+it from there (resumable), a rerun with other settings replays again. Tasks run two at a time by default,
+each in its own process (one simulator per process).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import asdict
+from pathlib import Path
+
+from r2diff.errors import InputError
+
+
+def all_tasks() -> list[str]:
+    """Every Meta-World v3 task that has a scripted policy, in name order."""
+    from r2diff.data import sim
+
+    return sorted(set(sim.task_classes()) & set(sim.policy_table()))
+
+
+def settings_of(args_like: dict, controller) -> dict:
+    keys = ("train", "test", "image_size", "seed_base", "camera", "motion_length")
+    return {**{k: args_like[k] for k in keys}, "controller": asdict(controller)}
+
+
+def run_task(task: str, data_dir: str, records: str, settings: dict) -> dict:
+    """Collect (or resume collecting) the task's small dataset, replay its test split, write its record."""
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    import h5py
+
+    from r2diff.data.collect import collect
+    from r2diff.data.executor import Controller
+    from r2diff.data.replay import replay
+
+    record_path = Path(records) / f"{task}.json"
+    if record_path.exists():
+        saved = json.loads(record_path.read_text())
+        if saved.get("settings") == settings:
+            return dict(saved, restored=True)
+    data = Path(data_dir) / f"{task}.h5"
+    start = time.perf_counter()
+    if not data.exists():
+        partial = data.with_name(data.name + ".partial")
+        collect(task, str(data), train=settings["train"], test=settings["test"], image_size=settings["image_size"],
+                camera_name=settings["camera"], motion_length=settings["motion_length"], seed_base=settings["seed_base"],
+                resume=partial.exists(), progress=False)
+    with h5py.File(data, "r") as f:
+        collection = json.loads(f.attrs["collection"])
+        if (collection["train"], collection["test"], collection["image_size"], collection["seed_base"]) != \
+                (settings["train"], settings["test"], settings["image_size"], settings["seed_base"]):
+            raise ValueError(f"{data} was collected with other settings ({collection}); use another --data-dir")
+        kept = {s: int(f[s]["seed"].shape[0]) for s in ("train", "test")}
+        failures = {s: len(json.loads(f[s].attrs["failed_seeds"])) for s in ("train", "test")}
+    result = replay(str(data), "test", controller=Controller(**settings["controller"]), progress=False)
+    record = {"task": task, "settings": settings, "expert_kept": sum(kept.values()),
+              "expert_attempted": sum(kept.values()) + sum(failures.values()), "replay": result,
+              "wall_s": time.perf_counter() - start}
+    record_path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = record_path.with_name(record_path.name + ".tmp")
+    tmp.write_text(json.dumps(record, indent=1))
+    os.replace(tmp, record_path)
+    return record
+
+
+def markdown(rows: list[dict], settings: dict, command: str, missing: list[str]) -> str:
+    c = settings["controller"]
+    ok = [r for r in rows if r["replay"]["success_rate"] >= 0.95]
+    lines = [
+        "# Open-loop replay of every Meta-World v3 task",
+        "",
+        f"Each task: {settings['train']} train + {settings['test']} test episodes of its scripted policy "
+        f"(seed base {settings['seed_base']}, camera {settings['camera']}, {settings['image_size']} px, T = "
+        f"{settings['motion_length']}); the test split's stored motions replayed by the executor with kp {c['kp']}, "
+        f"{c['steps_per_waypoint']} step(s) a waypoint, feed-forward {'on' if c['feedforward'] else 'off'}, "
+        f"{c['hold_steps']} hold steps (docs/data.md). Written by:",
+        "",
+        "```bash",
+        command,
+        "```",
+        "",
+        f"**{len(ok)} of {len(rows)} tasks replay at >= 95 %.**" + (f" Not finished: {', '.join(missing)}." if missing else ""),
+        "",
+        "| task | expert kept / attempted | replay success (test) | mean final obj_to_target (m) | mean tracking error (mm) |",
+        "|---|---|---|---|---|",
+    ]
+    for r in sorted(rows, key=lambda r: r["task"]):
+        p = r["replay"]
+        lines.append(f"| {r['task']} | {r['expert_kept']} / {r['expert_attempted']} | {p['success_rate']:.0%} of {p['episodes']} "
+                     f"| {p['mean_final_distance']:.3f} | {1000 * p['mean_tracking_error']:.1f} |")
+    return "\n".join(lines) + "\n"
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    from r2diff.data.replay import add_controller_arguments
+
+    p = subparsers.add_parser(
+        "replay-table",
+        help="collect a small dataset of every Meta-World v3 task and tabulate open-loop replay success",
+        description=__doc__.split("\n\n", 1)[1].strip(),
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    p.add_argument("--tasks", default="all", help="comma-separated task names, or 'all' (every task with a scripted policy)")
+    p.add_argument("--data-dir", default="data/replay-all", help="folder of the small datasets (<task>.h5)")
+    p.add_argument("--records", default="docs/results/replay-all", help="folder of the per-task JSON records")
+    p.add_argument("--out", default="docs/results/replay-all.md", help="the Markdown table to write")
+    p.add_argument("--train", type=int, default=20, help="train episodes per task")
+    p.add_argument("--test", type=int, default=20, help="test episodes per task (the replayed split)")
+    p.add_argument("--image-size", type=int, default=64, help="stored image side (replay does not read images)")
+    p.add_argument("--camera", default="corner", help="camera of the stored images and (u, v)")
+    p.add_argument("--motion-length", type=int, default=100, help="states per stored motion T")
+    p.add_argument("--seed-base", type=int, default=0, help="seed base of the collections")
+    p.add_argument("--jobs", type=int, default=2, help="tasks at once, one process each")
+    add_controller_arguments(p)
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    import multiprocessing
+    import sys
+
+    from tqdm import tqdm
+
+    from r2diff.data.replay import controller_from_args
+
+    known = all_tasks()
+    tasks = known if args.tasks == "all" else [t.strip() for t in args.tasks.split(",") if t.strip()]
+    unknown = [t for t in tasks if t not in known]
+    if unknown:
+        raise InputError(f"--tasks: {', '.join(unknown)} not among the {len(known)} tasks with a scripted policy")
+    if args.jobs < 1:
+        raise InputError(f"--jobs must be at least 1, got {args.jobs}")
+    for folder in (args.data_dir, args.records):
+        if os.path.exists(folder) and not os.path.isdir(folder):
+            raise InputError(f"{folder}: is a file, not a folder")
+    try:
+        controller = controller_from_args(args)
+    except ValueError as error:
+        raise InputError(str(error)) from None
+    settings = settings_of(vars(args), controller)
+    os.makedirs(args.data_dir, exist_ok=True)
+    rows, failed = [], []
+    with ProcessPoolExecutor(args.jobs, mp_context=multiprocessing.get_context("spawn")) as pool, tqdm(total=len(tasks), unit="task", desc="replay-table") as bar:
+        futures = {pool.submit(run_task, t, args.data_dir, args.records, settings): t for t in tasks}
+        for future in as_completed(futures):
+            task = futures[future]
+            try:
+                record = future.result()
+                rows.append(record)
+                bar.set_postfix_str(f"{task} {record['replay']['success_rate']:.0%}")
+            except Exception as error:  # one task's failure must not lose the others' records
+                failed.append(task)
+                tqdm.write(f"replay-table: {task}: {type(error).__name__}: {error}", file=sys.stderr)
+            bar.update(1)
+    command = "r2diff replay-table " + " ".join(sys.argv[2:]) if len(sys.argv) > 2 else "r2diff replay-table"
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(markdown(rows, settings, command, sorted(failed)))
+    summary = Path(args.out).with_suffix(".json")
+    summary.write_text(json.dumps({"settings": settings, "tasks": {r["task"]: {k: v for k, v in r.items() if k != "restored"}
+                                                                   for r in rows}}, indent=1))
+    good = sum(r["replay"]["success_rate"] >= 0.95 for r in rows)
+    print(f"wrote {args.out} and {summary}: {good} of {len(rows)} tasks replay at >= 95 %"
+          + (f"; failed to run: {', '.join(sorted(failed))}" if failed else ""))
+    return 1 if failed else 0
