@@ -17,8 +17,11 @@ namespace {
 const std::string& input_path() {
   static const std::string path = [] {
     const char* folder = std::getenv("R2DIFF_FUZZ_DIR");
-    return std::string(folder ? folder : "/dev/shm") + "/r2diff-fuzz-" + std::to_string(getpid()) + ".safetensors";
+    if (!folder) folder = access("/dev/shm", W_OK) == 0 ? "/dev/shm" : "/tmp";
+    return std::string(folder) + "/r2diff-fuzz-" + std::to_string(getpid()) + ".safetensors";
   }();
+  static const bool removed_at_exit = std::atexit([] { unlink(path.c_str()); }) == 0;
+  (void)removed_at_exit;
   return path;
 }
 
