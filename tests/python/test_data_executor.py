@@ -16,17 +16,18 @@ from r2diff.data.executor import Controller, Executor, frame_strip
 SIZE = 48
 
 
-@pytest.mark.parametrize("task", ["push-v3", "drawer-open-v3"])
-def test_replaying_expert_motion_succeeds_and_a_still_one_fails(task):
+@pytest.mark.parametrize("task, mode", [("push-v3", "hand"), ("drawer-open-v3", "hand"), ("push-v3", "mocap")])
+def test_replaying_expert_motion_succeeds_and_a_still_one_fails(task, mode):
     env = sim.make_env(task, "corner", SIZE)
     cam = C.camera_model(env.model, env.data, "corner", SIZE, SIZE)
     try:
         episode = next(e for e in (run_expert(env, task, s, "corner", cam, 100, 10) for s in range(10)) if e["success"])
     finally:
         env.close()
-    executor = Executor(task, camera_name="corner", image_size=SIZE)
+    executor = Executor(task, Controller(mode=mode), camera_name="corner", image_size=SIZE)
     try:
         result = executor.run(episode["motion"], episode["rand_vec"], cam, frames=4)
+        assert 0 < result.tracking_error < 0.05
         assert result.success and result.success_step <= result.steps
         assert len(result.frames) == 4 and result.frames[0].shape == (SIZE, SIZE, 3)
         assert frame_strip(result.frames).shape == (SIZE, 4 * SIZE + 6, 3)

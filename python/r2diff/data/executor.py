@@ -12,6 +12,13 @@ clip((target_k - target_{k-1}) / action_scale + kp * (target_k - hand), -1, 1): 
 fed forward (the env moves the mocap by action * action_scale) plus a proportional correction. The
 gripper action is 1 - 2 g at the same index. After the last waypoint the target is held for hold_steps
 steps. The run is cut at the task's horizon.
+
+Controller mode "mocap" (docs/data.md, "Executor"): the stored motion is the hand's path, but the expert moved
+the mocap, which the welded hand trails by centimetres while it moves. This mode commands the mocap where it
+must be for the hand to follow the path (a linear lag model of the path's velocities, fitted on expert
+re-runs), plus an integral of the hand's tracking error, and advances the plan at half pace while the hand
+is more than advance_tolerance from its target (reach-then-advance). 768 -> 886 of 1000 test replays over
+the 50 tasks (docs/results/replay-all.md).
 """
 
 from __future__ import annotations
@@ -34,11 +41,39 @@ class Controller:
     steps_per_waypoint: int = 1
     hold_steps: int = 50
     feedforward: bool = True
+    # "hand": P + feed-forward on the hand (kp, feedforward). "mocap": the mocap commanded through the lag
+    # model, mocap_k = lag_plan(targets)[k + 1] + offset_k + correction_gain * (target_k - hand_k), where
+    # offset integrates the tracking error by integral_gain a step, clamped to +-offset_limit per axis while
+    # the path runs and unclamped during the hold (a pushing force that contact tasks need; the clamp keeps
+    # it from winding up against the table). The mocap gains were chosen on train episodes of 25 tasks.
+    mode: str = "hand"
+    correction_gain: float = 0.05
+    integral_gain: float = 0.25
+    offset_limit: float = 0.02
+    # mocap mode: while |target - hand| > advance_tolerance (m) the plan's clock runs at slow_rate of its
+    # pace (targets, gripper and the lag model's velocities follow it); None keeps the fixed pace.
+    advance_tolerance: float | None = 0.005
+    slow_rate: float = 0.5
 
     def __post_init__(self):
         if self.kp <= 0 or self.steps_per_waypoint < 1 or self.hold_steps < 0:
             raise ValueError(f"invalid controller settings {self}: need kp > 0, steps_per_waypoint >= 1, "
                              "hold_steps >= 0")
+        if self.mode not in CONTROLLER_MODES:
+            raise ValueError(f"controller mode must be one of {CONTROLLER_MODES}, got {self.mode!r}")
+        if min(self.correction_gain, self.integral_gain, self.offset_limit) < 0 or not 0 < self.slow_rate <= 1 or \
+                (self.advance_tolerance is not None and self.advance_tolerance <= 0):
+            raise ValueError(f"invalid controller settings {self}: need correction_gain, integral_gain, offset_limit "
+                             ">= 0, slow_rate in (0, 1], advance_tolerance > 0 or None")
+
+
+CONTROLLER_MODES = ("hand", "mocap")
+# The hand-mocap lag: mocap_n - hand_n ~= sum_j LAG_COEF[j] v_{n + LAG_OFFSETS[j]} + LAG_BIAS, v_m = hand_m -
+# hand_{m-1}: least squares over expert re-runs (3 train episodes of each of 14 tasks); it leaves a median
+# residual of 1.4-1.8 cm in free motion against 2.6-6.5 cm for no model (docs/data.md).
+LAG_OFFSETS = (-1, 0, 1, 2, 3, 4)
+LAG_COEF = (2.441, -1.504, 1.891, 1.02, -0.55, 1.533)
+LAG_BIAS = (0.0, 0.010, -0.002)
 
 
 @dataclass
@@ -87,6 +122,8 @@ class Executor:
         """Execute `motion` from the start state `rand_vec`; `frames` > 0 keeps that many evenly spaced frames."""
         if frames and self.camera_name is None:
             raise ValueError("frames were requested but the executor was built without a camera_name")
+        if self.controller.mode == "mocap":
+            return self._run_mocap(motion, rand_vec, camera, frames)
         targets, grips = self.plan(motion, camera)
         env = self.env
         obs = sim.reset_to(env, rand_vec)
@@ -107,6 +144,50 @@ class Executor:
                 images.append(render_rgbd(env, self.camera_name)[0])
         return Result(success_step is not None, success_step, float(info.get("obj_to_target", np.nan)),
                       float(np.linalg.norm(sim.object_pos(obs) - sim.goal_pos(env))), steps, tracking / max(steps, 1), images)
+
+
+    def _run_mocap(self, motion: np.ndarray, rand_vec: np.ndarray, camera: Camera, frames: int) -> Result:
+        """Mode "mocap": the plan runs on a clock tau (waypoints), one waypoint per steps_per_waypoint steps, or
+        slow_rate of that while the hand lags; the lag model reads the path's velocities on the same clock."""
+        positions, _, g = motion_lib.decode(camera, motion)
+        c, env = self.controller, self.env
+        last = len(positions) - 1
+        grid = np.arange(last + 1.0)
+
+        def path(tau):
+            tau = np.clip(tau, 0.0, last)
+            return np.stack([np.interp(tau, grid, positions[:, a]) for a in range(3)], axis=-1)
+
+        obs = sim.reset_to(env, rand_vec)
+        shots = [render_rgbd(env, self.camera_name)[0]] if frames else []
+        offset, tau, held, k, success_step, info, tracking = np.zeros(3), 0.0, 0, 0, None, {}, 0.0
+        pace = 1.0 / c.steps_per_waypoint
+        span = np.arange(min(LAG_OFFSETS) - 1, max(LAG_OFFSETS) + 1)
+        while k < env.max_path_length and (tau < last or held < c.hold_steps):
+            target = path(tau)
+            error = target - sim.hand_pos(env)
+            lagging = c.advance_tolerance is not None and tau < last and np.linalg.norm(error) > c.advance_tolerance
+            rate = pace * c.slow_rate if lagging else pace
+            if tau >= last:
+                offset = offset + c.integral_gain * error
+                held += 1
+            else:
+                offset = np.clip(offset + c.integral_gain * error, -c.offset_limit, c.offset_limit)
+            v = np.diff(path(tau + rate * (span + 1)), axis=0)  # v[i]: the step into waypoint time k + 1 + span[i + 1]
+            lead = path(tau + rate) + np.asarray(LAG_BIAS) + sum(w * v[j - min(LAG_OFFSETS)] for w, j in zip(LAG_COEF, LAG_OFFSETS))
+            xyz = np.clip((lead + offset + c.correction_gain * error - env.data.mocap_pos[0]) / env.action_scale, -1.0, 1.0)
+            grip = motion_lib.g_to_gripper_command(np.interp(min(tau, last), grid, g))
+            obs, _, _, _, info = env.step(np.append(xyz, grip).astype(np.float32))
+            tracking += float(np.linalg.norm(target - sim.hand_pos(env)))
+            tau += rate
+            k += 1
+            if success_step is None and info["success"] >= 1:
+                success_step = k
+            if frames:
+                shots.append(render_rgbd(env, self.camera_name)[0])
+        images = [shots[i] for i in np.linspace(0, k, frames).round().astype(int)] if frames else []
+        return Result(success_step is not None, success_step, float(info.get("obj_to_target", np.nan)),
+                      float(np.linalg.norm(sim.object_pos(obs) - sim.goal_pos(env))), k, tracking / max(k, 1), images)
 
 
 def frame_strip(frames: list[np.ndarray]) -> np.ndarray:

@@ -47,7 +47,7 @@ def replay(path: str, split: str = "test", limit: int | None = None, controller=
 
 def add_controller_arguments(parser: argparse.ArgumentParser) -> None:
     """The executor's options (data/executor.py Controller), shared by replay and replay-table."""
-    from r2diff.data.executor import Controller
+    from r2diff.data.executor import CONTROLLER_MODES, Controller
 
     default = Controller()
     parser.add_argument("--kp", type=float, default=default.kp, help="hand position gain")
@@ -57,12 +57,28 @@ def add_controller_arguments(parser: argparse.ArgumentParser) -> None:
                         help="drop the planned-displacement feed-forward term (proportional control only)")
     parser.add_argument("--hold-steps", type=int, default=default.hold_steps,
                         help="steps the last waypoint is held")
+    parser.add_argument("--mode", default=default.mode, choices=CONTROLLER_MODES,
+                        help="hand: P + feed-forward on the hand position; mocap: command the mocap through the "
+                        "hand-lag model with an integral and reach-then-advance pacing (docs/data.md)")
+    parser.add_argument("--correction-gain", type=float, default=default.correction_gain,
+                        help="mocap mode: proportional gain on the hand tracking error")
+    parser.add_argument("--integral-gain", type=float, default=default.integral_gain,
+                        help="mocap mode: integral gain on the hand tracking error, per step")
+    parser.add_argument("--offset-limit", type=float, default=default.offset_limit,
+                        help="mocap mode: clamp (m) of the integral while the path runs")
+    parser.add_argument("--advance-tolerance", type=float, default=default.advance_tolerance,
+                        help="mocap mode: slow the plan while the hand is farther than this (m) from its target; "
+                        "0: fixed pace")
+    parser.add_argument("--slow-rate", type=float, default=default.slow_rate,
+                        help="mocap mode: the plan's pace while the hand lags, as a fraction")
 
 
 def controller_from_args(args: argparse.Namespace):
     from r2diff.data.executor import Controller
 
-    return Controller(args.kp, args.steps_per_waypoint, args.hold_steps, not args.no_feedforward)
+    return Controller(args.kp, args.steps_per_waypoint, args.hold_steps, not args.no_feedforward, args.mode,
+                      args.correction_gain, args.integral_gain, args.offset_limit, args.advance_tolerance or None,
+                      args.slow_rate)
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:

@@ -71,6 +71,16 @@ def run_task(task: str, data_dir: str, records: str, settings: dict) -> dict:
     return record
 
 
+def executor_words(c: dict) -> str:
+    common = f"{c['steps_per_waypoint']} step(s) a waypoint, {c['hold_steps']} hold steps"
+    if c["mode"] == "hand":
+        return f"mode hand, kp {c['kp']}, feed-forward {'on' if c['feedforward'] else 'off'}, {common}"
+    pace = "fixed pace" if c["advance_tolerance"] is None else \
+        f"pace x{c['slow_rate']} while the hand is over {1000 * c['advance_tolerance']:g} mm from its target"
+    return (f"mode mocap (lag model, correction gain {c['correction_gain']}, integral {c['integral_gain']} a step "
+            f"clamped to {1000 * c['offset_limit']:g} mm), {pace}, {common}")
+
+
 def markdown(rows: list[dict], settings: dict, command: str, missing: list[str]) -> str:
     c = settings["controller"]
     ok = [r for r in rows if r["replay"]["success_rate"] >= 0.95]
@@ -79,9 +89,8 @@ def markdown(rows: list[dict], settings: dict, command: str, missing: list[str])
         "",
         f"Each task: {settings['train']} train + {settings['test']} test episodes of its scripted policy "
         f"(seed base {settings['seed_base']}, camera {settings['camera']}, {settings['image_size']} px, T = "
-        f"{settings['motion_length']}); the test split's stored motions replayed by the executor with kp {c['kp']}, "
-        f"{c['steps_per_waypoint']} step(s) a waypoint, feed-forward {'on' if c['feedforward'] else 'off'}, "
-        f"{c['hold_steps']} hold steps (docs/data.md). Written by:",
+        f"{settings['motion_length']}); the test split's stored motions replayed by the executor: {executor_words(c)} "
+        "(docs/data.md). Written by:",
         "",
         "```bash",
         command,
