@@ -42,7 +42,8 @@ class Controller:
     hold_steps: int = 50
     feedforward: bool = True
     # "hand": P + feed-forward on the hand (kp, feedforward). "mocap": the mocap commanded through the lag
-    # model, mocap_k = lag_plan(targets)[k + 1] + offset_k + correction_gain * (target_k - hand_k), where
+    # model, mocap_k = lead_k + offset_k + correction_gain * (target_k - hand_k), lead_k the next target plus
+    # the lag model's offset (LAG_COEF below) on the path's velocities around it, where
     # offset integrates the tracking error by integral_gain a step, clamped to +-offset_limit per axis while
     # the path runs and unclamped during the hold (a pushing force that contact tasks need; the clamp keeps
     # it from winding up against the table). The mocap gains were chosen on train episodes of 25 tasks.
@@ -144,7 +145,6 @@ class Executor:
                 images.append(render_rgbd(env, self.camera_name)[0])
         return Result(success_step is not None, success_step, float(info.get("obj_to_target", np.nan)),
                       float(np.linalg.norm(sim.object_pos(obs) - sim.goal_pos(env))), steps, tracking / max(steps, 1), images)
-
 
     def _run_mocap(self, motion: np.ndarray, rand_vec: np.ndarray, camera: Camera, frames: int) -> Result:
         """Mode "mocap": the plan runs on a clock tau (waypoints), one waypoint per steps_per_waypoint steps, or

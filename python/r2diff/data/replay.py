@@ -76,9 +76,10 @@ def add_controller_arguments(parser: argparse.ArgumentParser) -> None:
 def controller_from_args(args: argparse.Namespace):
     from r2diff.data.executor import Controller
 
-    return Controller(args.kp, args.steps_per_waypoint, args.hold_steps, not args.no_feedforward, args.mode,
-                      args.correction_gain, args.integral_gain, args.offset_limit, args.advance_tolerance or None,
-                      args.slow_rate)
+    return Controller(kp=args.kp, steps_per_waypoint=args.steps_per_waypoint, hold_steps=args.hold_steps,
+                      feedforward=not args.no_feedforward, mode=args.mode, correction_gain=args.correction_gain,
+                      integral_gain=args.integral_gain, offset_limit=args.offset_limit,
+                      advance_tolerance=args.advance_tolerance or None, slow_rate=args.slow_rate)
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:

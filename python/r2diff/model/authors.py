@@ -181,7 +181,6 @@ def import_checkpoint(checkpoint: str, forward_config: str, out: str, motion_len
     if not (np.allclose(scale, 1.0, atol=1e-12) and np.allclose(offset, 0.0, atol=1e-12)):
         raise AssertionError(f"their normalisation must be the grid coordinate itself, got scale {scale}, offset {offset}")
     state["grid_scale"], state["grid_offset"] = torch.ones(2), torch.zeros(2)
-    R2DiffNetwork(cfg).load_state_dict(state, strict=True)  # the whole network, as export will load it
     imported = {"checkpoint": str(Path(checkpoint).resolve()), "forward_config": forward, "stored_image_size": stored_image_size,
                 **{f"authors_{k}": int(v) for k, v in info.items()}}
     out_dir = Path(out)
