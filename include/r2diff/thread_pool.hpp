@@ -4,6 +4,8 @@
 #pragma once
 
 #include <algorithm>
+#include <atomic>
+#include <chrono>
 #include <condition_variable>
 #include <cstdint>
 #include <mutex>
@@ -26,7 +28,7 @@ class ThreadPool {
   ~ThreadPool() {
     {
       std::lock_guard<std::mutex> lock(mutex_);
-      stopping_ = true;
+      stopping_.store(true, std::memory_order_release);
     }
     wake_.notify_all();
     for (auto& worker : workers_) worker.join();
@@ -44,19 +46,25 @@ class ThreadPool {
     }
     using Callable = std::remove_reference_t<Fn>;
     auto trampoline = [](void* context, Index begin, Index end) { (*static_cast<Callable*>(context))(begin, end); };
+    task_ = trampoline;
+    context_ = const_cast<void*>(static_cast<const void*>(&fn));
+    count_ = count;
+    parts_ = parts;
+    pending_.store(size() - 1, std::memory_order_relaxed);  // every worker acknowledges, idle ones too
     {
+      // Published under the lock so that a worker deciding to sleep cannot miss it; the lock is
+      // uncontended unless a worker is on its way to sleep, and the notify is skipped when none sleeps.
       std::lock_guard<std::mutex> lock(mutex_);
-      task_ = trampoline;
-      context_ = const_cast<void*>(static_cast<const void*>(&fn));
-      count_ = count;
-      parts_ = parts;
-      pending_ = parts - 1;
-      ++generation_;
+      generation_.store(generation_.load(std::memory_order_relaxed) + 1, std::memory_order_release);
+      if (sleeping_ > 0) wake_.notify_all();
     }
-    wake_.notify_all();
     run_part(0, trampoline, context_, count, parts);
-    std::unique_lock<std::mutex> lock(mutex_);
-    done_.wait(lock, [this] { return pending_ == 0; });
+    if (!spin_until([this] { return pending_.load(std::memory_order_acquire) == 0; })) {
+      std::unique_lock<std::mutex> lock(mutex_);
+      caller_sleeping_ = true;
+      done_.wait(lock, [this] { return pending_.load(std::memory_order_acquire) == 0; });
+      caller_sleeping_ = false;
+    }
   }
 
   // The pool of the prediction running on this thread, or null (then ops run serially).
@@ -80,6 +88,30 @@ class ThreadPool {
  private:
   using Task = void (*)(void*, Index, Index);
 
+  // A step has dozens of parallel regions a few microseconds apart, and waking a sleeping thread costs
+  // tens of microseconds on a virtual machine, so both sides poll this long before they sleep.
+  static constexpr std::chrono::microseconds kSpinTime{200};
+
+  template <typename Ready>
+  static bool spin_until(Ready ready) {
+    const auto deadline = std::chrono::steady_clock::now() + kSpinTime;
+    for (;;) {
+      for (int i = 0; i < 64; ++i) {
+        if (ready()) return true;
+        pause();
+      }
+      if (std::chrono::steady_clock::now() >= deadline) return ready();
+    }
+  }
+
+  static void pause() {
+#if defined(__x86_64__) || defined(__i386__)
+    __builtin_ia32_pause();
+#elif defined(__aarch64__)
+    asm volatile("yield");
+#endif
+  }
+
   static void run_part(int part, Task task, void* context, Index count, int parts) {
     const Index begin = count * part / parts, end = count * (part + 1) / parts;
     if (begin < end) task(context, begin, end);
@@ -88,21 +120,22 @@ class ThreadPool {
   void work(int part) {
     std::uint64_t seen = 0;
     for (;;) {
-      Task task;
-      void* context;
-      Index count;
-      int parts;
-      {
+      const auto published = [&] {
+        return generation_.load(std::memory_order_acquire) != seen || stopping_.load(std::memory_order_acquire);
+      };
+      if (!spin_until(published)) {
         std::unique_lock<std::mutex> lock(mutex_);
-        wake_.wait(lock, [&] { return stopping_ || generation_ != seen; });
-        if (stopping_) return;
-        seen = generation_;
-        task = task_, context = context_, count = count_, parts = parts_;
+        ++sleeping_;
+        wake_.wait(lock, published);
+        --sleeping_;
       }
-      if (part < parts) run_part(part, task, context, count, parts);
-      {
+      if (stopping_.load(std::memory_order_acquire)) return;
+      seen = generation_.load(std::memory_order_acquire);
+      // The fields were written before the generation was released and stay until every worker is done.
+      if (part < parts_) run_part(part, task_, context_, count_, parts_);
+      if (pending_.fetch_sub(1, std::memory_order_acq_rel) == 1) {
         std::lock_guard<std::mutex> lock(mutex_);
-        if (part < parts && --pending_ == 0) done_.notify_one();
+        if (caller_sleeping_) done_.notify_one();
       }
     }
   }
@@ -110,13 +143,16 @@ class ThreadPool {
   std::vector<std::thread> workers_;
   std::mutex mutex_;
   std::condition_variable wake_, done_;
+  // Written by the caller between regions, read by workers after they acquire the new generation.
   Task task_ = nullptr;
   void* context_ = nullptr;
   Index count_ = 0;
   int parts_ = 0;
-  int pending_ = 0;
-  std::uint64_t generation_ = 0;
-  bool stopping_ = false;
+  std::atomic<int> pending_{0};
+  std::atomic<std::uint64_t> generation_{0};
+  std::atomic<bool> stopping_{false};
+  int sleeping_ = 0;             // workers waiting on wake_ (guarded by mutex_)
+  bool caller_sleeping_ = false;  // the caller waits on done_ (guarded by mutex_)
 };
 
 // Runs fn over [0, count) on the current pool when the work is worth splitting, else inline.

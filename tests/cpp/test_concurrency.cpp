@@ -3,6 +3,8 @@
 // written by both would be reported.
 #include <gtest/gtest.h>
 
+#include <atomic>
+#include <chrono>
 #include <thread>
 #include <vector>
 
@@ -48,6 +50,26 @@ TEST(Concurrency, TwoPredictorsOnTwoThreadsMatchEachAlone) {
   EXPECT_EQ(got_a, expected_a);
   EXPECT_EQ(got_b, expected_b);
   EXPECT_NE(got_a, got_b);
+}
+
+// The pool's hand-off: workers that spin between close regions and sleep between far ones must run
+// every index of every region exactly once, whatever the count, and never touch a finished region.
+TEST(Concurrency, PoolRunsEveryIndexOnceAcrossRegions) {
+  ThreadPool pool(3);
+  std::vector<int> hits(64);
+  for (int region = 0; region < 20000; ++region) {
+    const Index count = 1 + region % 11;
+    std::fill(hits.begin(), hits.end(), 0);
+    pool.parallel_for(count, [&](Index begin, Index end) {
+      for (Index i = begin; i < end; ++i) ++hits[static_cast<std::size_t>(i)];
+    });
+    for (Index i = 0; i < 64; ++i) ASSERT_EQ(hits[static_cast<std::size_t>(i)], i < count ? 1 : 0) << "region " << region;
+    // Now and then a pause longer than the spin, so that the workers go to sleep and are woken.
+    if (region % 2000 == 0) std::this_thread::sleep_for(std::chrono::milliseconds(2));
+  }
+  std::atomic<int> calls{0};
+  { ThreadPool short_lived(2); short_lived.parallel_for(2, [&](Index, Index) { ++calls; }); }
+  EXPECT_EQ(calls.load(), 2);
 }
 
 TEST(Concurrency, TwoModelsLoadAtOnce) {
