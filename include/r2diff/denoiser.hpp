@@ -110,10 +110,9 @@ class Denoiser {
     const Index d = config_.feature_dim, T_ = config_.motion_length, L = config_.tokens(), D = config_.state_dim;
     const Index rows = batch * T_;
     // Motion MLP over all states of all motions at once.
-    motion_embed_[0](x, rows, hidden_a_.data());
-    ops::gelu(hidden_a_.data(), rows * d);
-    motion_embed_[1](hidden_a_.data(), rows, hidden_b_.data());
-    ops::gelu(hidden_b_.data(), rows * 2 * d);
+    const ops::Epilogue gelu{ops::Activation::kGelu, false, std::nullopt};
+    motion_embed_[0](x, rows, hidden_a_.data(), gelu);
+    motion_embed_[1](hidden_a_.data(), rows, hidden_b_.data(), gelu);
     motion_embed_[2](hidden_b_.data(), rows, motion_rows_.data());
     const T* step_token = &step_tokens_[static_cast<std::size_t>(step * d)];
     for (Index b = 0; b < batch; ++b) {
@@ -138,20 +137,13 @@ class Denoiser {
       const T r = residual_scales_[static_cast<std::size_t>(step)];
       for (Index i = 0; i < rows * D; ++i) output[i] = r * x[i];
     }
-    const Index hidden = config_.head_hidden();
     for (std::size_t g = 0; g < kHeadGroups.size(); ++g) {
       const auto& head = heads_[g];
-      head[0].linear(motion_rows_.data(), rows, hidden_a_.data());
-      ops::prelu(hidden_a_.data(), rows * hidden, head[0].slope);
-      ops::gelu(hidden_a_.data(), rows * hidden);
-      head[1].linear(hidden_a_.data(), rows, hidden_b_.data());
-      ops::prelu(hidden_b_.data(), rows * hidden, head[1].slope);
-      ops::gelu(hidden_b_.data(), rows * hidden);
-      const Index width = kHeadGroups[g].width, begin = kHeadGroups[g].begin;
-      head[2].linear(hidden_b_.data(), rows, hidden_a_.data());
-      ops::prelu(hidden_a_.data(), rows * width, head[2].slope);
-      for (Index r = 0; r < rows; ++r)
-        for (Index i = 0; i < width; ++i) output[r * D + begin + i] += hidden_a_[static_cast<std::size_t>(r * width + i)];
+      // Each hidden layer is linear -> PReLU -> GELU, the last linear -> PReLU added into its columns of
+      // the output: all of it in the products' epilogues.
+      head[0].linear(motion_rows_.data(), rows, hidden_a_.data(), {ops::Activation::kGelu, false, head[0].slope});
+      head[1].linear(hidden_a_.data(), rows, hidden_b_.data(), {ops::Activation::kGelu, false, head[1].slope});
+      head[2].linear(hidden_b_.data(), rows, output + kHeadGroups[g].begin, {std::nullopt, true, head[2].slope}, D);
     }
     basis_.project(output, batch);
   }

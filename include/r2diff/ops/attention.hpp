@@ -26,9 +26,14 @@ struct SelfAttention {
     attention.heads = heads;
     attention.in_proj.in = dim;
     attention.in_proj.out = 3 * dim;
-    attention.in_proj.weight = PackedWeight<T>::from_rows(
-        load_parameter<T>(file, join(prefix, "in_proj_weight"), {3 * dim, dim}).data(), 3 * dim, dim);
+    // The scores' 1 / sqrt(d_head) is folded into the q rows (the same product up to rounding), so no
+    // pass over q is needed per call.
+    auto weight = load_parameter<T>(file, join(prefix, "in_proj_weight"), {3 * dim, dim});
     attention.in_proj.bias = load_parameter<T>(file, join(prefix, "in_proj_bias"), {3 * dim});
+    const T scale = T(1) / std::sqrt(T(dim / heads));
+    for (Index i = 0; i < dim * dim; ++i) weight[static_cast<std::size_t>(i)] *= scale;
+    for (Index i = 0; i < dim; ++i) attention.in_proj.bias[static_cast<std::size_t>(i)] *= scale;
+    attention.in_proj.weight = PackedWeight<T>::from_rows(weight.data(), 3 * dim, dim);
     attention.out_proj = Linear<T>::load(file, join(prefix, "out_proj"), dim, dim);
     return attention;
   }
@@ -45,16 +50,14 @@ struct SelfAttention {
     return batch * length * 3 * dim + batch * length * dim + batch * heads * head_scratch(length);
   }
 
-  // x, y: (batch * length) x dim, sequence-major; y must not alias x.
-  void operator()(const T* x, Index batch, Index length, T* y, T* workspace) const {
+  // x, y: (batch * length) x dim, sequence-major; y = SA(x), or y += SA(x) with an accumulating
+  // epilogue. y may alias x: x is read only by the in-projection, before y is written.
+  void operator()(const T* x, Index batch, Index length, T* y, T* workspace, const Epilogue& output = {}) const {
     const Index d = dim, dh = dim / heads;
     T* qkv = workspace;                        // (batch*length) x 3d
     T* context = qkv + batch * length * 3 * d;  // (batch*length) x d
     T* pairs = context + batch * length * d;    // batch * heads x head_scratch
-    in_proj(x, batch * length, qkv);
-    const T scale = T(1) / std::sqrt(T(dh));
-    for (Index r = 0; r < batch * length; ++r)
-      for (Index i = 0; i < d; ++i) qkv[r * 3 * d + i] *= scale;
+    in_proj(x, batch * length, qkv);  // q comes out scaled by 1 / sqrt(d_head): folded in at load
     // The (sequence, head) pairs are independent: the pool splits them, one fork-join per call instead of
     // three per head (a fork-join costs about as much as a whole pair here). Each pair runs its products
     // serially, with the same instructions as when they were split, so results do not change.
@@ -74,7 +77,7 @@ struct SelfAttention {
                     context + b * length * d + h * dh, d);
       }
     });
-    out_proj(context, batch * length, y);
+    out_proj(context, batch * length, y, output);
   }
 };
 

@@ -7,6 +7,8 @@
 #include <type_traits>
 #include <utility>
 
+#include <Eigen/Core>
+
 #include "r2diff/ops/parameters.hpp"
 
 namespace r2diff::ops {
@@ -15,16 +17,13 @@ namespace r2diff::ops {
 template <typename T>
 using Accumulator = std::conditional_t<(sizeof(T) < sizeof(double)), double, T>;
 
-// Mean and 1 / sqrt(biased variance + eps) of n values.
+// Mean and 1 / sqrt(biased variance + eps) of n values (vectorised, in the accumulator's precision).
 template <typename T>
 std::pair<T, T> normalisation(const T* x, Index n, T eps) {
   using Acc = Accumulator<T>;
-  Acc mean = 0;
-  for (Index i = 0; i < n; ++i) mean += x[i];
-  mean /= Acc(n);
-  Acc var = 0;
-  for (Index i = 0; i < n; ++i) var += (x[i] - mean) * (x[i] - mean);
-  var /= Acc(n);
+  const auto v = Eigen::Map<const Eigen::Array<T, Eigen::Dynamic, 1>>(x, n).template cast<Acc>();
+  const Acc mean = v.sum() / Acc(n);
+  const Acc var = (v - mean).square().sum() / Acc(n);
   return {static_cast<T>(mean), static_cast<T>(1 / std::sqrt(var + eps))};
 }
 
@@ -51,7 +50,9 @@ struct LayerNorm {
       const T* xr = x + r * c;
       T* yr = y + r * c;
       const auto [mean, inv] = normalisation(xr, c, eps);
-      for (Index i = 0; i < c; ++i) yr[i] = (xr[i] - mean) * inv * weight[i] + bias[i];
+      using Row = Eigen::Array<T, Eigen::Dynamic, 1>;
+      Eigen::Map<Row>(yr, c) = (Eigen::Map<const Row>(xr, c) - mean) * inv * Eigen::Map<const Row>(weight.data(), c) +
+                               Eigen::Map<const Row>(bias.data(), c);
     }
   }
 };

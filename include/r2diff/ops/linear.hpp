@@ -25,9 +25,10 @@ struct Linear {
     return layer;
   }
 
-  // x: rows x in, y: rows x out (must not alias x).
-  void operator()(const T* x, Index rows, T* y) const {
-    weight.multiply(x, rows, bias.empty() ? nullptr : bias.data(), y);
+  // x: rows x in, y: rows x out with row stride ldy (default out; must not alias x), finished by the
+  // epilogue (activations, or y +=).
+  void operator()(const T* x, Index rows, T* y, const Epilogue& epilogue = {}, Index ldy = 0) const {
+    weight.multiply(x, rows, bias.empty() ? nullptr : bias.data(), y, epilogue, ldy);
   }
 };
 

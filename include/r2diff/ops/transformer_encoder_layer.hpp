@@ -43,41 +43,34 @@ struct TransformerEncoderLayer {
 
   Index workspace_size(Index batch, Index length) const {
     const Index rows = batch * length;
-    return 2 * rows * shape.dim + std::max(self_attn.workspace_size(batch, length), rows * shape.feedforward);
+    return rows * shape.dim + std::max(self_attn.workspace_size(batch, length), rows * shape.feedforward);
   }
 
-  // x: (batch * length) x dim, updated in place.
+  // x: (batch * length) x dim, updated in place. The residual adds happen in the epilogues of the
+  // out-projection and of linear2, the activation in that of linear1.
   void operator()(T* x, Index batch, Index length, T* workspace) const {
-    const Index rows = batch * length, n = rows * shape.dim;
-    T* normed = workspace;       // rows x dim
-    T* branch = normed + n;      // rows x dim
-    T* scratch = branch + n;     // attention scratch, or the rows x feedforward hidden layer
+    const Index rows = batch * length;
+    T* normed = workspace;                  // rows x dim
+    T* scratch = normed + rows * shape.dim;  // attention scratch, or the rows x feedforward hidden layer
+    const Epilogue add{std::nullopt, true};
     if (shape.norm_first) {
       norm1(x, rows, normed);
-      self_attn(normed, batch, length, branch, scratch);
-      add(x, branch, n);
+      self_attn(normed, batch, length, x, scratch, add);
       norm2(x, rows, normed);
-      feedforward(normed, rows, branch, scratch);
-      add(x, branch, n);
+      feedforward(normed, rows, x, scratch, add);
     } else {
-      self_attn(x, batch, length, branch, scratch);
-      add(x, branch, n);
+      self_attn(x, batch, length, x, scratch, add);
       norm1(x, rows, x);
-      feedforward(x, rows, branch, scratch);
-      add(x, branch, n);
+      feedforward(x, rows, x, scratch, add);
       norm2(x, rows, x);
     }
   }
 
  private:
-  static void add(T* x, const T* y, Index n) {
-    for (Index i = 0; i < n; ++i) x[i] += y[i];
-  }
-
-  void feedforward(const T* x, Index rows, T* y, T* hidden) const {
-    linear1(x, rows, hidden);
-    apply(shape.activation, hidden, rows * shape.feedforward);
-    linear2(hidden, rows, y);
+  // y = FF(x), or y += FF(x) with an accumulating epilogue; y may be x only then (linear2 reads hidden).
+  void feedforward(const T* x, Index rows, T* y, T* hidden, const Epilogue& output) const {
+    linear1(x, rows, hidden, Epilogue{shape.activation, false});
+    linear2(hidden, rows, y, output);
   }
 };
 
