@@ -101,6 +101,8 @@ class ThreadPool {
         pause();
       }
       if (std::chrono::steady_clock::now() >= deadline) return ready();
+      // On a busy machine the thread being waited for may be queued behind this one: let it run.
+      std::this_thread::yield();
     }
   }
 
