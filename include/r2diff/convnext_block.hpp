@@ -1,5 +1,7 @@
 // ConvNeXt block on a channels-last map, in place:
 //   x += gamma * pwconv2(GELU(pwconv1(LayerNorm(dwconv7x7(x)))))
+// gamma is folded into pwconv2's rows at load, and the GELU and the residual add run in the products'
+// epilogues, so neither takes a pass over the map.
 #pragma once
 
 #include <string>
@@ -16,8 +18,7 @@ struct ConvNeXtBlock {
   Index channels = 0;
   ops::Conv2d<T> dwconv;
   ops::LayerNorm<T> norm;
-  ops::Linear<T> pwconv1, pwconv2;
-  Buffer<T> gamma;
+  ops::Linear<T> pwconv1, pwconv2;  // pwconv2 scaled by the layer scale gamma
 
   static ConvNeXtBlock load(const SafetensorsFile& file, const std::string& prefix, Index channels, double eps) {
     ConvNeXtBlock block;
@@ -25,8 +26,16 @@ struct ConvNeXtBlock {
     block.dwconv = ops::Conv2d<T>::load(file, ops::join(prefix, "dwconv"), {channels, channels, 7, 1, 3, channels});
     block.norm = ops::LayerNorm<T>::load(file, ops::join(prefix, "norm"), channels, eps);
     block.pwconv1 = ops::Linear<T>::load(file, ops::join(prefix, "pwconv1"), channels, 4 * channels);
-    block.pwconv2 = ops::Linear<T>::load(file, ops::join(prefix, "pwconv2"), 4 * channels, channels);
-    block.gamma = ops::load_parameter<T>(file, ops::join(prefix, "gamma"), {channels});
+    const auto gamma = ops::load_parameter<T>(file, ops::join(prefix, "gamma"), {channels});
+    auto weight = ops::load_parameter<T>(file, ops::join(prefix, "pwconv2.weight"), {channels, 4 * channels});
+    block.pwconv2.bias = ops::load_parameter<T>(file, ops::join(prefix, "pwconv2.bias"), {channels});
+    for (Index o = 0; o < channels; ++o) {
+      for (Index i = 0; i < 4 * channels; ++i) weight[static_cast<std::size_t>(o * 4 * channels + i)] *= gamma[static_cast<std::size_t>(o)];
+      block.pwconv2.bias[static_cast<std::size_t>(o)] *= gamma[static_cast<std::size_t>(o)];
+    }
+    block.pwconv2.in = 4 * channels;
+    block.pwconv2.out = channels;
+    block.pwconv2.weight = ops::PackedWeight<T>::from_rows(weight.data(), channels, 4 * channels);
     return block;
   }
 
@@ -39,11 +48,8 @@ struct ConvNeXtBlock {
     T* hidden = workspace + pixels * c;  // pixels x 4c
     dwconv(x, h, w, branch, nullptr);
     norm(branch, pixels, branch);
-    pwconv1(branch, pixels, hidden);
-    ops::gelu(hidden, pixels * 4 * c);
-    pwconv2(hidden, pixels, branch);
-    for (Index p = 0; p < pixels; ++p)
-      for (Index i = 0; i < c; ++i) x[p * c + i] += gamma[i] * branch[p * c + i];
+    pwconv1(branch, pixels, hidden, {ops::Activation::kGelu, false, std::nullopt});
+    pwconv2(hidden, pixels, x, {std::nullopt, true, std::nullopt});
   }
 };
 

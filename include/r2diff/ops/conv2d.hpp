@@ -85,46 +85,51 @@ struct Conv2d {
       packed.multiply(x, oh * ow, bias.empty() ? nullptr : bias.data(), y);
       return;
     }
-    for (Index oy = 0; oy < oh; ++oy)
-      for (Index ox = 0; ox < ow; ++ox) {
-        T* row = cols + (oy * ow + ox) * row_len;
-        for (Index ky = 0; ky < k; ++ky) {
-          const Index iy = oy * shape.stride - shape.padding + ky;
-          for (Index kx = 0; kx < k; ++kx) {
-            const Index ix = ox * shape.stride - shape.padding + kx;
-            T* dst = row + (ky * k + kx) * cin;
-            if (iy < 0 || iy >= h || ix < 0 || ix >= w)
-              std::fill(dst, dst + cin, T(0));
-            else
-              std::copy(x + (iy * w + ix) * cin, x + (iy * w + ix + 1) * cin, dst);
+    parallel_for(oh, ow * row_len, [&](Index first, Index last) {
+      for (Index oy = first; oy < last; ++oy)
+        for (Index ox = 0; ox < ow; ++ox) {
+          T* row = cols + (oy * ow + ox) * row_len;
+          for (Index ky = 0; ky < k; ++ky) {
+            const Index iy = oy * shape.stride - shape.padding + ky;
+            for (Index kx = 0; kx < k; ++kx) {
+              const Index ix = ox * shape.stride - shape.padding + kx;
+              T* dst = row + (ky * k + kx) * cin;
+              if (iy < 0 || iy >= h || ix < 0 || ix >= w)
+                std::fill(dst, dst + cin, T(0));
+              else
+                std::copy(x + (iy * w + ix) * cin, x + (iy * w + ix + 1) * cin, dst);
+            }
           }
         }
-      }
+    });
     packed.multiply(cols, oh * ow, bias.empty() ? nullptr : bias.data(), y);
   }
 
+  // Output rows are split over the pool; the channel loop is contiguous, which the compiler vectorises.
   void depthwise(const T* x, Index h, Index w, T* y) const {
     const Index k = shape.kernel, c = shape.out_channels;
     const Index oh = shape.out_size(h), ow = shape.out_size(w);
-    for (Index oy = 0; oy < oh; ++oy)
-      for (Index ox = 0; ox < ow; ++ox) {
-        T* out = y + (oy * ow + ox) * c;
-        if (bias.empty())
-          std::fill(out, out + c, T(0));
-        else
-          std::copy(bias.begin(), bias.end(), out);
-        for (Index ky = 0; ky < k; ++ky) {
-          const Index iy = oy * shape.stride - shape.padding + ky;
-          if (iy < 0 || iy >= h) continue;
-          for (Index kx = 0; kx < k; ++kx) {
-            const Index ix = ox * shape.stride - shape.padding + kx;
-            if (ix < 0 || ix >= w) continue;
-            const T* in = x + (iy * w + ix) * c;
-            const T* wk = weight.data() + (ky * k + kx) * c;
-            for (Index i = 0; i < c; ++i) out[i] += in[i] * wk[i];
+    parallel_for(oh, ow * k * k * c, [&](Index first, Index last) {
+      for (Index oy = first; oy < last; ++oy)
+        for (Index ox = 0; ox < ow; ++ox) {
+          T* out = y + (oy * ow + ox) * c;
+          if (bias.empty())
+            std::fill(out, out + c, T(0));
+          else
+            std::copy(bias.begin(), bias.end(), out);
+          for (Index ky = 0; ky < k; ++ky) {
+            const Index iy = oy * shape.stride - shape.padding + ky;
+            if (iy < 0 || iy >= h) continue;
+            for (Index kx = 0; kx < k; ++kx) {
+              const Index ix = ox * shape.stride - shape.padding + kx;
+              if (ix < 0 || ix >= w) continue;
+              const T* in = x + (iy * w + ix) * c;
+              const T* wk = weight.data() + (ky * k + kx) * c;
+              for (Index i = 0; i < c; ++i) out[i] += in[i] * wk[i];
+            }
           }
         }
-      }
+    });
   }
 };
 

@@ -47,33 +47,40 @@ struct ConvTranspose2d {
 
   Index workspace_size(Index h, Index w) const { return h * w * shape.kernel * shape.kernel * shape.out_channels; }
 
-  // x: h x w x in, y: out_h x out_w x out.
+  // x: h x w x in, y: out_h x out_w x out. col2im gathers per output pixel (the input pixels and taps
+  // that land on it, in increasing input order), so output rows split over the pool with no races.
   void operator()(const T* x, Index h, Index w, T* y, T* cols) const {
-    const Index k = shape.kernel, cout = shape.out_channels;
+    const Index k = shape.kernel, s = shape.stride, cout = shape.out_channels;
     const Index oh = shape.out_size(h), ow = shape.out_size(w);
     weight.multiply(x, h * w, static_cast<const T*>(nullptr), cols);
-    for (Index p = 0; p < oh * ow; ++p) {
-      T* out = y + p * cout;
-      if (bias.empty())
-        std::fill(out, out + cout, T(0));
-      else
-        std::copy(bias.begin(), bias.end(), out);
-    }
-    for (Index iy = 0; iy < h; ++iy)
-      for (Index ix = 0; ix < w; ++ix) {
-        const T* contribution = cols + (iy * w + ix) * k * k * cout;
-        for (Index ky = 0; ky < k; ++ky) {
-          const Index oy = iy * shape.stride - shape.padding + ky;
-          if (oy < 0 || oy >= oh) continue;
-          for (Index kx = 0; kx < k; ++kx) {
-            const Index ox = ix * shape.stride - shape.padding + kx;
-            if (ox < 0 || ox >= ow) continue;
-            T* out = y + (oy * ow + ox) * cout;
-            const T* src = contribution + (ky * k + kx) * cout;
-            for (Index o = 0; o < cout; ++o) out[o] += src[o];
+    using Run = Eigen::Array<T, Eigen::Dynamic, 1>;
+    parallel_for(oh, ow * k * k * cout / (s * s) + ow * cout, [&](Index first, Index last) {
+      for (Index oy = first; oy < last; ++oy)
+        for (Index ox = 0; ox < ow; ++ox) {
+          Eigen::Map<Run> out(y + (oy * ow + ox) * cout, cout);
+          if (bias.empty())
+            out.setZero();
+          else
+            out = Eigen::Map<const Run>(bias.data(), cout);
+          if (k == s && shape.padding == 0) {  // the decoder's 2x2 / stride 2: exactly one tap lands here
+            if (oy / s < h && ox / s < w)
+              out += Eigen::Map<const Run>(cols + (((oy / s) * w + ox / s) * k * k + (oy % s) * k + ox % s) * cout, cout);
+            continue;
+          }
+          // Input row iy reaches oy through tap ky = oy + padding - iy * stride, when 0 <= ky < k.
+          for (Index iy = std::max<Index>(0, (oy + shape.padding - k + s) / s); iy < h; ++iy) {
+            const Index ky = oy + shape.padding - iy * s;
+            if (ky < 0) break;
+            if (ky >= k) continue;
+            for (Index ix = std::max<Index>(0, (ox + shape.padding - k + s) / s); ix < w; ++ix) {
+              const Index kx = ox + shape.padding - ix * s;
+              if (kx < 0) break;
+              if (kx >= k) continue;
+              out += Eigen::Map<const Run>(cols + ((iy * w + ix) * k * k + ky * k + kx) * cout, cout);
+            }
           }
         }
-      }
+    });
   }
 };
 

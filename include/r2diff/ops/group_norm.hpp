@@ -27,12 +27,14 @@ struct GroupNorm1 {
 
   // x, y: pixels x channels; y may alias x.
   void operator()(const T* x, Index pixels, T* y) const {
-    const auto [mean, inv] = normalisation(x, pixels * channels, eps);
-    for (Index p = 0; p < pixels; ++p)
-      for (Index c = 0; c < channels; ++c) {
-        const Index i = p * channels + c;
-        y[i] = (x[i] - mean) * inv * weight[c] + bias[c];
-      }
+    const auto [mean, inv] = normalisation(x, pixels * channels, eps);  // one sum, in a fixed order
+    parallel_for(pixels, 2 * channels, [&](Index first, Index last) {
+      for (Index p = first; p < last; ++p)
+        for (Index c = 0; c < channels; ++c) {
+          const Index i = p * channels + c;
+          y[i] = (x[i] - mean) * inv * weight[c] + bias[c];
+        }
+    });
   }
 };
 

@@ -10,6 +10,7 @@
 #include <Eigen/Core>
 
 #include "r2diff/ops/parameters.hpp"
+#include "r2diff/thread_pool.hpp"
 
 namespace r2diff::ops {
 
@@ -43,17 +44,19 @@ struct LayerNorm {
     return norm;
   }
 
-  // x, y: rows x channels; y may alias x.
+  // x, y: rows x channels; y may alias x. Rows split over the current pool (the encoder's maps have
+  // thousands); each row is normalised by the same instructions either way. The affine is a plain loop:
+  // for rows of 8-64 channels an Eigen map per row measured 10 % slower over the cpu preset's encoder.
   void operator()(const T* x, Index rows, T* y) const {
     const Index c = channels;
-    for (Index r = 0; r < rows; ++r) {
-      const T* xr = x + r * c;
-      T* yr = y + r * c;
-      const auto [mean, inv] = normalisation(xr, c, eps);
-      using Row = Eigen::Array<T, Eigen::Dynamic, 1>;
-      Eigen::Map<Row>(yr, c) = (Eigen::Map<const Row>(xr, c) - mean) * inv * Eigen::Map<const Row>(weight.data(), c) +
-                               Eigen::Map<const Row>(bias.data(), c);
-    }
+    parallel_for(rows, 4 * c, [&](Index first, Index last) {
+      for (Index r = first; r < last; ++r) {
+        const T* xr = x + r * c;
+        T* yr = y + r * c;
+        const auto [mean, inv] = normalisation(xr, c, eps);
+        for (Index i = 0; i < c; ++i) yr[i] = (xr[i] - mean) * inv * weight[i] + bias[i];
+      }
+    });
   }
 };
 
