@@ -5,6 +5,10 @@
 #   bash benchmarks/performance.sh [extra compare.py options]
 set -euo pipefail
 cd "$(dirname "$0")/.."
+if ! python -c "import torch, r2diff._engine" 2>/dev/null; then
+  echo "performance.sh: this python cannot import torch and r2diff's bindings; run bash scripts/bootstrap.sh and source .venv/bin/activate" >&2
+  exit 2
+fi
 python -c "import onnxruntime" 2>/dev/null || pip install -q "onnx>=1.16" "onnxruntime>=1.18"
 mkdir -p build/bench
 for preset in cpu paper; do
