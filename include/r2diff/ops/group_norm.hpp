@@ -27,7 +27,9 @@ struct GroupNorm1 {
 
   // x, y: pixels x channels; y may alias x.
   void operator()(const T* x, Index pixels, T* y) const {
-    const auto [mean, inv] = normalisation(x, pixels * channels, eps);  // one sum, in a fixed order
+    // One sum, in a fixed order. (Not a structured binding: C++17 lambdas cannot capture those.)
+    const std::pair<T, T> stats = normalisation(x, pixels * channels, eps);
+    const T mean = stats.first, inv = stats.second;
     parallel_for(pixels, 2 * channels, [&](Index first, Index last) {
       for (Index p = first; p < last; ++p)
         for (Index c = 0; c < channels; ++c) {
