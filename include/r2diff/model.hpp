@@ -14,6 +14,7 @@
 #include "r2diff/denoiser.hpp"
 #include "r2diff/image_encoder.hpp"
 #include "r2diff/preprocess.hpp"
+#include "r2diff/motion_timing.hpp"
 #include "r2diff/retrieval_index.hpp"
 #include "r2diff/rotation.hpp"
 #include "r2diff/refinement.hpp"
@@ -91,6 +92,8 @@ class Model {
                   " is not a positive multiple of the network image size " + std::to_string(config_.image_size));
     index_ = RetrievalIndex<T>::load(file_, metadata_field(meta_, where, "retrieval", "count", Index{0}), config_.motion_length,
                                      config_.feature_dim, options.index_precision, options.index_in_place);
+    timing_ = MotionTiming::load(file_, meta_.contains("motion") ? meta_["motion"] : nlohmann::json(), index_.count,
+                                 config_.motion_length);
     check_every_weight_used();
 
     const Index S = config_.image_size, C = config_.feature_dim, states = config_.motion_length * config_.state_dim;
@@ -118,6 +121,7 @@ class Model {
   const Scheduler<T>& scheduler() const { return scheduler_; }
   const Camera& camera() const { return camera_; }
   const RetrievalIndex<T>& index() const { return index_; }
+  const MotionTiming& timing() const { return timing_; }
   const Preprocessor<T>& preprocessor() const { return preprocessor_; }
   int refine_step() const { return refine_step_; }
   Index max_batch() const { return denoiser_.max_batch(); }
@@ -251,6 +255,7 @@ class Model {
   ImageEncoder<T> encoder_;
   Denoiser<T> denoiser_;
   RetrievalIndex<T> index_;
+  MotionTiming timing_;
   Preprocessor<T> preprocessor_;
   Camera camera_;
   Buffer<double> norm_min_, norm_max_;

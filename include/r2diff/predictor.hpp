@@ -48,6 +48,9 @@ struct Prediction {
   std::vector<double> position;    // k x T x 3, world frame (metres)
   std::vector<double> quaternion;  // k x T x 4, world frame (w, x, y, z)
   std::vector<double> grasp;       // k x T, 1 = open
+  // k: controller steps each motion spans, its retrieved entry's demonstration length (random start: the
+  // index's median); what a controller paces the motion by when model().timing().point() is kMocap.
+  std::vector<double> duration;
   Timing timing;
 };
 
@@ -80,6 +83,7 @@ class Predictor {
     out_.position.assign(static_cast<std::size_t>(k * T_ * 3), 0.0);
     out_.quaternion.assign(static_cast<std::size_t>(k * T_ * 4), 0.0);
     out_.grasp.assign(static_cast<std::size_t>(k * T_), 0.0);
+    out_.duration.assign(static_cast<std::size_t>(k), model_.timing().fallback());
   }
 
   const Model<T>& model() const { return model_; }
@@ -103,6 +107,8 @@ class Predictor {
       model_.retrieve(k, out_.retrieved.data(), out_.distances.data());
       for (Index c = 0; c < k; ++c)
         std::copy_n(model_.index().motion(out_.retrieved[static_cast<std::size_t>(c)]), count, &out_.start[c * count]);
+      for (Index c = 0; c < k; ++c)
+        out_.duration[static_cast<std::size_t>(c)] = model_.timing().duration(out_.retrieved[static_cast<std::size_t>(c)]);
     }
     const auto t2 = Clock::now();
     rng_.reseed(options_.seed);

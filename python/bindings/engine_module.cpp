@@ -166,6 +166,7 @@ py::dict predict(Predictor& predictor, const ByteArray& rgb, const FloatArray& d
   std::vector<std::int64_t> retrieved(out->retrieved.begin(), out->retrieved.end());
   result["retrieved"] = array(retrieved, {k});
   result["distances"] = array(out->distances, {k});
+  result["duration"] = array(out->duration, {k});
   py::dict timing;
   timing["encode_ms"] = out->timing.encode_ms;
   timing["retrieve_ms"] = out->timing.retrieve_ms;
@@ -329,6 +330,15 @@ void bind(py::module_& m) {
       .def_property_readonly("stored_image_size", [](const Predictor& p) { return p.model().preprocessor().stored_size; })
       .def_property_readonly("motion_length", [](const Predictor& p) { return p.model().config().motion_length; })
       .def_property_readonly("index_size", [](const Predictor& p) { return p.model().index().count; })
+      .def_property_readonly("motion_point",
+                             [](const Predictor& p) {
+                               return p.model().timing().point() == r2diff::MotionPoint::kMocap ? "mocap" : "hand";
+                             })
+      .def("duration", [](const Predictor& p, r2diff::Index entry) {
+             if (entry < 0 || entry >= p.model().index().count) throw py::value_error("entry outside 0..J-1");
+             return p.model().timing().duration(entry);
+           }, "entry"_a, "controller steps index entry `entry` spans (its demonstration's length)")
+      .def_property_readonly("fallback_duration", [](const Predictor& p) { return p.model().timing().fallback(); })
       .def_property_readonly("camera_intrinsics",
                              [](const Predictor& p) {
                                const auto& K = p.model().camera().intrinsics;

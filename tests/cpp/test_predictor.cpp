@@ -2,6 +2,7 @@
 // independent of the thread count, and bad input reported as a status (tests on the golden model).
 #include <gtest/gtest.h>
 
+#include <algorithm>
 #include <cmath>
 #include <cstdlib>
 #include <limits>
@@ -153,6 +154,30 @@ TEST(Predictor, RetrievesTheSelfTestEntryAndReportsWorldPoses) {
                                    std::hypot(out.quaternion[s * 4 + 2], out.quaternion[s * 4 + 3]));
     EXPECT_NEAR(norm, 1.0, 1e-12);
   }
+}
+
+// Each motion spans its retrieved entry's demonstration length (retrieval.durations, read here from the file
+// itself); a random start takes the index's upper median; a file without the section, one waypoint a step.
+TEST(Predictor, ReportsTheDurationOfTheRetrievedEntry) {
+  Predictor<float> predictor(model_path(), options(1, 0, Sampler::kDdpm, 3));
+  EXPECT_EQ(predictor.model().timing().point(), MotionPoint::kMocap);
+  const auto& in = testing::golden_scene();
+  const auto& out = predictor.predict(in.rgb.data(), in.depth.data(), in.size, in.size);
+  ASSERT_EQ(out.status, Status::kOk);
+  const SafetensorsFile file(model_path());
+  const auto durations = file.read<double>("retrieval.durations", {predictor.model().index().count});
+  ASSERT_EQ(out.duration.size(), 3u);
+  for (Index c = 0; c < 3; ++c) EXPECT_EQ(out.duration[c], durations[out.retrieved[c]]);
+  std::vector<double> sorted(durations.begin(), durations.end());
+  std::sort(sorted.begin(), sorted.end());
+  PredictorOptions o = options(1, 3);
+  o.start = Start::kRandom;
+  Predictor<float> random(model_path(), o);
+  EXPECT_EQ(random.predict(in.rgb.data(), in.depth.data(), in.size, in.size).duration[0], sorted[sorted.size() / 2]);
+  Predictor<float> old(sample_model_path(), options(1, 0));
+  EXPECT_EQ(old.model().timing().point(), MotionPoint::kHand);
+  EXPECT_EQ(old.predict(in.rgb.data(), in.depth.data(), in.size, in.size).duration[0],
+            double(old.model().config().motion_length - 1));
 }
 
 TEST(Predictor, RandomStartAndDdimRun) {

@@ -104,6 +104,11 @@ def unknown_rotation(raw, header, data):
     return join(header, data)
 
 
+def unknown_motion_point(raw, header, data):
+    header["__metadata__"]["motion"] = json.dumps({"point": "fingertips", "durations": "retrieval.durations"})
+    return join(header, data)
+
+
 def failed_selftest(raw, header, data):
     begin, end = header["selftest.expected"]["data_offsets"]
     expected = np.frombuffer(data[begin:end], dtype="<f4") + np.float32(0.05)
@@ -111,7 +116,8 @@ def failed_selftest(raw, header, data):
 
 
 CASES = [truncated, header_past_end, header_over_cap, invalid_json, overlapping_tensors, wrong_dtype, missing_tensor,
-         wrong_shape, nan_weight, wrong_format_version, wrong_metadata_type, unknown_rotation, failed_selftest]
+         wrong_shape, nan_weight, wrong_format_version, wrong_metadata_type, unknown_rotation, unknown_motion_point,
+         failed_selftest]
 
 
 def main() -> None:

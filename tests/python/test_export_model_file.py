@@ -56,6 +56,21 @@ def test_model_file_follows_the_spec(exported):
     split = read_split(data, "train", 32)
     feats = index_features(mf.model, split.images, mf.index_motions)
     torch.testing.assert_close(feats, mf.index_features, atol=1e-5, rtol=1e-5)
+    # The motion section: what the dataset's motions follow and each index entry's demonstration length; the
+    # engine hands a prediction its retrieved entry's length.
+    assert json.loads(meta["motion"]) == {"point": "mocap", "durations": "retrieval.durations"}
+    import h5py
+
+    with h5py.File(data, "r") as f:
+        np.testing.assert_array_equal(tensors["retrieval.durations"], f["train/length"][:10])
+    assert mf.motion_point == "mocap" and mf.duration(3) == tensors["retrieval.durations"][3]
+    from r2diff import _engine
+
+    predictor = _engine.Predictor(path)
+    prediction = predictor.predict(tensors["selftest.rgb"], tensors["selftest.depth"])
+    assert predictor.motion_point == "mocap"
+    assert prediction["duration"][0] == tensors["retrieval.durations"][prediction["retrieved"][0]]
+    assert predictor.fallback_duration == mf.duration(None) == np.sort(tensors["retrieval.durations"])[5]
     # The normalised index motions denormalise to the dataset's motions.
     np.testing.assert_allclose(mf.normaliser.denormalise(mf.index_motions.numpy()), split.motions, atol=1e-3)
 

@@ -35,6 +35,14 @@ class ModelFile:
     index_features: torch.Tensor  # (J, T, C)
     selftest: dict  # rgb, depth, noise, distances, expected, expected_motion, meta
     metadata: dict
+    motion_point: str = "hand"  # what the motions follow: "mocap" (commanded) or "hand" (files without it)
+    index_durations: np.ndarray | None = None  # (J,) demonstration lengths of the index motions, env steps
+
+    def duration(self, entry: int | None) -> float:
+        """Env steps a motion started from index entry `entry` spans (None: a random start)."""
+        if self.index_durations is None:
+            return float(self.index_motions.shape[1] - 1)
+        return float(self.index_durations[entry]) if entry is not None else fallback_duration(self.index_durations)
 
     def scheduler(self, dtype: torch.dtype = torch.float32) -> Scheduler:
         return Scheduler(self.schedule, self.model.cfg.prediction_type, dtype)
@@ -42,6 +50,12 @@ class ModelFile:
     @property
     def refine_step(self) -> int:
         return int(self.schedule_info["refine_step"])
+
+
+def fallback_duration(lengths: np.ndarray) -> float:
+    """The duration of a motion that starts from no demonstration: the upper median of the lengths (the
+    engine's MotionTiming::fallback)."""
+    return float(np.sort(np.asarray(lengths, dtype=np.float64))[len(lengths) // 2])
 
 
 def make_selftest(model: R2DiffNetwork, schedule: Schedule, normaliser: Normaliser, rgb: np.ndarray, depth: np.ndarray,
@@ -68,7 +82,9 @@ def make_selftest(model: R2DiffNetwork, schedule: Schedule, normaliser: Normalis
 
 def write_model_file(path: str, model: R2DiffNetwork, schedule: Schedule, schedule_info: dict, normaliser: Normaliser,
                      camera: dict, index_motions: torch.Tensor, index_feats: torch.Tensor, selftest: dict,
-                     training: dict) -> None:
+                     training: dict, motion_point: str = "hand", index_durations: np.ndarray | None = None) -> None:
+    """`motion_point` and `index_durations` (the index motions' demonstration lengths) make the `motion`
+    section; a file without lengths is executed at one waypoint a step."""
     cfg = model.cfg
     stored = int(camera["stored_image_size"])
     tensors = {f"denoiser.{k}": v.detach().to(torch.float32).contiguous().numpy() for k, v in model.state_dict().items()}
@@ -83,6 +99,15 @@ def write_model_file(path: str, model: R2DiffNetwork, schedule: Schedule, schedu
     })
     for key in ("rgb", "depth", "noise", "distances", "expected", "expected_motion"):
         tensors[f"selftest.{key}"] = np.ascontiguousarray(selftest[key])
+    if motion_point not in ("mocap", "hand"):
+        raise ValueError(f"motion_point must be mocap or hand, got {motion_point!r}")
+    motion = {"point": motion_point}
+    if index_durations is not None:
+        durations = np.asarray(index_durations, dtype=np.float64)
+        if durations.shape != (index_motions.shape[0],) or not np.all(durations > 0):
+            raise ValueError(f"index_durations must be ({index_motions.shape[0]},) positive steps, got {durations.shape}")
+        tensors["retrieval.durations"] = durations
+        motion["durations"] = "retrieval.durations"
     info = dict(schedule_info, steps=schedule.steps, alpha_bar_N=schedule.alpha_bar_N, betas="schedule.betas")
     info.setdefault("refine_step", schedule.steps // 2)
     metadata = {
@@ -97,6 +122,7 @@ def write_model_file(path: str, model: R2DiffNetwork, schedule: Schedule, schedu
         "retrieval": json.dumps({"count": int(index_motions.shape[0]), "motions": "retrieval.motions",
                                  "features": "retrieval.features", "distance": "euclidean over (T, C)"}),
         "selftest": json.dumps(selftest["meta"], sort_keys=True),
+        "motion": json.dumps(motion),
         "training": json.dumps(dict(training, r2diff=__version__), sort_keys=True, default=str),
     }
     save_file(tensors, path, metadata=metadata)
@@ -146,7 +172,13 @@ def export_run(run_dir: str, data: str, out: str, selftest_episode: int = 0, sel
                 "val_episodes": opts.get("val_episodes", 0), "schedule": ckpt["schedule"]["kind"]}
     if imported:
         training["imported"] = imported
-    write_model_file(out, model, schedule, ckpt["schedule"], normaliser, camera, index_motions, feats, selftest, training)
+    from r2diff.data import storage
+
+    with storage.open_dataset(data) as f:  # a dataset without lengths (synthetic) is replayed a waypoint a step
+        point = storage.motion_point_of(f)
+        durations = f["train/length"][:train_count].astype(np.float64) if "length" in f["train"] else None
+    write_model_file(out, model, schedule, ckpt["schedule"], normaliser, camera, index_motions, feats, selftest, training,
+                     point, durations)
     return load_model_file(out)
 
 
@@ -170,6 +202,8 @@ def load_model_file(path: str) -> ModelFile:
         index_features=torch.from_numpy(tensors["retrieval.features"].copy()),
         selftest={**{k[len("selftest."):]: v for k, v in tensors.items() if k.startswith("selftest.")}, "meta": meta["selftest"]},
         metadata=meta,
+        motion_point=meta.get("motion", {}).get("point", "hand"),
+        index_durations=tensors.get(meta.get("motion", {}).get("durations", "")),
     )
 
 

@@ -37,6 +37,8 @@ GOLDEN_CONFIG = ModelConfig(
 )
 STORED_SIZE = 64
 INDEX_SIZE = 8
+# model.safetensors' motion section: motions of the commanded position, each index entry its own length.
+GOLDEN_DURATIONS = np.array([61.0, 99.0, 45.0, 130.0, 77.0, 88.0, 52.0, 140.0])
 REFINE_STEP = 4
 DIFFUSION_STEPS = 50
 # Model files of the same weights under the options that change no weight: name -> config change.
@@ -141,10 +143,11 @@ def write_golden(directory: str, seed: int = 0) -> list[Path]:
                       "extrinsics": np.eye(4), "stored_image_size": STORED_SIZE}
             path = out_dir / "model.safetensors"
             write_model_file(str(path), net, schedule, schedule_info, normaliser, camera, index_motions, feats, selftest,
-                             {"golden_seed": seed})
+                             {"golden_seed": seed}, "mocap", GOLDEN_DURATIONS)
             written.append(path)
             # The options that change no weight: the same network under a motion basis, read as predicting
             # the clean motion or v, and on centred images; each file's self-test holds the engine to PyTorch.
+            # They carry no motion section, as files written before it.
             for name, change in VARIANTS.items():
                 variant = R2DiffNetwork(GOLDEN_CONFIG.replace(**change)).use_scheduler(Scheduler(schedule, change.get("prediction_type", "epsilon")))
                 variant.load_state_dict({**variant.state_dict(), **net.state_dict()})

@@ -38,8 +38,8 @@ def write_synthetic_dataset(path: str, train: int = 32, test: int = 8, image_siz
     intrinsics = np.array([[focal, 0, (image_size - 1) / 2], [0, focal, (image_size - 1) / 2], [0, 0, 1]])
     with h5py.File(path, "w") as f:
         f.attrs.update(
-            schema_version=1, task=task, camera_name="synthetic", image_size=image_size, motion_length=motion_length,
-            seed_base=seed, collection=json.dumps({"synthetic": True, "train": train, "test": test}),
+            schema_version=2, task=task, camera_name="synthetic", image_size=image_size, motion_length=motion_length,
+            seed_base=seed, collection=json.dumps({"synthetic": True, "train": train, "test": test, "motion_point": "mocap"}),
             versions=json.dumps({"r2diff": "synthetic"}),
         )
         f["camera/intrinsics"] = intrinsics
@@ -51,4 +51,5 @@ def write_synthetic_dataset(path: str, train: int = 32, test: int = 8, image_siz
             g["depth"] = np.stack([e[1] for e in episodes])
             g["motion"] = np.stack([e[2] for e in episodes])
             g["seed"] = np.arange(base + seed, base + seed + count, dtype=np.int64)
+            g["length"] = rng.integers(40, 150, size=count).astype(np.int32)
     return path
