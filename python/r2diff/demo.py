@@ -55,7 +55,8 @@ def run(args: argparse.Namespace) -> int:
     task, camera_meta = meta["training"]["task"], meta["camera"]
     camera = Camera(predictor.camera_intrinsics, predictor.camera_extrinsics, predictor.stored_image_size,
                     predictor.stored_image_size)
-    executor = Executor(task, camera_name=camera_meta["name"], image_size=predictor.stored_image_size)
+    executor = Executor(task, camera_name=camera_meta["name"], image_size=predictor.stored_image_size,
+                        motion_point=predictor.motion_point)
     print(f"r2diff demo: {task}, model {args.model} ({meta['config']['preset']} preset, J = {predictor.index_size}), "
           f"{args.sampler}{'' if args.sampler == 'ddpm' else f' {args.ddim_steps} steps'} from n = {predictor.start_step}, "
           f"{args.threads} threads")
@@ -68,7 +69,7 @@ def run(args: argparse.Namespace) -> int:
         start = time.perf_counter()
         prediction = predictor.predict(rgb, depth)
         latencies.append((time.perf_counter() - start) * 1e3)
-        result = executor.run(prediction["motion"][0], rand_vec, camera)
+        result = executor.run(prediction["motion"][0], rand_vec, camera, duration=float(prediction["duration"][0]))
         successes += int(result.success)
         bar.set_postfix(success=f"{successes}/{i + 1}", latency_ms=f"{np.median(latencies):.0f}")
     executor.close()

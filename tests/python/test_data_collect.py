@@ -32,7 +32,8 @@ def test_collected_file_follows_the_contract(dataset):
     path, result = dataset
     assert storage.check(path) == []
     with h5py.File(path, "r") as f:
-        assert f.attrs["schema_version"] == 1 and f.attrs["task"] == "reach-v3"
+        assert f.attrs["schema_version"] == 2 and f.attrs["task"] == "reach-v3"
+        assert json.loads(f.attrs["collection"])["motion_point"] == "mocap"
         assert f.attrs["image_size"] == SIZE and f.attrs["motion_length"] == 20 and f.attrs["seed_base"] == 100
         assert json.loads(f.attrs["collection"])["train"] == 4
         assert set(json.loads(f.attrs["versions"])) >= {"r2diff", "metaworld", "mujoco", "gymnasium", "numpy"}
@@ -52,6 +53,7 @@ def test_stored_episode_rebuilds_and_matches_its_motion(dataset):
         rand_vec, qpos, motion = g["rand_vec"][1], g["start_qpos"][1], g["motion"][1]
         start, length = int(g["traj_start"][1]), int(g["length"][1])
         hand = g["traj/hand_pos"][start:start + length + 1]
+        mocap = g["traj/mocap_pos"][start:start + length + 1]
         command = g["traj/gripper_command"][start:start + length + 1]
         rgb, depth, goal = g["rgb"][1], g["depth"][1], g["goal_pos"][1]
     env = sim.make_env("reach-v3", "corner", SIZE)
@@ -65,8 +67,11 @@ def test_stored_episode_rebuilds_and_matches_its_motion(dataset):
         np.testing.assert_allclose(cam.extrinsics, C.camera_model(env.model, env.data, "corner", SIZE, SIZE).extrinsics)
     finally:
         env.close()
-    # The motion's first and last states are the demo's first and last hand positions.
-    np.testing.assert_allclose(cam.backproject(motion[[0, -1], :3].astype(np.float64)), hand[[0, -1]], atol=1e-5)
+    # The motion follows the commanded (mocap) position: its first and last states are the demo's first and
+    # last mocap positions, which the hand trails while it moves.
+    np.testing.assert_allclose(cam.backproject(motion[[0, -1], :3].astype(np.float64)), mocap[[0, -1]], atol=1e-5)
+    lag = np.linalg.norm(mocap - hand, axis=1)
+    assert lag.max() > 0.01 and np.abs(np.diff(mocap, axis=0)).max() <= 0.01 + 1e-9  # 1 cm a step per axis
     # g is the expert's gripper command mapped to [0, 1] with 1 = open (command -1).
     assert motion[0, 9] == pytest.approx((1 - command[0]) / 2)
     assert motion[-1, 9] == pytest.approx((1 - command[-1]) / 2)
@@ -86,6 +91,26 @@ def test_check_names_each_problem(dataset, tmp_path):
     assert any("train and test share 1 seeds" in p for p in problems)
     assert any("train/depth has non-positive" in p for p in problems)
     assert len(problems) == 3
+
+
+def test_schema_1_files_still_read_as_hand_motions(dataset, tmp_path):
+    """A dataset written before the commanded position was stored: no traj/mocap_pos, motions of the hand."""
+    path, _ = dataset
+    old = str(tmp_path / "old.h5")
+    with open(path, "rb") as src, open(old, "wb") as dst:
+        dst.write(src.read())
+    with h5py.File(old, "a") as f:
+        f.attrs["schema_version"] = 1
+        collection = json.loads(f.attrs["collection"])
+        f.attrs["collection"] = json.dumps(dict(collection, motion_point="hand"))
+        for split in storage.SPLITS:
+            del f[split]["traj/mocap_pos"]
+    assert storage.check(old) == []
+    assert storage.read_stored_split(old, "test").motion_point == "hand"
+    assert "motion follows hand" in storage.info(old)
+    with h5py.File(old, "a") as f:
+        f.attrs["collection"] = json.dumps(dict(collection, motion_point="mocap"))
+    assert any("schema 1 allows hand" in p for p in storage.check(old))
 
 
 def test_collect_refuses_to_overwrite_without_asking(dataset):
@@ -178,7 +203,7 @@ def test_dataset_and_replay_commands(dataset, tmp_path, capsys):
     assert cli.main(["replay", path, "--split", "test", "--no-progress", "--strips", "1",
                      "--strip-dir", str(tmp_path)]) == 0
     out = capsys.readouterr().out
-    assert "reach-v3 test: replay success 100.0% of 2 episodes" in out
+    assert "reach-v3 test (motion follows the mocap, mode commanded): replay success 100.0% of 2 episodes" in out
     assert (tmp_path / "reach-v3-test-0.png").exists()
 
 

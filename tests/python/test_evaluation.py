@@ -266,3 +266,16 @@ def test_denoise_check_on_the_held_out_validation_episodes(setup, tmp_path):
     assert 0 < r["basis"]["position_error_m"] < 0.005  # 20 DCT terms hold a reach motion to millimetres
     for trip in r["round_trips"]:
         assert np.isfinite(trip["position_error_m"]) and np.isfinite(trip["roughness_m"])
+
+
+def test_each_method_is_executed_over_the_duration_it_inherits():
+    """Replay over its own demo's length, a retrieving method over its retrieved demo's, the rest over the
+    training split's upper median (the engine's MotionTiming::fallback)."""
+    from r2diff.evaluation.harness import duration_of
+    from r2diff.evaluation.methods import MethodOutput
+
+    lengths = np.array([50, 120, 80, 61])
+    out = lambda index: MethodOutput(np.zeros((4, 10)), np.zeros((4, 10)), None, index, 0.0)  # noqa: E731
+    assert duration_of("replay", out(None), 77, lengths) == 77.0
+    assert duration_of("ste", out(1), 77, lengths) == 120.0 and duration_of("r2diff-ret", out(3), 77, lengths) == 61.0
+    assert duration_of("r2diff-rand", out(None), 77, lengths) == 80.0 and duration_of("dp", out(None), 77, lengths) == 80.0

@@ -29,12 +29,13 @@ def seed_of(split: str, seed_base: int, index: int) -> int:
     return seed_base + SEED_STRIDE * index + SPLIT_OFFSET[split]
 
 
-def _init_worker(task: str, camera_name: str, image_size: int, motion_length: int, post_success_steps: int):
+def _init_worker(task: str, camera_name: str, image_size: int, motion_length: int, post_success_steps: int,
+                 motion_point: str):
     from r2diff.data import camera, sim
 
     env = sim.make_env(task, camera_name, image_size)
     _worker.update(env=env, task=task, camera_name=camera_name, motion_length=motion_length,
-                   post_success_steps=post_success_steps,
+                   post_success_steps=post_success_steps, motion_point=motion_point,
                    camera=camera.camera_model(env.model, env.data, camera_name, image_size, image_size))
 
 
@@ -43,7 +44,7 @@ def _episode(seed: int) -> dict:
 
     w = _worker
     return run_expert(w["env"], w["task"], seed, w["camera_name"], w["camera"], w["motion_length"],
-                      w["post_success_steps"])
+                      w["post_success_steps"], w["motion_point"])
 
 
 class _InlinePool:
@@ -61,13 +62,15 @@ class _InlinePool:
 def collect(task: str, out: str, train: int = 1000, test: int = 100, image_size: int = 256,
             camera_name: str = "corner", motion_length: int = 100, seed_base: int = 0, workers: int = 1,
             post_success_steps: int = 10, resume: bool = False, overwrite: bool = False,
-            progress: bool = True) -> dict:
+            progress: bool = True, motion_point: str = "mocap") -> dict:
     """Collect `train` + `test` successful expert episodes into `out`; returns counts and the wall time."""
     from tqdm import tqdm
 
     from r2diff.data import camera, sim
 
     sim.check_task(task)
+    if motion_point not in storage.MOTION_POINTS:
+        raise ValueError(f"motion_point must be one of {storage.MOTION_POINTS}, got {motion_point!r}")
     for name, value, low in (("train", train, 1), ("test", test, 1), ("image_size", image_size, 8),
                              ("motion_length", motion_length, 2), ("workers", workers, 1),
                              ("post_success_steps", post_success_steps, 0)):
@@ -86,12 +89,12 @@ def collect(task: str, out: str, train: int = 1000, test: int = 100, image_size:
     params = dict(task=task, train=train, test=test, image_size=image_size, camera_name=camera_name,
                   motion_length=motion_length, seed_base=seed_base, post_success_steps=post_success_steps,
                   seed_rule=f"train seed_base+{SEED_STRIDE}k, test seed_base+{SEED_STRIDE}k+1",
-                  motion_point="hand", resampling="linear in time, T instants evenly spaced over the demo")
+                  motion_point=motion_point, resampling="linear in time, T instants evenly spaced over the demo")
     attrs = dict(task=task, camera_name=camera_name, image_size=image_size, motion_length=motion_length,
                  seed_base=seed_base, collection=json.dumps(params))
     writer = storage.Writer(out, attrs, sizes, cam.intrinsics, cam.extrinsics, resume=resume)
 
-    init = (task, camera_name, image_size, motion_length, post_success_steps)
+    init = (task, camera_name, image_size, motion_length, post_success_steps, motion_point)
     if workers == 1:
         _init_worker(*init)
         pool = _InlinePool()
@@ -164,6 +167,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--workers", type=int, default=1, help="worker processes, one env each (default: %(default)s)")
     parser.add_argument("--post-success-steps", type=int, default=10,
                         help="expert steps kept after its first success (default: %(default)s)")
+    parser.add_argument("--motion-point", default="mocap", choices=("mocap", "hand"),
+                        help="what the motion follows: mocap, the position the expert commanded (replays at 98 %% over "
+                        "the 50 tasks), or hand, the hand body that trails it (schema 1's choice) (default: %(default)s)")
     parser.add_argument("--resume", action="store_true", help="continue the interrupted collection in OUT.partial")
     parser.add_argument("--overwrite", action="store_true", help="replace OUT once the new dataset is complete")
     parser.add_argument("--no-progress", action="store_true", help="do not show the progress bar")
@@ -175,7 +181,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         result = collect(args.task, args.out, args.train, args.test, args.image_size, args.camera,
                          args.motion_length, args.seed_base, args.workers, args.post_success_steps,
-                         args.resume, args.overwrite, progress=not args.no_progress)
+                         args.resume, args.overwrite, progress=not args.no_progress,
+                         motion_point=args.motion_point)
     except (ValueError, FileExistsError) as error:
         raise InputError(str(error)) from None
     for split in storage.SPLITS:

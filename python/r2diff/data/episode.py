@@ -15,13 +15,16 @@ warnings.filterwarnings("ignore", message=r"Constant\(s\) may be too high", cate
 
 
 def run_expert(env, task: str, seed: int, camera_name: str, camera: Camera, motion_length: int,
-               post_success_steps: int) -> dict:
+               post_success_steps: int, motion_point: str = "mocap") -> dict:
     """Run the task's scripted policy from the start state drawn with `seed`.
 
     Stops `post_success_steps` steps after the first step with info["success"] == 1 (or at the task's
     horizon). Returns {"success": False, "seed": seed} when the expert never succeeded, else every stored
-    field of the episode.
+    field of the episode. The motion follows `motion_point`: "mocap", the position the expert commanded
+    (what its actions moved), or "hand", the hand body that trails it.
     """
+    if motion_point not in ("mocap", "hand"):
+        raise ValueError(f"motion_point must be mocap or hand, got {motion_point!r}")
     rand_vec = sim.sample_rand_vec(env, seed)
     obs = sim.reset_to(env, rand_vec)
     episode = dict(seed=int(seed), rand_vec=rand_vec, start_qpos=env.data.qpos.copy(),
@@ -31,12 +34,14 @@ def run_expert(env, task: str, seed: int, camera_name: str, camera: Camera, moti
     policy = sim.policy_table()[task]()
     hand, tcp, rot, opening, command = [sim.hand_pos(env)], [env.tcp_center.copy()], [sim.hand_rotation(env)], \
         [obs[3]], []
+    mocap = [sim.mocap_pos(env)]
     success_step = None
     for step in range(env.max_path_length):
         action = np.clip(policy.get_action(obs), -1.0, 1.0)
         obs, _, _, truncated, info = env.step(action)
         command.append(action[3])
         hand.append(sim.hand_pos(env))
+        mocap.append(sim.mocap_pos(env))
         tcp.append(env.tcp_center.copy())
         rot.append(sim.hand_rotation(env))
         opening.append(obs[3])
@@ -47,15 +52,16 @@ def run_expert(env, task: str, seed: int, camera_name: str, camera: Camera, moti
     if success_step is None:
         return dict(success=False, seed=int(seed))
     command.append(command[-1])
-    hand, rot, command = np.array(hand), np.array(rot), np.array(command, dtype=np.float64)
+    hand, mocap, rot, command = np.array(hand), np.array(mocap), np.array(rot), np.array(command, dtype=np.float64)
     episode.update(
         success=True,
         length=len(hand) - 1,
         success_step=success_step,
         hand_pos=hand,
+        mocap_pos=mocap,
         tcp_pos=np.array(tcp),
         gripper_opening=np.array(opening, dtype=np.float64),
         gripper_command=command,
-        motion=motion_lib.encode(camera, hand, rot, command, motion_length),
+        motion=motion_lib.encode(camera, mocap if motion_point == "mocap" else hand, rot, command, motion_length),
     )
     return episode

@@ -1,12 +1,18 @@
 """Open-loop execution of a motion given in image coordinates, the way every evaluation runs it.
 
+Mode "commanded" (the default for datasets of schema 2, whose motions follow the mocap, the position the
+expert commanded): the mocap is moved along the motion at the demonstration's own pace, `duration` env steps
+for the whole motion (the demo's length L; one waypoint a step when not given), the gripper commanded from g
+at the same instant. It reproduces what the expert's actions did: 984 of 1000 test replays over the 50 tasks
+(docs/results/replay-all.md). The modes below serve motions that follow the hand (schema 1).
+
 `Executor(task).run(motion, rand_vec, camera)` rebuilds the episode's start state from its rand_vec, maps
 each state (u, v, z) back to a world hand waypoint through the stored camera, and tracks the waypoints with
 a feed-forward plus proportional controller on the hand position through the env's own action interface (mocap moves of at
 most 1 cm a step), with the gripper commanded from g. Nothing observed during the run feeds back into the
 plan: the only feedback is the hand-position servo. Success is info["success"] == 1 at any step.
 
-Controller (docs/data.md, "Executor"): the target at step k is the motion's hand path interpolated linearly
+Mode "hand" (docs/data.md, "Executor"): the target at step k is the motion's hand path interpolated linearly
 at waypoint index k / steps_per_waypoint, clamped to the last waypoint; the xyz action is
 clip((target_k - target_{k-1}) / action_scale + kp * (target_k - hand), -1, 1): the planned displacement
 fed forward (the env moves the mocap by action * action_scale) plus a proportional correction. The
@@ -23,7 +29,7 @@ the 50 tasks (docs/results/replay-all.md).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -47,7 +53,7 @@ class Controller:
     # offset integrates the tracking error by integral_gain a step, clamped to +-offset_limit per axis while
     # the path runs and unclamped during the hold (a pushing force that contact tasks need; the clamp keeps
     # it from winding up against the table). The mocap gains were chosen on train episodes of 25 tasks.
-    mode: str = "hand"
+    mode: str = "auto"
     correction_gain: float = 0.05
     integral_gain: float = 0.25
     offset_limit: float = 0.02
@@ -68,7 +74,9 @@ class Controller:
                              ">= 0, slow_rate in (0, 1], advance_tolerance > 0 or None")
 
 
-CONTROLLER_MODES = ("hand", "mocap")
+CONTROLLER_MODES = ("auto", "commanded", "hand", "mocap")
+# The modes that can execute a motion following each point; "auto" takes the first.
+MODES_FOR_POINT = {"mocap": ("commanded",), "hand": ("hand", "mocap")}
 # The hand-mocap lag: mocap_n - hand_n ~= sum_j LAG_COEF[j] v_{n + LAG_OFFSETS[j]} + LAG_BIAS, v_m = hand_m -
 # hand_{m-1}: least squares over expert re-runs (3 train episodes of each of 14 tasks); it leaves a median
 # residual of 1.4-1.8 cm in free motion against 2.6-6.5 cm for no model (docs/data.md).
@@ -87,7 +95,9 @@ class Result:
     # whose object never moves).
     object_goal_distance: float
     steps: int
-    # Mean over the run's steps of ||target - hand|| after the step, metres: how closely the hand followed.
+    # Mean over the run's steps of ||target - tracked point|| after the step, metres: how closely the point the
+    # motion follows (the hand, or in mode commanded the mocap, which lags the plan only where the env's 1 cm a
+    # step limit binds) followed the plan.
     tracking_error: float
     frames: list[np.ndarray] = field(default_factory=list)
 
@@ -96,8 +106,17 @@ class Executor:
     """Replays motions for one task; keeps one env so that many episodes reuse it."""
 
     def __init__(self, task: str, controller: Controller = Controller(), camera_name: str | None = None,
-                 image_size: int = 256):
+                 image_size: int = 256, motion_point: str = "hand"):
+        if motion_point not in MODES_FOR_POINT:
+            raise ValueError(f"motion_point must be one of {tuple(MODES_FOR_POINT)}, got {motion_point!r}")
+        allowed = MODES_FOR_POINT[motion_point]
+        if controller.mode == "auto":
+            controller = replace(controller, mode=allowed[0])
+        elif controller.mode not in allowed:
+            raise ValueError(f"controller mode {controller.mode!r} cannot execute motions that follow the "
+                             f"{motion_point}; use {' or '.join(allowed)}")
         self.task = task
+        self.motion_point = motion_point
         self.controller = controller
         self.camera_name = camera_name
         self.env = sim.make_env(task, camera_name, image_size)
@@ -119,10 +138,17 @@ class Executor:
         grips = motion_lib.g_to_gripper_command(g[low] * (1 - frac[:, 0]) + g[high] * frac[:, 0])
         return targets, grips
 
-    def run(self, motion: np.ndarray, rand_vec: np.ndarray, camera: Camera, frames: int = 0) -> Result:
-        """Execute `motion` from the start state `rand_vec`; `frames` > 0 keeps that many evenly spaced frames."""
+    def run(self, motion: np.ndarray, rand_vec: np.ndarray, camera: Camera, frames: int = 0,
+            duration: float | None = None) -> Result:
+        """Execute `motion` from the start state `rand_vec`; `frames` > 0 keeps that many evenly spaced frames.
+        `duration`: env steps the whole motion spans in mode commanded (the demo's length; None: one waypoint a
+        step); the hand modes pace by steps_per_waypoint."""
         if frames and self.camera_name is None:
             raise ValueError("frames were requested but the executor was built without a camera_name")
+        if duration is not None and not (np.isfinite(duration) and duration > 0):
+            raise ValueError(f"duration must be a positive number of steps, got {duration}")
+        if self.controller.mode == "commanded":
+            return self._run_commanded(motion, rand_vec, camera, frames, duration)
         if self.controller.mode == "mocap":
             return self._run_mocap(motion, rand_vec, camera, frames)
         targets, grips = self.plan(motion, camera)
@@ -188,6 +214,36 @@ class Executor:
         images = [shots[i] for i in np.linspace(0, k, frames).round().astype(int)] if frames else []
         return Result(success_step is not None, success_step, float(info.get("obj_to_target", np.nan)),
                       float(np.linalg.norm(sim.object_pos(obs) - sim.goal_pos(env))), k, tracking / max(k, 1), images)
+
+
+    def _run_commanded(self, motion: np.ndarray, rand_vec: np.ndarray, camera: Camera, frames: int,
+                       duration: float | None) -> Result:
+        """Mode "commanded": step k moves the mocap to the motion at waypoint time (k + 1) / pace, pace the steps
+        a waypoint (duration / (T - 1)), and sends the gripper command of waypoint time k / pace, as the
+        expert's action at state k did; then the last waypoint is held for hold_steps steps."""
+        positions, _, g = motion_lib.decode(camera, motion)
+        c, env = self.controller, self.env
+        last = len(positions) - 1
+        grid = np.arange(last + 1.0)
+        pace = c.steps_per_waypoint if duration is None else duration / max(last, 1)
+        steps = min(int(np.ceil(last * pace - 1e-9)) + c.hold_steps, env.max_path_length)
+        obs = sim.reset_to(env, rand_vec)
+        keep = set(np.linspace(0, steps, frames).round().astype(int).tolist()) if frames else set()
+        images = [render_rgbd(env, self.camera_name)[0]] if 0 in keep else []
+        success_step, info, tracking = None, {}, 0.0
+        for k in range(steps):
+            tau = min((k + 1) / pace, last)
+            target = np.array([np.interp(tau, grid, positions[:, a]) for a in range(3)])
+            xyz = np.clip((target - sim.mocap_pos(env)) / env.action_scale, -1.0, 1.0)
+            grip = motion_lib.g_to_gripper_command(np.interp(min(k / pace, last), grid, g))
+            obs, _, _, _, info = env.step(np.append(xyz, grip).astype(np.float32))
+            tracking += float(np.linalg.norm(target - sim.mocap_pos(env)))
+            if success_step is None and info["success"] >= 1:
+                success_step = k + 1
+            if k + 1 in keep:
+                images.append(render_rgbd(env, self.camera_name)[0])
+        return Result(success_step is not None, success_step, float(info.get("obj_to_target", np.nan)),
+                      float(np.linalg.norm(sim.object_pos(obs) - sim.goal_pos(env))), steps, tracking / max(steps, 1), images)
 
 
 def frame_strip(frames: list[np.ndarray]) -> np.ndarray:

@@ -23,12 +23,13 @@ def replay(path: str, split: str = "test", limit: int | None = None, controller=
     data = storage.read_stored_split(path, split)
     camera = storage.read_camera(path)
     n = len(data.seed) if limit is None else min(limit, len(data.seed))
-    executor = Executor(task, controller or Controller(), camera_name if strips else None, size)
+    executor = Executor(task, controller or Controller(), camera_name if strips else None, size, data.motion_point)
     results = []
     start = time.perf_counter()
     try:
         for i in tqdm(range(n), unit="ep", desc=f"replay {task} {split}", disable=not progress, dynamic_ncols=True):
-            result = executor.run(data.motion[i], data.rand_vec[i], camera, frames=8 if i < strips else 0)
+            result = executor.run(data.motion[i], data.rand_vec[i], camera, frames=8 if i < strips else 0,
+                                  duration=float(data.length[i]))
             if i < strips:
                 import matplotlib.image
 
@@ -37,7 +38,8 @@ def replay(path: str, split: str = "test", limit: int | None = None, controller=
     finally:
         executor.close()
     success = np.array([r.success for r in results])
-    return dict(task=task, split=split, episodes=n, success_rate=float(success.mean()),
+    return dict(task=task, split=split, episodes=n, motion_point=data.motion_point, mode=executor.controller.mode,
+                success_rate=float(success.mean()),
                 failed_indices=np.nonzero(~success)[0].tolist(),
                 mean_final_distance=float(np.mean([r.final_distance for r in results])),
                 mean_object_goal_distance=float(np.mean([r.object_goal_distance for r in results])),
@@ -52,13 +54,15 @@ def add_controller_arguments(parser: argparse.ArgumentParser) -> None:
     default = Controller()
     parser.add_argument("--kp", type=float, default=default.kp, help="hand position gain")
     parser.add_argument("--steps-per-waypoint", type=int, default=default.steps_per_waypoint,
-                        help="env steps per motion state")
+                        help="env steps per motion state (mode commanded: only where the motion's duration is unknown)")
     parser.add_argument("--no-feedforward", action="store_true",
                         help="drop the planned-displacement feed-forward term (proportional control only)")
     parser.add_argument("--hold-steps", type=int, default=default.hold_steps,
                         help="steps the last waypoint is held")
     parser.add_argument("--mode", default=default.mode, choices=CONTROLLER_MODES,
-                        help="hand: P + feed-forward on the hand position; mocap: command the mocap through the "
+                        help="auto: commanded for motions that follow the mocap (schema 2), hand for motions that "
+                        "follow the hand (schema 1); commanded: move the mocap along the motion at the demo's pace; "
+                        "hand: P + feed-forward on the hand position; mocap: command the mocap through the "
                         "hand-lag model with an integral and reach-then-advance pacing (docs/data.md)")
     parser.add_argument("--correction-gain", type=float, default=default.correction_gain,
                         help="mocap mode: proportional gain on the hand tracking error")
@@ -111,7 +115,8 @@ def run(args: argparse.Namespace) -> int:
                         not args.no_progress)
     except ValueError as error:
         raise InputError(str(error)) from None
-    print(f"{result['task']} {result['split']}: replay success {result['success_rate']:.1%} of "
+    print(f"{result['task']} {result['split']} (motion follows the {result['motion_point']}, mode {result['mode']}): "
+          f"replay success {result['success_rate']:.1%} of "
           f"{result['episodes']} episodes, mean final obj_to_target {result['mean_final_distance']:.4f} m, "
           f"object-goal {result['mean_object_goal_distance']:.4f} m, "
           f"tracking error {1000 * result['mean_tracking_error']:.1f} mm, "

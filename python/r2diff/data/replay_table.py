@@ -28,7 +28,7 @@ def all_tasks() -> list[str]:
 
 
 def settings_of(args_like: dict, controller) -> dict:
-    keys = ("train", "test", "image_size", "seed_base", "camera", "motion_length")
+    keys = ("train", "test", "image_size", "seed_base", "camera", "motion_length", "motion_point")
     return {**{k: args_like[k] for k in keys}, "controller": asdict(controller)}
 
 
@@ -52,11 +52,12 @@ def run_task(task: str, data_dir: str, records: str, settings: dict) -> dict:
         partial = data.with_name(data.name + ".partial")
         collect(task, str(data), train=settings["train"], test=settings["test"], image_size=settings["image_size"],
                 camera_name=settings["camera"], motion_length=settings["motion_length"], seed_base=settings["seed_base"],
-                resume=partial.exists(), progress=False)
+                resume=partial.exists(), progress=False, motion_point=settings["motion_point"])
     with h5py.File(data, "r") as f:
         collection = json.loads(f.attrs["collection"])
-        if (collection["train"], collection["test"], collection["image_size"], collection["seed_base"]) != \
-                (settings["train"], settings["test"], settings["image_size"], settings["seed_base"]):
+        if (collection["train"], collection["test"], collection["image_size"], collection["seed_base"],
+                collection.get("motion_point", "hand")) != (settings["train"], settings["test"], settings["image_size"],
+                                                            settings["seed_base"], settings["motion_point"]):
             raise ValueError(f"{data} was collected with other settings ({collection}); use another --data-dir")
         kept = {s: int(f[s]["seed"].shape[0]) for s in ("train", "test")}
         failures = {s: len(json.loads(f[s].attrs["failed_seeds"])) for s in ("train", "test")}
@@ -73,6 +74,8 @@ def run_task(task: str, data_dir: str, records: str, settings: dict) -> dict:
 
 def executor_words(c: dict) -> str:
     common = f"{c['steps_per_waypoint']} step(s) a waypoint, {c['hold_steps']} hold steps"
+    if c["mode"] == "commanded":
+        return f"mode commanded (the mocap moved along the motion over the demo's own length), {c['hold_steps']} hold steps"
     if c["mode"] == "hand":
         return f"mode hand, kp {c['kp']}, feed-forward {'on' if c['feedforward'] else 'off'}, {common}"
     pace = "fixed pace" if c["advance_tolerance"] is None else \
@@ -82,14 +85,15 @@ def executor_words(c: dict) -> str:
 
 
 def markdown(rows: list[dict], settings: dict, command: str, missing: list[str]) -> str:
-    c = settings["controller"]
+    modes = {r["replay"].get("mode", settings["controller"]["mode"]) for r in rows}
+    c = dict(settings["controller"], mode=modes.pop() if len(modes) == 1 else settings["controller"]["mode"])
     ok = [r for r in rows if r["replay"]["success_rate"] >= 0.95]
     lines = [
         "# Open-loop replay of every Meta-World v3 task",
         "",
         f"Each task: {settings['train']} train + {settings['test']} test episodes of its scripted policy "
         f"(seed base {settings['seed_base']}, camera {settings['camera']}, {settings['image_size']} px, T = "
-        f"{settings['motion_length']}); the test split's stored motions replayed by the executor: {executor_words(c)} "
+        f"{settings['motion_length']}, motion following the {settings.get('motion_point', 'hand')}); the test split's stored motions replayed by the executor: {executor_words(c)} "
         "(docs/data.md). Written by:",
         "",
         "```bash",
@@ -127,6 +131,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--camera", default="corner", help="camera of the stored images and (u, v)")
     p.add_argument("--motion-length", type=int, default=100, help="states per stored motion T")
     p.add_argument("--seed-base", type=int, default=0, help="seed base of the collections")
+    p.add_argument("--motion-point", default="mocap", choices=("mocap", "hand"),
+                   help="what the collected motions follow: the commanded mocap position or the hand (r2diff collect)")
     p.add_argument("--jobs", type=int, default=2, help="tasks at once, one process each")
     add_controller_arguments(p)
     p.set_defaults(func=run)

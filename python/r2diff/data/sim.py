@@ -97,6 +97,12 @@ def hand_pos(env) -> np.ndarray:
     return np.array(env.data.body("hand").xpos, dtype=np.float64)
 
 
+def mocap_pos(env) -> np.ndarray:
+    """The commanded hand position: the mocap body the actions move (at most action_scale a step) and the
+    hand is welded to."""
+    return np.array(env.data.mocap_pos[0], dtype=np.float64)
+
+
 def hand_rotation(env) -> np.ndarray:
     return np.array(env.data.body("hand").xmat, dtype=np.float64).reshape(3, 3)
 

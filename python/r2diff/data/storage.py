@@ -1,9 +1,11 @@
 """The HDF5 dataset: schema, atomic and resumable writing, reading, and the consistency check.
 
-Layout (schema_version 1, docs/data.md): root attributes describe the collection; /camera holds K and the
+Layout (schema_version 2, docs/data.md): root attributes describe the collection; /camera holds K and the
 world->camera transform; /train and /test hold per-episode arrays (first axis = episode) and the full-rate
 trajectories concatenated along their first axis, episode e occupying rows
-traj_start[e] .. traj_start[e] + length[e] (length[e] + 1 states).
+traj_start[e] .. traj_start[e] + length[e] (length[e] + 1 states). Schema 2 adds the full-rate commanded
+(mocap) position and lets the motion follow it (`motion_point` "mocap"); schema 1 files, whose motions
+follow the hand, are still read.
 
 Writing goes to PATH + ".partial" and becomes PATH by an atomic rename only once both splits are complete,
 so a killed collection never touches an existing PATH. Episodes are committed in batches: the datasets are
@@ -23,7 +25,9 @@ import numpy as np
 
 from r2diff.errors import InputError
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
+READABLE_SCHEMAS = (1, 2)
+MOTION_POINTS = ("mocap", "hand")
 SPLITS = ("train", "test")
 # Per-episode arrays: name -> (dtype, shape after the episode axis given the file's sizes).
 _PER_EPISODE = {
@@ -46,7 +50,10 @@ _FULL_RATE = {
     "tcp_pos": (np.float64, (3,)),
     "gripper_opening": (np.float64, ()),
     "gripper_command": (np.float64, ()),
+    "mocap_pos": (np.float64, (3,)),
 }
+# Schema 1 had no commanded position.
+_FULL_RATE_V1 = ("hand_pos", "tcp_pos", "gripper_opening", "gripper_command")
 _COMPRESSED = {"rgb", "depth"}
 
 
@@ -73,6 +80,11 @@ class Writer:
         self.tmp = partial_path(path)
         if resume and os.path.exists(self.tmp):
             self.file = h5py.File(self.tmp, "a")
+            if int(self.file.attrs.get("schema_version", 0)) != SCHEMA_VERSION:
+                found = self.file.attrs.get("schema_version")
+                self.file.close()
+                raise ValueError(f"cannot resume {self.tmp}: it is schema {found}, this r2diff writes schema "
+                                 f"{SCHEMA_VERSION}; collect it again without --resume")
             stored, wanted = json.loads(self.file.attrs["collection"]), json.loads(attrs["collection"])
             if stored != wanted:
                 self.file.close()
@@ -171,7 +183,8 @@ class StoredSplit:
     seed: np.ndarray
     rand_vec: np.ndarray
     motion: np.ndarray
-    length: np.ndarray
+    length: np.ndarray  # L, the demonstration's steps: the duration the executor replays a motion over
+    motion_point: str  # what the motion's (u, v, z) follow: "mocap" (commanded) or "hand" (schema 1)
 
 
 def open_dataset(path: str) -> h5py.File:
@@ -185,11 +198,17 @@ def open_dataset(path: str) -> h5py.File:
         raise InputError(f"{path}: not an HDF5 file (r2diff datasets are written by `r2diff collect`)")
     f = h5py.File(path, "r")
     version = f.attrs.get("schema_version")
-    if version is None or int(version) != SCHEMA_VERSION:
+    if version is None or int(version) not in READABLE_SCHEMAS:
         f.close()
         found = "no schema_version attribute: not an r2diff dataset" if version is None else f"dataset schema {version}"
-        raise InputError(f"{path}: {found}; this r2diff reads schema {SCHEMA_VERSION} (collect it again)")
+        raise InputError(f"{path}: {found}; this r2diff reads schemas {', '.join(map(str, READABLE_SCHEMAS))} "
+                         "(collect it again)")
     return f
+
+
+def motion_point_of(f: h5py.File) -> str:
+    """What an open dataset's motions follow: its collection's `motion_point` ("hand" for schema 1)."""
+    return json.loads(f.attrs["collection"]).get("motion_point", "hand")
 
 
 def read_camera(path: str):
@@ -205,7 +224,7 @@ def read_stored_split(path: str, split: str) -> StoredSplit:
         if split not in f:
             raise ValueError(f"{path} has no split {split!r}; it has {', '.join(k for k in f if k in SPLITS)}")
         g = f[split]
-        return StoredSplit(g["seed"][()], g["rand_vec"][()], g["motion"][()], g["length"][()])
+        return StoredSplit(g["seed"][()], g["rand_vec"][()], g["motion"][()], g["length"][()], motion_point_of(f))
 
 
 def info(path: str) -> str:
@@ -213,7 +232,8 @@ def info(path: str) -> str:
     lines = [f"{path}"]
     with open_dataset(path) as f:
         a = f.attrs
-        lines.append(f"  schema {a['schema_version']}  task {a['task']}  camera {a['camera_name']}  "
+        lines.append(f"  schema {a['schema_version']}  task {a['task']}  motion follows {motion_point_of(f)}  "
+                     f"camera {a['camera_name']}  "
                      f"image {a['image_size']}x{a['image_size']}  T {a['motion_length']}  seed base {a['seed_base']}"
                      f"  complete {bool(a.get('complete', False))}")
         lines.append(f"  collection {a['collection']}")
@@ -250,8 +270,18 @@ def check(path: str) -> list[str]:
                 problems.append(f"root attribute {key!r} is missing")
         if problems:
             return problems
-        if int(f.attrs["schema_version"]) != SCHEMA_VERSION:
-            problems.append(f"schema_version is {f.attrs['schema_version']}, expected {SCHEMA_VERSION}")
+        version = int(f.attrs["schema_version"])
+        if version not in READABLE_SCHEMAS:
+            problems.append(f"schema_version is {version}, expected one of {READABLE_SCHEMAS}")
+        full_rate = _FULL_RATE_V1 if version == 1 else tuple(_FULL_RATE)
+        try:
+            point = motion_point_of(f)
+        except ValueError:
+            problems.append("root attribute 'collection' is not JSON")
+            return problems
+        if point not in MOTION_POINTS or (version == 1 and point != "hand"):
+            problems.append(f"collection motion_point is {point!r}; schema {version} allows "
+                            f"{'hand' if version == 1 else ' or '.join(MOTION_POINTS)}")
         size, T = int(f.attrs["image_size"]), int(f.attrs["motion_length"])
         for name, shape in (("camera/intrinsics", (3, 3)), ("camera/extrinsics", (4, 4))):
             if name not in f:
@@ -268,7 +298,7 @@ def check(path: str) -> list[str]:
                 problems.append(f"split {split!r} is missing")
                 continue
             g = f[split]
-            missing = [n for n in _PER_EPISODE if n not in g] + [f"traj/{n}" for n in _FULL_RATE if f"traj/{n}" not in g]
+            missing = [n for n in _PER_EPISODE if n not in g] + [f"traj/{n}" for n in full_rate if f"traj/{n}" not in g]
             if missing:
                 problems.append(f"{split}: datasets missing: {', '.join(missing)}")
                 continue
@@ -320,7 +350,7 @@ def check(path: str) -> list[str]:
             rows = g["traj/hand_pos"].shape[0]
             if np.any(start != np.concatenate([[0], np.cumsum(length + 1)[:-1]])) or rows != int(np.sum(length + 1)):
                 problems.append(f"{split}/traj_start and length do not tile the {rows} full-rate rows")
-            for name in _FULL_RATE:
+            for name in full_rate:
                 data = g["traj"][name][()]
                 if data.shape[0] != rows:
                     problems.append(f"{split}/traj/{name} has {data.shape[0]} rows, traj/hand_pos has {rows}")

@@ -47,6 +47,19 @@ def motion_errors(motion: np.ndarray, truth: np.ndarray, camera) -> dict:
             "roughness": float(np.linalg.norm(np.diff(positions, 2, axis=0), axis=1).mean())}
 
 
+def duration_of(method: str, output: MethodOutput, test_length: int, train_lengths: np.ndarray) -> float:
+    """Env steps the executor spreads a method's motion over (mode commanded): the demonstration's own length
+    for replay, the retrieved training episode's for the methods that start from one (the index holds the
+    first J training episodes), else the training split's (upper) median, as the engine does."""
+    from r2diff.model.export import fallback_duration
+
+    if method == "replay":
+        return float(test_length)
+    if output.index is not None:
+        return float(train_lengths[output.index])
+    return fallback_duration(train_lengths)
+
+
 def summarise(records: list[dict]) -> dict:
     success = [r["success"] for r in records]
     return {
@@ -103,6 +116,7 @@ def evaluate(settings: EvalSettings, runner: MethodRunner, out: str, overlay_dir
             raise ValueError(f"unknown method {method!r}; known: {', '.join(METHODS)}")
     info = read_info(settings.data)
     test = storage.read_stored_split(settings.data, "test")
+    train_lengths = storage.read_stored_split(settings.data, "train").length
     count = len(test.seed) if settings.episodes is None else min(settings.episodes, len(test.seed))
     results = load_results(out, settings) or {
         "version": RESULTS_VERSION, "task": info.task, "command": command, "settings": asdict(settings),
@@ -112,7 +126,8 @@ def evaluate(settings: EvalSettings, runner: MethodRunner, out: str, overlay_dir
     camera = storage.read_camera(settings.data)
     import h5py
 
-    executor = Executor(info.task, camera_name=info.camera_name, image_size=info.stored_image_size)
+    executor = Executor(info.task, camera_name=info.camera_name, image_size=info.stored_image_size,
+                        motion_point=test.motion_point)
     try:
         with h5py.File(settings.data, "r") as f:
             bar = tqdm(range(done, count), initial=done, total=count, unit="episode", desc=info.task, disable=not progress)
@@ -126,8 +141,10 @@ def evaluate(settings: EvalSettings, runner: MethodRunner, out: str, overlay_dir
                         continue
                     output = runner.run(method, query)
                     outputs[method] = output
-                    result = executor.run(output.motion, test.rand_vec[episode], camera)
+                    duration = duration_of(method, output, int(test.length[episode]), train_lengths)
+                    result = executor.run(output.motion, test.rand_vec[episode], camera, duration=duration)
                     records.append({"episode": episode, "seed": query.seed, "success": bool(result.success),
+                                    "duration": duration,
                                     "final_distance": result.final_distance, "latency_ms": output.latency_ms,
                                     "retrieved": output.index, **motion_errors(output.motion, query.truth, camera)})
                 for method in settings.methods:
