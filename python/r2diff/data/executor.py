@@ -169,8 +169,7 @@ class Executor:
                 success_step = k + 1
             if k + 1 in keep:
                 images.append(render_rgbd(env, self.camera_name)[0])
-        return Result(success_step is not None, success_step, float(info.get("obj_to_target", np.nan)),
-                      float(np.linalg.norm(sim.object_pos(obs) - sim.goal_pos(env))), steps, tracking / max(steps, 1), images)
+        return self._result(obs, info, success_step, steps, tracking, images)
 
     def _run_mocap(self, motion: np.ndarray, rand_vec: np.ndarray, camera: Camera, frames: int) -> Result:
         """Mode "mocap": the plan runs on a clock tau (waypoints), one waypoint per steps_per_waypoint steps, or
@@ -212,9 +211,15 @@ class Executor:
             if frames:
                 shots.append(render_rgbd(env, self.camera_name)[0])
         images = [shots[i] for i in np.linspace(0, k, frames).round().astype(int)] if frames else []
-        return Result(success_step is not None, success_step, float(info.get("obj_to_target", np.nan)),
-                      float(np.linalg.norm(sim.object_pos(obs) - sim.goal_pos(env))), k, tracking / max(k, 1), images)
+        return self._result(obs, info, success_step, k, tracking, images)
 
+
+    def _result(self, obs, info: dict, success_step: int | None, steps: int, tracking: float,
+                images: list[np.ndarray]) -> Result:
+        """The run's outcome from its last observation and info and the summed tracking error."""
+        return Result(success_step is not None, success_step, float(info.get("obj_to_target", np.nan)),
+                      float(np.linalg.norm(sim.object_pos(obs) - sim.goal_pos(self.env))), steps, tracking / max(steps, 1),
+                      images)
 
     def _run_commanded(self, motion: np.ndarray, rand_vec: np.ndarray, camera: Camera, frames: int,
                        duration: float | None) -> Result:
@@ -242,8 +247,7 @@ class Executor:
                 success_step = k + 1
             if k + 1 in keep:
                 images.append(render_rgbd(env, self.camera_name)[0])
-        return Result(success_step is not None, success_step, float(info.get("obj_to_target", np.nan)),
-                      float(np.linalg.norm(sim.object_pos(obs) - sim.goal_pos(env))), steps, tracking / max(steps, 1), images)
+        return self._result(obs, info, success_step, steps, tracking, images)
 
 
 def frame_strip(frames: list[np.ndarray]) -> np.ndarray:
