@@ -27,15 +27,8 @@ struct ConvNeXtBlock {
     block.norm = ops::LayerNorm<T>::load(file, ops::join(prefix, "norm"), channels, eps);
     block.pwconv1 = ops::Linear<T>::load(file, ops::join(prefix, "pwconv1"), channels, 4 * channels);
     const auto gamma = ops::load_parameter<T>(file, ops::join(prefix, "gamma"), {channels});
-    auto weight = ops::load_parameter<T>(file, ops::join(prefix, "pwconv2.weight"), {channels, 4 * channels});
-    block.pwconv2.bias = ops::load_parameter<T>(file, ops::join(prefix, "pwconv2.bias"), {channels});
-    for (Index o = 0; o < channels; ++o) {
-      for (Index i = 0; i < 4 * channels; ++i) weight[static_cast<std::size_t>(o * 4 * channels + i)] *= gamma[static_cast<std::size_t>(o)];
-      block.pwconv2.bias[static_cast<std::size_t>(o)] *= gamma[static_cast<std::size_t>(o)];
-    }
-    block.pwconv2.in = 4 * channels;
-    block.pwconv2.out = channels;
-    block.pwconv2.weight = ops::PackedWeight<T>::from_rows(weight.data(), channels, 4 * channels);
+    block.pwconv2 = ops::Linear<T>::load_tensors(file, ops::join(prefix, "pwconv2.weight"), ops::join(prefix, "pwconv2.bias"),
+                                                 4 * channels, channels, gamma.data());
     return block;
   }
 

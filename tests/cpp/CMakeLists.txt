@@ -20,6 +20,11 @@ if(OpenCV_FOUND)
   target_link_libraries(r2diff_header_check PRIVATE ${OpenCV_LIBS})
 endif()
 
+# The kernels pick their panel widths from the SIMD level they are compiled for (docs/engine.md): the
+# release preset builds the tests with -march=native (AVX-512 here) and the sanitizer presets at the
+# compiler's default (SSE2), so both widths are held to PyTorch.
+option(R2DIFF_TESTS_NATIVE "Compile the C++ tests with -march=native" OFF)
+
 # One GoogleTest program per tests/cpp/test_<topic>.cpp, so a topic builds and runs on its own.
 # Golden vectors (reference outputs of the PyTorch model) are read from R2DIFF_GOLDEN_DIR.
 set(R2DIFF_GOLDEN_DIR "${PROJECT_BINARY_DIR}/golden" CACHE PATH "Golden vectors written by the Python reference")
@@ -46,6 +51,9 @@ foreach(source IN LISTS R2DIFF_TEST_SOURCES)
     R2DIFF_CMAKE_VERSION="${PROJECT_VERSION}" R2DIFF_GOLDEN_DIR="${R2DIFF_GOLDEN_DIR}"
     R2DIFF_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
   add_dependencies(r2diff_${topic} r2diff_header_check)
+  if(R2DIFF_TESTS_NATIVE)
+    target_compile_options(r2diff_${topic} PRIVATE -march=native)
+  endif()
   if(topic STREQUAL "test_opencv")
     target_link_libraries(r2diff_${topic} PRIVATE ${OpenCV_LIBS})
   endif()

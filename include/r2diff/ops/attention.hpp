@@ -2,8 +2,10 @@
 // (3d x d, rows q | k | v), softmax(q k^T / sqrt(d_head)) v per head, then the out-projection.
 #pragma once
 
+#include <algorithm>
 #include <cmath>
 #include <string>
+#include <vector>
 
 #include "r2diff/ops/linear.hpp"
 #include "r2diff/ops/softmax.hpp"
@@ -24,16 +26,12 @@ struct SelfAttention {
     SelfAttention attention;
     attention.dim = dim;
     attention.heads = heads;
-    attention.in_proj.in = dim;
-    attention.in_proj.out = 3 * dim;
     // The scores' 1 / sqrt(d_head) is folded into the q rows (the same product up to rounding), so no
     // pass over q is needed per call.
-    auto weight = load_parameter<T>(file, join(prefix, "in_proj_weight"), {3 * dim, dim});
-    attention.in_proj.bias = load_parameter<T>(file, join(prefix, "in_proj_bias"), {3 * dim});
-    const T scale = T(1) / std::sqrt(T(dim / heads));
-    for (Index i = 0; i < dim * dim; ++i) weight[static_cast<std::size_t>(i)] *= scale;
-    for (Index i = 0; i < dim; ++i) attention.in_proj.bias[static_cast<std::size_t>(i)] *= scale;
-    attention.in_proj.weight = PackedWeight<T>::from_rows(weight.data(), 3 * dim, dim);
+    std::vector<T> q_scale(static_cast<std::size_t>(3 * dim), T(1));
+    std::fill_n(q_scale.begin(), dim, T(1) / std::sqrt(T(dim / heads)));
+    attention.in_proj = Linear<T>::load_tensors(file, join(prefix, "in_proj_weight"), join(prefix, "in_proj_bias"), dim,
+                                                3 * dim, q_scale.data());
     attention.out_proj = Linear<T>::load(file, join(prefix, "out_proj"), dim, dim);
     return attention;
   }

@@ -15,13 +15,29 @@ struct Linear {
   PackedWeight<T> weight;  // out x in, packed for the GEMM
   Buffer<T> bias;          // out, or empty
 
+  // PREFIX.weight and PREFIX.bias, as nn.Linear names them.
   static Linear load(const SafetensorsFile& file, const std::string& prefix, Index in, Index out,
                      bool with_bias = true) {
+    return load_tensors(file, join(prefix, "weight"), with_bias ? join(prefix, "bias") : std::string(), in, out);
+  }
+
+  // The weight (out x in) and bias (out; empty name: none) by tensor name. row_scale (out entries, or null)
+  // multiplies row o of both before packing: a per-output scale folded in at load (a layer scale,
+  // attention's 1 / sqrt(d_head)) costs nothing per call and equals scaling the output up to rounding.
+  static Linear load_tensors(const SafetensorsFile& file, const std::string& weight_name, const std::string& bias_name,
+                             Index in, Index out, const T* row_scale = nullptr) {
     Linear layer;
     layer.in = in;
     layer.out = out;
-    layer.weight = PackedWeight<T>::from_rows(load_parameter<T>(file, join(prefix, "weight"), {out, in}).data(), out, in);
-    if (with_bias) layer.bias = load_parameter<T>(file, join(prefix, "bias"), {out});
+    auto weight = load_parameter<T>(file, weight_name, {out, in});
+    if (!bias_name.empty()) layer.bias = load_parameter<T>(file, bias_name, {out});
+    if (row_scale != nullptr) {
+      for (Index o = 0; o < out; ++o) {
+        for (Index i = 0; i < in; ++i) weight[static_cast<std::size_t>(o * in + i)] *= row_scale[o];
+        if (!layer.bias.empty()) layer.bias[static_cast<std::size_t>(o)] *= row_scale[o];
+      }
+    }
+    layer.weight = PackedWeight<T>::from_rows(weight.data(), out, in);
     return layer;
   }
 
