@@ -78,7 +78,12 @@ add_test(NAME example_controller_loop
   COMMAND ${check} succeeds "motion of cycle 1 done" -- $<TARGET_FILE:controller_loop> --model ${model}
           --rgb ${images}/rgb.png --depth ${images}/depth_mm.png
           --rate-hz 1000 --duration-s 0.2 --cycles 2 --threads 2)
+# Paced by the prediction: the golden scene retrieves entry 4, whose demonstration is 77 steps long
+# (GOLDEN_DURATIONS of python/r2diff/model/golden.py), at 2 ms a step.
+add_test(NAME example_controller_loop_paced
+  COMMAND ${check} succeeds "over 77 steps [(]0[.]15 s[)]" -- $<TARGET_FILE:controller_loop> --model ${model}
+          --rgb ${images}/rgb.png --depth ${images}/depth_mm.png --rate-hz 1000 --step-s 0.002 --cycles 2)
 set_tests_properties(example_predict_csv example_predict_json example_predict_tiff_ddim example_predict_overlay
   example_predict_large_frame example_predict_large_frame_overlay example_predict_wrong_aspect example_predict_depth_size
-  example_predict_bad_option example_predict_bad_model example_controller_loop
+  example_predict_bad_option example_predict_bad_model example_controller_loop example_controller_loop_paced
   PROPERTIES FIXTURES_REQUIRED "golden;example_images" TIMEOUT 60)

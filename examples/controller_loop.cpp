@@ -3,7 +3,9 @@
 //  - predict on a worker thread, outside the real-time path, whenever a new image arrives;
 //  - hand each finished motion to a fixed-rate tracking loop through a mutex-protected double buffer:
 //    the loop never waits (try_lock) and never allocates, it only copies into storage sized up front;
-//  - the loop interpolates the world-frame waypoints over a fixed duration and emits setpoints.
+//  - the loop interpolates the world-frame waypoints over the motion's duration and emits setpoints: the
+//    prediction's duration (controller steps: its retrieved demonstration's length) times the control
+//    period the demonstrations were recorded at (--step-s), or a fixed --duration-s.
 #include <Eigen/Geometry>
 #include <algorithm>
 #include <atomic>
@@ -26,7 +28,9 @@ using Clock = std::chrono::steady_clock;
 
 struct Options {
   std::string model, rgb, depth;
-  double rate_hz = 100, duration_s = 2;
+  double rate_hz = 100;
+  double step_s = 0.0125;  // Meta-World's control period: 5 MuJoCo steps of 2.5 ms
+  double duration_s = 0;   // > 0: every motion over this many seconds instead of its own duration
   int threads = 1, cycles = 3;
 };
 
@@ -41,6 +45,7 @@ Options parse(int argc, char** argv) {
     else if (arg == "--depth") o.depth = value.str();
     else if (arg == "--rate-hz") ok = static_cast<bool>(value >> o.rate_hz) && o.rate_hz > 0;
     else if (arg == "--duration-s") ok = static_cast<bool>(value >> o.duration_s) && o.duration_s > 0;
+    else if (arg == "--step-s") ok = static_cast<bool>(value >> o.step_s) && o.step_s > 0;
     else if (arg == "--threads") ok = static_cast<bool>(value >> o.threads) && o.threads > 0;
     else if (arg == "--cycles") ok = static_cast<bool>(value >> o.cycles) && o.cycles > 0;
     else throw std::runtime_error("unknown option '" + arg + "'");
@@ -48,8 +53,8 @@ Options parse(int argc, char** argv) {
   }
   if (argc % 2 == 0 || o.model.empty() || o.rgb.empty() || o.depth.empty())
     throw std::runtime_error(
-        "usage: controller_loop --model M --rgb RGB --depth DEPTH [--rate-hz 100] [--duration-s 2] [--threads 1] "
-        "[--cycles 3]");
+        "usage: controller_loop --model M --rgb RGB --depth DEPTH [--rate-hz 100] [--step-s 0.0125] [--duration-s S] "
+        "[--threads 1] [--cycles 3]");
   return o;
 }
 
@@ -57,17 +62,21 @@ Options parse(int argc, char** argv) {
 struct Trajectory {
   explicit Trajectory(r2diff::Index count)
       : states(count), position(count * 3), quaternion(count * 4), grasp(count) {}
-  void assign(const r2diff::Prediction<float>& p) {  // the best candidate, same sizes: no allocation
+  // The best candidate, same sizes: no allocation.
+  void assign(const r2diff::Prediction<float>& p, const Options& o) {
+    duration_s = o.duration_s > 0 ? o.duration_s : p.duration[0] * o.step_s;
     std::copy_n(p.position.begin(), position.size(), position.begin());
     std::copy_n(p.quaternion.begin(), quaternion.size(), quaternion.begin());
     std::copy_n(p.grasp.begin(), grasp.size(), grasp.begin());
   }
   void assign(const Trajectory& other) {
+    duration_s = other.duration_s;
     std::copy(other.position.begin(), other.position.end(), position.begin());
     std::copy(other.quaternion.begin(), other.quaternion.end(), quaternion.begin());
     std::copy(other.grasp.begin(), other.grasp.end(), grasp.begin());
   }
   r2diff::Index states;
+  double duration_s = 0;
   std::vector<double> position, quaternion, grasp;
 };
 
@@ -116,9 +125,10 @@ int run(const Options& o) {
   Mailbox mailbox(states);
   std::atomic<bool> worker_done{false};
   std::thread worker([&] {
+    double duration_s = 0;  // of the last motion published
     for (int cycle = 0; cycle < o.cycles; ++cycle) {
       // Stands in for waiting on the camera: here the same image arrives once per motion duration.
-      if (cycle > 0) std::this_thread::sleep_for(std::chrono::duration<double>(o.duration_s));
+      if (cycle > 0) std::this_thread::sleep_for(std::chrono::duration<double>(duration_s));
       const auto& p = adapter.predict(frame.bgr, frame.depth);
       if (p.status != r2diff::Status::kOk) {
         std::printf("worker: cycle %d: %s, motion kept\n", cycle, r2diff::to_string(p.status));
@@ -126,12 +136,13 @@ int run(const Options& o) {
       }
       {
         std::lock_guard<std::mutex> lock(mailbox.mutex);
-        mailbox.latest.assign(p);
+        mailbox.latest.assign(p, o);
+        duration_s = mailbox.latest.duration_s;
         mailbox.cycle = cycle;
       }
       mailbox.published.store(cycle, std::memory_order_release);
-      std::printf("worker: cycle %d: retrieved %lld, predicted in %.2f ms\n", cycle,
-                  static_cast<long long>(p.retrieved[0]), p.timing.total_ms);
+      std::printf("worker: cycle %d: retrieved %lld, predicted in %.2f ms, to run over %.0f steps (%.2f s)\n", cycle,
+                  static_cast<long long>(p.retrieved[0]), p.timing.total_ms, p.duration[0], duration_s);
     }
     worker_done = true;
   });
@@ -162,7 +173,7 @@ int run(const Options& o) {
       if (last) break;  // the worker produced no motion at all
       continue;
     }
-    const double s = std::chrono::duration<double>(now - motion_start).count() / o.duration_s;
+    const double s = std::chrono::duration<double>(now - motion_start).count() / active.duration_s;
     const Setpoint target = interpolate(active, s);
     // A real controller sends `target` to the arm here; past the end it holds the last waypoint.
     if (s >= 1.0 && last) {
