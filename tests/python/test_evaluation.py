@@ -161,6 +161,8 @@ def test_suite_runs_every_stage_writes_tables_and_resumes(setup, tmp_path):
     table = (tmp_path / "results" / "README.md").read_text()
     rate = 100 * result["methods"]["r2diff-ret"]["success_rate"]
     assert f"| R2-Diff (ret) | {rate:.0f} | {rate:.0f} |" in table
+    assert result["executor"] == {"motion_point": "mocap", "mode": "commanded"}
+    assert "motions of the mocap, executor mode commanded (reach-v3)" in table
     assert (tmp_path / "results" / "success.png").stat().st_size > 0
     assert len(list((tmp_path / "results" / "overlays").glob("reach-v3-test-*.png"))) == 2
     summary = json.loads((tmp_path / "results" / "results.json").read_text())

@@ -128,6 +128,7 @@ def evaluate(settings: EvalSettings, runner: MethodRunner, out: str, overlay_dir
 
     executor = Executor(info.task, camera_name=info.camera_name, image_size=info.stored_image_size,
                         motion_point=test.motion_point)
+    results["executor"] = {"motion_point": test.motion_point, "mode": executor.controller.mode}
     try:
         with h5py.File(settings.data, "r") as f:
             bar = tqdm(range(done, count), initial=done, total=count, unit="episode", desc=info.task, disable=not progress)

@@ -106,6 +106,13 @@ def write_report(opts, command: str) -> dict:
         f"by `r2diff eval` on {f'the first {opts.eval_episodes}' if opts.eval_episodes else 'all'} test starts through the C++ engine (DDPM, "
         "n = N/2 for the refining methods). The per-task eval commands are in results.json. Success rate in %.", "",
     ]
+    by_executor: dict[str, list[str]] = {}
+    for task, result in evals.items():  # results written before the executor was recorded ran mode hand
+        executor = result.get("executor", {"motion_point": "hand", "mode": "hand"})
+        by_executor.setdefault(f"motions of the {executor['motion_point']}, executor mode {executor['mode']}", []).append(task)
+    if evals:
+        lines += ["Executed open-loop with " + "; ".join(f"{k} ({', '.join(v)})" for k, v in by_executor.items())
+                  + " (docs/data.md, \"Executor\").", ""]
     present = [m for m, _ in TABLE_ROWS if any(m in r["methods"] for r in evals.values())]
     pending = [t for t in opts.tasks if t not in evals]
     if evals and pending:
