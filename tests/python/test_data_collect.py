@@ -77,11 +77,15 @@ def test_stored_episode_rebuilds_and_matches_its_motion(dataset):
     assert motion[-1, 9] == pytest.approx((1 - command[-1]) / 2)
 
 
+def _copy(path, to):
+    with open(path, "rb") as src, open(to, "wb") as dst:
+        dst.write(src.read())
+    return str(to)
+
+
 def test_check_names_each_problem(dataset, tmp_path):
     path, _ = dataset
-    broken = str(tmp_path / "broken.h5")
-    with open(path, "rb") as src, open(broken, "wb") as dst:
-        dst.write(src.read())
+    broken = _copy(path, tmp_path / "broken.h5")
     with h5py.File(broken, "a") as f:
         f["train/motion"][0, 3, 0] = np.nan
         f["test/seed"][0] = f["train/seed"][2]
@@ -96,9 +100,7 @@ def test_check_names_each_problem(dataset, tmp_path):
 def test_schema_1_files_still_read_as_hand_motions(dataset, tmp_path):
     """A dataset written before the commanded position was stored: no traj/mocap_pos, motions of the hand."""
     path, _ = dataset
-    old = str(tmp_path / "old.h5")
-    with open(path, "rb") as src, open(old, "wb") as dst:
-        dst.write(src.read())
+    old = _copy(path, tmp_path / "old.h5")
     with h5py.File(old, "a") as f:
         f.attrs["schema_version"] = 1
         collection = json.loads(f.attrs["collection"])
@@ -128,9 +130,7 @@ def _digest(path):
 
 def test_killed_collection_keeps_old_file_and_resumes(dataset, tmp_path, monkeypatch):
     reference, _ = dataset
-    out = str(tmp_path / "reach.h5")
-    with open(reference, "rb") as src, open(out, "wb") as dst:
-        dst.write(src.read())
+    out = _copy(reference, tmp_path / "reach.h5")
     before = _digest(out)
     # Commit after every episode so that the kill lands between commits.
     command = [sys.executable, "-c",
