@@ -48,7 +48,6 @@ class MotionTiming {
   }
 
   MotionPoint point() const { return point_; }
-  bool has_durations() const { return !durations_.empty(); }
   // Controller steps index entry `entry` spans (its demonstration's length), or the fallback without lengths.
   double duration(Index entry) const {
     return durations_.empty() ? fallback_ : durations_[static_cast<std::size_t>(entry)];

@@ -167,7 +167,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--workers", type=int, default=1, help="worker processes, one env each (default: %(default)s)")
     parser.add_argument("--post-success-steps", type=int, default=10,
                         help="expert steps kept after its first success (default: %(default)s)")
-    parser.add_argument("--motion-point", default="mocap", choices=("mocap", "hand"),
+    parser.add_argument("--motion-point", default="mocap", choices=storage.MOTION_POINTS,
                         help="what the motion follows: mocap, the position the expert commanded (replays at 98 %% over "
                         "the 50 tasks), or hand, the hand body that trails it (schema 1's choice) (default: %(default)s)")
     parser.add_argument("--resume", action="store_true", help="continue the interrupted collection in OUT.partial")

@@ -7,7 +7,7 @@ import warnings
 import numpy as np
 
 from r2diff.data import motion as motion_lib
-from r2diff.data import sim
+from r2diff.data import sim, storage
 from r2diff.data.camera import Camera, render_rgbd
 
 # The scripted policies warn on every call that their gains exceed the action range the env clips to.
@@ -23,8 +23,8 @@ def run_expert(env, task: str, seed: int, camera_name: str, camera: Camera, moti
     field of the episode. The motion follows `motion_point`: "mocap", the position the expert commanded
     (what its actions moved), or "hand", the hand body that trails it.
     """
-    if motion_point not in ("mocap", "hand"):
-        raise ValueError(f"motion_point must be mocap or hand, got {motion_point!r}")
+    if motion_point not in storage.MOTION_POINTS:
+        raise ValueError(f"motion_point must be one of {storage.MOTION_POINTS}, got {motion_point!r}")
     rand_vec = sim.sample_rand_vec(env, seed)
     obs = sim.reset_to(env, rand_vec)
     episode = dict(seed=int(seed), rand_vec=rand_vec, start_qpos=env.data.qpos.copy(),

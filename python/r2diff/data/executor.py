@@ -2,9 +2,9 @@
 
 Mode "commanded" (the default for datasets of schema 2, whose motions follow the mocap, the position the
 expert commanded): the mocap is moved along the motion at the demonstration's own pace, `duration` env steps
-for the whole motion (the demo's length L; one waypoint a step when not given), the gripper commanded from g
-at the same instant. It reproduces what the expert's actions did: 984 of 1000 test replays over the 50 tasks
-(docs/results/replay-all.md). The modes below serve motions that follow the hand (schema 1).
+for the whole motion (the demo's length L; one waypoint a step when not given), each step sending the gripper
+command of the instant it starts from, as the expert's action did. It reproduces what the expert's actions
+did: 987 of 1000 test replays over the 50 tasks (docs/results/replay-all.md). The modes below serve motions that follow the hand (schema 1).
 
 `Executor(task).run(motion, rand_vec, camera)` rebuilds the episode's start state from its rand_vec, maps
 each state (u, v, z) back to a world hand waypoint through the stored camera, and tracks the waypoints with
@@ -177,19 +177,13 @@ class Executor:
         positions, _, g = motion_lib.decode(camera, motion)
         c, env = self.controller, self.env
         last = len(positions) - 1
-        grid = np.arange(last + 1.0)
-
-        def path(tau):
-            tau = np.clip(tau, 0.0, last)
-            return np.stack([np.interp(tau, grid, positions[:, a]) for a in range(3)], axis=-1)
-
         obs = sim.reset_to(env, rand_vec)
         shots = [render_rgbd(env, self.camera_name)[0]] if frames else []
         offset, tau, held, k, success_step, info, tracking = np.zeros(3), 0.0, 0, 0, None, {}, 0.0
         pace = 1.0 / c.steps_per_waypoint
         span = np.arange(min(LAG_OFFSETS) - 1, max(LAG_OFFSETS) + 1)
         while k < env.max_path_length and (tau < last or held < c.hold_steps):
-            target = path(tau)
+            target = _at(positions, tau)
             error = target - sim.hand_pos(env)
             lagging = c.advance_tolerance is not None and tau < last and np.linalg.norm(error) > c.advance_tolerance
             rate = pace * c.slow_rate if lagging else pace
@@ -198,10 +192,10 @@ class Executor:
                 held += 1
             else:
                 offset = np.clip(offset + c.integral_gain * error, -c.offset_limit, c.offset_limit)
-            v = np.diff(path(tau + rate * (span + 1)), axis=0)  # v[i]: the step into waypoint time k + 1 + span[i + 1]
-            lead = path(tau + rate) + np.asarray(LAG_BIAS) + sum(w * v[j - min(LAG_OFFSETS)] for w, j in zip(LAG_COEF, LAG_OFFSETS))
+            v = np.diff(_at(positions, tau + rate * (span + 1)), axis=0)  # v[i]: the step into waypoint time k + 1 + span[i + 1]
+            lead = _at(positions, tau + rate) + np.asarray(LAG_BIAS) + sum(w * v[j - min(LAG_OFFSETS)] for w, j in zip(LAG_COEF, LAG_OFFSETS))
             xyz = np.clip((lead + offset + c.correction_gain * error - env.data.mocap_pos[0]) / env.action_scale, -1.0, 1.0)
-            grip = motion_lib.g_to_gripper_command(np.interp(min(tau, last), grid, g))
+            grip = motion_lib.g_to_gripper_command(_at(g, tau))
             obs, _, _, _, info = env.step(np.append(xyz, grip).astype(np.float32))
             tracking += float(np.linalg.norm(target - sim.hand_pos(env)))
             tau += rate
@@ -212,7 +206,6 @@ class Executor:
                 shots.append(render_rgbd(env, self.camera_name)[0])
         images = [shots[i] for i in np.linspace(0, k, frames).round().astype(int)] if frames else []
         return self._result(obs, info, success_step, k, tracking, images)
-
 
     def _result(self, obs, info: dict, success_step: int | None, steps: int, tracking: float,
                 images: list[np.ndarray]) -> Result:
@@ -229,7 +222,6 @@ class Executor:
         positions, _, g = motion_lib.decode(camera, motion)
         c, env = self.controller, self.env
         last = len(positions) - 1
-        grid = np.arange(last + 1.0)
         pace = c.steps_per_waypoint if duration is None else duration / max(last, 1)
         steps = min(int(np.ceil(last * pace - 1e-9)) + c.hold_steps, env.max_path_length)
         obs = sim.reset_to(env, rand_vec)
@@ -237,10 +229,9 @@ class Executor:
         images = [render_rgbd(env, self.camera_name)[0]] if 0 in keep else []
         success_step, info, tracking = None, {}, 0.0
         for k in range(steps):
-            tau = min((k + 1) / pace, last)
-            target = np.array([np.interp(tau, grid, positions[:, a]) for a in range(3)])
+            target = _at(positions, (k + 1) / pace)
             xyz = np.clip((target - sim.mocap_pos(env)) / env.action_scale, -1.0, 1.0)
-            grip = motion_lib.g_to_gripper_command(np.interp(min(k / pace, last), grid, g))
+            grip = motion_lib.g_to_gripper_command(_at(g, k / pace))
             obs, _, _, _, info = env.step(np.append(xyz, grip).astype(np.float32))
             tracking += float(np.linalg.norm(target - sim.mocap_pos(env)))
             if success_step is None and info["success"] >= 1:
@@ -248,6 +239,16 @@ class Executor:
             if k + 1 in keep:
                 images.append(render_rgbd(env, self.camera_name)[0])
         return self._result(obs, info, success_step, steps, tracking, images)
+
+
+def _at(values: np.ndarray, tau):
+    """Per-waypoint values (T,) or (T, D) at waypoint time tau (a number or an array), linearly interpolated
+    and clamped to the motion's span."""
+    grid = np.arange(len(values), dtype=np.float64)
+    tau = np.clip(tau, 0.0, len(values) - 1)
+    if values.ndim == 1:
+        return np.interp(tau, grid, values)
+    return np.stack([np.interp(tau, grid, values[:, a]) for a in range(values.shape[1])], axis=-1)
 
 
 def frame_strip(frames: list[np.ndarray]) -> np.ndarray:

@@ -17,6 +17,7 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict
 from pathlib import Path
 
+from r2diff.data.storage import MOTION_POINTS
 from r2diff.errors import InputError
 
 
@@ -131,7 +132,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--camera", default="corner", help="camera of the stored images and (u, v)")
     p.add_argument("--motion-length", type=int, default=100, help="states per stored motion T")
     p.add_argument("--seed-base", type=int, default=0, help="seed base of the collections")
-    p.add_argument("--motion-point", default="mocap", choices=("mocap", "hand"),
+    p.add_argument("--motion-point", default="mocap", choices=MOTION_POINTS,
                    help="what the collected motions follow: the commanded mocap position or the hand (r2diff collect)")
     p.add_argument("--jobs", type=int, default=2, help="tasks at once, one process each")
     add_controller_arguments(p)

@@ -11,6 +11,7 @@ from safetensors import safe_open
 from safetensors.numpy import save_file
 
 from r2diff import __version__
+from r2diff.data import storage
 from r2diff.model import data as data_io
 from r2diff.model.config import ModelConfig
 from r2diff.model.network import R2DiffNetwork
@@ -99,8 +100,8 @@ def write_model_file(path: str, model: R2DiffNetwork, schedule: Schedule, schedu
     })
     for key in ("rgb", "depth", "noise", "distances", "expected", "expected_motion"):
         tensors[f"selftest.{key}"] = np.ascontiguousarray(selftest[key])
-    if motion_point not in ("mocap", "hand"):
-        raise ValueError(f"motion_point must be mocap or hand, got {motion_point!r}")
+    if motion_point not in storage.MOTION_POINTS:
+        raise ValueError(f"motion_point must be one of {storage.MOTION_POINTS}, got {motion_point!r}")
     motion = {"point": motion_point}
     if index_durations is not None:
         durations = np.asarray(index_durations, dtype=np.float64)
@@ -172,8 +173,6 @@ def export_run(run_dir: str, data: str, out: str, selftest_episode: int = 0, sel
                 "val_episodes": opts.get("val_episodes", 0), "schedule": ckpt["schedule"]["kind"]}
     if imported:
         training["imported"] = imported
-    from r2diff.data import storage
-
     with storage.open_dataset(data) as f:  # a dataset without lengths (synthetic) is replayed a waypoint a step
         point = storage.motion_point_of(f)
         durations = f["train/length"][:train_count].astype(np.float64) if "length" in f["train"] else None
