@@ -1,4 +1,5 @@
-// The network of docs/architecture.md, output(F, x_n, n) = r_n x_n + heads: motion tokens, one step token and
+// The network of docs/architecture.md, output(F, x_n, n) = r_n x_n + heads: motion tokens (per-state MLP, plus
+// a convolution over neighbouring states when the config has one), one step token and
 // STE image tokens with sinusoidal positions, a post-norm transformer encoder, and per-group heads. The
 // output is the noise, the clean motion or v, as the config's prediction type says (scheduler.hpp).
 // Buffers are sized at load for up to `max_batch` motions refined together; calls do not allocate.
@@ -6,11 +7,13 @@
 
 #include <algorithm>
 #include <array>
+#include <optional>
 #include <string>
 #include <vector>
 
 #include "r2diff/model_config.hpp"
 #include "r2diff/motion_basis.hpp"
+#include "r2diff/ops/conv1d.hpp"
 #include "r2diff/ops/sinusoidal.hpp"
 #include "r2diff/ops/transformer_encoder_layer.hpp"
 #include "r2diff/ste.hpp"
@@ -44,6 +47,8 @@ class Denoiser {
     motion_embed_ = {ops::Linear<T>::load(file, join(p, "motion_embed.0"), config.state_dim, d),
                      ops::Linear<T>::load(file, join(p, "motion_embed.2"), d, 2 * d),
                      ops::Linear<T>::load(file, join(p, "motion_embed.4"), 2 * d, d)};
+    if (config.motion_conv_kernel > 0)
+      motion_conv_ = ops::Conv1d<T>::load(file, join(p, "motion_conv"), config.state_dim, d, config.motion_conv_kernel);
     const std::array<ops::Linear<T>, 3> step_embed = {ops::Linear<T>::load(file, join(p, "step_embed.0"), d, d),
                                                       ops::Linear<T>::load(file, join(p, "step_embed.2"), d, 2 * d),
                                                       ops::Linear<T>::load(file, join(p, "step_embed.4"), 2 * d, d)};
@@ -90,6 +95,7 @@ class Denoiser {
     hidden_a_.resize(static_cast<std::size_t>(rows * 2 * d));
     hidden_b_.resize(static_cast<std::size_t>(rows * 2 * d));
     motion_rows_.resize(static_cast<std::size_t>(rows * d));
+    if (config.motion_conv_kernel > 0) conv_columns_.resize(static_cast<std::size_t>(motion_conv_->workspace_size(max_batch, T_)));
     Index scratch = 0;
     for (const auto& layer : layers_) scratch = std::max(scratch, layer.workspace_size(max_batch, config.tokens()));
     layer_scratch_.resize(static_cast<std::size_t>(scratch));
@@ -114,6 +120,8 @@ class Denoiser {
     motion_embed_[0](x, rows, hidden_a_.data(), gelu);
     motion_embed_[1](hidden_a_.data(), rows, hidden_b_.data(), gelu);
     motion_embed_[2](hidden_b_.data(), rows, motion_rows_.data());
+    // Local temporal mixing: each state's token also gets the convolution of its neighbouring states.
+    if (motion_conv_) (*motion_conv_)(x, batch, T_, motion_rows_.data(), conv_columns_.data(), {std::nullopt, true, std::nullopt});
     const T* step_token = &step_tokens_[static_cast<std::size_t>(step * d)];
     for (Index b = 0; b < batch; ++b) {
       T* seq = &tokens_[static_cast<std::size_t>(b * L * d)];
@@ -159,12 +167,13 @@ class Denoiser {
   Index max_batch_ = 1;
   SteEncoding<T> ste_;
   std::array<ops::Linear<T>, 3> motion_embed_;
+  std::optional<ops::Conv1d<T>> motion_conv_;  // config.motion_conv_kernel > 0
   std::vector<ops::TransformerEncoderLayer<T>> layers_;
   std::array<std::array<HeadLinear, 3>, 4> heads_;
   Buffer<T> residual_scales_;
   MotionBasis<T> basis_;
   Buffer<T> positions_, step_tokens_;
-  Buffer<T> tokens_, hidden_a_, hidden_b_, motion_rows_, layer_scratch_;
+  Buffer<T> tokens_, hidden_a_, hidden_b_, motion_rows_, conv_columns_, layer_scratch_;
 };
 
 }  // namespace r2diff

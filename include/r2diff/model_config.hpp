@@ -30,6 +30,7 @@ struct ModelConfig {
   double transformer_norm_eps = 1e-5;
   PredictionType prediction_type = PredictionType::kEpsilon;  // what the network outputs (scheduler.hpp)
   bool center_image = false;  // subtract the training images' per-pixel mean (denoiser.image_mean) first
+  Index motion_conv_kernel = 0;  // K > 0 (odd): a 1-D convolution over neighbouring states added to the motion tokens
   Index motion_basis = 0;  // K > 0: diffusion within the first K DCT-II vectors over the T states (motion_basis.hpp)
   Rotation6d rotation_6d = Rotation6d::kColumns;  // how the network reads the 6-D rotation (motion_state.hpp)
 
@@ -68,8 +69,9 @@ struct ModelConfig {
     get("block_norm_eps", c.block_norm_eps);
     get("group_norm_eps", c.group_norm_eps);
     get("transformer_norm_eps", c.transformer_norm_eps);
-    // Absent in files written before the options: raw states, epsilon, the image as it is.
+    // Absent in files written before the options: raw states, no convolution, epsilon, the image as it is.
     if (json.contains("motion_basis")) get("motion_basis", c.motion_basis);
+    if (json.contains("motion_conv_kernel")) get("motion_conv_kernel", c.motion_conv_kernel);
     if (json.contains("center_image")) get("center_image", c.center_image);
     if (json.contains("rotation_6d")) {
       std::string name;
@@ -102,6 +104,8 @@ struct ModelConfig {
       fail("feature_dim must be a multiple of 4 and of num_heads");
     if (num_layers < 0 || ff_dim <= 0) fail("num_layers must be >= 0 and ff_dim > 0");
     if (motion_length < 2) fail("motion_length must be at least 2");
+    if (motion_conv_kernel < 0 || (motion_conv_kernel > 0 && motion_conv_kernel % 2 == 0))
+      fail("motion_conv_kernel must be 0 or a positive odd number, got " + std::to_string(motion_conv_kernel));
     if (motion_basis < 0 || motion_basis > motion_length)
       fail("motion_basis must lie in 0..motion_length, got " + std::to_string(motion_basis));
   }

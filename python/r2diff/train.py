@@ -46,6 +46,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="K > 0: diffuse within the first K DCT-II vectors over the T states, so refinement cannot leave "
                    "per-state noise (docs/architecture.md); 0: the T raw states (the paper); default: the preset's "
                    "(24 for cpu, 0 for paper)")
+    p.add_argument("--motion-conv", dest="motion_conv_kernel", type=int, default=None, metavar="K",
+                   help="K > 0 (odd): add a 1-D convolution of kernel K over neighbouring states of the noisy motion to "
+                   "the per-state motion MLP, so per-state noise stands out against its neighbours "
+                   "(docs/architecture.md); 0: the per-state MLP alone (the paper, the presets' default)")
     p.add_argument("--center-image", action=argparse.BooleanOptionalAction, default=None,
                    help="subtract the training images' per-pixel mean before the encoder, so that it sees what differs "
                    "between scenes (docs/architecture.md; default: the preset's, on for cpu)")
@@ -98,7 +102,7 @@ def run(args: argparse.Namespace) -> int:
     if not isinstance(overrides, dict):
         raise InputError("--model must be a JSON object")
     open_dataset(args.data).close()  # a bad dataset is named before the run directory is made
-    for key in ("prediction_type", "motion_basis", "center_image"):
+    for key in ("prediction_type", "motion_basis", "motion_conv_kernel", "center_image"):
         if getattr(args, key) is not None:
             overrides[key] = getattr(args, key)
     opts = options_from_args(args, overrides)

@@ -4,6 +4,7 @@
 #include "golden.hpp"
 #include "r2diff/ops/activation.hpp"
 #include "r2diff/ops/attention.hpp"
+#include "r2diff/ops/conv1d.hpp"
 #include "r2diff/ops/conv2d.hpp"
 #include "r2diff/ops/conv_transpose2d.hpp"
 #include "r2diff/ops/grid_sample.hpp"
@@ -68,6 +69,30 @@ TYPED_TEST(OpsParity, ConvTranspose2d) {
     conv(x.data(), h, w, y.data(), scratch.data());
     expect_close(name, y, this->expected(name));
   }
+}
+
+// Written as it is and added into rows that hold 1 (the denoiser adds it into the motion tokens).
+TYPED_TEST(OpsParity, Conv1d) {
+  using T = TypeParam;
+  for (const std::string name : {"conv1d_k5", "conv1d_k1", "conv1d_k7_short"}) {
+    const auto p = case_params(ops_file(), name);
+    const auto conv = ops::Conv1d<T>::load(ops_file(), name + ".params", p["in_channels"], p["out_channels"], p["kernel"]);
+    const Index batch = p["batch"], length = p["length"], out = p["out_channels"];
+    const auto x = this->input(name + ".x");
+    std::vector<T> scratch(static_cast<std::size_t>(conv.workspace_size(batch, length)));
+    std::vector<T> y(static_cast<std::size_t>(batch * length * out));
+    conv(x.data(), batch, length, y.data(), scratch.data());
+    expect_close(name, y, this->expected(name));
+    std::fill(y.begin(), y.end(), T(1));
+    conv(x.data(), batch, length, y.data(), scratch.data(), {std::nullopt, true, std::nullopt});
+    auto plus_one = this->expected(name);
+    for (auto& v : plus_one) v += 1;
+    expect_close(name + " (accumulated)", y, plus_one);
+  }
+}
+
+TEST(Conv1d, RefusesAnEvenKernel) {
+  EXPECT_THROW(ops::Conv1d<float>::load(ops_file(), "conv1d_k5.params", 10, 12, 4), Error);
 }
 
 TYPED_TEST(OpsParity, LayerNorm) {

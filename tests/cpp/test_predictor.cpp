@@ -15,12 +15,14 @@ namespace r2diff {
 namespace {
 
 std::string model_path() { return std::string(R2DIFF_GOLDEN_DIR) + "/model.safetensors"; }
-// The same weights under the options that change no weight (VARIANTS of python/r2diff/model/golden.py):
-// a motion basis of 3 DCT terms, and the output read as the clean motion or as v.
+// The same weights under other options (VARIANTS of python/r2diff/model/golden.py): a motion basis of 3 DCT
+// terms, the output read as the clean motion or as v, centred images, and a convolution of kernel 3 over
+// neighbouring states added to the motion tokens (its weights the only new ones).
 std::string basis_model_path() { return std::string(R2DIFF_GOLDEN_DIR) + "/model_basis.safetensors"; }
 std::string sample_model_path() { return std::string(R2DIFF_GOLDEN_DIR) + "/model_sample.safetensors"; }
 std::string v_model_path() { return std::string(R2DIFF_GOLDEN_DIR) + "/model_v.safetensors"; }
 std::string centred_model_path() { return std::string(R2DIFF_GOLDEN_DIR) + "/model_centred.safetensors"; }
+std::string conv_model_path() { return std::string(R2DIFF_GOLDEN_DIR) + "/model_conv.safetensors"; }
 
 PredictorOptions options(int threads, std::uint64_t seed, Sampler sampler = Sampler::kDdpm, Index top_k = 1) {
   PredictorOptions o;
@@ -48,7 +50,8 @@ TEST(Predictor, AllocationCounterSeesAllocations) {
 }
 
 TEST(Predictor, PredictAllocatesNothingAfterTheFirstCall) {
-  for (const auto& path : {model_path(), basis_model_path(), sample_model_path(), v_model_path(), centred_model_path()}) {
+  for (const auto& path : {model_path(), basis_model_path(), sample_model_path(), v_model_path(), centred_model_path(),
+                           conv_model_path()}) {
   for (const int threads : {1, 2}) {
     for (const Sampler sampler : {Sampler::kDdpm, Sampler::kDdim}) {
       Predictor<float> predictor(path, options(threads, 7, sampler, 3));
@@ -67,12 +70,12 @@ TEST(Predictor, PredictAllocatesNothingAfterTheFirstCall) {
   }
 }
 
-// Each prediction type's file, and the one on centred images, loads with its self-test (its DDPM
-// refinement equals PyTorch's to 1e-4) and reads the same weights differently: different motions from
-// one seed.
+// Each prediction type's file, the one on centred images and the one with a motion convolution load with
+// their self-tests (their DDPM refinement equals PyTorch's to 1e-4) and read the same weights differently:
+// different motions from one seed.
 TEST(Predictor, VariantsPassTheirSelfTestsAndDiffer) {
   std::vector<std::vector<float>> motions;
-  for (const auto& path : {model_path(), sample_model_path(), v_model_path(), centred_model_path()}) {
+  for (const auto& path : {model_path(), sample_model_path(), v_model_path(), centred_model_path(), conv_model_path()}) {
     Predictor<float> predictor(path, options(1, 4));
     motions.push_back(predict_once(predictor));
     for (const float v : motions.back()) ASSERT_TRUE(std::isfinite(v)) << path;

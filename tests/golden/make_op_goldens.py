@@ -62,6 +62,15 @@ def conv_transpose_case(name: str, cin: int, cout: int, kernel: int, stride: int
     add_case(name, params, x=hwc(x), expected=hwc(layer(x)))
 
 
+def conv1d_case(name: str, cin: int, cout: int, kernel: int, batch: int, length: int) -> None:
+    """Sequences as the engine holds them: (batch, length, channels)."""
+    layer = torch.nn.Conv1d(cin, cout, kernel, padding=kernel // 2)
+    x = torch.randn(batch, length, cin)
+    add_module(name, layer)
+    params = dict(in_channels=cin, out_channels=cout, kernel=kernel, batch=batch, length=length)
+    add_case(name, params, x=x, expected=layer(x.transpose(1, 2)).transpose(1, 2))
+
+
 def layer_norm_case() -> None:
     layer = torch.nn.LayerNorm(16, eps=1e-6)
     with torch.no_grad():
@@ -140,6 +149,9 @@ def main() -> None:
     conv_case("conv_depthwise", 8, 8, 7, 1, 3, 8, 10, 9)
     conv_transpose_case("conv_transpose_k2s2", 6, 4, 2, 2, 0, 0, 5, 4)
     conv_transpose_case("conv_transpose_k3s2p1", 5, 3, 3, 2, 1, 1, 4, 6)
+    conv1d_case("conv1d_k5", 10, 12, 5, 2, 9)
+    conv1d_case("conv1d_k1", 3, 4, 1, 1, 5)
+    conv1d_case("conv1d_k7_short", 10, 6, 7, 2, 3)  # the kernel longer than the sequence
     layer_norm_case()
     activation_cases()
     attention_case()

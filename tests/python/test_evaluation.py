@@ -256,14 +256,18 @@ def test_denoise_check_on_the_held_out_validation_episodes(setup, tmp_path):
     _, data, _ = setup
     run, model = str(tmp_path / "run"), str(tmp_path / "val.safetensors")
     train(TrainOptions(data=data, out=run, iterations=2, batch_size=4, checkpoint_every=2, diffusion_steps=30,
-                       progress=False, model_overrides=dict(TINY, motion_basis=20), lower_beta0=True, val_episodes=3))
+                       progress=False, model_overrides=dict(TINY, motion_basis=20, motion_conv_kernel=5), lower_beta0=True,
+                       val_episodes=3))
     export_run(run, data, model)
+    from r2diff import _engine
+
+    _engine.Predictor(model)  # loading runs the file's self-test: the engine's motion convolution equals PyTorch's
     out = tmp_path / "val.json"
     result = subprocess.run(R2DIFF + ["denoise-check", model, "--data", data, "--out", str(out)], capture_output=True, text=True)
     assert result.returncode == 0, result.stderr
     r = json.loads(out.read_text())
     # Trained on the first 8 train episodes; the last 3 are the validation split.
-    assert r["split"] == "validation" and r["episodes"] == 3 and r["motion_basis"] == 20
+    assert r["split"] == "validation" and r["episodes"] == 3 and r["motion_basis"] == 20 and r["motion_conv_kernel"] == 5
     assert "demonstrations projected onto the basis" in result.stdout
     assert 0 < r["basis"]["position_error_m"] < 0.005  # 20 DCT terms hold a reach motion to millimetres
     for trip in r["round_trips"]:

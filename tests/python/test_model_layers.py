@@ -206,3 +206,32 @@ def test_centred_images_and_residual_of_each_prediction_type():
             torch.testing.assert_close(other.model_output(fmap, x, steps) - eps, (r - 1) * x, atol=1e-5, rtol=1e-5)
         with pytest.raises(RuntimeError, match="use_scheduler"):
             R2DiffNetwork(cfg.replace(prediction_type="sample")).model_output(fmap, x, steps)
+
+
+def test_motion_convolution_adds_the_neighbouring_states_to_the_motion_tokens():
+    torch.manual_seed(4)
+    cfg = preset("cpu", image_size=32, dims=(8, 16, 32, 64), feature_dim=16, num_layers=1, num_heads=2, ff_dim=32,
+                 motion_length=7, motion_basis=0)
+    plain = R2DiffNetwork(cfg).eval()
+    conv = R2DiffNetwork(cfg.replace(motion_conv_kernel=5)).eval()
+    conv.load_state_dict({**conv.state_dict(), **plain.state_dict()})
+    tokens = {}
+    for name, net in (("plain", plain), ("conv", conv)):
+        net.predictor.layers[0].register_forward_pre_hook(lambda m, i, name=name: tokens.__setitem__(name, i[0]))
+    image, x, steps = torch.rand(1, 4, 32, 32), torch.randn(2, 7, 10), torch.tensor([2, 9])
+    with torch.no_grad():
+        fmap = plain.encode(image)
+        plain.model_output(fmap, x, steps)
+        conv.model_output(fmap, x, steps)
+    # Written out tap by tap, zero beyond the motion's ends: token t gains b + sum_j W[:, :, j] x[t + j - 2].
+    weight, bias = conv.predictor.motion_conv.weight.detach(), conv.predictor.motion_conv.bias.detach()
+    added = torch.zeros(2, 7, 16)
+    for t in range(7):
+        added[:, t] = bias
+        for j in range(5):
+            if 0 <= t + j - 2 < 7:
+                added[:, t] += x[:, t + j - 2] @ weight[:, :, j].T
+    torch.testing.assert_close(tokens["conv"][:, :7] - tokens["plain"][:, :7], added, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(tokens["conv"][:, 7:], tokens["plain"][:, 7:])  # step and image tokens untouched
+    with pytest.raises(ValueError, match="odd"):
+        cfg.replace(motion_conv_kernel=4)

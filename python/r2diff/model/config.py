@@ -51,6 +51,10 @@ class ModelConfig:
     # K > 0: diffuse in the span of the first K DCT-II vectors over the T states (model/motion_basis.py), so that
     # a refinement cannot leave per-state white residuals; 0: the T raw states (the paper).
     motion_basis: int = 0
+    # K > 0: a 1-D convolution of kernel K (odd, zero padded) over neighbouring states of the noisy motion, added to
+    # the per-state motion MLP's tokens, so that noise on one state stands out against its neighbours; 0: the paper's
+    # per-state MLP alone.
+    motion_conv_kernel: int = 0
     # What the network outputs (model/scheduler.py): "epsilon" (the paper), "sample" (x_0) or "v_prediction".
     prediction_type: str = "epsilon"
     # Subtract the training images' per-pixel mean (the `image_mean` buffer) before the encoder: the scenes of
@@ -80,6 +84,8 @@ class ModelConfig:
             raise ValueError(f"config: prediction_type must be epsilon, sample or v_prediction, got {self.prediction_type!r}")
         if self.rotation_6d not in ROTATION_CONVENTIONS:
             raise ValueError(f"config: rotation_6d must be one of {ROTATION_CONVENTIONS}, got {self.rotation_6d!r}")
+        if self.motion_conv_kernel < 0 or (self.motion_conv_kernel and self.motion_conv_kernel % 2 == 0):
+            raise ValueError(f"config: motion_conv_kernel must be 0 or a positive odd number, got {self.motion_conv_kernel}")
         if not 0 <= self.motion_basis <= self.motion_length:
             raise ValueError(f"config: motion_basis must lie in 0..motion_length = {self.motion_length}, got {self.motion_basis}")
 

@@ -5,7 +5,8 @@
   DIR/layers_f32.safetensors   inputs and the output of every layer, float32
   DIR/layers_f64.safetensors   the same computation in float64 (same weights, widened), for the double build
   DIR/model_<variant>.safetensors  the same weights under each of VARIANTS (a motion basis of 3 DCT terms, the
-                               sample and v prediction types), each with its own self-test
+                               sample and v prediction types, centred images, and a convolution over neighbouring
+                               states, whose weights are the only new ones), each with its own self-test
 Tensor names: `input.*`, `layer.<module path>` (PyTorch layouts: feature maps NCHW, tokens (B, L, d)),
 `ste`, `tokens` (the transformer's input), `eps`, and `e2e.*` (retrieval and DDPM refinement). The
 `order` metadata lists the layer tensors in execution order.
@@ -41,9 +42,11 @@ INDEX_SIZE = 8
 GOLDEN_DURATIONS = np.array([61.0, 99.0, 45.0, 130.0, 77.0, 88.0, 52.0, 140.0])
 REFINE_STEP = 4
 DIFFUSION_STEPS = 50
-# Model files of the same weights under the options that change no weight: name -> config change.
+# Model files of the same weights under other options: name -> config change. Only the motion convolution
+# adds weights (seeded, see write_golden).
 VARIANTS = {"model_basis": {"motion_basis": 3}, "model_sample": {"prediction_type": "sample"},
-            "model_v": {"prediction_type": "v_prediction"}, "model_centred": {"center_image": True}}
+            "model_v": {"prediction_type": "v_prediction"}, "model_centred": {"center_image": True},
+            "model_conv": {"motion_conv_kernel": 3}}
 
 
 def golden_model(seed: int) -> R2DiffNetwork:
@@ -145,10 +148,11 @@ def write_golden(directory: str, seed: int = 0) -> list[Path]:
             write_model_file(str(path), net, schedule, schedule_info, normaliser, camera, index_motions, feats, selftest,
                              {"golden_seed": seed}, "mocap", GOLDEN_DURATIONS)
             written.append(path)
-            # The options that change no weight: the same network under a motion basis, read as predicting
-            # the clean motion or v, and on centred images; each file's self-test holds the engine to PyTorch.
-            # They carry no motion section, as files written before it.
+            # The same network under a motion basis, read as predicting the clean motion or v, on centred
+            # images, and with a motion convolution; each file's self-test holds the engine to PyTorch. They
+            # carry no motion section, as files written before it.
             for name, change in VARIANTS.items():
+                torch.manual_seed(seed + 3)  # the weights only a variant has (the motion convolution's)
                 variant = R2DiffNetwork(GOLDEN_CONFIG.replace(**change)).use_scheduler(Scheduler(schedule, change.get("prediction_type", "epsilon")))
                 variant.load_state_dict({**variant.state_dict(), **net.state_dict()})
                 if variant.cfg.center_image:

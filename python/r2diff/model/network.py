@@ -109,6 +109,8 @@ class Denoiser(nn.Module):
         d = cfg.feature_dim
         self.cfg = cfg
         self.motion_embed = _mlp(cfg.state_dim, d)
+        k = cfg.motion_conv_kernel
+        self.motion_conv = nn.Conv1d(cfg.state_dim, d, k, padding=k // 2) if k else None
         self.step_embed = _mlp(d, d)
         self.layers = nn.ModuleList(
             TransformerLayer(d, cfg.num_heads, cfg.ff_dim, cfg.transformer_norm_eps) for _ in range(cfg.num_layers)
@@ -122,6 +124,8 @@ class Denoiser(nn.Module):
         # Both tables are computed in float64 and rounded to the model's dtype (never stored).
         pe = position_encoding(t + 1, d, self.cfg.pos_max_period, motion.dtype).to(motion.device)
         motion_tokens = self.motion_embed(motion) + pe[:t]
+        if self.motion_conv is not None:
+            motion_tokens = motion_tokens + self.motion_conv(motion.transpose(1, 2)).transpose(1, 2)
         step_token = self.step_embed(step_embedding(steps, d, self.cfg.step_max_period, motion.dtype).to(motion.device))
         step_token = (step_token + pe[t])[:, None, :]
         image_tokens = image_tokens + pe[:t]
