@@ -1,0 +1,59 @@
+#!/usr/bin/env bash
+# The refinement levers beyond the cpu preset's default, each alone on top of it, on reach-v3 and push-v3
+# (docs/results/refinement/README.md has the rows before them): train 3600 iterations on the first 400 train
+# episodes (the same budget as every row), export, rank on the 100 validation episodes with `r2diff
+# denoise-check`, and report on the 100 test starts with `r2diff eval` (C++ engine in Meta-World).
+# Each step is skipped when its output exists and training resumes from its checkpoint, so the script
+# continues where it was stopped. Two recipes run at once (JOBS), one torch thread each.
+#
+# Usage: bash scripts/refinement-ablation.sh [DATA_DIR [RUN_DIR]]
+#   DATA_DIR holds TASK.h5 (r2diff collect --task TASK --out DATA_DIR/TASK.h5 --train 500 --test 100),
+#   default data; RUN_DIR default runs/ablation. Results: docs/results/refinement/TASK-RECIPE-{check,eval}.json.
+set -euo pipefail
+
+DATA_DIR=${1:-data}
+RUN_DIR=${2:-runs/ablation}
+RESULTS=${RESULTS:-docs/results/refinement}
+JOBS=${JOBS:-2}
+TASKS=${TASKS:-"reach-v3 push-v3"}
+ITERATIONS=${ITERATIONS:-3600}  # the rows' budget; smaller only to try the script
+EPISODES=${EPISODES:-100}      # validation episodes and test starts
+export MUJOCO_GL=${MUJOCO_GL:-egl}
+
+# recipe name -> the flags it adds to the cpu default (centred images, 24 DCT terms, epsilon, L1, equal weights)
+RECIPES=(
+  "conv5 --motion-conv 5"
+  "sample --prediction-type sample"
+  "v --prediction-type v_prediction"
+  "snr5 --snr-gamma 5"
+  "l2 --loss l2"
+)
+
+row() {
+  local task=$1 name=$2
+  shift 2
+  local run="$RUN_DIR/$task-$name" model="$RUN_DIR/models/$task-$name.safetensors" data="$DATA_DIR/$task.h5"
+  local check="$RESULTS/$task-$name-check.json" eval="$RESULTS/$task-$name-eval.json"
+  mkdir -p "$RUN_DIR/models" "$RESULTS"
+  if [[ ! -f $model ]]; then
+    local resume=()
+    [[ -f $run/checkpoint.pt ]] && resume=(--resume)
+    r2diff train --data "$data" --preset cpu --schedule tuned --lower-beta0 --lr 1e-3 --lr-schedule cosine \
+      --iterations "$ITERATIONS" --threads 1 --limit-episodes 400 --val-episodes 100 --checkpoint-every 100 --no-progress \
+      --out "$run" "$@" "${resume[@]}"
+    r2diff export "$run" --data "$data" --out "$model"
+  fi
+  [[ -f $check ]] || r2diff denoise-check "$model" --data "$data" --episodes "$EPISODES" --out "$check"
+  [[ -f $eval ]] || r2diff eval --model "$model" --data "$data" --methods r2diff-ret,ste,mse,cheat,cheat-refine \
+    --episodes "$EPISODES" --threads 1 --no-progress --out "$eval"
+  echo "[ablation] $task $name: done"
+}
+export -f row
+export DATA_DIR RUN_DIR RESULTS ITERATIONS EPISODES
+command -v r2diff > /dev/null || { echo "refinement-ablation: no r2diff on PATH (source .venv/bin/activate after scripts/bootstrap.sh)" >&2; exit 2; }
+mkdir -p "$RUN_DIR"
+
+for task in $TASKS; do
+  [[ -f $DATA_DIR/$task.h5 ]] || { echo "refinement-ablation: no dataset $DATA_DIR/$task.h5 (r2diff collect)" >&2; exit 2; }
+  for recipe in "${RECIPES[@]}"; do echo "$task $recipe"; done
+done | xargs -r -P "$JOBS" -L 1 bash -c 'row "$@" > "$RUN_DIR/$1-$2.log" 2>&1 || { echo "[ablation] $1 $2 failed: $RUN_DIR/$1-$2.log" >&2; exit 255; }' _
