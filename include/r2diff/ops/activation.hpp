@@ -6,6 +6,7 @@
 #include <Eigen/Core>
 #include <algorithm>
 #include <cmath>
+#include <type_traits>
 #include <unsupported/Eigen/SpecialFunctions>
 
 #include "r2diff/thread_pool.hpp"
@@ -14,21 +15,28 @@ namespace r2diff::ops {
 
 enum class Activation { kGelu, kSilu, kRelu };
 
-template <typename T>
-void activate(Activation activation, T* x, Index n) {
-  Eigen::Map<Eigen::Array<T, Eigen::Dynamic, 1>> v(x, n);
+// On any Eigen array of T, fixed-size or mapped: the GEMM epilogue finishes full-width blocks with
+// fixed-size rows, which need no tail handling.
+template <typename Values>
+void activate_values(Activation activation, Values&& v) {
+  using T = typename std::decay_t<Values>::Scalar;
   switch (activation) {
     case Activation::kGelu:
       // Eigen's erf is vectorised for float (a rational approximation within a few ulp); double uses std::erf.
       v = T(0.5) * v * (T(1) + (v * T(0.70710678118654752440)).erf());
       break;
     case Activation::kSilu:
-      for (Index i = 0; i < n; ++i) x[i] = x[i] / (T(1) + std::exp(-x[i]));
+      v = v / (T(1) + (-v).exp());
       break;
     case Activation::kRelu:
-      for (Index i = 0; i < n; ++i) x[i] = std::max(x[i], T(0));
+      v = v.max(T(0));
       break;
   }
+}
+
+template <typename T>
+void activate(Activation activation, T* x, Index n) {
+  activate_values(activation, Eigen::Map<Eigen::Array<T, Eigen::Dynamic, 1>>(x, n));
 }
 
 template <typename T>
@@ -42,9 +50,14 @@ void gelu(T* x, Index n) {
 }
 
 // PReLU with one learned slope for all channels (PyTorch's default num_parameters = 1).
+template <typename Values>
+void prelu_values(Values&& v, typename std::decay_t<Values>::Scalar slope) {
+  v = (v >= 0).select(v, slope * v);
+}
+
 template <typename T>
 void prelu(T* x, Index n, T slope) {
-  for (Index i = 0; i < n; ++i) x[i] = x[i] >= T(0) ? x[i] : slope * x[i];
+  prelu_values(Eigen::Map<Eigen::Array<T, Eigen::Dynamic, 1>>(x, n), slope);
 }
 
 }  // namespace r2diff::ops

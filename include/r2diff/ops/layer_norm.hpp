@@ -2,6 +2,7 @@
 // "channels_first" LayerNorm, which normalises the C values of each pixel.
 #pragma once
 
+#include <algorithm>
 #include <cmath>
 #include <string>
 #include <type_traits>
@@ -14,18 +15,28 @@
 
 namespace r2diff::ops {
 
-// Statistics of float maps are summed in double: large maps (GroupNorm over H*W*C) lose digits otherwise.
+// Statistics of float maps are accumulated in double: large maps (GroupNorm over H*W*C) lose digits otherwise.
 template <typename T>
 using Accumulator = std::conditional_t<(sizeof(T) < sizeof(double)), double, T>;
 
-// Mean and 1 / sqrt(biased variance + eps) of n values (vectorised, in the accumulator's precision).
+// Mean and 1 / sqrt(biased variance + eps) of n values. Sums run in T over chunks of kChunk values, which
+// vectorise, and in the accumulator across chunks: a double sum of each value (scalar: the compiler may not
+// reorder it) cost 10x as much per transformer LayerNorm row. The variance is taken around the mean rounded
+// to T, corrected by the rounding's square.
 template <typename T>
 std::pair<T, T> normalisation(const T* x, Index n, T eps) {
   using Acc = Accumulator<T>;
-  const auto v = Eigen::Map<const Eigen::Array<T, Eigen::Dynamic, 1>>(x, n).template cast<Acc>();
-  const Acc mean = v.sum() / Acc(n);
-  const Acc var = (v - mean).square().sum() / Acc(n);
-  return {static_cast<T>(mean), static_cast<T>(1 / std::sqrt(var + eps))};
+  using Chunk = Eigen::Map<const Eigen::Array<T, Eigen::Dynamic, 1>>;
+  constexpr Index kChunk = 256;
+  Acc sum = 0;
+  for (Index i = 0; i < n; i += kChunk) sum += Chunk(x + i, std::min(kChunk, n - i)).sum();
+  const Acc mean = sum / Acc(n);
+  const T centre = static_cast<T>(mean);
+  Acc squares = 0;
+  for (Index i = 0; i < n; i += kChunk) squares += (Chunk(x + i, std::min(kChunk, n - i)) - centre).square().sum();
+  const Acc offset = mean - Acc(centre);
+  const Acc var = squares / Acc(n) - offset * offset;
+  return {centre, static_cast<T>(1 / std::sqrt(var + eps))};
 }
 
 template <typename T>
