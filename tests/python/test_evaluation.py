@@ -169,6 +169,7 @@ def test_suite_runs_every_stage_writes_tables_and_resumes(setup, tmp_path):
     assert summary["tasks"]["reach-v3"]["r2diff-ret"]["success_rate"] == result["methods"]["r2diff-ret"]["success_rate"]
     check = json.loads((tmp_path / "work" / "reach-v3" / "denoise-check.json").read_text())
     assert summary["denoise_check"]["reach-v3"] == check and "## Refining the ground truth" in table
+    assert "## Targets of the refinement" in table and summary["targets"][0]["target"].startswith("R2-Diff (ret) >= Retrieval only (STE)")
     # Both sweeps ran: n at 0, N/4, N/2, 3N/4, N, and the four N / rank variants, each in its table.
     assert list(summary["sweeps"]["reach-v3 n"]) == ["0", "250", "500", "750", "1000"]
     variants = summary["sweeps"]["reach-v3 schedule"]
@@ -285,3 +286,30 @@ def test_each_method_is_executed_over_the_duration_it_inherits():
     assert duration_of("replay", out(None), 77, lengths) == 77.0
     assert duration_of("ste", out(1), 77, lengths) == 120.0 and duration_of("r2diff-ret", out(3), 77, lengths) == 61.0
     assert duration_of("r2diff-rand", out(None), 77, lengths) == 80.0 and duration_of("dp", out(None), 77, lengths) == 80.0
+
+
+def test_refinement_targets_compare_averages_and_validation_checks():
+    from r2diff.evaluation.report import refinement_targets
+
+    averages = {"r2diff-ret": 0.80, "ste": 0.74, "mse": 0.81, "cheat": 0.84, "cheat-refine": 0.98, "basic-rand": 0.70}
+
+    def check(before, after, trip_roughness):
+        return {"truth_roughness_m": 0.001, "retrieval": {"start_step": 500, "retrieved": {"position_error_m": before},
+                                                          "refined": {"position_error_m": after}},
+                "round_trips": [{"start_step": 250, "roughness_m": 0.009}, {"start_step": 500, "roughness_m": trip_roughness}]}
+
+    checks = {f"t{i}-v3": check(0.03, 0.02 if i < 6 else 0.04, 0.0015) for i in range(8)}
+    rows = {r["target"]: r for r in refinement_targets(averages, checks)}
+    assert rows["R2-Diff (ret) >= Retrieval only (STE) + 5"]["met"]  # 80 >= 74 + 5
+    assert not rows["R2-Diff (ret) >= Retrieval only (MSE)"]["met"]
+    assert rows["Cheat + R2-Diff refinement >= Cheat retrieval"]["met"]
+    assert rows["R2-Diff (ret) >= Basic diffusion (rand) + 10"]["met"]
+    lowered = rows["refinement lowers the STE-retrieved distance on >= 6 of 8 tasks (validation)"]
+    assert lowered["met"] and lowered["measured"] == "6 of 8"
+    # The round trip from the deployed start step (500), not another one: 1.5x on every task.
+    assert rows["ground-truth round trip's roughness <= 2x the demonstration's (validation, every task)"]["met"]
+    checks["t0-v3"]["round_trips"][1]["roughness_m"] = 0.0025
+    checks["t1-v3"]["retrieval"]["refined"]["position_error_m"] = 0.05
+    rows = {r["target"]: r for r in refinement_targets(averages, checks)}
+    assert not rows["refinement lowers the STE-retrieved distance on >= 6 of 8 tasks (validation)"]["met"]
+    assert "t0 2.5x" in rows["ground-truth round trip's roughness <= 2x the demonstration's (validation, every task)"]["measured"]

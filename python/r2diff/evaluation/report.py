@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 
 import numpy as np
@@ -81,6 +82,40 @@ def refinement_effect(evals: dict) -> dict:
                 "error_after": float(np.mean([b[i]["position_error"] for i in range(count)])),
             }
     return out
+
+
+def refinement_targets(averages: dict, checks: dict) -> list[dict]:
+    """Whether refinement pays for itself: the success averages (over the same tasks) against the retrieval
+    alone and against diffusion from noise, and on the checked (validation) motions whether refinement lowers
+    the STE-retrieved motion's distance to the demonstration and keeps the ground-truth round trip smooth."""
+    rows = []
+
+    def compare(name, method, other, margin):
+        a, b = averages.get(method), averages.get(other)
+        if a is not None and b is not None:
+            rows.append({"target": name, "measured": f"{_pct(a)} against {_pct(b)}{f' + {margin}' if margin else ''}",
+                         "met": bool(100 * a >= 100 * b + margin - 1e-9)})
+
+    compare("R2-Diff (ret) >= Retrieval only (STE) + 5", "r2diff-ret", "ste", 5)
+    compare("R2-Diff (ret) >= Retrieval only (MSE)", "r2diff-ret", "mse", 0)
+    compare("Cheat + R2-Diff refinement >= Cheat retrieval", "cheat-refine", "cheat", 0)
+    compare("R2-Diff (ret) >= Basic diffusion (rand) + 10", "r2diff-ret", "basic-rand", 10)
+    retrieval = {t: c["retrieval"] for t, c in checks.items() if c.get("retrieval")}
+    if retrieval:
+        lowered = [t for t, r in retrieval.items() if r["refined"]["position_error_m"] < r["retrieved"]["position_error_m"]]
+        need = math.ceil(0.75 * len(retrieval))  # 6 of 8
+        rows.append({"target": f"refinement lowers the STE-retrieved distance on >= {need} of {len(retrieval)} tasks (validation)",
+                     "measured": f"{len(lowered)} of {len(retrieval)}", "met": len(lowered) >= need})
+        ratios = {}
+        for t, c in checks.items():
+            trips = [trip for trip in c["round_trips"] if trip["start_step"] == c.get("retrieval", {}).get("start_step")]
+            if trips and c["truth_roughness_m"] > 0:
+                ratios[t] = trips[0]["roughness_m"] / c["truth_roughness_m"]
+        if ratios:
+            rows.append({"target": "ground-truth round trip's roughness <= 2x the demonstration's (validation, every task)",
+                         "measured": ", ".join(f"{t.replace('-v3', '')} {r:.1f}x" for t, r in ratios.items()),
+                         "met": all(r <= 2 for r in ratios.values())})
+    return rows
 
 
 def write_report(opts, command: str) -> dict:
@@ -169,6 +204,15 @@ def write_report(opts, command: str) -> dict:
         replay = [f"{1000 * r['methods']['replay']['mean_roughness']:.2f}" if "replay" in r["methods"] and "mean_roughness" in r["methods"]["replay"]
                   else "–" for r in evals.values()]
         lines.append("| Ground truth (roughness only) | " + " | ".join(f"0 / {c}" for c in replay) + " |")
+    checks = {task: c for task in opts.tasks if (c := _load(os.path.join(opts.out, task, "denoise-check.json")))}
+    targets = refinement_targets(averages, {t: c for t, c in checks.items() if t in evals})
+    if targets:
+        summary["targets"] = targets
+        lines += _section("Targets of the refinement", "Averages over the tasks above (success on the test starts); the "
+                          "last two on the checked motions of `r2diff denoise-check` (validation episodes)"
+                          + (" — partial: not every task has finished" if pending else "") + ".",
+                          ["target", "measured", "met"],
+                          [[r["target"], r["measured"], "yes" if r["met"] else "no"] for r in targets])
     effect = refinement_effect(evals)
     if effect:
         summary["refinement_effect"] = effect
@@ -189,7 +233,6 @@ def write_report(opts, command: str) -> dict:
             [[task, f"{e['ste']['lost']} / {e['ste']['gained']}",
               f"{100 * e['ste']['error_before']:.1f} -> {100 * e['ste']['error_after']:.1f}", *cheat_cells(e)]
              for task, e in effect.items()])
-    checks = {task: c for task in opts.tasks if (c := _load(os.path.join(opts.out, task, "denoise-check.json")))}
     if checks:
         summary["denoise_check"] = checks
         lines += _section(
