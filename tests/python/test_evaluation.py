@@ -152,10 +152,17 @@ def test_suite_runs_every_stage_writes_tables_and_resumes(setup, tmp_path):
     command = R2DIFF + ["suite", "--tasks", "reach-v3", "--out", str(tmp_path / "work"), "--data-dir", str(data_dir),
                         "--results", str(tmp_path / "results"), "--train-episodes", "11", "--val-episodes", "0", "--test-episodes", "3",
                         "--eval-episodes", "2", "--iterations", "2", "--batch-size", "4", "--jobs", "1",
-                        "--sweep-n-tasks", "reach-v3", "--sweep-schedule-task", "reach-v3"]
+                        "--sweep-n-tasks", "reach-v3", "--sweep-schedule-task", "reach-v3",
+                        "--ship", "reach-v3", "--ship-dir", str(tmp_path / "ship")]
     env = dict(os.environ, MUJOCO_GL="egl")
     first = subprocess.run(command, capture_output=True, text=True, env=env, timeout=900)
     assert first.returncode == 0, first.stderr[-3000:]
+    shipped = tmp_path / "ship" / "reach-v3.safetensors"
+    assert shipped.read_bytes() == (tmp_path / "work" / "reach-v3" / "r2diff.safetensors").read_bytes()
+    # --report-only rewrites the tables and ships nothing.
+    shipped.unlink()
+    report_only = subprocess.run(command + ["--report-only"], capture_output=True, text=True, env=env, timeout=300)
+    assert report_only.returncode == 0 and not shipped.exists(), report_only.stderr[-3000:]
     result = json.loads((tmp_path / "work" / "reach-v3" / "eval.json").read_text())
     assert result["methods"]["replay"]["episodes"] == 2
     table = (tmp_path / "results" / "README.md").read_text()

@@ -288,7 +288,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--collect-workers", type=int, default=1, help="simulator workers of each collection")
     p.add_argument("--ship", default="", help="tasks whose R2-Diff model file is copied to SHIP_DIR/<task>.safetensors")
     p.add_argument("--ship-dir", default="models", help="where --ship puts the model files (the README's default model)")
-    p.add_argument("--report-only", action="store_true", help="only rewrite the tables and charts from finished results")
+    p.add_argument("--report-only", action="store_true",
+                   help="only rewrite the tables and charts from finished results (runs and ships nothing)")
     p.set_defaults(func=run)
 
 
@@ -324,7 +325,7 @@ def run(args: argparse.Namespace) -> int:
                     failures[task] = str(err)
                     print(f"[suite] {task}: FAILED: {err}", file=sys.stderr, flush=True)
     write_report(opts, command)
-    for task in opts.ship:
+    for task in () if args.report_only else opts.ship:
         model = os.path.join(opts.out, task, "r2diff.safetensors")
         if task in failures or not os.path.isfile(model):
             print(f"[suite] not shipping {task}: no finished model", file=sys.stderr)
