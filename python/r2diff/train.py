@@ -12,6 +12,7 @@ from r2diff.errors import InputError
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
+    from r2diff.model.config import PRESETS
     from r2diff.model.train import TrainOptions
 
     d = TrainOptions(data="", out="")
@@ -26,7 +27,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--data", required=True, help="dataset HDF5 file (r2diff collect)")
     p.add_argument("--out", required=True, help="run directory for checkpoints and logs")
-    p.add_argument("--preset", default=d.preset, choices=["paper", "cpu"], help="architecture preset (docs/architecture.md)")
+    p.add_argument("--preset", default=d.preset, choices=sorted(PRESETS),
+                   help="architecture preset (docs/architecture.md): paper (the authors'), cpu (this machine's default), "
+                   "mid (cpu's encoder, a d 64 x 4-layer transformer)")
     p.add_argument("--schedule", default=d.schedule, choices=["tuned", "linear", "cosine"],
                    help="DDPM schedule: R2-Diff's tuned one, or linear 1e-4..0.02 / squaredcos_cap_v2 for the baselines")
     p.add_argument("--iterations", type=int, default=d.iterations, help="total optimiser steps (the authors' MAX_ITER)")

@@ -235,3 +235,14 @@ def test_motion_convolution_adds_the_neighbouring_states_to_the_motion_tokens():
     torch.testing.assert_close(tokens["conv"][:, 7:], tokens["plain"][:, 7:])  # step and image tokens untouched
     with pytest.raises(ValueError, match="odd"):
         cfg.replace(motion_conv_kernel=4)
+
+
+def test_mid_preset_is_the_cpu_preset_with_a_larger_transformer():
+    cpu, mid = preset("cpu").to_dict(), preset("mid").to_dict()
+    changed = {k for k in cpu if cpu[k] != mid[k]}
+    assert changed == {"preset", "notes", "feature_dim", "num_layers", "ff_dim"}
+    assert (mid["feature_dim"], mid["num_layers"], mid["ff_dim"]) == (64, 4, 256)
+    net = R2DiffNetwork(preset("mid", motion_length=100)).eval()
+    with torch.no_grad():
+        out = net(torch.rand(2, 4, 64, 64), torch.rand(2, 100, 10), torch.tensor([1, 500]))
+    assert out.shape == (2, 100, 10)

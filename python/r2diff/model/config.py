@@ -147,6 +147,25 @@ PRESETS = {
         "depths 1/1/1/1 and 1/1/1, feature_dim 32, 2 transformer layers of 4 heads, ff 128, no drop-path, "
         "diffusion within 24 DCT terms over the states",
     ),
+    # The cpu preset's encoder and recipe with the transformer the toy study found 35x smoother after a
+    # round trip (d 64, 4 layers, against d 32, 2): 2x the cpu preset's cost per training iteration here
+    # (docs/training/README.md, "Samples per second"), so a plateau of 10,000 iterations fits in 2 hours on two cores.
+    "mid": ModelConfig(
+        preset="mid",
+        image_size=64,
+        dims=(8, 16, 32, 64),
+        enc_depths=(1, 1, 1, 1),
+        dec_depths=(1, 1, 1),
+        drop_path_rate=0.0,
+        feature_dim=64,
+        num_layers=4,
+        num_heads=4,
+        ff_dim=256,
+        center_image=True,
+        motion_basis=24,
+        notes="mid preset: the cpu preset's 64 px centred input and encoder (dims 8/16/32/64), feature_dim 64, "
+        "4 transformer layers of 4 heads, ff 256, diffusion within 24 DCT terms over the states",
+    ),
 }
 
 
