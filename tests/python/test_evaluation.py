@@ -320,3 +320,18 @@ def test_refinement_targets_compare_averages_and_validation_checks():
     rows = {r["target"]: r for r in refinement_targets(averages, checks)}
     assert not rows["refinement lowers the STE-retrieved distance on >= 6 of 8 tasks (validation)"]["met"]
     assert "t0 2.5x" in rows["ground-truth round trip's roughness <= 2x the demonstration's (validation, every task)"]["measured"]
+
+
+def test_suite_trains_the_chosen_preset_and_flags_and_keeps_older_records_valid(tmp_path):
+    from r2diff.evaluation.suite import SuiteOptions, task_options, train_args
+
+    base = SuiteOptions(tasks=["reach-v3"], out=str(tmp_path), data_dir="", results=str(tmp_path))
+    args = train_args("d.h5", str(tmp_path / "run"), "tuned", base)
+    assert args[args.index("--preset") + 1] == "cpu"
+    recorded = task_options("reach-v3", base)
+    assert "preset" not in recorded and "train_flags" not in recorded  # the keys of records made before the options
+    mid = SuiteOptions(tasks=["reach-v3"], out=str(tmp_path), data_dir="", results=str(tmp_path), preset="mid",
+                       train_flags=("--motion-conv", "5"))
+    args = train_args("d.h5", str(tmp_path / "run"), "tuned", mid, ["--rank", "5"])
+    assert args[args.index("--preset") + 1] == "mid" and args[-4:] == ["--motion-conv", "5", "--rank", "5"]
+    assert task_options("reach-v3", mid) == {**recorded, "preset": "mid", "train_flags": ["--motion-conv", "5"]}

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import shlex
 
 import numpy as np
 
@@ -134,10 +135,10 @@ def write_report(opts, command: str) -> dict:
         if result.get("baseline_command"):
             summary["tasks"][task]["baseline_eval_command"] = result["baseline_command"]
     lines = [
-        "# Evaluation on Meta-World (cpu preset)", "",
+        f"# Evaluation on Meta-World ({opts.preset} preset)", "",
         "Produced by:", "", "```bash", command, "```", "",
         "Each task: R2-Diff (tuned schedule) and Basic diffusion (linear schedule, same architecture) trained at the "
-        f"cpu preset for {opts.iterations} iterations on {opts.train_episodes} demonstrations, exported, and evaluated "
+        f"{opts.preset} preset{f' ({shlex.join(opts.train_flags)})' if opts.train_flags else ''} for {opts.iterations} iterations on {opts.train_episodes} demonstrations, exported, and evaluated "
         f"by `r2diff eval` on {f'the first {opts.eval_episodes}' if opts.eval_episodes else 'all'} test starts through the C++ engine (DDPM, "
         "n = N/2 for the refining methods). The per-task eval commands are in results.json. Success rate in %.", "",
     ]
@@ -314,7 +315,7 @@ def write_report(opts, command: str) -> dict:
                           [[t, *(f"{a[r]:.4f}" if r in a else "–" for r in (1, 5, 10))] for t, a in alpha.items()])
     if evals:
         success_chart(evals, [(m, label) for m, label in TABLE_ROWS if m in present], os.path.join(opts.results, "success.png"),
-                      "Meta-World success per task (cpu preset)")
+                      f"Meta-World success per task ({opts.preset} preset)")
         lines += ["", "![success per task and method](success.png)", "",
                   "Overlays of the first test episodes (first frame; ground truth, retrieved, refined): `overlays/`."]
     with open(os.path.join(opts.results, "README.md"), "w") as f:

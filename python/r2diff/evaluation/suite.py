@@ -67,6 +67,8 @@ class SuiteOptions:
     ship: tuple[str, ...] = ()
     ship_dir: str = "models"
     collect_workers: int = 1
+    preset: str = "cpu"  # of both diffusion models
+    train_flags: tuple[str, ...] = ()  # more `r2diff train` options of both, e.g. ("--motion-conv", "5")
 
 
 def r2diff_command() -> list[str]:
@@ -106,9 +108,9 @@ def dataset_ready(path: str, train: int, test: int) -> bool:
 
 
 def train_args(data: str, out: str, schedule: str, opts: SuiteOptions, extra: list[str] = ()) -> list[str]:
-    args = ["train", "--data", data, "--preset", "cpu", "--schedule", schedule, "--lr", str(opts.lr), "--lr-schedule", opts.lr_schedule,
+    args = ["train", "--data", data, "--preset", opts.preset, "--schedule", schedule, "--lr", str(opts.lr), "--lr-schedule", opts.lr_schedule,
             "--iterations", str(opts.iterations), "--batch-size", str(opts.batch_size), "--limit-episodes", str(opts.train_episodes),
-            "--val-episodes", str(opts.val_episodes), "--threads", "1", "--checkpoint-every", "100", "--no-progress", "--out", out, *extra]
+            "--val-episodes", str(opts.val_episodes), "--threads", "1", "--checkpoint-every", "100", "--no-progress", "--out", out, *opts.train_flags, *extra]
     return args + (["--resume"] if os.path.isfile(os.path.join(out, "checkpoint.pt")) else [])
 
 
@@ -131,7 +133,10 @@ def task_options(task: str, opts: SuiteOptions) -> dict:
             "lr": opts.lr, "lr_schedule": opts.lr_schedule, "ddim_steps": opts.ddim_steps, "baselines": baselines,
             "dp_iterations": opts.dp_iterations if baselines else None,
             "vinn_iterations": opts.vinn_iterations if baselines else None,
-            "sweep_n": task in opts.sweep_n_tasks, "sweep_schedule": task == opts.sweep_schedule_task}
+            "sweep_n": task in opts.sweep_n_tasks, "sweep_schedule": task == opts.sweep_schedule_task,
+            # Only when not the defaults, so records made before these options still match.
+            **({"preset": opts.preset} if opts.preset != "cpu" else {}),
+            **({"train_flags": list(opts.train_flags)} if opts.train_flags else {})}
 
 
 def is_result_file(name: str) -> bool:
@@ -252,11 +257,13 @@ def run_task(task: str, opts: SuiteOptions) -> None:
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
+    from r2diff.model.config import PRESETS
+
     p = subparsers.add_parser(
         "suite",
         help="collect, train, export and evaluate several tasks; write the result tables and charts",
         description="For each task: collect the dataset (kept if DATA_DIR/<task>.h5 already holds enough episodes), "
-        "train R2-Diff (tuned schedule) and Basic diffusion (linear schedule) at the cpu preset, export both, "
+        "train R2-Diff (tuned schedule) and Basic diffusion (linear schedule) at a preset (default cpu), export both, "
         "measure R2-Diff's denoising of ground-truth motions (r2diff denoise-check), optionally train the Diffusion-Policy-style and VINN baselines, and run `r2diff eval`; then write "
         "RESULTS/README.md (tables in the paper's layout), RESULTS/results.json and PNG charts. Resumable: "
         "run the same command again after a kill. A finished task's results are recorded in RESULTS/runs/<task>/ "
@@ -274,6 +281,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--eval-episodes", type=int, default=50, help="test starts evaluated per task (0: all)")
     p.add_argument("--iterations", type=int, default=1000, help="training iterations of each diffusion model")
     p.add_argument("--batch-size", type=int, default=64, help="batch size of the diffusion models")
+    p.add_argument("--preset", default="cpu", choices=sorted(PRESETS), help="architecture preset of the diffusion models")
+    p.add_argument("--train-flags", default="", help="more r2diff train options of both diffusion models, one string "
+                   "(e.g. '--motion-conv 5 --snr-gamma 5'); recorded with the task's results")
     p.add_argument("--lr", type=float, default=1e-3, help="learning rate of the diffusion models")
     p.add_argument("--lr-schedule", default="step", choices=["step", "cosine"],
                    help="learning-rate schedule of the diffusion models (see r2diff train --help)")
@@ -305,7 +315,8 @@ def run(args: argparse.Namespace) -> int:
                         eval_episodes=args.eval_episodes or None, iterations=args.iterations, batch_size=args.batch_size, lr=args.lr, lr_schedule=args.lr_schedule,
                         baseline_tasks=split(args.baseline_tasks), dp_iterations=args.dp_iterations, vinn_iterations=args.vinn_iterations,
                         sweep_n_tasks=split(args.sweep_n_tasks), sweep_schedule_task=args.sweep_schedule_task, ddim_steps=args.ddim_steps,
-                        jobs=args.jobs, collect_workers=args.collect_workers, ship=split(args.ship), ship_dir=args.ship_dir)
+                        jobs=args.jobs, collect_workers=args.collect_workers, ship=split(args.ship), ship_dir=args.ship_dir,
+                        preset=args.preset, train_flags=tuple(shlex.split(args.train_flags)))
     if not opts.tasks:
         raise InputError("--tasks is empty")
     os.makedirs(opts.out, exist_ok=True)
