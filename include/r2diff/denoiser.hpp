@@ -95,7 +95,7 @@ class Denoiser {
     hidden_a_.resize(static_cast<std::size_t>(rows * 2 * d));
     hidden_b_.resize(static_cast<std::size_t>(rows * 2 * d));
     motion_rows_.resize(static_cast<std::size_t>(rows * d));
-    if (config.motion_conv_kernel > 0) conv_columns_.resize(static_cast<std::size_t>(motion_conv_->workspace_size(max_batch, T_)));
+    if (motion_conv_) conv_columns_.resize(static_cast<std::size_t>(motion_conv_->workspace_size(max_batch, T_)));
     Index scratch = 0;
     for (const auto& layer : layers_) scratch = std::max(scratch, layer.workspace_size(max_batch, config.tokens()));
     layer_scratch_.resize(static_cast<std::size_t>(scratch));

@@ -120,49 +120,43 @@ class ModelConfig:
         return cls.from_dict(json.loads(text))
 
 
+# Same family as the authors' model, sized for a 2-core CPU: 64 px input (a 256 px dataset image box-averaged by
+# 4), a four-stage encoder of 8/16/32/64 channels with one block per stage, a 32-d feature map and a 2-layer
+# transformer. T stays the dataset's (100): the engine predicts the motion the executor tracks.
+_CPU = ModelConfig(
+    preset="cpu",
+    image_size=64,
+    dims=(8, 16, 32, 64),
+    enc_depths=(1, 1, 1, 1),
+    dec_depths=(1, 1, 1),
+    drop_path_rate=0.0,
+    feature_dim=32,
+    num_layers=2,
+    num_heads=4,
+    ff_dim=128,
+    # Chosen on validation (docs/results/refinement/README.md): without them the encoder ignored the scene
+    # and refinement made retrieved motions worse. 24 DCT terms, whatever T: a motion is resampled to T
+    # states, so its content in cycles per motion does not grow with T.
+    center_image=True,
+    motion_basis=24,
+    notes="cpu preset: 64 px input (box down-sampled), centred on the training images' mean, dims 8/16/32/64, "
+    "depths 1/1/1/1 and 1/1/1, feature_dim 32, 2 transformer layers of 4 heads, ff 128, no drop-path, "
+    "diffusion within 24 DCT terms over the states",
+)
+
 PRESETS = {
     # The authors' Denoising_Diffusion with their RLBench defaults: ConvNeXt-T encoder at 256 px, decoder
     # depths 3/3/3, 128-d features, 8 post-norm layers of 4 heads, ff 1024, 101 states.
     "paper": ModelConfig(preset="paper", image_size=256),
-    # Same family, sized for a 2-core CPU: 64 px input (a 256 px dataset image box-averaged by 4), a four-stage
-    # encoder of 8/16/32/64 channels with one block per stage, a 32-d feature map and a 2-layer transformer.
-    # T stays the dataset's (100): the engine predicts the motion the executor tracks.
-    "cpu": ModelConfig(
-        preset="cpu",
-        image_size=64,
-        dims=(8, 16, 32, 64),
-        enc_depths=(1, 1, 1, 1),
-        dec_depths=(1, 1, 1),
-        drop_path_rate=0.0,
-        feature_dim=32,
-        num_layers=2,
-        num_heads=4,
-        ff_dim=128,
-        # Chosen on validation (docs/results/refinement/README.md): without them the encoder ignored the scene
-        # and refinement made retrieved motions worse. 24 DCT terms, whatever T: a motion is resampled to T
-        # states, so its content in cycles per motion does not grow with T.
-        center_image=True,
-        motion_basis=24,
-        notes="cpu preset: 64 px input (box down-sampled), centred on the training images' mean, dims 8/16/32/64, "
-        "depths 1/1/1/1 and 1/1/1, feature_dim 32, 2 transformer layers of 4 heads, ff 128, no drop-path, "
-        "diffusion within 24 DCT terms over the states",
-    ),
-    # The cpu preset's encoder and recipe with the transformer the issue's toy study found 35x smoother after a
-    # round trip (d 64, 4 layers, against d 32, 2): 2x the cpu preset's cost per training iteration here
-    # (docs/training/README.md, "Samples per second"), so a plateau of 10,000 iterations fits in 2 hours on two cores.
-    "mid": ModelConfig(
+    "cpu": _CPU,
+    # The cpu preset with the transformer the issue's toy study found 35x smoother after a round trip (d 64, 4
+    # layers, against d 32, 2): 2x the cpu preset's cost per training iteration here (docs/training/README.md,
+    # "Samples per second"), so a plateau of 10,000 iterations fits in 2 hours on two cores.
+    "mid": _CPU.replace(
         preset="mid",
-        image_size=64,
-        dims=(8, 16, 32, 64),
-        enc_depths=(1, 1, 1, 1),
-        dec_depths=(1, 1, 1),
-        drop_path_rate=0.0,
         feature_dim=64,
         num_layers=4,
-        num_heads=4,
         ff_dim=256,
-        center_image=True,
-        motion_basis=24,
         notes="mid preset: the cpu preset's 64 px centred input and encoder (dims 8/16/32/64), feature_dim 64, "
         "4 transformer layers of 4 heads, ff 256, diffusion within 24 DCT terms over the states",
     ),
