@@ -3,7 +3,7 @@
   python benchmarks/train_throughput.py [--preset cpu] [--model '{"num_layers": 4}'] [--threads 1 2]
       [--batch-size 64] [--iterations 20] [--compile]
 
-Times the trainer's own iteration (model/train.py: noising, forward through the image encoder and STE patch
+Times the trainer's own iteration (model/train.py's optimisation_step: noising, forward through the image encoder and STE patch
 sampling, the loss, backward, Adam and the EMA update) on random images and motions of the preset's shapes,
 T = 100, after warm-up iterations, for each torch thread count, eager and (with --compile) under
 torch.compile. Prints the median seconds per iteration and samples/s. The load average before the run is
@@ -24,7 +24,7 @@ import torch
 from r2diff.model.config import PRESETS, preset
 from r2diff.model.network import R2DiffNetwork
 from r2diff.model.scheduler import Scheduler
-from r2diff.model.train import ema_update, noise_loss
+from r2diff.model.train import ema_update, optimisation_step
 from r2diff.schedule import linear_schedule
 
 
@@ -43,11 +43,7 @@ def iteration_seconds(cfg, batch: int, iterations: int, compiled: bool, warmup: 
         x0 = model.project(motions)
         steps = torch.randint(1, 1001, (batch,))
         eps = model.project(torch.randn(x0.shape))
-        pred = net(images, scheduler.add_noise(x0, eps, steps), steps)
-        loss = noise_loss(pred, scheduler.target(x0, eps, steps), "l1")
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        optimizer.step()
+        optimisation_step(net, scheduler, optimizer, images, x0, eps, steps)
         ema_update(ema, model, 0.999, i)
         if i >= warmup:
             times.append(time.perf_counter() - start)

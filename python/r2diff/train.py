@@ -76,6 +76,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--model", default="{}", help='JSON object of ModelConfig overrides, e.g. \'{"num_layers": 2}\'')
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
     p.add_argument("--resume", action="store_true", help="continue from RUN_DIR/checkpoint.pt")
+    p.add_argument("--compile", action="store_true",
+                   help="run the network under torch.compile (faster iterations after minutes of compilation at the start; "
+                   "needs a C++ compiler; a resumed run may switch it on or off)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 

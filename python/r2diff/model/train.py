@@ -67,6 +67,9 @@ class TrainOptions:
     # --split validation) and for the logged validation loss; 0 logs the loss on the first test motions.
     val_episodes: int = 0
     resume: bool = False
+    # The network under torch.compile: 1.2x (1 thread) to 1.5x (2 threads) the samples/s of the cpu preset
+    # here (docs/training), after a compilation of minutes at the first iteration.
+    compile: bool = False
     progress: bool = True
     model_overrides: dict = field(default_factory=dict)
 
@@ -125,6 +128,20 @@ def noise_loss(pred: torch.Tensor, target: torch.Tensor, kind: str, weights: tor
     else:
         raise ValueError(f"unknown loss {kind!r}; use l1 or l2")
     return per_motion.mean() if weights is None else (weights * per_motion).mean()
+
+
+def optimisation_step(net: torch.nn.Module, scheduler: Scheduler, optimizer: torch.optim.Optimizer, images: torch.Tensor,
+                      x0: torch.Tensor, eps: torch.Tensor, steps: torch.Tensor, loss: str = "l1",
+                      snr_gamma: float | None = None) -> torch.Tensor:
+    """One update of the denoiser: noise x0 with eps to the steps, predict, take the loss against the
+    scheduler's target and an optimiser step. Returns the loss."""
+    xn = scheduler.add_noise(x0, eps, steps)
+    pred = net(images, xn, steps)
+    value = noise_loss(pred, scheduler.target(x0, eps, steps), loss, scheduler.loss_weights(steps, snr_gamma))
+    optimizer.zero_grad(set_to_none=True)
+    value.backward()
+    optimizer.step()
+    return value
 
 
 @torch.no_grad()
@@ -273,6 +290,8 @@ def train(opts: TrainOptions) -> TrainResult:
     net = model
     if world > 1:
         net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
+    if opts.compile:
+        net = torch.compile(net)  # the compiled module shares model's parameters: checkpoints and the EMA are unchanged
 
     writer = None
     if rank == 0:
@@ -330,12 +349,8 @@ def train(opts: TrainOptions) -> TrainResult:
         steps = torch.randint(1, schedule.steps + 1, (per_rank,), generator=noise_gen)
         eps = model.project(torch.randn(x0.shape, generator=noise_gen))
         x0, eps, steps = x0.to(device), eps.to(device), steps.to(device)
-        xn = scheduler.add_noise(x0, eps, steps)
-        pred = net(train_split.images[idx].to(device), xn, steps)
-        loss = noise_loss(pred, scheduler.target(x0, eps, steps), opts.loss, scheduler.loss_weights(steps, opts.snr_gamma))
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        optimizer.step()
+        loss = optimisation_step(net, scheduler, optimizer, train_split.images[idx].to(device), x0, eps, steps, opts.loss,
+                                 opts.snr_gamma)
         lr_sched.step()
         ema_update(ema, model, opts.ema_decay, iteration)
         iteration += 1
