@@ -322,6 +322,22 @@ def test_refinement_targets_compare_averages_and_validation_checks():
     assert "t0 2.5x" in rows["ground-truth round trip's roughness <= 2x the demonstration's (validation, every task)"]["measured"]
 
 
+def test_refinement_effect_describes_the_starts_refinement_gained():
+    from r2diff.evaluation.report import refinement_effect
+
+    def record(success, error, final, rough):
+        return {"success": success, "position_error": error, "final_distance": final, "roughness": rough}
+
+    # Start 0 fails retrieved and succeeds refined (gained), start 1 the reverse (lost), start 2 both succeed.
+    ste = [record(False, 0.02, 0.10, 0.0004), record(True, 0.01, 0.02, 0.0004), record(True, 0.01, 0.02, 0.0004)]
+    refined = [record(True, 0.01, 0.03, 0.0012), record(False, 0.03, 0.09, 0.0012), record(True, 0.01, 0.02, 0.0010)]
+    effect = refinement_effect({"t-v3": {"methods": {"ste": {"records": ste}, "r2diff-ret": {"records": refined}}}})["t-v3"]["ste"]
+    assert (effect["lost"], effect["gained"]) == (1, 1)
+    assert effect["error_before"] == pytest.approx(0.04 / 3) and effect["error_after"] == pytest.approx(0.05 / 3)
+    assert effect["gained_starts"] == {"position_error_before": 0.02, "position_error_after": 0.01, "final_distance_before": 0.10,
+                                       "final_distance_after": 0.03, "roughness_before": 0.0004, "roughness_after": 0.0012}
+
+
 def test_suite_trains_the_chosen_preset_and_flags_and_keeps_older_records_valid(tmp_path):
     from r2diff.evaluation.suite import SuiteOptions, task_options, train_args
 

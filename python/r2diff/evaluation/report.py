@@ -76,11 +76,22 @@ def refinement_effect(evals: dict) -> dict:
             count = min(len(a), len(b))
             if not count or "position_error" not in a[0]:
                 continue
+            gained = [i for i in range(count) if b[i]["success"] and not a[i]["success"]]
+
+            def on_gained(records: list[dict], key: str) -> float | None:
+                values = [records[i][key] for i in gained if records[i].get(key) is not None]
+                return float(np.mean(values)) if values else None
+
             out.setdefault(task, {})[before] = {
                 "lost": sum(a[i]["success"] and not b[i]["success"] for i in range(count)),
-                "gained": sum(b[i]["success"] and not a[i]["success"] for i in range(count)),
+                "gained": len(gained),
                 "error_before": float(np.mean([a[i]["position_error"] for i in range(count)])),
                 "error_after": float(np.mean([b[i]["position_error"] for i in range(count)])),
+                # On the starts refinement turned into successes: a nearer motion, or a rougher one that
+                # brushed the goal (success counts at any step)?
+                "gained_starts": {f"{key}_{when}": on_gained(records, key)
+                                  for key in ("position_error", "final_distance", "roughness")
+                                  for when, records in (("before", a), ("after", b))},
             }
     return out
 
@@ -234,6 +245,22 @@ def write_report(opts, command: str) -> dict:
             [[task, f"{e['ste']['lost']} / {e['ste']['gained']}",
               f"{100 * e['ste']['error_before']:.1f} -> {100 * e['ste']['error_after']:.1f}", *cheat_cells(e)]
              for task, e in effect.items()])
+
+        def gained_cells(e: dict, key: str, scale: float, digits: int) -> str:
+            before, after = e["gained_starts"][f"{key}_before"], e["gained_starts"][f"{key}_after"]
+            return "–" if before is None or after is None else f"{scale * before:.{digits}f} -> {scale * after:.{digits}f}"
+
+        gained_rows = [[task, str(e["ste"]["gained"]), gained_cells(e["ste"], "position_error", 100, 1),
+                        gained_cells(e["ste"], "final_distance", 1, 3), gained_cells(e["ste"], "roughness", 1000, 2)]
+                       for task, e in effect.items() if e["ste"]["gained"]]
+        if gained_rows:
+            lines += _section(
+                "The starts refinement gained",
+                "The test starts that the STE retrieval fails and R2-Diff (ret) solves, retrieved -> refined: mean "
+                "hand-position distance to the demonstration (cm), the task's final distance, roughness (mm per "
+                "step^2). A nearer motion and final distance is a corrected motion; an equal distance with a rougher "
+                "motion is a near miss whose jitter brushed the goal (success counts at any step).",
+                ["task", "gained", "hand distance (cm)", "final distance", "roughness (mm)"], gained_rows)
     if checks:
         summary["denoise_check"] = checks
         lines += _section(
