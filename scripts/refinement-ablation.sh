@@ -4,7 +4,8 @@
 # episodes (the same budget as every row), export, rank on the 100 validation episodes with `r2diff
 # denoise-check`, and report on the 100 test starts with `r2diff eval` (C++ engine in Meta-World).
 # Each step is skipped when its output exists and training resumes from its checkpoint, so the script
-# continues where it was stopped. Two recipes run at once (JOBS), one torch thread each.
+# continues where it was stopped. A finished row is added to RESULTS/manifest.json and the table and chart
+# (r2diff ablation) are rewritten. Two recipes run at once (JOBS), one torch thread each.
 #
 # Usage: bash scripts/refinement-ablation.sh [DATA_DIR [RUN_DIR]]
 #   DATA_DIR holds TASK.h5 (r2diff collect --task TASK --out DATA_DIR/TASK.h5 --train 500 --test 100),
@@ -20,10 +21,13 @@ ITERATIONS=${ITERATIONS:-3600}  # the rows' budget; smaller only to try the scri
 EPISODES=${EPISODES:-100}      # validation episodes and test starts
 export MUJOCO_GL=${MUJOCO_GL:-egl}
 
-# recipe name -> the flags it adds to the cpu default (centred images, 24 DCT terms, epsilon, L1, equal weights)
+# recipe name -> the flags it adds to the cpu default (centred images, 24 DCT terms, epsilon, L1, equal weights),
+# in the order they run
 RECIPES=(
   "conv5 --motion-conv 5"
   "sample --prediction-type sample"
+  "seed1 --seed 1"  # the default again from other initial weights, batch order and noise: the rows' noise floor
+  "mid --preset mid"  # d 64 x 4 layers (the later --preset wins), 2x the cost per iteration
   "v --prediction-type v_prediction"
   "snr5 --snr-gamma 5"
   "l2 --loss l2"
@@ -46,12 +50,26 @@ row() {
   [[ -f $check ]] || r2diff denoise-check "$model" --data "$data" --episodes "$EPISODES" --out "$check"
   [[ -f $eval ]] || r2diff eval --model "$model" --data "$data" --methods r2diff-ret,ste,mse,cheat,cheat-refine \
     --episodes "$EPISODES" --threads 1 --no-progress --out "$eval"
+  # The row goes into the manifest (one writer at a time) and the table is rewritten.
+  local commands
+  commands=$(printf '%s\n' "# bash scripts/refinement-ablation.sh runs these four:" \
+    "r2diff train --data $data --preset cpu --schedule tuned --lower-beta0 --lr 1e-3 --lr-schedule cosine --iterations $ITERATIONS --threads 1 --limit-episodes 400 --val-episodes 100 --checkpoint-every 100 --out $run $*" \
+    "r2diff export $run --data $data --out $model" \
+    "r2diff denoise-check $model --data $data --episodes $EPISODES --out $(basename "$check")" \
+    "r2diff eval --model $model --data $data --methods r2diff-ret,ste,mse,cheat,cheat-refine --episodes $EPISODES --threads 1 --out $(basename "$eval")")
+  local entry
+  entry=$(TASK=$task RECIPE="basis 24 + centred (the cpu default) $*" SHORT=$name TRAIN=$commands CHECK=$(basename "$check") \
+    EVAL=$(basename "$eval") python -c 'import json, os
+print(json.dumps({key.lower(): os.environ[key] for key in ("TASK", "RECIPE", "SHORT", "TRAIN", "CHECK", "EVAL")}))')
+  flock "$RESULTS/manifest.json" r2diff ablation "$RESULTS/manifest.json" --add-row "$entry" --out "$RESULTS/README.md" \
+    --chart "$RESULTS/success.png"
   echo "[ablation] $task $name: done"
 }
 export -f row
 export DATA_DIR RUN_DIR RESULTS ITERATIONS EPISODES
 command -v r2diff > /dev/null || { echo "refinement-ablation: no r2diff on PATH (source .venv/bin/activate after scripts/bootstrap.sh)" >&2; exit 2; }
-mkdir -p "$RUN_DIR"
+mkdir -p "$RUN_DIR" "$RESULTS"
+[[ -f $RESULTS/manifest.json ]] || printf '%s\n' '{"title": "Refinement levers on top of the cpu default", "rows": []}' > "$RESULTS/manifest.json"
 
 for task in $TASKS; do
   [[ -f $DATA_DIR/$task.h5 ]] || { echo "refinement-ablation: no dataset $DATA_DIR/$task.h5 (r2diff collect)" >&2; exit 2; }

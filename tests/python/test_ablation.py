@@ -38,3 +38,22 @@ def test_ablation_table_and_chart(tmp_path):
     bad = subprocess.run([sys.executable, "-m", "r2diff.cli", "ablation", str(tmp_path / "none.json"), "--out", str(out)],
                          capture_output=True, text=True)
     assert bad.returncode == 2 and "none.json" in bad.stderr
+
+
+def test_added_rows_join_their_task_and_replace_a_rerun(tmp_path):
+    for name in ("a", "b", "c"):
+        (tmp_path / f"{name}-check.json").write_text(json.dumps(_check(0.03, 0.02)))
+        (tmp_path / f"{name}-eval.json").write_text(json.dumps(_eval({"r2diff-ret": 0.5})))
+    row = lambda task, name, recipe: {"task": task, "recipe": recipe, "train": "r2diff train", "check": f"{name}-check.json",  # noqa: E731
+                                      "eval": f"{name}-eval.json"}
+    manifest = tmp_path / "manifest.json"
+    manifest.write_text(json.dumps({"title": "Levers", "rows": [row("push-v3", "a", "first"), row("reach-v3", "b", "second")]}))
+    command = [sys.executable, "-m", "r2diff.cli", "ablation", str(manifest), "--out", str(tmp_path / "README.md"), "--add-row"]
+    subprocess.run(command + [json.dumps(row("push-v3", "c", "third"))], check=True)
+    subprocess.run(command + [json.dumps(row("push-v3", "c", "third, re-run"))], check=True)
+    rows = json.loads(manifest.read_text())["rows"]
+    assert [(r["task"], r["recipe"]) for r in rows] == [("push-v3", "first"), ("push-v3", "third, re-run"), ("reach-v3", "second")]
+    assert "| push-v3 | third, re-run |" in (tmp_path / "README.md").read_text()
+    bad = subprocess.run(command + ['{"task": "push-v3"}'], capture_output=True, text=True)
+    assert bad.returncode == 2 and "lacks recipe, train, check, eval" in bad.stderr
+    assert len(json.loads(manifest.read_text())["rows"]) == 3

@@ -48,6 +48,27 @@ def table(manifest: dict, root: str) -> tuple[list[str], dict]:
     return lines, evals
 
 
+ROW_FIELDS = ("task", "recipe", "train", "check", "eval")
+
+
+def add_row(manifest_path: str, row: dict) -> None:
+    """Put a row into the manifest after its task's last row, replacing one with the same check file (a row
+    re-run), so that a script can record each row as it finishes."""
+    missing = [key for key in ROW_FIELDS if key not in row]
+    if missing:
+        raise ValueError(f"the row to add lacks {', '.join(missing)}")
+    with open(manifest_path) as f:
+        manifest = json.load(f)
+    rows = [r for r in manifest["rows"] if r["check"] != row["check"]]
+    last = max((i for i, r in enumerate(rows) if r["task"] == row["task"]), default=len(rows) - 1)
+    manifest["rows"] = rows[: last + 1] + [row] + rows[last + 1 :]
+    tmp = f"{manifest_path}.tmp"
+    with open(tmp, "w") as f:
+        json.dump(manifest, f, indent=1)
+        f.write("\n")
+    os.replace(tmp, manifest_path)
+
+
 def write(manifest_path: str, out: str, chart: str | None) -> None:
     with open(manifest_path) as f:
         manifest = json.load(f)
@@ -70,11 +91,19 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    "optionally short, the chart's label), notes")
     p.add_argument("--out", required=True, help="markdown file to write")
     p.add_argument("--chart", default=None, help="also draw the success per row and method to this PNG")
+    p.add_argument("--add-row", default=None, metavar="JSON",
+                   help="first put this row (a JSON object: task, recipe, train, check, eval, optionally short) into the "
+                   "manifest, after its task's rows, replacing a row with the same check file")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
     try:
+        if args.add_row is not None:
+            row = json.loads(args.add_row)
+            if not isinstance(row, dict):
+                raise ValueError("--add-row must be a JSON object")
+            add_row(args.manifest, row)
         write(args.manifest, args.out, args.chart)
     except OSError as err:
         print(f"ablation: {err}", file=sys.stderr)
