@@ -281,6 +281,28 @@ def test_denoise_check_on_the_held_out_validation_episodes(setup, tmp_path):
     for trip in r["round_trips"]:
         assert np.isfinite(trip["position_error_m"]) and np.isfinite(trip["roughness_m"])
 
+    # r2diff eval on the same validation episodes: the train split's episodes 8-10, executed from their own seeds.
+    import h5py
+
+    out = tmp_path / "val-eval.json"
+    result = subprocess.run(R2DIFF + ["eval", "--model", model, "--data", data, "--split", "validation", "--methods", "replay,ste",
+                                      "--out", str(out), "--no-progress"], capture_output=True, text=True,
+                            env=dict(os.environ, MUJOCO_GL="egl"))
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert "3 validation starts (train episodes from 8)" in result.stdout
+    ev = json.loads(out.read_text())
+    with h5py.File(data, "r") as f:
+        seeds = [int(s) for s in f["train/seed"][8:]]
+    for method in ("replay", "ste"):
+        records = ev["methods"][method]["records"]
+        assert [r["episode"] for r in records] == [8, 9, 10] and [r["seed"] for r in records] == seeds
+    assert ev["settings"]["split"] == "validation" and ev["settings"]["first_episode"] == 8
+    # The replayed demonstration is the validation episode's own: its motion error is zero.
+    assert all(r["position_error"] == 0 for r in ev["methods"]["replay"]["records"])
+    whole = subprocess.run(R2DIFF + ["eval", "--model", setup[2]["model"], "--data", data, "--split", "validation",
+                                     "--methods", "ste", "--out", str(tmp_path / "none.json")], capture_output=True, text=True)
+    assert whole.returncode != 0 and "none from 11 on for the validation starts" in whole.stderr  # it trained on all 11
+
 
 def test_each_method_is_executed_over_the_duration_it_inherits():
     """Replay over its own demo's length, a retrieving method over its retrieved demo's, the rest over the

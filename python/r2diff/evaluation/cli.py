@@ -33,7 +33,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, help="results JSON (resumed if it exists with the same settings)")
     p.add_argument("--engine", choices=["cpp", "torch"], default="cpp",
                    help="run R2-Diff / Basic diffusion through the C++ engine (bindings) or the PyTorch reference")
-    p.add_argument("--episodes", type=int, default=None, help="evaluate the first E test starts (default: all)")
+    p.add_argument("--episodes", type=int, default=None, help="evaluate the first E starts of the split (default: all)")
+    p.add_argument("--split", choices=["test", "validation"], default="test",
+                   help="test: the test starts (what is reported); validation: the train episodes after those the model "
+                   "(--model, else --basic-model) trained on (train --val-episodes), for choosing recipes and settings "
+                   "such as --start-step without the test starts")
     p.add_argument("--start-step", type=int, default=None,
                    help="noising step n of r2diff-ret and cheat-refine (default: the model file's N/2)")
     p.add_argument("--seed", type=int, default=0, help="seed of the injected noise (per episode and method)")
@@ -87,8 +91,17 @@ def run(args: argparse.Namespace) -> int:
             models[key] = baselines.load(paths[key])
     if args.start_step is not None and "model" in models and not 0 <= args.start_step <= models["model"].steps:
         raise InputError(f"--start-step {args.start_step} outside 0..N = {models['model'].steps} of {args.model}")
+    first_episode = 0
+    if args.split == "validation":
+        trained = models.get("model") or models.get("basic_model")
+        if trained is None:
+            raise InputError("--split validation needs --model or --basic-model: their training says where validation starts")
+        try:
+            first_episode = trained.file.validation_offset(trained.path)
+        except ValueError as err:
+            raise InputError(str(err)) from None
     settings = EvalSettings(data=os.path.abspath(args.data), methods=methods, engine=args.engine, episodes=args.episodes,
-                            start_step=args.start_step, seed=args.seed,
+                            split=args.split, first_episode=first_episode, start_step=args.start_step, seed=args.seed,
                             sampler=args.sampler, ddim_steps=args.ddim_steps,
                             models={k: os.path.abspath(v) for k, v in paths.items() if k in needed})
     runner = MethodRunner(models, args.data, args.start_step, args.seed, args.sampler, args.ddim_steps)
@@ -98,7 +111,8 @@ def run(args: argparse.Namespace) -> int:
         results = evaluate(settings, runner, args.out, args.overlays, args.overlay_count, not args.no_progress, command)
     except (ValueError, FileNotFoundError) as err:
         raise InputError(f"{err}")
-    print(f"{results['task']}: {results['methods'][methods[0]]['episodes']} test starts, engine {args.engine}")
+    print(f"{results['task']}: {results['methods'][methods[0]]['episodes']} {args.split} starts"
+          f"{f' (train episodes from {first_episode})' if args.split == 'validation' else ''}, engine {args.engine}")
     for m in methods:
         r = results["methods"][m]
         print(f"  {m:13s} success {r['successes']:3d}/{r['episodes']} = {100 * r['success_rate']:5.1f}%  "

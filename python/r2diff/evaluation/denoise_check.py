@@ -44,14 +44,7 @@ def check(model_path: str, data: str, episodes: int, start_steps: list[int] | No
     model, scheduler = mf.model, mf.scheduler()
     steps = scheduler.steps
     if split == "validation":
-        # Episodes after the ones the run trained on; a file of a run with --limit-episodes but no
-        # --val-episodes (older ones) never saw them either.
-        training = mf.metadata.get("training", {})
-        trained = training.get("train_episodes", training.get("limit_episodes"))
-        if trained is None:
-            raise ValueError(f"{model_path} trained on the whole train split: it has no validation episodes "
-                             "(train with --val-episodes, or use --split test)")
-        motions = read_validation(data, model.cfg.image_size, int(trained), episodes)
+        motions = read_validation(data, model.cfg.image_size, mf.validation_offset(model_path), episodes)
     elif split == "test":
         motions = read_split(data, "test", model.cfg.image_size, episodes)
     else:

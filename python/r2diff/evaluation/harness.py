@@ -1,5 +1,8 @@
 """`r2diff eval`'s loop: every test start, every method, executed open-loop; results saved after each episode.
 
+The starts are the test split's, or the validation episodes (the train episodes after the ones a model
+trained on), on which recipes and settings are chosen without touching the test starts.
+
 The results file is rewritten atomically after each test episode, so a killed evaluation resumes where it
 stopped (same settings required) and a finished one is not run again.
 """
@@ -9,7 +12,7 @@ from __future__ import annotations
 import json
 import os
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import MISSING, asdict, dataclass, field, fields
 
 import numpy as np
 from tqdm import tqdm
@@ -26,7 +29,9 @@ class EvalSettings:
     data: str
     methods: list[str]
     engine: str = "cpp"
-    episodes: int | None = None  # first E test episodes (None: all)
+    episodes: int | None = None  # first E episodes of the split (None: all)
+    split: str = "test"  # test, or validation: the train-split episodes from first_episode on
+    first_episode: int = 0
     start_step: int | None = None  # n of the refining R2-Diff methods (None: the model file's N/2)
     seed: int = 0
     sampler: str = "ddpm"  # of the diffusion methods: ddpm, or ddim over ddim_steps (eta 0)
@@ -91,6 +96,9 @@ def load_results(path: str, settings: EvalSettings) -> dict:
     with open(path) as f:
         results = json.load(f)
     stored = dict(results.get("settings") or {})
+    for f in fields(EvalSettings):  # settings added since a file was written take their defaults
+        if f.name not in stored and f.default is not MISSING:
+            stored[f.name] = f.default
     wanted = asdict(settings)
     if {k: v for k, v in stored.items() if k != "episodes"} != {k: v for k, v in wanted.items() if k != "episodes"}:
         raise ValueError(f"{path} holds results of other settings ({results.get('settings')}); "
@@ -114,10 +122,18 @@ def evaluate(settings: EvalSettings, runner: MethodRunner, out: str, overlay_dir
     for method in settings.methods:
         if method not in METHODS:
             raise ValueError(f"unknown method {method!r}; known: {', '.join(METHODS)}")
+    if settings.split not in ("test", "validation"):
+        raise ValueError(f"unknown split {settings.split!r}; use test or validation")
     info = read_info(settings.data)
-    test = storage.read_stored_split(settings.data, "test")
+    group = "test" if settings.split == "test" else "train"
+    first = settings.first_episode
+    starts = storage.read_stored_split(settings.data, group)
     train_lengths = storage.read_stored_split(settings.data, "train").length
-    count = len(test.seed) if settings.episodes is None else min(settings.episodes, len(test.seed))
+    available = len(starts.seed) - first
+    if available <= 0:
+        raise ValueError(f"{settings.data}: the {group} split holds {len(starts.seed)} episodes, none from {first} on "
+                         f"for the {settings.split} starts")
+    count = available if settings.episodes is None else min(settings.episodes, available)
     results = load_results(out, settings) or {
         "version": RESULTS_VERSION, "task": info.task, "command": command, "settings": asdict(settings),
         "methods": {m: {"description": METHODS[m][1], "records": []} for m in settings.methods},
@@ -127,23 +143,24 @@ def evaluate(settings: EvalSettings, runner: MethodRunner, out: str, overlay_dir
     import h5py
 
     executor = Executor(info.task, camera_name=info.camera_name, image_size=info.stored_image_size,
-                        motion_point=test.motion_point)
-    results["executor"] = {"motion_point": test.motion_point, "mode": executor.controller.mode}
+                        motion_point=starts.motion_point)
+    results["executor"] = {"motion_point": starts.motion_point, "mode": executor.controller.mode}
     try:
         with h5py.File(settings.data, "r") as f:
             bar = tqdm(range(done, count), initial=done, total=count, unit="episode", desc=info.task, disable=not progress)
-            for episode in bar:
-                query = Query(np.asarray(f["test/rgb"][episode]), np.asarray(f["test/depth"][episode], dtype=np.float32),
-                              np.asarray(test.motion[episode], dtype=np.float64), int(test.seed[episode]))
+            for i in bar:
+                episode = first + i  # index in the split's group
+                query = Query(np.asarray(f[f"{group}/rgb"][episode]), np.asarray(f[f"{group}/depth"][episode], dtype=np.float32),
+                              np.asarray(starts.motion[episode], dtype=np.float64), int(starts.seed[episode]))
                 outputs = {}
                 for method in settings.methods:
                     records = results["methods"][method]["records"]
-                    if len(records) > episode:
+                    if len(records) > i:
                         continue
                     output = runner.run(method, query)
                     outputs[method] = output
-                    duration = duration_of(method, output, int(test.length[episode]), train_lengths)
-                    result = executor.run(output.motion, test.rand_vec[episode], camera, duration=duration)
+                    duration = duration_of(method, output, int(starts.length[episode]), train_lengths)
+                    result = executor.run(output.motion, starts.rand_vec[episode], camera, duration=duration)
                     records.append({"episode": episode, "seed": query.seed, "success": bool(result.success),
                                     "duration": duration,
                                     "final_distance": result.final_distance, "latency_ms": output.latency_ms,
@@ -151,11 +168,11 @@ def evaluate(settings: EvalSettings, runner: MethodRunner, out: str, overlay_dir
                 for method in settings.methods:
                     results["methods"][method].update(summarise(results["methods"][method]["records"]))
                 _write_atomic(out, results)
-                if overlay_dir and episode < overlay_count:
+                if overlay_dir and i < overlay_count:
                     from r2diff.evaluation.overlay import save_overlay
 
-                    save_overlay(os.path.join(overlay_dir, f"{info.task}-test-{episode}.png"), query, outputs,
-                                 f"{info.task}, test episode {episode}")
+                    save_overlay(os.path.join(overlay_dir, f"{info.task}-{settings.split}-{i}.png"), query, outputs,
+                                 f"{info.task}, {settings.split} episode {i}")
                 bar.set_postfix({m: f"{results['methods'][m]['successes']}" for m in settings.methods[:4]})
     finally:
         executor.close()

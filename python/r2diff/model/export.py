@@ -52,6 +52,16 @@ class ModelFile:
     def refine_step(self) -> int:
         return int(self.schedule_info["refine_step"])
 
+    def validation_offset(self, path: str) -> int:
+        """The first train-split episode the run did not train on: its validation episodes start there. A file
+        of a run with --limit-episodes but no --val-episodes (older ones) never saw them either."""
+        training = self.metadata.get("training", {})
+        trained = training.get("train_episodes", training.get("limit_episodes"))
+        if trained is None:
+            raise ValueError(f"{path} trained on the whole train split: it has no validation episodes "
+                             "(train with --val-episodes, or use the test split)")
+        return int(trained)
+
 
 def fallback_duration(lengths: np.ndarray) -> float:
     """The duration of a motion that starts from no demonstration: the upper median of the lengths (the
