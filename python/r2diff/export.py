@@ -23,6 +23,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--golden", metavar="DIR", help="write golden vectors to DIR instead of exporting a run")
     p.add_argument("--seed", type=int, default=0, help="seed of the golden model / the self-test noise")
     p.add_argument("--selftest-episode", type=int, default=0, help="test-split episode whose image is the self-test input")
+    p.add_argument("--refine-step", type=int, default=None,
+                   help="n the engine refines a retrieved motion from, e.g. chosen by r2diff eval --split validation "
+                   "--start-step (default: N/2, the paper's)")
     p.add_argument("--selftest-steps", type=int, default=3, help="refinement steps n of the self-test (kept small: it runs at every load)")
     p.set_defaults(func=run)
 
@@ -43,12 +46,14 @@ def run(args: argparse.Namespace) -> int:
     from r2diff.model.export import export_run, run_selftest
 
     try:
-        mf = export_run(args.run_dir, args.data, args.out, args.selftest_episode, args.selftest_steps, args.seed)
+        mf = export_run(args.run_dir, args.data, args.out, args.selftest_episode, args.selftest_steps, args.seed,
+                        refine_step=args.refine_step)
         err = run_selftest(mf)
     except (ValueError, FileNotFoundError) as error:
         raise InputError(f"{error}")
     st = mf.selftest["meta"]
     print(f"wrote {args.out} ({os.path.getsize(args.out) / 1e6:.1f} MB): {mf.model.cfg.preset} preset, "
-          f"{mf.index_motions.shape[0]} retrieval entries, alpha_bar_N {mf.schedule.alpha_bar_N:.6g}; "
+          f"{mf.index_motions.shape[0]} retrieval entries, alpha_bar_N {mf.schedule.alpha_bar_N:.6g}, refines from "
+          f"n = {mf.refine_step}; "
           f"self-test retrieves {st['retrieved_index']}, max abs error {err:.2g} after reload")
     return 0

@@ -1,6 +1,7 @@
 """The model file: written from a run, read back per docs/model-format.md, self-test; golden vectors."""
 
 import json
+import os
 
 import numpy as np
 import pytest
@@ -86,6 +87,19 @@ def test_selftest_passes_and_catches_a_corrupted_file(exported, tmp_path):
     save_file(tensors, bad, metadata=meta)
     with pytest.raises(ValueError, match="self-test"):
         run_selftest(load_model_file(bad))
+
+
+def test_refine_step_chosen_at_export_is_the_engines_start(exported, tmp_path, capsys):
+    from r2diff import _engine
+
+    data, path = exported
+    run = os.path.join(os.path.dirname(path), "run")
+    assert _engine.Predictor(path).start_step == 20  # N / 2 of N = 40
+    chosen = str(tmp_path / "n30.safetensors")
+    assert cli.main(["export", run, "--data", data, "--out", chosen, "--refine-step", "30"]) == 0
+    assert load_model_file(chosen).refine_step == 30 and _engine.Predictor(chosen).start_step == 30
+    assert cli.main(["export", run, "--data", data, "--out", str(tmp_path / "bad.safetensors"), "--refine-step", "41"]) == 2
+    assert "refine step 41 outside 0..N = 40" in capsys.readouterr().err
 
 
 def test_wrong_format_version_is_refused(exported, tmp_path):

@@ -140,8 +140,9 @@ def write_model_file(path: str, model: R2DiffNetwork, schedule: Schedule, schedu
 
 
 def export_run(run_dir: str, data: str, out: str, selftest_episode: int = 0, selftest_steps: int = 3,
-               seed: int = 0, batch: int = 32) -> ModelFile:
-    """Model file from RUN_DIR/checkpoint.pt (EMA weights) and the training dataset (index, camera, self-test)."""
+               seed: int = 0, batch: int = 32, refine_step: int | None = None) -> ModelFile:
+    """Model file from RUN_DIR/checkpoint.pt (EMA weights) and the training dataset (index, camera, self-test).
+    refine_step: the n the engine refines a retrieved motion from (None: N/2, the paper's)."""
     from r2diff.model.train import load_checkpoint
 
     ckpt = load_checkpoint(run_dir)
@@ -186,7 +187,12 @@ def export_run(run_dir: str, data: str, out: str, selftest_episode: int = 0, sel
     with storage.open_dataset(data) as f:  # a dataset without lengths (synthetic) is replayed a waypoint a step
         point = storage.motion_point_of(f)
         durations = f["train/length"][:train_count].astype(np.float64) if "length" in f["train"] else None
-    write_model_file(out, model, schedule, ckpt["schedule"], normaliser, camera, index_motions, feats, selftest, training,
+    schedule_info = dict(ckpt["schedule"])
+    if refine_step is not None:
+        if not 0 <= refine_step <= schedule.steps:
+            raise ValueError(f"refine step {refine_step} outside 0..N = {schedule.steps}")
+        schedule_info["refine_step"] = refine_step
+    write_model_file(out, model, schedule, schedule_info, normaliser, camera, index_motions, feats, selftest, training,
                      point, durations)
     return load_model_file(out)
 
