@@ -39,24 +39,25 @@ row() {
   local run="$RUN_DIR/$task-$name" model="$RUN_DIR/models/$task-$name.safetensors" data="$DATA_DIR/$task.h5"
   local check="$RESULTS/$task-$name-check.json" eval="$RESULTS/$task-$name-eval.json"
   mkdir -p "$RUN_DIR/models" "$RESULTS"
+  # Each command once: what runs is what the manifest records (the progress and resume flags aside).
+  local train_cmd=(r2diff train --data "$data" --preset cpu --schedule tuned --lower-beta0 --lr 1e-3 --lr-schedule cosine
+    --iterations "$ITERATIONS" --threads 1 --limit-episodes 400 --val-episodes 100 --checkpoint-every 100 --out "$run" "$@")
+  local export_cmd=(r2diff export "$run" --data "$data" --out "$model")
+  local check_cmd=(r2diff denoise-check "$model" --data "$data" --episodes "$EPISODES" --out "$check")
+  local eval_cmd=(r2diff eval --model "$model" --data "$data" --methods r2diff-ret,ste,mse,cheat,cheat-refine
+    --episodes "$EPISODES" --threads 1 --out "$eval")
   if [[ ! -f $model ]]; then
     local resume=()
     [[ -f $run/checkpoint.pt ]] && resume=(--resume)
-    r2diff train --data "$data" --preset cpu --schedule tuned --lower-beta0 --lr 1e-3 --lr-schedule cosine \
-      --iterations "$ITERATIONS" --threads 1 --limit-episodes 400 --val-episodes 100 --checkpoint-every 100 --no-progress \
-      --out "$run" "$@" "${resume[@]}"
-    r2diff export "$run" --data "$data" --out "$model"
+    "${train_cmd[@]}" --no-progress "${resume[@]}"
+    "${export_cmd[@]}"
   fi
-  [[ -f $check ]] || r2diff denoise-check "$model" --data "$data" --episodes "$EPISODES" --out "$check"
-  [[ -f $eval ]] || r2diff eval --model "$model" --data "$data" --methods r2diff-ret,ste,mse,cheat,cheat-refine \
-    --episodes "$EPISODES" --threads 1 --no-progress --out "$eval"
+  [[ -f $check ]] || "${check_cmd[@]}"
+  [[ -f $eval ]] || "${eval_cmd[@]}" --no-progress
   # The row goes into the manifest (one writer at a time) and the table is rewritten.
   local commands
-  commands=$(printf '%s\n' "# bash scripts/refinement-ablation.sh runs these four:" \
-    "r2diff train --data $data --preset cpu --schedule tuned --lower-beta0 --lr 1e-3 --lr-schedule cosine --iterations $ITERATIONS --threads 1 --limit-episodes 400 --val-episodes 100 --checkpoint-every 100 --out $run $*" \
-    "r2diff export $run --data $data --out $model" \
-    "r2diff denoise-check $model --data $data --episodes $EPISODES --out $(basename "$check")" \
-    "r2diff eval --model $model --data $data --methods r2diff-ret,ste,mse,cheat,cheat-refine --episodes $EPISODES --threads 1 --out $(basename "$eval")")
+  commands=$(printf '%s\n' "# bash scripts/refinement-ablation.sh runs these four:" "${train_cmd[*]}" "${export_cmd[*]}" \
+    "${check_cmd[*]}" "${eval_cmd[*]}")
   local entry
   entry=$(TASK=$task RECIPE="basis 24 + centred (the cpu default) $*" SHORT=$name TRAIN=$commands CHECK=$(basename "$check") \
     EVAL=$(basename "$eval") python -c 'import json, os

@@ -6,8 +6,6 @@ torch.compile and that the traced training step updates the same weights. (With 
 this configuration were measured to agree with eager training to 2e-5.)
 """
 
-import functools
-
 import torch
 
 from r2diff.model.synthetic import write_synthetic_dataset

@@ -12,6 +12,7 @@ import json
 import os
 import sys
 
+from r2diff.evaluation.harness import write_json_atomic
 from r2diff.evaluation.report import success_chart
 
 SUCCESS_COLUMNS = [("r2diff-ret", "R2-Diff (ret)"), ("ste", "STE"), ("mse", "MSE"), ("cheat", "Cheat"),
@@ -62,11 +63,7 @@ def add_row(manifest_path: str, row: dict) -> None:
     rows = [r for r in manifest["rows"] if r["check"] != row["check"]]
     last = max((i for i, r in enumerate(rows) if r["task"] == row["task"]), default=len(rows) - 1)
     manifest["rows"] = rows[: last + 1] + [row] + rows[last + 1 :]
-    tmp = f"{manifest_path}.tmp"
-    with open(tmp, "w") as f:
-        json.dump(manifest, f, indent=1)
-        f.write("\n")
-    os.replace(tmp, manifest_path)
+    write_json_atomic(manifest_path, manifest)
 
 
 def write(manifest_path: str, out: str, chart: str | None) -> None:

@@ -78,10 +78,12 @@ def summarise(records: list[dict]) -> dict:
     }
 
 
-def _write_atomic(path: str, obj: dict) -> None:
+def write_json_atomic(path: str, obj: dict) -> None:
+    """Write obj as JSON through a temporary file, so a kill never leaves a half-written file."""
     tmp = f"{path}.tmp"
     with open(tmp, "w") as f:
         json.dump(obj, f, indent=1)
+        f.write("\n")
     os.replace(tmp, path)
 
 
@@ -167,7 +169,7 @@ def evaluate(settings: EvalSettings, runner: MethodRunner, out: str, overlay_dir
                                     "retrieved": output.index, **motion_errors(output.motion, query.truth, camera)})
                 for method in settings.methods:
                     results["methods"][method].update(summarise(results["methods"][method]["records"]))
-                _write_atomic(out, results)
+                write_json_atomic(out, results)
                 if overlay_dir and i < overlay_count:
                     from r2diff.evaluation.overlay import save_overlay
 
@@ -179,5 +181,5 @@ def evaluate(settings: EvalSettings, runner: MethodRunner, out: str, overlay_dir
     for method in settings.methods:
         results["methods"][method].update(summarise(results["methods"][method]["records"]))
     results["finished"] = time.strftime("%Y-%m-%dT%H:%M:%S")
-    _write_atomic(out, results)
+    write_json_atomic(out, results)
     return results
