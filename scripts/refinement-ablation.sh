@@ -19,6 +19,7 @@ JOBS=${JOBS:-2}
 TASKS=${TASKS:-"reach-v3 push-v3"}
 ITERATIONS=${ITERATIONS:-3600}  # the rows' budget; smaller only to try the script
 EPISODES=${EPISODES:-100}      # validation episodes and test starts
+ONLY=${ONLY:-}                 # recipe names to run (space separated); default: all of them
 export MUJOCO_GL=${MUJOCO_GL:-egl}
 
 # recipe name -> the flags it adds to the cpu default (centred images, 24 DCT terms, epsilon, L1, equal weights),
@@ -27,6 +28,7 @@ RECIPES=(
   "conv5 --motion-conv 5"
   "sample --prediction-type sample"
   "seed1 --seed 1"  # the default again from other initial weights, batch order and noise: the rows' noise floor
+  "spectrum --noise-spectrum neighbours"  # noise per DCT term as the neighbour differences spread over the terms
   "mid --preset mid"  # d 64 x 4 layers (the later --preset wins), 2x the cost per iteration
   "v --prediction-type v_prediction"
   "snr5 --snr-gamma 5"
@@ -74,5 +76,7 @@ mkdir -p "$RUN_DIR" "$RESULTS"
 
 for task in $TASKS; do
   [[ -f $DATA_DIR/$task.h5 ]] || { echo "refinement-ablation: no dataset $DATA_DIR/$task.h5 (r2diff collect)" >&2; exit 2; }
-  for recipe in "${RECIPES[@]}"; do echo "$task $recipe"; done
+  for recipe in "${RECIPES[@]}"; do
+    if [[ -z $ONLY || " $ONLY " == *" ${recipe%% *} "* ]]; then echo "$task $recipe"; fi
+  done
 done | xargs -r -P "$JOBS" -L 1 bash -c 'row "$@" > "$RUN_DIR/$1-$2.log" 2>&1 || { echo "[ablation] $1 $2 failed: $RUN_DIR/$1-$2.log" >&2; exit 255; }' _

@@ -39,7 +39,7 @@ class Denoiser {
         max_step_(static_cast<int>(residual_scales.size()) - 1),
         max_batch_(max_batch),
         residual_scales_(residual_scales),
-        basis_(config.motion_length, config.motion_basis, config.state_dim) {
+        basis_(config.motion_length, config.motion_basis, config.state_dim, config.noise_spectrum) {
     using ops::join;
     const Index d = config.feature_dim, T_ = config.motion_length;
     const std::string p = join(prefix, "predictor");
@@ -108,6 +108,9 @@ class Denoiser {
   const SteEncoding<T>& ste() const { return ste_; }
   // Motions (batch x T x 10) onto the config's motion basis, in place; the identity without one.
   void project(T* x, Index batch) noexcept { basis_.project(x, batch); }
+  // Standard normal draws (batch x T x 10) as the diffusion's noise, in place: shaped by the config's noise
+  // spectrum, as drawn without one.
+  void shape_noise(T* z, Index batch) noexcept { basis_.shape_noise(z, batch); }
 
   // feature_map: S x S x C of the image; x: batch x T x 10 (normalised noisy motions, all of that image);
   // step in [0, max_step]; output: batch x T x 10, projected onto the motion basis. Preconditions are the

@@ -152,7 +152,8 @@ class Model {
 
   // Step 3: refine `batch` normalised motions x (batch x T x 10) to step 0. From a retrieved start, x is
   // noised to step n with noise(0, ...); from random, x = noise(0, ...) at n = N. noise(j, out) fills
-  // batch x T x 10 draws, j = 1.. for the steps (refinement.hpp). Preconditions: 0 <= n <= N, batch <=
+  // batch x T x 10 standard normal draws, j = 1.. for the steps (refinement.hpp), each shaped by the noise
+  // spectrum when the model has one. Preconditions: 0 <= n <= N, batch <=
   // max_batch, for DDIM 1 <= ddim_steps <= n.
   // n = 0 from a retrieved start leaves x as it is: the retrieved motion, not even projected onto the basis.
   template <typename Noise>
@@ -162,8 +163,10 @@ class Model {
     if (start == Start::kRandom) {
       n = schedule_.steps();
       noise(0, x);
+      denoiser_.shape_noise(x, batch);
     } else {
       noise(0, work_.noise.data());
+      denoiser_.shape_noise(work_.noise.data(), batch);
       scheduler_.add_noise(x, work_.noise.data(), n, count, x);
     }
     denoiser_.project(x, batch);

@@ -32,6 +32,7 @@ struct ModelConfig {
   bool center_image = false;  // subtract the training images' per-pixel mean (denoiser.image_mean) first
   Index motion_conv_kernel = 0;  // K > 0 (odd): a 1-D convolution over neighbouring states added to the motion tokens
   Index motion_basis = 0;  // K > 0: diffusion within the first K DCT-II vectors over the T states (motion_basis.hpp)
+  std::vector<double> noise_spectrum;  // empty, or K scales in (0, 1] of the noise per basis term (motion_basis.hpp)
   Rotation6d rotation_6d = Rotation6d::kColumns;  // how the network reads the 6-D rotation (motion_state.hpp)
 
   Index levels() const { return static_cast<Index>(dims.size()); }
@@ -72,6 +73,7 @@ struct ModelConfig {
     // Absent in files written before the options: raw states, no convolution, epsilon, the image as it is.
     if (json.contains("motion_basis")) get("motion_basis", c.motion_basis);
     if (json.contains("motion_conv_kernel")) get("motion_conv_kernel", c.motion_conv_kernel);
+    if (json.contains("noise_spectrum")) get("noise_spectrum", c.noise_spectrum);
     if (json.contains("center_image")) get("center_image", c.center_image);
     if (json.contains("rotation_6d")) {
       std::string name;
@@ -108,6 +110,11 @@ struct ModelConfig {
       fail("motion_conv_kernel must be 0 or a positive odd number, got " + std::to_string(motion_conv_kernel));
     if (motion_basis < 0 || motion_basis > motion_length)
       fail("motion_basis must lie in 0..motion_length, got " + std::to_string(motion_basis));
+    if (!noise_spectrum.empty() && static_cast<Index>(noise_spectrum.size()) != motion_basis)
+      fail("noise_spectrum needs one scale per term of the motion basis (" + std::to_string(motion_basis) + "), got " +
+           std::to_string(noise_spectrum.size()));
+    for (const double s : noise_spectrum)
+      if (!(s > 0 && s <= 1)) fail("noise_spectrum scales must lie in (0, 1], got " + std::to_string(s));
   }
 };
 

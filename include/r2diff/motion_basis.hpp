@@ -2,9 +2,11 @@
 // DCT-II vectors over a motion's T states. A model whose config has motion_basis = K > 0 diffuses inside
 // that span, so the engine projects the network's output, the noised start and every step's result onto
 // it, as python/r2diff/model/motion_basis.py does. Built from T and K at load; nothing is stored in the file.
+// A noise spectrum s (ModelConfig::noise_spectrum) shapes each noise draw z to B diag(s) B^T z.
 #pragma once
 
 #include <cmath>
+#include <vector>
 
 #include "r2diff/tensor.hpp"
 
@@ -14,9 +16,12 @@ template <typename T>
 class MotionBasis {
  public:
   MotionBasis() = default;
-  // length T, terms K (0: no basis, project() is the identity), dims: values per state.
-  MotionBasis(Index length, Index terms, Index dims) : length_(length), terms_(terms), dims_(dims) {
+  // length T, terms K (0: no basis, project() is the identity), dims: values per state; spectrum: empty, or K
+  // noise scales (the config checks them).
+  MotionBasis(Index length, Index terms, Index dims, const std::vector<double>& spectrum = {})
+      : length_(length), terms_(terms), dims_(dims) {
     if (terms == 0) return;
+    for (const double s : spectrum) spectrum_.push_back(static_cast<T>(s));
     // Column k: c_k cos(pi (t + 1/2) k / T), c_0 = sqrt(1/T), c_k = sqrt(2/T); double, rounded once to T.
     basis_.resize(static_cast<std::size_t>(length * terms));
     const double pi = std::acos(-1.0);
@@ -43,9 +48,25 @@ class MotionBasis {
     }
   }
 
+  // z <- B diag(s) B^T z for `batch` noise draws of T x dims values, in place, with the noise spectrum s; z is left
+  // as drawn without one (each step's result is projected). No allocation.
+  void shape_noise(T* z, Index batch) noexcept {
+    if (spectrum_.empty()) return;
+    const ConstMatrixMap<T> basis(basis_.data(), length_, terms_);
+    const Eigen::Map<const Eigen::Array<T, Eigen::Dynamic, 1>> scales(spectrum_.data(), terms_);
+    MatrixMap<T> c(coefficients_.data(), terms_, dims_);
+    for (Index b = 0; b < batch; ++b) {
+      MatrixMap<T> draw(z + b * length_ * dims_, length_, dims_);
+      c.noalias() = basis.transpose() * draw;
+      c.array().colwise() *= scales;
+      draw.noalias() = basis * c;
+    }
+  }
+
  private:
   Index length_ = 0, terms_ = 0, dims_ = 0;
   Buffer<T> basis_, coefficients_;
+  std::vector<T> spectrum_;
 };
 
 }  // namespace r2diff

@@ -27,7 +27,10 @@ void refine(Denoiser<T>& denoiser, const Scheduler<T>& scheduler, const T* featu
   for (int j = 0; j + 1 < visits; ++j) {
     const int t = taus[j], prev = taus[j + 1];
     denoiser(feature_map, x, batch, t, work.output.data());
-    if (sampler == Sampler::kDdpm) noise(j + 1, work.noise.data());
+    if (sampler == Sampler::kDdpm) {
+      noise(j + 1, work.noise.data());
+      denoiser.shape_noise(work.noise.data(), batch);
+    }
     scheduler.step(work.output.data(), t, prev, x, work.noise.data(), count, sampler);
     denoiser.project(x, batch);
   }

@@ -60,6 +60,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=d.seed, help="seed of initial weights, batch order and noise")
     p.add_argument("--diffusion-steps", type=int, default=d.diffusion_steps, help="N, the number of diffusion steps")
     p.add_argument("--rank", type=int, default=d.rank, help="tuned schedule: k-th nearest neighbour")
+    p.add_argument("--noise-spectrum", default=d.noise_spectrum, choices=["flat", "neighbours"],
+                   help="noise per term of the motion basis: flat, the same in every term (the default); neighbours, "
+                   "each term's scaled as the nearest-neighbour differences the schedule is tuned on spread over the "
+                   "terms, so slow terms get the noise and fast ones little (docs/architecture.md)")
     p.add_argument("--formula", default=d.formula, choices=["paper", "code"], help="tuned schedule: target formula")
     p.add_argument("--statistic", default=d.statistic, choices=["max", "mean", "median", "mean+2std"], help="tuned schedule: statistic over motions")
     p.add_argument("--sigma", type=float, default=d.sigma, help="tuned schedule: sigma of the code formula")

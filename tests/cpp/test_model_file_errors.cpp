@@ -38,6 +38,7 @@ INSTANTIATE_TEST_SUITE_P(
                       Case{"nan_weight", "non-finite value"}, Case{"wrong_format_version", "format_version 2"},
                       Case{"wrong_metadata_type", "schedule.refine_step' has the wrong type"},
                       Case{"unknown_rotation", "rotation_6d must be 'columns' or 'rows', got 'quaternion'"},
+                      Case{"wrong_noise_spectrum", "noise_spectrum needs one scale per term of the motion basis"},
                       Case{"unknown_motion_point", "motion'.point is 'fingertips', expected 'mocap' or 'hand'"},
                       Case{"failed_selftest", "self-test failed"}),
     [](const ::testing::TestParamInfo<Case>& param_info) { return std::string(param_info.param.file); });

@@ -17,12 +17,14 @@ namespace {
 std::string model_path() { return std::string(R2DIFF_GOLDEN_DIR) + "/model.safetensors"; }
 // The same weights under other options (VARIANTS of python/r2diff/model/golden.py): a motion basis of 3 DCT
 // terms, the output read as the clean motion or as v, centred images, and a convolution of kernel 3 over
-// neighbouring states added to the motion tokens (its weights the only new ones).
+// neighbouring states added to the motion tokens (its weights the only new ones), and the basis with a noise
+// spectrum of (1, 0.4, 0.05).
 std::string basis_model_path() { return std::string(R2DIFF_GOLDEN_DIR) + "/model_basis.safetensors"; }
 std::string sample_model_path() { return std::string(R2DIFF_GOLDEN_DIR) + "/model_sample.safetensors"; }
 std::string v_model_path() { return std::string(R2DIFF_GOLDEN_DIR) + "/model_v.safetensors"; }
 std::string centred_model_path() { return std::string(R2DIFF_GOLDEN_DIR) + "/model_centred.safetensors"; }
 std::string conv_model_path() { return std::string(R2DIFF_GOLDEN_DIR) + "/model_conv.safetensors"; }
+std::string spectrum_model_path() { return std::string(R2DIFF_GOLDEN_DIR) + "/model_spectrum.safetensors"; }
 
 PredictorOptions options(int threads, std::uint64_t seed, Sampler sampler = Sampler::kDdpm, Index top_k = 1) {
   PredictorOptions o;
@@ -51,7 +53,7 @@ TEST(Predictor, AllocationCounterSeesAllocations) {
 
 TEST(Predictor, PredictAllocatesNothingAfterTheFirstCall) {
   for (const auto& path : {model_path(), basis_model_path(), sample_model_path(), v_model_path(), centred_model_path(),
-                           conv_model_path()}) {
+                           conv_model_path(), spectrum_model_path()}) {
   for (const int threads : {1, 2}) {
     for (const Sampler sampler : {Sampler::kDdpm, Sampler::kDdim}) {
       Predictor<float> predictor(path, options(threads, 7, sampler, 3));
@@ -118,6 +120,52 @@ TEST(Predictor, MotionBasisKeepsEveryMotionInTheSpan) {
   // The plain file's motions have components outside that span: the basis is what removes them.
   Predictor<float> plain(model_path(), options(1, 11));
   EXPECT_GT(dct_coefficient(predict_once(plain), plain.model().config().motion_length, 0, 4), 1e-3);
+}
+
+// The noise spectrum's file loads with its self-test (its DDPM refinement from shaped noise equals PyTorch's to
+// 1e-4). From the same seed its motions differ from the flat basis file's (same weights, noise shaped) and stay
+// in the span; 1 and 2 threads agree bit for bit.
+TEST(Predictor, NoiseSpectrumShapesTheNoiseOfEveryStep) {
+  for (const Start start : {Start::kRetrieved, Start::kRandom}) {
+    PredictorOptions o = options(1, 13);
+    o.start = start;
+    Predictor<float> flat(basis_model_path(), o), shaped(spectrum_model_path(), o);
+    ASSERT_EQ(shaped.model().config().noise_spectrum, (std::vector<double>{1.0, 0.4, 0.05}));
+    const auto flat_motion = predict_once(flat), shaped_motion = predict_once(shaped);
+    EXPECT_NE(flat_motion, shaped_motion);
+    const Index T_ = shaped.model().config().motion_length;
+    for (Index k = 3; k < T_; ++k) EXPECT_LT(dct_coefficient(shaped_motion, T_, 0, k), 1e-5) << "order " << k;
+    o.threads = 2;
+    Predictor<float> two(spectrum_model_path(), o);
+    EXPECT_EQ(predict_once(two), shaped_motion);
+  }
+}
+
+// shape_noise scales each DCT coefficient of a draw by its term's scale: the coefficients of the result,
+// computed here from the cosines, are the draw's times (1, 0.4, 0.05), and nothing is left outside the span.
+TEST(MotionBasis, ShapeNoiseScalesEachTermsCoefficient) {
+  const Index T_ = 8, K = 3, D = 2;
+  const std::vector<double> spectrum{1.0, 0.4, 0.05};
+  MotionBasis<double> basis(T_, K, D, spectrum);
+  std::vector<double> z(static_cast<std::size_t>(T_ * D));
+  for (std::size_t i = 0; i < z.size(); ++i) z[i] = std::sin(1.7 * double(i) + 0.3);
+  auto coefficient = [&](const std::vector<double>& x, Index k, Index d) {
+    double sum = 0;
+    for (Index t = 0; t < T_; ++t)
+      sum += (k == 0 ? std::sqrt(1.0 / T_) : std::sqrt(2.0 / T_)) *
+             std::cos(std::acos(-1.0) * (double(t) + 0.5) * double(k) / double(T_)) * x[static_cast<std::size_t>(t * D + d)];
+    return sum;
+  };
+  std::vector<double> shaped = z;
+  basis.shape_noise(shaped.data(), 1);
+  for (Index d = 0; d < D; ++d) {
+    for (Index k = 0; k < K; ++k) EXPECT_NEAR(coefficient(shaped, k, d), spectrum[k] * coefficient(z, k, d), 1e-12);
+    for (Index k = K; k < T_; ++k) EXPECT_NEAR(coefficient(shaped, k, d), 0.0, 1e-12);
+  }
+  MotionBasis<double> flat(T_, K, D);
+  std::vector<double> unshaped = z;
+  flat.shape_noise(unshaped.data(), 1);
+  EXPECT_EQ(unshaped, z);  // without a spectrum the draw stays as drawn (each step's result is projected)
 }
 
 TEST(Predictor, SameSeedGivesBitIdenticalMotions) {

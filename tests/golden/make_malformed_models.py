@@ -104,6 +104,13 @@ def unknown_rotation(raw, header, data):
     return join(header, data)
 
 
+def wrong_noise_spectrum(raw, header, data):
+    config = json.loads(header["__metadata__"]["config"])
+    config["noise_spectrum"] = [1.0, 0.5] + [0.1] * config.get("motion_basis", 0)  # two scales too many
+    header["__metadata__"]["config"] = json.dumps(config)
+    return join(header, data)
+
+
 def unknown_motion_point(raw, header, data):
     header["__metadata__"]["motion"] = json.dumps({"point": "fingertips", "durations": "retrieval.durations"})
     return join(header, data)
@@ -116,8 +123,8 @@ def failed_selftest(raw, header, data):
 
 
 CASES = [truncated, header_past_end, header_over_cap, invalid_json, overlapping_tensors, wrong_dtype, missing_tensor,
-         wrong_shape, nan_weight, wrong_format_version, wrong_metadata_type, unknown_rotation, unknown_motion_point,
-         failed_selftest]
+         wrong_shape, nan_weight, wrong_format_version, wrong_metadata_type, unknown_rotation, wrong_noise_spectrum,
+         unknown_motion_point, failed_selftest]
 
 
 def main() -> None:

@@ -67,6 +67,7 @@ def check(model_path: str, data: str, episodes: int, start_steps: list[int] | No
 
     result = {"model": model_path, "data": data, "split": split, "episodes": count, "steps": steps,
               "alpha_bar_N": float(scheduler.alpha_bars[-1]), "motion_basis": model.cfg.motion_basis,
+              "noise_spectrum": list(model.cfg.noise_spectrum),
               "motion_conv_kernel": model.cfg.motion_conv_kernel, "prediction_type": model.cfg.prediction_type, "sampler": sampler,
               "ddim_steps": ddim_steps if sampler == "ddim" else None, "bands": [],
               "round_trips": []}
@@ -74,7 +75,7 @@ def check(model_path: str, data: str, episodes: int, start_steps: list[int] | No
         maps = feature_maps(model, motions.images, batch=8)
         for lo, hi in noise_bands(steps):
             n = torch.randint(lo, hi + 1, (count,), generator=gen)
-            eps = model.project(torch.randn(x0.shape, generator=gen))
+            eps = model.project(model.shape_noise(torch.randn(x0.shape, generator=gen)))
             xn = scheduler.add_noise(x0, eps, n)
             x0_hat, eps_hat = scheduler.estimates(model.model_output(maps, xn, n), n, xn)
             # The same inputs with the next motion's image: equal errors mean the denoiser ignores the image.

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from dataclasses import dataclass, field
 
 # Per-state layout of a motion (the dataset contract): [u, v, z, r6d(6), g].
@@ -51,6 +52,10 @@ class ModelConfig:
     # K > 0: diffuse in the span of the first K DCT-II vectors over the T states (model/motion_basis.py), so that
     # a refinement cannot leave per-state white residuals; 0: the T raw states (the paper).
     motion_basis: int = 0
+    # With a motion basis: one scale per DCT term (K values in (0, 1]) of the diffusion's noise, so the forward
+    # process moves a motion as retrieval errors differ (mostly in the slow terms, model/motion_basis.py
+    # neighbour_spectrum) instead of as much in every term; empty: the same noise in every term.
+    noise_spectrum: tuple[float, ...] = ()
     # K > 0: a 1-D convolution of kernel K (odd, zero padded) over neighbouring states of the noisy motion, added to
     # the per-state motion MLP's tokens, so that noise on one state stands out against its neighbours; 0: the paper's
     # per-state MLP alone.
@@ -88,6 +93,11 @@ class ModelConfig:
             raise ValueError(f"config: motion_conv_kernel must be 0 or a positive odd number, got {self.motion_conv_kernel}")
         if not 0 <= self.motion_basis <= self.motion_length:
             raise ValueError(f"config: motion_basis must lie in 0..motion_length = {self.motion_length}, got {self.motion_basis}")
+        if self.noise_spectrum and len(self.noise_spectrum) != self.motion_basis:
+            raise ValueError(f"config: noise_spectrum needs one scale per term of the motion basis ({self.motion_basis}), "
+                             f"got {len(self.noise_spectrum)}")
+        if not all(isinstance(s, (int, float)) and math.isfinite(s) and 0 < s <= 1 for s in self.noise_spectrum):
+            raise ValueError(f"config: noise_spectrum scales must lie in (0, 1], got {list(self.noise_spectrum)}")
 
     @property
     def head_hidden(self) -> int:

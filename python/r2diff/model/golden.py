@@ -5,8 +5,9 @@
   DIR/layers_f32.safetensors   inputs and the output of every layer, float32
   DIR/layers_f64.safetensors   the same computation in float64 (same weights, widened), for the double build
   DIR/model_<variant>.safetensors  the same weights under each of VARIANTS (a motion basis of 3 DCT terms, the
-                               sample and v prediction types, centred images, and a convolution over neighbouring
-                               states, whose weights are the only new ones), each with its own self-test
+                               sample and v prediction types, centred images, a convolution over neighbouring
+                               states, whose weights are the only new ones, and the basis with a noise spectrum),
+                               each with its own self-test
 Tensor names: `input.*`, `layer.<module path>` (PyTorch layouts: feature maps NCHW, tokens (B, L, d)),
 `ste`, `tokens` (the transformer's input), `eps`, and `e2e.*` (retrieval and DDPM refinement). The
 `order` metadata lists the layer tensors in execution order.
@@ -46,7 +47,8 @@ DIFFUSION_STEPS = 50
 # adds weights (seeded, see write_golden).
 VARIANTS = {"model_basis": {"motion_basis": 3}, "model_sample": {"prediction_type": "sample"},
             "model_v": {"prediction_type": "v_prediction"}, "model_centred": {"center_image": True},
-            "model_conv": {"motion_conv_kernel": 3}}
+            "model_conv": {"motion_conv_kernel": 3},
+            "model_spectrum": {"motion_basis": 3, "noise_spectrum": (1.0, 0.4, 0.05)}}
 
 
 def golden_model(seed: int) -> R2DiffNetwork:

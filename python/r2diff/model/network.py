@@ -20,7 +20,7 @@ from torch import nn
 
 from r2diff.model.config import HEAD_GROUPS, ModelConfig
 from r2diff.model.encoder import Decoder, Encoder
-from r2diff.model.motion_basis import dct_basis, project
+from r2diff.model.motion_basis import dct_basis, project, shape
 from r2diff.model.ste import sample_features, sample_patch_expanded
 
 
@@ -157,6 +157,7 @@ class R2DiffNetwork(nn.Module):
         # Derived from the config alone, in float64 and rounded to the motion's dtype at use (as the engine does);
         # never stored in a checkpoint or model file.
         self._basis64 = torch.from_numpy(dct_basis(cfg.motion_length, cfg.motion_basis)) if cfg.motion_basis else None
+        self._spectrum64 = torch.tensor(cfg.noise_spectrum, dtype=torch.float64) if cfg.noise_spectrum else None
         # r_n per step n = 0..N (Scheduler.residual_scales), set by use_scheduler; epsilon needs none (r_n = 1).
         self.residual_scales: torch.Tensor | None = None
 
@@ -208,6 +209,14 @@ class R2DiffNetwork(nn.Module):
         if not self.cfg.motion_basis:
             return motion
         return project(motion, self._basis64.to(motion.dtype).to(motion.device))
+
+    def shape_noise(self, z: torch.Tensor) -> torch.Tensor:
+        """A standard normal draw z (..., T, 10) as the diffusion's noise: B diag(s) B^T z with the config's noise
+        spectrum s; z itself without one (training projects it, the reverse process projects each result)."""
+        if self._spectrum64 is None:
+            return z
+        basis = self._basis64.to(z.dtype).to(z.device)
+        return shape(z, basis, self._spectrum64.to(z.dtype).to(z.device))
 
     def ste(self, feature_map: torch.Tensor, motion: torch.Tensor) -> torch.Tensor:
         """STE features (B, T, C) of F along the (u, v) of a normalised motion (B, T, 10)."""

@@ -28,7 +28,7 @@ def _noise(noise: torch.Tensor | None, shape: tuple, generator: torch.Generator 
 def refine(model: R2DiffNetwork, feature_map: torch.Tensor, x: torch.Tensor, scheduler: Scheduler, n: int,
            sampler: str = "ddpm", ddim_steps: int = 10, eta: float = 0.0, noise: torch.Tensor | None = None) -> torch.Tensor:
     """The reverse process from x at step n to 0 over timesteps(n, sampler, S), each result projected onto the
-    model's motion basis. noise: one (B, T, 10) draw per step, (n, ...) for DDPM or (S, ...) for DDIM with eta > 0."""
+    model's motion basis. noise: one standard normal (B, T, 10) draw per step (shaped by the model's noise spectrum), (n, ...) for DDPM or (S, ...) for DDIM with eta > 0."""
     scheduler.check_step(n)
     taus = timesteps(n, sampler, ddim_steps if sampler == "ddim" else None)
     stochastic = sampler == "ddpm" or eta > 0
@@ -36,7 +36,8 @@ def refine(model: R2DiffNetwork, feature_map: torch.Tensor, x: torch.Tensor, sch
         raise ValueError(f"{sampler} from n = {n} needs noise with {len(taus) - 1} draws")
     for j, (t, prev) in enumerate(zip(taus[:-1], taus[1:])):
         out = model.model_output(feature_map, x, torch.full((x.shape[0],), t, dtype=torch.long))
-        x = model.project(scheduler.step(out, t, prev, x, noise[j] if stochastic else None, sampler, eta))
+        z = model.shape_noise(noise[j]) if stochastic else None
+        x = model.project(scheduler.step(out, t, prev, x, z, sampler, eta))
     return x
 
 
@@ -48,7 +49,8 @@ def noise_and_refine(model: R2DiffNetwork, feature_map: torch.Tensor, start: tor
     the result is the start itself (retrieval only, not projected onto the motion basis)."""
     if start is not None and n == 0:
         return start.clone()
-    x = model.project(noise[0] if start is None else scheduler.add_noise(start, noise[0], n))
+    z = model.shape_noise(noise[0])
+    x = model.project(z if start is None else scheduler.add_noise(start, z, n))
     return refine(model, feature_map, x, scheduler, n, sampler, ddim_steps, eta, noise[1:])
 
 

@@ -23,6 +23,7 @@ from tqdm import tqdm
 
 from r2diff.model import data as data_io
 from r2diff.model.config import HEAD_GROUPS, ModelConfig, preset
+from r2diff.model.motion_basis import neighbour_spectrum
 from r2diff.model.network import R2DiffNetwork
 from r2diff.model.scheduler import Scheduler
 from r2diff.model.ste import grid_transform
@@ -52,6 +53,9 @@ class TrainOptions:
     seed: int = 0
     diffusion_steps: int = sched.DEFAULT_STEPS
     rank: int = 1
+    # flat: the same noise in every term of the motion basis; neighbours: each term's noise scaled as the
+    # nearest-neighbour differences the schedule is tuned on spread over the terms (model/motion_basis.py).
+    noise_spectrum: str = "flat"
     formula: str = "paper"
     statistic: str = "max"
     sigma: float = sched.DEFAULT_SIGMA
@@ -95,6 +99,18 @@ def make_schedule(opts: TrainOptions, normalised_motions: np.ndarray) -> tuple[s
         raise ValueError(f"unknown schedule {opts.schedule!r}; use tuned, linear or cosine")
     info.update(steps=s.steps, alpha_bar_N=s.alpha_bar_N)
     return s, info
+
+
+def make_noise_spectrum(opts: TrainOptions, normalised_motions: np.ndarray, terms: int) -> tuple[float, ...]:
+    """The config's noise_spectrum for opts.noise_spectrum "neighbours": the spectrum of each motion's difference
+    to its neighbour of rank opts.rank (the schedule tuning's neighbours and weights)."""
+    if opts.noise_spectrum != "neighbours":
+        raise ValueError(f"unknown noise spectrum {opts.noise_spectrum!r}; use flat or neighbours")
+    if not terms:
+        raise ValueError("--noise-spectrum neighbours scales the terms of the motion basis: it needs --motion-basis K > 0")
+    stats = sched.nearest_neighbours(normalised_motions, opts.rank, opts.w_rot, opts.w_grasp)
+    weights = sched.dimension_weights(opts.w_rot, opts.w_grasp)
+    return tuple(float(s) for s in neighbour_spectrum(normalised_motions, stats.neighbour, terms, weights))
 
 
 def make_lr_scheduler(optimizer: torch.optim.Optimizer, opts: TrainOptions) -> torch.optim.lr_scheduler.LRScheduler:
@@ -249,6 +265,8 @@ def train(opts: TrainOptions) -> TrainResult:
         val_split = data_io.read_split(opts.data, "test", cfg.image_size, 64)
     val_motions = torch.from_numpy(normaliser.normalise(val_split.motions)).to(torch.float32)
     schedule, schedule_info = make_schedule(opts, normaliser.normalise(train_split.motions))
+    if opts.noise_spectrum != "flat":  # flat keeps the config's own (the preset's or --model's)
+        cfg = cfg.replace(noise_spectrum=make_noise_spectrum(opts, normaliser.normalise(train_split.motions), cfg.motion_basis))
     scheduler = Scheduler(schedule, cfg.prediction_type)
 
     torch.manual_seed(opts.seed)  # the same initial weights on every rank
@@ -323,7 +341,7 @@ def train(opts: TrainOptions) -> TrainResult:
 
     val_gen = torch.Generator().manual_seed(12345)
     val_steps = torch.randint(1, schedule.steps + 1, (len(val_motions),), generator=val_gen)
-    val_motions, val_eps = model.project(val_motions), model.project(torch.randn(val_motions.shape, generator=val_gen))
+    val_motions, val_eps = model.project(val_motions), model.project(model.shape_noise(torch.randn(val_motions.shape, generator=val_gen)))
 
     @torch.no_grad()
     def val_loss() -> float:
@@ -344,10 +362,11 @@ def train(opts: TrainOptions) -> TrainResult:
     model.train()
     while iteration < opts.iterations:
         idx = order.next()[rank * per_rank : (rank + 1) * per_rank]
-        # With a motion basis, the motion and its noise are projected onto it: diffusion within its span.
+        # With a motion basis, the motion and its noise are projected onto it: diffusion within its span (the noise
+        # scaled per term by the noise spectrum, when the config has one).
         x0 = model.project(motions[idx])
         steps = torch.randint(1, schedule.steps + 1, (per_rank,), generator=noise_gen)
-        eps = model.project(torch.randn(x0.shape, generator=noise_gen))
+        eps = model.project(model.shape_noise(torch.randn(x0.shape, generator=noise_gen)))
         x0, eps, steps = x0.to(device), eps.to(device), steps.to(device)
         loss = optimisation_step(net, scheduler, optimizer, train_split.images[idx].to(device), x0, eps, steps, opts.loss,
                                  opts.snr_gamma)
