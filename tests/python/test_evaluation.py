@@ -373,3 +373,37 @@ def test_suite_trains_the_chosen_preset_and_flags_and_keeps_older_records_valid(
     args = train_args("d.h5", str(tmp_path / "run"), "tuned", mid, ["--rank", "5"])
     assert args[args.index("--preset") + 1] == "mid" and args[-4:] == ["--motion-conv", "5", "--rank", "5"]
     assert task_options("reach-v3", mid) == {**recorded, "preset": "mid", "train_flags": ["--motion-conv", "5"]}
+
+
+def test_choose_start_step_takes_the_most_validation_successes_and_breaks_ties_towards_half():
+    from r2diff.evaluation.suite import choose_start_step, start_step_candidates
+
+    assert start_step_candidates(1000) == [250, 500, 750, 1000] and start_step_candidates(2) == [0, 1, 2]
+    wins = lambda *counts: {n: {"successes": c} for n, c in zip((250, 500, 750, 1000), counts)}
+    assert choose_start_step(wins(40, 47, 52, 55), 1000) == 1000
+    assert choose_start_step(wins(45, 54, 52, 53), 1000) == 500
+    assert choose_start_step(wins(100, 100, 100, 100), 1000) == 500  # all tied: the paper's N/2
+    assert choose_start_step(wins(60, 50, 50, 60), 1000) == 250  # tied at equal distance from N/2: the smaller
+
+
+def test_suite_chooses_the_start_step_on_validation_and_writes_it_into_the_model(setup, tmp_path):
+    from r2diff.evaluation.suite import Stage, SuiteOptions, choose_refine_step, choose_start_step
+    from r2diff.model.export import load_model_file
+
+    _, data, _ = setup
+    run, model = str(tmp_path / "r2diff"), str(tmp_path / "r2diff.safetensors")
+    train(TrainOptions(data=data, out=run, iterations=2, batch_size=4, checkpoint_every=2, diffusion_steps=30,
+                       progress=False, model_overrides=TINY, lower_beta0=True, val_episodes=3))
+    export_run(run, data, model)
+    opts = SuiteOptions(tasks=["reach-v3"], out=str(tmp_path), data_dir="", results="", val_episodes=3, choose_n=True)
+    chosen = choose_refine_step(Stage(str(tmp_path)), run, str(tmp_path), data, model, opts)
+    record = json.loads((tmp_path / "choose-n.json").read_text())
+    assert record["chosen"] == chosen and list(record["validation"]) == ["7", "15", "22", "30"]
+    validation = {}
+    for n in (7, 15, 22, 30):
+        ev = json.loads((tmp_path / f"validate-n-{n}.json").read_text())
+        assert ev["settings"]["split"] == "validation" and ev["settings"]["start_step"] == n
+        validation[n] = ev["methods"]["r2diff-ret"]
+        assert record["validation"][str(n)]["successes"] == validation[n]["successes"] and validation[n]["episodes"] == 3
+    assert chosen == choose_start_step(validation, 30)
+    assert load_model_file(model).refine_step == chosen  # what eval, denoise-check and a shipped file start from

@@ -303,6 +303,15 @@ def write_report(opts, command: str) -> dict:
         lines += _section("Start step n of R2-Diff (ret)", "n = 0 executes the retrieved motion; n = N starts from "
                           "the retrieved motion noised to alpha_bar_N. Success %:",
                           ["task", "n = 0", "N/4", "N/2", "3N/4", "N"], sweep_rows)
+    chosen = {task: r for task in evals if (r := _load(os.path.join(opts.out, task, "choose-n.json")))}
+    if chosen:
+        summary["chosen_n"] = chosen
+        lines += _section("Start step n chosen on validation", "R2-Diff (ret) from each candidate n on the validation "
+                          "episodes (`r2diff suite --choose-n`): the most successes wins, a tie goes to the n nearest N/2. "
+                          "The chosen n is in the model file; every R2-Diff figure above starts from it. Validation success %:",
+                          ["task", "N/4", "N/2", "3N/4", "N", "chosen n"],
+                          [[task, *(f"{_pct(v['success_rate'])} (n = {n})" for n, v in r["validation"].items()), str(r["chosen"])]
+                           for task, r in chosen.items()])
     ddim = {task: r["methods"]["r2diff-ret"] for task in evals
             if (r := _load(os.path.join(opts.out, task, f"ddim-{opts.ddim_steps}.json")))}
     if ddim:

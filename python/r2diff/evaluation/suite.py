@@ -36,7 +36,7 @@ SCHEDULE_VARIANTS = (("N100", ["--diffusion-steps", "100"], "N = 100, rank 1"),
                      ("rank10", ["--rank", "10"], "N = 1000, rank 10"))
 # What a task leaves for the report; the record of a finished task is these files and RECORD_FILE.
 RESULT_FILES = ("eval.json", "eval-baselines.json", "denoise-check.json", "alpha-bar.json")
-RESULT_PREFIXES = ("sweep-", "ddim-")
+RESULT_PREFIXES = ("sweep-", "ddim-", "validate-n-", "choose-n")
 RECORD_FILE = "task.json"
 MAIN_METHODS = ["replay", "r2diff-ret", "r2diff-rand", "basic-rand", "basic-ret", "ste", "mse", "cheat", "cheat-refine"]
 
@@ -61,6 +61,8 @@ class SuiteOptions:
     dp_iterations: int = 150
     vinn_iterations: int = 60
     sweep_n_tasks: tuple[str, ...] = ()
+    # R2-Diff's start step n chosen per task on the validation episodes, written into its model file.
+    choose_n: bool = False
     sweep_schedule_task: str | None = None
     ddim_steps: int = 10  # R2-Diff (ret) is also evaluated with DDIM over this many steps (0: not)
     jobs: int = 2
@@ -135,8 +137,43 @@ def task_options(task: str, opts: SuiteOptions) -> dict:
             "vinn_iterations": opts.vinn_iterations if baselines else None,
             "sweep_n": task in opts.sweep_n_tasks, "sweep_schedule": task == opts.sweep_schedule_task,
             # Only when not the defaults, so records made before these options still match.
+            **({"choose_n": True} if opts.choose_n else {}),
             **({"preset": opts.preset} if opts.preset != "cpu" else {}),
             **({"train_flags": list(opts.train_flags)} if opts.train_flags else {})}
+
+
+def start_step_candidates(steps: int) -> list[int]:
+    return sorted({steps // 4, steps // 2, 3 * steps // 4, steps})
+
+
+def choose_start_step(validation: dict[int, dict], steps: int) -> int:
+    """The n of the most validation successes; a tie goes to the n nearest the paper's N/2, then to the smaller."""
+    return max(validation, key=lambda n: (validation[n]["successes"], -abs(n - steps // 2), -n))
+
+
+def choose_refine_step(stage: Stage, run_dir: str, task_dir: str, data: str, model: str, opts: SuiteOptions) -> int:
+    """R2-Diff (ret) on the held-out validation episodes from each candidate n; the chosen n goes into the model
+    file (export --refine-step), so the evaluation, denoise-check and a shipped file start from it."""
+    from r2diff.model.export import load_model_file
+
+    model_file = load_model_file(model)
+    steps = model_file.schedule.steps
+    validation = {}
+    for n in start_step_candidates(steps):
+        out = os.path.join(task_dir, f"validate-n-{n}.json")
+        stage(f"validate-n-{n}", ["eval", "--model", model, "--data", data, "--split", "validation", "--methods", "r2diff-ret",
+                                  "--start-step", str(n), "--episodes", str(opts.val_episodes), "--out", out, "--no-progress"])
+        with open(out) as f:
+            validation[n] = json.load(f)["methods"]["r2diff-ret"]
+    chosen = choose_start_step(validation, steps)
+    with open(os.path.join(task_dir, "choose-n.json"), "w") as f:
+        json.dump({"steps": steps, "chosen": chosen, "validation_episodes": opts.val_episodes,
+                   "rule": "most validation successes; ties to the n nearest N/2, then the smaller",
+                   "validation": {str(n): {k: r[k] for k in ("successes", "success_rate", "mean_final_distance")}
+                                  for n, r in validation.items()}}, f, indent=1)
+    if model_file.refine_step != chosen:
+        stage("export-r2diff-chosen-n", ["export", run_dir, "--data", data, "--out", model, "--refine-step", str(chosen)])
+    return chosen
 
 
 def is_result_file(name: str) -> bool:
@@ -213,6 +250,8 @@ def run_task(task: str, opts: SuiteOptions) -> None:
             stage(f"train-{name}", train_args(data, run_dir, schedule, opts, ["--lower-beta0"] if schedule == "tuned" else []))
             models[name] = os.path.join(task_dir, f"{name}.safetensors")
             export_if_stale(stage, run_dir, data, models[name])
+        if opts.choose_n:
+            choose_refine_step(stage, os.path.join(task_dir, "r2diff"), task_dir, data, models["r2diff"], opts)
         episodes = [] if opts.eval_episodes is None else ["--episodes", str(opts.eval_episodes)]
         stage("eval", ["eval", "--model", models["r2diff"], "--basic-model", models["basic"], "--data", data,
                        "--methods", ",".join(MAIN_METHODS), *episodes, "--out", os.path.join(task_dir, "eval.json"),
@@ -241,7 +280,7 @@ def run_task(task: str, opts: SuiteOptions) -> None:
             from r2diff.model.export import load_model_file
 
             steps = load_model_file(models["r2diff"]).schedule.steps
-            for n in sorted({0, steps // 4, steps // 2, 3 * steps // 4, steps}):
+            for n in sorted({0, *start_step_candidates(steps)}):
                 stage(f"sweep-n-{n}", ["eval", "--model", models["r2diff"], "--data", data, "--methods", "r2diff-ret",
                                        "--start-step", str(n), *episodes, "--out", os.path.join(task_dir, f"sweep-n-{n}.json"),
                                        "--no-progress"])
@@ -291,6 +330,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--dp-iterations", type=int, default=150, help="training iterations of the Diffusion-Policy-style model")
     p.add_argument("--vinn-iterations", type=int, default=60, help="BYOL training iterations of VINN's encoder")
     p.add_argument("--sweep-n-tasks", default="", help="tasks whose r2diff-ret is swept over n = 0, N/4, N/2, 3N/4, N")
+    p.add_argument("--choose-n", action="store_true",
+                   help="choose R2-Diff's start step n per task on the validation episodes (R2-Diff (ret) from N/4, N/2, "
+                   "3N/4 and N; the most successes, ties to N/2) and write it into the model file, which every "
+                   "evaluation then starts from (default: the paper's N/2)")
     p.add_argument("--sweep-schedule-task", default=None, help="task that trains N = 100, 500 and rank 5, 10 variants")
     p.add_argument("--ddim-steps", type=int, default=10,
                    help="also evaluate R2-Diff (ret) with DDIM over this many steps (success and latency; 0: not)")
@@ -314,11 +357,13 @@ def run(args: argparse.Namespace) -> int:
                         train_episodes=args.train_episodes, val_episodes=args.val_episodes, test_episodes=args.test_episodes,
                         eval_episodes=args.eval_episodes or None, iterations=args.iterations, batch_size=args.batch_size, lr=args.lr, lr_schedule=args.lr_schedule,
                         baseline_tasks=split(args.baseline_tasks), dp_iterations=args.dp_iterations, vinn_iterations=args.vinn_iterations,
-                        sweep_n_tasks=split(args.sweep_n_tasks), sweep_schedule_task=args.sweep_schedule_task, ddim_steps=args.ddim_steps,
+                        sweep_n_tasks=split(args.sweep_n_tasks), choose_n=args.choose_n, sweep_schedule_task=args.sweep_schedule_task, ddim_steps=args.ddim_steps,
                         jobs=args.jobs, collect_workers=args.collect_workers, ship=split(args.ship), ship_dir=args.ship_dir,
                         preset=args.preset, train_flags=tuple(shlex.split(args.train_flags)))
     if not opts.tasks:
         raise InputError("--tasks is empty")
+    if opts.choose_n and not opts.val_episodes:
+        raise InputError("--choose-n chooses on the validation episodes: it needs --val-episodes > 0")
     os.makedirs(opts.out, exist_ok=True)
     # The tables are those of the suite command itself, also when --report-only rewrites them.
     command = "r2diff " + " ".join(shlex.quote(a) for a in sys.argv[1:] if a != "--report-only")
