@@ -154,6 +154,7 @@ def choose_start_step(validation: dict[int, dict], steps: int) -> int:
 def choose_refine_step(stage: Stage, run_dir: str, task_dir: str, data: str, model: str, opts: SuiteOptions) -> int:
     """R2-Diff (ret) on the held-out validation episodes from each candidate n; the chosen n goes into the model
     file (export --refine-step), so the evaluation, denoise-check and a shipped file start from it."""
+    from r2diff.evaluation.harness import write_json_atomic
     from r2diff.model.export import load_model_file
 
     model_file = load_model_file(model)
@@ -166,11 +167,11 @@ def choose_refine_step(stage: Stage, run_dir: str, task_dir: str, data: str, mod
         with open(out) as f:
             validation[n] = json.load(f)["methods"]["r2diff-ret"]
     chosen = choose_start_step(validation, steps)
-    with open(os.path.join(task_dir, "choose-n.json"), "w") as f:
-        json.dump({"steps": steps, "chosen": chosen, "validation_episodes": opts.val_episodes,
-                   "rule": "most validation successes; ties to the n nearest N/2, then the smaller",
-                   "validation": {str(n): {k: r[k] for k in ("successes", "success_rate", "mean_final_distance")}
-                                  for n, r in validation.items()}}, f, indent=1)
+    write_json_atomic(os.path.join(task_dir, "choose-n.json"),
+                      {"steps": steps, "chosen": chosen, "validation_episodes": opts.val_episodes,
+                       "rule": "most validation successes; ties to the n nearest N/2, then the smaller",
+                       "validation": {str(n): {k: r[k] for k in ("successes", "success_rate", "mean_final_distance")}
+                                      for n, r in validation.items()}})
     if model_file.refine_step != chosen:
         stage("export-r2diff-chosen-n", ["export", run_dir, "--data", data, "--out", model, "--refine-step", str(chosen)])
     return chosen

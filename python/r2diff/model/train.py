@@ -255,7 +255,8 @@ def train(opts: TrainOptions) -> TrainResult:
     train_count = data_io.training_episodes(opts.data, opts.limit_episodes, opts.val_episodes)
     train_split = data_io.read_split(opts.data, "train", cfg.image_size, train_count)
     normaliser = data_io.normaliser_for(train_split.motions)
-    motions = torch.from_numpy(normaliser.normalise(train_split.motions)).to(torch.float32)
+    normalised_motions = normaliser.normalise(train_split.motions)
+    motions = torch.from_numpy(normalised_motions).to(torch.float32)
     if opts.val_episodes:
         val_split = data_io.read_validation(opts.data, cfg.image_size, len(train_split.motions), opts.val_episodes)
         if len(val_split.motions) < opts.val_episodes:
@@ -264,9 +265,9 @@ def train(opts: TrainOptions) -> TrainResult:
     else:
         val_split = data_io.read_split(opts.data, "test", cfg.image_size, 64)
     val_motions = torch.from_numpy(normaliser.normalise(val_split.motions)).to(torch.float32)
-    schedule, schedule_info = make_schedule(opts, normaliser.normalise(train_split.motions))
+    schedule, schedule_info = make_schedule(opts, normalised_motions)
     if opts.noise_spectrum != "flat":  # flat keeps the config's own (the preset's or --model's)
-        cfg = cfg.replace(noise_spectrum=make_noise_spectrum(opts, normaliser.normalise(train_split.motions), cfg.motion_basis))
+        cfg = cfg.replace(noise_spectrum=make_noise_spectrum(opts, normalised_motions, cfg.motion_basis))
     scheduler = Scheduler(schedule, cfg.prediction_type)
 
     torch.manual_seed(opts.seed)  # the same initial weights on every rank
