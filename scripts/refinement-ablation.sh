@@ -29,6 +29,7 @@ RECIPES=(
   "sample --prediction-type sample"
   "seed1 --seed 1"  # the default again from other initial weights, batch order and noise: the rows' noise floor
   "spectrum --noise-spectrum neighbours"  # noise per DCT term as the neighbour differences spread over the terms
+  "spectrum30 --noise-spectrum neighbours --spectrum-floor 0.3"  # the same, every term keeping >= 30 % of the noise
   "mid --preset mid"  # d 64 x 4 layers (the later --preset wins), 2x the cost per iteration
   "v --prediction-type v_prediction"
   "snr5 --snr-gamma 5"

@@ -64,6 +64,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="noise per term of the motion basis: flat, the same in every term (the default); neighbours, "
                    "each term's scaled as the nearest-neighbour differences the schedule is tuned on spread over the "
                    "terms, so slow terms get the noise and fast ones little (docs/architecture.md)")
+    p.add_argument("--spectrum-floor", type=float, default=d.spectrum_floor,
+                   help="with --noise-spectrum neighbours: the smallest scale of a term, in (0, 1]; higher keeps more "
+                   "noise (and so more refinement) in the fast terms")
     p.add_argument("--formula", default=d.formula, choices=["paper", "code"], help="tuned schedule: target formula")
     p.add_argument("--statistic", default=d.statistic, choices=["max", "mean", "median", "mean+2std"], help="tuned schedule: statistic over motions")
     p.add_argument("--sigma", type=float, default=d.sigma, help="tuned schedule: sigma of the code formula")

@@ -65,6 +65,9 @@ def test_neighbour_spectrum_is_the_rms_of_each_terms_neighbour_difference():
     assert got[0] == 1.0 and got[2] == SPECTRUM_FLOOR  # the largest term is 1, a term with no difference the floor
     with pytest.raises(ValueError, match="no spectrum"):
         neighbour_spectrum(np.repeat(motions[:1], 3, axis=0), np.array([1, 2, 0]), K, weights)
+    # A higher floor lifts only the terms below it.
+    softer = neighbour_spectrum(motions, neighbour, K, weights, floor=0.3)
+    np.testing.assert_allclose(softer, np.maximum(expected, 0.3), rtol=1e-10)
 
 
 def test_config_checks_the_spectrum():
@@ -100,6 +103,11 @@ def test_training_with_neighbour_spectrum_reaches_the_model_file_and_the_engine(
     spectrum = shaped.model.cfg.noise_spectrum
     assert len(spectrum) == K and spectrum[0] == 1.0 and all(SPECTRUM_FLOOR <= s <= 1 for s in spectrum)
     assert train(TrainOptions(out=str(tmp_path / "flat"), **options)).model.cfg.noise_spectrum == ()
+    softer = train(TrainOptions(out=str(tmp_path / "softer"), noise_spectrum="neighbours", spectrum_floor=0.5,
+                                **options)).model.cfg.noise_spectrum
+    np.testing.assert_allclose(softer, np.maximum(spectrum, 0.5), rtol=1e-6)
+    with pytest.raises(ValueError, match="spectrum-floor"):
+        train(TrainOptions(out=str(tmp_path / "bad"), noise_spectrum="neighbours", spectrum_floor=0.0, **options))
     path = str(tmp_path / "model.safetensors")
     assert cli.main(["export", str(tmp_path / "shaped"), "--data", data, "--out", path]) == 0
     mf = load_model_file(path)

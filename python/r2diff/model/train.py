@@ -23,7 +23,7 @@ from tqdm import tqdm
 
 from r2diff.model import data as data_io
 from r2diff.model.config import HEAD_GROUPS, ModelConfig, preset
-from r2diff.model.motion_basis import neighbour_spectrum
+from r2diff.model.motion_basis import SPECTRUM_FLOOR, neighbour_spectrum
 from r2diff.model.network import R2DiffNetwork
 from r2diff.model.scheduler import Scheduler
 from r2diff.model.ste import grid_transform
@@ -56,6 +56,8 @@ class TrainOptions:
     # flat: the same noise in every term of the motion basis; neighbours: each term's noise scaled as the
     # nearest-neighbour differences the schedule is tuned on spread over the terms (model/motion_basis.py).
     noise_spectrum: str = "flat"
+    # Smallest scale of the neighbours spectrum: the fast terms keep at least this share of the noise.
+    spectrum_floor: float = SPECTRUM_FLOOR
     formula: str = "paper"
     statistic: str = "max"
     sigma: float = sched.DEFAULT_SIGMA
@@ -78,13 +80,16 @@ class TrainOptions:
     model_overrides: dict = field(default_factory=dict)
 
 
-def make_schedule(opts: TrainOptions, normalised_motions: np.ndarray) -> tuple[sched.Schedule, dict]:
-    """The DDPM schedule of the run and a JSON-able description of how it was made."""
+def make_schedule(opts: TrainOptions, normalised_motions: np.ndarray
+                  ) -> tuple[sched.Schedule, dict, sched.NeighbourStats | None]:
+    """The DDPM schedule of the run, a JSON-able description of how it was made and, for a tuned schedule,
+    the nearest neighbours it was tuned on."""
+    stats = None
     if opts.schedule == "tuned":
         result = sched.tune(normalised_motions, rank=opts.rank, w_rot=opts.w_rot, w_grasp=opts.w_grasp,
                             formula=opts.formula, statistic=opts.statistic, sigma=opts.sigma,
                             steps=opts.diffusion_steps, beta0=opts.beta0, lower_beta0=opts.lower_beta0)
-        s = result.schedule
+        s, stats = result.schedule, result.stats
         info = {"kind": "tuned", "rank": opts.rank, "formula": opts.formula, "statistic": opts.statistic,
                 "sigma": opts.sigma, "w_rot": opts.w_rot, "w_grasp": opts.w_grasp, "distance": result.distance,
                 "beta0": s.beta0, "gamma": s.gamma, "beta0_requested": s.beta0_requested,
@@ -98,19 +103,25 @@ def make_schedule(opts: TrainOptions, normalised_motions: np.ndarray) -> tuple[s
     else:
         raise ValueError(f"unknown schedule {opts.schedule!r}; use tuned, linear or cosine")
     info.update(steps=s.steps, alpha_bar_N=s.alpha_bar_N)
-    return s, info
+    return s, info, stats
 
 
-def make_noise_spectrum(opts: TrainOptions, normalised_motions: np.ndarray, terms: int) -> tuple[float, ...]:
+def make_noise_spectrum(opts: TrainOptions, normalised_motions: np.ndarray, terms: int,
+                        stats: sched.NeighbourStats | None = None) -> tuple[float, ...]:
     """The config's noise_spectrum for opts.noise_spectrum "neighbours": the spectrum of each motion's difference
-    to its neighbour of rank opts.rank (the schedule tuning's neighbours and weights)."""
+    to its neighbour of rank opts.rank (the schedule tuning's neighbours and weights; `stats`, when the tuning
+    already found them), floored at opts.spectrum_floor."""
     if opts.noise_spectrum != "neighbours":
         raise ValueError(f"unknown noise spectrum {opts.noise_spectrum!r}; use flat or neighbours")
     if not terms:
         raise ValueError("--noise-spectrum neighbours scales the terms of the motion basis: it needs --motion-basis K > 0")
-    stats = sched.nearest_neighbours(normalised_motions, opts.rank, opts.w_rot, opts.w_grasp)
+    if not 0 < opts.spectrum_floor <= 1:
+        raise ValueError(f"--spectrum-floor must lie in (0, 1], got {opts.spectrum_floor}")
+    if stats is None:
+        stats = sched.nearest_neighbours(normalised_motions, opts.rank, opts.w_rot, opts.w_grasp)
     weights = sched.dimension_weights(opts.w_rot, opts.w_grasp)
-    return tuple(float(s) for s in neighbour_spectrum(normalised_motions, stats.neighbour, terms, weights))
+    scales = neighbour_spectrum(normalised_motions, stats.neighbour, terms, weights, opts.spectrum_floor)
+    return tuple(float(s) for s in scales)
 
 
 def make_lr_scheduler(optimizer: torch.optim.Optimizer, opts: TrainOptions) -> torch.optim.lr_scheduler.LRScheduler:
@@ -265,9 +276,9 @@ def train(opts: TrainOptions) -> TrainResult:
     else:
         val_split = data_io.read_split(opts.data, "test", cfg.image_size, 64)
     val_motions = torch.from_numpy(normaliser.normalise(val_split.motions)).to(torch.float32)
-    schedule, schedule_info = make_schedule(opts, normalised_motions)
+    schedule, schedule_info, neighbours = make_schedule(opts, normalised_motions)
     if opts.noise_spectrum != "flat":  # flat keeps the config's own (the preset's or --model's)
-        cfg = cfg.replace(noise_spectrum=make_noise_spectrum(opts, normalised_motions, cfg.motion_basis))
+        cfg = cfg.replace(noise_spectrum=make_noise_spectrum(opts, normalised_motions, cfg.motion_basis, neighbours))
     scheduler = Scheduler(schedule, cfg.prediction_type)
 
     torch.manual_seed(opts.seed)  # the same initial weights on every rank
