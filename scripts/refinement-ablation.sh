@@ -25,6 +25,7 @@ export MUJOCO_GL=${MUJOCO_GL:-egl}
 # recipe name -> the flags it adds to the cpu default (centred images, 24 DCT terms, epsilon, L1, equal weights),
 # in the order they run
 RECIPES=(
+  "default"  # the cpu default itself: the reference row of a new dataset
   "conv5 --motion-conv 5"
   "sample --prediction-type sample"
   "seed1 --seed 1"  # the default again from other initial weights, batch order and noise: the rows' noise floor
