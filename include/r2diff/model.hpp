@@ -37,6 +37,8 @@ V metadata_field(const nlohmann::json& meta, const std::string& path, const char
   const auto& object = meta.at(section);
   if (!object.is_object()) throw Error(path + ": metadata field '" + section + "' is not a JSON object");
   if (!object.contains(key)) return fallback;
+  if (!json_holds_integers_for<V>(object.at(key)))
+    throw Error(path + ": metadata field '" + section + "." + key + "' has the wrong type (an integer is expected)");
   try {
     return object.at(key).get<V>();
   } catch (const nlohmann::json::exception&) {

@@ -3,6 +3,7 @@
 
 #include <nlohmann/json.hpp>
 #include <string>
+#include <type_traits>
 #include <vector>
 
 #include "r2diff/error.hpp"
@@ -11,6 +12,29 @@
 #include "r2diff/tensor.hpp"
 
 namespace r2diff {
+
+namespace detail {
+template <typename T>
+struct is_vector : std::false_type {};
+template <typename T>
+struct is_vector<std::vector<T>> : std::true_type {};
+}  // namespace detail
+
+// Whether `value` may be read as a T: nlohmann turns a JSON float into an integer by a plain cast, undefined
+// beyond the integer's range (found by the fuzzer: 4.4e102 as an Index), so integer fields take integers only.
+template <typename T>
+bool json_holds_integers_for(const nlohmann::json& value) {
+  if constexpr (std::is_integral_v<T> && !std::is_same_v<T, bool>) {
+    return !value.is_number() || value.is_number_integer();
+  } else if constexpr (detail::is_vector<T>::value) {
+    if (!value.is_array()) return true;  // get_to reports the wrong type itself
+    for (const auto& element : value)
+      if (!json_holds_integers_for<typename T::value_type>(element)) return false;
+    return true;
+  } else {
+    return true;
+  }
+}
 
 struct ModelConfig {
   std::string preset;
@@ -47,6 +71,8 @@ struct ModelConfig {
     ModelConfig c;
     auto get = [&](const char* key, auto& value) {
       if (!json.contains(key)) throw Error(std::string("config: missing field '") + key + "'");
+      if (!json_holds_integers_for<std::decay_t<decltype(value)>>(json.at(key)))
+        throw Error(std::string("config: field '") + key + "' has the wrong type (an integer is expected)");
       try {
         json.at(key).get_to(value);
       } catch (const nlohmann::json::exception&) {
