@@ -31,6 +31,7 @@ RECIPES=(
   "seed1 --seed 1"  # the default again from other initial weights, batch order and noise: the rows' noise floor
   "spectrum --noise-spectrum neighbours"  # noise per DCT term as the neighbour differences spread over the terms
   "spectrum30 --noise-spectrum neighbours --spectrum-floor 0.3"  # the same, every term keeping >= 30 % of the noise
+  "basis12 --motion-basis 12"  # half the DCT terms: the fast terms, where refinement leaves its roughness, are gone
   "mid --preset mid"  # d 64 x 4 layers (the later --preset wins), 2x the cost per iteration
   "v --prediction-type v_prediction"
   "snr5 --snr-gamma 5"
@@ -62,8 +63,12 @@ row() {
   local commands
   commands=$(printf '%s\n' "# bash scripts/refinement-ablation.sh runs these four:" "${train_cmd[*]}" "${export_cmd[*]}" \
     "${check_cmd[*]}" "${eval_cmd[*]}")
+  # A row on a schema-2 dataset (motions follow the mocap) is read only against rows on the same data.
+  local schema marked_recipe="basis 24 + centred (the cpu default)${*:+ $*}" short=$name
+  schema=$(python -c 'import sys, h5py; print(int(h5py.File(sys.argv[1], "r").attrs["schema_version"]))' "$data")
+  if [[ $schema != 1 ]]; then marked_recipe="schema-$schema data: $marked_recipe"; short="$name (schema $schema)"; fi
   local entry
-  entry=$(TASK=$task RECIPE="basis 24 + centred (the cpu default) $*" SHORT=$name TRAIN=$commands CHECK=$(basename "$check") \
+  entry=$(TASK=$task RECIPE=$marked_recipe SHORT=$short TRAIN=$commands CHECK=$(basename "$check") \
     EVAL=$(basename "$eval") python -c 'import json, os
 print(json.dumps({key.lower(): os.environ[key] for key in ("TASK", "RECIPE", "SHORT", "TRAIN", "CHECK", "EVAL")}))')
   flock "$RESULTS/manifest.json" r2diff ablation "$RESULTS/manifest.json" --add-row "$entry" --out "$RESULTS/README.md" \

@@ -68,7 +68,7 @@ class Model {
   explicit Model(const std::string& path, LoadOptions options = {})
       : file_(path),
         meta_(parse_metadata(file_)),
-        config_(ModelConfig::from_json(file_.metadata_value("config"))),
+        config_(read_config(file_)),
         schedule_(read_betas(file_, meta_)),
         scheduler_(schedule_, config_.prediction_type),
         encoder_(file_, "denoiser", config_),
@@ -236,6 +236,15 @@ class Model {
       throw Error(file.path() + ": format_version " + text + " is not supported (this engine reads version " +
                   std::to_string(kModelFormatVersion) + ")");
     return meta;
+  }
+
+  // The config's own errors name the field; the file's path says which model holds it.
+  static ModelConfig read_config(const SafetensorsFile& file) {
+    try {
+      return ModelConfig::from_json(file.metadata_value("config"));
+    } catch (const Error& error) {
+      throw Error(file.path() + ": " + error.what());
+    }
   }
 
   static std::vector<double> read_betas(const SafetensorsFile& file, const nlohmann::json& meta) {

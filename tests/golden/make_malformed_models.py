@@ -97,6 +97,20 @@ def wrong_metadata_type(raw, header, data):
     return join(header, data)
 
 
+def float_integer_config(raw, header, data):
+    config = json.loads(header["__metadata__"]["config"])
+    config["num_layers"] = 4.4e102  # a JSON number far outside any integer type: casting it is undefined
+    header["__metadata__"]["config"] = json.dumps(config)
+    return join(header, data)
+
+
+def fractional_metadata_integer(raw, header, data):
+    schedule = json.loads(header["__metadata__"]["schedule"])
+    schedule["refine_step"] += 0.5  # a step between two steps, which a cast would silently round down
+    header["__metadata__"]["schedule"] = json.dumps(schedule)
+    return join(header, data)
+
+
 def unknown_rotation(raw, header, data):
     config = json.loads(header["__metadata__"]["config"])
     config["rotation_6d"] = "quaternion"
@@ -123,7 +137,8 @@ def failed_selftest(raw, header, data):
 
 
 CASES = [truncated, header_past_end, header_over_cap, invalid_json, overlapping_tensors, wrong_dtype, missing_tensor,
-         wrong_shape, nan_weight, wrong_format_version, wrong_metadata_type, unknown_rotation, wrong_noise_spectrum,
+         wrong_shape, nan_weight, wrong_format_version, wrong_metadata_type, float_integer_config,
+         fractional_metadata_integer, unknown_rotation, wrong_noise_spectrum,
          unknown_motion_point, failed_selftest]
 
 
