@@ -359,12 +359,42 @@ void bind(py::module_& m) {
 }  // namespace predictor_bindings
 // ---------------------------------------------------------------------------------------------------
 
+// The vector instruction sets this module was compiled for, from the compiler's own macros: Eigen's
+// SimdInstructionSetsInUse names only its packet level ("AVX" for an AVX2 + FMA build, which it does use).
+static std::string compiled_instruction_sets() {
+  std::vector<const char*> sets;
+#ifdef __AVX512F__
+  sets.push_back("AVX512F");
+#endif
+#ifdef __FMA__
+  sets.push_back("FMA");
+#endif
+#ifdef __AVX2__
+  sets.push_back("AVX2");
+#endif
+#ifdef __AVX__
+  sets.push_back("AVX");
+#endif
+#ifdef __SSE4_2__
+  sets.push_back("SSE4.2");
+#endif
+#ifdef __SSE2__
+  sets.push_back("SSE2");
+#endif
+#ifdef __ARM_NEON
+  sets.push_back("NEON");
+#endif
+  std::string text;
+  for (const char* set : sets) text += (text.empty() ? "" : ", ") + std::string(set);
+  return text.empty() ? "no vector extensions" : text;
+}
+
 PYBIND11_MODULE(_engine, m) {
   m.doc() = "r2diff C++ inference engine";
   m.attr("__version__") = r2diff::kVersionString;
-  // What the module was compiled for (python/bindings/CMakeLists.txt): the flags, and Eigen's vector units.
+  // What the module was compiled for (python/bindings/CMakeLists.txt): the flags, and the instruction sets.
   m.attr("simd_flags") = R2DIFF_SIMD_FLAGS;
-  m.attr("simd") = Eigen::SimdInstructionSetsInUse();
+  m.attr("simd") = compiled_instruction_sets();
   py::register_exception<r2diff::Error>(m, "EngineError", PyExc_RuntimeError);
   // The engine's option enums, by the names the command line uses (getattr(_engine.Sampler, "ddim")).
   py::enum_<r2diff::Sampler>(m, "Sampler", "reverse process of the refinement")

@@ -112,3 +112,24 @@ def test_stage_calls_run_on_the_predictors_threads_and_agree_with_one(golden):
         results.append((indices, distances, motion))
     for one, two in zip(*results):
         np.testing.assert_array_equal(one, two)
+
+
+def cpu_flags() -> set[str]:
+    try:
+        with open("/proc/cpuinfo") as f:
+            return next((set(line.split(":", 1)[1].split()) for line in f if line.startswith("flags")), set())
+    except OSError:
+        return set()
+
+
+@pytest.mark.skipif("-march=native" not in _engine.simd_flags, reason="bindings built without -march=native")
+def test_native_bindings_use_the_cpus_vector_units():
+    # A native build is compiled for every vector extension this CPU has (the kernel's own report), and
+    # reports it: a portable build would lack them, an AVX2 build that said "AVX" would hide them.
+    flags = cpu_flags()
+    if not flags:
+        pytest.skip("no /proc/cpuinfo flags on this system")
+    expected = [name for flag, name in (("avx512f", "AVX512F"), ("fma", "FMA"), ("avx2", "AVX2"), ("avx", "AVX"))
+                if flag in flags]
+    reported = _engine.simd.split(", ")
+    assert all(name in reported for name in expected), f"CPU has {expected}, bindings report {_engine.simd}"
