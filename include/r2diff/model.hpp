@@ -240,8 +240,9 @@ class Model {
 
   // The config's own errors name the field; the file's path says which model holds it.
   static ModelConfig read_config(const SafetensorsFile& file) {
+    const std::string& text = file.metadata_value("config");  // its own error names the file already
     try {
-      return ModelConfig::from_json(file.metadata_value("config"));
+      return ModelConfig::from_json(text);
     } catch (const Error& error) {
       throw Error(file.path() + ": " + error.what());
     }
