@@ -3,8 +3,8 @@
 A refinement inside a basis can be no smoother and no closer than the demonstrations projected onto it, so
 this bounds what `r2diff train --motion-basis K` can reach: per basis kind and K, the projected validation
 motions' mean hand-position error and roughness (world frame, as `r2diff denoise-check` reports them) against
-the demonstrations' own roughness. Kinds: the DCT-II basis the engine uses (python/r2diff/model/motion_basis.py)
-and clamped uniform cubic B-splines (orthonormalised), a candidate without the DCT's ringing.
+the demonstrations' own roughness, for both kinds of python/r2diff/model/motion_basis.py (`--motion-basis-kind`):
+the DCT-II vectors and the clamped uniform cubic B-splines, orthonormalised.
 
 Usage: python scripts/motion-basis-probe.py data/reach-v3.h5 [data/pick-place-v3.h5 ...] [--terms 8 12 16 24 32]
 """
@@ -14,23 +14,11 @@ from __future__ import annotations
 import argparse
 
 import numpy as np
-from scipy.interpolate import BSpline
 
 from r2diff.data import storage
 from r2diff.evaluation.harness import motion_errors
 from r2diff.model.data import read_validation
-from r2diff.model.motion_basis import dct_basis
-
-
-def bspline_basis(length: int, terms: int, degree: int = 3) -> np.ndarray:
-    """(T, K): an orthonormal basis of the clamped uniform B-splines of this degree with K coefficients."""
-    if terms <= degree:
-        raise ValueError(f"a degree-{degree} B-spline basis needs more than {degree} terms, got {terms}")
-    knots = np.concatenate([np.zeros(degree), np.linspace(0.0, 1.0, terms - degree + 1), np.ones(degree)])
-    t = (np.arange(length) + 0.5) / length
-    splines = np.stack([np.nan_to_num(BSpline.basis_element(knots[i : i + degree + 2], extrapolate=False)(t))
-                        for i in range(terms)], axis=1)
-    return np.linalg.qr(splines)[0]
+from r2diff.model.motion_basis import bspline_basis, dct_basis
 
 
 def main() -> None:

@@ -32,6 +32,8 @@ RECIPES=(
   "spectrum --noise-spectrum neighbours"  # noise per DCT term as the neighbour differences spread over the terms
   "spectrum30 --noise-spectrum neighbours --spectrum-floor 0.3"  # the same, every term keeping >= 30 % of the noise
   "basis12 --motion-basis 12"  # half the DCT terms: the fast terms, where refinement leaves its roughness, are gone
+  "bspline24 --motion-basis-kind bspline"  # 24 cubic B-splines for the 24 DCT terms: the same size, no ringing
+  "bspline12 --motion-basis 12 --motion-basis-kind bspline"
   "mid --preset mid"  # d 64 x 4 layers (the later --preset wins), 2x the cost per iteration
   "v --prediction-type v_prediction"
   "snr5 --snr-gamma 5"

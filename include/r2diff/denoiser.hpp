@@ -39,7 +39,7 @@ class Denoiser {
         max_step_(static_cast<int>(residual_scales.size()) - 1),
         max_batch_(max_batch),
         residual_scales_(residual_scales),
-        basis_(config.motion_length, config.motion_basis, config.state_dim, config.noise_spectrum) {
+        basis_(config.motion_basis_kind, config.motion_length, config.motion_basis, config.state_dim, config.noise_spectrum) {
     using ops::join;
     const Index d = config.feature_dim, T_ = config.motion_length;
     const std::string p = join(prefix, "predictor");

@@ -7,6 +7,7 @@
 #include <vector>
 
 #include "r2diff/error.hpp"
+#include "r2diff/motion_basis.hpp"
 #include "r2diff/motion_state.hpp"
 #include "r2diff/scheduler.hpp"
 #include "r2diff/tensor.hpp"
@@ -55,7 +56,8 @@ struct ModelConfig {
   PredictionType prediction_type = PredictionType::kEpsilon;  // what the network outputs (scheduler.hpp)
   bool center_image = false;  // subtract the training images' per-pixel mean (denoiser.image_mean) first
   Index motion_conv_kernel = 0;  // K > 0 (odd): a 1-D convolution over neighbouring states added to the motion tokens
-  Index motion_basis = 0;  // K > 0: diffusion within the first K DCT-II vectors over the T states (motion_basis.hpp)
+  Index motion_basis = 0;  // K > 0: diffusion within K smooth functions over the T states (motion_basis.hpp)
+  MotionBasisKind motion_basis_kind = MotionBasisKind::kDct;  // which functions: DCT-II vectors or cubic B-splines
   std::vector<double> noise_spectrum;  // empty, or K scales in (0, 1] of the noise per basis term (motion_basis.hpp)
   Rotation6d rotation_6d = Rotation6d::kColumns;  // how the network reads the 6-D rotation (motion_state.hpp)
 
@@ -68,6 +70,10 @@ struct ModelConfig {
   static ModelConfig from_json(const std::string& text) {
     const nlohmann::json json = nlohmann::json::parse(text, nullptr, false);
     if (json.is_discarded() || !json.is_object()) throw Error("config: metadata is not a JSON object");
+    // A field this engine does not know is an option it would ignore and so predict wrongly with.
+    for (const auto& item : json.items())
+      if (!known_field(item.key()))
+        throw Error("config: unknown field '" + item.key() + "' (an option of a newer r2diff than this engine?)");
     ModelConfig c;
     auto get = [&](const char* key, auto& value) {
       if (!json.contains(key)) throw Error(std::string("config: missing field '") + key + "'");
@@ -100,6 +106,11 @@ struct ModelConfig {
     if (json.contains("motion_basis")) get("motion_basis", c.motion_basis);
     if (json.contains("motion_conv_kernel")) get("motion_conv_kernel", c.motion_conv_kernel);
     if (json.contains("noise_spectrum")) get("noise_spectrum", c.noise_spectrum);
+    if (json.contains("motion_basis_kind")) {
+      std::string name;
+      get("motion_basis_kind", name);
+      c.motion_basis_kind = motion_basis_kind_from_string(name);
+    }
     if (json.contains("center_image")) get("center_image", c.center_image);
     if (json.contains("rotation_6d")) {
       std::string name;
@@ -115,6 +126,20 @@ struct ModelConfig {
     }
     c.validate();
     return c;
+  }
+
+  // The fields python/r2diff/model/config.py writes; drop_path_rate, layer_scale_init and notes are for training
+  // and people only.
+  static bool known_field(const std::string& key) {
+    static const char* const kFields[] = {
+        "preset", "image_size", "in_channels", "dims", "enc_depths", "dec_depths", "drop_path_rate",
+        "layer_scale_init", "feature_dim", "num_layers", "num_heads", "ff_dim", "motion_length", "state_dim",
+        "step_max_period", "pos_max_period", "block_norm_eps", "group_norm_eps", "transformer_norm_eps",
+        "motion_basis", "motion_basis_kind", "noise_spectrum", "motion_conv_kernel", "prediction_type",
+        "center_image", "rotation_6d", "notes"};
+    for (const char* field : kFields)
+      if (key == field) return true;
+    return false;
   }
 
   void validate() const {
@@ -136,6 +161,11 @@ struct ModelConfig {
       fail("motion_conv_kernel must be 0 or a positive odd number, got " + std::to_string(motion_conv_kernel));
     if (motion_basis < 0 || motion_basis > motion_length)
       fail("motion_basis must lie in 0..motion_length, got " + std::to_string(motion_basis));
+    if (motion_basis_kind == MotionBasisKind::kBspline && motion_basis > 0 && motion_basis <= kBsplineDegree)
+      fail("a bspline motion basis needs motion_basis > " + std::to_string(kBsplineDegree) + " (cubic B-splines), got " +
+           std::to_string(motion_basis));
+    if (motion_basis_kind != MotionBasisKind::kDct && !noise_spectrum.empty())
+      fail("noise_spectrum scales the terms of a dct motion basis, not of a bspline one");
     if (!noise_spectrum.empty() && static_cast<Index>(noise_spectrum.size()) != motion_basis)
       fail("noise_spectrum needs one scale per term of the motion basis (" + std::to_string(motion_basis) + "), got " +
            std::to_string(noise_spectrum.size()));

@@ -46,9 +46,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--prediction-type", default=None, choices=["epsilon", "sample", "v_prediction"],
                    help="what the network outputs: the noise (the paper, the presets' default), the clean motion or v")
     p.add_argument("--motion-basis", type=int, default=None,
-                   help="K > 0: diffuse within the first K DCT-II vectors over the T states, so refinement cannot leave "
-                   "per-state noise (docs/architecture.md); 0: the T raw states (the paper); default: the preset's "
-                   "(24 for cpu, 0 for paper)")
+                   help="K > 0: diffuse within K smooth functions over the T states (--motion-basis-kind), so refinement "
+                   "cannot leave per-state noise (docs/architecture.md); 0: the T raw states (the paper); default: the "
+                   "preset's (24 for cpu, 0 for paper)")
+    p.add_argument("--motion-basis-kind", default=None, choices=["dct", "bspline"],
+                   help="the functions of --motion-basis: dct, the first K DCT-II vectors; bspline, K clamped uniform "
+                   "cubic B-splines, orthonormalised, which follow a demonstration without the cut cosine series' "
+                   "ringing (docs/architecture.md); default: the preset's (dct)")
     p.add_argument("--motion-conv", dest="motion_conv_kernel", type=int, default=None, metavar="K",
                    help="K > 0 (odd): add a 1-D convolution of kernel K over neighbouring states of the noisy motion to "
                    "the per-state motion MLP, so per-state noise stands out against its neighbours "
@@ -100,6 +104,24 @@ def options_from_args(args: argparse.Namespace, model_overrides: dict):
                         model_overrides=model_overrides)
 
 
+# Options that set a ModelConfig field of their name (None: the preset's).
+MODEL_OPTIONS = ("prediction_type", "motion_basis", "motion_basis_kind", "motion_conv_kernel", "center_image")
+
+
+def model_overrides_from_args(args: argparse.Namespace) -> dict:
+    """ModelConfig overrides: --model's JSON object, then each of MODEL_OPTIONS that is given."""
+    try:
+        overrides = json.loads(args.model)
+    except json.JSONDecodeError as err:
+        raise InputError(f"--model is not a JSON object: {err}") from None
+    if not isinstance(overrides, dict):
+        raise InputError("--model must be a JSON object")
+    for key in MODEL_OPTIONS:
+        if getattr(args, key) is not None:
+            overrides[key] = getattr(args, key)
+    return overrides
+
+
 def run(args: argparse.Namespace) -> int:
     import torch
     import torch.distributed as dist
@@ -108,16 +130,8 @@ def run(args: argparse.Namespace) -> int:
 
     if args.threads:
         torch.set_num_threads(args.threads)
-    try:
-        overrides = json.loads(args.model)
-    except json.JSONDecodeError as err:
-        raise InputError(f"--model is not a JSON object: {err}") from None
-    if not isinstance(overrides, dict):
-        raise InputError("--model must be a JSON object")
+    overrides = model_overrides_from_args(args)
     open_dataset(args.data).close()  # a bad dataset is named before the run directory is made
-    for key in ("prediction_type", "motion_basis", "motion_conv_kernel", "center_image"):
-        if getattr(args, key) is not None:
-            overrides[key] = getattr(args, key)
     opts = options_from_args(args, overrides)
     distributed = int(os.environ.get("WORLD_SIZE", "1")) > 1
     if distributed:

@@ -42,6 +42,9 @@ INSTANTIATE_TEST_SUITE_P(
                            "schedule.refine_step' has the wrong type (an integer is expected)"},
                       Case{"unknown_rotation", "rotation_6d must be 'columns' or 'rows', got 'quaternion'"},
                       Case{"wrong_noise_spectrum", "noise_spectrum needs one scale per term of the motion basis"},
+                      Case{"unknown_config_field", "unknown field 'motion_wavelets'"},
+                      Case{"unknown_basis_kind", "motion_basis_kind must be 'dct' or 'bspline', got 'wavelet'"},
+                      Case{"too_few_bsplines", "a bspline motion basis needs motion_basis > 3"},
                       Case{"unknown_motion_point", "motion'.point is 'fingertips', expected 'mocap' or 'hand'"},
                       Case{"failed_selftest", "self-test failed"}),
     [](const ::testing::TestParamInfo<Case>& param_info) { return std::string(param_info.param.file); });

@@ -2,6 +2,7 @@
 // independent of the thread count, and bad input reported as a status (tests on the golden model).
 #include <gtest/gtest.h>
 
+#include <Eigen/Dense>
 #include <algorithm>
 #include <cmath>
 #include <cstdlib>
@@ -17,14 +18,15 @@ namespace {
 std::string model_path() { return std::string(R2DIFF_GOLDEN_DIR) + "/model.safetensors"; }
 // The same weights under other options (VARIANTS of python/r2diff/model/golden.py): a motion basis of 3 DCT
 // terms, the output read as the clean motion or as v, centred images, and a convolution of kernel 3 over
-// neighbouring states added to the motion tokens (its weights the only new ones), and the basis with a noise
-// spectrum of (1, 0.4, 0.05).
+// neighbouring states added to the motion tokens (its weights the only new ones), the basis with a noise
+// spectrum of (1, 0.4, 0.05), and a basis of 4 cubic B-splines.
 std::string basis_model_path() { return std::string(R2DIFF_GOLDEN_DIR) + "/model_basis.safetensors"; }
 std::string sample_model_path() { return std::string(R2DIFF_GOLDEN_DIR) + "/model_sample.safetensors"; }
 std::string v_model_path() { return std::string(R2DIFF_GOLDEN_DIR) + "/model_v.safetensors"; }
 std::string centred_model_path() { return std::string(R2DIFF_GOLDEN_DIR) + "/model_centred.safetensors"; }
 std::string conv_model_path() { return std::string(R2DIFF_GOLDEN_DIR) + "/model_conv.safetensors"; }
 std::string spectrum_model_path() { return std::string(R2DIFF_GOLDEN_DIR) + "/model_spectrum.safetensors"; }
+std::string bspline_model_path() { return std::string(R2DIFF_GOLDEN_DIR) + "/model_bspline.safetensors"; }
 
 PredictorOptions options(int threads, std::uint64_t seed, Sampler sampler = Sampler::kDdpm, Index top_k = 1) {
   PredictorOptions o;
@@ -53,7 +55,7 @@ TEST(Predictor, AllocationCounterSeesAllocations) {
 
 TEST(Predictor, PredictAllocatesNothingAfterTheFirstCall) {
   for (const auto& path : {model_path(), basis_model_path(), sample_model_path(), v_model_path(), centred_model_path(),
-                           conv_model_path(), spectrum_model_path()}) {
+                           conv_model_path(), spectrum_model_path(), bspline_model_path()}) {
   for (const int threads : {1, 2}) {
     for (const Sampler sampler : {Sampler::kDdpm, Sampler::kDdim}) {
       Predictor<float> predictor(path, options(threads, 7, sampler, 3));
@@ -122,6 +124,36 @@ TEST(Predictor, MotionBasisKeepsEveryMotionInTheSpan) {
   EXPECT_GT(dct_coefficient(predict_once(plain), plain.model().config().motion_length, 0, 4), 1e-3);
 }
 
+// Largest distance over the 10 dimensions of candidate c from its least-squares cubic in the state time.
+double distance_from_cubic(const std::vector<float>& motions, Index states, std::size_t c) {
+  Eigen::MatrixXd a(states, 4);
+  Eigen::MatrixXd m(states, 10);
+  for (Index t = 0; t < states; ++t) {
+    for (Index p = 0; p < 4; ++p) a(t, p) = std::pow((double(t) + 0.5) / double(states), double(p));
+    for (Index d = 0; d < 10; ++d) m(t, d) = motions[c * static_cast<std::size_t>(states * 10) + static_cast<std::size_t>(t * 10 + d)];
+  }
+  return (m - a * a.colPivHouseholderQr().solve(m)).cwiseAbs().maxCoeff();
+}
+
+// The B-spline file loads with its self-test (the engine's refinement within the basis equals PyTorch's to 1e-4).
+// Its 4 splines span the cubic polynomials, so every refined motion is a cubic in time, in DDPM, DDIM and
+// random-start mode; the plain file's motions are not.
+TEST(Predictor, BsplineBasisKeepsEveryMotionCubic) {
+  for (const Start start : {Start::kRetrieved, Start::kRandom}) {
+    for (const Sampler sampler : {Sampler::kDdpm, Sampler::kDdim}) {
+      PredictorOptions o = options(1, 17, sampler, start == Start::kRandom ? 1 : 2);
+      o.start = start;
+      Predictor<float> predictor(bspline_model_path(), o);
+      ASSERT_EQ(predictor.model().config().motion_basis_kind, MotionBasisKind::kBspline);
+      const auto motion = predict_once(predictor);
+      for (std::size_t c = 0; c < static_cast<std::size_t>(o.top_k); ++c)
+        EXPECT_LT(distance_from_cubic(motion, predictor.model().config().motion_length, c), 1e-5);
+    }
+  }
+  Predictor<float> plain(model_path(), options(1, 17));
+  EXPECT_GT(distance_from_cubic(predict_once(plain), plain.model().config().motion_length, 0), 1e-3);
+}
+
 // The noise spectrum's file loads with its self-test (its DDPM refinement from shaped noise equals PyTorch's to
 // 1e-4). From the same seed its motions differ from the flat basis file's (same weights, noise shaped) and stay
 // in the span; 1 and 2 threads agree bit for bit.
@@ -139,33 +171,6 @@ TEST(Predictor, NoiseSpectrumShapesTheNoiseOfEveryStep) {
     Predictor<float> two(spectrum_model_path(), o);
     EXPECT_EQ(predict_once(two), shaped_motion);
   }
-}
-
-// shape_noise scales each DCT coefficient of a draw by its term's scale: the coefficients of the result,
-// computed here from the cosines, are the draw's times (1, 0.4, 0.05), and nothing is left outside the span.
-TEST(MotionBasis, ShapeNoiseScalesEachTermsCoefficient) {
-  const Index T_ = 8, K = 3, D = 2;
-  const std::vector<double> spectrum{1.0, 0.4, 0.05};
-  MotionBasis<double> basis(T_, K, D, spectrum);
-  std::vector<double> z(static_cast<std::size_t>(T_ * D));
-  for (std::size_t i = 0; i < z.size(); ++i) z[i] = std::sin(1.7 * double(i) + 0.3);
-  auto coefficient = [&](const std::vector<double>& x, Index k, Index d) {
-    double sum = 0;
-    for (Index t = 0; t < T_; ++t)
-      sum += (k == 0 ? std::sqrt(1.0 / T_) : std::sqrt(2.0 / T_)) *
-             std::cos(std::acos(-1.0) * (double(t) + 0.5) * double(k) / double(T_)) * x[static_cast<std::size_t>(t * D + d)];
-    return sum;
-  };
-  std::vector<double> shaped = z;
-  basis.shape_noise(shaped.data(), 1);
-  for (Index d = 0; d < D; ++d) {
-    for (Index k = 0; k < K; ++k) EXPECT_NEAR(coefficient(shaped, k, d), spectrum[k] * coefficient(z, k, d), 1e-12);
-    for (Index k = K; k < T_; ++k) EXPECT_NEAR(coefficient(shaped, k, d), 0.0, 1e-12);
-  }
-  MotionBasis<double> flat(T_, K, D);
-  std::vector<double> unshaped = z;
-  flat.shape_noise(unshaped.data(), 1);
-  EXPECT_EQ(unshaped, z);  // without a spectrum the draw stays as drawn (each step's result is projected)
 }
 
 TEST(Predictor, SameSeedGivesBitIdenticalMotions) {

@@ -125,6 +125,27 @@ def wrong_noise_spectrum(raw, header, data):
     return join(header, data)
 
 
+def unknown_config_field(raw, header, data):
+    config = json.loads(header["__metadata__"]["config"])
+    config["motion_wavelets"] = 8  # an option this engine does not know, which it would otherwise ignore
+    header["__metadata__"]["config"] = json.dumps(config)
+    return join(header, data)
+
+
+def unknown_basis_kind(raw, header, data):
+    config = json.loads(header["__metadata__"]["config"])
+    config["motion_basis_kind"] = "wavelet"
+    header["__metadata__"]["config"] = json.dumps(config)
+    return join(header, data)
+
+
+def too_few_bsplines(raw, header, data):
+    config = json.loads(header["__metadata__"]["config"])
+    config.update(motion_basis=3, motion_basis_kind="bspline", noise_spectrum=[])  # cubic B-splines need K >= 4
+    header["__metadata__"]["config"] = json.dumps(config)
+    return join(header, data)
+
+
 def unknown_motion_point(raw, header, data):
     header["__metadata__"]["motion"] = json.dumps({"point": "fingertips", "durations": "retrieval.durations"})
     return join(header, data)
@@ -138,7 +159,8 @@ def failed_selftest(raw, header, data):
 
 CASES = [truncated, header_past_end, header_over_cap, invalid_json, overlapping_tensors, wrong_dtype, missing_tensor,
          wrong_shape, nan_weight, wrong_format_version, wrong_metadata_type, float_integer_config,
-         fractional_metadata_integer, unknown_rotation, wrong_noise_spectrum,
+         fractional_metadata_integer, unknown_rotation, wrong_noise_spectrum, unknown_config_field, unknown_basis_kind,
+         too_few_bsplines,
          unknown_motion_point, failed_selftest]
 
 

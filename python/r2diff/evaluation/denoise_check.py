@@ -67,6 +67,7 @@ def check(model_path: str, data: str, episodes: int, start_steps: list[int] | No
 
     result = {"model": model_path, "data": data, "split": split, "episodes": count, "steps": steps,
               "alpha_bar_N": float(scheduler.alpha_bars[-1]), "motion_basis": model.cfg.motion_basis,
+              "motion_basis_kind": model.cfg.motion_basis_kind,
               "noise_spectrum": list(model.cfg.noise_spectrum),
               "motion_conv_kernel": model.cfg.motion_conv_kernel, "prediction_type": model.cfg.prediction_type, "sampler": sampler,
               "ddim_steps": ddim_steps if sampler == "ddim" else None, "bands": [],
@@ -108,12 +109,17 @@ def check(model_path: str, data: str, episodes: int, start_steps: list[int] | No
     return result
 
 
+def basis_name(r: dict) -> str:
+    """'none', or K and the kind (results before the kind was recorded are dct)."""
+    return f"{r['motion_basis']} {r.get('motion_basis_kind', 'dct')}" if r["motion_basis"] else "none"
+
+
 def format_result(r: dict) -> str:
     def mm(e: dict) -> str:
         return f"position error {1000 * e['position_error_m']:.1f} mm, roughness {1000 * e['roughness_m']:.2f} mm"
 
     lines = [f"{r['model']} on {r['episodes']} {r['split']} motions of {r['data']} (N = {r['steps']}, "
-             f"alpha_bar_N = {r['alpha_bar_N']:.4g}, motion basis {r['motion_basis'] or 'none'}, "
+             f"alpha_bar_N = {r['alpha_bar_N']:.4g}, motion basis {basis_name(r)}, "
              f"motion convolution {r.get('motion_conv_kernel') or 'none'})",
              "noise prediction per band of steps (normalised units; predicting zero scores the second figure; "
              "the last, the x0 error given another scene's image)"]

@@ -12,6 +12,11 @@ from dataclasses import dataclass, field
 
 # Per-state layout of a motion (the dataset contract): [u, v, z, r6d(6), g].
 from r2diff.motion_state import ROTATION_COLUMNS, ROTATION_CONVENTIONS, STATE_DIM
+
+# Kinds of motion basis (model/motion_basis.py) and the degree of its B-splines: cubic, the lowest with a
+# continuous acceleration.
+BASIS_KINDS = ("dct", "bspline")
+BSPLINE_DEGREE = 3
 # Output head groups of the authors' model, each predicting a slice of the state, in state order.
 HEAD_GROUPS = (("uv", 0, 2), ("z", 2, 3), ("rotation", 3, 9), ("grasp_state", 9, 10))
 
@@ -49,9 +54,12 @@ class ModelConfig:
     block_norm_eps: float = 1e-6  # LayerNorm over channels inside ConvNeXt blocks
     group_norm_eps: float = 1e-5  # GroupNorm(1, C) of the down/up-sampling layers
     transformer_norm_eps: float = 1e-5  # LayerNorm of the transformer layers
-    # K > 0: diffuse in the span of the first K DCT-II vectors over the T states (model/motion_basis.py), so that
-    # a refinement cannot leave per-state white residuals; 0: the T raw states (the paper).
+    # K > 0: diffuse in the span of K smooth functions over the T states (model/motion_basis.py), so that a
+    # refinement cannot leave per-state white residuals; 0: the T raw states (the paper).
     motion_basis: int = 0
+    # Which functions: "dct", the first K DCT-II vectors; "bspline", K clamped uniform cubic B-splines,
+    # orthonormalised (no ringing: a projected demonstration is as smooth as the demonstration).
+    motion_basis_kind: str = "dct"
     # With a motion basis: one scale per DCT term (K values in (0, 1]) of the diffusion's noise, so the forward
     # process moves a motion as retrieval errors differ (mostly in the slow terms, model/motion_basis.py
     # neighbour_spectrum) instead of as much in every term; empty: the same noise in every term.
@@ -93,6 +101,14 @@ class ModelConfig:
             raise ValueError(f"config: motion_conv_kernel must be 0 or a positive odd number, got {self.motion_conv_kernel}")
         if not 0 <= self.motion_basis <= self.motion_length:
             raise ValueError(f"config: motion_basis must lie in 0..motion_length = {self.motion_length}, got {self.motion_basis}")
+        if self.motion_basis_kind not in BASIS_KINDS:
+            raise ValueError(f"config: motion_basis_kind must be one of {BASIS_KINDS}, got {self.motion_basis_kind!r}")
+        if self.motion_basis_kind == "bspline" and self.motion_basis and self.motion_basis <= BSPLINE_DEGREE:
+            raise ValueError(f"config: a bspline motion basis needs motion_basis > {BSPLINE_DEGREE} (cubic B-splines), "
+                             f"got {self.motion_basis}")
+        if self.motion_basis_kind != "dct" and self.noise_spectrum:
+            raise ValueError("config: noise_spectrum scales the terms of a dct motion basis, not of a "
+                             f"{self.motion_basis_kind} one")
         if self.noise_spectrum and len(self.noise_spectrum) != self.motion_basis:
             raise ValueError(f"config: noise_spectrum needs one scale per term of the motion basis ({self.motion_basis}), "
                              f"got {len(self.noise_spectrum)}")

@@ -48,7 +48,9 @@ DIFFUSION_STEPS = 50
 VARIANTS = {"model_basis": {"motion_basis": 3}, "model_sample": {"prediction_type": "sample"},
             "model_v": {"prediction_type": "v_prediction"}, "model_centred": {"center_image": True},
             "model_conv": {"motion_conv_kernel": 3},
-            "model_spectrum": {"motion_basis": 3, "noise_spectrum": (1.0, 0.4, 0.05)}}
+            "model_spectrum": {"motion_basis": 3, "noise_spectrum": (1.0, 0.4, 0.05)},
+            # 4 clamped cubic B-splines without interior knots: the cubic polynomials over the motion.
+            "model_bspline": {"motion_basis": 4, "motion_basis_kind": "bspline"}}
 
 
 def golden_model(seed: int) -> R2DiffNetwork:

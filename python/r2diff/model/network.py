@@ -20,7 +20,7 @@ from torch import nn
 
 from r2diff.model.config import HEAD_GROUPS, ModelConfig
 from r2diff.model.encoder import Decoder, Encoder
-from r2diff.model.motion_basis import dct_basis, project, shape
+from r2diff.model.motion_basis import motion_basis, project, shape
 from r2diff.model.ste import sample_features, sample_patch_expanded
 
 
@@ -156,7 +156,8 @@ class R2DiffNetwork(nn.Module):
             self.register_buffer("image_mean", torch.zeros(cfg.in_channels, cfg.image_size, cfg.image_size))
         # Derived from the config alone, in float64 and rounded to the motion's dtype at use (as the engine does);
         # never stored in a checkpoint or model file.
-        self._basis64 = torch.from_numpy(dct_basis(cfg.motion_length, cfg.motion_basis)) if cfg.motion_basis else None
+        self._basis64 = (torch.from_numpy(motion_basis(cfg.motion_basis_kind, cfg.motion_length, cfg.motion_basis))
+                         if cfg.motion_basis else None)
         self._spectrum64 = torch.tensor(cfg.noise_spectrum, dtype=torch.float64) if cfg.noise_spectrum else None
         # r_n per step n = 0..N (Scheduler.residual_scales), set by use_scheduler; epsilon needs none (r_n = 1).
         self.residual_scales: torch.Tensor | None = None
