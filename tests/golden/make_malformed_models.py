@@ -25,6 +25,18 @@ def join(header: dict, data: bytes) -> bytes:
     return struct.pack("<Q", len(text)) + text + data
 
 
+def with_metadata(header: dict, data: bytes, key: str, **fields) -> bytes:
+    """The file with these fields of its JSON metadata entry `key` set."""
+    entry = json.loads(header["__metadata__"][key])
+    entry.update(fields)
+    header["__metadata__"][key] = json.dumps(entry)
+    return join(header, data)
+
+
+def with_config(header: dict, data: bytes, **fields) -> bytes:
+    return with_metadata(header, data, "config", **fields)
+
+
 def first_weight(header: dict) -> str:
     return sorted(k for k in header if k.startswith("denoiser.") and len(header[k]["shape"]) == 4)[0]
 
@@ -91,59 +103,37 @@ def wrong_format_version(raw, header, data):
 
 
 def wrong_metadata_type(raw, header, data):
-    schedule = json.loads(header["__metadata__"]["schedule"])
-    schedule["refine_step"] = "half"
-    header["__metadata__"]["schedule"] = json.dumps(schedule)
-    return join(header, data)
+    return with_metadata(header, data, "schedule", refine_step="half")
 
 
 def float_integer_config(raw, header, data):
-    config = json.loads(header["__metadata__"]["config"])
-    config["num_layers"] = 4.4e102  # a JSON number far outside any integer type: casting it is undefined
-    header["__metadata__"]["config"] = json.dumps(config)
-    return join(header, data)
+    return with_config(header, data, num_layers=4.4e102)  # far outside any integer type: casting it is undefined
 
 
 def fractional_metadata_integer(raw, header, data):
-    schedule = json.loads(header["__metadata__"]["schedule"])
-    schedule["refine_step"] += 0.5  # a step between two steps, which a cast would silently round down
-    header["__metadata__"]["schedule"] = json.dumps(schedule)
-    return join(header, data)
+    step = json.loads(header["__metadata__"]["schedule"])["refine_step"]
+    return with_metadata(header, data, "schedule", refine_step=step + 0.5)  # between two steps: a cast rounds down
 
 
 def unknown_rotation(raw, header, data):
-    config = json.loads(header["__metadata__"]["config"])
-    config["rotation_6d"] = "quaternion"
-    header["__metadata__"]["config"] = json.dumps(config)
-    return join(header, data)
+    return with_config(header, data, rotation_6d="quaternion")
 
 
 def wrong_noise_spectrum(raw, header, data):
-    config = json.loads(header["__metadata__"]["config"])
-    config["noise_spectrum"] = [1.0, 0.5] + [0.1] * config.get("motion_basis", 0)  # two scales too many
-    header["__metadata__"]["config"] = json.dumps(config)
-    return join(header, data)
+    basis = json.loads(header["__metadata__"]["config"]).get("motion_basis", 0)
+    return with_config(header, data, noise_spectrum=[1.0, 0.5] + [0.1] * basis)  # two scales too many
 
 
 def unknown_config_field(raw, header, data):
-    config = json.loads(header["__metadata__"]["config"])
-    config["motion_wavelets"] = 8  # an option this engine does not know, which it would otherwise ignore
-    header["__metadata__"]["config"] = json.dumps(config)
-    return join(header, data)
+    return with_config(header, data, motion_wavelets=8)  # an option this engine does not know and would ignore
 
 
 def unknown_basis_kind(raw, header, data):
-    config = json.loads(header["__metadata__"]["config"])
-    config["motion_basis_kind"] = "wavelet"
-    header["__metadata__"]["config"] = json.dumps(config)
-    return join(header, data)
+    return with_config(header, data, motion_basis_kind="wavelet")
 
 
 def too_few_bsplines(raw, header, data):
-    config = json.loads(header["__metadata__"]["config"])
-    config.update(motion_basis=3, motion_basis_kind="bspline", noise_spectrum=[])  # cubic B-splines need K >= 4
-    header["__metadata__"]["config"] = json.dumps(config)
-    return join(header, data)
+    return with_config(header, data, motion_basis=3, motion_basis_kind="bspline", noise_spectrum=[])  # needs K >= 4
 
 
 def unknown_motion_point(raw, header, data):
