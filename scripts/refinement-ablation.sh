@@ -56,25 +56,27 @@ row() {
   if [[ ! -f $model ]]; then
     local resume=()
     [[ -f $run/checkpoint.pt ]] && resume=(--resume)
-    "${train_cmd[@]}" --no-progress "${resume[@]}"
-    "${export_cmd[@]}"
+    # Each step returns on failure: row runs where errexit is ignored (xargs' bash -c, under ||), and a training
+    # stopped half way must not be exported as if it had finished.
+    "${train_cmd[@]}" --no-progress "${resume[@]}" || return
+    "${export_cmd[@]}" || return
   fi
-  [[ -f $check ]] || "${check_cmd[@]}"
-  [[ -f $eval ]] || "${eval_cmd[@]}" --no-progress
+  [[ -f $check ]] || "${check_cmd[@]}" || return
+  [[ -f $eval ]] || "${eval_cmd[@]}" --no-progress || return
   # The row goes into the manifest (one writer at a time) and the table is rewritten.
   local commands
   commands=$(printf '%s\n' "# bash scripts/refinement-ablation.sh runs these four:" "${train_cmd[*]}" "${export_cmd[*]}" \
     "${check_cmd[*]}" "${eval_cmd[*]}")
   # A row on a schema-2 dataset (motions follow the mocap) is read only against rows on the same data.
   local schema marked_recipe="basis 24 + centred (the cpu default)${*:+ $*}" short=$name
-  schema=$(python -c 'import sys, h5py; print(int(h5py.File(sys.argv[1], "r").attrs["schema_version"]))' "$data")
+  schema=$(python -c 'import sys, h5py; print(int(h5py.File(sys.argv[1], "r").attrs["schema_version"]))' "$data") || return
   if [[ $schema != 1 ]]; then marked_recipe="schema-$schema data: $marked_recipe"; short="$name (schema $schema)"; fi
   local entry
   entry=$(TASK=$task RECIPE=$marked_recipe SHORT=$short TRAIN=$commands CHECK=$(basename "$check") \
     EVAL=$(basename "$eval") python -c 'import json, os
-print(json.dumps({key.lower(): os.environ[key] for key in ("TASK", "RECIPE", "SHORT", "TRAIN", "CHECK", "EVAL")}))')
+print(json.dumps({key.lower(): os.environ[key] for key in ("TASK", "RECIPE", "SHORT", "TRAIN", "CHECK", "EVAL")}))') || return
   flock "$RESULTS/manifest.json" r2diff ablation "$RESULTS/manifest.json" --add-row "$entry" --out "$RESULTS/README.md" \
-    --chart "$RESULTS/success.png"
+    --chart "$RESULTS/success.png" || return
   echo "[ablation] $task $name: done"
 }
 export -f row

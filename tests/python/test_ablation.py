@@ -57,3 +57,7 @@ def test_added_rows_join_their_task_and_replace_a_rerun(tmp_path):
     bad = subprocess.run(command + ['{"task": "push-v3"}'], capture_output=True, text=True)
     assert bad.returncode == 2 and "lacks recipe, train, check, eval" in bad.stderr
     assert len(json.loads(manifest.read_text())["rows"]) == 3
+    # A row whose denoise-check or eval did not run is refused, and the manifest keeps what it had.
+    failed = subprocess.run(command + [json.dumps(row("push-v3", "d", "failed"))], capture_output=True, text=True)
+    assert failed.returncode == 2 and "d-check.json, d-eval.json do not exist" in failed.stderr
+    assert len(json.loads(manifest.read_text())["rows"]) == 3

@@ -58,6 +58,10 @@ def add_row(manifest_path: str, row: dict) -> None:
     missing = [key for key in ROW_FIELDS if key not in row]
     if missing:
         raise ValueError(f"the row to add lacks {', '.join(missing)}")
+    root = os.path.dirname(os.path.abspath(manifest_path))
+    absent = [row[key] for key in ("check", "eval") if not os.path.isfile(os.path.join(root, row[key]))]
+    if absent:  # a row whose step failed: the manifest keeps only rows it can show
+        raise ValueError(f"the row's results {', '.join(absent)} do not exist in {root}; nothing was added")
     with open(manifest_path) as f:
         manifest = json.load(f)
     rows = [r for r in manifest["rows"] if r["check"] != row["check"]]
