@@ -42,7 +42,7 @@ def _ckpt(run):
 
 
 def test_resnet18_gn_has_resnet18_shape_and_no_batchnorm():
-    net = dp.ResNet18GN(in_channels=4, width=64)
+    net = dp.ResNet18GN(4, 64, dp.channels_per_group(16))
     out = net(torch.randn(2, 4, 64, 64))
     assert out.shape == (2, 512) and net.feature_dim == 512
     assert not any(isinstance(m, nn.modules.batchnorm._BatchNorm) for m in net.modules())

@@ -30,6 +30,7 @@ from tqdm import tqdm
 
 from r2diff import schedule as sched
 from r2diff.baselines import RUN_INFO, BaselineOptions, add_common_arguments, common_options
+from r2diff.baselines.resnet import ResNet18GN, channels_per_group
 from r2diff.errors import InputError
 from r2diff.model import data as data_io
 from r2diff.model.scheduler import Scheduler
@@ -55,50 +56,6 @@ class DiffusionPolicyOptions(BaselineOptions):
     kernel_size: int = 5
     n_groups: int = 8
     step_embed_dim: int = 128
-
-
-# --------------------------------------------------------------------------------------------------
-# Image encoder: ResNet-18 with GroupNorm
-# --------------------------------------------------------------------------------------------------
-
-
-def _group_norm(channels: int) -> nn.GroupNorm:
-    # Diffusion Policy's replace_bn_with_gn: 16 channels per group.
-    return nn.GroupNorm(max(1, channels // 16), channels)
-
-
-class BasicBlock(nn.Module):
-    def __init__(self, cin: int, cout: int, stride: int) -> None:
-        super().__init__()
-        self.conv1 = nn.Conv2d(cin, cout, 3, stride, 1, bias=False)
-        self.norm1 = _group_norm(cout)
-        self.conv2 = nn.Conv2d(cout, cout, 3, 1, 1, bias=False)
-        self.norm2 = _group_norm(cout)
-        self.shortcut = nn.Identity()
-        if stride != 1 or cin != cout:
-            self.shortcut = nn.Sequential(nn.Conv2d(cin, cout, 1, stride, bias=False), _group_norm(cout))
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        y = F.relu(self.norm1(self.conv1(x)))
-        return F.relu(self.norm2(self.conv2(y)) + self.shortcut(x))
-
-
-class ResNet18GN(nn.Module):
-    """ResNet-18 (two basic blocks per stage, widths w, 2w, 4w, 8w) on (B, 4, S, S) RGB-D -> (B, 8w)."""
-
-    def __init__(self, in_channels: int = 4, width: int = 64) -> None:
-        super().__init__()
-        self.stem = nn.Sequential(nn.Conv2d(in_channels, width, 7, 2, 3, bias=False), _group_norm(width), nn.ReLU(),
-                                  nn.MaxPool2d(3, 2, 1))
-        stages, cin = [], width
-        for i, cout in enumerate(width * 2**k for k in range(4)):
-            stages += [BasicBlock(cin, cout, 1 if i == 0 else 2), BasicBlock(cout, cout, 1)]
-            cin = cout
-        self.stages = nn.Sequential(*stages)
-        self.feature_dim = cin
-
-    def forward(self, image: torch.Tensor) -> torch.Tensor:
-        return self.stages(self.stem(image)).mean(dim=(2, 3))
 
 
 # --------------------------------------------------------------------------------------------------
@@ -189,7 +146,7 @@ class ConditionalUnet1D(nn.Module):
 class DiffusionPolicyNet(nn.Module):
     def __init__(self, arch: dict) -> None:
         super().__init__()
-        self.encoder = ResNet18GN(4, arch["encoder_width"])
+        self.encoder = ResNet18GN(4, arch["encoder_width"], channels_per_group(16))  # Diffusion Policy's replace_bn_with_gn
         self.unet = ConditionalUnet1D(sched.STATE_DIM, self.encoder.feature_dim, tuple(arch["down_dims"]), arch["kernel_size"],
                                       arch["n_groups"], arch["step_embed_dim"])
 

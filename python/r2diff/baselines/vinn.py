@@ -41,6 +41,7 @@ from torch import nn
 from tqdm import tqdm
 
 from r2diff.baselines import RUN_INFO, BaselineOptions, add_common_arguments, common_options
+from r2diff.baselines.resnet import ResNet18GN, fixed_groups
 from r2diff.errors import InputError
 from r2diff.model import data as data_io
 from r2diff.model.train import BatchOrder, append_csv, atomic_save, truncate_csv
@@ -71,42 +72,8 @@ class VinnOptions(BaselineOptions):
 # --------------------------------------------------------------------------------------------------
 
 
-def _norm(channels: int) -> nn.GroupNorm:
-    return nn.GroupNorm(32, channels)
-
-
-class BasicBlock(nn.Module):
-    def __init__(self, cin: int, cout: int, stride: int) -> None:
-        super().__init__()
-        self.conv1 = nn.Conv2d(cin, cout, 3, stride, 1, bias=False)
-        self.norm1 = _norm(cout)
-        self.conv2 = nn.Conv2d(cout, cout, 3, 1, 1, bias=False)
-        self.norm2 = _norm(cout)
-        self.shortcut = nn.Identity()
-        if stride != 1 or cin != cout:
-            self.shortcut = nn.Sequential(nn.Conv2d(cin, cout, 1, stride, bias=False), _norm(cout))
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        y = F.relu(self.norm1(self.conv1(x)))
-        return F.relu(self.norm2(self.conv2(y)) + self.shortcut(x))
-
-
-class ResNet18(nn.Module):
-    """(B, 4, S, S) RGB-D -> (B, 512): the ResNet-18 layout (7x7/2 stem, max pool, 4 stages of 2 blocks)."""
-
-    def __init__(self, in_channels: int = 4) -> None:
-        super().__init__()
-        self.stem = nn.Sequential(nn.Conv2d(in_channels, 64, 7, 2, 3, bias=False), _norm(64), nn.ReLU(inplace=True),
-                                  nn.MaxPool2d(3, 2, 1))
-        widths = [64, 128, 256, FEATURE_DIM]
-        stages, cin = [], 64
-        for i, w in enumerate(widths):
-            stages += [BasicBlock(cin, w, 1 if i == 0 else 2), BasicBlock(w, w, 1)]
-            cin = w
-        self.stages = nn.Sequential(*stages)
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.stages(self.stem(x)).mean(dim=(2, 3))
+def _encoder() -> ResNet18GN:
+    return ResNet18GN(4, FEATURE_DIM // 8, fixed_groups(32))  # stem width 64, the feature 8x as wide
 
 
 def _mlp(cin: int, hidden: int, cout: int) -> nn.Sequential:
@@ -115,7 +82,7 @@ def _mlp(cin: int, hidden: int, cout: int) -> nn.Sequential:
 
 def make_online() -> nn.ModuleDict:
     return nn.ModuleDict({
-        "encoder": ResNet18(),
+        "encoder": _encoder(),
         "projector": _mlp(FEATURE_DIM, PROJECTION_HIDDEN, PROJECTION_DIM),
         "predictor": _mlp(PROJECTION_DIM, PROJECTION_HIDDEN, PROJECTION_DIM),
     })
@@ -245,7 +212,7 @@ def load(run_dir: str, k: int | None = None) -> VinnPolicy:
             raise FileNotFoundError(f"{run}: no {name} (train it with `r2diff baseline vinn --out {run_dir}`)")
     info = json.loads((run / RUN_INFO).read_text())
     index = torch.load(run / INDEX, map_location="cpu", weights_only=True)
-    encoder = ResNet18()
+    encoder = _encoder()
     encoder.load_state_dict(index["encoder"])
     normaliser = Normaliser(np.asarray(info["normaliser"]["minimum"]), np.asarray(info["normaliser"]["maximum"]))
     return VinnPolicy(encoder, index["features"], index["motions"], k if k is not None else info["k"], normaliser,
