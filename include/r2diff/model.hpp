@@ -14,6 +14,7 @@
 #include "r2diff/denoiser.hpp"
 #include "r2diff/image_encoder.hpp"
 #include "r2diff/preprocess.hpp"
+#include "r2diff/motion_basis.hpp"
 #include "r2diff/motion_timing.hpp"
 #include "r2diff/retrieval_index.hpp"
 #include "r2diff/rotation.hpp"
@@ -72,7 +73,8 @@ class Model {
         schedule_(read_betas(file_, meta_)),
         scheduler_(schedule_, config_.prediction_type),
         encoder_(file_, "denoiser", config_),
-        denoiser_(file_, "denoiser", config_, scheduler_.residual_scales(), std::max<Index>(1, options.max_batch)) {
+        denoiser_(file_, "denoiser", config_, scheduler_.residual_scales(), std::max<Index>(1, options.max_batch)),
+        correction_(MotionBasisKind::kDct, config_.motion_length, config_.correction_terms, config_.state_dim) {
     const std::string& where = file_.path();
     refine_step_ = metadata_field(meta_, where, "schedule", "refine_step", schedule_.steps() / 2);
     if (refine_step_ < 0 || refine_step_ > schedule_.steps())
@@ -105,6 +107,7 @@ class Model {
     work_.output.resize(static_cast<std::size_t>(denoiser_.max_batch() * states));
     work_.noise.resize(static_cast<std::size_t>(denoiser_.max_batch() * states));
     work_.taus.resize(static_cast<std::size_t>(schedule_.steps() + 1));
+    if (config_.correction_terms > 0) start_.resize(static_cast<std::size_t>(denoiser_.max_batch() * states));
     if (options.run_self_test) {
       const SelfTestResult result = self_test();
       if (!result.retrieved_match || !(result.max_abs_error <= result.tolerance))
@@ -158,10 +161,13 @@ class Model {
   // spectrum when the model has one. Preconditions: 0 <= n <= N, batch <=
   // max_batch, for DDIM 1 <= ddim_steps <= n.
   // n = 0 from a retrieved start leaves x as it is: the retrieved motion, not even projected onto the basis.
+  // With correction_terms K' > 0, a retrieved start keeps all but its first K' DCT terms: x = start + P (x - start).
   template <typename Noise>
   void refine(T* x, Index batch, int n, Start start, Sampler sampler, int ddim_steps, Noise&& noise) noexcept {
     const Index count = batch * config_.motion_length * config_.state_dim;
     if (start == Start::kRetrieved && n == 0) return;
+    const bool keep_correction = start == Start::kRetrieved && config_.correction_terms > 0;
+    if (keep_correction) std::copy(x, x + count, start_.data());
     if (start == Start::kRandom) {
       n = schedule_.steps();
       noise(0, x);
@@ -173,6 +179,11 @@ class Model {
     }
     denoiser_.project(x, batch);
     r2diff::refine(denoiser_, scheduler_, feature_map_.data(), x, batch, n, sampler, ddim_steps, noise, work_);
+    if (keep_correction) {
+      for (Index i = 0; i < count; ++i) x[i] -= start_[static_cast<std::size_t>(i)];
+      correction_.project(x, batch);
+      for (Index i = 0; i < count; ++i) x[i] += start_[static_cast<std::size_t>(i)];
+    }
   }
 
   // Normalised state -> pixels, metres, r6d (columns, whatever the network reads), grasp (the dataset's units).
@@ -269,6 +280,7 @@ class Model {
   Scheduler<T> scheduler_;
   ImageEncoder<T> encoder_;
   Denoiser<T> denoiser_;
+  MotionBasis<T> correction_;  // the first correction_terms DCT terms (none: the identity)
   RetrievalIndex<T> index_;
   MotionTiming timing_;
   Preprocessor<T> preprocessor_;
@@ -278,6 +290,7 @@ class Model {
   Buffer<T> image_, feature_map_;
   RetrievalWorkspace<T> retrieval_;
   RefinementWorkspace<T> work_;
+  Buffer<T> start_;  // max_batch x T x 10: the retrieved starts, when the correction is kept to K' terms
 };
 
 }  // namespace r2diff

@@ -59,6 +59,9 @@ struct ModelConfig {
   Index motion_basis = 0;  // K > 0: diffusion within K smooth functions over the T states (motion_basis.hpp)
   MotionBasisKind motion_basis_kind = MotionBasisKind::kDct;  // which functions: DCT-II vectors or cubic B-splines
   std::vector<double> noise_spectrum;  // empty, or K scales in (0, 1] of the noise per basis term (motion_basis.hpp)
+  // K' > 0: a refinement from a given motion keeps the first K' DCT terms of its correction to that motion
+  // (Model::refine); 0: the refined motion itself.
+  Index correction_terms = 0;
   Rotation6d rotation_6d = Rotation6d::kColumns;  // how the network reads the 6-D rotation (motion_state.hpp)
 
   Index levels() const { return static_cast<Index>(dims.size()); }
@@ -106,6 +109,7 @@ struct ModelConfig {
     if (json.contains("motion_basis")) get("motion_basis", c.motion_basis);
     if (json.contains("motion_conv_kernel")) get("motion_conv_kernel", c.motion_conv_kernel);
     if (json.contains("noise_spectrum")) get("noise_spectrum", c.noise_spectrum);
+    if (json.contains("correction_terms")) get("correction_terms", c.correction_terms);
     if (json.contains("motion_basis_kind")) {
       std::string name;
       get("motion_basis_kind", name);
@@ -135,7 +139,7 @@ struct ModelConfig {
         "preset", "image_size", "in_channels", "dims", "enc_depths", "dec_depths", "drop_path_rate",
         "layer_scale_init", "feature_dim", "num_layers", "num_heads", "ff_dim", "motion_length", "state_dim",
         "step_max_period", "pos_max_period", "block_norm_eps", "group_norm_eps", "transformer_norm_eps",
-        "motion_basis", "motion_basis_kind", "noise_spectrum", "motion_conv_kernel", "prediction_type",
+        "motion_basis", "motion_basis_kind", "noise_spectrum", "correction_terms", "motion_conv_kernel", "prediction_type",
         "center_image", "rotation_6d", "notes"};
     for (const char* field : kFields)
       if (key == field) return true;
@@ -161,6 +165,8 @@ struct ModelConfig {
       fail("motion_conv_kernel must be 0 or a positive odd number, got " + std::to_string(motion_conv_kernel));
     if (motion_basis < 0 || motion_basis > motion_length)
       fail("motion_basis must lie in 0..motion_length, got " + std::to_string(motion_basis));
+    if (correction_terms < 0 || correction_terms > motion_length)
+      fail("correction_terms must lie in 0..motion_length, got " + std::to_string(correction_terms));
     if (motion_basis_kind == MotionBasisKind::kBspline && motion_basis > 0 && motion_basis <= kBsplineDegree)
       fail("a bspline motion basis needs motion_basis > " + std::to_string(kBsplineDegree) + " (cubic B-splines), got " +
            std::to_string(motion_basis));

@@ -26,6 +26,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--refine-step", type=int, default=None,
                    help="n the engine refines a retrieved motion from, e.g. chosen by r2diff eval --split validation "
                    "--start-step (default: N/2, the paper's)")
+    p.add_argument("--correction-terms", type=int, default=None, metavar="K",
+                   help="keep only the first K DCT terms of a refinement's correction to the retrieved motion, "
+                   "e.g. chosen by r2diff denoise-check --correction-terms on validation; 0 keeps the whole "
+                   "refined motion (the paper's; default: the run's config, 0 unless set)")
     p.add_argument("--selftest-steps", type=int, default=3, help="refinement steps n of the self-test (kept small: it runs at every load)")
     p.set_defaults(func=run)
 
@@ -47,13 +51,14 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         mf = export_run(args.run_dir, args.data, args.out, args.selftest_episode, args.selftest_steps, args.seed,
-                        refine_step=args.refine_step)
+                        refine_step=args.refine_step, correction_terms=args.correction_terms)
         err = run_selftest(mf)
     except (ValueError, FileNotFoundError) as error:
         raise InputError(f"{error}")
     st = mf.selftest["meta"]
     print(f"wrote {args.out} ({os.path.getsize(args.out) / 1e6:.1f} MB): {mf.model.cfg.preset} preset, "
           f"{mf.index_motions.shape[0]} retrieval entries, alpha_bar_N {mf.schedule.alpha_bar_N:.6g}, refines from "
-          f"n = {mf.refine_step}; "
+          f"n = {mf.refine_step}"
+          f"{f' keeping {mf.model.cfg.correction_terms} DCT terms of its correction' if mf.model.cfg.correction_terms else ''}; "
           f"self-test retrieves {st['retrieved_index']}, max abs error {err:.2g} after reload")
     return 0

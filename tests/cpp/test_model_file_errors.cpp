@@ -45,6 +45,7 @@ INSTANTIATE_TEST_SUITE_P(
                       Case{"unknown_config_field", "unknown field 'motion_wavelets'"},
                       Case{"unknown_basis_kind", "motion_basis_kind must be 'dct' or 'bspline', got 'wavelet'"},
                       Case{"too_few_bsplines", "a bspline motion basis needs motion_basis > 3"},
+                      Case{"too_many_correction_terms", "correction_terms must lie in 0..motion_length, got 7"},
                       Case{"unknown_motion_point", "motion'.point is 'fingertips', expected 'mocap' or 'hand'"},
                       Case{"failed_selftest", "self-test failed"}),
     [](const ::testing::TestParamInfo<Case>& param_info) { return std::string(param_info.param.file); });

@@ -19,7 +19,8 @@ std::string model_path() { return std::string(R2DIFF_GOLDEN_DIR) + "/model.safet
 // The same weights under other options (VARIANTS of python/r2diff/model/golden.py): a motion basis of 3 DCT
 // terms, the output read as the clean motion or as v, centred images, and a convolution of kernel 3 over
 // neighbouring states added to the motion tokens (its weights the only new ones), the basis with a noise
-// spectrum of (1, 0.4, 0.05), and a basis of 4 cubic B-splines.
+// spectrum of (1, 0.4, 0.05), a basis of 4 cubic B-splines, and a refinement that keeps 2 DCT terms of its
+// correction to the retrieved motion.
 std::string basis_model_path() { return std::string(R2DIFF_GOLDEN_DIR) + "/model_basis.safetensors"; }
 std::string sample_model_path() { return std::string(R2DIFF_GOLDEN_DIR) + "/model_sample.safetensors"; }
 std::string v_model_path() { return std::string(R2DIFF_GOLDEN_DIR) + "/model_v.safetensors"; }
@@ -27,6 +28,7 @@ std::string centred_model_path() { return std::string(R2DIFF_GOLDEN_DIR) + "/mod
 std::string conv_model_path() { return std::string(R2DIFF_GOLDEN_DIR) + "/model_conv.safetensors"; }
 std::string spectrum_model_path() { return std::string(R2DIFF_GOLDEN_DIR) + "/model_spectrum.safetensors"; }
 std::string bspline_model_path() { return std::string(R2DIFF_GOLDEN_DIR) + "/model_bspline.safetensors"; }
+std::string correction_model_path() { return std::string(R2DIFF_GOLDEN_DIR) + "/model_correction.safetensors"; }
 
 PredictorOptions options(int threads, std::uint64_t seed, Sampler sampler = Sampler::kDdpm, Index top_k = 1) {
   PredictorOptions o;
@@ -55,7 +57,7 @@ TEST(Predictor, AllocationCounterSeesAllocations) {
 
 TEST(Predictor, PredictAllocatesNothingAfterTheFirstCall) {
   for (const auto& path : {model_path(), basis_model_path(), sample_model_path(), v_model_path(), centred_model_path(),
-                           conv_model_path(), spectrum_model_path(), bspline_model_path()}) {
+                           conv_model_path(), spectrum_model_path(), bspline_model_path(), correction_model_path()}) {
   for (const int threads : {1, 2}) {
     for (const Sampler sampler : {Sampler::kDdpm, Sampler::kDdim}) {
       Predictor<float> predictor(path, options(threads, 7, sampler, 3));
@@ -152,6 +154,37 @@ TEST(Predictor, BsplineBasisKeepsEveryMotionCubic) {
   }
   Predictor<float> plain(model_path(), options(1, 17));
   EXPECT_GT(distance_from_cubic(predict_once(plain), plain.model().config().motion_length, 0), 1e-3);
+}
+
+// The correction file loads with its self-test (its refinement, correction kept to 2 DCT terms, equals PyTorch's to
+// 1e-4). Each refined candidate differs from the motion it started from only in DCT terms 0 and 1, and there by
+// as much as the plain file's refinement moves them; the plain file's refinement changes the faster terms too.
+TEST(Predictor, CorrectionTermsKeepTheStartAboveThem) {
+  for (const Sampler sampler : {Sampler::kDdpm, Sampler::kDdim}) {
+    const PredictorOptions o = options(1, 19, sampler, 2);
+    Predictor<float> kept(correction_model_path(), o), plain(model_path(), o);
+    ASSERT_EQ(kept.model().config().correction_terms, 2);
+    const auto& in = testing::golden_scene();
+    const auto& k = kept.predict(in.rgb.data(), in.depth.data(), in.size, in.size);
+    const auto& p = plain.predict(in.rgb.data(), in.depth.data(), in.size, in.size);
+    ASSERT_EQ(k.status, Status::kOk);
+    ASSERT_EQ(p.status, Status::kOk);
+    ASSERT_EQ(k.start, p.start);  // same weights and retrieval
+    const Index T_ = kept.model().config().motion_length;
+    std::vector<float> kept_change(k.normalised.size()), plain_change(p.normalised.size());
+    for (std::size_t i = 0; i < kept_change.size(); ++i) {
+      kept_change[i] = k.normalised[i] - k.start[i];
+      plain_change[i] = p.normalised[i] - p.start[i];
+    }
+    for (std::size_t c = 0; c < 2; ++c) {
+      for (Index order = 0; order < 2; ++order)
+        EXPECT_NEAR(dct_coefficient(kept_change, T_, c, order), dct_coefficient(plain_change, T_, c, order), 1e-5);
+      for (Index order = 2; order < T_; ++order) {
+        EXPECT_LT(dct_coefficient(kept_change, T_, c, order), 1e-5) << "order " << order;
+        EXPECT_GT(dct_coefficient(plain_change, T_, c, order), 1e-3) << "order " << order;
+      }
+    }
+  }
 }
 
 // The noise spectrum's file loads with its self-test (its DDPM refinement from shaped noise equals PyTorch's to

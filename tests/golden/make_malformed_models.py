@@ -136,6 +136,10 @@ def too_few_bsplines(raw, header, data):
     return with_config(header, data, motion_basis=3, motion_basis_kind="bspline", noise_spectrum=[])  # needs K >= 4
 
 
+def too_many_correction_terms(raw, header, data):
+    return with_config(header, data, correction_terms=7)  # the golden motion has T = 6 states
+
+
 def unknown_motion_point(raw, header, data):
     header["__metadata__"]["motion"] = json.dumps({"point": "fingertips", "durations": "retrieval.durations"})
     return join(header, data)
@@ -150,7 +154,7 @@ def failed_selftest(raw, header, data):
 CASES = [truncated, header_past_end, header_over_cap, invalid_json, overlapping_tensors, wrong_dtype, missing_tensor,
          wrong_shape, nan_weight, wrong_format_version, wrong_metadata_type, float_integer_config,
          fractional_metadata_integer, unknown_rotation, wrong_noise_spectrum, unknown_config_field, unknown_basis_kind,
-         too_few_bsplines,
+         too_few_bsplines, too_many_correction_terms,
          unknown_motion_point, failed_selftest]
 
 

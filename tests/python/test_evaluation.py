@@ -281,6 +281,32 @@ def test_denoise_check_on_the_held_out_validation_episodes(setup, tmp_path):
     for trip in r["round_trips"]:
         assert np.isfinite(trip["position_error_m"]) and np.isfinite(trip["roughness_m"])
 
+    # A file that keeps 3 DCT terms of each correction (export --correction-terms): the engine's refinement equals
+    # PyTorch's at load, and denoise-check's sweep from the same refinements gives the plain file's figures at
+    # K = 0 (the whole correction) and the kept file's at K = 3.
+    kept = str(tmp_path / "kept.safetensors")
+    exported = subprocess.run(R2DIFF + ["export", run, "--data", data, "--out", kept, "--correction-terms", "3"],
+                              capture_output=True, text=True)
+    assert exported.returncode == 0, exported.stderr
+    assert "keeping 3 DCT terms of its correction" in exported.stdout
+    _engine.Predictor(kept)
+    sweep_out = tmp_path / "sweep.json"
+    result = subprocess.run(R2DIFF + ["denoise-check", model, "--data", data, "--correction-terms", "0,3",
+                                      "--out", str(sweep_out)], capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr
+    assert "keeping the first K DCT terms" in result.stdout
+    sweep = json.loads(sweep_out.read_text())["correction_sweep"]
+    assert [row["terms"] for row in sweep] == [0, 3]
+    assert sweep[0]["refined"] == r["retrieval"]["refined"] and sweep[0]["round_trips"] == r["round_trips"]
+    check_kept = tmp_path / "kept.json"
+    assert subprocess.run(R2DIFF + ["denoise-check", kept, "--data", data, "--out", str(check_kept)]).returncode == 0
+    k = json.loads(check_kept.read_text())
+    assert k["correction_terms"] == 3 and k["retrieval"]["refined"] == sweep[1]["refined"]
+    assert k["round_trips"] == sweep[1]["round_trips"]
+    bad = subprocess.run(R2DIFF + ["export", run, "--data", data, "--out", str(tmp_path / "x.safetensors"),
+                                   "--correction-terms", "999"], capture_output=True, text=True)
+    assert bad.returncode != 0 and "correction_terms must lie in 0..motion_length" in bad.stderr
+
     # r2diff eval on the same validation episodes: the train split's episodes 8-10, executed from their own seeds.
     import h5py
 

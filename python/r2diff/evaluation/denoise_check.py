@@ -31,7 +31,8 @@ def noise_bands(steps: int) -> list[tuple[int, int]]:
 
 
 def check(model_path: str, data: str, episodes: int, start_steps: list[int] | None, seed: int,
-          split: str = "validation", retrieval_step: int | None = None, sampler: str = "ddpm", ddim_steps: int = 10) -> dict:
+          split: str = "validation", retrieval_step: int | None = None, sampler: str = "ddpm", ddim_steps: int = 10,
+          correction_terms: list[int] | None = None) -> dict:
     import torch
 
     from r2diff.data import storage
@@ -55,7 +56,8 @@ def check(model_path: str, data: str, episodes: int, start_steps: list[int] | No
         raise ValueError(f"{data}: motions {motions.motions.shape[1:]} do not match the model's "
                          f"({model.cfg.motion_length}, {model.cfg.state_dim})")
     camera = storage.read_camera(data)
-    x0 = model.project(torch.from_numpy(mf.normaliser.normalise(motions.motions)).to(torch.float32))
+    truth = torch.from_numpy(mf.normaliser.normalise(motions.motions)).to(torch.float32)
+    x0 = model.project(truth)
     count = len(x0)
     gen = torch.Generator().manual_seed(seed)
 
@@ -69,7 +71,8 @@ def check(model_path: str, data: str, episodes: int, start_steps: list[int] | No
               "alpha_bar_N": float(scheduler.alpha_bars[-1]), "motion_basis": model.cfg.motion_basis,
               "motion_basis_kind": model.cfg.motion_basis_kind,
               "noise_spectrum": list(model.cfg.noise_spectrum),
-              "motion_conv_kernel": model.cfg.motion_conv_kernel, "prediction_type": model.cfg.prediction_type, "sampler": sampler,
+              "motion_conv_kernel": model.cfg.motion_conv_kernel, "prediction_type": model.cfg.prediction_type,
+              "correction_terms": model.cfg.correction_terms, "sampler": sampler,
               "ddim_steps": ddim_steps if sampler == "ddim" else None, "bands": [],
               "round_trips": []}
     with torch.no_grad():
@@ -86,16 +89,25 @@ def check(model_path: str, data: str, episodes: int, start_steps: list[int] | No
                                     "zero_eps_abs_error": float(eps.abs().mean()),
                                     "x0_abs_error": float((x0_hat - x0).abs().mean()),
                                     "x0_abs_error_other_image": float((x0_other - x0).abs().mean())})
-        truth = [motion_errors(m, m, camera)["roughness"] for m in motions.motions]
-        result["truth_roughness_m"] = float(np.mean(truth))
+        result["truth_roughness_m"] = float(np.mean([motion_errors(m, m, camera)["roughness"] for m in motions.motions]))
         # What the basis itself cannot represent of the demonstrations (0 without a basis).
         result["basis"] = errors(x0)
+        # Each refinement runs once with its whole correction; the model file's correction_terms and those of the
+        # sweep are kept of that one result (keep_correction), so every figure shares the noise.
+        sweep = [] if correction_terms is None else correction_terms
+        for k in sweep:
+            if not 0 <= k <= model.cfg.motion_length:
+                raise ValueError(f"correction terms {k} outside 0..T = {model.cfg.motion_length}")
+        result["correction_sweep"] = [{"terms": k, "round_trips": []} for k in sweep]
         for n in start_steps if start_steps is not None else [steps // 4, steps // 2]:
             if not 0 < n <= steps:
                 raise ValueError(f"start step {n} outside 1..N = {steps}")
             noise = torch.cat([torch.randn((1, *x0.shape), generator=gen), torch.randn((n, *x0.shape), generator=gen)])
-            refined = noise_and_refine(model, maps, x0, scheduler, n, noise, sampler, ddim_steps)
-            result["round_trips"].append({"start_step": n, **errors(refined)})
+            # From the demonstration itself (a perfect retrieval, as the index stores it); noising projects it.
+            refined = noise_and_refine(model, maps, truth, scheduler, n, noise, sampler, ddim_steps, correction_terms=0)
+            result["round_trips"].append({"start_step": n, **errors(model.keep_correction(truth, refined))})
+            for row in result["correction_sweep"]:
+                row["round_trips"].append({"start_step": n, **errors(model.keep_correction(truth, refined, row["terms"]))})
         # R2-Diff as deployed: the STE-retrieved motion, and the same motion refined from n.
         n = mf.refine_step if retrieval_step is None else retrieval_step
         if not 0 < n <= steps:
@@ -104,8 +116,11 @@ def check(model_path: str, data: str, episodes: int, start_steps: list[int] | No
                             for i in range(count)])
         retrieved = mf.index_motions[best]
         noise = torch.cat([torch.randn((1, *x0.shape), generator=gen), torch.randn((n, *x0.shape), generator=gen)])
-        refined = noise_and_refine(model, maps, retrieved, scheduler, n, noise, sampler, ddim_steps)
-        result["retrieval"] = {"start_step": n, "retrieved": errors(retrieved), "refined": errors(refined)}
+        refined = noise_and_refine(model, maps, retrieved, scheduler, n, noise, sampler, ddim_steps, correction_terms=0)
+        result["retrieval"] = {"start_step": n, "retrieved": errors(retrieved),
+                               "refined": errors(model.keep_correction(retrieved, refined))}
+        for row in result["correction_sweep"]:
+            row["refined"] = errors(model.keep_correction(retrieved, refined, row["terms"]))
     return result
 
 
@@ -120,7 +135,8 @@ def format_result(r: dict) -> str:
 
     lines = [f"{r['model']} on {r['episodes']} {r['split']} motions of {r['data']} (N = {r['steps']}, "
              f"alpha_bar_N = {r['alpha_bar_N']:.4g}, motion basis {basis_name(r)}, "
-             f"motion convolution {r.get('motion_conv_kernel') or 'none'})",
+             f"motion convolution {r.get('motion_conv_kernel') or 'none'}, "
+             f"correction terms {r.get('correction_terms') or 'all'})",
              "noise prediction per band of steps (normalised units; predicting zero scores the second figure; "
              "the last, the x0 error given another scene's image)"]
     for band in r["bands"]:
@@ -136,6 +152,11 @@ def format_result(r: dict) -> str:
     ret = r["retrieval"]
     lines.append(f"STE-retrieved motion against the demonstration: {mm(ret['retrieved'])}")
     lines.append(f"  refined by {how} from n = {ret['start_step']}:{' ' * (8 - len(how))}{mm(ret['refined'])}")
+    if r.get("correction_sweep"):
+        lines.append("keeping the first K DCT terms of each refinement's correction to its start (the same refinements):")
+        for row in r["correction_sweep"]:
+            trips = ", ".join(f"n = {t['start_step']} {mm(t)}" for t in row["round_trips"])
+            lines.append(f"  K = {row['terms']:>3}: STE-retrieved, refined: {mm(row['refined'])}; round trips: {trips}")
     return "\n".join(lines)
 
 
@@ -156,6 +177,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--start-steps", default=None, help="comma-separated n of the round trips (default: N/4,N/2)")
     p.add_argument("--sampler", default="ddpm", choices=["ddpm", "ddim"], help="reverse process of the round trips and the refinement")
     p.add_argument("--ddim-steps", type=int, default=10, help="S, for --sampler ddim")
+    p.add_argument("--correction-terms", default=None, metavar="K,...",
+                   help="comma-separated K: also report the round trips and the retrieved motion's refinement keeping "
+                   "only the first K DCT terms of each correction (r2diff export --correction-terms), from the same "
+                   "refinements; 0 keeps the whole correction")
     p.add_argument("--seed", type=int, default=0, help="seed of the noise")
     p.add_argument("--threads", type=int, default=1, help="torch threads")
     p.add_argument("--out", default=None, help="also write the figures as JSON here")
@@ -173,8 +198,12 @@ def run(args: argparse.Namespace) -> int:
     except ValueError:
         raise InputError(f"--start-steps must be comma-separated integers, got {args.start_steps!r}")
     try:
+        terms = [int(s) for s in args.correction_terms.split(",")] if args.correction_terms else None
+    except ValueError:
+        raise InputError(f"--correction-terms must be comma-separated integers, got {args.correction_terms!r}")
+    try:
         result = check(args.model, args.data, args.episodes, starts, args.seed, args.split, args.refine_step,
-                       args.sampler, args.ddim_steps)
+                       args.sampler, args.ddim_steps, terms)
     except (OSError, ValueError) as err:
         raise InputError(f"{err}")
     print(format_result(result))

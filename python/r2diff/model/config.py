@@ -64,6 +64,11 @@ class ModelConfig:
     # process moves a motion as retrieval errors differ (mostly in the slow terms, model/motion_basis.py
     # neighbour_spectrum) instead of as much in every term; empty: the same noise in every term.
     noise_spectrum: tuple[float, ...] = ()
+    # K' > 0: a refinement from a given motion (a retrieved one, Cheat's) keeps only the first K' DCT terms of
+    # its correction to that motion: the result is the start with its K' slowest terms replaced by the refined
+    # motion's, and everything faster is the start's own. The denoiser's residual noise lives in the fast terms
+    # (docs/results/refinement); 0: the refined motion itself (the paper). Inference only: training ignores it.
+    correction_terms: int = 0
     # K > 0: a 1-D convolution of kernel K (odd, zero padded) over neighbouring states of the noisy motion, added to
     # the per-state motion MLP's tokens, so that noise on one state stands out against its neighbours; 0: the paper's
     # per-state MLP alone.
@@ -101,6 +106,9 @@ class ModelConfig:
             raise ValueError(f"config: motion_conv_kernel must be 0 or a positive odd number, got {self.motion_conv_kernel}")
         if not 0 <= self.motion_basis <= self.motion_length:
             raise ValueError(f"config: motion_basis must lie in 0..motion_length = {self.motion_length}, got {self.motion_basis}")
+        if not 0 <= self.correction_terms <= self.motion_length:
+            raise ValueError(f"config: correction_terms must lie in 0..motion_length = {self.motion_length}, "
+                             f"got {self.correction_terms}")
         if self.motion_basis_kind not in BASIS_KINDS:
             raise ValueError(f"config: motion_basis_kind must be one of {BASIS_KINDS}, got {self.motion_basis_kind!r}")
         if self.motion_basis_kind == "bspline" and self.motion_basis and self.motion_basis <= BSPLINE_DEGREE:

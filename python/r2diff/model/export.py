@@ -140,13 +140,17 @@ def write_model_file(path: str, model: R2DiffNetwork, schedule: Schedule, schedu
 
 
 def export_run(run_dir: str, data: str, out: str, selftest_episode: int = 0, selftest_steps: int = 3,
-               seed: int = 0, batch: int = 32, refine_step: int | None = None) -> ModelFile:
+               seed: int = 0, batch: int = 32, refine_step: int | None = None,
+               correction_terms: int | None = None) -> ModelFile:
     """Model file from RUN_DIR/checkpoint.pt (EMA weights) and the training dataset (index, camera, self-test).
-    refine_step: the n the engine refines a retrieved motion from (None: N/2, the paper's)."""
+    refine_step: the n the engine refines a retrieved motion from (None: N/2, the paper's); correction_terms:
+    the config's (ModelConfig.correction_terms; None: the run's)."""
     from r2diff.model.train import load_checkpoint
 
     ckpt = load_checkpoint(run_dir)
     cfg = ModelConfig.from_dict(ckpt["config"])
+    if correction_terms is not None:
+        cfg = cfg.replace(correction_terms=correction_terms)
     schedule = ddpm_schedule(ckpt["betas"].numpy(), ckpt["schedule"]["kind"])
     model = R2DiffNetwork(cfg).use_scheduler(Scheduler(schedule, cfg.prediction_type))
     model.load_state_dict(ckpt["ema"])

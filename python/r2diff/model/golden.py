@@ -6,7 +6,8 @@
   DIR/layers_f64.safetensors   the same computation in float64 (same weights, widened), for the double build
   DIR/model_<variant>.safetensors  the same weights under each of VARIANTS (a motion basis of 3 DCT terms, the
                                sample and v prediction types, centred images, a convolution over neighbouring
-                               states, whose weights are the only new ones, and the basis with a noise spectrum),
+                               states, whose weights are the only new ones, the basis with a noise spectrum, 4
+                               B-splines, and a refinement that keeps 2 DCT terms of its correction),
                                each with its own self-test
 Tensor names: `input.*`, `layer.<module path>` (PyTorch layouts: feature maps NCHW, tokens (B, L, d)),
 `ste`, `tokens` (the transformer's input), `eps`, and `e2e.*` (retrieval and DDPM refinement). The
@@ -50,7 +51,9 @@ VARIANTS = {"model_basis": {"motion_basis": 3}, "model_sample": {"prediction_typ
             "model_conv": {"motion_conv_kernel": 3},
             "model_spectrum": {"motion_basis": 3, "noise_spectrum": (1.0, 0.4, 0.05)},
             # 4 clamped cubic B-splines without interior knots: the cubic polynomials over the motion.
-            "model_bspline": {"motion_basis": 4, "motion_basis_kind": "bspline"}}
+            "model_bspline": {"motion_basis": 4, "motion_basis_kind": "bspline"},
+            # Refinement keeps the first 2 DCT terms of its correction to the retrieved motion.
+            "model_correction": {"correction_terms": 2}}
 
 
 def golden_model(seed: int) -> R2DiffNetwork:

@@ -211,6 +211,16 @@ class R2DiffNetwork(nn.Module):
             return motion
         return project(motion, self._basis64.to(motion.dtype).to(motion.device))
 
+    def keep_correction(self, start: torch.Tensor, refined: torch.Tensor, terms: int | None = None) -> torch.Tensor:
+        """start + P (refined - start), P the projection onto the first `terms` DCT terms (default: the config's
+        correction_terms): the refinement's correction of a start motion (..., T, 10) without its fast terms;
+        refined itself when there are none."""
+        terms = self.cfg.correction_terms if terms is None else terms
+        if not terms:
+            return refined
+        basis = torch.from_numpy(motion_basis("dct", self.cfg.motion_length, terms))  # float64, rounded once
+        return start + project(refined - start, basis.to(refined.dtype).to(refined.device))
+
     def shape_noise(self, z: torch.Tensor) -> torch.Tensor:
         """A standard normal draw z (..., T, 10) as the diffusion's noise: B diag(s) B^T z with the config's noise
         spectrum s; z itself without one (training projects it, the reverse process projects each result)."""

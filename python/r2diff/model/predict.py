@@ -43,15 +43,19 @@ def refine(model: R2DiffNetwork, feature_map: torch.Tensor, x: torch.Tensor, sch
 
 @torch.no_grad()
 def noise_and_refine(model: R2DiffNetwork, feature_map: torch.Tensor, start: torch.Tensor | None, scheduler: Scheduler, n: int,
-                     noise: torch.Tensor, sampler: str = "ddpm", ddim_steps: int = 10, eta: float = 0.0) -> torch.Tensor:
+                     noise: torch.Tensor, sampler: str = "ddpm", ddim_steps: int = 10, eta: float = 0.0,
+                     correction_terms: int | None = None) -> torch.Tensor:
     """R2-Diff's refinement as the engine's Model::refine runs it: `start` (B, T, 10) noised to n with noise[0],
-    then refined to 0 with noise[1:]; start None (rand mode) begins at x = noise[0]. From a start with n = 0
-    the result is the start itself (retrieval only, not projected onto the motion basis)."""
+    then refined to 0 with noise[1:], and of the refined motion's correction to the start the first
+    correction_terms DCT terms are kept (None: the config's, ModelConfig.correction_terms); start None (rand
+    mode) begins at x = noise[0]. From a start with n = 0 the result is the start itself (retrieval only, not
+    projected onto the motion basis)."""
     if start is not None and n == 0:
         return start.clone()
     z = model.shape_noise(noise[0])
     x = model.project(z if start is None else scheduler.add_noise(start, z, n))
-    return refine(model, feature_map, x, scheduler, n, sampler, ddim_steps, eta, noise[1:])
+    refined = refine(model, feature_map, x, scheduler, n, sampler, ddim_steps, eta, noise[1:])
+    return refined if start is None else model.keep_correction(start, refined, correction_terms)
 
 
 @torch.no_grad()
