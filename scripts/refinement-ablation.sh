@@ -38,18 +38,34 @@ RECIPES=(
   "v --prediction-type v_prediction"
   "snr5 --snr-gamma 5"
   "l2 --loss l2"
+  # Rows of @BASE take BASE's trained run and pass their flags to r2diff export instead (no training of their own):
+  # keep the first K DCT terms of each refinement's correction to the retrieved motion. Run after BASE's row.
+  "correct4 @default --correction-terms 4"
+  "correct6 @default --correction-terms 6"
 )
 
 row() {
   local task=$1 name=$2
   shift 2
-  local run="$RUN_DIR/$task-$name" model="$RUN_DIR/models/$task-$name.safetensors" data="$DATA_DIR/$task.h5"
+  local base=$name train_flags=("$@") export_flags=()
+  if [[ ${1:-} == @* ]]; then
+    base=${1#@}
+    shift
+    export_flags=("$@")
+    train_flags=()
+    local recipe
+    while IFS= read -r recipe; do
+      if [[ ${recipe%% *} == "$base" && $recipe == *" "* ]]; then read -r -a train_flags <<< "${recipe#* }"; fi
+    done <<< "$RECIPES_TEXT"
+  fi
+  local run="$RUN_DIR/$task-$base" model="$RUN_DIR/models/$task-$name.safetensors" data="$DATA_DIR/$task.h5"
   local check="$RESULTS/$task-$name-check.json" eval="$RESULTS/$task-$name-eval.json"
   mkdir -p "$RUN_DIR/models" "$RESULTS"
   # Each command once: what runs is what the manifest records (the progress and resume flags aside).
   local train_cmd=(r2diff train --data "$data" --preset cpu --schedule tuned --lower-beta0 --lr 1e-3 --lr-schedule cosine
-    --iterations "$ITERATIONS" --threads 1 --limit-episodes 400 --val-episodes 100 --checkpoint-every 100 --out "$run" "$@")
-  local export_cmd=(r2diff export "$run" --data "$data" --out "$model")
+    --iterations "$ITERATIONS" --threads 1 --limit-episodes 400 --val-episodes 100 --checkpoint-every 100 --out "$run"
+    ${train_flags[@]+"${train_flags[@]}"})
+  local export_cmd=(r2diff export "$run" --data "$data" --out "$model" ${export_flags[@]+"${export_flags[@]}"})
   local check_cmd=(r2diff denoise-check "$model" --data "$data" --episodes "$EPISODES" --out "$check")
   local eval_cmd=(r2diff eval --model "$model" --data "$data" --methods r2diff-ret,ste,mse,cheat,cheat-refine
     --episodes "$EPISODES" --threads 1 --out "$eval")
@@ -68,7 +84,8 @@ row() {
   commands=$(printf '%s\n' "# bash scripts/refinement-ablation.sh runs these four:" "${train_cmd[*]}" "${export_cmd[*]}" \
     "${check_cmd[*]}" "${eval_cmd[*]}")
   # A row on a schema-2 dataset (motions follow the mocap) is read only against rows on the same data.
-  local schema marked_recipe="basis 24 + centred (the cpu default)${*:+ $*}" short=$name
+  local flags="${train_flags[*]-}${export_flags[*]:+ exported with ${export_flags[*]}}"
+  local schema marked_recipe="basis 24 + centred (the cpu default)${flags:+ ${flags# }}" short=$name
   schema=$(python -c 'import sys, h5py; print(int(h5py.File(sys.argv[1], "r").attrs["schema_version"]))' "$data") || return
   if [[ $schema != 1 ]]; then marked_recipe="schema-$schema data: $marked_recipe"; short="$name (schema $schema)"; fi
   local entry
@@ -80,6 +97,8 @@ print(json.dumps({key.lower(): os.environ[key] for key in ("TASK", "RECIPE", "SH
   echo "[ablation] $task $name: done"
 }
 export -f row
+RECIPES_TEXT=$(printf '%s\n' "${RECIPES[@]}")  # for row, which runs in a child shell
+export RECIPES_TEXT
 export DATA_DIR RUN_DIR RESULTS ITERATIONS EPISODES
 command -v r2diff > /dev/null || { echo "refinement-ablation: no r2diff on PATH (source .venv/bin/activate after scripts/bootstrap.sh)" >&2; exit 2; }
 mkdir -p "$RUN_DIR" "$RESULTS"

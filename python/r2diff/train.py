@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 from dataclasses import fields
 
@@ -149,6 +150,10 @@ def run(args: argparse.Namespace) -> int:
         csv_path = os.path.join(args.out, LOG_CSV)
         if os.path.exists(csv_path):
             plot_losses(csv_path, os.path.join(args.out, "loss.png"), f"{os.path.basename(args.data)}, preset {args.preset}, {args.schedule} schedule")
-        print(f"trained to iteration {result.iteration}: loss {result.last_loss:.5g}, {result.samples_per_s:.1f} samples/s, "
-              f"{result.wall_s:.0f} s; checkpoint {os.path.join(args.out, 'checkpoint.pt')}")
+        checkpoint = os.path.join(args.out, "checkpoint.pt")
+        if math.isnan(result.samples_per_s):  # a resumed run that had already reached --iterations
+            print(f"already trained to iteration {result.iteration}, nothing to do; checkpoint {checkpoint}")
+        else:
+            print(f"trained to iteration {result.iteration}: loss {result.last_loss:.5g}, {result.samples_per_s:.1f} "
+                  f"samples/s, {result.wall_s:.0f} s; checkpoint {checkpoint}")
     return 0
