@@ -38,11 +38,25 @@ def test_replaying_expert_motion_succeeds_and_a_still_one_fails(task, mode, poin
         # Commanded: the mocap lags the plan only where the 1 cm a step limit binds, which an expert never exceeds.
         assert (0 < result.tracking_error < 0.05) if point == "hand" else result.tracking_error < 1e-3
         assert result.success and result.success_step <= result.steps
+        # Pushed and pulled objects stay where the task wants them; sweep-into-v3's expert ends without success
+        # at its last step (that task's success is transient), so the last step is not a measure for every task.
+        assert result.final_success == (task != "sweep-into-v3")
         assert len(result.frames) == 4 and result.frames[0].shape == (SIZE, SIZE, 3)
         assert frame_strip(result.frames).shape == (SIZE, 4 * SIZE + 6, 3)
         # Standing still at the start never solves the task.
         still = np.repeat(episode["motion"][:1], len(episode["motion"]), axis=0)
         assert not executor.run(still, episode["rand_vec"], cam).success
+    finally:
+        executor.close()
+
+
+def test_a_motion_that_leaves_the_goal_succeeds_only_at_some_step():
+    episode, cam = _expert("reach-v3", "hand")
+    executor = Executor("reach-v3", Controller(mode="hand"), camera_name="corner", image_size=SIZE, motion_point="hand")
+    try:
+        there_and_back = np.concatenate([episode["motion"], episode["motion"][::-1]])
+        result = executor.run(there_and_back, episode["rand_vec"], cam, duration=2 * episode["length"])
+        assert result.success and not result.final_success
     finally:
         executor.close()
 

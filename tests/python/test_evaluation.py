@@ -97,8 +97,12 @@ def test_cpp_and_torch_evaluations_agree_and_resume(setup, tmp_path):
         assert [r["success"] for r in a] == [r["success"] for r in b], method
         assert [r["retrieved"] for r in a] == [r["retrieved"] for r in b], method
         np.testing.assert_allclose([r["final_distance"] for r in a], [r["final_distance"] for r in b], atol=1e-3)
-    # The demonstrations themselves succeed (the ceiling): every kept expert episode was a success.
+        assert [r["final_success"] for r in a] == [r["final_success"] for r in b], method
+    # The demonstrations themselves succeed (the ceiling): every kept expert episode was a success, and a motion
+    # counted at its last step never succeeds more often than at any step.
     assert docs["cpp"]["methods"]["replay"]["success_rate"] == 1.0
+    for summary in docs["cpp"]["methods"].values():
+        assert 0 <= summary["final_success_rate"] <= summary["success_rate"]
 
     # A run killed after the first episode resumes to the same records.
     out = str(tmp_path / "cpp.json")

@@ -87,7 +87,7 @@ LAG_BIAS = (0.0, 0.010, -0.002)
 
 @dataclass
 class Result:
-    success: bool
+    success: bool  # info["success"] at any step, Meta-World's (and the paper's) measure
     success_step: int | None
     # The task's own info["obj_to_target"] at the last step (door-open-v3 always reports 0 there).
     final_distance: float
@@ -100,6 +100,10 @@ class Result:
     # step limit binds) followed the plan.
     tracking_error: float
     frames: list[np.ndarray] = field(default_factory=list)
+    # info["success"] at the last step: the motion ends where the task is done. Success at any step also counts a
+    # motion that only passes through the goal region, which a jittery motion does more often by chance. Not a
+    # measure for every task: some report success only transiently (sweep-into-v3's expert ends without it).
+    final_success: bool = False
 
 
 class Executor:
@@ -212,7 +216,7 @@ class Executor:
         """The run's outcome from its last observation and info and the summed tracking error."""
         return Result(success_step is not None, success_step, float(info.get("obj_to_target", np.nan)),
                       float(np.linalg.norm(sim.object_pos(obs) - sim.goal_pos(self.env))), steps, tracking / max(steps, 1),
-                      images)
+                      images, bool(info.get("success", 0) >= 1))
 
     def _run_commanded(self, motion: np.ndarray, rand_vec: np.ndarray, camera: Camera, frames: int,
                        duration: float | None) -> Result:

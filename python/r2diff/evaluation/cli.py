@@ -116,5 +116,6 @@ def run(args: argparse.Namespace) -> int:
     for m in methods:
         r = results["methods"][m]
         print(f"  {m:13s} success {r['successes']:3d}/{r['episodes']} = {100 * r['success_rate']:5.1f}%  "
+              f"at the last step {100 * r.get('final_success_rate', float('nan')):5.1f}%  "
               f"final distance {r['mean_final_distance']:.4f}  latency {r['latency_ms_median']:.1f} ms")
     return 0

@@ -67,12 +67,14 @@ def duration_of(method: str, output: MethodOutput, test_length: int, train_lengt
 
 def summarise(records: list[dict]) -> dict:
     success = [r["success"] for r in records]
+    final = [r["final_success"] for r in records if "final_success" in r]  # results written before it have none
     return {
         "mean_position_error": float(np.mean([r["position_error"] for r in records])) if records else float("nan"),
         "mean_roughness": float(np.mean([r["roughness"] for r in records])) if records else float("nan"),
         "episodes": len(records),
         "successes": int(sum(success)),
         "success_rate": float(np.mean(success)) if records else float("nan"),
+        "final_success_rate": float(np.mean(final)) if final else float("nan"),
         "mean_final_distance": float(np.nanmean([r["final_distance"] for r in records])) if records else float("nan"),
         "latency_ms_median": float(np.median([r["latency_ms"] for r in records])) if records else float("nan"),
     }
@@ -164,6 +166,7 @@ def evaluate(settings: EvalSettings, runner: MethodRunner, out: str, overlay_dir
                     duration = duration_of(method, output, int(starts.length[episode]), train_lengths)
                     result = executor.run(output.motion, starts.rand_vec[episode], camera, duration=duration)
                     records.append({"episode": episode, "seed": query.seed, "success": bool(result.success),
+                                    "final_success": result.final_success,
                                     "duration": duration,
                                     "final_distance": result.final_distance, "latency_ms": output.latency_ms,
                                     "retrieved": output.index, **motion_errors(output.motion, query.truth, camera)})
