@@ -43,6 +43,9 @@ def check(model_path: str, data: str, episodes: int, start_steps: list[int] | No
 
     mf = load_model_file(model_path)
     model, scheduler = mf.model, mf.scheduler()
+    sweep = [] if correction_terms is None else correction_terms
+    for k in sweep:
+        model.cfg.replace(correction_terms=k)  # the config's own range check, before any work
     steps = scheduler.steps
     if split == "validation":
         motions = read_validation(data, model.cfg.image_size, mf.validation_offset(model_path), episodes)
@@ -94,10 +97,6 @@ def check(model_path: str, data: str, episodes: int, start_steps: list[int] | No
         result["basis"] = errors(x0)
         # Each refinement runs once with its whole correction; the model file's correction_terms and those of the
         # sweep are kept of that one result (keep_correction), so every figure shares the noise.
-        sweep = [] if correction_terms is None else correction_terms
-        for k in sweep:
-            if not 0 <= k <= model.cfg.motion_length:
-                raise ValueError(f"correction terms {k} outside 0..T = {model.cfg.motion_length}")
         result["correction_sweep"] = [{"terms": k, "round_trips": []} for k in sweep]
         for n in start_steps if start_steps is not None else [steps // 4, steps // 2]:
             if not 0 < n <= steps:
