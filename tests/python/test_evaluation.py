@@ -172,6 +172,9 @@ def test_suite_runs_every_stage_writes_tables_and_resumes(setup, tmp_path):
     table = (tmp_path / "results" / "README.md").read_text()
     rate = 100 * result["methods"]["r2diff-ret"]["success_rate"]
     assert f"| R2-Diff (ret) | {rate:.0f} | {rate:.0f} |" in table
+    final = 100 * result["methods"]["r2diff-ret"]["final_success_rate"]
+    last_step = table.split("Success at the last step", 1)[1]
+    assert f"| R2-Diff (ret) | {final:.0f} | {final:.0f} |" in last_step.split("\n\n", 2)[1]
     assert result["executor"] == {"motion_point": "mocap", "mode": "commanded"}
     assert "motions of the mocap, executor mode commanded (reach-v3)" in table
     assert (tmp_path / "results" / "success.png").stat().st_size > 0
@@ -437,3 +440,67 @@ def test_suite_chooses_the_start_step_on_validation_and_writes_it_into_the_model
         assert record["validation"][str(n)]["successes"] == validation[n]["successes"] and validation[n]["episodes"] == 3
     assert chosen == choose_start_step(validation, 30)
     assert load_model_file(model).refine_step == chosen  # what eval, denoise-check and a shipped file start from
+
+
+def sweep_row(terms: int, refined_mm: float, *round_trip_mm: float) -> dict:
+    return {"terms": terms, "refined": {"position_error_m": refined_mm / 1000},
+            "round_trips": [{"start_step": n, "roughness_m": r / 1000} for n, r in zip((250, 500), round_trip_mm)]}
+
+
+def test_choose_correction_takes_the_nearest_refinement_among_the_smooth_ones():
+    from r2diff.evaluation.suite import choose_correction
+
+    check = lambda *rows: {"truth_roughness_m": 0.001, "correction_sweep": list(rows)}
+    # The whole correction (0) is nearest but 24x as rough: the nearest of the smooth ones wins.
+    assert choose_correction(check(sweep_row(0, 37.2, 24, 24), sweep_row(2, 38.5, 1.0, 1.0),
+                                   sweep_row(4, 36.7, 1.0, 1.9), sweep_row(6, 36.6, 1.2, 2.1))) == 4
+    assert choose_correction(check(sweep_row(0, 30, 1.5, 1.5), sweep_row(4, 31, 1.0, 1.0))) == 0  # smooth enough
+    assert choose_correction(check(sweep_row(2, 31, 1, 1), sweep_row(4, 31, 1, 1))) == 2  # a tie: the smaller K'
+    # None within 2x: the smoothest, whatever its distance.
+    assert choose_correction(check(sweep_row(0, 30, 9, 9), sweep_row(2, 40, 3, 2.5), sweep_row(4, 35, 4, 4))) == 2
+    with pytest.raises(ValueError, match="no correction sweep"):
+        choose_correction(check())
+
+
+def test_suite_chooses_the_correction_terms_on_validation_writes_them_into_the_model_and_reports_them(setup, tmp_path):
+    from r2diff.evaluation.denoise_check import check
+    from r2diff.evaluation.report import write_report
+    from r2diff.evaluation.suite import (CORRECTION_CANDIDATES, Stage, SuiteOptions, choose_correction,
+                                         choose_correction_terms, export_with)
+    from r2diff.model.export import load_model_file
+
+    _, data, _ = setup
+    task_dir = tmp_path / "reach-v3"
+    task_dir.mkdir()
+    run, model = str(task_dir / "r2diff"), str(task_dir / "r2diff.safetensors")
+    train(TrainOptions(data=data, out=run, iterations=2, batch_size=4, checkpoint_every=2, diffusion_steps=30,
+                       progress=False, model_overrides=TINY, lower_beta0=True, val_episodes=3))
+    export_run(run, data, model)
+    opts = SuiteOptions(tasks=["reach-v3"], out=str(tmp_path), data_dir="", results=str(tmp_path / "results"),
+                        val_episodes=3, choose_correction=True)
+    stage = Stage(str(task_dir))
+    chosen = choose_correction_terms(stage, run, str(task_dir), data, model, opts)
+    record = json.loads((task_dir / "choose-correction.json").read_text())
+    # The record is the rule applied to denoise-check's own sweep, recomputed here from the model file.
+    sweep = check(model, data, 3, None, 0, "validation", correction_terms=list(CORRECTION_CANDIDATES))
+    assert chosen == record["chosen"] == choose_correction(sweep) and record["validation_episodes"] == 3
+    assert list(record["candidates"]) == [str(k) for k in CORRECTION_CANDIDATES]
+    for row in sweep["correction_sweep"]:
+        np.testing.assert_allclose(record["candidates"][str(row["terms"])]["refined_position_error_m"],
+                                   row["refined"]["position_error_m"], rtol=1e-6)
+    assert load_model_file(model).model.cfg.correction_terms == chosen
+    # A later choice (here the start step, as --choose-n does) keeps the chosen K' in the file.
+    export_with(stage, "export-n", run, data, model, refine_step=7)
+    reloaded = load_model_file(model)
+    assert reloaded.refine_step == 7 and reloaded.model.cfg.correction_terms == chosen
+    # The report's section: one cell per candidate, the chosen K'.
+    rates = {"episodes": 4, "successes": 2, "success_rate": 0.5, "final_success_rate": 0.25, "mean_final_distance": 0.1, "latency_ms_median": 1.0,
+             "mean_position_error": 0.01, "mean_roughness": 0.001, "records": []}
+    (task_dir / "eval.json").write_text(json.dumps({"methods": {"r2diff-ret": rates, "ste": rates}}))
+    summary = write_report(opts, "r2diff suite")
+    table = (tmp_path / "results" / "README.md").read_text()
+    assert summary["chosen_correction_terms"]["reach-v3"] == record and "## Kept correction terms K' chosen on validation" in table
+    label = "whole" if chosen == 0 else str(chosen)
+    row = next(line for line in table.splitlines() if line.startswith("| reach-v3 |") and line.endswith(f"| {label} |"))
+    assert row.count(" mm") == 1 + len(CORRECTION_CANDIDATES)
+    assert summary["final_step_averages"]["r2diff-ret"] == 0.25

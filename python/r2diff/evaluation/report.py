@@ -10,7 +10,7 @@ import shlex
 import numpy as np
 
 from r2diff.evaluation.methods import METHODS
-from r2diff.evaluation.suite import SCHEDULE_VARIANTS
+from r2diff.evaluation.suite import ROUGHNESS_LIMIT, SCHEDULE_VARIANTS
 from r2diff.model import model_file
 
 # Rows of the main table, in the paper's order: baselines first, R2-Diff last; replay is the ceiling.
@@ -124,9 +124,9 @@ def refinement_targets(averages: dict, checks: dict) -> list[dict]:
             if trips and c["truth_roughness_m"] > 0:
                 ratios[t] = trips[0]["roughness_m"] / c["truth_roughness_m"]
         if ratios:
-            rows.append({"target": "ground-truth round trip's roughness <= 2x the demonstration's (validation, every task)",
+            rows.append({"target": f"ground-truth round trip's roughness <= {ROUGHNESS_LIMIT:g}x the demonstration's (validation, every task)",
                          "measured": ", ".join(f"{t.replace('-v3', '')} {r:.1f}x" for t, r in ratios.items()),
-                         "met": all(r <= 2 for r in ratios.values())})
+                         "met": all(r <= ROUGHNESS_LIMIT for r in ratios.values())})
     return rows
 
 
@@ -169,21 +169,16 @@ def write_report(opts, command: str) -> dict:
         lines += ["No task has finished its evaluation yet.", ""]
     header = "| method | " + " | ".join(evals) + " | average |"
     lines += [header, "|" + "---|" * (len(evals) + 2)] if evals else []
-    averages = {}
-    for method, label in TABLE_ROWS:
-        if method not in present:
-            continue
-        cells, values = [], []
-        for task, result in evals.items():
-            r = result["methods"].get(method)
-            cells.append(_pct(r["success_rate"]) if r else "–")
-            if r:
-                values.append(r["success_rate"])
-        # Averages only over tasks where the method ran on every one, so rows are comparable.
-        average = float(np.mean(values)) if len(values) == len(evals) else None
-        averages[method] = average
-        lines.append(f"| {label} | " + " | ".join(cells) + f" | {_pct(average)}{'' if average is not None else ' (not all tasks)'} |")
+    table, averages = success_table(evals, present, "success_rate")
+    lines += table
     summary["averages"] = averages
+    final_table, final_averages = success_table(evals, present, "final_success_rate")
+    if any(a is not None for a in final_averages.values()):
+        summary["final_step_averages"] = final_averages
+        lines += ["", "Success at the last step (the task's success flag when the motion has ended; results recorded "
+                  "before it was measured show –). Meta-World, and the table above, count success at any step, so a "
+                  "motion that passes through the goal region and leaves it counts there and not here:", "",
+                  header, "|" + "---|" * (len(evals) + 2), *final_table]
     for method in ("dp", "vinn"):
         values = [r["methods"][method]["success_rate"] for r in evals.values() if method in r["methods"]]
         if values:
@@ -312,6 +307,25 @@ def write_report(opts, command: str) -> dict:
                           ["task", "N/4", "N/2", "3N/4", "N", "chosen n"],
                           [[task, *(f"{_pct(v['success_rate'])} (n = {n})" for n, v in r["validation"].items()), str(r["chosen"])]
                            for task, r in chosen.items()])
+    corrections = {task: r for task in evals if (r := _load(os.path.join(opts.out, task, "choose-correction.json")))}
+    if corrections:
+        summary["chosen_correction_terms"] = corrections
+        candidates = sorted({int(k) for r in corrections.values() for k in r["candidates"]})
+
+        def cell(r: dict, k: int) -> str:
+            c = r["candidates"].get(str(k))
+            return "–" if c is None else f"{1000 * c['refined_position_error_m']:.1f} mm, {c['round_trip_roughness_ratio']:.1f}x"
+
+        lines += _section("Kept correction terms K' chosen on validation",
+                          "`r2diff suite --choose-correction`: `r2diff denoise-check --correction-terms` on the validation "
+                          "episodes. Per candidate K' (the DCT terms of each refinement's correction the model file keeps; "
+                          "whole: the paper's refinement), the STE-retrieved motion's distance to the demonstration after "
+                          "refinement, and the roughest ground-truth round trip as a multiple of the demonstrations' roughness. "
+                          f"The least distance among the K' within {ROUGHNESS_LIMIT:g}x wins; the chosen K' is in the model "
+                          "file and every R2-Diff figure above refines with it.",
+                          ["task", "retrieved", *("whole" if k == 0 else f"K' = {k}" for k in candidates), "chosen K'"],
+                          [[task, f"{1000 * r['retrieved_position_error_m']:.1f} mm", *(cell(r, k) for k in candidates),
+                            "whole" if r["chosen"] == 0 else str(r["chosen"])] for task, r in corrections.items()])
     ddim = {task: r["methods"]["r2diff-ret"] for task in evals
             if (r := _load(os.path.join(opts.out, task, f"ddim-{opts.ddim_steps}.json")))}
     if ddim:
@@ -359,6 +373,22 @@ def write_report(opts, command: str) -> dict:
     with open(os.path.join(opts.results, "results.json"), "w") as f:
         json.dump(summary, f, indent=1, default=str)
     return summary
+
+
+def success_table(evals: dict, present: list[str], key: str) -> tuple[list[str], dict]:
+    """One row per method present, success % per task and the average (only over tasks where the method has the
+    figure on every one, so rows are comparable)."""
+    lines, averages = [], {}
+    for method, label in TABLE_ROWS:
+        if method not in present:
+            continue
+        values = [r["methods"][method].get(key) if method in r["methods"] else None for r in evals.values()]
+        known = [v for v in values if v is not None]
+        average = float(np.mean(known)) if len(known) == len(evals) else None
+        averages[method] = average
+        lines.append(f"| {label} | " + " | ".join(_pct(v) for v in values)
+                     + f" | {_pct(average)}{'' if average is not None else ' (not all tasks)'} |")
+    return lines, averages
 
 
 def _section(title: str, intro: str | None, columns: list[str], rows: list[list[str]]) -> list[str]:

@@ -36,8 +36,13 @@ SCHEDULE_VARIANTS = (("N100", ["--diffusion-steps", "100"], "N = 100, rank 1"),
                      ("rank10", ["--rank", "10"], "N = 1000, rank 10"))
 # What a task leaves for the report; the record of a finished task is these files and RECORD_FILE.
 RESULT_FILES = ("eval.json", "eval-baselines.json", "denoise-check.json", "alpha-bar.json")
-RESULT_PREFIXES = ("sweep-", "ddim-", "validate-n-", "choose-n")
+RESULT_PREFIXES = ("sweep-", "ddim-", "validate-n-", "choose-n", "choose-correction")
 RECORD_FILE = "task.json"
+# K' of --choose-correction: the DCT terms of each refinement's correction that the model file keeps (0: the
+# whole correction, the paper's), and the roughness the ground-truth round trip may reach, as a multiple of the
+# demonstrations' own, for a K' to be eligible.
+CORRECTION_CANDIDATES = (0, 2, 4, 6, 8, 12)
+ROUGHNESS_LIMIT = 2.0
 MAIN_METHODS = ["replay", "r2diff-ret", "r2diff-rand", "basic-rand", "basic-ret", "ste", "mse", "cheat", "cheat-refine"]
 
 
@@ -63,6 +68,9 @@ class SuiteOptions:
     sweep_n_tasks: tuple[str, ...] = ()
     # R2-Diff's start step n chosen per task on the validation episodes, written into its model file.
     choose_n: bool = False
+    # The kept correction terms K' chosen per task on the validation episodes (denoise-check's sweep), written
+    # into its model file.
+    choose_correction: bool = False
     sweep_schedule_task: str | None = None
     ddim_steps: int = 10  # R2-Diff (ret) is also evaluated with DDIM over this many steps (0: not)
     jobs: int = 2
@@ -127,6 +135,18 @@ def export_if_stale(stage: Stage, run_dir: str, data: str, model: str) -> None:
     stage(f"export-{os.path.basename(run_dir)}", ["export", run_dir, "--data", data, "--out", model])
 
 
+def export_with(stage: Stage, name: str, run_dir: str, data: str, model: str, refine_step: int | None = None,
+                correction_terms: int | None = None) -> None:
+    """Re-export a run with the choices made on validation so far: those not given are the model file's."""
+    from r2diff.model.export import load_model_file
+
+    current = load_model_file(model)
+    refine_step = current.refine_step if refine_step is None else refine_step
+    correction_terms = current.model.cfg.correction_terms if correction_terms is None else correction_terms
+    stage(name, ["export", run_dir, "--data", data, "--out", model, "--refine-step", str(refine_step),
+                 "--correction-terms", str(correction_terms)])
+
+
 def task_options(task: str, opts: SuiteOptions) -> dict:
     """The options that decide one task's numbers: its record is reused only under the same ones."""
     baselines = task in opts.baseline_tasks
@@ -138,6 +158,7 @@ def task_options(task: str, opts: SuiteOptions) -> dict:
             "sweep_n": task in opts.sweep_n_tasks, "sweep_schedule": task == opts.sweep_schedule_task,
             # Only when not the defaults, so records made before these options still match.
             **({"choose_n": True} if opts.choose_n else {}),
+            **({"choose_correction": list(CORRECTION_CANDIDATES)} if opts.choose_correction else {}),
             **({"preset": opts.preset} if opts.preset != "cpu" else {}),
             **({"train_flags": list(opts.train_flags)} if opts.train_flags else {})}
 
@@ -173,7 +194,55 @@ def choose_refine_step(stage: Stage, run_dir: str, task_dir: str, data: str, mod
                        "validation": {str(n): {k: r[k] for k in ("successes", "success_rate", "mean_final_distance")}
                                       for n, r in validation.items()}})
     if model_file.refine_step != chosen:
-        stage("export-r2diff-chosen-n", ["export", run_dir, "--data", data, "--out", model, "--refine-step", str(chosen)])
+        export_with(stage, "export-r2diff-chosen-n", run_dir, data, model, refine_step=chosen)
+    return chosen
+
+
+def choose_correction(check: dict) -> int:
+    """K' of the least STE-retrieved distance after refinement, among the candidates of a denoise-check sweep
+    whose every ground-truth round trip stays within ROUGHNESS_LIMIT x the demonstrations' roughness (ties to the
+    smaller K'); when none does, the smoothest."""
+    truth = check["truth_roughness_m"]
+    rows = check["correction_sweep"]
+    if not rows:
+        raise ValueError("the denoise-check result holds no correction sweep (--correction-terms)")
+    ratio = {r["terms"]: max(t["roughness_m"] for t in r["round_trips"]) / truth for r in rows}
+    smooth = [r for r in rows if ratio[r["terms"]] <= ROUGHNESS_LIMIT]
+    if not smooth:
+        return min(rows, key=lambda r: (ratio[r["terms"]], r["terms"]))["terms"]
+    return min(smooth, key=lambda r: (r["refined"]["position_error_m"], r["terms"]))["terms"]
+
+
+def choose_correction_terms(stage: Stage, run_dir: str, task_dir: str, data: str, model: str, opts: SuiteOptions) -> int:
+    """denoise-check's K' sweep on the validation episodes (round trips and the STE-retrieved motion's refinement
+    from the model file's n, all from the same refinements); the chosen K' goes into the model file."""
+    from r2diff.evaluation.harness import write_json_atomic
+    from r2diff.model.export import load_model_file
+
+    model_file = load_model_file(model)
+    candidates = [k for k in CORRECTION_CANDIDATES if k <= model_file.model.cfg.motion_length]
+    sweep = os.path.join(task_dir, "choose-correction-sweep.json")
+    if is_stale(sweep, os.path.join(run_dir, "checkpoint.pt")):
+        stage("choose-correction", ["denoise-check", model, "--data", data, "--split", "validation",
+                                    "--episodes", str(opts.val_episodes), "--correction-terms", ",".join(map(str, candidates)),
+                                    "--out", sweep])
+    with open(sweep) as f:
+        check = json.load(f)
+    chosen = choose_correction(check)
+    truth = check["truth_roughness_m"]
+    write_json_atomic(os.path.join(task_dir, "choose-correction.json"),
+                      {"chosen": chosen, "validation_episodes": check["episodes"], "start_step": check["retrieval"]["start_step"],
+                       "roughness_limit": ROUGHNESS_LIMIT,
+                       "rule": f"least STE-retrieved distance after refinement among the K' whose every ground-truth "
+                               f"round trip is at most {ROUGHNESS_LIMIT:g}x as rough as the demonstrations; ties to the "
+                               "smaller K'; when none is, the smoothest",
+                       "retrieved_position_error_m": check["retrieval"]["retrieved"]["position_error_m"],
+                       "truth_roughness_m": truth,
+                       "candidates": {str(r["terms"]): {"refined_position_error_m": r["refined"]["position_error_m"],
+                                                        "round_trip_roughness_ratio": max(t["roughness_m"] for t in r["round_trips"]) / truth}
+                                      for r in check["correction_sweep"]}})
+    if model_file.model.cfg.correction_terms != chosen:
+        export_with(stage, "export-r2diff-chosen-correction", run_dir, data, model, correction_terms=chosen)
     return chosen
 
 
@@ -251,6 +320,8 @@ def run_task(task: str, opts: SuiteOptions) -> None:
             stage(f"train-{name}", train_args(data, run_dir, schedule, opts, ["--lower-beta0"] if schedule == "tuned" else []))
             models[name] = os.path.join(task_dir, f"{name}.safetensors")
             export_if_stale(stage, run_dir, data, models[name])
+        if opts.choose_correction:
+            choose_correction_terms(stage, os.path.join(task_dir, "r2diff"), task_dir, data, models["r2diff"], opts)
         if opts.choose_n:
             choose_refine_step(stage, os.path.join(task_dir, "r2diff"), task_dir, data, models["r2diff"], opts)
         episodes = [] if opts.eval_episodes is None else ["--episodes", str(opts.eval_episodes)]
@@ -335,6 +406,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="choose R2-Diff's start step n per task on the validation episodes (R2-Diff (ret) from N/4, N/2, "
                    "3N/4 and N; the most successes, ties to N/2) and write it into the model file, which every "
                    "evaluation then starts from (default: the paper's N/2)")
+    p.add_argument("--choose-correction", action="store_true",
+                   help="choose the kept correction terms K' of R2-Diff per task on the validation episodes "
+                   f"(r2diff denoise-check --correction-terms {','.join(map(str, CORRECTION_CANDIDATES))}: the least "
+                   f"STE-retrieved distance after refinement among the K' whose ground-truth round trips stay within "
+                   f"{ROUGHNESS_LIMIT:g}x the demonstrations' roughness) and write it into the model file (r2diff export "
+                   "--correction-terms); with --choose-n, n is chosen after it (default: the whole correction, the paper's)")
     p.add_argument("--sweep-schedule-task", default=None, help="task that trains N = 100, 500 and rank 5, 10 variants")
     p.add_argument("--ddim-steps", type=int, default=10,
                    help="also evaluate R2-Diff (ret) with DDIM over this many steps (success and latency; 0: not)")
@@ -358,13 +435,14 @@ def run(args: argparse.Namespace) -> int:
                         train_episodes=args.train_episodes, val_episodes=args.val_episodes, test_episodes=args.test_episodes,
                         eval_episodes=args.eval_episodes or None, iterations=args.iterations, batch_size=args.batch_size, lr=args.lr, lr_schedule=args.lr_schedule,
                         baseline_tasks=split(args.baseline_tasks), dp_iterations=args.dp_iterations, vinn_iterations=args.vinn_iterations,
-                        sweep_n_tasks=split(args.sweep_n_tasks), choose_n=args.choose_n, sweep_schedule_task=args.sweep_schedule_task, ddim_steps=args.ddim_steps,
+                        sweep_n_tasks=split(args.sweep_n_tasks), choose_n=args.choose_n, choose_correction=args.choose_correction, sweep_schedule_task=args.sweep_schedule_task, ddim_steps=args.ddim_steps,
                         jobs=args.jobs, collect_workers=args.collect_workers, ship=split(args.ship), ship_dir=args.ship_dir,
                         preset=args.preset, train_flags=tuple(shlex.split(args.train_flags)))
     if not opts.tasks:
         raise InputError("--tasks is empty")
-    if opts.choose_n and not opts.val_episodes:
-        raise InputError("--choose-n chooses on the validation episodes: it needs --val-episodes > 0")
+    for flag, on in (("--choose-n", opts.choose_n), ("--choose-correction", opts.choose_correction)):
+        if on and not opts.val_episodes:
+            raise InputError(f"{flag} chooses on the validation episodes: it needs --val-episodes > 0")
     os.makedirs(opts.out, exist_ok=True)
     # The tables are those of the suite command itself, also when --report-only rewrites them.
     command = "r2diff " + " ".join(shlex.quote(a) for a in sys.argv[1:] if a != "--report-only")
