@@ -95,8 +95,7 @@ class ImageEncoder {
     T* a = map_a_.data();
     T* b = map_b_.data();
     T* scratch = scratch_.data();
-    stem_(image, S, S, a, scratch);
-    ops::gelu(a, S * S * dims[0]);
+    stem_(image, S, S, a, scratch, {ops::Activation::kGelu, false, std::nullopt});
     for (Index i = 0; i < levels; ++i) {
       const Index in_side = i == 0 ? S : config_.level_size(i - 1), side = config_.level_size(i);
       T* x = skips_[static_cast<std::size_t>(i)].data();

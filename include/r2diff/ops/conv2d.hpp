@@ -3,6 +3,7 @@
 #pragma once
 
 #include <algorithm>
+#include <cassert>
 #include <string>
 
 #include "r2diff/error.hpp"
@@ -68,21 +69,24 @@ struct Conv2d {
     return shape.out_size(h) * shape.out_size(w) * shape.kernel * shape.kernel * shape.in_channels;
   }
 
-  // x: h x w x in, y: out_h x out_w x out (must not alias x).
-  void operator()(const T* x, Index h, Index w, T* y, T* workspace) const {
-    if (shape.depthwise())
+  // x: h x w x in, y: out_h x out_w x out (must not alias x). A dense convolution finishes its output in the
+  // GEMM's epilogue (e.g. the stem's GELU, without a pass of its own); a depthwise one takes none.
+  void operator()(const T* x, Index h, Index w, T* y, T* workspace, const Epilogue& epilogue = {}) const {
+    if (shape.depthwise()) {
+      assert(!epilogue.activation && !epilogue.accumulate && !epilogue.prelu_slope);
       depthwise(x, h, w, y);
-    else
-      dense(x, h, w, y, workspace);
+    } else {
+      dense(x, h, w, y, workspace, epilogue);
+    }
   }
 
  private:
-  void dense(const T* x, Index h, Index w, T* y, T* cols) const {
+  void dense(const T* x, Index h, Index w, T* y, T* cols, const Epilogue& epilogue) const {
     const Index k = shape.kernel, cin = shape.in_channels;
     const Index oh = shape.out_size(h), ow = shape.out_size(w);
     const Index row_len = k * k * cin;
     if (shape.pointwise()) {
-      packed.multiply(x, oh * ow, bias.empty() ? nullptr : bias.data(), y);
+      packed.multiply(x, oh * ow, bias.empty() ? nullptr : bias.data(), y, epilogue);
       return;
     }
     parallel_for(oh, ow * row_len, [&](Index first, Index last) {
@@ -102,7 +106,7 @@ struct Conv2d {
           }
         }
     });
-    packed.multiply(cols, oh * ow, bias.empty() ? nullptr : bias.data(), y);
+    packed.multiply(cols, oh * ow, bias.empty() ? nullptr : bias.data(), y, epilogue);
   }
 
   // Output rows are split over the pool; the channel loop is contiguous, which the compiler vectorises.
