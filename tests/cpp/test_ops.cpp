@@ -44,7 +44,7 @@ TYPED_TEST(OpsParity, Linear) {
 
 TYPED_TEST(OpsParity, Conv2d) {
   using T = TypeParam;
-  for (const std::string name : {"conv_dense", "conv_patchify", "conv_depthwise"}) {
+  for (const std::string name : {"conv_dense", "conv_patchify", "conv_depthwise", "conv_depthwise_tail"}) {
     const auto p = case_params(ops_file(), name);
     ops::Conv2dShape shape{p["in_channels"], p["out_channels"], p["kernel"], p["stride"], p["padding"], p["groups"]};
     const auto conv = ops::Conv2d<T>::load(ops_file(), name + ".params", shape);

@@ -147,6 +147,8 @@ def main() -> None:
     conv_case("conv_dense", 3, 6, 3, 2, 1, 1, 9, 11)
     conv_case("conv_patchify", 4, 8, 4, 4, 0, 1, 16, 12)
     conv_case("conv_depthwise", 8, 8, 7, 1, 3, 8, 10, 9)
+    # 12 channels: one register chunk of 8 and a tail of 4; 11 columns: blocks of 4 outputs and a remainder.
+    conv_case("conv_depthwise_tail", 12, 12, 7, 1, 3, 12, 6, 11)
     conv_transpose_case("conv_transpose_k2s2", 6, 4, 2, 2, 0, 0, 5, 4)
     conv_transpose_case("conv_transpose_k3s2p1", 5, 3, 3, 2, 1, 1, 4, 6)
     conv1d_case("conv1d_k5", 10, 12, 5, 2, 9)

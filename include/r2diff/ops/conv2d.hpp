@@ -2,6 +2,7 @@
 // depthwise (groups = channels) by a direct loop whose inner run is the contiguous channel vector.
 #pragma once
 
+#include <Eigen/Core>
 #include <algorithm>
 #include <cassert>
 #include <string>
@@ -109,31 +110,90 @@ struct Conv2d {
     packed.multiply(cols, oh * ow, bias.empty() ? nullptr : bias.data(), y, epilogue);
   }
 
-  // Output rows are split over the pool; the channel loop is contiguous, which the compiler vectorises.
+  // Output rows are split over the pool. Each output's channels are summed in registers over the k x k taps,
+  // kChunk channels at a time; away from the left and right borders kBlock outputs of a row are summed
+  // together, so that a weight vector is loaded once per kBlock outputs. An output is stored once (a plain
+  // loop over the channels re-read and re-wrote it at every tap, and the compiler vectorised that only 128
+  // bits wide on some CPUs' tuning).
+  static constexpr Index kChunk = 8, kBlock = 4;
+  using Chunk = Eigen::Array<T, kChunk, 1>;
+
   void depthwise(const T* x, Index h, Index w, T* y) const {
-    const Index k = shape.kernel, c = shape.out_channels;
+    const Index k = shape.kernel, c = shape.out_channels, stride = shape.stride, pad = shape.padding;
     const Index oh = shape.out_size(h), ow = shape.out_size(w);
+    // Outputs [inner_begin, inner_end) read no column outside the map.
+    const Index inner_begin = std::min(ow, (pad + stride - 1) / stride);
+    const Index inner_end = std::max(inner_begin, std::min(ow, (w - k + pad) / stride + 1));
     parallel_for(oh, ow * k * k * c, [&](Index first, Index last) {
-      for (Index oy = first; oy < last; ++oy)
-        for (Index ox = 0; ox < ow; ++ox) {
-          T* out = y + (oy * ow + ox) * c;
-          if (bias.empty())
-            std::fill(out, out + c, T(0));
-          else
-            std::copy(bias.begin(), bias.end(), out);
-          for (Index ky = 0; ky < k; ++ky) {
-            const Index iy = oy * shape.stride - shape.padding + ky;
-            if (iy < 0 || iy >= h) continue;
-            for (Index kx = 0; kx < k; ++kx) {
-              const Index ix = ox * shape.stride - shape.padding + kx;
-              if (ix < 0 || ix >= w) continue;
-              const T* in = x + (iy * w + ix) * c;
-              const T* wk = weight.data() + (ky * k + kx) * c;
-              for (Index i = 0; i < c; ++i) out[i] += in[i] * wk[i];
-            }
-          }
-        }
+      for (Index oy = first; oy < last; ++oy) {
+        T* row = y + oy * ow * c;
+        Index ox = 0;
+        for (; ox < inner_begin; ++ox) depthwise_output(x, h, w, oy, ox, row + ox * c);
+        for (; ox + kBlock <= inner_end; ox += kBlock) depthwise_block(x, h, w, oy, ox, row + ox * c);
+        for (; ox < ow; ++ox) depthwise_output(x, h, w, oy, ox, row + ox * c);
+      }
     });
+  }
+
+  // kBlock outputs (oy, ox..ox + kBlock - 1), none of which reads a column outside the map.
+  void depthwise_block(const T* x, Index h, Index w, Index oy, Index ox, T* out) const {
+    const Index k = shape.kernel, c = shape.out_channels, stride = shape.stride;
+    const Index full = c / kChunk * kChunk;
+    for (Index ch = 0; ch < full; ch += kChunk) {
+      const Chunk start = bias.empty() ? Chunk::Zero() : Chunk(Eigen::Map<const Chunk>(bias.data() + ch));
+      Chunk acc[kBlock];
+      for (Index j = 0; j < kBlock; ++j) acc[j] = start;
+      for (Index ky = 0; ky < k; ++ky) {
+        const Index iy = oy * stride - shape.padding + ky;
+        if (iy < 0 || iy >= h) continue;
+        const T* in = x + (iy * w + ox * stride - shape.padding) * c + ch;
+        const T* wk = weight.data() + ky * k * c + ch;
+        for (Index kx = 0; kx < k; ++kx) {
+          const Chunk wv = Eigen::Map<const Chunk>(wk + kx * c);
+          for (Index j = 0; j < kBlock; ++j) acc[j] += Eigen::Map<const Chunk>(in + (j * stride + kx) * c) * wv;
+        }
+      }
+      for (Index j = 0; j < kBlock; ++j) Eigen::Map<Chunk>(out + j * c + ch) = acc[j];
+    }
+    if (full < c)
+      for (Index j = 0; j < kBlock; ++j) depthwise_channels(x, h, w, oy, ox + j, full, out + j * c);
+  }
+
+  // The output at (oy, ox), skipping the taps outside the map.
+  void depthwise_output(const T* x, Index h, Index w, Index oy, Index ox, T* out) const {
+    const Index k = shape.kernel, c = shape.out_channels;
+    const Index full = c / kChunk * kChunk;
+    for (Index ch = 0; ch < full; ch += kChunk) {
+      Chunk acc = bias.empty() ? Chunk::Zero() : Chunk(Eigen::Map<const Chunk>(bias.data() + ch));
+      for (Index ky = 0; ky < k; ++ky) {
+        const Index iy = oy * shape.stride - shape.padding + ky;
+        if (iy < 0 || iy >= h) continue;
+        for (Index kx = 0; kx < k; ++kx) {
+          const Index ix = ox * shape.stride - shape.padding + kx;
+          if (ix < 0 || ix >= w) continue;
+          acc += Eigen::Map<const Chunk>(x + (iy * w + ix) * c + ch) * Eigen::Map<const Chunk>(weight.data() + (ky * k + kx) * c + ch);
+        }
+      }
+      Eigen::Map<Chunk>(out + ch) = acc;
+    }
+    depthwise_channels(x, h, w, oy, ox, full, out);
+  }
+
+  // Channels [first, c) of the output at (oy, ox), one at a time.
+  void depthwise_channels(const T* x, Index h, Index w, Index oy, Index ox, Index first, T* out) const {
+    const Index k = shape.kernel, c = shape.out_channels;
+    for (Index i = first; i < c; ++i) out[i] = bias.empty() ? T(0) : bias[static_cast<std::size_t>(i)];
+    for (Index ky = 0; ky < k; ++ky) {
+      const Index iy = oy * shape.stride - shape.padding + ky;
+      if (iy < 0 || iy >= h) continue;
+      for (Index kx = 0; kx < k; ++kx) {
+        const Index ix = ox * shape.stride - shape.padding + kx;
+        if (ix < 0 || ix >= w) continue;
+        const T* in = x + (iy * w + ix) * c;
+        const T* wk = weight.data() + (ky * k + kx) * c;
+        for (Index i = first; i < c; ++i) out[i] += in[i] * wk[i];
+      }
+    }
   }
 };
 
