@@ -127,7 +127,7 @@ def compare(model_path: str, threads_list: list[int], iterations: int, predict_i
         add(threads, "encoder", "r2diff",
             time_calls(lambda: engine.encode(st["rgb"], st["depth"]), encoder_iterations, warmup=2))
 
-        for sampler, label in (("ddpm", f"predict, DDPM from n = {step}"), ("ddim", f"predict, DDIM-10 from n = {step}")):
+        for sampler, label in (("ddpm", f"predict, DDPM from n = {step}"), ("ddim", f"predict, DDIM-10 from n = {step}")) if predict_iterations else ():
             generator = torch.Generator().manual_seed(0)
 
             def torch_predict():
@@ -161,9 +161,11 @@ def main() -> None:
     parser.add_argument("--threads", type=int, nargs="+", default=[1, 2], help="thread counts to compare (default: 1 2)")
     parser.add_argument("--iterations", type=int, default=200, help="timed denoise steps per runtime (default: %(default)s)")
     parser.add_argument("--predict-iterations", type=int, default=3,
-                        help="timed whole predictions per runtime and sampler (default: %(default)s)")
+                        help="timed whole predictions per runtime and sampler; 0 leaves the predict rows out (default: %(default)s)")
     parser.add_argument("--markdown", type=Path, help="also write the tables, machine and load to this Markdown file")
     args = parser.parse_args()
+    if args.iterations < 1 or args.predict_iterations < 0:
+        parser.error("--iterations must be at least 1 and --predict-iterations at least 0")
 
     import onnxruntime as ort
 
