@@ -42,33 +42,29 @@ TYPED_TEST(OpsParity, Linear) {
   expect_close("linear", y, this->expected("linear"));
 }
 
+// The golden case `name` through the engine's Conv2d.
+template <typename T>
+std::vector<T> run_conv2d(const std::string& name, const ops::Epilogue& epilogue = {}) {
+  const auto p = case_params(ops_file(), name);
+  ops::Conv2dShape shape{p["in_channels"], p["out_channels"], p["kernel"], p["stride"], p["padding"], p["groups"]};
+  const auto conv = ops::Conv2d<T>::load(ops_file(), name + ".params", shape);
+  const Index h = p["h"], w = p["w"];
+  const auto x = ops_file().read<T>(name + ".x");
+  std::vector<T> y(static_cast<std::size_t>(shape.out_size(h) * shape.out_size(w) * shape.out_channels));
+  std::vector<T> scratch(static_cast<std::size_t>(conv.workspace_size(h, w)));
+  conv(x.data(), h, w, y.data(), scratch.data(), epilogue);
+  return y;
+}
+
 TYPED_TEST(OpsParity, Conv2d) {
-  using T = TypeParam;
-  for (const std::string name : {"conv_dense", "conv_patchify", "conv_depthwise", "conv_depthwise_tail"}) {
-    const auto p = case_params(ops_file(), name);
-    ops::Conv2dShape shape{p["in_channels"], p["out_channels"], p["kernel"], p["stride"], p["padding"], p["groups"]};
-    const auto conv = ops::Conv2d<T>::load(ops_file(), name + ".params", shape);
-    const Index h = p["h"], w = p["w"];
-    const auto x = this->input(name + ".x");
-    std::vector<T> y(static_cast<std::size_t>(shape.out_size(h) * shape.out_size(w) * shape.out_channels));
-    std::vector<T> scratch(static_cast<std::size_t>(conv.workspace_size(h, w)));
-    conv(x.data(), h, w, y.data(), scratch.data());
-    expect_close(name, y, this->expected(name));
-  }
+  for (const std::string name : {"conv_dense", "conv_patchify", "conv_depthwise", "conv_depthwise_tail"})
+    expect_close(name, run_conv2d<TypeParam>(name), this->expected(name));
 }
 
 // The stem's GELU runs in the GEMM's epilogue: PyTorch's convolution, then the exact erf GELU.
 TYPED_TEST(OpsParity, Conv2dFinishesItsOutputInTheEpilogue) {
-  using T = TypeParam;
   for (const std::string name : {"conv_dense", "conv_patchify"}) {
-    const auto p = case_params(ops_file(), name);
-    ops::Conv2dShape shape{p["in_channels"], p["out_channels"], p["kernel"], p["stride"], p["padding"], p["groups"]};
-    const auto conv = ops::Conv2d<T>::load(ops_file(), name + ".params", shape);
-    const Index h = p["h"], w = p["w"];
-    const auto x = this->input(name + ".x");
-    std::vector<T> y(static_cast<std::size_t>(shape.out_size(h) * shape.out_size(w) * shape.out_channels));
-    std::vector<T> scratch(static_cast<std::size_t>(conv.workspace_size(h, w)));
-    conv(x.data(), h, w, y.data(), scratch.data(), {ops::Activation::kGelu, false, std::nullopt});
+    const auto y = run_conv2d<TypeParam>(name, {ops::Activation::kGelu, false, std::nullopt});
     auto expected = this->expected(name);
     for (double& v : expected) v = 0.5 * v * (1.0 + std::erf(v / std::sqrt(2.0)));
     expect_close(name + " + GELU", y, expected);

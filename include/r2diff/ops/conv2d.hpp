@@ -159,21 +159,28 @@ struct Conv2d {
       for (Index j = 0; j < kBlock; ++j) depthwise_channels(x, h, w, oy, ox + j, full, out + j * c);
   }
 
+  // f(input pixel, its tap's weights) for each tap of the output at (oy, ox) that lies inside the map.
+  template <typename F>
+  void for_each_tap(const T* x, Index h, Index w, Index oy, Index ox, F&& f) const {
+    const Index k = shape.kernel, c = shape.out_channels;
+    for (Index ky = 0; ky < k; ++ky) {
+      const Index iy = oy * shape.stride - shape.padding + ky;
+      if (iy < 0 || iy >= h) continue;
+      for (Index kx = 0; kx < k; ++kx) {
+        const Index ix = ox * shape.stride - shape.padding + kx;
+        if (ix >= 0 && ix < w) f(x + (iy * w + ix) * c, weight.data() + (ky * k + kx) * c);
+      }
+    }
+  }
+
   // The output at (oy, ox), skipping the taps outside the map.
   void depthwise_output(const T* x, Index h, Index w, Index oy, Index ox, T* out) const {
-    const Index k = shape.kernel, c = shape.out_channels;
-    const Index full = c / kChunk * kChunk;
+    const Index full = shape.out_channels / kChunk * kChunk;
     for (Index ch = 0; ch < full; ch += kChunk) {
       Chunk acc = bias.empty() ? Chunk::Zero() : Chunk(Eigen::Map<const Chunk>(bias.data() + ch));
-      for (Index ky = 0; ky < k; ++ky) {
-        const Index iy = oy * shape.stride - shape.padding + ky;
-        if (iy < 0 || iy >= h) continue;
-        for (Index kx = 0; kx < k; ++kx) {
-          const Index ix = ox * shape.stride - shape.padding + kx;
-          if (ix < 0 || ix >= w) continue;
-          acc += Eigen::Map<const Chunk>(x + (iy * w + ix) * c + ch) * Eigen::Map<const Chunk>(weight.data() + (ky * k + kx) * c + ch);
-        }
-      }
+      for_each_tap(x, h, w, oy, ox, [&](const T* in, const T* wk) {
+        acc += Eigen::Map<const Chunk>(in + ch) * Eigen::Map<const Chunk>(wk + ch);
+      });
       Eigen::Map<Chunk>(out + ch) = acc;
     }
     depthwise_channels(x, h, w, oy, ox, full, out);
@@ -181,19 +188,11 @@ struct Conv2d {
 
   // Channels [first, c) of the output at (oy, ox), one at a time.
   void depthwise_channels(const T* x, Index h, Index w, Index oy, Index ox, Index first, T* out) const {
-    const Index k = shape.kernel, c = shape.out_channels;
+    const Index c = shape.out_channels;
     for (Index i = first; i < c; ++i) out[i] = bias.empty() ? T(0) : bias[static_cast<std::size_t>(i)];
-    for (Index ky = 0; ky < k; ++ky) {
-      const Index iy = oy * shape.stride - shape.padding + ky;
-      if (iy < 0 || iy >= h) continue;
-      for (Index kx = 0; kx < k; ++kx) {
-        const Index ix = ox * shape.stride - shape.padding + kx;
-        if (ix < 0 || ix >= w) continue;
-        const T* in = x + (iy * w + ix) * c;
-        const T* wk = weight.data() + (ky * k + kx) * c;
-        for (Index i = first; i < c; ++i) out[i] += in[i] * wk[i];
-      }
-    }
+    for_each_tap(x, h, w, oy, ox, [&](const T* in, const T* wk) {
+      for (Index i = first; i < c; ++i) out[i] += in[i] * wk[i];
+    });
   }
 };
 
