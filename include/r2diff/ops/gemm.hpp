@@ -113,17 +113,6 @@ inline void gemm_block(const T* a, Index lda, const T* panel, Index k, const T* 
   }
 }
 
-// The last `rows` (< Rows) rows of a range, in one block of exactly that height: single-row blocks there
-// ran one dependent FMA chain per register and cost a few percent at the encoder's 64- and 256-row products.
-template <typename T, Index Rows, Index Width>
-inline void gemm_last_rows(Index rows, const T* a, Index lda, const T* panel, Index k, const T* bias, T* c, Index ldc,
-                           Index cols, const Epilogue& epilogue) {
-  if constexpr (Rows > 1) {
-    if (rows < Rows) return gemm_last_rows<T, Rows - 1, Width>(rows, a, lda, panel, k, bias, c, ldc, cols, epilogue);
-  }
-  gemm_block<T, Rows, Width>(a, lda, panel, k, bias, c, ldc, cols, epilogue);
-}
-
 // C = A * B (+ bias) over rows [row_begin, row_end) and panels [panel_begin, panel_end).
 template <typename T, Index Width, Index Rows>
 void gemm_range(const T* a, Index lda, const T* packed, Index n, Index k, const T* bias, T* c, Index ldc,
@@ -135,9 +124,8 @@ void gemm_range(const T* a, Index lda, const T* packed, Index n, Index k, const 
     Index row = row_begin;
     for (; row + Rows <= row_end; row += Rows)
       gemm_block<T, Rows, Width>(a + row * lda, lda, bp, k, bias_panel, c + row * ldc + col, ldc, cols, epilogue);
-    if (row < row_end)
-      gemm_last_rows<T, Rows - 1, Width>(row_end - row, a + row * lda, lda, bp, k, bias_panel, c + row * ldc + col, ldc,
-                                         cols, epilogue);
+    for (; row < row_end; ++row)
+      gemm_block<T, 1, Width>(a + row * lda, lda, bp, k, bias_panel, c + row * ldc + col, ldc, cols, epilogue);
   }
 }
 
