@@ -198,6 +198,11 @@ def choose_refine_step(stage: Stage, run_dir: str, task_dir: str, data: str, mod
     return chosen
 
 
+def roughest_round_trip(row: dict, truth_roughness: float) -> float:
+    """The roughest ground-truth round trip of one K' of a denoise-check sweep, as a multiple of the demonstrations'."""
+    return max(t["roughness_m"] for t in row["round_trips"]) / truth_roughness
+
+
 def choose_correction(check: dict) -> int:
     """K' of the least STE-retrieved distance after refinement, among the candidates of a denoise-check sweep
     whose every ground-truth round trip stays within ROUGHNESS_LIMIT x the demonstrations' roughness (ties to the
@@ -206,7 +211,7 @@ def choose_correction(check: dict) -> int:
     rows = check["correction_sweep"]
     if not rows:
         raise ValueError("the denoise-check result holds no correction sweep (--correction-terms)")
-    ratio = {r["terms"]: max(t["roughness_m"] for t in r["round_trips"]) / truth for r in rows}
+    ratio = {r["terms"]: roughest_round_trip(r, truth) for r in rows}
     smooth = [r for r in rows if ratio[r["terms"]] <= ROUGHNESS_LIMIT]
     if not smooth:
         return min(rows, key=lambda r: (ratio[r["terms"]], r["terms"]))["terms"]
@@ -239,7 +244,7 @@ def choose_correction_terms(stage: Stage, run_dir: str, task_dir: str, data: str
                        "retrieved_position_error_m": check["retrieval"]["retrieved"]["position_error_m"],
                        "truth_roughness_m": truth,
                        "candidates": {str(r["terms"]): {"refined_position_error_m": r["refined"]["position_error_m"],
-                                                        "round_trip_roughness_ratio": max(t["roughness_m"] for t in r["round_trips"]) / truth}
+                                                        "round_trip_roughness_ratio": roughest_round_trip(r, truth)}
                                       for r in check["correction_sweep"]}})
     if model_file.model.cfg.correction_terms != chosen:
         export_with(stage, "export-r2diff-chosen-correction", run_dir, data, model, correction_terms=chosen)
