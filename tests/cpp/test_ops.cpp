@@ -1,7 +1,13 @@
 // Each engine op against PyTorch (float64 reference, tests/golden/make_op_goldens.py), in float and double.
 #include <gtest/gtest.h>
 
+#include <algorithm>
 #include <cmath>
+#include <cstdint>
+#include <cstdio>
+#include <cstring>
+#include <limits>
+#include <vector>
 
 #include "golden.hpp"
 #include "r2diff/ops/activation.hpp"
@@ -130,9 +136,53 @@ TYPED_TEST(OpsParity, Activations) {
 }
 
 TYPED_TEST(OpsParity, Softmax) {
-  auto x = this->input("softmax.x");
-  ops::softmax_rows(x.data(), 5, 17);
-  expect_close("softmax", x, this->expected("softmax"));
+  for (const std::string name : {"softmax", "softmax_wide"}) {
+    const auto p = case_params(ops_file(), name);
+    const Index rows = p["rows"], cols = p["cols"];
+    auto x = this->input(name + ".x");
+    std::vector<TypeParam> inverse_sums(static_cast<std::size_t>(rows));
+    ops::exp_rows(x.data(), rows, cols, inverse_sums.data());
+    for (Index r = 0; r < rows; ++r)
+      for (Index c = 0; c < cols; ++c) x[static_cast<std::size_t>(r * cols + c)] *= inverse_sums[static_cast<std::size_t>(r)];
+    expect_close(name, x, this->expected(name));
+  }
+}
+
+// The softmax's exponential against the C library's, in double, over [-87, 0]; its clamp and NaN as
+// documented.
+TEST(SoftmaxExp, MatchesTheLibraryExponential) {
+  if constexpr (ops::detail::kFloatLanes > 1) {
+    using namespace Eigen::internal;
+    constexpr Index lanes = ops::detail::kFloatLanes;
+    const auto exp_of = [](float x) {
+      alignas(64) float values[lanes];
+      std::fill(values, values + lanes, x);
+      pstore(values, ops::detail::exp_of_nonpositive(pload<ops::detail::FloatPacket>(values)));
+      return values[0];
+    };
+    double worst = 0;
+    const auto check = [&](float x) {
+      const double want = std::exp(static_cast<double>(x));
+      worst = std::max(worst, std::abs(exp_of(x) - want) / want);
+    };
+    // Every 4099th float of the range (each exponent, many mantissas), by its bit pattern: the negative
+    // floats' patterns grow with their magnitude.
+    constexpr std::uint32_t kMinusZero = 0x80000000u, kMinus87 = 0xC2AE0000u;
+    for (std::uint32_t bits = kMinusZero; bits <= kMinus87; bits += 4099) {
+      float x;
+      std::memcpy(&x, &bits, sizeof x);
+      check(x);
+    }
+    for (int i = 0; i <= 1000000; ++i) check(-87.0f * static_cast<float>(i) / 1e6f);  // evenly over [-87, 0]
+    std::printf("  exp_of_nonpositive: worst relative error %.3e\n", worst);
+    EXPECT_LE(worst, 2.5e-7);
+    EXPECT_EQ(exp_of(0.0f), 1.0f);
+    EXPECT_GT(exp_of(-1000.0f), 0.0f);
+    EXPECT_LE(exp_of(-1000.0f), 1.7e-38f);
+    EXPECT_TRUE(std::isnan(exp_of(std::numeric_limits<float>::quiet_NaN())));
+  } else {
+    GTEST_SKIP() << "Eigen has no float SIMD packet here; softmax uses Eigen's exp";
+  }
 }
 
 TYPED_TEST(OpsParity, SelfAttention) {

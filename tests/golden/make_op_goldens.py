@@ -88,6 +88,9 @@ def activation_cases() -> None:
     add_case("relu", {}, x=x, expected=F.relu(x))
     logits = 5 * torch.randn(5, 17)
     add_case("softmax", {"rows": 5, "cols": 17}, x=logits, expected=torch.softmax(logits, dim=-1))
+    # The attention's row length (2T + 1 tokens), scores spread so widely that some terms underflow.
+    wide = 40 * torch.randn(3, 201)
+    add_case("softmax_wide", {"rows": 3, "cols": 201}, x=wide, expected=torch.softmax(wide, dim=-1))
 
 
 def attention_case() -> None:

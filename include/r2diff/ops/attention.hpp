@@ -36,11 +36,11 @@ struct SelfAttention {
     return attention;
   }
 
-  // Scratch of one (sequence, head) pair: its scores and its packed K and V, rounded up to 64 bytes so
+  // Scratch of one (sequence, head) pair: its scores, its packed K and V and its row sums, rounded up to 64 bytes so
   // that every pair's scores start equally aligned.
   Index head_scratch(Index length) const {
     const Index dh = dim / heads;
-    return (length * length + packed_size(length, dh) + packed_size(dh, length) + 15) / 16 * 16;
+    return (length * length + packed_size(length, dh) + packed_size(dh, length) + length + 15) / 16 * 16;
   }
 
   // Scratch for one call on `batch` sequences of `length` tokens.
@@ -67,12 +67,16 @@ struct SelfAttention {
         T* scores = pairs + pair * head_scratch(length);  // length x length
         T* keys = scores + length * length;                // K_h packed as the B of q K^T
         T* values = keys + packed_size(length, dh);        // V_h packed as the B of P V
+        T* inverse_sums = values + packed_size(dh, length);  // 1 / each row's sum of exponentials
         pack_transposed(base + d + h * dh, length, dh, 3 * d, keys);
         pack(base + 2 * d + h * dh, length, dh, 3 * d, values);
         gemm_packed(base + h * dh, 3 * d, keys, length, length, dh, static_cast<const T*>(nullptr), scores, length);
-        softmax_rows(scores, length, length);
-        gemm_packed(scores, length, values, length, dh, length, static_cast<const T*>(nullptr),
-                    context + b * length * d + h * dh, d);
+        // softmax(S) V as diag(1 / row sums) (exp(S - row max) V): the scaling of dh values a row instead of
+        // length.
+        exp_rows(scores, length, length, inverse_sums);
+        T* out = context + b * length * d + h * dh;
+        gemm_packed(scores, length, values, length, dh, length, static_cast<const T*>(nullptr), out, d);
+        for (Index t = 0; t < length; ++t) Eigen::Map<Eigen::Array<T, Eigen::Dynamic, 1>>(out + t * d, dh) *= inverse_sums[t];
       }
     });
     out_proj(context, batch * length, y, output);
