@@ -142,8 +142,7 @@ TYPED_TEST(OpsParity, Softmax) {
     auto x = this->input(name + ".x");
     std::vector<TypeParam> inverse_sums(static_cast<std::size_t>(rows));
     ops::exp_rows(x.data(), rows, cols, inverse_sums.data());
-    for (Index r = 0; r < rows; ++r)
-      for (Index c = 0; c < cols; ++c) x[static_cast<std::size_t>(r * cols + c)] *= inverse_sums[static_cast<std::size_t>(r)];
+    for (std::size_t i = 0; i < x.size(); ++i) x[i] *= inverse_sums[i / static_cast<std::size_t>(cols)];
     expect_close(name, x, this->expected(name));
   }
 }

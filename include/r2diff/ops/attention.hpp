@@ -36,8 +36,8 @@ struct SelfAttention {
     return attention;
   }
 
-  // Scratch of one (sequence, head) pair: its scores, its packed K and V and its row sums, rounded up to 64 bytes so
-  // that every pair's scores start equally aligned.
+  // Scratch of one (sequence, head) pair: its scores, its packed K and V and its row sums, rounded up to
+  // 64 bytes so that every pair's scores start equally aligned.
   Index head_scratch(Index length) const {
     const Index dh = dim / heads;
     return (length * length + packed_size(length, dh) + packed_size(dh, length) + length + 15) / 16 * 16;
@@ -76,7 +76,8 @@ struct SelfAttention {
         exp_rows(scores, length, length, inverse_sums);
         T* out = context + b * length * d + h * dh;
         gemm_packed(scores, length, values, length, dh, length, static_cast<const T*>(nullptr), out, d);
-        for (Index t = 0; t < length; ++t) Eigen::Map<Eigen::Array<T, Eigen::Dynamic, 1>>(out + t * d, dh) *= inverse_sums[t];
+        for (Index t = 0; t < length; ++t)
+          Eigen::Map<Eigen::Array<T, Eigen::Dynamic, 1>>(out + t * d, dh) *= inverse_sums[t];
       }
     });
     out_proj(context, batch * length, y, output);

@@ -21,11 +21,11 @@ constexpr Index kFloatLanes = Eigen::internal::unpacket_traits<FloatPacket>::siz
 // exp(x) for x <= 0, the only inputs a softmax gives it (scores minus their row's maximum), as 2^n e^r
 // with n = round(x log2(e)) and |r| <= ln(2) / 2: r = x - n ln(2) with ln(2) in two parts (the first
 // exact in n ln(2), so the reduction needs no FMA), e^r by a degree-5 polynomial fitted for relative
-// error with e^0 = 1, 2^n from its exponent bits. Relative error 1.8e-7 at most over every 61st float
-// of [-87, 0], with or without FMA (the test sweeps it against std::exp). About half of the instructions of Eigen's exp, which handles any x (degree 7 and a
-// four-product ldexp) and took 40 % of the cpu preset's denoising step on AVX2. x is clamped at -87 so
-// that 2^n stays a normal float: terms below 1.6e-38 of their row's largest read 1.6e-38. A NaN stays
-// NaN; n's rounding does not depend on the floating-point rounding mode.
+// error with e^0 = 1, 2^n from its exponent bits. Relative error 1.8e-7 at most over every 61st float of
+// [-87, 0], with or without FMA (the test sweeps it against std::exp). About half of the instructions of
+// Eigen's exp, which handles any x (degree 7 and a four-product ldexp) and took 40 % of the cpu preset's
+// denoising step on AVX2. x is clamped at -87 so that 2^n stays a normal float: terms below 1.6e-38 of
+// their row's largest read 1.6e-38. A NaN stays NaN; n's rounding does not depend on the rounding mode.
 inline FloatPacket exp_of_nonpositive(const FloatPacket& input) {
   using namespace Eigen::internal;
   using IntPacket = unpacket_traits<FloatPacket>::integer_packet;
@@ -39,8 +39,8 @@ inline FloatPacket exp_of_nonpositive(const FloatPacket& input) {
   p = pmadd(p, r, pset1<FloatPacket>(4.9999150634e-1f));
   p = pmadd(p, r, pset1<FloatPacket>(9.9999970198e-1f));
   p = pmadd(p, r, pset1<FloatPacket>(1.0f));
-  const IntPacket bits = plogical_shift_left<23>(pcast<FloatPacket, IntPacket>(padd(n, pset1<FloatPacket>(127.0f))));
-  return pmul(p, preinterpret<FloatPacket>(bits));
+  const IntPacket biased = pcast<FloatPacket, IntPacket>(padd(n, pset1<FloatPacket>(127.0f)));
+  return pmul(p, preinterpret<FloatPacket>(plogical_shift_left<23>(biased)));
 }
 
 // Rows consecutive rows' exponentials through exp_of_nonpositive, and 1 / each row's sum: each row is a
@@ -104,7 +104,8 @@ void exp_rows_serial(T* x, Index first, Index last, Index cols, T* inverse_sums)
 // values a row instead of one per token).
 template <typename T>
 void exp_rows(T* x, Index rows, Index cols, T* inverse_sums) {
-  parallel_for(rows, cols * 16, [&](Index begin, Index end) { detail::exp_rows_serial(x, begin, end, cols, inverse_sums); });
+  parallel_for(rows, cols * 16,
+               [&](Index begin, Index end) { detail::exp_rows_serial(x, begin, end, cols, inverse_sums); });
 }
 
 }  // namespace r2diff::ops
