@@ -23,7 +23,7 @@ constexpr Index kFloatLanes = Eigen::internal::unpacket_traits<FloatPacket>::siz
 // exact in n ln(2), so the reduction needs no FMA), e^r by a degree-5 polynomial fitted for relative
 // error with e^0 = 1, 2^n from its exponent bits. Relative error 1.8e-7 at most over every 61st float of
 // [-87, 0], with or without FMA (the test sweeps it against std::exp). About half of the instructions of
-// Eigen's exp, which handles any x (degree 7 and a four-product ldexp) and took 40 % of the cpu preset's
+// Eigen's exp, which handles any x (degree 7 and a four-product ldexp) and took 39 % of the cpu preset's
 // denoising step on AVX2. x is clamped at -87 so that 2^n stays a normal float: terms below 1.6e-38 of
 // their row's largest read 1.6e-38. A NaN stays NaN; n's rounding does not depend on the rounding mode.
 inline FloatPacket exp_of_nonpositive(const FloatPacket& input) {
