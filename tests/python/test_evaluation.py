@@ -19,7 +19,8 @@ from r2diff.model.export import export_run
 from r2diff.model.train import TrainOptions, train
 
 TINY = {"image_size": 32, "dims": [8, 16, 32, 64], "feature_dim": 16, "num_layers": 1, "num_heads": 2, "ff_dim": 32}
-DIFFUSION_METHODS = ["r2diff-ret", "r2diff-rand", "basic-rand", "basic-ret", "ste", "mse", "cheat", "cheat-refine"]
+DIFFUSION_METHODS = ["r2diff-ret", "r2diff-rand", "basic-rand", "basic-ret", "ste", "mse", "mse-mean", "mse-mean-refine",
+                     "cheat", "cheat-refine"]
 R2DIFF = [sys.executable, "-m", "r2diff.cli"]
 
 
@@ -82,6 +83,39 @@ def test_methods_differ_where_they_should(setup):
     # start step 0 refines nothing: the retrieved motion comes back unchanged.
     unchanged = runner(models, "cpp", data, start_step=0).run("r2diff-ret", query)
     np.testing.assert_allclose(unchanged.normalised, index[unchanged.index], atol=1e-6)
+
+
+def test_mse_mean_averages_the_k_nearest_feature_maps(setup):
+    import torch
+
+    from r2diff.evaluation.harness import duration_of
+    from r2diff.model import data as data_io
+
+    _, data, models = setup
+    run = runner(models, "cpp", data)
+    model = run.models["model"]
+    query = next(queries(data))
+    # Reference: every training image encoded on its own, ranked by the mean squared feature-map difference.
+    train = data_io.read_split(data, "train", model.model.cfg.image_size, len(model.index_motions))
+    with torch.no_grad():
+        q = model.model.encode(data_io.preprocess_images(query.rgb[None], query.depth[None], model.model.cfg.image_size))
+        mse = [float(((model.model.encode(train.images[i : i + 1]) - q) ** 2).mean()) for i in range(len(train.images))]
+    nearest = [int(i) for i in np.argsort(mse, kind="stable")[:3]]
+    run.neighbours = 3
+    mean = run.run("mse-mean", query)
+    assert mean.neighbours == nearest and mean.index == nearest[0] == run.run("mse", query).index
+    index = model.index_motions.numpy().astype(np.float64)
+    np.testing.assert_allclose(mean.normalised, index[nearest].mean(axis=0), atol=1e-6)
+    np.testing.assert_allclose(mean.motion, mean.retrieved, atol=1e-9)
+    # The executor spreads the mean over the mean length of the episodes it averages.
+    lengths = np.array([40.0, 50, 60, 70, 80, 90, 100, 110, 120, 130, 140])
+    assert duration_of("mse-mean", mean, 99, lengths) == pytest.approx(lengths[nearest].mean())
+    # Refinement starts from that mean: n = 0 returns it unchanged.
+    unchanged = MethodRunner(run.models, data, 0, seed=7, neighbours=3).run("mse-mean-refine", query)
+    np.testing.assert_allclose(unchanged.normalised, mean.normalised, atol=1e-6)
+    # k = 1 is MSE retrieval itself.
+    run.neighbours = 1
+    np.testing.assert_allclose(run.run("mse-mean", query).normalised, run.run("mse", query).normalised, atol=0)
 
 
 def test_cpp_and_torch_evaluations_agree_and_resume(setup, tmp_path):
@@ -256,6 +290,20 @@ def test_denoise_check_refines_ground_truth_and_names_bad_input(setup, tmp_path)
     assert full["position_error_m"] > 5 * one["position_error_m"]
     assert "STE-retrieved motion against the demonstration" in result.stdout
     assert r["retrieval"]["start_step"] == 15 and r["retrieval"]["retrieved"]["position_error_m"] > 0
+    # The retrieval rules' starts are the eval methods' motions (another implementation of the same retrieval).
+    from r2diff.data import storage
+    from r2diff.evaluation.harness import motion_errors
+
+    rules = {(x["rule"], x["neighbours"]): x for x in r["retrieval_rules"]}
+    assert rules[("ste", 1)]["position_error_m"] == r["retrieval"]["retrieved"]["position_error_m"]
+    assert sorted(k for rule, k in rules if rule == "mse-mean") == [1, 3, 5, 10]
+    camera = storage.read_camera(data)
+    for k in (1, 3):
+        run = MethodRunner({"model": DiffusionModel(models["model"], "torch")}, data, neighbours=k)
+        errs = [motion_errors(run.run("mse-mean", q).motion, q.truth, camera) for q in queries(data)]
+        for key in ("position_error", "roughness"):
+            assert rules[("mse-mean", k)][f"{key}_m"] == pytest.approx(np.mean([e[key] for e in errs]), rel=1e-5)
+    assert "mse-mean k =  3" in result.stdout
     bad = subprocess.run(R2DIFF + ["denoise-check", models["model"], "--data", data, "--split", "test", "--start-steps", "31"],
                          capture_output=True, text=True)
     assert bad.returncode != 0 and "outside 1..N = 30" in bad.stderr

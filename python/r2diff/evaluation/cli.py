@@ -45,6 +45,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="sampler of every R2-Diff / Basic-diffusion method: DDPM over every step, or DDIM (eta 0)")
     p.add_argument("--ddim-steps", type=int, default=10,
                    help="DDIM steps S (capped at the start step n of a refining method)")
+    p.add_argument("--neighbours", type=int, default=5,
+                   help="k of mse-mean and mse-mean-refine: the retrieved training motions their start averages")
     p.add_argument("--threads", type=int, default=1, help="engine and torch threads")
     p.add_argument("--overlays", default=None, help="directory for overlay PNGs of the first test episodes")
     p.add_argument("--overlay-count", type=int, default=3, help="test episodes with an overlay PNG")
@@ -78,6 +80,8 @@ def run(args: argparse.Namespace) -> int:
     check_output_path(args.out, "results JSON", create_parents=True)
     if args.threads < 1:
         raise InputError(f"--threads must be at least 1, got {args.threads}")
+    if args.neighbours < 1:
+        raise InputError(f"--neighbours must be at least 1, got {args.neighbours}")
     models = {}
     for key in needed:
         if key in ("model", "basic_model"):
@@ -102,9 +106,9 @@ def run(args: argparse.Namespace) -> int:
             raise InputError(str(err)) from None
     settings = EvalSettings(data=os.path.abspath(args.data), methods=methods, engine=args.engine, episodes=args.episodes,
                             split=args.split, first_episode=first_episode, start_step=args.start_step, seed=args.seed,
-                            sampler=args.sampler, ddim_steps=args.ddim_steps,
+                            sampler=args.sampler, ddim_steps=args.ddim_steps, neighbours=args.neighbours,
                             models={k: os.path.abspath(v) for k, v in paths.items() if k in needed})
-    runner = MethodRunner(models, args.data, args.start_step, args.seed, args.sampler, args.ddim_steps)
+    runner = MethodRunner(models, args.data, args.start_step, args.seed, args.sampler, args.ddim_steps, args.neighbours)
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
     command = "r2diff " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     try:

@@ -120,7 +120,33 @@ def check(model_path: str, data: str, episodes: int, start_steps: list[int] | No
                                "refined": errors(model.keep_correction(retrieved, refined))}
         for row in result["correction_sweep"]:
             row["refined"] = errors(model.keep_correction(retrieved, refined, row["terms"]))
+        result["retrieval_rules"] = [{"rule": "ste", "neighbours": 1, **result["retrieval"]["retrieved"]},
+                                     *retrieval_rules(mf, model, data, maps, errors)]
     return result
+
+
+# k of the mean of the k feature-map-MSE-nearest training motions (k = 1: the paper's MSE retrieval).
+RETRIEVAL_NEIGHBOURS = (1, 3, 5, 10)
+
+
+def retrieval_rules(mf, model, data: str, maps, errors) -> list[dict]:
+    """The starts a refinement could be given instead of the STE-retrieved motion, against the demonstration:
+    the mean of the k training motions whose images' feature maps are nearest in mean squared difference."""
+    import torch
+
+    from r2diff.model.data import read_split
+    from r2diff.model.predict import feature_map_mse, feature_maps
+
+    motions = mf.index_motions
+    train = read_split(data, "train", model.cfg.image_size, len(motions)).images  # the index's own episodes
+    if len(train) != len(motions):
+        raise ValueError(f"{data}: {len(train)} training images for an index of {len(motions)} motions: "
+                         "not the dataset the model was exported from")
+    train_maps = feature_maps(model, train, batch=8)
+    distances = torch.stack([feature_map_mse(train_maps, maps[i : i + 1]) for i in range(len(maps))])
+    order = torch.sort(distances, dim=1, stable=True).indices
+    return [{"rule": "mse-mean", "neighbours": k, **errors(motions[order[:, :k]].mean(1))}
+            for k in RETRIEVAL_NEIGHBOURS if k <= len(motions)]
 
 
 def basis_name(r: dict) -> str:
@@ -151,6 +177,11 @@ def format_result(r: dict) -> str:
     ret = r["retrieval"]
     lines.append(f"STE-retrieved motion against the demonstration: {mm(ret['retrieved'])}")
     lines.append(f"  refined by {how} from n = {ret['start_step']}:{' ' * (8 - len(how))}{mm(ret['refined'])}")
+    if r.get("retrieval_rules"):
+        lines.append("retrieved starts against the demonstration (mse-mean k: the mean of the k training motions of the "
+                     "nearest feature maps):")
+        for rule in r["retrieval_rules"]:
+            lines.append(f"  {rule['rule']:>8} k = {rule['neighbours']:>2}: {mm(rule)}")
     if r.get("correction_sweep"):
         lines.append("keeping the first K DCT terms of each refinement's correction to its start (the same refinements):")
         for row in r["correction_sweep"]:

@@ -36,6 +36,7 @@ class EvalSettings:
     seed: int = 0
     sampler: str = "ddpm"  # of the diffusion methods: ddpm, or ddim over ddim_steps (eta 0)
     ddim_steps: int = 10
+    neighbours: int = 5  # k of the mse-mean methods
     models: dict = field(default_factory=dict)  # model, basic_model, dp_run, vinn_run -> path
 
 
@@ -55,11 +56,14 @@ def motion_errors(motion: np.ndarray, truth: np.ndarray, camera) -> dict:
 def duration_of(method: str, output: MethodOutput, test_length: int, train_lengths: np.ndarray) -> float:
     """Env steps the executor spreads a method's motion over (mode commanded): the demonstration's own length
     for replay, the retrieved training episode's for the methods that start from one (the index holds the
-    first J training episodes), else the training split's (upper) median, as the engine does."""
+    first J training episodes; the mean of theirs for a mean of retrieved motions), else the training split's
+    (upper) median, as the engine does."""
     from r2diff.model.export import fallback_duration
 
     if method == "replay":
         return float(test_length)
+    if output.neighbours is not None:
+        return float(np.mean(train_lengths[output.neighbours]))
     if output.index is not None:
         return float(train_lengths[output.index])
     return fallback_duration(train_lengths)
@@ -169,7 +173,9 @@ def evaluate(settings: EvalSettings, runner: MethodRunner, out: str, overlay_dir
                                     "final_success": result.final_success,
                                     "duration": duration,
                                     "final_distance": result.final_distance, "latency_ms": output.latency_ms,
-                                    "retrieved": output.index, **motion_errors(output.motion, query.truth, camera)})
+                                    "retrieved": output.index,
+                                    **({"neighbours": output.neighbours} if output.neighbours is not None else {}),
+                                    **motion_errors(output.motion, query.truth, camera)})
                 for method in settings.methods:
                     results["methods"][method].update(summarise(results["methods"][method]["records"]))
                 write_json_atomic(out, results)

@@ -1,8 +1,9 @@
 """The methods `r2diff eval` compares, each turning one test image into one motion in the dataset's units.
 
 R2-Diff and Basic diffusion run through the C++ engine (bindings) or the PyTorch reference with the same
-injected noise, so the two engines give the same motions. MSE retrieval needs every training image's feature
-map, which the model file does not hold: it always runs in PyTorch, with the model file's weights.
+injected noise, so the two engines give the same motions. MSE retrieval (and the mse-mean methods'
+retrieval) needs every training image's feature map, which the model file does not hold: it always runs in
+PyTorch, with the model file's weights; mse-mean-refine's refinement runs on the chosen engine.
 """
 
 from __future__ import annotations
@@ -27,6 +28,9 @@ METHODS = {
     "basic-ret": ("basic_model", "Basic diffusion refining its own STE-retrieved motion from n = N/2"),
     "ste": ("model", "retrieval only: the training motion of the smallest STE distance"),
     "mse": ("model", "retrieval only: the training image of the smallest feature-map MSE"),
+    "mse-mean": ("model", "retrieval only: the mean of the k training motions of the smallest feature-map MSE "
+                          "(k: eval --neighbours)"),
+    "mse-mean-refine": ("model", "the mse-mean motion, then R2-Diff's refinement from n"),
     "cheat": ("model", "retrieval only: the training motion nearest the ground truth (oracle)"),
     "cheat-refine": ("model", "Cheat retrieval, then R2-Diff's refinement from n"),
     "dp": ("dp_run", "Diffusion-Policy-style: ResNet-18 (GroupNorm) global condition, 1-D U-Net, cosine schedule"),
@@ -49,8 +53,9 @@ class MethodOutput:
     motion: np.ndarray  # (T, 10) raw: pixels, metres, r6d, grasp
     normalised: np.ndarray  # (T, 10), in the producing model's normalisation
     retrieved: np.ndarray | None  # (T, 10) raw start motion of the retrieving methods
-    index: int | None  # retrieved training episode
+    index: int | None  # retrieved training episode (the nearest of the averaged ones)
     latency_ms: float
+    neighbours: list[int] | None = None  # the training episodes a mean of retrieved motions averages
 
 
 def noise_seed(seed: int, episode_seed: int, method: str) -> int:
@@ -104,11 +109,12 @@ class DiffusionModel:
         distances = ste_distances(self.model, self._torch_feature_map(), self.index_motions, self.file.index_features)
         return int(top_k(distances, 1)[0])
 
-    def retrieve_mse(self, train_images: torch.Tensor) -> int:
-        """MSE retrieval, the training images' feature maps encoded once and kept for every query."""
+    def retrieve_mse(self, train_images: torch.Tensor, k: int = 1) -> list[int]:
+        """The k training episodes of the smallest feature-map MSE, nearest first; the training images' feature
+        maps are encoded once and kept for every query."""
         if self._train_maps is None:
             self._train_maps = feature_maps(self.model, train_images)
-        return int(top_k(feature_map_mse(self._train_maps, self._torch_feature_map()), 1)[0])
+        return [int(i) for i in top_k(feature_map_mse(self._train_maps, self._torch_feature_map()), k)]
 
     def retrieve_cheat(self, truth: np.ndarray) -> int:
         truth_n = torch.from_numpy(self.normaliser.normalise(truth)).to(self.index_motions.dtype)
@@ -132,9 +138,10 @@ class MethodRunner:
     """Runs any method of METHODS on a query, given the models the chosen methods need."""
 
     def __init__(self, models: dict, train_images_path: str | None = None, start_step: int | None = None, seed: int = 0,
-                 sampler: str = "ddpm", ddim_steps: int = 10):
+                 sampler: str = "ddpm", ddim_steps: int = 10, neighbours: int = 5):
         self.models = models  # "model" / "basic_model": DiffusionModel, "dp_run" / "vinn_run": baseline policy
         self.start_step = start_step
+        self.neighbours = neighbours  # k of the mse-mean methods
         self.seed = seed
         self.sampler, self.ddim_steps = sampler, ddim_steps  # of every diffusion method (not the dp baseline)
         self._train_images_path = train_images_path
@@ -171,24 +178,29 @@ class MethodRunner:
             return MethodOutput(policy.normaliser.denormalise(normalised), normalised, None, None, latency)
         model: DiffusionModel = self.models[needs]
         model.encode(query)
-        index = None
+        index = neighbours = None
         if method in ("r2diff-ret", "basic-ret", "ste"):
             index = model.retrieve_ste()
         elif method == "mse":
-            index = model.retrieve_mse(self._train_images_for(model))
+            index = model.retrieve_mse(self._train_images_for(model))[0]
+        elif method in ("mse-mean", "mse-mean-refine"):
+            neighbours = model.retrieve_mse(self._train_images_for(model), self.neighbours)
+            index = neighbours[0]
         elif method in ("cheat", "cheat-refine"):
             index = model.retrieve_cheat(query.truth)
         t, d = model.index_motions.shape[1:]
-        if method in ("ste", "mse", "cheat"):
-            normalised = model.index_motions[index].numpy().astype(np.float64)
+        # The normalisation is affine per dimension, so the mean of normalised motions is that of raw ones.
+        start = None if index is None else (model.index_motions[index] if neighbours is None
+                                            else model.index_motions[neighbours].mean(0))
+        if method in ("ste", "mse", "mse-mean", "cheat"):
+            normalised = start.numpy().astype(np.float64)
         elif method in ("r2diff-rand", "basic-rand"):
             noise = torch.randn((model.steps + 1, 1, t, d), generator=generator)
             normalised = model.refine(None, model.steps, noise, self.sampler, self.ddim_steps).astype(np.float64)
         else:
             n = model.refine_step if self.start_step is None or method == "basic-ret" else self.start_step
             noise = torch.randn((n + 1, 1, t, d), generator=generator)
-            normalised = model.refine(model.index_motions[index], n, noise, self.sampler,
-                                      min(self.ddim_steps, max(n, 1))).astype(np.float64)
+            normalised = model.refine(start, n, noise, self.sampler, min(self.ddim_steps, max(n, 1))).astype(np.float64)
         latency = (time.perf_counter() - start_time) * 1e3
-        retrieved = None if index is None else model.normaliser.denormalise(model.index_motions[index].numpy())
-        return MethodOutput(model.normaliser.denormalise(normalised), normalised, retrieved, index, latency)
+        retrieved = None if start is None else model.normaliser.denormalise(start.numpy())
+        return MethodOutput(model.normaliser.denormalise(normalised), normalised, retrieved, index, latency, neighbours)
