@@ -240,10 +240,16 @@ def test_suite_runs_every_stage_writes_tables_and_resumes(setup, tmp_path):
     assert ddim["settings"]["sampler"] == "ddim" and ddim["settings"]["ddim_steps"] == 10
     assert summary["sampler"]["reach-v3"]["ddim-10"]["success_rate"] == ddim["methods"]["r2diff-ret"]["success_rate"]
     assert "## DDPM against DDIM-10, R2-Diff (ret)" in table
+    # The MSE-mean start and its refinement: a results file of their own, merged into the tables.
+    means = json.loads((tmp_path / "work" / "reach-v3" / "retrieval-mean.json").read_text())
+    assert means["settings"]["neighbours"] == 5 and set(means["methods"]) == {"mse-mean", "mse-mean-refine"}
+    rate = 100 * means["methods"]["mse-mean-refine"]["success_rate"]
+    assert f"| R2-Diff refining the MSE mean of 5 | {rate:.0f} | {rate:.0f} |" in table
+    assert summary["tasks"]["reach-v3"]["mse-mean"]["success_rate"] == means["methods"]["mse-mean"]["success_rate"]
     # Another machine that has only the results directory (no datasets, no work directory) takes the
     # finished task from its record and writes the same tables.
     records = tmp_path / "results" / "runs" / "reach-v3"
-    assert (records / "task.json").is_file() and (records / "eval.json").is_file()
+    assert (records / "task.json").is_file() and (records / "eval.json").is_file() and (records / "retrieval-mean.json").is_file()
     elsewhere = [str(tmp_path / "other") if a in (str(tmp_path / "work"), str(data_dir)) else a for a in command]
     third = subprocess.run(elsewhere, capture_output=True, text=True, env=env, timeout=900)
     assert third.returncode == 0, third.stderr[-3000:]

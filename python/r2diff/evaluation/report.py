@@ -10,14 +10,16 @@ import shlex
 import numpy as np
 
 from r2diff.evaluation.methods import METHODS
-from r2diff.evaluation.suite import ROUGHNESS_LIMIT, SCHEDULE_VARIANTS
+from r2diff.evaluation.suite import RETRIEVAL_MEAN_NEIGHBOURS, ROUGHNESS_LIMIT, SCHEDULE_VARIANTS
 from r2diff.model import model_file
 
 # Rows of the main table, in the paper's order: baselines first, R2-Diff last; replay is the ceiling.
 TABLE_ROWS = [
     ("basic-rand", "Basic diffusion (rand)"), ("basic-ret", "Basic diffusion (ret)"), ("dp", "Diffusion-Policy-style"),
-    ("vinn", "VINN"), ("mse", "Retrieval only (MSE)"), ("ste", "Retrieval only (STE)"), ("r2diff-rand", "R2-Diff (rand)"),
-    ("r2diff-ret", "R2-Diff (ret)"), ("cheat", "Cheat retrieval"), ("cheat-refine", "Cheat + R2-Diff refinement"),
+    ("vinn", "VINN"), ("mse", "Retrieval only (MSE)"),
+    ("mse-mean", f"Retrieval only (MSE, mean of {RETRIEVAL_MEAN_NEIGHBOURS})"), ("ste", "Retrieval only (STE)"),
+    ("r2diff-rand", "R2-Diff (rand)"), ("r2diff-ret", "R2-Diff (ret)"),
+    ("mse-mean-refine", f"R2-Diff refining the MSE mean of {RETRIEVAL_MEAN_NEIGHBOURS}"), ("cheat", "Cheat retrieval"), ("cheat-refine", "Cheat + R2-Diff refinement"),
     ("replay", "Ground-truth replay (ceiling)"),
 ]
 
@@ -138,6 +140,10 @@ def write_report(opts, command: str) -> dict:
         if baselines:
             result["methods"].update(baselines["methods"])
             result["baseline_command"] = baselines.get("command")
+        retrieval_mean = _load(os.path.join(opts.out, task, "retrieval-mean.json"))
+        if retrieval_mean:
+            result["methods"].update(retrieval_mean["methods"])
+            result["retrieval_mean_command"] = retrieval_mean.get("command")
     summary = {"command": command, "tasks": {}, "sweeps": {}, "alpha_bar_N": {}}
     for task, result in evals.items():
         summary["tasks"][task] = {m: {k: v for k, v in r.items() if k not in ("records", "description")}
@@ -145,6 +151,8 @@ def write_report(opts, command: str) -> dict:
         summary["tasks"][task]["eval_command"] = result.get("command")
         if result.get("baseline_command"):
             summary["tasks"][task]["baseline_eval_command"] = result["baseline_command"]
+        if result.get("retrieval_mean_command"):
+            summary["tasks"][task]["retrieval_mean_eval_command"] = result["retrieval_mean_command"]
     lines = [
         f"# Evaluation on Meta-World ({opts.preset} preset)", "",
         "Produced by:", "", "```bash", command, "```", "",
@@ -161,6 +169,10 @@ def write_report(opts, command: str) -> dict:
         lines += ["Executed open-loop with " + "; ".join(f"{k} ({', '.join(v)})" for k, v in by_executor.items())
                   + " (docs/data.md, \"Executor\").", ""]
     present = [m for m, _ in TABLE_ROWS if any(m in r["methods"] for r in evals.values())]
+    if "mse-mean" in present or "mse-mean-refine" in present:
+        lines += [f"The MSE-mean rows start from the mean of the {RETRIEVAL_MEAN_NEIGHBOURS} training motions whose images' "
+                  "feature maps are nearest in mean squared difference (`r2diff eval --methods mse-mean,mse-mean-refine`; "
+                  "its retrieval runs in PyTorch, the refinement in the engine).", ""]
     pending = [t for t in opts.tasks if t not in evals]
     if evals and pending:
         lines += [f"**Partial: {len(evals)} of {len(opts.tasks)} tasks finished**; still to run: {', '.join(pending)} "

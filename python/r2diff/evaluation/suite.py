@@ -35,7 +35,7 @@ SCHEDULE_VARIANTS = (("N100", ["--diffusion-steps", "100"], "N = 100, rank 1"),
                      ("rank5", ["--rank", "5"], "N = 1000, rank 5"),
                      ("rank10", ["--rank", "10"], "N = 1000, rank 10"))
 # What a task leaves for the report; the record of a finished task is these files and RECORD_FILE.
-RESULT_FILES = ("eval.json", "eval-baselines.json", "denoise-check.json", "alpha-bar.json")
+RESULT_FILES = ("eval.json", "eval-baselines.json", "retrieval-mean.json", "denoise-check.json", "alpha-bar.json")
 RESULT_PREFIXES = ("sweep-", "ddim-", "validate-n-", "choose-n", "choose-correction")
 RECORD_FILE = "task.json"
 # K' of --choose-correction: the DCT terms of each refinement's correction that the model file keeps (0: the
@@ -43,6 +43,9 @@ RECORD_FILE = "task.json"
 # demonstrations' own, for a K' to be eligible.
 CORRECTION_CANDIDATES = (0, 2, 4, 6, 8, 12)
 ROUGHNESS_LIMIT = 2.0
+# k of the mse-mean start (the mean of the k feature-map-MSE-nearest training motions), chosen on validation by
+# denoise-check's retrieval rules (docs/results/retrieval-mean).
+RETRIEVAL_MEAN_NEIGHBOURS = 5
 MAIN_METHODS = ["replay", "r2diff-ret", "r2diff-rand", "basic-rand", "basic-ret", "ste", "mse", "cheat", "cheat-refine"]
 
 
@@ -337,6 +340,10 @@ def run_task(task: str, opts: SuiteOptions) -> None:
             stage(f"eval-ddim-{opts.ddim_steps}", ["eval", "--model", models["r2diff"], "--data", data, "--methods", "r2diff-ret",
                                                    "--sampler", "ddim", "--ddim-steps", str(opts.ddim_steps), *episodes,
                                                    "--out", os.path.join(task_dir, f"ddim-{opts.ddim_steps}.json"), "--no-progress"])
+        # A results file of its own, like the baselines': the main evaluation stays valid without it.
+        stage("eval-retrieval-mean", ["eval", "--model", models["r2diff"], "--data", data, "--methods", "mse-mean,mse-mean-refine",
+                                      "--neighbours", str(RETRIEVAL_MEAN_NEIGHBOURS), *episodes,
+                                      "--out", os.path.join(task_dir, "retrieval-mean.json"), "--no-progress"])
         check = os.path.join(task_dir, "denoise-check.json")
         if is_stale(check, models["r2diff"]):
             split = "validation" if opts.val_episodes else "test"
