@@ -134,15 +134,11 @@ def retrieval_rules(mf, model, data: str, maps, errors) -> list[dict]:
     the mean of the k training motions whose images' feature maps are nearest in mean squared difference."""
     import torch
 
-    from r2diff.model.data import read_split
+    from r2diff.evaluation.methods import index_images
     from r2diff.model.predict import feature_map_mse, feature_maps
 
     motions = mf.index_motions
-    train = read_split(data, "train", model.cfg.image_size, len(motions)).images  # the index's own episodes
-    if len(train) != len(motions):
-        raise ValueError(f"{data}: {len(train)} training images for an index of {len(motions)} motions: "
-                         "not the dataset the model was exported from")
-    train_maps = feature_maps(model, train, batch=8)
+    train_maps = feature_maps(model, index_images(data, model.cfg.image_size, len(motions)), batch=8)
     distances = torch.stack([feature_map_mse(train_maps, maps[i : i + 1]) for i in range(len(maps))])
     order = torch.sort(distances, dim=1, stable=True).indices
     return [{"rule": "mse-mean", "neighbours": k, **errors(motions[order[:, :k]].mean(1))}

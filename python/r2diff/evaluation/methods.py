@@ -63,6 +63,16 @@ def noise_seed(seed: int, episode_seed: int, method: str) -> int:
     return zlib.crc32(f"{seed}:{episode_seed}:{method}".encode())
 
 
+def index_images(data: str, image_size: int, count: int) -> torch.Tensor:
+    """The training images of a model's index: its J motions are the first J training episodes (r2diff export,
+    --limit-episodes of the run)."""
+    images = data_io.read_split(data, "train", image_size, count).images
+    if len(images) != count:
+        raise ValueError(f"{data}: {len(images)} training images for an index of {count} motions: "
+                         "not the dataset the model was exported from")
+    return images
+
+
 class DiffusionModel:
     """A model file's denoiser and index, run by the C++ engine ("cpp") or the PyTorch reference ("torch")."""
 
@@ -151,12 +161,7 @@ class MethodRunner:
         if self._train_images is None:
             if self._train_images_path is None:
                 raise ValueError("MSE retrieval needs the dataset's training images")
-            # The index holds the first J training episodes (r2diff export, --limit-episodes of the run).
-            count = len(model.index_motions)
-            self._train_images = data_io.read_split(self._train_images_path, "train", model.model.cfg.image_size, count).images
-            if len(self._train_images) != count:
-                raise ValueError(f"the dataset has {len(self._train_images)} training images, the model's index "
-                                 f"{count} motions: not the dataset the model was exported from")
+            self._train_images = index_images(self._train_images_path, model.model.cfg.image_size, len(model.index_motions))
         return self._train_images
 
     def run(self, method: str, query: Query) -> MethodOutput:

@@ -19,9 +19,13 @@ TABLE_ROWS = [
     ("vinn", "VINN"), ("mse", "Retrieval only (MSE)"),
     ("mse-mean", f"Retrieval only (MSE, mean of {RETRIEVAL_MEAN_NEIGHBOURS})"), ("ste", "Retrieval only (STE)"),
     ("r2diff-rand", "R2-Diff (rand)"), ("r2diff-ret", "R2-Diff (ret)"),
-    ("mse-mean-refine", f"R2-Diff refining the MSE mean of {RETRIEVAL_MEAN_NEIGHBOURS}"), ("cheat", "Cheat retrieval"), ("cheat-refine", "Cheat + R2-Diff refinement"),
+    ("mse-mean-refine", f"R2-Diff refining the MSE mean of {RETRIEVAL_MEAN_NEIGHBOURS}"),
+    ("cheat", "Cheat retrieval"), ("cheat-refine", "Cheat + R2-Diff refinement"),
     ("replay", "Ground-truth replay (ceiling)"),
 ]
+# Results files a task's evaluation is completed by (their own, so adding one leaves eval.json valid), and the
+# key of results.json that names each one's command.
+EXTRA_RESULTS = (("eval-baselines.json", "baseline_eval_command"), ("retrieval-mean.json", "retrieval_mean_eval_command"))
 
 
 def _load(path: str) -> dict | None:
@@ -135,24 +139,17 @@ def refinement_targets(averages: dict, checks: dict) -> list[dict]:
 def write_report(opts, command: str) -> dict:
     os.makedirs(opts.results, exist_ok=True)
     evals = {t: r for t in opts.tasks if (r := _load(os.path.join(opts.out, t, "eval.json")))}
-    for task, result in evals.items():
-        baselines = _load(os.path.join(opts.out, task, "eval-baselines.json"))
-        if baselines:
-            result["methods"].update(baselines["methods"])
-            result["baseline_command"] = baselines.get("command")
-        retrieval_mean = _load(os.path.join(opts.out, task, "retrieval-mean.json"))
-        if retrieval_mean:
-            result["methods"].update(retrieval_mean["methods"])
-            result["retrieval_mean_command"] = retrieval_mean.get("command")
     summary = {"command": command, "tasks": {}, "sweeps": {}, "alpha_bar_N": {}}
     for task, result in evals.items():
+        commands = {"eval_command": result.get("command")}
+        for name, key in EXTRA_RESULTS:
+            if extra := _load(os.path.join(opts.out, task, name)):
+                result["methods"].update(extra["methods"])
+                if extra.get("command"):
+                    commands[key] = extra["command"]
         summary["tasks"][task] = {m: {k: v for k, v in r.items() if k not in ("records", "description")}
                                   for m, r in result["methods"].items()}
-        summary["tasks"][task]["eval_command"] = result.get("command")
-        if result.get("baseline_command"):
-            summary["tasks"][task]["baseline_eval_command"] = result["baseline_command"]
-        if result.get("retrieval_mean_command"):
-            summary["tasks"][task]["retrieval_mean_eval_command"] = result["retrieval_mean_command"]
+        summary["tasks"][task].update(commands)
     lines = [
         f"# Evaluation on Meta-World ({opts.preset} preset)", "",
         "Produced by:", "", "```bash", command, "```", "",
