@@ -1,5 +1,5 @@
 // A model file loaded for inference: every tensor validated against the config, the encoder, the
-// denoiser, the schedule, normaliser, camera and retrieval index, and the embedded self-test run.
+// denoiser, the schedule, normaliser, camera and retrieval indexes, and the embedded self-test run.
 // All buffers are sized here; the pipeline steps below neither allocate nor throw.
 #pragma once
 
@@ -12,6 +12,7 @@
 
 #include "r2diff/camera.hpp"
 #include "r2diff/denoiser.hpp"
+#include "r2diff/feature_map_index.hpp"
 #include "r2diff/image_encoder.hpp"
 #include "r2diff/preprocess.hpp"
 #include "r2diff/motion_basis.hpp"
@@ -25,6 +26,12 @@
 namespace r2diff {
 
 inline constexpr int kModelFormatVersion = 1;
+
+// How a file's prediction picks the motion it refines (metadata retrieval.rule, docs/model-format.md).
+enum class RetrievalRule {
+  kSte,             // "ste" (the paper's; files without a rule): the nearest entry by STE distance
+  kFeatureMapMean,  // "feature-map-mean": the mean motion of the k entries of nearest pooled feature maps
+};
 
 enum class Start {
   kRetrieved,  // R2-Diff: refine the retrieved motions from step n
@@ -58,7 +65,7 @@ struct LoadOptions {
 };
 
 struct SelfTestResult {
-  bool retrieved_match = false;
+  bool retrieved_match = false;  // the recorded entries (STE: the nearest; feature-map-mean: the k neighbours)
   double max_abs_error = 0;  // against selftest.expected, normalised units
   double tolerance = 0;
 };
@@ -96,6 +103,7 @@ class Model {
                   " is not a positive multiple of the network image size " + std::to_string(config_.image_size));
     index_ = RetrievalIndex<T>::load(file_, metadata_field(meta_, where, "retrieval", "count", Index{0}), config_.motion_length,
                                      config_.feature_dim, options.index_precision, options.index_in_place);
+    read_retrieval_rule();
     timing_ = MotionTiming::load(file_, meta_.contains("motion") ? meta_["motion"] : nlohmann::json(), index_.count,
                                  config_.motion_length);
     check_every_weight_used();
@@ -104,6 +112,8 @@ class Model {
     image_.resize(static_cast<std::size_t>(S * S * 4));
     feature_map_.resize(static_cast<std::size_t>(S * S * C));
     retrieval_ = index_.workspace(std::max(options.threads, 1));
+    pooled_query_.resize(static_cast<std::size_t>(feature_maps_.map_values()));
+    map_distances_.resize(static_cast<std::size_t>(feature_maps_.count));
     work_.output.resize(static_cast<std::size_t>(denoiser_.max_batch() * states));
     work_.noise.resize(static_cast<std::size_t>(denoiser_.max_batch() * states));
     work_.taus.resize(static_cast<std::size_t>(schedule_.steps() + 1));
@@ -126,6 +136,10 @@ class Model {
   const Scheduler<T>& scheduler() const { return scheduler_; }
   const Camera& camera() const { return camera_; }
   const RetrievalIndex<T>& index() const { return index_; }
+  RetrievalRule retrieval_rule() const { return rule_; }
+  // Entries a feature-map-mean start averages (1 under the STE rule).
+  Index neighbours() const { return neighbours_; }
+  const FeatureMapIndex<T>& feature_maps() const { return feature_maps_; }  // empty (count 0) under STE
   const MotionTiming& timing() const { return timing_; }
   const Preprocessor<T>& preprocessor() const { return preprocessor_; }
   int refine_step() const { return refine_step_; }
@@ -148,6 +162,25 @@ class Model {
   // Step 2: the k nearest index entries to the encoded image, best first (on the current thread pool).
   void retrieve(Index k, Index* indices, T* distances) noexcept {
     index_.search(denoiser_.ste(), feature_map_.data(), k, indices, distances, retrieval_);
+  }
+
+  // Step 2 of the feature-map-mean rule: the k entries whose pooled feature maps lie nearest the encoded
+  // image's (mean squared difference), best first. Precondition: retrieval_rule() is kFeatureMapMean, 1 <= k <= J.
+  void retrieve_by_feature_map(Index k, Index* indices, T* distances) noexcept {
+    feature_maps_.pool_map(feature_map_.data(), pooled_query_.data());
+    feature_maps_.search(pooled_query_.data(), k, indices, distances, map_distances_.data());
+  }
+
+  // The mean of k index motions (T x 10, normalised): the normalisation is affine per dimension, so it is the
+  // normalised mean of the raw motions as well.
+  void mean_motion(const Index* entries, Index k, T* out) const noexcept {
+    const Index count = config_.motion_length * config_.state_dim;
+    std::copy_n(index_.motion(entries[0]), count, out);
+    for (Index c = 1; c < k; ++c) {
+      const T* motion = index_.motion(entries[c]);
+      for (Index i = 0; i < count; ++i) out[i] += motion[i];
+    }
+    for (Index i = 0; i < count; ++i) out[i] /= T(k);
   }
 
   // STE features of the encoded image along one normalised motion (T x 10 -> T x C).
@@ -209,20 +242,17 @@ class Model {
     result.tolerance = metadata_field(meta_, file_.path(), "selftest", "tolerance", 1e-4);
     if (encode(rgb.data(), depth.data(), S, S, DepthRange{-1e30, 1e30}) != Status::kOk)
       throw Error(file_.path() + ": selftest image is not usable");
-    Index best = -1;
-    T distance = 0;
-    retrieve(1, &best, &distance);
-    const Index expected_index = metadata_field(meta_, file_.path(), "selftest", "retrieved_index", Index{-2});
-    result.retrieved_match = best == expected_index;
-    if (!result.retrieved_match && best >= 0 && expected_index >= 0 && expected_index < index_.count) {
-      // A float16 index may swap entries whose distances lie within its rounding bound of each other.
-      sample(index_.motion(expected_index), retrieval_.samples.data());
-      const double d_expected = double(index_.distance(expected_index, retrieval_.samples.data()));
-      result.retrieved_match = d_expected - double(distance) <=
-                               index_.rounding_bound(expected_index, d_expected) + index_.rounding_bound(best, distance);
-      if (result.retrieved_match) best = expected_index;  // refine what the exporter refined
+    const std::string mode = selftest_mode();
+    if ((mode == "feature-map-mean") != (rule_ == RetrievalRule::kFeatureMapMean))
+      throw Error(file_.path() + ": the self-test retrieves by '" + mode + "', the file's retrieval.rule differs");
+    std::vector<T> x(static_cast<std::size_t>(states));
+    if (rule_ == RetrievalRule::kFeatureMapMean) {
+      const std::vector<Index> entries = self_test_neighbours(result.retrieved_match);
+      mean_motion(entries.data(), neighbours_, x.data());
+    } else {
+      const Index best = self_test_nearest(result.retrieved_match);
+      std::copy_n(index_.motion(best), states, x.data());
     }
-    std::vector<T> x(index_.motion(std::max<Index>(best, 0)), index_.motion(std::max<Index>(best, 0)) + states);
     refine(x.data(), 1, n, Start::kRetrieved, Sampler::kDdpm, 0,
            [&](int j, T* out) { std::copy_n(noise.data() + j * states, states, out); });
     for (Index i = 0; i < states; ++i)
@@ -266,6 +296,77 @@ class Model {
     return std::vector<double>(betas.begin(), betas.end());
   }
 
+  // retrieval.rule and, for feature-map-mean, its neighbours, pool and pooled maps.
+  void read_retrieval_rule() {
+    const std::string& where = file_.path();
+    const auto& section = meta_.at("retrieval");
+    if (!section.is_object()) throw Error(where + ": metadata field 'retrieval' is not a JSON object");
+    const std::string rule = string_field(section, "retrieval", "rule", "ste");
+    if (rule == "ste") return;
+    if (rule != "feature-map-mean")
+      throw Error(where + ": retrieval.rule '" + rule + "' is not known (this engine reads 'ste' and 'feature-map-mean')");
+    rule_ = RetrievalRule::kFeatureMapMean;
+    neighbours_ = metadata_field(meta_, where, "retrieval", "neighbours", Index{0});
+    if (neighbours_ < 1 || neighbours_ > index_.count)
+      throw Error(where + ": retrieval.neighbours " + std::to_string(neighbours_) + " outside 1..J = " +
+                  std::to_string(index_.count));
+    feature_maps_ = FeatureMapIndex<T>::load(file_, string_field(section, "retrieval", "pooled_maps", "retrieval.pooled_maps"),
+                                             index_.count, config_.image_size, config_.feature_dim,
+                                             metadata_field(meta_, where, "retrieval", "pool", Index{0}));
+  }
+
+  std::string string_field(const nlohmann::json& object, const char* section, const char* key, const char* fallback) const {
+    if (!object.contains(key)) return fallback;
+    if (!object.at(key).is_string())
+      throw Error(file_.path() + ": metadata field '" + section + "." + key + "' is not a string");
+    return object.at(key).get<std::string>();
+  }
+
+  std::string selftest_mode() const { return string_field(meta_.at("selftest"), "selftest", "mode", "ste"); }
+
+  // The STE rule's self-test retrieval: the nearest entry, or the recorded one when a float16 index swapped
+  // two entries within its rounding bound of each other (then refine what the exporter refined).
+  Index self_test_nearest(bool& match) {
+    Index best = -1;
+    T distance = 0;
+    retrieve(1, &best, &distance);
+    const Index expected = metadata_field(meta_, file_.path(), "selftest", "retrieved_index", Index{-2});
+    match = best == expected;
+    if (!match && best >= 0 && expected >= 0 && expected < index_.count) {
+      sample(index_.motion(expected), retrieval_.samples.data());
+      const double d_expected = double(index_.distance(expected, retrieval_.samples.data()));
+      match = d_expected - double(distance) <= index_.rounding_bound(expected, d_expected) + index_.rounding_bound(best, distance);
+      if (match) best = expected;
+    }
+    return std::max<Index>(best, 0);
+  }
+
+  // The feature-map-mean rule's: the k nearest entries against selftest.neighbours, the recorded k entries. A
+  // recorded entry the engine ranks just outside the k (its distance within a relative 1e-5 of the k-th:
+  // float32 pooling sums in another order than PyTorch's) still matches, and the recorded entries are averaged.
+  std::vector<Index> self_test_neighbours(bool& match) {
+    const auto& section = meta_.at("selftest");
+    const Index k = neighbours_;
+    if (!section.contains("neighbours") || !section.at("neighbours").is_array() ||
+        static_cast<Index>(section.at("neighbours").size()) != k)
+      throw Error(file_.path() + ": selftest.neighbours must list the " + std::to_string(k) + " entries the self-test averages");
+    std::vector<Index> expected;
+    for (const auto& entry : section.at("neighbours")) {
+      if (!entry.is_number_integer() || entry.get<Index>() < 0 || entry.get<Index>() >= index_.count)
+        throw Error(file_.path() + ": selftest.neighbours holds an entry outside 0..J-1");
+      expected.push_back(entry.get<Index>());
+    }
+    std::vector<Index> found(static_cast<std::size_t>(k));
+    std::vector<T> distances(static_cast<std::size_t>(k));
+    retrieve_by_feature_map(k, found.data(), distances.data());
+    const double kth = double(distances.back());
+    match = true;
+    for (Index entry : expected)
+      if (std::find(found.begin(), found.end(), entry) == found.end())
+        match = match && double(map_distances_[static_cast<std::size_t>(entry)]) <= kth * (1 + 1e-5);
+    return match ? expected : found;
+  }
+
   // A weight the engine does not consume means the file and the engine disagree about the architecture.
   void check_every_weight_used() const {
     for (const auto& [name, entry] : file_.tensors())
@@ -282,6 +383,9 @@ class Model {
   Denoiser<T> denoiser_;
   MotionBasis<T> correction_;  // the first correction_terms DCT terms (none: the identity)
   RetrievalIndex<T> index_;
+  RetrievalRule rule_ = RetrievalRule::kSte;
+  Index neighbours_ = 1;
+  FeatureMapIndex<T> feature_maps_;
   MotionTiming timing_;
   Preprocessor<T> preprocessor_;
   Camera camera_;
@@ -289,6 +393,7 @@ class Model {
   int refine_step_ = 0;
   Buffer<T> image_, feature_map_;
   RetrievalWorkspace<T> retrieval_;
+  Buffer<T> pooled_query_, map_distances_;  // the feature-map-mean rule's: P x P x C and J
   RefinementWorkspace<T> work_;
   Buffer<T> start_;  // max_batch x T x 10: the retrieved starts, when the correction is kept to K' terms
 };

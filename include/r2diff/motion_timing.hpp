@@ -52,6 +52,12 @@ class MotionTiming {
   double duration(Index entry) const {
     return durations_.empty() ? fallback_ : durations_[static_cast<std::size_t>(entry)];
   }
+  // Of a motion started from the mean of k entries: the mean of their durations.
+  double mean_duration(const Index* entries, Index k) const {
+    double sum = 0;
+    for (Index c = 0; c < k; ++c) sum += duration(entries[c]);
+    return sum / double(k);
+  }
   // For a motion that starts from no entry (random start): the index's median length, or T - 1.
   double fallback() const { return fallback_; }
 

@@ -23,7 +23,7 @@ struct PredictorOptions {
   int start_step = -1;         // n; -1 takes the model file's refine_step (N / 2)
   Sampler sampler = Sampler::kDdpm;
   int ddim_steps = 10;         // S, for Sampler::kDdim
-  Index top_k = 1;             // retrieved candidates refined together as one batch
+  Index top_k = 1;             // retrieved candidates refined together as one batch (1 under feature-map-mean)
   Start start = Start::kRetrieved;
   DepthRange depth_range;      // accepted depth values, metres
   bool run_self_test = true;   // run the model file's self-test at load
@@ -40,16 +40,19 @@ struct Prediction {
   Status status = Status::kOk;
   Index candidates = 0;  // k
   Index states = 0;      // T
-  std::vector<Index> retrieved;    // k index entries, best first (empty order in random mode)
-  std::vector<T> distances;        // their STE distances
+  // k index entries, best first (-1 in random mode); under the feature-map-mean rule the nearest neighbour.
+  std::vector<Index> retrieved;
+  std::vector<T> distances;        // their distances: STE, or pooled feature-map mean squared difference
+  std::vector<Index> neighbours;   // feature-map-mean: the entries whose mean motion is the start, best first
+  std::vector<T> neighbour_distances;
   std::vector<T> start;            // k x T x 10, the normalised motions refinement started from
   std::vector<T> normalised;       // k x T x 10, refined, normalised
   std::vector<double> motion;      // k x T x 10 in pixels, metres, r6d, grasp
   std::vector<double> position;    // k x T x 3, world frame (metres)
   std::vector<double> quaternion;  // k x T x 4, world frame (w, x, y, z)
   std::vector<double> grasp;       // k x T, 1 = open
-  // k: controller steps each motion spans, its retrieved entry's demonstration length (random start: the
-  // index's median); what a controller paces the motion by when model().timing().point() is kMocap.
+  // k: controller steps each motion spans, its retrieved entry's demonstration length (feature-map-mean: the
+  // mean of its neighbours' lengths; random start: the index's median); what a controller paces the motion by when model().timing().point() is kMocap.
   std::vector<double> duration;
   Timing timing;
 };
@@ -72,6 +75,11 @@ class Predictor {
     if (options_.top_k > model_.index().count)
       throw Error("predictor: top_k " + std::to_string(options_.top_k) + " exceeds the index size " +
                   std::to_string(model_.index().count));
+    const bool mean_start = options_.start == Start::kRetrieved && model_.retrieval_rule() == RetrievalRule::kFeatureMapMean;
+    if (mean_start && options_.top_k != 1)
+      throw Error("predictor: " + model_path + " starts from the mean of its " + std::to_string(model_.neighbours()) +
+                  " feature-map neighbours (retrieval.rule feature-map-mean): one start, so top_k must be 1, got " +
+                  std::to_string(options_.top_k));
     const Index k = options_.top_k, T_ = model_.config().motion_length, D = model_.config().state_dim;
     out_.candidates = k;
     out_.states = T_;
@@ -84,6 +92,10 @@ class Predictor {
     out_.quaternion.assign(static_cast<std::size_t>(k * T_ * 4), 0.0);
     out_.grasp.assign(static_cast<std::size_t>(k * T_), 0.0);
     out_.duration.assign(static_cast<std::size_t>(k), model_.timing().fallback());
+    if (mean_start) {
+      out_.neighbours.assign(static_cast<std::size_t>(model_.neighbours()), -1);
+      out_.neighbour_distances.assign(out_.neighbours.size(), T(0));
+    }
   }
 
   const Model<T>& model() const { return model_; }
@@ -103,7 +115,14 @@ class Predictor {
     if (out_.status != Status::kOk) return out_;
     const auto t1 = Clock::now();
     const Index k = options_.top_k, count = out_.states * model_.config().state_dim;
-    if (options_.start == Start::kRetrieved) {
+    if (!out_.neighbours.empty()) {
+      const Index m = model_.neighbours();
+      model_.retrieve_by_feature_map(m, out_.neighbours.data(), out_.neighbour_distances.data());
+      model_.mean_motion(out_.neighbours.data(), m, out_.start.data());
+      out_.retrieved[0] = out_.neighbours[0];
+      out_.distances[0] = out_.neighbour_distances[0];
+      out_.duration[0] = model_.timing().mean_duration(out_.neighbours.data(), m);
+    } else if (options_.start == Start::kRetrieved) {
       model_.retrieve(k, out_.retrieved.data(), out_.distances.data());
       for (Index c = 0; c < k; ++c)
         std::copy_n(model_.index().motion(out_.retrieved[static_cast<std::size_t>(c)]), count, &out_.start[c * count]);

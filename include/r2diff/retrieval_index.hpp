@@ -7,7 +7,6 @@
 #include <Eigen/Core>
 #include <algorithm>
 #include <cmath>
-#include <limits>
 #include <cstdint>
 #include <string>
 #include <type_traits>
@@ -18,6 +17,7 @@
 #endif
 
 #include "r2diff/motion_state.hpp"
+#include "r2diff/nearest.hpp"
 #include "r2diff/ste.hpp"
 #include "r2diff/thread_pool.hpp"
 
@@ -116,22 +116,7 @@ class RetrievalIndex {
         }
       }
     });
-    for (Index i = 0; i < k; ++i) {
-      indices[i] = -1;
-      distances[i] = std::numeric_limits<T>::infinity();
-    }
-    for (Index j = 0; j < count; ++j) {
-      const T d = w.distances[static_cast<std::size_t>(j)];
-      if (!(d < distances[k - 1])) continue;
-      Index slot = k - 1;  // insertion keeps the list sorted; equal distances stay behind earlier entries
-      while (slot > 0 && d < distances[slot - 1]) {
-        distances[slot] = distances[slot - 1];
-        indices[slot] = indices[slot - 1];
-        --slot;
-      }
-      distances[slot] = d;
-      indices[slot] = j;
-    }
+    select_nearest(w.distances.data(), count, k, indices, distances);
   }
 
   // How far float16 storage can move entry j's distance d from its float32 value (0 in full precision):

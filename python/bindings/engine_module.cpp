@@ -167,6 +167,9 @@ py::dict predict(Predictor& predictor, const ByteArray& rgb, const FloatArray& d
   result["retrieved"] = array(retrieved, {k});
   result["distances"] = array(out->distances, {k});
   result["duration"] = array(out->duration, {k});
+  const auto m = static_cast<py::ssize_t>(out->neighbours.size());
+  result["neighbours"] = array(std::vector<std::int64_t>(out->neighbours.begin(), out->neighbours.end()), {m});
+  result["neighbour_distances"] = array(out->neighbour_distances, {m});
   py::dict timing;
   timing["encode_ms"] = out->timing.encode_ms;
   timing["retrieve_ms"] = out->timing.retrieve_ms;
@@ -312,6 +315,23 @@ void bind(py::module_& m) {
                                   array(distances, {k}));
           },
           "k"_a, "the k nearest index entries of the encoded image and their STE distances")
+      .def(
+          "retrieve_by_feature_map",
+          [](Predictor& p, r2diff::Index k) {
+            if (p.model().retrieval_rule() != r2diff::RetrievalRule::kFeatureMapMean)
+              throw py::value_error("the model file holds no pooled feature maps (retrieval.rule is ste)");
+            if (k < 1 || k > p.model().index().count) throw py::value_error("k outside 1..J");
+            std::vector<r2diff::Index> indices(static_cast<std::size_t>(k));
+            std::vector<float> distances(static_cast<std::size_t>(k));
+            {
+              py::gil_scoped_release release;
+              r2diff::ThreadPool::Scope scope(&p.pool());
+              p.model().retrieve_by_feature_map(k, indices.data(), distances.data());
+            }
+            return py::make_tuple(array(std::vector<std::int64_t>(indices.begin(), indices.end()), {k}),
+                                  array(distances, {k}));
+          },
+          "k"_a, "the k index entries of nearest pooled feature maps and their mean squared differences")
       .def("refine", &refine, "start"_a, "noise"_a, "n"_a, "sampler"_a = r2diff::Sampler::kDdpm, "ddim_steps"_a = 10,
            "refinement with injected noise (DDPM, or DDIM over ddim_steps); start None = rand mode from N")
       .def("time_denoise_step", &time_denoise_step, "batch"_a, "step"_a, "iterations"_a,
@@ -326,6 +346,11 @@ void bind(py::module_& m) {
           },
           "x"_a, "normalised states (T, 10) -> pixels, metres, r6d, grasp (the dataset's units)")
       .def_property_readonly("start_step", &Predictor::start_step)
+      .def_property_readonly("retrieval_rule",
+                             [](const Predictor& p) {
+                               return p.model().retrieval_rule() == r2diff::RetrievalRule::kSte ? "ste" : "feature-map-mean";
+                             })
+      .def_property_readonly("neighbours", [](const Predictor& p) { return p.model().neighbours(); })
       .def_property_readonly("steps", [](const Predictor& p) { return p.model().schedule().steps(); })
       .def_property_readonly("stored_image_size", [](const Predictor& p) { return p.model().preprocessor().stored_size; })
       .def_property_readonly("motion_length", [](const Predictor& p) { return p.model().config().motion_length; })

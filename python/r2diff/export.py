@@ -12,7 +12,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "export",
         help="write the model file (docs/model-format.md) of a run, or golden vectors for the engine tests",
         description="With RUN_DIR: write MODEL.safetensors from RUN_DIR/checkpoint.pt (EMA weights) and DATASET "
-        "(retrieval index of the training motions and their STE features, camera, self-test from a test image), "
+        "(retrieval index of the training motions, their STE features and, for the feature-map-mean rule, their "
+        "pooled feature maps; camera; self-test from a test image), "
         "then reload it and re-run its self-test. With --golden DIR: write DIR/model.safetensors, "
         "DIR/layers_f32.safetensors and DIR/layers_f64.safetensors from a small random model regenerated from --seed.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
@@ -30,6 +31,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="keep only the first K DCT terms of a refinement's correction to the retrieved motion, "
                    "e.g. chosen by r2diff denoise-check --correction-terms on validation; 0 keeps the whole "
                    "refined motion (the paper's; default: the run's config, 0 unless set)")
+    p.add_argument("--retrieval", choices=["feature-map-mean", "ste"], default="feature-map-mean",
+                   help="how a prediction picks the motion it refines: the mean of the --neighbours training motions "
+                   "whose feature maps, average-pooled over --pool x --pool windows, lie nearest the query's, or "
+                   "ste, the paper's single nearest motion by STE distance")
+    p.add_argument("--neighbours", type=int, default=None, metavar="K",
+                   help="motions the feature-map-mean start averages (default 5, chosen on validation: "
+                   "docs/results/retrieval-mean)")
+    p.add_argument("--pool", type=int, default=None, metavar="P",
+                   help="side of the feature-map-mean rule's pooling window; it must divide the network image size "
+                   "(default 8: a 64 px map keeps 8 x 8 cells)")
     p.add_argument("--selftest-steps", type=int, default=3, help="refinement steps n of the self-test (kept small: it runs at every load)")
     p.set_defaults(func=run)
 
@@ -47,11 +58,19 @@ def run(args: argparse.Namespace) -> int:
         raise InputError("RUN_DIR, --data and --out are required (or --golden DIR)")
     import os
 
-    from r2diff.model.export import export_run, run_selftest
+    from r2diff.model.export import DEFAULT_RETRIEVAL, export_run, run_selftest
+    from r2diff.model.predict import RetrievalRule
 
     try:
+        if args.retrieval == "ste":
+            if args.neighbours is not None or args.pool is not None:
+                raise ValueError("--neighbours and --pool belong to --retrieval feature-map-mean")
+            rule = RetrievalRule()
+        else:
+            rule = RetrievalRule(args.retrieval, args.neighbours or DEFAULT_RETRIEVAL.neighbours,
+                                 args.pool or DEFAULT_RETRIEVAL.pool)
         mf = export_run(args.run_dir, args.data, args.out, args.selftest_episode, args.selftest_steps, args.seed,
-                        refine_step=args.refine_step, correction_terms=args.correction_terms)
+                        refine_step=args.refine_step, correction_terms=args.correction_terms, retrieval=rule)
         err = run_selftest(mf)
     except (ValueError, FileNotFoundError) as error:
         raise InputError(f"{error}")
@@ -60,5 +79,12 @@ def run(args: argparse.Namespace) -> int:
           f"{mf.index_motions.shape[0]} retrieval entries, alpha_bar_N {mf.schedule.alpha_bar_N:.6g}, refines from "
           f"n = {mf.refine_step}"
           f"{f' keeping {mf.model.cfg.correction_terms} DCT terms of its correction' if mf.model.cfg.correction_terms else ''}; "
-          f"self-test retrieves {st['retrieved_index']}, max abs error {err:.2g} after reload")
+          f"start: {describe_rule(mf.retrieval)}; self-test retrieves {st.get('neighbours', st['retrieved_index'])}, "
+          f"max abs error {err:.2g} after reload")
     return 0
+
+
+def describe_rule(rule) -> str:
+    if rule.name == "ste":
+        return "the nearest training motion by STE distance"
+    return f"the mean of the {rule.neighbours} training motions of nearest {rule.pool} x {rule.pool}-pooled feature maps"

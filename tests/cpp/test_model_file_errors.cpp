@@ -47,6 +47,11 @@ INSTANTIATE_TEST_SUITE_P(
                       Case{"too_few_bsplines", "a bspline motion basis needs motion_basis > 3"},
                       Case{"too_many_correction_terms", "correction_terms must lie in 0..motion_length, got 7"},
                       Case{"unknown_motion_point", "motion'.point is 'fingertips', expected 'mocap' or 'hand'"},
+                      Case{"unknown_retrieval_rule", "retrieval.rule 'dtw' is not known"},
+                      Case{"too_many_neighbours", "retrieval.neighbours 9 outside 1..J = 8"},
+                      Case{"pool_not_dividing", "retrieval.pool 5 does not divide the feature map size 32"},
+                      Case{"missing_pooled_maps", "missing tensor 'retrieval.maps'"},
+                      Case{"missing_selftest_neighbours", "selftest.neighbours must list the 3 entries"},
                       Case{"failed_selftest", "self-test failed"}),
     [](const ::testing::TestParamInfo<Case>& param_info) { return std::string(param_info.param.file); });
 

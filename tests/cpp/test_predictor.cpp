@@ -29,6 +29,9 @@ std::string conv_model_path() { return std::string(R2DIFF_GOLDEN_DIR) + "/model_
 std::string spectrum_model_path() { return std::string(R2DIFF_GOLDEN_DIR) + "/model_spectrum.safetensors"; }
 std::string bspline_model_path() { return std::string(R2DIFF_GOLDEN_DIR) + "/model_bspline.safetensors"; }
 std::string correction_model_path() { return std::string(R2DIFF_GOLDEN_DIR) + "/model_correction.safetensors"; }
+// model.safetensors' weights under the feature-map-mean retrieval rule: the mean of 3 entries' motions, by
+// feature maps pooled over 4 x 4 windows.
+std::string mean_model_path() { return std::string(R2DIFF_GOLDEN_DIR) + "/model_mean.safetensors"; }
 
 PredictorOptions options(int threads, std::uint64_t seed, Sampler sampler = Sampler::kDdpm, Index top_k = 1) {
   PredictorOptions o;
@@ -57,10 +60,11 @@ TEST(Predictor, AllocationCounterSeesAllocations) {
 
 TEST(Predictor, PredictAllocatesNothingAfterTheFirstCall) {
   for (const auto& path : {model_path(), basis_model_path(), sample_model_path(), v_model_path(), centred_model_path(),
-                           conv_model_path(), spectrum_model_path(), bspline_model_path(), correction_model_path()}) {
+                           conv_model_path(), spectrum_model_path(), bspline_model_path(), correction_model_path(),
+                           mean_model_path()}) {
   for (const int threads : {1, 2}) {
     for (const Sampler sampler : {Sampler::kDdpm, Sampler::kDdim}) {
-      Predictor<float> predictor(path, options(threads, 7, sampler, 3));
+      Predictor<float> predictor(path, options(threads, 7, sampler, path == mean_model_path() ? 1 : 3));
       const auto& in = testing::golden_scene();
       predictor.predict(in.rgb.data(), in.depth.data(), in.size, in.size);  // warm-up
       allocations = 0;
@@ -267,6 +271,67 @@ TEST(Predictor, ReportsTheDurationOfTheRetrievedEntry) {
   EXPECT_EQ(old.model().timing().point(), MotionPoint::kHand);
   EXPECT_EQ(old.predict(in.rgb.data(), in.depth.data(), in.size, in.size).duration[0],
             double(old.model().config().motion_length - 1));
+}
+
+// The feature-map-mean start, against the file's own data read independently: each stored pooled map's mean
+// squared difference to the encoded map pooled here by a plain loop ranks the neighbours; the start is their
+// mean motion, the duration their mean length, and the neighbours are those PyTorch recorded at export
+// (selftest.neighbours; the golden scene is the self-test image). Loading ran the self-test: the refined mean
+// equals PyTorch's to 1e-4.
+TEST(Predictor, FeatureMapMeanStartsFromTheMeanOfTheNearestPooledMaps) {
+  PredictorOptions o = options(2, 5);
+  o.start_step = 0;
+  Predictor<float> predictor(mean_model_path(), o);
+  const Model<float>& model = predictor.model();
+  ASSERT_EQ(model.retrieval_rule(), RetrievalRule::kFeatureMapMean);
+  ASSERT_EQ(model.neighbours(), 3);
+  const auto& in = testing::golden_scene();
+  const auto& out = predictor.predict(in.rgb.data(), in.depth.data(), in.size, in.size);
+  ASSERT_EQ(out.status, Status::kOk);
+
+  const SafetensorsFile file(mean_model_path());
+  const Index J = model.index().count, S = model.config().image_size, C = model.config().feature_dim, pool = 4,
+              P = S / pool, count = model.config().motion_length * 10;
+  const auto maps = file.read<double>("retrieval.pooled_maps", {J, P, P, C});
+  std::vector<double> query(static_cast<std::size_t>(P * P * C), 0.0);
+  for (Index y = 0; y < S; ++y)
+    for (Index x = 0; x < S; ++x)
+      for (Index c = 0; c < C; ++c)
+        query[static_cast<std::size_t>(((y / pool) * P + x / pool) * C + c)] +=
+            model.feature_map()[(y * S + x) * C + c] / double(pool * pool);
+  std::vector<std::pair<double, Index>> ranked;
+  for (Index j = 0; j < J; ++j) {
+    double sum = 0;
+    for (Index i = 0; i < P * P * C; ++i) sum += std::pow(maps[static_cast<std::size_t>(j * P * P * C + i)] - query[static_cast<std::size_t>(i)], 2);
+    ranked.emplace_back(sum / double(P * P * C), j);
+  }
+  std::sort(ranked.begin(), ranked.end());
+  const auto meta = nlohmann::json::parse(file.metadata_value("selftest"));
+  ASSERT_EQ(out.neighbours.size(), 3u);
+  for (std::size_t c = 0; c < 3; ++c) {
+    EXPECT_EQ(out.neighbours[c], ranked[c].second);
+    EXPECT_NEAR(out.neighbour_distances[c], ranked[c].first, 1e-5 * ranked[c].first);
+    EXPECT_EQ(out.neighbours[c], meta["neighbours"][c].get<Index>());
+  }
+  EXPECT_EQ(out.retrieved[0], out.neighbours[0]);
+  const auto durations = file.read<double>("retrieval.durations", {J});
+  double duration = 0;
+  for (Index c = 0; c < 3; ++c) {
+    duration += durations[out.neighbours[c]] / 3;
+    for (Index i = 0; i < count; ++i)
+      EXPECT_NEAR(out.start[i], (model.index().motion(out.neighbours[0])[i] + model.index().motion(out.neighbours[1])[i] +
+                                 model.index().motion(out.neighbours[2])[i]) / 3,
+                  1e-6);
+  }
+  EXPECT_NEAR(out.duration[0], duration, 1e-12);
+  EXPECT_EQ(out.normalised, out.start);  // n = 0 executes the start
+
+  o.top_k = 2;  // one start: there is no second candidate
+  EXPECT_THROW(Predictor<float>(mean_model_path(), o), Error);
+  // A file under the STE rule neither reports neighbours nor holds pooled maps.
+  Predictor<float> ste(model_path(), options(1, 5));
+  EXPECT_EQ(ste.model().retrieval_rule(), RetrievalRule::kSte);
+  EXPECT_TRUE(ste.predict(in.rgb.data(), in.depth.data(), in.size, in.size).neighbours.empty());
 }
 
 TEST(Predictor, RandomStartAndDdimRun) {

@@ -1,7 +1,8 @@
 """Writes one broken variant of a valid model file per failure the loader must name.
 
 Usage: python tests/golden/make_malformed_models.py MODEL.safetensors OUT_DIR
-Each OUT_DIR/<case>.safetensors differs from the valid file in exactly one way (see CASES).
+Each OUT_DIR/<case>.safetensors differs from the valid file in exactly one way (see CASES); the MEAN_CASES
+change model_mean.safetensors beside MODEL (the feature-map-mean retrieval rule) instead.
 """
 
 from __future__ import annotations
@@ -145,6 +146,29 @@ def unknown_motion_point(raw, header, data):
     return join(header, data)
 
 
+def unknown_retrieval_rule(raw, header, data):
+    return with_metadata(header, data, "retrieval", rule="dtw")
+
+
+def too_many_neighbours(raw, header, data):
+    return with_metadata(header, data, "retrieval", neighbours=9)  # the golden index has J = 8 entries
+
+
+def pool_not_dividing(raw, header, data):
+    return with_metadata(header, data, "retrieval", pool=5)  # the golden feature map is 32 x 32
+
+
+def missing_pooled_maps(raw, header, data):
+    return with_metadata(header, data, "retrieval", pooled_maps="retrieval.maps")
+
+
+def missing_selftest_neighbours(raw, header, data):
+    entry = json.loads(header["__metadata__"]["selftest"])
+    del entry["neighbours"]
+    header["__metadata__"]["selftest"] = json.dumps(entry)
+    return join(header, data)
+
+
 def failed_selftest(raw, header, data):
     begin, end = header["selftest.expected"]["data_offsets"]
     expected = np.frombuffer(data[begin:end], dtype="<f4") + np.float32(0.05)
@@ -155,17 +179,19 @@ CASES = [truncated, header_past_end, header_over_cap, invalid_json, overlapping_
          wrong_shape, nan_weight, wrong_format_version, wrong_metadata_type, float_integer_config,
          fractional_metadata_integer, unknown_rotation, wrong_noise_spectrum, unknown_config_field, unknown_basis_kind,
          too_few_bsplines, too_many_correction_terms,
-         unknown_motion_point, failed_selftest]
+         unknown_motion_point, unknown_retrieval_rule, failed_selftest]
+MEAN_CASES = [too_many_neighbours, pool_not_dividing, missing_pooled_maps, missing_selftest_neighbours]
 
 
 def main() -> None:
     source, out_dir = Path(sys.argv[1]), Path(sys.argv[2])
     out_dir.mkdir(parents=True, exist_ok=True)
-    raw = source.read_bytes()
-    for case in CASES:
-        header, data = split(raw)
-        (out_dir / f"{case.__name__}.safetensors").write_bytes(case(raw, header, data))
-    print(f"wrote {len(CASES)} malformed model files to {out_dir}")
+    for cases, path in ((CASES, source), (MEAN_CASES, source.with_name("model_mean.safetensors"))):
+        raw = path.read_bytes()
+        for case in cases:
+            header, data = split(raw)
+            (out_dir / f"{case.__name__}.safetensors").write_bytes(case(raw, header, data))
+    print(f"wrote {len(CASES) + len(MEAN_CASES)} malformed model files to {out_dir}")
 
 
 if __name__ == "__main__":

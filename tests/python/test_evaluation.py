@@ -16,10 +16,11 @@ import pytest
 from r2diff.evaluation.harness import EvalSettings, evaluate
 from r2diff.evaluation.methods import DiffusionModel, MethodRunner, Query
 from r2diff.model.export import export_run
+from r2diff.model.predict import RetrievalRule
 from r2diff.model.train import TrainOptions, train
 
 TINY = {"image_size": 32, "dims": [8, 16, 32, 64], "feature_dim": 16, "num_layers": 1, "num_heads": 2, "ff_dim": 32}
-DIFFUSION_METHODS = ["r2diff-ret", "r2diff-rand", "basic-rand", "basic-ret", "ste", "mse", "mse-mean", "mse-mean-refine",
+DIFFUSION_METHODS = ["r2diff-ret", "r2diff-start", "r2diff-rand", "basic-rand", "basic-ret", "ste", "mse", "mse-mean", "mse-mean-refine",
                      "cheat", "cheat-refine"]
 R2DIFF = [sys.executable, "-m", "r2diff.cli"]
 
@@ -39,6 +40,7 @@ def setup(tmp_path_factory):
                            diffusion_steps=30, progress=False, model_overrides=TINY, lower_beta0=True))
         models[name] = str(root / f"{name}.safetensors")
         export_run(run, data, models[name])
+    export_run(str(root / "model"), data, str(root / "model-ste.safetensors"), retrieval=RetrievalRule())
     return root, data, models
 
 
@@ -72,17 +74,35 @@ def test_methods_differ_where_they_should(setup):
     query = next(queries(data))
     ste, cheat = run.run("ste", query), run.run("cheat", query)
     refined = run.run("r2diff-ret", query)
-    # Retrieval only returns the index motion itself; refinement changes it; Cheat is the oracle's pick.
-    np.testing.assert_allclose(ste.motion, ste.retrieved)
-    assert np.abs(refined.normalised - run.models["model"].index_motions[refined.index].numpy()).max() > 1e-3
-    truth_n = run.models["model"].normaliser.normalise(query.truth)
     index = run.models["model"].index_motions.numpy()
+    # Retrieval only returns the index motion itself; refinement changes its start (the default rule's: the
+    # mean of 5 neighbours' motions); Cheat is the oracle's pick.
+    np.testing.assert_allclose(ste.motion, ste.retrieved)
+    assert len(refined.neighbours) == 5 and refined.index == refined.neighbours[0]
+    assert np.abs(refined.normalised - index[refined.neighbours].mean(0)).max() > 1e-3
+    truth_n = run.models["model"].normaliser.normalise(query.truth)
     weights = np.ones(10)
     weights[3:9], weights[9] = 0.01, 0.0
     assert cheat.index == int(np.argmin((((index - truth_n) ** 2) * weights).sum(axis=(1, 2))))
-    # start step 0 refines nothing: the retrieved motion comes back unchanged.
+    # start step 0 refines nothing: the start comes back unchanged, that of r2diff-start.
     unchanged = runner(models, "cpp", data, start_step=0).run("r2diff-ret", query)
-    np.testing.assert_allclose(unchanged.normalised, index[unchanged.index], atol=1e-6)
+    start = run.run("r2diff-start", query)
+    assert unchanged.neighbours == start.neighbours
+    np.testing.assert_allclose(unchanged.normalised, index[unchanged.neighbours].mean(0), atol=1e-6)
+    np.testing.assert_allclose(start.normalised, unchanged.normalised, atol=1e-6)
+
+
+def test_a_file_under_the_ste_rule_refines_its_ste_retrieval(setup):
+    root, data, models = setup
+    ste_models = {"model": str(root / "model-ste.safetensors")}
+    cpp, torch_ = runner(ste_models, "cpp", data), runner(ste_models, "torch", data)
+    for query in queries(data):
+        start, ste = cpp.run("r2diff-start", query), cpp.run("ste", query)
+        assert start.neighbours is None and start.index == ste.index
+        np.testing.assert_array_equal(start.normalised, ste.normalised)
+        a, b = cpp.run("r2diff-ret", query), torch_.run("r2diff-ret", query)
+        assert a.index == b.index == ste.index
+        np.testing.assert_allclose(a.normalised, b.normalised, atol=1e-4, rtol=0)
 
 
 def test_mse_mean_averages_the_k_nearest_feature_maps(setup):
@@ -294,16 +314,20 @@ def test_denoise_check_refines_ground_truth_and_names_bad_input(setup, tmp_path)
     # about sqrt(beta_1) per coordinate); thirty steps of it move it much further.
     assert one["start_step"] == 1 and one["position_error_m"] < 0.02
     assert full["position_error_m"] > 5 * one["position_error_m"]
-    assert "STE-retrieved motion against the demonstration" in result.stdout
+    assert "feature-map-mean start (k = 5, pool 8) against the demonstration" in result.stdout
     assert r["retrieval"]["start_step"] == 15 and r["retrieval"]["retrieved"]["position_error_m"] > 0
+    assert (r["retrieval"]["rule"], r["retrieval"]["neighbours"], r["retrieval"]["pool"]) == ("feature-map-mean", 5, 8)
     # The retrieval rules' starts are the eval methods' motions (another implementation of the same retrieval).
     from r2diff.data import storage
     from r2diff.evaluation.harness import motion_errors
 
     rules = {(x["rule"], x["neighbours"]): x for x in r["retrieval_rules"]}
-    assert rules[("ste", 1)]["position_error_m"] == r["retrieval"]["retrieved"]["position_error_m"]
     assert sorted(k for rule, k in rules if rule == "mse-mean") == [1, 3, 5, 10]
     camera = storage.read_camera(data)
+    run = MethodRunner({"model": DiffusionModel(models["model"], "torch")}, data)
+    for method, figures in (("r2diff-start", r["retrieval"]["retrieved"]), ("ste", rules[("ste", 1)])):
+        errs = [motion_errors(run.run(method, q).motion, q.truth, camera) for q in queries(data)]
+        assert figures["position_error_m"] == pytest.approx(np.mean([e["position_error"] for e in errs]), rel=1e-5)
     for k in (1, 3):
         run = MethodRunner({"model": DiffusionModel(models["model"], "torch")}, data, neighbours=k)
         errs = [motion_errors(run.run("mse-mean", q).motion, q.truth, camera) for q in queries(data)]

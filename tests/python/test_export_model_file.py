@@ -11,9 +11,9 @@ from safetensors.numpy import load_file, save_file
 
 from r2diff import cli
 from r2diff.model.data import read_split
-from r2diff.model.export import export_run, load_model_file, run_selftest
+from r2diff.model.export import DEFAULT_RETRIEVAL, export_run, load_model_file, run_selftest
 from r2diff.model.golden import golden_model, write_golden
-from r2diff.model.predict import index_features
+from r2diff.model.predict import RetrievalRule, feature_maps, index_features
 from r2diff.model.synthetic import write_synthetic_dataset
 from r2diff.model.train import TrainOptions, train
 
@@ -58,7 +58,7 @@ def test_model_file_follows_the_spec(exported):
     feats = index_features(mf.model, split.images, mf.index_motions)
     torch.testing.assert_close(feats, mf.index_features, atol=1e-5, rtol=1e-5)
     # The motion section: what the dataset's motions follow and each index entry's demonstration length; the
-    # engine hands a prediction its retrieved entry's length.
+    # engine hands a prediction the mean length of the entries its start averages (the default rule).
     assert json.loads(meta["motion"]) == {"point": "mocap", "durations": "retrieval.durations"}
     import h5py
 
@@ -70,7 +70,7 @@ def test_model_file_follows_the_spec(exported):
     predictor = _engine.Predictor(path)
     prediction = predictor.predict(tensors["selftest.rgb"], tensors["selftest.depth"])
     assert predictor.motion_point == "mocap"
-    assert prediction["duration"][0] == tensors["retrieval.durations"][prediction["retrieved"][0]]
+    assert prediction["duration"][0] == pytest.approx(tensors["retrieval.durations"][prediction["neighbours"]].mean(), rel=1e-12)
     assert predictor.fallback_duration == mf.duration(None) == np.sort(tensors["retrieval.durations"])[5]
     # The normalised index motions denormalise to the dataset's motions.
     np.testing.assert_allclose(mf.normaliser.denormalise(mf.index_motions.numpy()), split.motions, atol=1e-3)
@@ -137,3 +137,68 @@ def test_golden_vectors_regenerate_identically_and_f64_agrees(tmp_path):
         stem = model.enc.stem(torch.from_numpy(f32["input.image"]))
     np.testing.assert_allclose(stem.numpy()[0], f32["layer.enc.stem"][0], atol=1e-6)
     assert run_selftest(load_model_file(str(a / "model.safetensors"))) <= 1e-4
+
+
+def test_default_start_is_the_mean_of_the_nearest_pooled_feature_maps(exported):
+    """The default rule (feature-map-mean, k = 5, pool 8) against an independent computation: the training
+    images' feature maps averaged over 8 x 8 blocks by a reshape, the query's the same way, ranked by mean
+    squared difference; the engine's prediction starts from the mean of those 5 motions."""
+    from r2diff import _engine
+
+    data, path = exported
+    mf = load_model_file(path)
+    assert mf.retrieval == DEFAULT_RETRIEVAL == RetrievalRule("feature-map-mean", 5, 8)
+    with safe_open(path, "np") as f:
+        assert json.loads(f.metadata()["retrieval"])["rule"] == "feature-map-mean"
+    images = read_split(data, "train", 32).images[:10]
+    maps = feature_maps(mf.model, images)  # (10, C, 32, 32)
+    c = maps.shape[1]
+    blocks = maps.reshape(10, c, 4, 8, 4, 8).mean(dim=(3, 5)).permute(0, 2, 3, 1)
+    torch.testing.assert_close(mf.index_pooled, blocks, atol=1e-6, rtol=1e-5)
+    predictor = _engine.Predictor(path, start_step=0)  # loading runs the self-test of the mean rule
+    assert (predictor.retrieval_rule, predictor.neighbours) == ("feature-map-mean", 5)
+    test = read_split(data, "test", 32)
+    with h5py_file(data) as f:
+        rgbs, depths = f["test/rgb"][:], f["test/depth"][:]
+    for i in range(len(rgbs)):
+        query = feature_maps(mf.model, test.images[i : i + 1]).reshape(1, c, 4, 8, 4, 8).mean(dim=(3, 5)).permute(0, 2, 3, 1)
+        distances = ((blocks - query) ** 2).mean(dim=(1, 2, 3))
+        nearest = torch.sort(distances, stable=True).indices[:5]
+        out = predictor.predict(rgbs[i], depths[i])
+        np.testing.assert_array_equal(out["neighbours"], nearest.numpy())
+        np.testing.assert_allclose(out["neighbour_distances"], distances[nearest].numpy(), rtol=1e-4)
+        assert out["retrieved"][0] == nearest[0]
+        np.testing.assert_allclose(out["start"][0], mf.index_motions[nearest].mean(0).numpy(), atol=1e-6)
+        np.testing.assert_array_equal(out["normalised"], out["start"])  # n = 0 executes the start
+        assert out["duration"][0] == pytest.approx(mf.mean_duration(nearest), rel=1e-12)
+
+
+def h5py_file(path):
+    import h5py
+
+    return h5py.File(path, "r")
+
+
+def test_export_keeps_the_papers_ste_rule_on_request(exported, tmp_path, capsys):
+    from r2diff import _engine
+
+    data, path = exported
+    run = os.path.join(os.path.dirname(path), "run")
+    ste = str(tmp_path / "ste.safetensors")
+    assert cli.main(["export", run, "--data", data, "--out", ste, "--retrieval", "ste"]) == 0
+    mf = load_model_file(ste)
+    assert mf.retrieval == RetrievalRule() and mf.index_pooled is None
+    assert "retrieval.pooled_maps" not in load_file(ste)
+    tensors = load_file(ste)
+    out = _engine.Predictor(ste).predict(tensors["selftest.rgb"], tensors["selftest.depth"])
+    assert len(out["neighbours"]) == 0 and out["retrieved"][0] == mf.selftest["meta"]["retrieved_index"]
+    assert out["duration"][0] == tensors["retrieval.durations"][out["retrieved"][0]]
+    # A rule the file cannot hold is refused with its reason, and nothing is written.
+    bad = str(tmp_path / "bad.safetensors")
+    assert cli.main(["export", run, "--data", data, "--out", bad, "--retrieval", "ste", "--neighbours", "3"]) == 2
+    assert "--neighbours and --pool belong to --retrieval feature-map-mean" in capsys.readouterr().err
+    assert cli.main(["export", run, "--data", data, "--out", bad, "--pool", "5"]) == 2
+    assert "pool 5 does not divide the feature map size 32" in capsys.readouterr().err
+    assert cli.main(["export", run, "--data", data, "--out", bad, "--neighbours", "11"]) == 2
+    assert "11 neighbours from an index of 10 motions" in capsys.readouterr().err
+    assert not os.path.exists(bad)

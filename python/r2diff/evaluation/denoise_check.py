@@ -10,8 +10,9 @@ split), each from the PyTorch reference with seeded noise:
   budget: a denoiser that has not learnt the small-noise steps leaves white per-state residuals;
 - with each band, the x0 error when the denoiser is given another scene's image: equal to the first, the
   denoiser ignores the image and refinement cannot move a motion toward its scene's demonstration;
-- R2-Diff as deployed: the STE-retrieved motion's distance to the demonstration before and after refinement
-  from the model file's n. Refinement pays for itself only where "after" is the smaller.
+- R2-Diff as deployed: the start of the model file's retrieval rule (STE's nearest motion or the mean of the
+  feature-map neighbours') and its distance to the demonstration before and after refinement from the model
+  file's n. Refinement pays for itself only where "after" is the smaller.
 """
 
 from __future__ import annotations
@@ -39,7 +40,7 @@ def check(model_path: str, data: str, episodes: int, start_steps: list[int] | No
     from r2diff.evaluation.harness import motion_errors
     from r2diff.model.data import read_split, read_validation
     from r2diff.model.export import load_model_file
-    from r2diff.model.predict import feature_maps, noise_and_refine, ste_distances
+    from r2diff.model.predict import feature_maps, mean_start, noise_and_refine, ste_distances
 
     mf = load_model_file(model_path)
     model, scheduler = mf.model, mf.scheduler()
@@ -107,20 +108,23 @@ def check(model_path: str, data: str, episodes: int, start_steps: list[int] | No
             result["round_trips"].append({"start_step": n, **errors(model.keep_correction(truth, refined))})
             for row in result["correction_sweep"]:
                 row["round_trips"].append({"start_step": n, **errors(model.keep_correction(truth, refined, row["terms"]))})
-        # R2-Diff as deployed: the STE-retrieved motion, and the same motion refined from n.
+        # R2-Diff as deployed: the model file's start (its retrieval rule), and the same motion refined from n.
         n = mf.refine_step if retrieval_step is None else retrieval_step
         if not 0 < n <= steps:
             raise ValueError(f"retrieval refine step {n} outside 1..N = {steps}")
         best = torch.stack([ste_distances(model, maps[i : i + 1], mf.index_motions, mf.index_features).argmin()
                             for i in range(count)])
-        retrieved = mf.index_motions[best]
+        ste_start = mf.index_motions[best]
+        retrieved = ste_start if mf.retrieval.name == "ste" else torch.cat(
+            [mean_start(mf.index_motions, mf.index_pooled, maps[i : i + 1], mf.retrieval)[0] for i in range(count)])
         noise = torch.cat([torch.randn((1, *x0.shape), generator=gen), torch.randn((n, *x0.shape), generator=gen)])
         refined = noise_and_refine(model, maps, retrieved, scheduler, n, noise, sampler, ddim_steps, correction_terms=0)
-        result["retrieval"] = {"start_step": n, "retrieved": errors(retrieved),
+        result["retrieval"] = {"rule": mf.retrieval.name, "neighbours": mf.retrieval.neighbours, "pool": mf.retrieval.pool,
+                               "start_step": n, "retrieved": errors(retrieved),
                                "refined": errors(model.keep_correction(retrieved, refined))}
         for row in result["correction_sweep"]:
             row["refined"] = errors(model.keep_correction(retrieved, refined, row["terms"]))
-        result["retrieval_rules"] = [{"rule": "ste", "neighbours": 1, **result["retrieval"]["retrieved"]},
+        result["retrieval_rules"] = [{"rule": "ste", "neighbours": 1, **errors(ste_start)},
                                      *retrieval_rules(mf, model, data, maps, errors)]
     return result
 
@@ -171,7 +175,9 @@ def format_result(r: dict) -> str:
     for trip in r["round_trips"]:
         lines.append(f"  n = {trip['start_step']:>5}: {mm(trip)}")
     ret = r["retrieval"]
-    lines.append(f"STE-retrieved motion against the demonstration: {mm(ret['retrieved'])}")
+    start = ("STE-retrieved motion" if ret.get("rule", "ste") == "ste"
+             else f"feature-map-mean start (k = {ret['neighbours']}, pool {ret['pool']})")
+    lines.append(f"{start} against the demonstration: {mm(ret['retrieved'])}")
     lines.append(f"  refined by {how} from n = {ret['start_step']}:{' ' * (8 - len(how))}{mm(ret['refined'])}")
     if r.get("retrieval_rules"):
         lines.append("retrieved starts against the demonstration (mse-mean k: the mean of the k training motions of the "
@@ -182,7 +188,7 @@ def format_result(r: dict) -> str:
         lines.append("keeping the first K DCT terms of each refinement's correction to its start (the same refinements):")
         for row in r["correction_sweep"]:
             trips = ", ".join(f"n = {t['start_step']} {mm(t)}" for t in row["round_trips"])
-            lines.append(f"  K = {row['terms']:>3}: STE-retrieved, refined: {mm(row['refined'])}; round trips: {trips}")
+            lines.append(f"  K = {row['terms']:>3}: start refined: {mm(row['refined'])}; round trips: {trips}")
     return "\n".join(lines)
 
 

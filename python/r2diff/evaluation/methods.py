@@ -17,15 +17,18 @@ import torch
 
 from r2diff.model import data as data_io
 from r2diff.model.export import load_model_file
-from r2diff.model.predict import cheat_distances, feature_map_mse, feature_maps, noise_and_refine, ste_distances, top_k
+from r2diff.model.predict import (cheat_distances, feature_map_mse, feature_maps, mean_start, noise_and_refine,
+                                  ste_distances, top_k)
 
 # name -> (model the method needs, one-line description)
 METHODS = {
     "replay": (None, "the demonstration's own motion (the executor's ceiling, not a prediction)"),
-    "r2diff-ret": ("model", "R2-Diff: STE-retrieved motion noised to n and refined by DDPM (tuned schedule)"),
+    "r2diff-ret": ("model", "R2-Diff: the model file's start (its retrieval rule: the mean of the nearest pooled "
+                            "feature maps' motions, or STE's nearest motion) noised to n and refined (tuned schedule)"),
+    "r2diff-start": ("model", "retrieval only: the start r2diff-ret refines, unrefined"),
     "r2diff-rand": ("model", "R2-Diff's denoiser from pure noise at N, no retrieval"),
     "basic-rand": ("basic_model", "Basic diffusion: same architecture, linear schedule, from pure noise at N"),
-    "basic-ret": ("basic_model", "Basic diffusion refining its own STE-retrieved motion from n = N/2"),
+    "basic-ret": ("basic_model", "Basic diffusion refining its own model file's start from n = N/2"),
     "ste": ("model", "retrieval only: the training motion of the smallest STE distance"),
     "mse": ("model", "retrieval only: the training image of the smallest feature-map MSE"),
     "mse-mean": ("model", "retrieval only: the mean of the k training motions of the smallest feature-map MSE "
@@ -119,6 +122,18 @@ class DiffusionModel:
         distances = ste_distances(self.model, self._torch_feature_map(), self.index_motions, self.file.index_features)
         return int(top_k(distances, 1)[0])
 
+    def retrieve_by_rule(self) -> tuple[int, list[int] | None]:
+        """The model file's start: (its nearest entry, the entries its mean averages, None under STE)."""
+        rule = self.file.retrieval
+        if rule.name == "ste":
+            return self.retrieve_ste(), None
+        if self.engine == "cpp":
+            indices, _ = self.predictor.retrieve_by_feature_map(rule.neighbours)
+        else:
+            _, indices, _ = mean_start(self.index_motions, self.file.index_pooled, self._torch_feature_map(), rule)
+        neighbours = [int(i) for i in indices]
+        return neighbours[0], neighbours
+
     def retrieve_mse(self, train_images: torch.Tensor, k: int = 1) -> list[int]:
         """The k training episodes of the smallest feature-map MSE, nearest first; the training images' feature
         maps are encoded once and kept for every query."""
@@ -184,7 +199,9 @@ class MethodRunner:
         model: DiffusionModel = self.models[needs]
         model.encode(query)
         index = neighbours = None
-        if method in ("r2diff-ret", "basic-ret", "ste"):
+        if method in ("r2diff-ret", "r2diff-start", "basic-ret"):
+            index, neighbours = model.retrieve_by_rule()
+        elif method == "ste":
             index = model.retrieve_ste()
         elif method == "mse":
             index = model.retrieve_mse(self._train_images_for(model))[0]
@@ -197,7 +214,7 @@ class MethodRunner:
         # The normalisation is affine per dimension, so the mean of normalised motions is that of raw ones.
         start = None if index is None else (model.index_motions[index] if neighbours is None
                                             else model.index_motions[neighbours].mean(0))
-        if method in ("ste", "mse", "mse-mean", "cheat"):
+        if method in ("ste", "r2diff-start", "mse", "mse-mean", "cheat"):
             normalised = start.numpy().astype(np.float64)
         elif method in ("r2diff-rand", "basic-rand"):
             noise = torch.randn((model.steps + 1, 1, t, d), generator=generator)

@@ -16,11 +16,14 @@ from r2diff.model import data as data_io
 from r2diff.model.config import ModelConfig
 from r2diff.model.network import R2DiffNetwork
 from r2diff.model.model_file import FORMAT_VERSION, read_metadata
-from r2diff.model.predict import index_features, predict
+from r2diff.model.predict import RetrievalRule, index_features, index_pooled_maps, predict
 from r2diff.model.scheduler import Scheduler
 from r2diff.schedule import Normaliser, Schedule, ddpm_schedule
 
 SELFTEST_TOLERANCE = 1e-4
+# The start `r2diff export` gives a model: the mean of the 5 training motions whose 8 x 8-pooled feature maps lie
+# nearest the query's (chosen on validation: docs/results/retrieval-mean); --retrieval ste is the paper's.
+DEFAULT_RETRIEVAL = RetrievalRule("feature-map-mean", neighbours=5, pool=8)
 
 
 @dataclass
@@ -38,12 +41,25 @@ class ModelFile:
     metadata: dict
     motion_point: str = "hand"  # what the motions follow: "mocap" (commanded) or "hand" (files without it)
     index_durations: np.ndarray | None = None  # (J,) demonstration lengths of the index motions, env steps
+    retrieval: RetrievalRule = RetrievalRule()  # files without a rule retrieve by STE
+    index_pooled: torch.Tensor | None = None  # (J, P, P, C) pooled feature maps of the feature-map-mean rule
 
     def duration(self, entry: int | None) -> float:
         """Env steps a motion started from index entry `entry` spans (None: a random start)."""
         if self.index_durations is None:
             return float(self.index_motions.shape[1] - 1)
         return float(self.index_durations[entry]) if entry is not None else fallback_duration(self.index_durations)
+
+    def mean_duration(self, entries) -> float:
+        """Env steps of a motion started from the mean of index entries `entries`: the mean of theirs (the
+        engine's MotionTiming::mean_duration)."""
+        return float(np.mean([self.duration(int(j)) for j in entries]))
+
+    def predict_by_rule(self, image: torch.Tensor, n: int, noise: torch.Tensor):
+        """One prediction from image (1, 4, S, S) by the file's own retrieval rule, with injected noise."""
+        return predict(self.model, image, self.scheduler(), mode=self.retrieval.name, n=n, index_motions=self.index_motions,
+                       index_feats=self.index_features, index_pooled=self.index_pooled, rule=self.retrieval, k=1,
+                       noise=noise)
 
     def scheduler(self, dtype: torch.dtype = torch.float32) -> Scheduler:
         return Scheduler(self.schedule, self.model.cfg.prediction_type, dtype)
@@ -70,15 +86,21 @@ def fallback_duration(lengths: np.ndarray) -> float:
 
 
 def make_selftest(model: R2DiffNetwork, schedule: Schedule, normaliser: Normaliser, rgb: np.ndarray, depth: np.ndarray,
-                  index_motions: torch.Tensor, index_feats: torch.Tensor, refine_step: int, seed: int, top_k: int = 3) -> dict:
-    """STE retrieval and DDPM refinement of one stored image with recorded noise (docs/model-format.md)."""
+                  index_motions: torch.Tensor, index_feats: torch.Tensor, refine_step: int, seed: int, top_k: int = 3,
+                  rule: RetrievalRule = RetrievalRule(), index_pooled: torch.Tensor | None = None) -> dict:
+    """Retrieval by `rule` and DDPM refinement of one stored image with recorded noise (docs/model-format.md)."""
     image = data_io.preprocess_images(rgb[None], depth[None], model.cfg.image_size)
     t, d = model.cfg.motion_length, model.cfg.state_dim
     noise = torch.randn((refine_step + 1, 1, t, d), generator=torch.Generator().manual_seed(seed))
-    pred = predict(model, image, Scheduler(schedule, model.cfg.prediction_type), mode="ste", n=refine_step, index_motions=index_motions, index_feats=index_feats,
-                   k=1, noise=noise)
+    pred = predict(model, image, Scheduler(schedule, model.cfg.prediction_type), mode=rule.name, n=refine_step,
+                   index_motions=index_motions, index_feats=index_feats, index_pooled=index_pooled, rule=rule, k=1,
+                   noise=noise)
     ranked = torch.sort(pred.distances, stable=True).indices[:top_k]
     expected = pred.motion[0]
+    meta = {"mode": rule.name, "refine_step": refine_step, "retrieved_index": int(pred.indices[0]),
+            "top_k": [int(i) for i in ranked], "tolerance": SELFTEST_TOLERANCE}
+    if rule.name == "feature-map-mean":
+        meta["neighbours"] = [int(i) for i in pred.indices]
     return {
         "rgb": np.ascontiguousarray(rgb, dtype=np.uint8),
         "depth": np.ascontiguousarray(depth, dtype=np.float32),
@@ -86,16 +108,17 @@ def make_selftest(model: R2DiffNetwork, schedule: Schedule, normaliser: Normalis
         "distances": pred.distances.numpy().astype(np.float32),
         "expected": expected.numpy(),
         "expected_motion": normaliser.denormalise(expected.numpy()).astype(np.float32),
-        "meta": {"mode": "ste", "refine_step": refine_step, "retrieved_index": int(pred.indices[0]),
-                 "top_k": [int(i) for i in ranked], "tolerance": SELFTEST_TOLERANCE},
+        "meta": meta,
     }
 
 
 def write_model_file(path: str, model: R2DiffNetwork, schedule: Schedule, schedule_info: dict, normaliser: Normaliser,
                      camera: dict, index_motions: torch.Tensor, index_feats: torch.Tensor, selftest: dict,
-                     training: dict, motion_point: str = "hand", index_durations: np.ndarray | None = None) -> None:
+                     training: dict, motion_point: str = "hand", index_durations: np.ndarray | None = None,
+                     rule: RetrievalRule = RetrievalRule(), index_pooled: torch.Tensor | None = None) -> None:
     """`motion_point` and `index_durations` (the index motions' demonstration lengths) make the `motion`
-    section; a file without lengths is executed at one waypoint a step."""
+    section; a file without lengths is executed at one waypoint a step. `rule` is the retrieval the file's
+    prediction starts from; feature-map-mean needs `index_pooled` (J, P, P, C)."""
     cfg = model.cfg
     stored = int(camera["stored_image_size"])
     tensors = {f"denoiser.{k}": v.detach().to(torch.float32).contiguous().numpy() for k, v in model.state_dict().items()}
@@ -108,6 +131,14 @@ def write_model_file(path: str, model: R2DiffNetwork, schedule: Schedule, schedu
         "retrieval.motions": index_motions.to(torch.float32).contiguous().numpy(),
         "retrieval.features": index_feats.to(torch.float32).contiguous().numpy(),
     })
+    if rule.name == "feature-map-mean":
+        cells = cfg.image_size // rule.pool
+        if index_pooled is None or tuple(index_pooled.shape) != (index_motions.shape[0], cells, cells, cfg.feature_dim):
+            raise ValueError(f"the feature-map-mean rule needs pooled maps ({index_motions.shape[0]}, {cells}, {cells}, "
+                             f"{cfg.feature_dim}), got {None if index_pooled is None else tuple(index_pooled.shape)}")
+        tensors["retrieval.pooled_maps"] = index_pooled.to(torch.float32).contiguous().numpy()
+    if selftest["meta"].get("mode", "ste") != rule.name:
+        raise ValueError(f"the self-test retrieves by {selftest['meta'].get('mode')!r}, the file by {rule.name!r}")
     for key in ("rgb", "depth", "noise", "distances", "expected", "expected_motion"):
         tensors[f"selftest.{key}"] = np.ascontiguousarray(selftest[key])
     if motion_point not in storage.MOTION_POINTS:
@@ -131,7 +162,7 @@ def write_model_file(path: str, model: R2DiffNetwork, schedule: Schedule, schedu
         "preprocess": json.dumps({"stored_image_size": stored, "network_image_size": cfg.image_size,
                                   "box_factor": stored // cfg.image_size, "rgb_scale": 1.0 / 255.0, "depth": "metres"}),
         "retrieval": json.dumps({"count": int(index_motions.shape[0]), "motions": "retrieval.motions",
-                                 "features": "retrieval.features", "distance": "euclidean over (T, C)"}),
+                                 "features": "retrieval.features", "distance": "euclidean over (T, C)", **rule.metadata()}),
         "selftest": json.dumps(selftest["meta"], sort_keys=True),
         "motion": json.dumps(motion),
         "training": json.dumps(dict(training, r2diff=__version__), sort_keys=True, default=str),
@@ -141,10 +172,10 @@ def write_model_file(path: str, model: R2DiffNetwork, schedule: Schedule, schedu
 
 def export_run(run_dir: str, data: str, out: str, selftest_episode: int = 0, selftest_steps: int = 3,
                seed: int = 0, batch: int = 32, refine_step: int | None = None,
-               correction_terms: int | None = None) -> ModelFile:
+               correction_terms: int | None = None, retrieval: RetrievalRule = DEFAULT_RETRIEVAL) -> ModelFile:
     """Model file from RUN_DIR/checkpoint.pt (EMA weights) and the training dataset (index, camera, self-test).
     refine_step: the n the engine refines a retrieved motion from (None: N/2, the paper's); correction_terms:
-    the config's (ModelConfig.correction_terms; None: the run's)."""
+    the config's (ModelConfig.correction_terms; None: the run's); retrieval: the rule that picks the start."""
     from r2diff.model.train import load_checkpoint
 
     ckpt = load_checkpoint(run_dir)
@@ -162,6 +193,8 @@ def export_run(run_dir: str, data: str, out: str, selftest_episode: int = 0, sel
     imported = ckpt.get("imported")  # r2diff import-checkpoint: a fixed normaliser, no training options
     train_count = data_io.training_episodes(data, opts.get("limit_episodes"), opts.get("val_episodes", 0))
     train = data_io.read_split(data, "train", cfg.image_size, train_count)
+    if retrieval.neighbours > len(train.motions):
+        raise ValueError(f"{retrieval.neighbours} neighbours from an index of {len(train.motions)} motions")
     normaliser = Normaliser(ckpt["normaliser_min"].numpy(), ckpt["normaliser_max"].numpy(), cfg.rotation_6d)
     if imported:
         if info.stored_image_size != imported["stored_image_size"]:
@@ -173,12 +206,14 @@ def export_run(run_dir: str, data: str, out: str, selftest_episode: int = 0, sel
             raise ValueError(f"{data}: its train motions do not give the run's normaliser; is it the dataset the run trained on?")
     index_motions = torch.from_numpy(normaliser.normalise(train.motions)).to(torch.float32)
     feats = index_features(model, train.images, index_motions, batch)
+    pooled = index_pooled_maps(model, train.images, retrieval.pool, batch) if retrieval.name == "feature-map-mean" else None
     with __import__("h5py").File(data, "r") as f:
         if selftest_episode >= f["test/rgb"].shape[0]:
             raise ValueError(f"--selftest-episode {selftest_episode}: the test split has {f['test/rgb'].shape[0]} episodes")
         rgb = f["test/rgb"][selftest_episode]
         depth = f["test/depth"][selftest_episode]
-    selftest = make_selftest(model, schedule, normaliser, rgb, depth, index_motions, feats, selftest_steps, seed)
+    selftest = make_selftest(model, schedule, normaliser, rgb, depth, index_motions, feats, selftest_steps, seed,
+                             rule=retrieval, index_pooled=pooled)
     camera = {"name": info.camera_name, "intrinsics": info.intrinsics, "extrinsics": info.extrinsics,
               "stored_image_size": info.stored_image_size}
     training = {"task": info.task, "dataset": info.path, "iteration": ckpt["iteration"], "seed": opts.get("seed"),
@@ -197,7 +232,7 @@ def export_run(run_dir: str, data: str, out: str, selftest_episode: int = 0, sel
             raise ValueError(f"refine step {refine_step} outside 0..N = {schedule.steps}")
         schedule_info["refine_step"] = refine_step
     write_model_file(out, model, schedule, schedule_info, normaliser, camera, index_motions, feats, selftest, training,
-                     point, durations)
+                     point, durations, retrieval, pooled)
     return load_model_file(out)
 
 
@@ -211,6 +246,9 @@ def load_model_file(path: str) -> ModelFile:
     state = {k[len("denoiser."):]: torch.from_numpy(v.copy()) for k, v in tensors.items() if k.startswith("denoiser.")}
     model.load_state_dict(state, strict=True)
     model.eval()
+    retrieval = meta["retrieval"]
+    rule = RetrievalRule(retrieval.get("rule", "ste"), int(retrieval.get("neighbours", 1)), int(retrieval.get("pool", 1)))
+    pooled = tensors.get(retrieval.get("pooled_maps", "retrieval.pooled_maps")) if rule.name != "ste" else None
     return ModelFile(
         model=model,
         schedule=schedule,
@@ -223,6 +261,8 @@ def load_model_file(path: str) -> ModelFile:
         metadata=meta,
         motion_point=meta.get("motion", {}).get("point", "hand"),
         index_durations=tensors.get(meta.get("motion", {}).get("durations", "")),
+        retrieval=rule,
+        index_pooled=None if pooled is None else torch.from_numpy(pooled.copy()),
     )
 
 
@@ -231,10 +271,11 @@ def run_selftest(mf: ModelFile) -> float:
     st = mf.selftest
     n = int(st["meta"]["refine_step"])
     image = data_io.preprocess_images(st["rgb"][None], st["depth"][None], mf.model.cfg.image_size)
-    pred = predict(mf.model, image, mf.scheduler(), mode="ste", n=n, index_motions=mf.index_motions,
-                   index_feats=mf.index_features, k=1, noise=torch.from_numpy(st["noise"].copy())[:, None])
+    pred = mf.predict_by_rule(image, n, torch.from_numpy(st["noise"].copy())[:, None])
     if int(pred.indices[0]) != int(st["meta"]["retrieved_index"]):
         raise ValueError(f"self-test: retrieved {int(pred.indices[0])}, the file expects {st['meta']['retrieved_index']}")
+    if mf.retrieval.name == "feature-map-mean" and [int(i) for i in pred.indices] != st["meta"]["neighbours"]:
+        raise ValueError(f"self-test: averaged {[int(i) for i in pred.indices]}, the file expects {st['meta']['neighbours']}")
     err = float(np.abs(pred.motion[0].numpy() - st["expected"]).max())
     if err > float(st["meta"]["tolerance"]):
         raise ValueError(f"self-test: max abs error {err:.3g} exceeds the tolerance {st['meta']['tolerance']}")

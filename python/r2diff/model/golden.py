@@ -9,6 +9,8 @@
                                states, whose weights are the only new ones, the basis with a noise spectrum, 4
                                B-splines, and a refinement that keeps 2 DCT terms of its correction),
                                each with its own self-test
+  DIR/model_mean.safetensors   model.safetensors' weights and motion section under the feature-map-mean
+                               retrieval rule (GOLDEN_MEAN_RULE)
 Tensor names: `input.*`, `layer.<module path>` (PyTorch layouts: feature maps NCHW, tokens (B, L, d)),
 `ste`, `tokens` (the transformer's input), `eps`, and `e2e.*` (retrieval and DDPM refinement). The
 `order` metadata lists the layer tensors in execution order.
@@ -28,7 +30,7 @@ from r2diff.model import data as data_io
 from r2diff.model.config import ModelConfig
 from r2diff.model.network import R2DiffNetwork
 from r2diff.model.export import make_selftest, write_model_file
-from r2diff.model.predict import index_features, predict
+from r2diff.model.predict import RetrievalRule, index_features, index_pooled_maps, predict
 from r2diff.model.scheduler import Scheduler
 from r2diff.model.ste import grid_transform
 from r2diff.schedule import Normaliser, tune
@@ -43,6 +45,8 @@ INDEX_SIZE = 8
 # model.safetensors' motion section: motions of the commanded position, each index entry its own length.
 GOLDEN_DURATIONS = np.array([61.0, 99.0, 45.0, 130.0, 77.0, 88.0, 52.0, 140.0])
 REFINE_STEP = 4
+# model_mean.safetensors: the mean of 3 of the 8 index motions, by feature maps pooled to 8 x 8 cells.
+GOLDEN_MEAN_RULE = RetrievalRule("feature-map-mean", neighbours=3, pool=4)
 DIFFUSION_STEPS = 50
 # Model files of the same weights under other options: name -> config change. Only the motion convolution
 # adds weights (seeded, see write_golden).
@@ -154,6 +158,13 @@ def write_golden(directory: str, seed: int = 0) -> list[Path]:
             path = out_dir / "model.safetensors"
             write_model_file(str(path), net, schedule, schedule_info, normaliser, camera, index_motions, feats, selftest,
                              {"golden_seed": seed}, "mocap", GOLDEN_DURATIONS)
+            written.append(path)
+            pooled = index_pooled_maps(net, images[:-1], GOLDEN_MEAN_RULE.pool)
+            selftest = make_selftest(net, schedule, normaliser, rgb[-1], depth[-1], index_motions, feats, REFINE_STEP,
+                                     seed + 2, rule=GOLDEN_MEAN_RULE, index_pooled=pooled)
+            path = out_dir / "model_mean.safetensors"
+            write_model_file(str(path), net, schedule, schedule_info, normaliser, camera, index_motions, feats, selftest,
+                             {"golden_seed": seed}, "mocap", GOLDEN_DURATIONS, GOLDEN_MEAN_RULE, pooled)
             written.append(path)
             # The same network under a motion basis, read as predicting the clean motion or v, on centred
             # images, and with a motion convolution; each file's self-test holds the engine to PyTorch. They

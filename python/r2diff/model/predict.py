@@ -1,6 +1,6 @@
 """Prediction with the PyTorch denoiser: the reference the C++ engine must equal.
 
-Retrieval (STE, MSE, Cheat), noising a motion to step n and refining it to 0 by DDPM or DDIM with S steps
+Retrieval (STE, MSE, the mean of the nearest pooled feature maps, Cheat), noising a motion to step n and refining it to 0 by DDPM or DDIM with S steps
 (the steps are the Scheduler's), and rand mode (from pure noise at N). Every random draw can be passed in (`noise`), so a
 prediction is reproduced exactly elsewhere; docs/model-format.md fixes the order of operations.
 """
@@ -10,6 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
+import torch.nn.functional as F
 
 from r2diff.model.network import R2DiffNetwork
 from r2diff.model.scheduler import SAMPLERS, Scheduler, timesteps
@@ -107,23 +108,77 @@ def cheat_distances(truth: torch.Tensor, motions: torch.Tensor, w_rot: float = 0
     return (((motions - truth) ** 2) * w).sum(dim=(1, 2))
 
 
+RETRIEVAL_RULES = ("ste", "feature-map-mean")
+
+
+@dataclass(frozen=True)
+class RetrievalRule:
+    """How a model file picks the motion it refines (docs/model-format.md, "retrieval"): "ste", the paper's
+    nearest entry by STE distance, or "feature-map-mean", the mean motion of the `neighbours` entries whose
+    feature maps, average-pooled over pool x pool windows, have the least mean squared difference to the
+    query's."""
+
+    name: str = "ste"
+    neighbours: int = 1
+    pool: int = 1
+
+    def __post_init__(self):
+        if self.name not in RETRIEVAL_RULES:
+            raise ValueError(f"unknown retrieval rule {self.name!r}; use {' or '.join(RETRIEVAL_RULES)}")
+        if self.neighbours < 1 or self.pool < 1:
+            raise ValueError(f"retrieval needs neighbours >= 1 and pool >= 1, got {self.neighbours} and {self.pool}")
+        if self.name == "ste" and (self.neighbours, self.pool) != (1, 1):
+            raise ValueError("the STE rule refines one retrieved motion: neighbours and pool are 1")
+
+    def metadata(self) -> dict:
+        """The model file's retrieval fields of this rule."""
+        if self.name == "ste":
+            return {"rule": "ste"}
+        return {"rule": self.name, "neighbours": self.neighbours, "pool": self.pool, "pooled_maps": "retrieval.pooled_maps"}
+
+
+def pooled_maps(maps: torch.Tensor, pool: int) -> torch.Tensor:
+    """Feature maps (B, C, S, S) averaged over pool x pool windows, channels-last (B, S/pool, S/pool, C) as the
+    engine stores them."""
+    if maps.shape[-1] % pool:
+        raise ValueError(f"pool {pool} does not divide the feature map size {maps.shape[-1]}")
+    return F.avg_pool2d(maps, pool).permute(0, 2, 3, 1).contiguous()
+
+
+@torch.no_grad()
+def index_pooled_maps(model: R2DiffNetwork, images: torch.Tensor, pool: int, batch: int = 32) -> torch.Tensor:
+    """Pooled feature maps (J, P, P, C) of the training images: the feature-map-mean rule's index."""
+    return torch.cat([pooled_maps(model.encode(images[i : i + batch]), pool) for i in range(0, len(images), batch)])
+
+
+def mean_start(index_motions: torch.Tensor, pooled_index: torch.Tensor, feature_map: torch.Tensor,
+               rule: RetrievalRule) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The feature-map-mean rule on one query's feature map (1, C, S, S): (start (1, T, 10), the neighbours
+    best first, every entry's distance)."""
+    distances = feature_map_mse(pooled_index, pooled_maps(feature_map, rule.pool))
+    neighbours = top_k(distances, rule.neighbours)
+    return index_motions[neighbours].mean(0, keepdim=True), neighbours, distances
+
+
 @dataclass
 class Prediction:
     motion: torch.Tensor  # (B, T, 10) normalised refined motions
     retrieved: torch.Tensor | None  # (B, T, 10) normalised start motions (None in rand mode)
-    indices: torch.Tensor | None  # (k,) retrieval indices, best first
+    indices: torch.Tensor | None  # (k,) retrieval indices, best first (feature-map-mean: the neighbours)
     distances: torch.Tensor | None  # (J,) retrieval distances
 
 
 @torch.no_grad()
 def predict(model: R2DiffNetwork, image: torch.Tensor, scheduler: Scheduler, *, mode: str = "ste", n: int | None = None,
             index_motions: torch.Tensor | None = None, index_feats: torch.Tensor | None = None,
-            index_images: torch.Tensor | None = None, truth: torch.Tensor | None = None, k: int = 1,
+            index_images: torch.Tensor | None = None, index_pooled: torch.Tensor | None = None,
+            rule: RetrievalRule | None = None, truth: torch.Tensor | None = None, k: int = 1,
             sampler: str = "ddpm", ddim_steps: int = 10, eta: float = 0.0, noise: torch.Tensor | None = None,
             generator: torch.Generator | None = None) -> Prediction:
     """One query image (1, 4, S, S) -> k refined motions, one per retrieved motion (best retrieval first).
 
-    mode: "ste" | "mse" | "cheat" retrieve and refine from n (default N/2); "rand" starts from N(0, I) at
+    mode: "ste" | "mse" | "cheat" retrieve and refine from n (default N/2); "feature-map-mean" refines the
+    mean of `rule`'s neighbours by pooled feature map (index_pooled, k = 1); "rand" starts from N(0, I) at
     step N. noise: (n + 1, k, T, 10) for DDPM (noise[0] noises the start, noise[j] the j-th step), or
     (1 + S, k, T, 10) for DDIM (noise[0], then one per step when eta > 0).
     """
@@ -147,14 +202,21 @@ def predict(model: R2DiffNetwork, image: torch.Tensor, scheduler: Scheduler, *, 
             if index_images is None:
                 raise ValueError("MSE retrieval needs the training images")
             distances = mse_distances(model, feature_map, index_images)
+        elif mode == "feature-map-mean":
+            if index_pooled is None or rule is None or rule.name != mode:
+                raise ValueError("feature-map-mean retrieval needs the pooled index maps and its rule")
+            if k != 1:
+                raise ValueError("feature-map-mean refines one start, the mean of its neighbours (k = 1)")
+            start, indices, distances = mean_start(index_motions, index_pooled, feature_map, rule)
         elif mode == "cheat":
             if truth is None:
                 raise ValueError("Cheat retrieval needs the ground-truth motion")
             distances = cheat_distances(truth.reshape(1, t, d), index_motions)
         else:
-            raise ValueError(f"unknown prediction mode {mode!r}; use ste, mse, cheat or rand")
-        indices = top_k(distances, k)
-        start = index_motions[indices]
+            raise ValueError(f"unknown prediction mode {mode!r}; use ste, mse, feature-map-mean, cheat or rand")
+        if start is None:
+            indices = top_k(distances, k)
+            start = index_motions[indices]
     count = 1 if start is None else start.shape[0]
     if sampler not in SAMPLERS:
         raise ValueError(f"unknown sampler {sampler!r}; use ddpm or ddim")
