@@ -1,6 +1,6 @@
 // Microbenchmarks of the engine on a model file (R2DIFF_BENCH_MODEL, default build/bench/cpu.safetensors,
-// written by benchmarks/make_benchmark_model.py): one denoise step (batch 1 and k), the encoder, STE
-// retrieval over synthetic indexes of 1e2..1e5 entries, a whole predict (DDIM 10), model load, and a
+// written by benchmarks/make_benchmark_model.py): one denoise step (batch 1 and k), the encoder, STE and
+// feature-map retrieval over synthetic indexes of 1e2..1e5 entries, a whole predict (DDIM 10), model load, and a
 // large GEMM of the engine's own kernel as its peak. Arguments name the thread count where it matters.
 #include <benchmark/benchmark.h>
 
@@ -113,6 +113,35 @@ void BM_SteRetrieval(benchmark::State& state) {
 BENCHMARK(BM_SteRetrieval)->ArgNames({"J", "fp16", "threads"})
     ->ArgsProduct({{100, 1000, 10000, 100000}, {0, 1}, {1}})->Args({1000, 0, 2})->Args({1000, 1, 2})
     ->Args({100000, 0, 2})->Args({100000, 1, 2})->Unit(benchmark::kMillisecond);
+
+// The feature-map-mean rule's retrieval over a synthetic index of J pooled maps (8 x 8 cells of the model's C):
+// pooling the model's feature map and searching for the 5 nearest, on 1 or 2 threads.
+void BM_FeatureMapRetrieval(benchmark::State& state) {
+  const auto& c = model(1).config();
+  const r2diff::Index J = state.range(0), C = c.feature_dim, P = 8, pool = c.image_size / P;
+  const int threads = static_cast<int>(state.range(1));
+  std::mt19937 gen(3);
+  std::uniform_real_distribution<float> uniform(-1.f, 1.f);
+  std::vector<float> maps(static_cast<std::size_t>(J * P * P * C));
+  for (auto& v : maps) v = uniform(gen);
+  const auto index = r2diff::FeatureMapIndex<float>::from_arrays(maps.data(), J, P, C, pool);
+  std::vector<float> map(static_cast<std::size_t>(c.image_size * c.image_size * C)), pooled(static_cast<std::size_t>(P * P * C)),
+      all(static_cast<std::size_t>(J));
+  for (auto& v : map) v = uniform(gen);
+  r2diff::ThreadPool pool_(threads);
+  r2diff::ThreadPool::Scope scope(&pool_);
+  r2diff::Index best[5];
+  float distance[5];
+  for (auto _ : state) {
+    index.pool_map(map.data(), pooled.data());
+    index.search(pooled.data(), 5, best, distance, all.data());
+    benchmark::DoNotOptimize(best);
+  }
+  state.counters["ns/entry"] =
+      benchmark::Counter(double(J) * 1e-9, benchmark::Counter::kIsIterationInvariantRate | benchmark::Counter::kInvert);
+}
+BENCHMARK(BM_FeatureMapRetrieval)->ArgNames({"J", "threads"})
+    ->ArgsProduct({{100, 1000, 10000, 100000}, {1}})->Args({1000, 2})->Args({100000, 2})->Unit(benchmark::kMillisecond);
 
 void BM_PredictDdim10(benchmark::State& state) {
   r2diff::PredictorOptions o;

@@ -184,8 +184,14 @@ int run(const Options& o) {
   }
 
   const Waypoint first = waypoint(p, 0), last = waypoint(p, p.states - 1);
-  std::printf("retrieved index entry %lld (STE distance %.6g), refined from step %d\n",
-              static_cast<long long>(p.retrieved[0]), static_cast<double>(p.distances[0]), predictor.start_step());
+  if (p.neighbours.empty()) {
+    std::printf("retrieved index entry %lld (STE distance %.6g), refined from step %d\n",
+                static_cast<long long>(p.retrieved[0]), static_cast<double>(p.distances[0]), predictor.start_step());
+  } else {
+    std::printf("start the mean of index entries");
+    for (const r2diff::Index entry : p.neighbours) std::printf(" %lld", static_cast<long long>(entry));
+    std::printf(" (nearest pooled feature maps), refined from step %d\n", predictor.start_step());
+  }
   std::printf("world position: start (%.4f, %.4f, %.4f) m, end (%.4f, %.4f, %.4f) m, %lld waypoints\n",
               first.position[0], first.position[1], first.position[2], last.position[0], last.position[1],
               last.position[2], static_cast<long long>(p.states));

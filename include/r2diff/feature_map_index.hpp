@@ -40,6 +40,17 @@ class FeatureMapIndex {
     return index;
   }
 
+  // An index over a copy of caller-owned pooled maps (J x P x P x C): benchmarks, tests.
+  static FeatureMapIndex from_arrays(const T* maps, Index count, Index cells, Index channels, Index pool) {
+    FeatureMapIndex index;
+    index.count = count;
+    index.cells = cells;
+    index.channels = channels;
+    index.pool = pool;
+    index.maps_.assign(maps, maps + count * cells * cells * channels);
+    return index;
+  }
+
   Index map_values() const { return cells * cells * channels; }  // of one pooled map
 
   // feature_map: (P pool) x (P pool) x C -> pooled: P x P x C, each cell the mean of its window.

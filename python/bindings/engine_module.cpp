@@ -179,6 +179,19 @@ py::dict predict(Predictor& predictor, const ByteArray& rgb, const FloatArray& d
   return result;
 }
 
+// The k index entries nearest the encoded image by one of the model's searches, and their distances.
+py::tuple nearest(Predictor& p, r2diff::Index k, void (r2diff::Model<float>::*search)(r2diff::Index, r2diff::Index*, float*) noexcept) {
+  if (k < 1 || k > p.model().index().count) throw py::value_error("k outside 1..J");
+  std::vector<r2diff::Index> indices(static_cast<std::size_t>(k));
+  std::vector<float> distances(static_cast<std::size_t>(k));
+  {
+    py::gil_scoped_release release;
+    r2diff::ThreadPool::Scope scope(&p.pool());
+    (p.model().*search)(k, indices.data(), distances.data());
+  }
+  return py::make_tuple(array(std::vector<std::int64_t>(indices.begin(), indices.end()), {k}), array(distances, {k}));
+}
+
 // Refinement with injected noise (n + 1, b, T, 10) on the image last passed to encode(): the (b, T, 10)
 // normalised `start` noised to step n, or with start = None rand mode (x = noise[0], n = N); DDPM uses
 // every draw, DDIM (eta 0) over `ddim_steps` steps only noise[0].
@@ -302,34 +315,14 @@ void bind(py::module_& m) {
           "rgb"_a, "depth"_a, "run the encoder on an image (the input of retrieve and refine)")
       .def(
           "retrieve",
-          [](Predictor& p, r2diff::Index k) {
-            if (k < 1 || k > p.model().index().count) throw py::value_error("k outside 1..J");
-            std::vector<r2diff::Index> indices(static_cast<std::size_t>(k));
-            std::vector<float> distances(static_cast<std::size_t>(k));
-            {
-              py::gil_scoped_release release;
-              r2diff::ThreadPool::Scope scope(&p.pool());
-              p.model().retrieve(k, indices.data(), distances.data());
-            }
-            return py::make_tuple(array(std::vector<std::int64_t>(indices.begin(), indices.end()), {k}),
-                                  array(distances, {k}));
-          },
+          [](Predictor& p, r2diff::Index k) { return nearest(p, k, &r2diff::Model<float>::retrieve); },
           "k"_a, "the k nearest index entries of the encoded image and their STE distances")
       .def(
           "retrieve_by_feature_map",
           [](Predictor& p, r2diff::Index k) {
             if (p.model().retrieval_rule() != r2diff::RetrievalRule::kFeatureMapMean)
               throw py::value_error("the model file holds no pooled feature maps (retrieval.rule is ste)");
-            if (k < 1 || k > p.model().index().count) throw py::value_error("k outside 1..J");
-            std::vector<r2diff::Index> indices(static_cast<std::size_t>(k));
-            std::vector<float> distances(static_cast<std::size_t>(k));
-            {
-              py::gil_scoped_release release;
-              r2diff::ThreadPool::Scope scope(&p.pool());
-              p.model().retrieve_by_feature_map(k, indices.data(), distances.data());
-            }
-            return py::make_tuple(array(std::vector<std::int64_t>(indices.begin(), indices.end()), {k}),
-                                  array(distances, {k}));
+            return nearest(p, k, &r2diff::Model<float>::retrieve_by_feature_map);
           },
           "k"_a, "the k index entries of nearest pooled feature maps and their mean squared differences")
       .def("refine", &refine, "start"_a, "noise"_a, "n"_a, "sampler"_a = r2diff::Sampler::kDdpm, "ddim_steps"_a = 10,

@@ -193,7 +193,8 @@ def write_motion(path: str, result: dict) -> None:
             writer.writerow(COLUMNS)
             writer.writerows([[int(r[0]), *(f"{v:.9g}" for v in r[1:])] for r in table])
     else:
-        doc = {"retrieved": result["retrieved"], "distance": result["distance"], "start_step": result["start_step"],
+        doc = {"retrieved": result["retrieved"], "distance": result["distance"], "retrieval_rule": result["retrieval_rule"],
+               "neighbours": result["neighbours"], "start_step": result["start_step"],
                "latency_ms": result["latency_ms"], "pixels": "u, v in pixels of the input colour image",
                "motion": [dict(zip(COLUMNS, [int(r[0]), *map(float, r[1:])])) for r in table]}
         with open(tmp, "w") as f:
@@ -266,8 +267,16 @@ def predict_pair(predictor, side: int, rgb: np.ndarray, rgb_path: str, depth_pat
     motion = to_frame(out["motion"][0])
     positions, quaternions = (out["position"][0], out["quaternion"][0]) if camera is None else world_poses(motion, camera)
     result = {"motion": motion, "position": positions, "quaternion": quaternions, "retrieved": int(out["retrieved"][0]),
-              "distance": float(out["distances"][0]), "start_step": predictor.start_step, "latency_ms": latency}
+              "distance": float(out["distances"][0]), "retrieval_rule": predictor.retrieval_rule,
+              "neighbours": [int(i) for i in out["neighbours"]], "start_step": predictor.start_step, "latency_ms": latency}
     return result, to_frame(predictor.denormalise(out["start"][0]))  # the retrieved start, in the same pixels
+
+
+def describe_start(result: dict) -> str:
+    """The start a prediction refined, by its model file's retrieval rule."""
+    if result["neighbours"]:
+        return f"start the mean of index entries {result['neighbours']} (nearest pooled feature maps)"
+    return f"retrieved index entry {result['retrieved']} (STE distance {result['distance']:.4g})"
 
 
 def run(args: argparse.Namespace) -> int:
@@ -293,10 +302,10 @@ def run(args: argparse.Namespace) -> int:
             write_motion(os.path.join(args.out, f"{stem}.json") if many else args.out, result)
         if args.overlay:
             write_overlay(os.path.join(args.overlay, f"{stem}.png") if many else args.overlay, rgb, start,
-                          result["motion"], f"{stem}: retrieved {result['retrieved']}, n = {result['start_step']}")
+                          result["motion"], f"{stem}: {describe_start(result)}, n = {result['start_step']}")
         if not many:
             first, last = result["position"][0], result["position"][-1]
-            print(f"{stem}: retrieved index entry {result['retrieved']} (STE distance {result['distance']:.4g}), "
+            print(f"{stem}: {describe_start(result)}, "
                   f"refined from n = {result['start_step']} ({args.sampler}); world position "
                   f"({first[0]:.4f}, {first[1]:.4f}, {first[2]:.4f}) -> ({last[0]:.4f}, {last[1]:.4f}, {last[2]:.4f}) m")
     print(f"{len(found)} image(s): latency median {np.median(latencies):.1f} ms (engine predict with resampling, "

@@ -155,6 +155,11 @@ def test_cpp_and_torch_evaluations_agree_and_resume(setup, tmp_path):
     # The demonstrations themselves succeed (the ceiling): every kept expert episode was a success, and a motion
     # counted at its last step never succeeds more often than at any step.
     assert docs["cpp"]["methods"]["replay"]["success_rate"] == 1.0
+    # The results name the start each model file refines (its retrieval rule: the export default here).
+    assert docs["cpp"]["retrieval"]["model"] == {"rule": "feature-map-mean", "neighbours": 5, "pool": 8,
+                                                 "pooled_maps": "retrieval.pooled_maps"}
+    # Every neighbour the start averaged is recorded per start, so its duration is theirs.
+    assert all(len(r["neighbours"]) == 5 for r in docs["cpp"]["methods"]["r2diff-ret"]["records"])
     for summary in docs["cpp"]["methods"].values():
         assert 0 <= summary["final_success_rate"] <= summary["success_rate"]
 
@@ -464,11 +469,17 @@ def test_refinement_effect_describes_the_starts_refinement_gained():
     # Start 0 fails retrieved and succeeds refined (gained), start 1 the reverse (lost), start 2 both succeed.
     ste = [record(False, 0.02, 0.10, 0.0004), record(True, 0.01, 0.02, 0.0004), record(True, 0.01, 0.02, 0.0004)]
     refined = [record(True, 0.01, 0.03, 0.0012), record(False, 0.03, 0.09, 0.0012), record(True, 0.01, 0.02, 0.0010)]
-    effect = refinement_effect({"t-v3": {"methods": {"ste": {"records": ste}, "r2diff-ret": {"records": refined}}}})["t-v3"]["ste"]
+    effect = refinement_effect({"t-v3": {"methods": {"ste": {"records": ste}, "r2diff-ret": {"records": refined}}}})["t-v3"]["start"]
+    assert effect["method"] == "ste"  # results recorded before r2diff-start measure against STE
     assert (effect["lost"], effect["gained"]) == (1, 1)
     assert effect["error_before"] == pytest.approx(0.04 / 3) and effect["error_after"] == pytest.approx(0.05 / 3)
     assert effect["gained_starts"] == {"position_error_before": 0.02, "position_error_after": 0.01, "final_distance_before": 0.10,
                                        "final_distance_after": 0.03, "roughness_before": 0.0004, "roughness_after": 0.0012}
+    # With the model file's own start recorded, refinement is measured against it, not against STE.
+    start = [record(True, 0.01, 0.02, 0.0004)] * 3
+    effect = refinement_effect({"t-v3": {"methods": {"ste": {"records": ste}, "r2diff-start": {"records": start},
+                                                     "r2diff-ret": {"records": refined}}}})["t-v3"]["start"]
+    assert (effect["method"], effect["lost"], effect["gained"]) == ("r2diff-start", 1, 0)
 
 
 def test_suite_trains_the_chosen_preset_and_flags_and_keeps_older_records_valid(tmp_path):

@@ -17,7 +17,7 @@ from dataclasses import MISSING, asdict, dataclass, field, fields
 import numpy as np
 from tqdm import tqdm
 
-from r2diff.evaluation.methods import METHODS, MethodOutput, MethodRunner, Query
+from r2diff.evaluation.methods import METHODS, DiffusionModel, MethodOutput, MethodRunner, Query
 
 RESULTS_VERSION = 1
 
@@ -146,6 +146,9 @@ def evaluate(settings: EvalSettings, runner: MethodRunner, out: str, overlay_dir
         "version": RESULTS_VERSION, "task": info.task, "command": command, "settings": asdict(settings),
         "methods": {m: {"description": METHODS[m][1], "records": []} for m in settings.methods},
     }
+    # The start each model file's prediction refines (its retrieval rule): R2-Diff (ret) means that start.
+    results["retrieval"] = {key: model.file.retrieval.metadata() for key, model in runner.models.items()
+                            if isinstance(model, DiffusionModel)}
     done = min(len(results["methods"][m]["records"]) for m in settings.methods)
     camera = storage.read_camera(settings.data)
     import h5py

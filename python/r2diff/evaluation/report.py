@@ -18,6 +18,7 @@ TABLE_ROWS = [
     ("basic-rand", "Basic diffusion (rand)"), ("basic-ret", "Basic diffusion (ret)"), ("dp", "Diffusion-Policy-style"),
     ("vinn", "VINN"), ("mse", "Retrieval only (MSE)"),
     ("mse-mean", f"Retrieval only (MSE, mean of {RETRIEVAL_MEAN_NEIGHBOURS})"), ("ste", "Retrieval only (STE)"),
+    ("r2diff-start", "Retrieval only (R2-Diff's start)"),
     ("r2diff-rand", "R2-Diff (rand)"), ("r2diff-ret", "R2-Diff (ret)"),
     ("mse-mean-refine", f"R2-Diff refining the MSE mean of {RETRIEVAL_MEAN_NEIGHBOURS}"),
     ("cheat", "Cheat retrieval"), ("cheat-refine", "Cheat + R2-Diff refinement"),
@@ -71,11 +72,13 @@ def alpha_bar_table(opts) -> dict:
 
 
 def refinement_effect(evals: dict) -> dict:
-    """Per task: what refining a retrieved motion changed, episode by episode (same test starts)."""
+    """Per task: what refining a retrieved motion changed, episode by episode (same test starts). R2-Diff's
+    start is its model file's (r2diff-start; results recorded before that method, STE's): key "start"."""
     out = {}
     for task, result in evals.items():
         methods = result["methods"]
-        for before, after in (("ste", "r2diff-ret"), ("cheat", "cheat-refine")):
+        start = "r2diff-start" if "r2diff-start" in methods else "ste"
+        for key, before, after in (("start", start, "r2diff-ret"), ("cheat", "cheat", "cheat-refine")):
             if before not in methods or after not in methods:
                 continue
             a, b = methods[before]["records"], methods[after]["records"]
@@ -88,7 +91,8 @@ def refinement_effect(evals: dict) -> dict:
                 values = [records[i][key] for i in gained if records[i].get(key) is not None]
                 return float(np.mean(values)) if values else None
 
-            out.setdefault(task, {})[before] = {
+            out.setdefault(task, {})[key] = {
+                "method": before,
                 "lost": sum(a[i]["success"] and not b[i]["success"] for i in range(count)),
                 "gained": len(gained),
                 "error_before": float(np.mean([a[i]["position_error"] for i in range(count)])),
@@ -241,22 +245,22 @@ def write_report(opts, command: str) -> dict:
 
         lines += _section(
             "What refinement does",
-            "Per test start, the retrieved motion executed as it is (STE, Cheat) against the same retrieval refined "
-            "by R2-Diff from n: successes only without refinement / only with it, and the mean hand-position "
-            "distance to the demonstration (cm) before -> after.",
-            ["task", "STE: lost / gained by refining", "STE position error -> R2-Diff (ret)", "Cheat: lost / gained",
-             "Cheat -> Cheat+refine error"],
-            [[task, f"{e['ste']['lost']} / {e['ste']['gained']}",
-              f"{100 * e['ste']['error_before']:.1f} -> {100 * e['ste']['error_after']:.1f}", *cheat_cells(e)]
+            "Per test start, the start executed as it is (R2-Diff's own: r2diff-start, or STE for results recorded "
+            "before it; Cheat) against the same start refined by R2-Diff from n: successes only without refinement / "
+            "only with it, and the mean hand-position distance to the demonstration (cm) before -> after.",
+            ["task", "start", "start: lost / gained by refining", "start position error -> R2-Diff (ret)",
+             "Cheat: lost / gained", "Cheat -> Cheat+refine error"],
+            [[task, e["start"]["method"], f"{e['start']['lost']} / {e['start']['gained']}",
+              f"{100 * e['start']['error_before']:.1f} -> {100 * e['start']['error_after']:.1f}", *cheat_cells(e)]
              for task, e in effect.items()])
 
         def gained_cells(e: dict, key: str, scale: float, digits: int) -> str:
             before, after = e["gained_starts"][f"{key}_before"], e["gained_starts"][f"{key}_after"]
             return "–" if before is None or after is None else f"{scale * before:.{digits}f} -> {scale * after:.{digits}f}"
 
-        gained_rows = [[task, str(e["ste"]["gained"]), gained_cells(e["ste"], "position_error", 100, 1),
-                        gained_cells(e["ste"], "final_distance", 1, 3), gained_cells(e["ste"], "roughness", 1000, 2)]
-                       for task, e in effect.items() if e["ste"]["gained"]]
+        gained_rows = [[task, str(e["start"]["gained"]), gained_cells(e["start"], "position_error", 100, 1),
+                        gained_cells(e["start"], "final_distance", 1, 3), gained_cells(e["start"], "roughness", 1000, 2)]
+                       for task, e in effect.items() if e["start"]["gained"]]
         if gained_rows:
             lines += _section(
                 "The starts refinement gained",

@@ -46,7 +46,8 @@ ROUGHNESS_LIMIT = 2.0
 # k of the mse-mean start (the mean of the k feature-map-MSE-nearest training motions), chosen on validation by
 # denoise-check's retrieval rules (docs/results/retrieval-mean).
 RETRIEVAL_MEAN_NEIGHBOURS = 5
-MAIN_METHODS = ["replay", "r2diff-ret", "r2diff-rand", "basic-rand", "basic-ret", "ste", "mse", "cheat", "cheat-refine"]
+MAIN_METHODS = ["replay", "r2diff-ret", "r2diff-start", "r2diff-rand", "basic-rand", "basic-ret", "ste", "mse", "cheat",
+                "cheat-refine"]
 
 
 @dataclass
