@@ -40,7 +40,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    "docs/results/retrieval-mean)")
     p.add_argument("--pool", type=int, default=None, metavar="P",
                    help="side of the feature-map-mean rule's pooling window; it must divide the network image size "
-                   "(default 8: a 64 px map keeps 8 x 8 cells)")
+                   "(default: the window that leaves 8 x 8 cells, 8 for the cpu preset's 64 px)")
     p.add_argument("--selftest-steps", type=int, default=3, help="refinement steps n of the self-test (kept small: it runs at every load)")
     p.set_defaults(func=run)
 
@@ -58,19 +58,14 @@ def run(args: argparse.Namespace) -> int:
         raise InputError("RUN_DIR, --data and --out are required (or --golden DIR)")
     import os
 
-    from r2diff.model.export import DEFAULT_RETRIEVAL, export_run, run_selftest
-    from r2diff.model.predict import RetrievalRule
+    from r2diff.model.export import export_run, run_selftest
 
+    if args.retrieval == "ste" and (args.neighbours is not None or args.pool is not None):
+        raise InputError("--neighbours and --pool belong to --retrieval feature-map-mean")
     try:
-        if args.retrieval == "ste":
-            if args.neighbours is not None or args.pool is not None:
-                raise ValueError("--neighbours and --pool belong to --retrieval feature-map-mean")
-            rule = RetrievalRule()
-        else:
-            rule = RetrievalRule(args.retrieval, args.neighbours or DEFAULT_RETRIEVAL.neighbours,
-                                 args.pool or DEFAULT_RETRIEVAL.pool)
         mf = export_run(args.run_dir, args.data, args.out, args.selftest_episode, args.selftest_steps, args.seed,
-                        refine_step=args.refine_step, correction_terms=args.correction_terms, retrieval=rule)
+                        refine_step=args.refine_step, correction_terms=args.correction_terms, retrieval=args.retrieval,
+                        neighbours=args.neighbours, pool=args.pool)
         err = run_selftest(mf)
     except (ValueError, FileNotFoundError) as error:
         raise InputError(f"{error}")

@@ -16,7 +16,6 @@ import pytest
 from r2diff.evaluation.harness import EvalSettings, evaluate
 from r2diff.evaluation.methods import DiffusionModel, MethodRunner, Query
 from r2diff.model.export import export_run
-from r2diff.model.predict import RetrievalRule
 from r2diff.model.train import TrainOptions, train
 
 TINY = {"image_size": 32, "dims": [8, 16, 32, 64], "feature_dim": 16, "num_layers": 1, "num_heads": 2, "ff_dim": 32}
@@ -40,7 +39,7 @@ def setup(tmp_path_factory):
                            diffusion_steps=30, progress=False, model_overrides=TINY, lower_beta0=True))
         models[name] = str(root / f"{name}.safetensors")
         export_run(run, data, models[name])
-    export_run(str(root / "model"), data, str(root / "model-ste.safetensors"), retrieval=RetrievalRule())
+    export_run(str(root / "model"), data, str(root / "model-ste.safetensors"), retrieval="ste")
     return root, data, models
 
 
@@ -156,7 +155,7 @@ def test_cpp_and_torch_evaluations_agree_and_resume(setup, tmp_path):
     # counted at its last step never succeeds more often than at any step.
     assert docs["cpp"]["methods"]["replay"]["success_rate"] == 1.0
     # The results name the start each model file refines (its retrieval rule: the export default here).
-    assert docs["cpp"]["retrieval"]["model"] == {"rule": "feature-map-mean", "neighbours": 5, "pool": 8,
+    assert docs["cpp"]["retrieval"]["model"] == {"rule": "feature-map-mean", "neighbours": 5, "pool": 4,
                                                  "pooled_maps": "retrieval.pooled_maps"}
     # Every neighbour the start averaged is recorded per start, so its duration is theirs.
     assert all(len(r["neighbours"]) == 5 for r in docs["cpp"]["methods"]["r2diff-ret"]["records"])
@@ -319,9 +318,9 @@ def test_denoise_check_refines_ground_truth_and_names_bad_input(setup, tmp_path)
     # about sqrt(beta_1) per coordinate); thirty steps of it move it much further.
     assert one["start_step"] == 1 and one["position_error_m"] < 0.02
     assert full["position_error_m"] > 5 * one["position_error_m"]
-    assert "feature-map-mean start (k = 5, pool 8) against the demonstration" in result.stdout
+    assert "feature-map-mean start (k = 5, pool 4) against the demonstration" in result.stdout
     assert r["retrieval"]["start_step"] == 15 and r["retrieval"]["retrieved"]["position_error_m"] > 0
-    assert (r["retrieval"]["rule"], r["retrieval"]["neighbours"], r["retrieval"]["pool"]) == ("feature-map-mean", 5, 8)
+    assert (r["retrieval"]["rule"], r["retrieval"]["neighbours"], r["retrieval"]["pool"]) == ("feature-map-mean", 5, 4)
     # The retrieval rules' starts are the eval methods' motions (another implementation of the same retrieval).
     from r2diff.data import storage
     from r2diff.evaluation.harness import motion_errors

@@ -11,7 +11,7 @@ from safetensors.numpy import load_file, save_file
 
 from r2diff import cli
 from r2diff.model.data import read_split
-from r2diff.model.export import DEFAULT_RETRIEVAL, export_run, load_model_file, run_selftest
+from r2diff.model.export import export_run, load_model_file, run_selftest
 from r2diff.model.golden import golden_model, write_golden
 from r2diff.model.predict import RetrievalRule, feature_maps, index_features
 from r2diff.model.synthetic import write_synthetic_dataset
@@ -140,20 +140,21 @@ def test_golden_vectors_regenerate_identically_and_f64_agrees(tmp_path):
 
 
 def test_default_start_is_the_mean_of_the_nearest_pooled_feature_maps(exported):
-    """The default rule (feature-map-mean, k = 5, pool 8) against an independent computation: the training
-    images' feature maps averaged over 8 x 8 blocks by a reshape, the query's the same way, ranked by mean
-    squared difference; the engine's prediction starts from the mean of those 5 motions."""
+    """The default rule (feature-map-mean, k = 5, maps pooled to 8 x 8 cells: windows of 4 px at 32 px) against an
+    independent computation: the training images' feature maps averaged over 4 x 4 blocks by a reshape, the
+    query's the same way, ranked by mean squared difference; the engine's prediction starts from the mean of
+    those 5 motions."""
     from r2diff import _engine
 
     data, path = exported
     mf = load_model_file(path)
-    assert mf.retrieval == DEFAULT_RETRIEVAL == RetrievalRule("feature-map-mean", 5, 8)
+    assert mf.retrieval == RetrievalRule("feature-map-mean", 5, 4)
     with safe_open(path, "np") as f:
         assert json.loads(f.metadata()["retrieval"])["rule"] == "feature-map-mean"
     images = read_split(data, "train", 32).images[:10]
     maps = feature_maps(mf.model, images)  # (10, C, 32, 32)
     c = maps.shape[1]
-    blocks = maps.reshape(10, c, 4, 8, 4, 8).mean(dim=(3, 5)).permute(0, 2, 3, 1)
+    blocks = maps.reshape(10, c, 8, 4, 8, 4).mean(dim=(3, 5)).permute(0, 2, 3, 1)
     torch.testing.assert_close(mf.index_pooled, blocks, atol=1e-6, rtol=1e-5)
     predictor = _engine.Predictor(path, start_step=0)  # loading runs the self-test of the mean rule
     assert (predictor.retrieval_rule, predictor.neighbours) == ("feature-map-mean", 5)
@@ -161,7 +162,7 @@ def test_default_start_is_the_mean_of_the_nearest_pooled_feature_maps(exported):
     with h5py_file(data) as f:
         rgbs, depths = f["test/rgb"][:], f["test/depth"][:]
     for i in range(len(rgbs)):
-        query = feature_maps(mf.model, test.images[i : i + 1]).reshape(1, c, 4, 8, 4, 8).mean(dim=(3, 5)).permute(0, 2, 3, 1)
+        query = feature_maps(mf.model, test.images[i : i + 1]).reshape(1, c, 8, 4, 8, 4).mean(dim=(3, 5)).permute(0, 2, 3, 1)
         distances = ((blocks - query) ** 2).mean(dim=(1, 2, 3))
         nearest = torch.sort(distances, stable=True).indices[:5]
         out = predictor.predict(rgbs[i], depths[i])

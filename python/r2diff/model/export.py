@@ -21,9 +21,25 @@ from r2diff.model.scheduler import Scheduler
 from r2diff.schedule import Normaliser, Schedule, ddpm_schedule
 
 SELFTEST_TOLERANCE = 1e-4
-# The start `r2diff export` gives a model: the mean of the 5 training motions whose 8 x 8-pooled feature maps lie
-# nearest the query's (chosen on validation: docs/results/retrieval-mean); --retrieval ste is the paper's.
-DEFAULT_RETRIEVAL = RetrievalRule("feature-map-mean", neighbours=5, pool=8)
+# The start `r2diff export` gives a model: the mean of the 5 training motions whose feature maps, pooled to 8 x 8
+# cells, lie nearest the query's (chosen on validation: docs/results/retrieval-mean); "ste" is the paper's.
+DEFAULT_NEIGHBOURS = 5
+DEFAULT_POOLED_CELLS = 8
+
+
+def retrieval_rule(name: str, image_size: int, count: int, neighbours: int | None = None,
+                   pool: int | None = None) -> RetrievalRule:
+    """The rule `name` for a network of `image_size` px and an index of `count` motions, its unset options at the
+    defaults (neighbours: 5, or all of a smaller index; pool: the window that leaves 8 x 8 cells, so the index
+    stays J x 8 x 8 x C at any image size)."""
+    if name == "ste":
+        if neighbours is not None or pool is not None:
+            raise ValueError("neighbours and pool belong to the feature-map-mean rule")
+        return RetrievalRule()
+    if neighbours is not None and neighbours > count:
+        raise ValueError(f"{neighbours} neighbours from an index of {count} motions")
+    return RetrievalRule(name, min(DEFAULT_NEIGHBOURS, count) if neighbours is None else neighbours,
+                         max(1, image_size // DEFAULT_POOLED_CELLS) if pool is None else pool)
 
 
 @dataclass
@@ -172,10 +188,12 @@ def write_model_file(path: str, model: R2DiffNetwork, schedule: Schedule, schedu
 
 def export_run(run_dir: str, data: str, out: str, selftest_episode: int = 0, selftest_steps: int = 3,
                seed: int = 0, batch: int = 32, refine_step: int | None = None,
-               correction_terms: int | None = None, retrieval: RetrievalRule = DEFAULT_RETRIEVAL) -> ModelFile:
+               correction_terms: int | None = None, retrieval: str = "feature-map-mean", neighbours: int | None = None,
+               pool: int | None = None) -> ModelFile:
     """Model file from RUN_DIR/checkpoint.pt (EMA weights) and the training dataset (index, camera, self-test).
     refine_step: the n the engine refines a retrieved motion from (None: N/2, the paper's); correction_terms:
-    the config's (ModelConfig.correction_terms; None: the run's); retrieval: the rule that picks the start."""
+    the config's (ModelConfig.correction_terms; None: the run's); retrieval, neighbours, pool: the rule that
+    picks the start (retrieval_rule)."""
     from r2diff.model.train import load_checkpoint
 
     ckpt = load_checkpoint(run_dir)
@@ -193,8 +211,7 @@ def export_run(run_dir: str, data: str, out: str, selftest_episode: int = 0, sel
     imported = ckpt.get("imported")  # r2diff import-checkpoint: a fixed normaliser, no training options
     train_count = data_io.training_episodes(data, opts.get("limit_episodes"), opts.get("val_episodes", 0))
     train = data_io.read_split(data, "train", cfg.image_size, train_count)
-    if retrieval.neighbours > len(train.motions):
-        raise ValueError(f"{retrieval.neighbours} neighbours from an index of {len(train.motions)} motions")
+    retrieval = retrieval_rule(retrieval, cfg.image_size, len(train.motions), neighbours, pool)
     normaliser = Normaliser(ckpt["normaliser_min"].numpy(), ckpt["normaliser_max"].numpy(), cfg.rotation_6d)
     if imported:
         if info.stored_image_size != imported["stored_image_size"]:
