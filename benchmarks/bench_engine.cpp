@@ -118,18 +118,18 @@ BENCHMARK(BM_SteRetrieval)->ArgNames({"J", "fp16", "threads"})
 // pooling the model's feature map and searching for the 5 nearest, on 1 or 2 threads.
 void BM_FeatureMapRetrieval(benchmark::State& state) {
   const auto& c = model(1).config();
-  const r2diff::Index J = state.range(0), C = c.feature_dim, P = 8, pool = c.image_size / P;
+  const r2diff::Index J = state.range(0), C = c.feature_dim, P = 8, window = c.image_size / P;
   const int threads = static_cast<int>(state.range(1));
   std::mt19937 gen(3);
   std::uniform_real_distribution<float> uniform(-1.f, 1.f);
   std::vector<float> maps(static_cast<std::size_t>(J * P * P * C));
   for (auto& v : maps) v = uniform(gen);
-  const auto index = r2diff::FeatureMapIndex<float>::from_arrays(maps.data(), J, P, C, pool);
+  const auto index = r2diff::FeatureMapIndex<float>::from_arrays(maps.data(), J, P, C, window);
   std::vector<float> map(static_cast<std::size_t>(c.image_size * c.image_size * C)), pooled(static_cast<std::size_t>(P * P * C)),
       all(static_cast<std::size_t>(J));
   for (auto& v : map) v = uniform(gen);
-  r2diff::ThreadPool pool_(threads);
-  r2diff::ThreadPool::Scope scope(&pool_);
+  r2diff::ThreadPool pool(threads);
+  r2diff::ThreadPool::Scope scope(&pool);
   r2diff::Index best[5];
   float distance[5];
   for (auto _ : state) {
