@@ -1,8 +1,8 @@
 """Writes one broken variant of a valid model file per failure the loader must name.
 
-Usage: python tests/golden/make_malformed_models.py MODEL.safetensors OUT_DIR
+Usage: python tests/golden/make_malformed_models.py MODEL.safetensors OUT_DIR [MEAN_MODEL.safetensors]
 Each OUT_DIR/<case>.safetensors differs from the valid file in exactly one way (see CASES); the MEAN_CASES
-change model_mean.safetensors beside MODEL (the feature-map-mean retrieval rule) instead.
+change MEAN_MODEL instead, a file under the feature-map-mean retrieval rule (default: MODEL itself).
 """
 
 from __future__ import annotations
@@ -185,8 +185,9 @@ MEAN_CASES = [too_many_neighbours, pool_not_dividing, missing_pooled_maps, missi
 
 def main() -> None:
     source, out_dir = Path(sys.argv[1]), Path(sys.argv[2])
+    mean_source = Path(sys.argv[3]) if len(sys.argv) > 3 else source
     out_dir.mkdir(parents=True, exist_ok=True)
-    for cases, path in ((CASES, source), (MEAN_CASES, source.with_name("model_mean.safetensors"))):
+    for cases, path in ((CASES, source), (MEAN_CASES, mean_source)):
         raw = path.read_bytes()
         for case in cases:
             header, data = split(raw)
