@@ -8,10 +8,19 @@
 #include <memory>
 #include <random>
 #include <string>
+#include <vector>
 
 #include "r2diff/predictor.hpp"
 
 namespace {
+
+// count values drawn uniformly from [-1, 1): the synthetic indexes and feature maps of the retrieval benchmarks.
+std::vector<float> uniform_values(r2diff::Index count, std::mt19937& gen) {
+  std::uniform_real_distribution<float> uniform(-1.f, 1.f);
+  std::vector<float> values(static_cast<std::size_t>(count));
+  for (auto& v : values) v = uniform(gen);
+  return values;
+}
 
 std::string model_path() {
   const char* env = std::getenv("R2DIFF_BENCH_MODEL");
@@ -88,17 +97,13 @@ void BM_SteRetrieval(benchmark::State& state) {
   const auto precision = state.range(1) != 0 ? r2diff::IndexPrecision::kFloat16 : r2diff::IndexPrecision::kScalar;
   const int threads = static_cast<int>(state.range(2));
   std::mt19937 gen(2);
-  std::uniform_real_distribution<float> uniform(-1.f, 1.f);
-  std::vector<float> motions(static_cast<std::size_t>(J * T * 10)), features(static_cast<std::size_t>(J * T * C));
-  for (auto& v : motions) v = uniform(gen);
-  for (auto& v : features) v = uniform(gen);
+  const auto motions = uniform_values(J * T * 10, gen), features = uniform_values(J * T * C, gen);
   const auto index = r2diff::RetrievalIndex<float>::from_arrays(motions.data(), features.data(), J, T, C, precision);
   auto workspace = index.workspace(threads);
   r2diff::SteEncoding<float> sampler;
   sampler.map_size = c.image_size;
   sampler.channels = C;
-  std::vector<float> map(static_cast<std::size_t>(c.image_size * c.image_size * C));
-  for (auto& v : map) v = uniform(gen);
+  const auto map = uniform_values(c.image_size * c.image_size * C, gen);
   r2diff::ThreadPool pool(threads);
   r2diff::ThreadPool::Scope scope(&pool);
   r2diff::Index best[5];
@@ -121,13 +126,10 @@ void BM_FeatureMapRetrieval(benchmark::State& state) {
   const r2diff::Index J = state.range(0), C = c.feature_dim, P = 8, window = c.image_size / P;
   const int threads = static_cast<int>(state.range(1));
   std::mt19937 gen(3);
-  std::uniform_real_distribution<float> uniform(-1.f, 1.f);
-  std::vector<float> maps(static_cast<std::size_t>(J * P * P * C));
-  for (auto& v : maps) v = uniform(gen);
+  const auto maps = uniform_values(J * P * P * C, gen);
   const auto index = r2diff::FeatureMapIndex<float>::from_arrays(maps.data(), J, P, C, window);
-  std::vector<float> map(static_cast<std::size_t>(c.image_size * c.image_size * C)), pooled(static_cast<std::size_t>(P * P * C)),
-      all(static_cast<std::size_t>(J));
-  for (auto& v : map) v = uniform(gen);
+  const auto map = uniform_values(c.image_size * c.image_size * C, gen);
+  std::vector<float> pooled(static_cast<std::size_t>(P * P * C)), all(static_cast<std::size_t>(J));
   r2diff::ThreadPool pool(threads);
   r2diff::ThreadPool::Scope scope(&pool);
   r2diff::Index best[5];

@@ -31,22 +31,14 @@ class FeatureMapIndex {
     if (pool < 1 || map_size % pool != 0)
       throw Error(file.path() + ": retrieval.pool " + std::to_string(pool) + " does not divide the feature map size " +
                   std::to_string(map_size));
-    FeatureMapIndex index;
-    index.count = count;
-    index.cells = map_size / pool;
-    index.channels = channels;
-    index.pool = pool;
+    FeatureMapIndex index(count, map_size / pool, channels, pool);
     index.maps_ = ops::load_parameter<T>(file, name, {count, index.cells, index.cells, channels});
     return index;
   }
 
   // An index over a copy of caller-owned pooled maps (J x P x P x C): benchmarks, tests.
   static FeatureMapIndex from_arrays(const T* maps, Index count, Index cells, Index channels, Index pool) {
-    FeatureMapIndex index;
-    index.count = count;
-    index.cells = cells;
-    index.channels = channels;
-    index.pool = pool;
+    FeatureMapIndex index(count, cells, channels, pool);
     index.maps_.assign(maps, maps + count * cells * cells * channels);
     return index;
   }
@@ -81,6 +73,9 @@ class FeatureMapIndex {
   }
 
  private:
+  FeatureMapIndex(Index count_, Index cells_, Index channels_, Index pool_)
+      : count(count_), cells(cells_), channels(channels_), pool(pool_) {}
+
   Buffer<T> maps_;  // J x P x P x C
 };
 

@@ -78,7 +78,7 @@ def refinement_effect(evals: dict) -> dict:
     for task, result in evals.items():
         methods = result["methods"]
         start = "r2diff-start" if "r2diff-start" in methods else "ste"
-        for key, before, after in (("start", start, "r2diff-ret"), ("cheat", "cheat", "cheat-refine")):
+        for name, before, after in (("start", start, "r2diff-ret"), ("cheat", "cheat", "cheat-refine")):
             if before not in methods or after not in methods:
                 continue
             a, b = methods[before]["records"], methods[after]["records"]
@@ -91,7 +91,7 @@ def refinement_effect(evals: dict) -> dict:
                 values = [records[i][key] for i in gained if records[i].get(key) is not None]
                 return float(np.mean(values)) if values else None
 
-            out.setdefault(task, {})[key] = {
+            out.setdefault(task, {})[name] = {
                 "method": before,
                 "lost": sum(a[i]["success"] and not b[i]["success"] for i in range(count)),
                 "gained": len(gained),
