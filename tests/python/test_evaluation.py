@@ -489,6 +489,7 @@ def test_suite_trains_the_chosen_preset_and_flags_and_keeps_older_records_valid(
     assert args[args.index("--preset") + 1] == "cpu"
     recorded = task_options("reach-v3", base)
     assert "preset" not in recorded and "train_flags" not in recorded  # the keys of records made before the options
+    assert recorded["retrieval"] == "feature-map-mean"  # STE-rule records (without the key) are re-run
     mid = SuiteOptions(tasks=["reach-v3"], out=str(tmp_path), data_dir="", results=str(tmp_path), preset="mid",
                        train_flags=("--motion-conv", "5"))
     args = train_args("d.h5", str(tmp_path / "run"), "tuned", mid, ["--rank", "5"])

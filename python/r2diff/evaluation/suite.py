@@ -153,6 +153,8 @@ def export_with(stage: Stage, name: str, run_dir: str, data: str, model: str, re
 
 def task_options(task: str, opts: SuiteOptions) -> dict:
     """The options that decide one task's numbers: its record is reused only under the same ones."""
+    from r2diff.model.export import DEFAULT_RETRIEVAL
+
     baselines = task in opts.baseline_tasks
     return {"train_episodes": opts.train_episodes, "val_episodes": opts.val_episodes, "test_episodes": opts.test_episodes,
             "eval_episodes": opts.eval_episodes, "iterations": opts.iterations, "batch_size": opts.batch_size,
@@ -160,6 +162,8 @@ def task_options(task: str, opts: SuiteOptions) -> dict:
             "dp_iterations": opts.dp_iterations if baselines else None,
             "vinn_iterations": opts.vinn_iterations if baselines else None,
             "sweep_n": task in opts.sweep_n_tasks, "sweep_schedule": task == opts.sweep_schedule_task,
+            # The start R2-Diff (ret) refines: records made under the STE rule, before the key, no longer match.
+            "retrieval": DEFAULT_RETRIEVAL,
             # Only when not the defaults, so records made before these options still match.
             **({"choose_n": True} if opts.choose_n else {}),
             **({"choose_correction": list(CORRECTION_CANDIDATES)} if opts.choose_correction else {}),

@@ -23,6 +23,7 @@ from r2diff.schedule import Normaliser, Schedule, ddpm_schedule
 SELFTEST_TOLERANCE = 1e-4
 # The start `r2diff export` gives a model: the mean of the 5 training motions whose feature maps, pooled to 8 x 8
 # cells, lie nearest the query's (chosen on validation: docs/results/retrieval-mean); "ste" is the paper's.
+DEFAULT_RETRIEVAL = "feature-map-mean"
 DEFAULT_NEIGHBOURS = 5
 DEFAULT_POOLED_CELLS = 8
 
@@ -188,7 +189,7 @@ def write_model_file(path: str, model: R2DiffNetwork, schedule: Schedule, schedu
 
 def export_run(run_dir: str, data: str, out: str, selftest_episode: int = 0, selftest_steps: int = 3,
                seed: int = 0, batch: int = 32, refine_step: int | None = None,
-               correction_terms: int | None = None, retrieval: str = "feature-map-mean", neighbours: int | None = None,
+               correction_terms: int | None = None, retrieval: str = DEFAULT_RETRIEVAL, neighbours: int | None = None,
                pool: int | None = None) -> ModelFile:
     """Model file from RUN_DIR/checkpoint.pt (EMA weights) and the training dataset (index, camera, self-test).
     refine_step: the n the engine refines a retrieved motion from (None: N/2, the paper's); correction_terms:
