@@ -448,14 +448,14 @@ def test_refinement_targets_compare_averages_and_validation_checks():
     assert not rows["R2-Diff (ret) >= Retrieval only (MSE)"]["met"]
     assert rows["Cheat + R2-Diff refinement >= Cheat retrieval"]["met"]
     assert rows["R2-Diff (ret) >= Basic diffusion (rand) + 10"]["met"]
-    lowered = rows["refinement lowers the STE-retrieved distance on >= 6 of 8 tasks (validation)"]
+    lowered = rows["refinement lowers the retrieved start's distance on >= 6 of 8 tasks (validation)"]
     assert lowered["met"] and lowered["measured"] == "6 of 8"
     # The round trip from the deployed start step (500), not another one: 1.5x on every task.
     assert rows["ground-truth round trip's roughness <= 2x the demonstration's (validation, every task)"]["met"]
     checks["t0-v3"]["round_trips"][1]["roughness_m"] = 0.0025
     checks["t1-v3"]["retrieval"]["refined"]["position_error_m"] = 0.05
     rows = {r["target"]: r for r in refinement_targets(averages, checks)}
-    assert not rows["refinement lowers the STE-retrieved distance on >= 6 of 8 tasks (validation)"]["met"]
+    assert not rows["refinement lowers the retrieved start's distance on >= 6 of 8 tasks (validation)"]["met"]
     assert "t0 2.5x" in rows["ground-truth round trip's roughness <= 2x the demonstration's (validation, every task)"]["measured"]
 
 

@@ -109,7 +109,7 @@ def refinement_effect(evals: dict) -> dict:
 def refinement_targets(averages: dict, checks: dict) -> list[dict]:
     """Whether refinement pays for itself: the success averages (over the same tasks) against the retrieval
     alone and against diffusion from noise, and on the checked (validation) motions whether refinement lowers
-    the STE-retrieved motion's distance to the demonstration and keeps the ground-truth round trip smooth."""
+    the retrieved start's distance to the demonstration and keeps the ground-truth round trip smooth."""
     rows = []
 
     def compare(name, method, other, margin):
@@ -126,7 +126,7 @@ def refinement_targets(averages: dict, checks: dict) -> list[dict]:
     if retrieval:
         lowered = [t for t, r in retrieval.items() if r["refined"]["position_error_m"] < r["retrieved"]["position_error_m"]]
         need = math.ceil(0.75 * len(retrieval))  # 6 of 8
-        rows.append({"target": f"refinement lowers the STE-retrieved distance on >= {need} of {len(retrieval)} tasks (validation)",
+        rows.append({"target": f"refinement lowers the retrieved start's distance on >= {need} of {len(retrieval)} tasks (validation)",
                      "measured": f"{len(lowered)} of {len(retrieval)}", "met": len(lowered) >= need})
         ratios = {}
         for t, c in checks.items():
@@ -264,7 +264,8 @@ def write_report(opts, command: str) -> dict:
         if gained_rows:
             lines += _section(
                 "The starts refinement gained",
-                "The test starts that the STE retrieval fails and R2-Diff (ret) solves, retrieved -> refined: mean "
+                "The test starts that R2-Diff's start (the table above's) fails when executed as it is and R2-Diff (ret) "
+                "solves, start -> refined: mean "
                 "hand-position distance to the demonstration (cm), the task's final distance, roughness (mm per "
                 "step^2). A nearer motion and final distance is a corrected motion; an equal distance with a rougher "
                 "motion is a near miss whose jitter brushed the goal (success counts at any step).",
@@ -286,7 +287,8 @@ def write_report(opts, command: str) -> dict:
         if retrieval:
             lines += _section(
                 "Refining the retrieved motion, on the checked motions (r2diff denoise-check)",
-                "The STE-retrieved training motion of each checked image before and after R2-Diff's refinement from n: "
+                "The start the model file retrieves for each checked image (its retrieval rule; STE for files made before "
+                "the rule) before and after R2-Diff's refinement from n: "
                 "mean hand-position distance to the demonstration and roughness (mm). The validation target: refinement "
                 "lowers the distance.",
                 ["task", "n", "distance retrieved -> refined (mm)", "roughness retrieved -> refined (mm)", "lowered"],
@@ -332,7 +334,7 @@ def write_report(opts, command: str) -> dict:
         lines += _section("Kept correction terms K' chosen on validation",
                           "`r2diff suite --choose-correction`: `r2diff denoise-check --correction-terms` on the validation "
                           "episodes. Per candidate K' (the DCT terms of each refinement's correction the model file keeps; "
-                          "whole: the paper's refinement), the STE-retrieved motion's distance to the demonstration after "
+                          "whole: the paper's refinement), the retrieved start's distance to the demonstration after "
                           "refinement, and the roughest ground-truth round trip as a multiple of the demonstrations' roughness. "
                           f"The least distance among the K' within {ROUGHNESS_LIMIT:g}x wins; the chosen K' is in the model "
                           "file and every R2-Diff figure above refines with it.",

@@ -212,7 +212,7 @@ def roughest_round_trip(row: dict, truth_roughness: float) -> float:
 
 
 def choose_correction(check: dict) -> int:
-    """K' of the least STE-retrieved distance after refinement, among the candidates of a denoise-check sweep
+    """K' of the least retrieved-start distance after refinement, among the candidates of a denoise-check sweep
     whose every ground-truth round trip stays within ROUGHNESS_LIMIT x the demonstrations' roughness (ties to the
     smaller K'); when none does, the smoothest."""
     truth = check["truth_roughness_m"]
@@ -227,7 +227,7 @@ def choose_correction(check: dict) -> int:
 
 
 def choose_correction_terms(stage: Stage, run_dir: str, task_dir: str, data: str, model: str, opts: SuiteOptions) -> int:
-    """denoise-check's K' sweep on the validation episodes (round trips and the STE-retrieved motion's refinement
+    """denoise-check's K' sweep on the validation episodes (round trips and the retrieved start's refinement
     from the model file's n, all from the same refinements); the chosen K' goes into the model file."""
     from r2diff.evaluation.harness import write_json_atomic
     from r2diff.model.export import load_model_file
@@ -246,7 +246,7 @@ def choose_correction_terms(stage: Stage, run_dir: str, task_dir: str, data: str
     write_json_atomic(os.path.join(task_dir, "choose-correction.json"),
                       {"chosen": chosen, "validation_episodes": check["episodes"], "start_step": check["retrieval"]["start_step"],
                        "roughness_limit": ROUGHNESS_LIMIT,
-                       "rule": f"least STE-retrieved distance after refinement among the K' whose every ground-truth "
+                       "rule": f"least retrieved-start distance after refinement among the K' whose every ground-truth "
                                f"round trip is at most {ROUGHNESS_LIMIT:g}x as rough as the demonstrations; ties to the "
                                "smaller K'; when none is, the smoothest",
                        "retrieved_position_error_m": check["retrieval"]["retrieved"]["position_error_m"],
@@ -426,7 +426,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--choose-correction", action="store_true",
                    help="choose the kept correction terms K' of R2-Diff per task on the validation episodes "
                    f"(r2diff denoise-check --correction-terms {','.join(map(str, CORRECTION_CANDIDATES))}: the least "
-                   f"STE-retrieved distance after refinement among the K' whose ground-truth round trips stay within "
+                   f"retrieved-start distance after refinement among the K' whose ground-truth round trips stay within "
                    f"{ROUGHNESS_LIMIT:g}x the demonstrations' roughness) and write it into the model file (r2diff export "
                    "--correction-terms); with --choose-n, n is chosen after it (default: the whole correction, the paper's)")
     p.add_argument("--sweep-schedule-task", default=None, help="task that trains N = 100, 500 and rank 5, 10 variants")
