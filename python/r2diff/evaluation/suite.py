@@ -43,6 +43,9 @@ RECORD_FILE = "task.json"
 # demonstrations' own, for a K' to be eligible.
 CORRECTION_CANDIDATES = (0, 2, 4, 6, 8, 12)
 ROUGHNESS_LIMIT = 2.0
+CORRECTION_RULE = (f"least retrieved-start distance after refinement among the K' whose every ground-truth round trip "
+                   f"is at most {ROUGHNESS_LIMIT:g}x as rough as the demonstrations; ties to the smaller K'; when none is, "
+                   "the smoothest")
 # k of the mse-mean start (the mean of the k feature-map-MSE-nearest training motions), chosen on validation by
 # denoise-check's retrieval rules (docs/results/retrieval-mean).
 RETRIEVAL_MEAN_NEIGHBOURS = 5
@@ -212,9 +215,7 @@ def roughest_round_trip(row: dict, truth_roughness: float) -> float:
 
 
 def choose_correction(check: dict) -> int:
-    """K' of the least retrieved-start distance after refinement, among the candidates of a denoise-check sweep
-    whose every ground-truth round trip stays within ROUGHNESS_LIMIT x the demonstrations' roughness (ties to the
-    smaller K'); when none does, the smoothest."""
+    """K' of a denoise-check sweep by CORRECTION_RULE."""
     truth = check["truth_roughness_m"]
     rows = check["correction_sweep"]
     if not rows:
@@ -246,9 +247,7 @@ def choose_correction_terms(stage: Stage, run_dir: str, task_dir: str, data: str
     write_json_atomic(os.path.join(task_dir, "choose-correction.json"),
                       {"chosen": chosen, "validation_episodes": check["episodes"], "start_step": check["retrieval"]["start_step"],
                        "roughness_limit": ROUGHNESS_LIMIT,
-                       "rule": f"least retrieved-start distance after refinement among the K' whose every ground-truth "
-                               f"round trip is at most {ROUGHNESS_LIMIT:g}x as rough as the demonstrations; ties to the "
-                               "smaller K'; when none is, the smoothest",
+                       "rule": CORRECTION_RULE,
                        "retrieved_position_error_m": check["retrieval"]["retrieved"]["position_error_m"],
                        "truth_roughness_m": truth,
                        "candidates": {str(r["terms"]): {"refined_position_error_m": r["refined"]["position_error_m"],
@@ -425,10 +424,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    "evaluation then starts from (default: the paper's N/2)")
     p.add_argument("--choose-correction", action="store_true",
                    help="choose the kept correction terms K' of R2-Diff per task on the validation episodes "
-                   f"(r2diff denoise-check --correction-terms {','.join(map(str, CORRECTION_CANDIDATES))}: the least "
-                   f"retrieved-start distance after refinement among the K' whose ground-truth round trips stay within "
-                   f"{ROUGHNESS_LIMIT:g}x the demonstrations' roughness) and write it into the model file (r2diff export "
-                   "--correction-terms); with --choose-n, n is chosen after it (default: the whole correction, the paper's)")
+                   f"(r2diff denoise-check --correction-terms {','.join(map(str, CORRECTION_CANDIDATES))}; the "
+                   f"{CORRECTION_RULE}) and write it into the model file (r2diff export --correction-terms); with "
+                   "--choose-n, n is chosen after it (default: the whole correction, the paper's)")
     p.add_argument("--sweep-schedule-task", default=None, help="task that trains N = 100, 500 and rank 5, 10 variants")
     p.add_argument("--ddim-steps", type=int, default=10,
                    help="also evaluate R2-Diff (ret) with DDIM over this many steps (success and latency; 0: not)")
