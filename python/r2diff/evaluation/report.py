@@ -10,7 +10,7 @@ import shlex
 import numpy as np
 
 from r2diff.evaluation.methods import METHODS
-from r2diff.evaluation.suite import RETRIEVAL_MEAN_NEIGHBOURS, ROUGHNESS_LIMIT, SCHEDULE_VARIANTS
+from r2diff.evaluation.suite import CORRECTION_RULE, RETRIEVAL_MEAN_NEIGHBOURS, ROUGHNESS_LIMIT, SCHEDULE_VARIANTS
 from r2diff.model import model_file
 
 # Rows of the main table, in the paper's order: baselines first, R2-Diff last; replay is the ceiling.
@@ -336,8 +336,8 @@ def write_report(opts, command: str) -> dict:
                           "episodes. Per candidate K' (the DCT terms of each refinement's correction the model file keeps; "
                           "whole: the paper's refinement), the retrieved start's distance to the demonstration after "
                           "refinement, and the roughest ground-truth round trip as a multiple of the demonstrations' roughness. "
-                          f"The least distance among the K' within {ROUGHNESS_LIMIT:g}x wins; the chosen K' is in the model "
-                          "file and every R2-Diff figure above refines with it.",
+                          f"Chosen: the {CORRECTION_RULE}; the chosen K' is in the model file and every R2-Diff figure "
+                          "above refines with it.",
                           ["task", "retrieved", *("whole" if k == 0 else f"K' = {k}" for k in candidates), "chosen K'"],
                           [[task, f"{1000 * r['retrieved_position_error_m']:.1f} mm", *(cell(r, k) for k in candidates),
                             "whole" if r["chosen"] == 0 else str(r["chosen"])] for task, r in corrections.items()])
