@@ -214,7 +214,7 @@ def test_suite_runs_every_stage_writes_tables_and_resumes(setup, tmp_path):
     command = R2DIFF + ["suite", "--tasks", "reach-v3", "--out", str(tmp_path / "work"), "--data-dir", str(data_dir),
                         "--results", str(tmp_path / "results"), "--train-episodes", "11", "--val-episodes", "0", "--test-episodes", "3",
                         "--eval-episodes", "2", "--iterations", "2", "--batch-size", "4", "--jobs", "1",
-                        "--sweep-n-tasks", "reach-v3", "--sweep-schedule-task", "reach-v3",
+                        "--sweep-n-tasks", "reach-v3", "--sweep-schedule-tasks", "reach-v3",
                         "--ship", "reach-v3", "--ship-dir", str(tmp_path / "ship")]
     env = dict(os.environ, MUJOCO_GL="egl")
     first = subprocess.run(command, capture_output=True, text=True, env=env, timeout=900)
@@ -273,25 +273,54 @@ def test_suite_runs_every_stage_writes_tables_and_resumes(setup, tmp_path):
     # Another machine that has only the results directory (no datasets, no work directory) takes the
     # finished task from its record and writes the same tables.
     records = tmp_path / "results" / "runs" / "reach-v3"
-    assert (records / "task.json").is_file() and (records / "eval.json").is_file() and (records / "retrieval-mean.json").is_file()
+    assert sorted(p.name for p in records.iterdir()) == ["diffusion.json", "sweep-n.json", "sweep-schedule.json"]
+    record = json.loads((records / "diffusion.json").read_text())
+    assert {"eval.json", "retrieval-mean.json", "ddim-10.json", "denoise-check.json", "training.json"} <= set(record["files"])
+    assert len(record["commit"]) == 40 and record["options"]["iterations"] == 2
+    # Per-episode records as compact columns, which give the records back.
+    from r2diff.evaluation.suite import expand_results
+
+    compact = record["files"]["eval.json"]
+    assert compact["compact"] and "records" not in compact["methods"]["r2diff-ret"]
+    assert [r["success"] for r in expand_results(compact)["methods"]["r2diff-ret"]["records"]] == \
+        [r["success"] for r in result["methods"]["r2diff-ret"]["records"]]
+    training = record["files"]["training.json"]
+    assert training["r2diff"]["iterations"] == 2 and training["r2diff"]["plateau"] is None  # one validation loss
     elsewhere = [str(tmp_path / "other") if a in (str(tmp_path / "work"), str(data_dir)) else a for a in command]
     third = subprocess.run(elsewhere, capture_output=True, text=True, env=env, timeout=900)
     assert third.returncode == 0, third.stderr[-3000:]
-    assert "finished earlier" in third.stdout and "train" not in third.stdout and not (tmp_path / "other" / "reach-v3.h5").exists()
+    assert "diffusion finished earlier" in third.stdout and "sweep-schedule finished earlier" in third.stdout
+    assert "train" not in third.stdout and not (tmp_path / "other" / "reach-v3.h5").exists()
     def without_command(text):
         return [line for line in text.splitlines() if not line.startswith("r2diff suite")]
 
     assert without_command((tmp_path / "results" / "README.md").read_text()) == without_command(table)
     # A record made under other options is not reused.
-    from r2diff.evaluation.suite import SuiteOptions, restore_record
+    from r2diff.evaluation.suite import SuiteOptions, TaskRun, restore_part, task_parts
 
     opts = SuiteOptions(tasks=["reach-v3"], out=str(tmp_path / "x"), data_dir="", results=str(tmp_path / "results"),
                         train_episodes=11, val_episodes=0, test_episodes=3, eval_episodes=2, iterations=2, batch_size=4,
-                        sweep_n_tasks=("reach-v3",), sweep_schedule_task="reach-v3")
-    (tmp_path / "x").mkdir()
-    assert restore_record("reach-v3", opts, str(tmp_path / "x"))
+                        sweep_n_tasks=("reach-v3",), sweep_schedule_tasks=("reach-v3",))
+    diffusion = task_parts(TaskRun("reach-v3", opts))[0][0]
+    assert restore_part(opts, "reach-v3", diffusion, str(tmp_path / "x"))
+    restored = json.loads((tmp_path / "x" / "eval.json").read_text())["methods"]["r2diff-ret"]
+    assert {k: v for k, v in restored.items() if k != "records"} == {k: v for k, v in result["methods"]["r2diff-ret"].items() if k != "records"}
+    assert [r["episode"] for r in restored["records"]] == [r["episode"] for r in result["methods"]["r2diff-ret"]["records"]]
     opts.iterations = 3
-    assert not restore_record("reach-v3", opts, str(tmp_path / "x"))
+    assert not restore_part(opts, "reach-v3", task_parts(TaskRun("reach-v3", opts))[0][0], str(tmp_path / "x"))
+
+
+@pytest.mark.parametrize("losses, plateau", [((1.0, 0.9, 0.8, 0.7, 0.65), False), ((1.0, 0.8, 0.7, 0.699, 0.695), True),
+                                             ((1.0, float("nan")), False)])
+def test_training_summary_judges_the_plateau_on_the_last_fifth_of_the_validation_loss(tmp_path, losses, plateau):
+    from r2diff.evaluation.suite import training_summary
+
+    rows = ["iteration,loss,val_loss,elapsed_s"] + [f"{100 * (i + 1)},1,{v},{60 * (i + 1)}" for i, v in enumerate(losses)]
+    (tmp_path / "train.csv").write_text("\n".join(rows) + "\n")
+    summary = training_summary(str(tmp_path))
+    assert summary["plateau"] is plateau and summary["iterations"] == 100 * len(losses)
+    assert summary["minutes"] == len(losses)
+    assert training_summary(str(tmp_path / "missing")) == {}
 
 
 @pytest.mark.parametrize("steps", [1, 2, 7, 30, 1000])
@@ -481,20 +510,30 @@ def test_refinement_effect_describes_the_starts_refinement_gained():
     assert (effect["method"], effect["lost"], effect["gained"]) == ("r2diff-start", 1, 0)
 
 
-def test_suite_trains_the_chosen_preset_and_flags_and_keeps_older_records_valid(tmp_path):
-    from r2diff.evaluation.suite import SuiteOptions, task_options, train_args
+def test_suite_trains_the_chosen_preset_and_flags_and_records_them_in_the_parts_they_decide(tmp_path):
+    from r2diff.evaluation.suite import SuiteOptions, TaskRun, diffusion_options, task_parts, train_args
 
     base = SuiteOptions(tasks=["reach-v3"], out=str(tmp_path), data_dir="", results=str(tmp_path))
     args = train_args("d.h5", str(tmp_path / "run"), "tuned", base)
-    assert args[args.index("--preset") + 1] == "cpu"
-    recorded = task_options("reach-v3", base)
-    assert "preset" not in recorded and "train_flags" not in recorded  # the keys of records made before the options
-    assert recorded["retrieval"] == "feature-map-mean"  # STE-rule records (without the key) are re-run
+    assert args[args.index("--preset") + 1] == "cpu" and args[args.index("--limit-episodes") + 1] == "400"
+    recorded = diffusion_options(base)
+    assert recorded["preset"] == "cpu" and recorded["train_flags"] == [] and recorded["retrieval"] == "feature-map-mean"
     mid = SuiteOptions(tasks=["reach-v3"], out=str(tmp_path), data_dir="", results=str(tmp_path), preset="mid",
                        train_flags=("--motion-conv", "5"))
-    args = train_args("d.h5", str(tmp_path / "run"), "tuned", mid, ["--rank", "5"])
+    args = train_args("d.h5", str(tmp_path / "run"), "tuned", mid, ["--rank", "5"], episodes=25)
     assert args[args.index("--preset") + 1] == "mid" and args[-4:] == ["--motion-conv", "5", "--rank", "5"]
-    assert task_options("reach-v3", mid) == {**recorded, "preset": "mid", "train_flags": ["--motion-conv", "5"]}
+    assert args[args.index("--limit-episodes") + 1] == "25"
+    assert diffusion_options(mid) == {**recorded, "preset": "mid", "train_flags": ["--motion-conv", "5"]}
+    # A baseline's part does not depend on the diffusion models' options; each phase holds its own parts.
+    full = SuiteOptions(tasks=["reach-v3"], out=str(tmp_path), data_dir="", results=str(tmp_path), baseline_tasks=("reach-v3",),
+                        baselines=("dp", "vinn"), baseline_iterations={"dp": 5, "vinn": 6}, demonstration_tasks=("reach-v3",),
+                        demonstration_sizes=(25, 50), demonstration_baseline="vinn")
+    phases = task_parts(TaskRun("reach-v3", full))
+    assert [[p.name for p in phase] for phase in phases] == [["diffusion"], ["baseline-dp", "baseline-vinn"],
+                                                             ["demonstrations-25", "demonstrations-50"]]
+    assert phases[1][0].options == {"train_episodes": 400, "val_episodes": 100, "test_episodes": 100, "eval_episodes": 50,
+                                    "iterations": 5}
+    assert phases[2][1].options["episodes"] == 50 and phases[2][1].options["baseline_iterations"] == 6
 
 
 def test_choose_start_step_takes_the_most_validation_successes_and_breaks_ties_towards_half():

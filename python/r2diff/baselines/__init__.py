@@ -17,24 +17,27 @@ import json
 import os
 from dataclasses import dataclass, fields
 
-KINDS = ("dp", "vinn")
+# kind -> the module that trains and loads it; its `r2diff eval` method has the kind's name and reads
+# `--<kind>-run`.
+MODULES = {"dp": "r2diff.baselines.diffusion_policy", "vinn": "r2diff.baselines.vinn"}
+KINDS = tuple(MODULES)
+# The suite's default training iterations of each kind (a smoke-sized budget; the results' commands set their own).
+BASELINE_ITERATIONS = {"dp": 150, "vinn": 60}
 RUN_INFO = "baseline.json"
 
 
 def load(run_dir: str):
     """The trained baseline in RUN_DIR, whichever kind its baseline.json names."""
+    import importlib
+
     path = os.path.join(run_dir, RUN_INFO)
     if not os.path.isfile(path):
-        raise FileNotFoundError(f"{run_dir}: no {RUN_INFO} (train it with `r2diff baseline dp|vinn`)")
+        raise FileNotFoundError(f"{run_dir}: no {RUN_INFO} (train it with `r2diff baseline {'|'.join(KINDS)}`)")
     with open(path) as f:
         kind = json.load(f)["kind"]
-    if kind == "dp":
-        from r2diff.baselines import diffusion_policy as module
-    elif kind == "vinn":
-        from r2diff.baselines import vinn as module
-    else:
+    if kind not in MODULES:
         raise ValueError(f"{path}: unknown baseline kind {kind!r}; known: {', '.join(KINDS)}")
-    return module.load(run_dir)
+    return importlib.import_module(MODULES[kind]).load(run_dir)
 
 
 @dataclass

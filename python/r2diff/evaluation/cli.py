@@ -7,8 +7,9 @@ import os
 import shlex
 import sys
 
+from r2diff.baselines import KINDS
 from r2diff.errors import InputError, check_output_path
-from r2diff.evaluation.methods import METHODS
+from r2diff.evaluation.methods import METHODS, run_key
 
 DEFAULT_METHODS = "replay,r2diff-ret,r2diff-rand,ste,mse,cheat,cheat-refine"
 
@@ -26,8 +27,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--model", help="R2-Diff model file (r2diff export), for r2diff-*, ste, mse, cheat*")
     p.add_argument("--basic-model", help="Basic-diffusion model file (trained with --schedule linear), for basic-*")
-    p.add_argument("--dp-run", help="Diffusion-Policy-style run directory (r2diff baseline dp), for dp")
-    p.add_argument("--vinn-run", help="VINN run directory (r2diff baseline vinn), for vinn")
+    for kind in KINDS:
+        p.add_argument(f"--{kind}-run", help=f"run directory of `r2diff baseline {kind}`, for the method {kind}")
     p.add_argument("--data", required=True, help="dataset HDF5 (r2diff collect); its test split is evaluated")
     p.add_argument("--methods", default=DEFAULT_METHODS, help="comma-separated methods")
     p.add_argument("--out", required=True, help="results JSON (resumed if it exists with the same settings)")
@@ -65,7 +66,8 @@ def run(args: argparse.Namespace) -> int:
     unknown = [m for m in methods if m not in METHODS]
     if unknown or not methods:
         raise InputError(f"unknown method(s) {', '.join(unknown) or '(none given)'}; known: {', '.join(METHODS)}")
-    paths = {"model": args.model, "basic_model": args.basic_model, "dp_run": args.dp_run, "vinn_run": args.vinn_run}
+    paths = {"model": args.model, "basic_model": args.basic_model,
+             **{run_key(kind): getattr(args, run_key(kind)) for kind in KINDS}}
     needed = {METHODS[m][0] for m in methods} - {None}
     for key in sorted(needed):
         if not paths[key]:

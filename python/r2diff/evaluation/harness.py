@@ -37,7 +37,7 @@ class EvalSettings:
     sampler: str = "ddpm"  # of the diffusion methods: ddpm, or ddim over ddim_steps (eta 0)
     ddim_steps: int = 10
     neighbours: int = 5  # k of the mse-mean methods
-    models: dict = field(default_factory=dict)  # model, basic_model, dp_run, vinn_run -> path
+    models: dict = field(default_factory=dict)  # model, basic_model, <kind>_run -> path
 
 
 def motion_errors(motion: np.ndarray, truth: np.ndarray, camera) -> dict:

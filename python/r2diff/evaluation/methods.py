@@ -41,6 +41,11 @@ METHODS = {
 }
 
 
+def run_key(kind: str) -> str:
+    """The models key (and eval option, --<kind>-run) of a learned baseline's run directory."""
+    return f"{kind.replace('-', '_')}_run"
+
+
 @dataclass
 class Query:
     """One test start: the stored first frame and the ground-truth motion (for Cheat only)."""
@@ -164,7 +169,7 @@ class MethodRunner:
 
     def __init__(self, models: dict, train_images_path: str | None = None, start_step: int | None = None, seed: int = 0,
                  sampler: str = "ddpm", ddim_steps: int = 10, neighbours: int = 5):
-        self.models = models  # "model" / "basic_model": DiffusionModel, "dp_run" / "vinn_run": baseline policy
+        self.models = models  # "model" / "basic_model": DiffusionModel, run_key(kind): a learned baseline's policy
         self.start_step = start_step
         self.neighbours = neighbours  # k of the mse-mean methods
         self.seed = seed
@@ -190,7 +195,7 @@ class MethodRunner:
             raise ValueError(f"method {method} needs --{needs.replace('_', '-')}")
         generator = torch.Generator().manual_seed(noise_seed(self.seed, query.seed, method))
         start_time = time.perf_counter()
-        if needs in ("dp_run", "vinn_run"):
+        if needs not in ("model", "basic_model"):
             policy = self.models[needs]
             image = data_io.preprocess_images(query.rgb[None], query.depth[None], policy.image_size)
             normalised = policy.predict(image, generator).detach().numpy().astype(np.float64)

@@ -9,8 +9,10 @@ import shlex
 
 import numpy as np
 
+from r2diff.baselines import KINDS
 from r2diff.evaluation.methods import METHODS
-from r2diff.evaluation.suite import CORRECTION_RULE, RETRIEVAL_MEAN_NEIGHBOURS, ROUGHNESS_LIMIT, SCHEDULE_VARIANTS
+from r2diff.evaluation.suite import (CORRECTION_RULE, RETRIEVAL_MEAN_NEIGHBOURS, ROUGHNESS_LIMIT, SCHEDULE_VARIANTS,
+                                     SWEEP_ALPHA_BAR)
 from r2diff.model import model_file
 
 # Rows of the main table, in the paper's order: baselines first, R2-Diff last; replay is the ceiling.
@@ -26,7 +28,8 @@ TABLE_ROWS = [
 ]
 # Results files a task's evaluation is completed by (their own, so adding one leaves eval.json valid), and the
 # key of results.json that names each one's command.
-EXTRA_RESULTS = (("eval-baselines.json", "baseline_eval_command"), ("retrieval-mean.json", "retrieval_mean_eval_command"))
+EXTRA_RESULTS = (*((f"eval-{kind}.json", f"{kind.replace('-', '_')}_eval_command") for kind in KINDS),
+                 ("retrieval-mean.json", "retrieval_mean_eval_command"))
 
 
 def _load(path: str) -> dict | None:
@@ -354,8 +357,7 @@ def write_report(opts, command: str) -> dict:
                           [[task, f"{_pct(evals[task]['methods']['r2diff-ret']['success_rate'])} / "
                                   f"{evals[task]['methods']['r2diff-ret']['latency_ms_median']:.0f}",
                             f"{_pct(r['success_rate'])} / {r['latency_ms_median']:.0f}"] for task, r in ddim.items()])
-    task = opts.sweep_schedule_task
-    if task:
+    for task in opts.sweep_schedule_tasks:
         rows = []
         variants = [("r2diff", "N = 1000, rank 1 (main)", evals.get(task))]
         variants += [(f"r2diff-{name}", label, _load(os.path.join(opts.out, task, f"sweep-{name}.json")))
@@ -417,8 +419,11 @@ def _alpha_bar_N(out: str, task: str, model: str) -> float:
     path = os.path.join(out, task, f"{model}.safetensors")
     if os.path.isfile(path):
         return model_file.alpha_bar_N(path)
-    recorded = (_load(os.path.join(out, task, "alpha-bar.json")) or {}).get("models", {})
-    return recorded.get(model, float("nan"))
+    for name in ("alpha-bar.json", SWEEP_ALPHA_BAR):
+        recorded = (_load(os.path.join(out, task, name)) or {}).get("models", {})
+        if model in recorded:
+            return recorded[model]
+    return float("nan")
 
 
 def success_chart(evals: dict, methods: list[tuple[str, str]], path: str, title: str) -> None:

@@ -5,39 +5,50 @@ Every stage is an `r2diff` command that is idempotent and resumable by itself (c
 file), so after a kill at any point the same suite command continues where it stopped. Tasks run in
 parallel (--jobs), one single-threaded process each; a lock per task directory keeps two suites apart.
 
-A finished task's results (the small JSON files the report reads) are also recorded in RESULTS/runs/<task>/
-with the options that produced them. A later suite with the same options takes them from there instead of
-running the task again, so a suite longer than one machine's lifetime finishes across machines that share
-only the results directory (e.g. through version control), without its datasets, checkpoints or model files.
+A task's work comes in parts (its diffusion rows, each learned baseline, each sweep), run phase by phase over
+all tasks. A finished part's results (the small JSON files the report reads, per-episode records as compact
+columns) are recorded in RESULTS/runs/<task>/<part>.json with the options and the commit that produced them. A
+later suite with the same options takes them from there instead of running the part again, so a suite longer
+than one machine's lifetime finishes across machines that share only the results directory (e.g. through
+version control), without its datasets, checkpoints or model files.
 """
 
 from __future__ import annotations
 
 import argparse
+import csv
 import fcntl
 import json
+import math
 import os
 import shlex
 import shutil
 import subprocess
 import sys
 import threading
+import time
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from r2diff.errors import InputError
 
-PAPER_TASKS = ("reach-v3,push-v3,pick-place-v3,drawer-open-v3,drawer-close-v3,button-press-topdown-v3,"
-               "door-open-v3,window-open-v3")
-# The N / rank sweep of --sweep-schedule-task: run name, train flags, table label.
+# Named task sets, so one command reproduces a whole comparison. easy8: the eight tasks of the first
+# evaluations, five of which every reasonable method solves; hard16: sixteen tasks of Meta-World's medium, hard
+# and very-hard tiers (Seo et al., "Masked World Models", 2022) whose demonstrations replay at >= 95 % under the
+# commanded executor (docs/results/replay-all-commanded.md), where the paper's claims are decided.
+TASK_SETS = {
+    "easy8": ("reach-v3", "push-v3", "pick-place-v3", "drawer-open-v3", "drawer-close-v3", "button-press-topdown-v3",
+              "door-open-v3", "window-open-v3"),
+    "hard16": ("basketball-v3", "bin-picking-v3", "box-close-v3", "coffee-pull-v3", "coffee-push-v3", "hammer-v3",
+               "peg-insert-side-v3", "sweep-into-v3", "assembly-v3", "hand-insert-v3", "pick-out-of-hole-v3",
+               "pick-place-v3", "push-v3", "disassemble-v3", "shelf-place-v3", "stick-push-v3"),
+}
+# The N / rank variants of --sweep-schedule-tasks: run name, train flags, table label.
 SCHEDULE_VARIANTS = (("N100", ["--diffusion-steps", "100"], "N = 100, rank 1"),
                      ("N500", ["--diffusion-steps", "500"], "N = 500, rank 1"),
                      ("rank5", ["--rank", "5"], "N = 1000, rank 5"),
                      ("rank10", ["--rank", "10"], "N = 1000, rank 10"))
-# What a task leaves for the report; the record of a finished task is these files and RECORD_FILE.
-RESULT_FILES = ("eval.json", "eval-baselines.json", "retrieval-mean.json", "denoise-check.json", "alpha-bar.json")
-RESULT_PREFIXES = ("sweep-", "ddim-", "validate-n-", "choose-n", "choose-correction")
-RECORD_FILE = "task.json"
 # K' of --choose-correction: the DCT terms of each refinement's correction that the model file keeps (0: the
 # whole correction, the paper's), and the roughness the ground-truth round trip may reach, as a multiple of the
 # demonstrations' own, for a K' to be eligible.
@@ -51,6 +62,9 @@ CORRECTION_RULE = (f"least retrieved-start distance after refinement among the K
 RETRIEVAL_MEAN_NEIGHBOURS = 5
 MAIN_METHODS = ["replay", "r2diff-ret", "r2diff-start", "r2diff-rand", "basic-rand", "basic-ret", "ste", "mse", "cheat",
                 "cheat-refine"]
+SWEEP_ALPHA_BAR = "sweep-schedule-alpha-bar.json"
+# A run is at its plateau when its validation loss fell by less than PLATEAU_DROP over its last PLATEAU_SHARE.
+PLATEAU_DROP, PLATEAU_SHARE = 0.01, 0.2
 
 
 @dataclass
@@ -70,16 +84,25 @@ class SuiteOptions:
     lr: float = 1e-3
     lr_schedule: str = "step"
     baseline_tasks: tuple[str, ...] = ()
-    dp_iterations: int = 150
-    vinn_iterations: int = 60
+    # The learned baselines trained on each of baseline_tasks, and the iterations of each.
+    baselines: tuple[str, ...] = ()
+    baseline_iterations: dict = field(default_factory=dict)
     sweep_n_tasks: tuple[str, ...] = ()
     # R2-Diff's start step n chosen per task on the validation episodes, written into its model file.
     choose_n: bool = False
     # The kept correction terms K' chosen per task on the validation episodes (denoise-check's sweep), written
     # into its model file.
     choose_correction: bool = False
-    sweep_schedule_task: str | None = None
+    sweep_schedule_tasks: tuple[str, ...] = ()
+    schedule_variants: tuple[str, ...] = tuple(name for name, _, _ in SCHEDULE_VARIANTS)
+    # Tasks whose R2-Diff (ret), Basic diffusion (rand) and demonstration_baseline are trained again on the first
+    # E demonstrations, for each E of demonstration_sizes.
+    demonstration_tasks: tuple[str, ...] = ()
+    demonstration_sizes: tuple[int, ...] = ()
+    demonstration_baseline: str | None = None
     ddim_steps: int = 10  # R2-Diff (ret) is also evaluated with DDIM over this many steps (0: not)
+    retrieval_mean: bool = True  # also evaluate the MSE-mean start and its refinement
+    overlay_count: int = 3  # test episodes per task drawn into RESULTS/overlays
     jobs: int = 2
     ship: tuple[str, ...] = ()
     ship_dir: str = "models"
@@ -124,9 +147,12 @@ def dataset_ready(path: str, train: int, test: int) -> bool:
         return f["train/motion"].shape[0] >= train and f["test/motion"].shape[0] >= test
 
 
-def train_args(data: str, out: str, schedule: str, opts: SuiteOptions, extra: list[str] = ()) -> list[str]:
+def train_args(data: str, out: str, schedule: str, opts: SuiteOptions, extra: list[str] = (),
+               episodes: int | None = None) -> list[str]:
+    """`r2diff train` of one diffusion model of the suite, on the first `episodes` (default: train_episodes)."""
     args = ["train", "--data", data, "--preset", opts.preset, "--schedule", schedule, "--lr", str(opts.lr), "--lr-schedule", opts.lr_schedule,
-            "--iterations", str(opts.iterations), "--batch-size", str(opts.batch_size), "--limit-episodes", str(opts.train_episodes),
+            "--iterations", str(opts.iterations), "--batch-size", str(opts.batch_size),
+            "--limit-episodes", str(opts.train_episodes if episodes is None else episodes),
             "--val-episodes", str(opts.val_episodes), "--threads", "1", "--checkpoint-every", "100", "--no-progress", "--out", out, *opts.train_flags, *extra]
     return args + (["--resume"] if os.path.isfile(os.path.join(out, "checkpoint.pt")) else [])
 
@@ -154,24 +180,44 @@ def export_with(stage: Stage, name: str, run_dir: str, data: str, model: str, re
                  "--correction-terms", str(correction_terms)])
 
 
-def task_options(task: str, opts: SuiteOptions) -> dict:
-    """The options that decide one task's numbers: its record is reused only under the same ones."""
+def split_options(opts: SuiteOptions) -> dict:
+    """What every part of a task shares: the demonstrations, the starts and how many are evaluated."""
+    return {"train_episodes": opts.train_episodes, "val_episodes": opts.val_episodes, "test_episodes": opts.test_episodes,
+            "eval_episodes": opts.eval_episodes}
+
+
+def diffusion_options(opts: SuiteOptions) -> dict:
+    """The options that decide the diffusion part's numbers (and those of every part that uses its models)."""
     from r2diff.model.export import DEFAULT_RETRIEVAL
 
-    baselines = task in opts.baseline_tasks
-    return {"train_episodes": opts.train_episodes, "val_episodes": opts.val_episodes, "test_episodes": opts.test_episodes,
-            "eval_episodes": opts.eval_episodes, "iterations": opts.iterations, "batch_size": opts.batch_size,
-            "lr": opts.lr, "lr_schedule": opts.lr_schedule, "ddim_steps": opts.ddim_steps, "baselines": baselines,
-            "dp_iterations": opts.dp_iterations if baselines else None,
-            "vinn_iterations": opts.vinn_iterations if baselines else None,
-            "sweep_n": task in opts.sweep_n_tasks, "sweep_schedule": task == opts.sweep_schedule_task,
-            # The start R2-Diff (ret) refines: records made under the STE rule, before the key, no longer match.
-            "retrieval": DEFAULT_RETRIEVAL,
-            # Only when not the defaults, so records made before these options still match.
-            **({"choose_n": True} if opts.choose_n else {}),
-            **({"choose_correction": list(CORRECTION_CANDIDATES)} if opts.choose_correction else {}),
-            **({"preset": opts.preset} if opts.preset != "cpu" else {}),
-            **({"train_flags": list(opts.train_flags)} if opts.train_flags else {})}
+    return {**split_options(opts), "iterations": opts.iterations, "batch_size": opts.batch_size, "lr": opts.lr,
+            "lr_schedule": opts.lr_schedule, "preset": opts.preset, "train_flags": list(opts.train_flags),
+            "ddim_steps": opts.ddim_steps, "retrieval_mean": opts.retrieval_mean,
+            # The start R2-Diff (ret) refines.
+            "retrieval": DEFAULT_RETRIEVAL, "choose_n": opts.choose_n,
+            "choose_correction": list(CORRECTION_CANDIDATES) if opts.choose_correction else None}
+
+
+def task_parts(run: "TaskRun") -> list[list[Part]]:
+    """A task's parts by phase: the diffusion rows first (a partial run already answers the diffusion table), then
+    the learned baselines, then the sweeps."""
+    opts, task = run.opts, run.task
+    diffusion = diffusion_options(opts)
+    baselines = [Part(f"baseline-{kind}", {**split_options(opts), "iterations": opts.baseline_iterations[kind]},
+                      lambda kind=kind: run.baseline(kind))
+                 for kind in opts.baselines if task in opts.baseline_tasks]
+    sweeps = []
+    if task in opts.sweep_n_tasks:
+        sweeps.append(Part("sweep-n", diffusion, run.sweep_n))
+    if task in opts.sweep_schedule_tasks:
+        sweeps.append(Part("sweep-schedule", {**diffusion, "variants": list(opts.schedule_variants)}, run.sweep_schedule))
+    if task in opts.demonstration_tasks:
+        kind = opts.demonstration_baseline
+        sweeps += [Part(f"demonstrations-{e}", {**diffusion, "episodes": e, "baseline": kind,
+                                                "baseline_iterations": opts.baseline_iterations.get(kind)},
+                        lambda e=e: run.demonstrations(e))
+                   for e in opts.demonstration_sizes]
+    return [[Part("diffusion", diffusion, run.diffusion)], baselines, sweeps]
 
 
 def start_step_candidates(steps: int) -> list[int]:
@@ -258,132 +304,275 @@ def choose_correction_terms(stage: Stage, run_dir: str, task_dir: str, data: str
     return chosen
 
 
-def is_result_file(name: str) -> bool:
-    return name.endswith(".json") and (name in RESULT_FILES or name.startswith(RESULT_PREFIXES))
+# --------------------------------------------------------------------------------------------------
+# Parts and their records
+# --------------------------------------------------------------------------------------------------
 
 
-def restore_record(task: str, opts: SuiteOptions, task_dir: str) -> bool:
-    """Copy a finished task's recorded results into its work directory; False when there is no record
-    made under the same options."""
-    record_dir = os.path.join(opts.results, "runs", task)
+def code_version() -> dict:
+    """The commit of the r2diff checkout that runs, and whether tracked files differ from it."""
+    here = os.path.dirname(os.path.abspath(__file__))
+
+    def git(*args: str) -> str:
+        try:
+            return subprocess.run(["git", "-C", here, *args], capture_output=True, text=True, timeout=30).stdout.strip()
+        except (OSError, subprocess.SubprocessError):
+            return ""
+
+    return {"commit": git("rev-parse", "HEAD") or None, "dirty": bool(git("status", "--porcelain", "--untracked-files=no"))}
+
+
+def _round(value, digits: int = 5):
+    return float(f"{value:.{digits}g}") if isinstance(value, float) and math.isfinite(value) else value
+
+
+def compact_results(doc: dict) -> dict:
+    """An eval results document with its per-episode records as columns of rounded values (a few KB per method
+    and 100 starts instead of ~35); the summaries stay exact. expand_results gives the records back."""
+    if "methods" not in doc or not all("records" in m for m in doc["methods"].values()):
+        return doc
+    methods = {}
+    for name, method in doc["methods"].items():
+        records = method["records"]
+        keys = sorted({k for r in records for k in r})
+        columns = {k: [_round(r.get(k)) for r in records] for k in keys}
+        methods[name] = {**{k: v for k, v in method.items() if k != "records"}, "columns": columns}
+    return {**doc, "methods": methods, "compact": True}
+
+
+def expand_results(doc: dict) -> dict:
+    if not doc.get("compact"):
+        return doc
+    methods = {}
+    for name, method in doc["methods"].items():
+        columns = method["columns"]
+        count = len(next(iter(columns.values()), []))
+        records = [{k: v[i] for k, v in columns.items() if v[i] is not None or k == "retrieved"} for i in range(count)]
+        methods[name] = {**{k: v for k, v in method.items() if k != "columns"}, "records": records}
+    return {**{k: v for k, v in doc.items() if k != "compact"}, "methods": methods}
+
+
+def training_summary(run_dir: str) -> dict:
+    """Iterations, wall time and whether the run reached its plateau: the validation loss (logged at every
+    checkpoint) fell by less than PLATEAU_DROP over the last PLATEAU_SHARE of the run."""
+    path = os.path.join(run_dir, "train.csv")
+    if not os.path.isfile(path):
+        return {}
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    if not rows:
+        return {}
+    last = rows[-1]
+    out = {"iterations": int(last["iteration"]), "minutes": round(float(last.get("elapsed_s") or "nan") / 60, 2)}
+    val = [(int(r["iteration"]), float(r["val_loss"])) for r in rows if r.get("val_loss")]
+    out["plateau"] = None  # unknown: fewer than two validation losses
+    if len(val) >= 2:
+        end_it, end_loss = val[-1]
+        mark = (1 - PLATEAU_SHARE) * end_it
+        before = min(val, key=lambda p: abs(p[0] - mark))
+        drop = (before[1] - end_loss) / before[1] if before[1] else float("nan")
+        out.update(val_loss=end_loss, val_loss_at=before[0], val_loss_then=before[1], val_drop=_round(drop, 4),
+                   plateau=bool(drop < PLATEAU_DROP))
+    return out
+
+
+@dataclass
+class Part:
+    """A piece of one task's work whose numbers are recorded together: its options decide them, `run` makes
+    its result files in the task's work directory, and a record of the same options replaces running it."""
+
+    name: str
+    options: dict
+    run: Callable[[], list[str]]  # -> the names of its result files in the task directory
+
+
+def record_path(opts: SuiteOptions, task: str, part: str) -> str:
+    return os.path.join(opts.results, "runs", task, f"{part}.json")
+
+
+def restore_part(opts: SuiteOptions, task: str, part: Part, task_dir: str) -> bool:
+    """Write a finished part's recorded files into the task directory; False when no record of the same
+    options exists."""
     try:
-        with open(os.path.join(record_dir, RECORD_FILE)) as f:
+        with open(record_path(opts, task, part.name)) as f:
             record = json.load(f)
     except (OSError, ValueError):
         return False
-    if record.get("options") != task_options(task, opts):
+    if record.get("options") != part.options:
         return False
-    for name in os.listdir(record_dir):
-        if is_result_file(name) and not os.path.isfile(os.path.join(task_dir, name)):
-            shutil.copyfile(os.path.join(record_dir, name), os.path.join(task_dir, name))
+    from r2diff.evaluation.harness import write_json_atomic
+
+    for name, doc in record["files"].items():
+        path = os.path.join(task_dir, name)
+        if not os.path.isfile(path):
+            write_json_atomic(path, expand_results(doc))
     return True
 
 
-def write_record(task: str, opts: SuiteOptions, task_dir: str, data: str) -> None:
-    """Record a finished task's results; RECORD_FILE is written last, so a half-copied record is ignored."""
-    from r2diff.evaluation.report import alpha_bar_of
-    from r2diff.model.model_file import alpha_bar_N
-
-    # alpha_bar_N of the dataset by neighbour rank and of each model file's schedule: the report needs
-    # both and a record holds neither the dataset nor the model files.
-    models = {name[: -len(".safetensors")]: alpha_bar_N(os.path.join(task_dir, name))
-              for name in sorted(os.listdir(task_dir)) if name.endswith(".safetensors")}
-    with open(os.path.join(task_dir, "alpha-bar.json"), "w") as f:
-        json.dump({"by_rank": alpha_bar_of(data, opts.train_episodes), "models": models}, f, indent=1)
-    record_dir = os.path.join(opts.results, "runs", task)
-    os.makedirs(record_dir, exist_ok=True)
-    stale = os.path.join(record_dir, RECORD_FILE)
-    if os.path.exists(stale):
-        os.remove(stale)
-    for name in sorted(os.listdir(task_dir)):
-        if is_result_file(name):
-            shutil.copyfile(os.path.join(task_dir, name), os.path.join(record_dir, name))
-    with open(stale, "w") as f:
-        json.dump({"task": task, "options": task_options(task, opts)}, f, indent=1)
+def write_part_record(opts: SuiteOptions, task: str, part: Part, task_dir: str, files: list[str]) -> None:
+    docs = {}
+    for name in files:
+        with open(os.path.join(task_dir, name)) as f:
+            docs[name] = compact_results(json.load(f))
+    path = record_path(opts, task, part.name)
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    record = {"task": task, "part": part.name, "options": part.options, **code_version(),
+              "finished": time.strftime("%Y-%m-%dT%H:%M:%S"), "files": docs}
+    with open(f"{path}.tmp", "w") as f:  # one line of compact JSON: records are written once, read by machines
+        json.dump(record, f, separators=(",", ":"))
+        f.write("\n")
+    os.replace(f"{path}.tmp", path)
 
 
-def run_task(task: str, opts: SuiteOptions) -> None:
-    task_dir = os.path.join(opts.out, task)
-    os.makedirs(task_dir, exist_ok=True)
-    with open(os.path.join(task_dir, ".lock"), "w") as lock:
-        try:
-            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            raise RuntimeError(f"{task_dir} is in use by another r2diff suite")
-        if restore_record(task, opts, task_dir):
-            with Stage.lock:
-                print(f"[suite] {task}: finished earlier, results taken from {os.path.join(opts.results, 'runs', task)}", flush=True)
-            return
-        stage = Stage(task_dir)
-        data = os.path.join(opts.data_dir, f"{task}.h5")
+class TaskRun:
+    """One task's parts and the stages they share: the dataset and the two diffusion models are made once,
+    by whichever part needs them first (a part restored from its record needs neither)."""
+
+    def __init__(self, task: str, opts: SuiteOptions):
+        self.task, self.opts = task, opts
+        self.dir = os.path.join(opts.out, task)
+        os.makedirs(self.dir, exist_ok=True)
+        self.stage = Stage(self.dir)
+        self.data = os.path.join(opts.data_dir, f"{task}.h5")
+        self._models: dict[str, str] | None = None
+
+    def path(self, name: str) -> str:
+        return os.path.join(self.dir, name)
+
+    def dataset(self) -> str:
+        opts = self.opts
         collected = opts.train_episodes + opts.val_episodes
-        if not dataset_ready(data, collected, opts.test_episodes):
-            if os.path.isfile(data):
-                raise RuntimeError(f"{data} holds fewer than {collected}/{opts.test_episodes} train/test episodes; "
+        if not dataset_ready(self.data, collected, opts.test_episodes):
+            if os.path.isfile(self.data):
+                raise RuntimeError(f"{self.data} holds fewer than {collected}/{opts.test_episodes} train/test episodes; "
                                    "collect it again or lower --train-episodes/--val-episodes/--test-episodes")
-            resume = ["--resume"] if os.path.exists(data + ".partial") else []
-            stage("collect", ["collect", "--task", task, "--out", data, "--train", str(collected),
-                              "--test", str(opts.test_episodes), "--workers", str(opts.collect_workers), "--no-progress", *resume])
-        models = {}
-        for name, schedule in (("r2diff", "tuned"), ("basic", "linear")):
-            run_dir = os.path.join(task_dir, name)
-            # Tasks whose demonstrations nearly repeat need a lower beta_0 to reach their tuned alpha_bar_N;
-            # train reports the lowering and the model file records it.
-            stage(f"train-{name}", train_args(data, run_dir, schedule, opts, ["--lower-beta0"] if schedule == "tuned" else []))
-            models[name] = os.path.join(task_dir, f"{name}.safetensors")
-            export_if_stale(stage, run_dir, data, models[name])
-        if opts.choose_correction:
-            choose_correction_terms(stage, os.path.join(task_dir, "r2diff"), task_dir, data, models["r2diff"], opts)
-        if opts.choose_n:
-            choose_refine_step(stage, os.path.join(task_dir, "r2diff"), task_dir, data, models["r2diff"], opts)
-        episodes = [] if opts.eval_episodes is None else ["--episodes", str(opts.eval_episodes)]
-        stage("eval", ["eval", "--model", models["r2diff"], "--basic-model", models["basic"], "--data", data,
-                       "--methods", ",".join(MAIN_METHODS), *episodes, "--out", os.path.join(task_dir, "eval.json"),
-                       "--overlays", os.path.join(opts.results, "overlays"), "--overlay-count", "3", "--no-progress"])
+            resume = ["--resume"] if os.path.exists(self.data + ".partial") else []
+            self.stage("collect", ["collect", "--task", self.task, "--out", self.data, "--train", str(collected),
+                                   "--test", str(opts.test_episodes), "--workers", str(opts.collect_workers), "--no-progress", *resume])
+        return self.data
+
+    def train_diffusion(self, name: str, schedule: str, episodes: int | None = None, extra: list[str] = ()) -> str:
+        """Train (resumably) and export one diffusion model; returns its model file."""
+        data = self.dataset()
+        run_dir = self.path(name)
+        # Tasks whose demonstrations nearly repeat need a lower beta_0 to reach their tuned alpha_bar_N; train reports
+        # the lowering and the model file records it.
+        flags = [*extra, *(["--lower-beta0"] if schedule == "tuned" else [])]
+        self.stage(f"train-{name}", train_args(data, run_dir, schedule, self.opts, flags, episodes))
+        model = self.path(f"{name}.safetensors")
+        export_if_stale(self.stage, run_dir, data, model)
+        return model
+
+    def models(self) -> dict[str, str]:
+        """R2-Diff and Basic diffusion, with the choices made on validation written into R2-Diff's file."""
+        if self._models is None:
+            models = {"r2diff": self.train_diffusion("r2diff", "tuned"), "basic": self.train_diffusion("basic", "linear")}
+            if self.opts.choose_correction:
+                choose_correction_terms(self.stage, self.path("r2diff"), self.dir, self.data, models["r2diff"], self.opts)
+            if self.opts.choose_n:
+                choose_refine_step(self.stage, self.path("r2diff"), self.dir, self.data, models["r2diff"], self.opts)
+            self._models = models
+        return self._models
+
+    def eval(self, name: str, out: str, models: list[str], methods: list[str], *flags: str, episodes: int | None = None) -> str:
+        count = self.opts.eval_episodes if episodes is None else episodes
+        self.stage(name, ["eval", *models, "--data", self.dataset(), "--methods", ",".join(methods),
+                          *(["--episodes", str(count)] if count else []), "--out", self.path(out), *flags, "--no-progress"])
+        return out
+
+    # The parts -----------------------------------------------------------------------------------------
+
+    def diffusion(self) -> list[str]:
+        """R2-Diff, Basic diffusion and the retrievals on the test starts, DDIM, the MSE mean, denoise-check."""
+        opts, models = self.opts, self.models()
+        both = ["--model", models["r2diff"], "--basic-model", models["basic"]]
+        files = [self.eval("eval", "eval.json", both, MAIN_METHODS, "--overlays", os.path.join(opts.results, "overlays"),
+                           "--overlay-count", str(opts.overlay_count))]
         if opts.ddim_steps:
-            stage(f"eval-ddim-{opts.ddim_steps}", ["eval", "--model", models["r2diff"], "--data", data, "--methods", "r2diff-ret",
-                                                   "--sampler", "ddim", "--ddim-steps", str(opts.ddim_steps), *episodes,
-                                                   "--out", os.path.join(task_dir, f"ddim-{opts.ddim_steps}.json"), "--no-progress"])
-        # A results file of its own, like the baselines': the main evaluation stays valid without it.
-        stage("eval-retrieval-mean", ["eval", "--model", models["r2diff"], "--data", data, "--methods", "mse-mean,mse-mean-refine",
-                                      "--neighbours", str(RETRIEVAL_MEAN_NEIGHBOURS), *episodes,
-                                      "--out", os.path.join(task_dir, "retrieval-mean.json"), "--no-progress"])
-        check = os.path.join(task_dir, "denoise-check.json")
+            files.append(self.eval(f"eval-ddim-{opts.ddim_steps}", f"ddim-{opts.ddim_steps}.json", ["--model", models["r2diff"]],
+                                   ["r2diff-ret"], "--sampler", "ddim", "--ddim-steps", str(opts.ddim_steps)))
+        if opts.retrieval_mean:
+            # A results file of its own: the main evaluation stays valid without it.
+            files.append(self.eval("eval-retrieval-mean", "retrieval-mean.json", ["--model", models["r2diff"]],
+                                   ["mse-mean", "mse-mean-refine"], "--neighbours", str(RETRIEVAL_MEAN_NEIGHBOURS)))
+        check = self.path("denoise-check.json")
         if is_stale(check, models["r2diff"]):
             split = "validation" if opts.val_episodes else "test"
-            stage("denoise-check", ["denoise-check", models["r2diff"], "--data", data, "--split", split, "--out", check])
-        if task in opts.baseline_tasks:
-            # A results file of their own: adding baselines later does not invalidate the main evaluation.
-            runs = []
-            for kind in ("dp", "vinn"):
-                run_dir = os.path.join(task_dir, kind)
-                resume = ["--resume"] if os.path.isfile(os.path.join(run_dir, "checkpoint.pt")) else []
-                iterations = opts.dp_iterations if kind == "dp" else opts.vinn_iterations
-                stage(f"train-{kind}", ["baseline", kind, "--data", data, "--out", run_dir, "--iterations", str(iterations), "--limit-episodes", str(opts.train_episodes),
-                                        "--threads", "1", "--no-progress", *resume])
-                runs += [f"--{kind}-run", run_dir]
-            stage("eval-baselines", ["eval", *runs, "--data", data, "--methods", "dp,vinn", *episodes,
-                                     "--out", os.path.join(task_dir, "eval-baselines.json"), "--no-progress"])
-        if task in opts.sweep_n_tasks:
-            from r2diff.model.export import load_model_file
+            self.stage("denoise-check", ["denoise-check", models["r2diff"], "--data", self.data, "--split", split, "--out", check])
+        files.append("denoise-check.json")
+        with open(self.path("alpha-bar.json"), "w") as f:
+            # alpha_bar_N of the dataset by neighbour rank and of each model file's schedule: the report needs both
+            # and a record holds neither the dataset nor the model files.
+            from r2diff.evaluation.report import alpha_bar_of
+            from r2diff.model.model_file import alpha_bar_N
 
-            steps = load_model_file(models["r2diff"]).schedule.steps
-            for n in sorted({0, *start_step_candidates(steps)}):
-                stage(f"sweep-n-{n}", ["eval", "--model", models["r2diff"], "--data", data, "--methods", "r2diff-ret",
-                                       "--start-step", str(n), *episodes, "--out", os.path.join(task_dir, f"sweep-n-{n}.json"),
-                                       "--no-progress"])
-        if task == opts.sweep_schedule_task:
-            for name, flags, _ in SCHEDULE_VARIANTS:
-                run_dir = os.path.join(task_dir, f"r2diff-{name}")
-                stage(f"train-r2diff-{name}", train_args(data, run_dir, "tuned", opts, [*flags, "--lower-beta0"]))
-                model = os.path.join(task_dir, f"r2diff-{name}.safetensors")
-                export_if_stale(stage, run_dir, data, model)
-                stage(f"sweep-{name}", ["eval", "--model", model, "--data", data, "--methods", "r2diff-ret", *episodes,
-                                        "--out", os.path.join(task_dir, f"sweep-{name}.json"), "--no-progress"])
-        write_record(task, opts, task_dir, data)
+            json.dump({"by_rank": alpha_bar_of(self.data, opts.train_episodes),
+                       "models": {name: alpha_bar_N(path) for name, path in models.items()}}, f, indent=1)
+        with open(self.path("training.json"), "w") as f:
+            json.dump({name: training_summary(self.path(name)) for name in models}, f, indent=1)
+        files += ["alpha-bar.json", "training.json"]
+        files += [n for n in ("choose-correction.json", "choose-correction-sweep.json", "choose-n.json")
+                  if os.path.isfile(self.path(n))]
+        files += sorted(n for n in os.listdir(self.dir) if n.startswith("validate-n-") and n.endswith(".json"))
+        return files
+
+    def baseline(self, kind: str) -> list[str]:
+        """One learned baseline trained on the same demonstrations and evaluated on the same test starts."""
+        data = self.dataset()
+        run_dir = self.path(kind)
+        resume = ["--resume"] if os.path.isfile(os.path.join(run_dir, "checkpoint.pt")) else []
+        self.stage(f"train-{kind}", ["baseline", kind, "--data", data, "--out", run_dir,
+                                     "--iterations", str(self.opts.baseline_iterations[kind]),
+                                     "--limit-episodes", str(self.opts.train_episodes), "--threads", "1", "--no-progress", *resume])
+        with open(self.path(f"training-{kind}.json"), "w") as f:
+            json.dump({kind: training_summary(run_dir)}, f, indent=1)
+        return [self.eval(f"eval-{kind}", f"eval-{kind}.json", [f"--{kind}-run", run_dir], [kind]), f"training-{kind}.json"]
+
+    def sweep_n(self) -> list[str]:
+        model = self.models()["r2diff"]
+        from r2diff.model.export import load_model_file
+
+        steps = load_model_file(model).schedule.steps
+        return [self.eval(f"sweep-n-{n}", f"sweep-n-{n}.json", ["--model", model], ["r2diff-ret"], "--start-step", str(n))
+                for n in sorted({0, *start_step_candidates(steps)})]
+
+    def sweep_schedule(self) -> list[str]:
+        from r2diff.model.model_file import alpha_bar_N
+
+        files, alpha = [], {}
+        for name, flags, _ in SCHEDULE_VARIANTS:
+            if name in self.opts.schedule_variants:
+                model = self.train_diffusion(f"r2diff-{name}", "tuned", extra=flags)
+                alpha[f"r2diff-{name}"] = alpha_bar_N(model)
+                files.append(self.eval(f"sweep-{name}", f"sweep-{name}.json", ["--model", model], ["r2diff-ret"]))
+        with open(self.path(SWEEP_ALPHA_BAR), "w") as f:  # the report's alpha_bar_N of each variant
+            json.dump({"models": alpha}, f, indent=1)
+        return files + [SWEEP_ALPHA_BAR]
+
+    def demonstrations(self, episodes: int) -> list[str]:
+        """R2-Diff (ret), Basic diffusion (rand) and the chosen baseline trained on the first E demonstrations,
+        evaluated on the same test starts as the full runs."""
+        r2diff = self.train_diffusion(f"r2diff-E{episodes}", "tuned", episodes)
+        basic = self.train_diffusion(f"basic-E{episodes}", "linear", episodes)
+        files = [self.eval(f"eval-E{episodes}", f"demonstrations-{episodes}.json", ["--model", r2diff, "--basic-model", basic],
+                           ["r2diff-ret", "basic-rand"])]
+        kind = self.opts.demonstration_baseline
+        if kind:
+            run_dir = self.path(f"{kind}-E{episodes}")
+            resume = ["--resume"] if os.path.isfile(os.path.join(run_dir, "checkpoint.pt")) else []
+            self.stage(f"train-{kind}-E{episodes}", ["baseline", kind, "--data", self.data, "--out", run_dir,
+                                                      "--iterations", str(self.opts.baseline_iterations[kind]),
+                                                      "--limit-episodes", str(episodes), "--threads", "1", "--no-progress", *resume])
+            files.append(self.eval(f"eval-{kind}-E{episodes}", f"demonstrations-{episodes}-{kind}.json",
+                                   [f"--{kind}-run", run_dir], [kind]))
+        with open(self.path(f"training-E{episodes}.json"), "w") as f:
+            json.dump({name: training_summary(self.path(f"{name}-E{episodes}")) for name in ("r2diff", "basic", *([kind] if kind else []))},
+                      f, indent=1)
+        return files + [f"training-E{episodes}.json"]
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
+    from r2diff.baselines import BASELINE_ITERATIONS, KINDS
     from r2diff.model.config import PRESETS
 
     p = subparsers.add_parser(
@@ -391,16 +580,21 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="collect, train, export and evaluate several tasks; write the result tables and charts",
         description="For each task: collect the dataset (kept if DATA_DIR/<task>.h5 already holds enough episodes), "
         "train R2-Diff (tuned schedule) and Basic diffusion (linear schedule) at a preset (default cpu), export both, "
-        "measure R2-Diff's denoising of ground-truth motions (r2diff denoise-check), optionally train the Diffusion-Policy-style and VINN baselines, and run `r2diff eval`; then write "
-        "RESULTS/README.md (tables in the paper's layout), RESULTS/results.json and PNG charts. Resumable: "
-        "run the same command again after a kill. A finished task's results are recorded in RESULTS/runs/<task>/ "
-        "and reused by a later suite with the same options, on this machine or another one.",
+        "measure R2-Diff's denoising of ground-truth motions (r2diff denoise-check) and run `r2diff eval`; then, on "
+        "--baseline-tasks, train and evaluate the learned baselines; then the sweeps. Writes RESULTS/README.md (tables "
+        "in the paper's layout), RESULTS/results.json and PNG charts. Resumable: run the same command again after a "
+        "kill. Each finished part of a task (its diffusion rows, each baseline, each sweep) is recorded in "
+        "RESULTS/runs/<task>/<part>.json with the options and the commit that produced it, and reused by a later "
+        "suite with the same options, on this machine or another one.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
-    p.add_argument("--tasks", default=PAPER_TASKS, help="comma-separated Meta-World v3 tasks")
+    tasks = p.add_mutually_exclusive_group()
+    tasks.add_argument("--tasks", default=None, help="comma-separated Meta-World v3 tasks (default: the easy8 set)")
+    tasks.add_argument("--task-set", choices=sorted(TASK_SETS), default=None,
+                       help="a named set: " + "; ".join(f"{k}: {', '.join(v)}" for k, v in TASK_SETS.items()))
     p.add_argument("--out", default="runs/suite", help="work directory: runs, model files, eval results, logs")
     p.add_argument("--data-dir", default="data", help="datasets DATA_DIR/<task>.h5 (collected when missing)")
-    p.add_argument("--results", default="docs/results", help="where the tables, JSON and charts go")
+    p.add_argument("--results", default="docs/results", help="where the tables, JSON, charts and records go")
     p.add_argument("--train-episodes", type=int, default=400, help="training demonstrations per task")
     p.add_argument("--val-episodes", type=int, default=100,
                    help="demonstrations after the training ones, held out for validation (denoise-check; collected into the train split)")
@@ -414,9 +608,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--lr", type=float, default=1e-3, help="learning rate of the diffusion models")
     p.add_argument("--lr-schedule", default="step", choices=["step", "cosine"],
                    help="learning-rate schedule of the diffusion models (see r2diff train --help)")
-    p.add_argument("--baseline-tasks", default="", help="tasks that also train and evaluate dp and vinn")
-    p.add_argument("--dp-iterations", type=int, default=150, help="training iterations of the Diffusion-Policy-style model")
-    p.add_argument("--vinn-iterations", type=int, default=60, help="BYOL training iterations of VINN's encoder")
+    p.add_argument("--baseline-tasks", default="", help="tasks that also train and evaluate the --baselines")
+    p.add_argument("--baselines", default="dp,vinn", help=f"comma-separated learned baselines of --baseline-tasks ({', '.join(KINDS)})")
+    for kind in KINDS:
+        p.add_argument(f"--{kind}-iterations", type=int, default=BASELINE_ITERATIONS[kind],
+                       help=f"training iterations of the {kind} baseline")
     p.add_argument("--sweep-n-tasks", default="", help="tasks whose r2diff-ret is swept over n = 0, N/4, N/2, 3N/4, N")
     p.add_argument("--choose-n", action="store_true",
                    help="choose R2-Diff's start step n per task on the validation episodes (R2-Diff (ret) from N/4, N/2, "
@@ -427,15 +623,25 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    f"(r2diff denoise-check --correction-terms {','.join(map(str, CORRECTION_CANDIDATES))}; the "
                    f"{CORRECTION_RULE}) and write it into the model file (r2diff export --correction-terms); with "
                    "--choose-n, n is chosen after it (default: the whole correction, the paper's)")
-    p.add_argument("--sweep-schedule-task", default=None, help="task that trains N = 100, 500 and rank 5, 10 variants")
+    p.add_argument("--sweep-schedule-tasks", default="", help="tasks that train and evaluate the --schedule-variants")
+    p.add_argument("--schedule-variants", default=",".join(name for name, _, _ in SCHEDULE_VARIANTS),
+                   help="R2-Diff variants of --sweep-schedule-tasks: " + "; ".join(f"{n}: {label}" for n, _, label in SCHEDULE_VARIANTS))
+    p.add_argument("--demonstration-tasks", default="", help="tasks whose R2-Diff (ret), Basic diffusion (rand) and "
+                   "--demonstration-baseline are trained again on the first E demonstrations of each --demonstration-sizes")
+    p.add_argument("--demonstration-sizes", default="25,50,100", help="the E of --demonstration-tasks (below --train-episodes)")
+    p.add_argument("--demonstration-baseline", default=None, choices=KINDS,
+                   help="the baseline trained again on E demonstrations (default: none)")
     p.add_argument("--ddim-steps", type=int, default=10,
                    help="also evaluate R2-Diff (ret) with DDIM over this many steps (success and latency; 0: not)")
+    p.add_argument("--no-retrieval-mean", action="store_true",
+                   help="do not evaluate the MSE-mean start (mse-mean) and its refinement (mse-mean-refine)")
+    p.add_argument("--overlay-count", type=int, default=3, help="test episodes per task drawn into RESULTS/overlays")
     p.add_argument("--jobs", type=int, default=2, help="tasks processed in parallel (one process each)")
     p.add_argument("--collect-workers", type=int, default=1, help="simulator workers of each collection")
     p.add_argument("--ship", default="", help="tasks whose R2-Diff model file is copied to SHIP_DIR/<task>.safetensors")
     p.add_argument("--ship-dir", default="models", help="where --ship puts the model files (the README's default model)")
     p.add_argument("--report-only", action="store_true",
-                   help="only rewrite the tables and charts from finished results (runs and ships nothing)")
+                   help="only rewrite the tables and charts from the recorded parts (runs and ships nothing)")
     p.set_defaults(func=run)
 
 
@@ -443,37 +649,107 @@ def split(text: str) -> tuple[str, ...]:
     return tuple(t.strip() for t in text.split(",") if t.strip())
 
 
-def run(args: argparse.Namespace) -> int:
-    from r2diff.evaluation.report import write_report
+def options_from_args(args: argparse.Namespace) -> SuiteOptions:
+    from r2diff.baselines import KINDS
 
-    opts = SuiteOptions(tasks=list(split(args.tasks)), out=args.out, data_dir=args.data_dir, results=args.results,
-                        train_episodes=args.train_episodes, val_episodes=args.val_episodes, test_episodes=args.test_episodes,
-                        eval_episodes=args.eval_episodes or None, iterations=args.iterations, batch_size=args.batch_size, lr=args.lr, lr_schedule=args.lr_schedule,
-                        baseline_tasks=split(args.baseline_tasks), dp_iterations=args.dp_iterations, vinn_iterations=args.vinn_iterations,
-                        sweep_n_tasks=split(args.sweep_n_tasks), choose_n=args.choose_n, choose_correction=args.choose_correction, sweep_schedule_task=args.sweep_schedule_task, ddim_steps=args.ddim_steps,
-                        jobs=args.jobs, collect_workers=args.collect_workers, ship=split(args.ship), ship_dir=args.ship_dir,
-                        preset=args.preset, train_flags=tuple(shlex.split(args.train_flags)))
-    if not opts.tasks:
+    tasks = list(TASK_SETS[args.task_set] if args.task_set else split(args.tasks) if args.tasks is not None else TASK_SETS["easy8"])
+    if not tasks:
         raise InputError("--tasks is empty")
+    unknown = [t for t in tasks if tasks.count(t) > 1]
+    if unknown:
+        raise InputError(f"--tasks names {unknown[0]} twice")
+    baselines = split(args.baselines)
+    for kind in baselines:
+        if kind not in KINDS:
+            raise InputError(f"--baselines: unknown baseline {kind!r}; known: {', '.join(KINDS)}")
+    variants = split(args.schedule_variants)
+    known_variants = [name for name, _, _ in SCHEDULE_VARIANTS]
+    for name in variants:
+        if name not in known_variants:
+            raise InputError(f"--schedule-variants: unknown variant {name!r}; known: {', '.join(known_variants)}")
+    try:
+        sizes = tuple(int(e) for e in split(args.demonstration_sizes))
+    except ValueError:
+        raise InputError(f"--demonstration-sizes must be comma-separated integers, got {args.demonstration_sizes!r}") from None
+    if split(args.demonstration_tasks) and (not sizes or any(not 0 < e < args.train_episodes for e in sizes)):
+        raise InputError(f"--demonstration-sizes must lie in 1..{args.train_episodes - 1} (the full runs train on "
+                         f"--train-episodes {args.train_episodes}), got {args.demonstration_sizes}")
+    for flag, value in (("--iterations", args.iterations), ("--batch-size", args.batch_size), ("--jobs", args.jobs),
+                        ("--train-episodes", args.train_episodes), ("--test-episodes", args.test_episodes),
+                        ("--collect-workers", args.collect_workers),
+                        *((f"--{kind}-iterations", getattr(args, f"{kind.replace('-', '_')}_iterations")) for kind in KINDS)):
+        if value < 1:
+            raise InputError(f"{flag} must be at least 1, got {value}")
+    for flag, value in (("--val-episodes", args.val_episodes), ("--eval-episodes", args.eval_episodes),
+                        ("--ddim-steps", args.ddim_steps), ("--overlay-count", args.overlay_count)):
+        if value < 0:
+            raise InputError(f"{flag} must not be negative, got {value}")
+    opts = SuiteOptions(tasks=tasks, out=args.out, data_dir=args.data_dir, results=args.results,
+                        train_episodes=args.train_episodes, val_episodes=args.val_episodes, test_episodes=args.test_episodes,
+                        eval_episodes=args.eval_episodes or None, iterations=args.iterations, batch_size=args.batch_size,
+                        lr=args.lr, lr_schedule=args.lr_schedule, baseline_tasks=split(args.baseline_tasks), baselines=baselines,
+                        baseline_iterations={kind: getattr(args, f"{kind.replace('-', '_')}_iterations") for kind in KINDS},
+                        sweep_n_tasks=split(args.sweep_n_tasks), choose_n=args.choose_n, choose_correction=args.choose_correction,
+                        sweep_schedule_tasks=split(args.sweep_schedule_tasks), schedule_variants=variants,
+                        demonstration_tasks=split(args.demonstration_tasks), demonstration_sizes=sizes,
+                        demonstration_baseline=args.demonstration_baseline, ddim_steps=args.ddim_steps,
+                        retrieval_mean=not args.no_retrieval_mean, overlay_count=args.overlay_count, jobs=args.jobs,
+                        collect_workers=args.collect_workers, ship=split(args.ship), ship_dir=args.ship_dir,
+                        preset=args.preset, train_flags=tuple(shlex.split(args.train_flags)))
+    for flag, named in (("--baseline-tasks", opts.baseline_tasks), ("--sweep-n-tasks", opts.sweep_n_tasks),
+                        ("--sweep-schedule-tasks", opts.sweep_schedule_tasks), ("--demonstration-tasks", opts.demonstration_tasks),
+                        ("--ship", opts.ship)):
+        outside = [t for t in named if t not in tasks]
+        if outside:
+            raise InputError(f"{flag} names {', '.join(outside)}, not among the suite's tasks")
     for flag, on in (("--choose-n", opts.choose_n), ("--choose-correction", opts.choose_correction)):
         if on and not opts.val_episodes:
             raise InputError(f"{flag} chooses on the validation episodes: it needs --val-episodes > 0")
+    return opts
+
+
+def run_parts(run: TaskRun, parts: list[Part], lock: threading.Lock, report_only: bool = False) -> None:
+    """Each part of one phase of a task: restored from its record, or run and recorded. Parts of one task never run
+    at once (they share its dataset and run directories); a lock file keeps two suites apart."""
+    with lock, open(os.path.join(run.dir, ".lock"), "w") as handle:
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise RuntimeError(f"{run.dir} is in use by another r2diff suite")
+        for part in parts:
+            if restore_part(run.opts, run.task, part, run.dir):
+                with Stage.lock:
+                    print(f"[suite] {run.task}: {part.name} finished earlier, taken from {record_path(run.opts, run.task, part.name)}",
+                          flush=True)
+            elif not report_only:
+                write_part_record(run.opts, run.task, part, run.dir, part.run())
+                with Stage.lock:
+                    print(f"[suite] {run.task}: {part.name} done", flush=True)
+
+
+def run(args: argparse.Namespace) -> int:
+    from r2diff.evaluation.report import write_report
+
+    opts = options_from_args(args)
     os.makedirs(opts.out, exist_ok=True)
     # The tables are those of the suite command itself, also when --report-only rewrites them.
     command = "r2diff " + " ".join(shlex.quote(a) for a in sys.argv[1:] if a != "--report-only")
     with open(os.path.join(opts.out, "suite.json"), "w") as f:
         json.dump({"command": command, "options": opts.__dict__}, f, indent=1, default=list)
+    runs = {task: TaskRun(task, opts) for task in opts.tasks}
+    locks = {task: threading.Lock() for task in opts.tasks}
+    phases = [(task, parts) for phase in zip(*(task_parts(runs[t]) for t in opts.tasks)) for task, parts in zip(opts.tasks, phase)]
     failures = {}
-    if not args.report_only:
-        with ThreadPoolExecutor(max_workers=max(1, opts.jobs)) as pool:
-            futures = {task: pool.submit(run_task, task, opts) for task in opts.tasks}
-            for task, future in futures.items():
-                try:
-                    future.result()
-                    print(f"[suite] {task}: done", flush=True)
-                except Exception as err:  # one task's failure must not lose the others' results
-                    failures[task] = str(err)
-                    print(f"[suite] {task}: FAILED: {err}", file=sys.stderr, flush=True)
+    # Phase by phase over all tasks (a later phase of a task waits for its earlier ones through the task's lock).
+    with ThreadPoolExecutor(max_workers=1 if args.report_only else opts.jobs) as pool:
+        futures = [(task, pool.submit(run_parts, runs[task], parts, locks[task], args.report_only))
+                   for task, parts in phases if parts]
+        for task, future in futures:
+            try:
+                future.result()
+            except Exception as err:  # one task's failure must not lose the others' results
+                failures.setdefault(task, str(err))
+                print(f"[suite] {task}: FAILED: {err}", file=sys.stderr, flush=True)
     write_report(opts, command)
     for task in () if args.report_only else opts.ship:
         model = os.path.join(opts.out, task, "r2diff.safetensors")
