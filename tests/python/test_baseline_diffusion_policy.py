@@ -89,7 +89,8 @@ def test_sampler_with_an_oracle_noise_predictor_returns_the_motion():
 
     policy = dp.DiffusionPolicy(Oracle(), normaliser=None, motion_length=length, steps=steps, image_size=32)
     out = policy.predict(torch.zeros(1, 4, 8, 8), torch.Generator().manual_seed(0))
-    torch.testing.assert_close(out, x0[0], atol=1e-4, rtol=0)
+    torch.testing.assert_close(out.motion, x0[0], atol=1e-4, rtol=0)
+    assert out.neighbours is None  # no retrieval: executed over the training split's median duration
 
 
 def test_resumed_run_matches_uninterrupted(dataset, tmp_path):
@@ -138,10 +139,10 @@ def test_training_lowers_the_loss_and_predictions_are_reproducible(dataset, tmp_
     np.testing.assert_allclose(policy.schedule.alpha_bars[1:], _squaredcos_alpha_bars(20), rtol=1e-12, atol=1e-15)
     assert all(torch.equal(p, e) for p, e in zip(policy.net.state_dict().values(), _ckpt(run)["ema"].values()))
     image = torch.rand(1, 4, 32, 32)
-    one = policy.predict(image, torch.Generator().manual_seed(5))
+    one = policy.predict(image, torch.Generator().manual_seed(5)).motion
     assert one.shape == (16, 10) and one.abs().max() <= 1.0
-    assert torch.equal(one, policy.predict(image, torch.Generator().manual_seed(5)))
-    assert not torch.equal(one, policy.predict(image, torch.Generator().manual_seed(6)))
+    assert torch.equal(one, policy.predict(image, torch.Generator().manual_seed(5)).motion)
+    assert not torch.equal(one, policy.predict(image, torch.Generator().manual_seed(6)).motion)
 
 
 def test_missing_dataset_names_the_path(tmp_path):

@@ -75,7 +75,7 @@ def test_knn_rule_matches_hand_computed_weights():
     assert idx.tolist() == [0, 4, 1]
     np.testing.assert_allclose(dist.numpy(), d[order], rtol=1e-6)
     np.testing.assert_allclose(weights.numpy(), w, rtol=1e-6)
-    np.testing.assert_allclose(vinn.knn_motion(features, motions, query, 3).numpy(), expected, rtol=1e-6)
+    np.testing.assert_allclose(vinn.knn_motion(features, motions, query, 3)[0].numpy(), expected, rtol=1e-6)
     with pytest.raises(ValueError, match="k = 6"):
         vinn.nearest(features, query, 6)
 
@@ -93,8 +93,9 @@ def test_trained_policy_retrieves_a_training_image_first(dataset, tmp_path):
     for i in unique[:2]:
         idx, dist = policy.neighbours(train.images[i : i + 1])
         assert idx[0] == i and dist[0] < 1e-4 and dist[1] > 10 * dist[0] + 1e-4
-        pred = policy.predict(train.images[i : i + 1], torch.Generator())
-        assert pred.shape == (8, 10)
+        prediction = policy.predict(train.images[i : i + 1], torch.Generator())
+        pred = prediction.motion
+        assert pred.shape == (8, 10) and prediction.neighbours == [int(j) for j in idx]
         # Distance ~0 against ~O(1) to the next: softmax(-d) puts the largest weight on the image's own motion.
         assert (pred - motions[i]).abs().mean() < (pred - motions[idx[1]]).abs().mean()
     with pytest.raises(ValueError, match="image must be"):

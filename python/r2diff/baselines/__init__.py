@@ -4,9 +4,10 @@ Every baseline module offers the same three things, so `r2diff eval` treats them
 
 - ``train(opts)``: train on ``opts.data`` into ``opts.out`` (atomic checkpoints, ``resume`` continues to the
   same weights), writing ``baseline.json`` (kind, options, normaliser, image size) next to the checkpoint;
-- ``load(run_dir)``: the trained policy, an object with ``predict(image, generator) -> (T, 10)`` normalised
-  motion for one preprocessed image ``(1, 4, S, S)`` (r2diff.model.data.preprocess_images) and a
-  ``normaliser`` (r2diff.schedule.Normaliser) that maps it back to the dataset's units;
+- ``load(run_dir)``: the trained policy, an object with ``predict(image, generator) -> Prediction`` (a (T, 10)
+  normalised motion, and the training episodes it was retrieved from, if any) for one preprocessed image
+  ``(1, 4, S, S)`` (r2diff.model.data.preprocess_images), an ``image_size`` and a ``normaliser``
+  (r2diff.schedule.Normaliser) that maps the motion back to the dataset's units;
 - ``register(subparsers)``: its ``r2diff baseline <kind>`` training command.
 """
 
@@ -17,13 +18,24 @@ import json
 import os
 from dataclasses import dataclass, fields
 
+import torch
+
 # kind -> the module that trains and loads it; its `r2diff eval` method has the kind's name and reads
 # `--<kind>-run`.
-MODULES = {"dp": "r2diff.baselines.diffusion_policy", "vinn": "r2diff.baselines.vinn"}
+MODULES = {"rt1": "r2diff.baselines.rt1", "vinn": "r2diff.baselines.vinn", "dmo-ebm": "r2diff.baselines.dmo_ebm",
+           "dp": "r2diff.baselines.diffusion_policy"}
 KINDS = tuple(MODULES)
 # The suite's default training iterations of each kind (a smoke-sized budget; the results' commands set their own).
-BASELINE_ITERATIONS = {"dp": 150, "vinn": 60}
+BASELINE_ITERATIONS = {"rt1": 150, "vinn": 60, "dmo-ebm": 150, "dp": 150}
 RUN_INFO = "baseline.json"
+
+
+@dataclass
+class Prediction:
+    motion: torch.Tensor  # (T, 10), normalised
+    # The training episodes the motion was retrieved from, nearest first: it is executed over the mean of their
+    # durations, as R2-Diff's retrieved starts are; None: over the training split's median duration.
+    neighbours: list[int] | None = None
 
 
 def load(run_dir: str):
@@ -55,6 +67,8 @@ class BaselineOptions:
     checkpoint_every: int = 100
     max_minutes: float | None = None
     limit_episodes: int | None = None
+    # Train episodes after the first limit_episodes, held out: their loss is logged at every checkpoint.
+    val_episodes: int = 0
     resume: bool = False
     progress: bool = True
     threads: int | None = None
@@ -72,6 +86,8 @@ def add_common_arguments(parser: argparse.ArgumentParser, defaults) -> None:
     parser.add_argument("--checkpoint-every", type=int, default=defaults.checkpoint_every, help="iterations between checkpoints")
     parser.add_argument("--max-minutes", type=float, default=None, help="stop (with a checkpoint) after this many minutes")
     parser.add_argument("--limit-episodes", type=int, default=None, help="use only the first E training episodes")
+    parser.add_argument("--val-episodes", type=int, default=0,
+                        help="train episodes after the first E held out: their loss is logged at every checkpoint (train.csv)")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
     parser.add_argument("--resume", action="store_true", help="continue from RUN_DIR/checkpoint.pt")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")

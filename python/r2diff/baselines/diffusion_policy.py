@@ -18,7 +18,6 @@ import copy
 import json
 import math
 import os
-import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -26,22 +25,20 @@ import numpy as np
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
-from tqdm import tqdm
 
 from r2diff import schedule as sched
-from r2diff.baselines import RUN_INFO, BaselineOptions, add_common_arguments, common_options
+from r2diff.baselines import RUN_INFO, BaselineOptions, Prediction, add_common_arguments, common_options
+from r2diff.baselines.fit import FitResult, fit, validation_split
 from r2diff.baselines.resnet import ResNet18GN, channels_per_group
 from r2diff.errors import InputError
 from r2diff.model import data as data_io
 from r2diff.model.scheduler import Scheduler
-from r2diff.model.train import BatchOrder, append_csv, atomic_save, ema_update, truncate_csv
+from r2diff.model.train import BatchOrder, atomic_save, ema_update
 
 KIND = "dp"
 CHECKPOINT = "checkpoint.pt"
-LOG_CSV = "train.csv"
-CSV_FIELDS = ["iteration", "loss", "samples_per_s", "elapsed_s"]
 # Options that do not change the trained weights; everything else must match for a resume.
-_RUNTIME_OPTIONS = ("out", "iterations", "checkpoint_every", "max_minutes", "resume", "progress", "threads")
+_RUNTIME_OPTIONS = ("out", "iterations", "checkpoint_every", "max_minutes", "resume", "progress", "threads", "val_episodes")
 
 
 @dataclass
@@ -169,19 +166,11 @@ def noise_schedule(steps: int) -> sched.Schedule:
 # --------------------------------------------------------------------------------------------------
 
 
-@dataclass
-class TrainResult:
-    iteration: int
-    last_loss: float
-    samples_per_s: float
-    wall_s: float
-
-
 def _weight_options(opts: DiffusionPolicyOptions) -> dict:
     return {k: v for k, v in asdict(opts).items() if k not in _RUNTIME_OPTIONS} | {"down_dims": list(opts.down_dims)}
 
 
-def train(opts: DiffusionPolicyOptions) -> TrainResult:
+def train(opts: DiffusionPolicyOptions) -> FitResult:
     """Train into opts.out. A checkpoint there of the same settings that already reached opts.iterations is
     kept and train returns at once (whether or not resume is set); otherwise resume=True continues from the
     checkpoint and resume=False starts afresh."""
@@ -192,7 +181,7 @@ def train(opts: DiffusionPolicyOptions) -> TrainResult:
     settings = _weight_options(opts)
     ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=False) if ckpt_path.exists() else None
     if ckpt is not None and ckpt["settings"] == settings and ckpt["iteration"] >= opts.iterations:
-        return TrainResult(ckpt["iteration"], ckpt["last_loss"], float("nan"), 0.0)
+        return FitResult(ckpt["iteration"], ckpt["last_loss"], float("nan"), float("nan"), 0.0)
     if opts.resume:
         if ckpt is None:
             raise FileNotFoundError(f"resume: no checkpoint at {ckpt_path}")
@@ -201,10 +190,12 @@ def train(opts: DiffusionPolicyOptions) -> TrainResult:
             raise ValueError(f"resume: {ckpt_path} was trained with other settings ({', '.join(changed)})")
 
     info = data_io.read_info(opts.data)
-    split = data_io.read_split(opts.data, "train", opts.image_size, opts.limit_episodes)
+    count = data_io.training_episodes(opts.data, opts.limit_episodes, opts.val_episodes)
+    split = data_io.read_split(opts.data, "train", opts.image_size, count)
     normaliser = data_io.normaliser_for(split.motions)
     motions = torch.from_numpy(normaliser.normalise(split.motions)).to(torch.float32)
     images = split.images
+    val = validation_split(opts, opts.image_size, count)
     schedule = noise_schedule(opts.diffusion_steps)
     scheduler = Scheduler(schedule)
 
@@ -214,7 +205,8 @@ def train(opts: DiffusionPolicyOptions) -> TrainResult:
     optimizer = torch.optim.AdamW(model.parameters(), lr=opts.lr, weight_decay=opts.weight_decay)
     order = BatchOrder(len(motions), opts.batch_size, opts.seed)
     noise_gen = torch.Generator().manual_seed(opts.seed * 1009 + 1)
-    iteration, last_loss = 0, float("nan")
+    iteration = 0
+    last_loss = float("nan")
     if opts.resume:
         model.load_state_dict(ckpt["model"])
         ema.load_state_dict(ckpt["ema"])
@@ -225,60 +217,55 @@ def train(opts: DiffusionPolicyOptions) -> TrainResult:
     del ckpt  # a few hundred MB (weights, EMA and Adam moments) not needed while training
 
     out.mkdir(parents=True, exist_ok=True)
-    truncate_csv(out / LOG_CSV, iteration, CSV_FIELDS)
     run_info = {
         "kind": KIND, "options": asdict(opts), "arch": _arch(opts),
         "normaliser": {"minimum": normaliser.minimum.tolist(), "maximum": normaliser.maximum.tolist()},
         "image_size": opts.image_size, "motion_length": int(motions.shape[1]), "diffusion_steps": schedule.steps,
         "schedule": "squaredcos_cap_v2", "sampler": "ddpm", "prediction": "epsilon",
-        "dataset": {"path": info.path, "task": info.task, "train_episodes": len(motions),
+        "dataset": {"path": info.path, "task": info.task, "train_episodes": len(motions), "val_episodes": opts.val_episodes,
                     "stored_image_size": info.stored_image_size},
         "parameters": sum(p.numel() for p in model.parameters()),
     }
     (out / RUN_INFO).write_text(json.dumps(run_info, indent=2, default=str))
 
-    def checkpoint() -> None:
-        atomic_save({"iteration": iteration, "last_loss": last_loss, "settings": settings, "arch": _arch(opts),
-                      "model": model.state_dict(), "ema": ema.state_dict(), "optimizer": optimizer.state_dict(),
-                      "order": order.state(), "noise_gen": noise_gen.get_state()}, ckpt_path)
-
-    start = time.perf_counter()
-    deadline = start + 60 * opts.max_minutes if opts.max_minutes else None
-    rows: list[dict] = []
-    samples_per_s = float("nan")
-    bar = tqdm(total=opts.iterations, initial=iteration, desc="dp", unit="it", disable=not opts.progress, dynamic_ncols=True)
-    model.train()
-    while iteration < opts.iterations:
-        t0 = time.perf_counter()
+    def step() -> float:
+        nonlocal last_loss, iteration
         idx = order.next()
         x0 = motions[idx]
         steps = torch.randint(1, schedule.steps + 1, (len(idx),), generator=noise_gen)
         eps = torch.randn(x0.shape, generator=noise_gen)
-        xn = scheduler.add_noise(x0, eps, steps)
-        loss = F.mse_loss(model(images[idx], xn, steps), eps)
-        if not torch.isfinite(loss):
-            raise FloatingPointError(f"loss is {float(loss)} at iteration {iteration + 1}; lower lr (now {opts.lr:g})")
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        optimizer.step()
-        ema_update(ema, model, opts.ema_decay, iteration)
-        iteration += 1
+        model.train()
+        loss = F.mse_loss(model(images[idx], scheduler.add_noise(x0, eps, steps), steps), eps)
+        if torch.isfinite(loss):  # fit() stops at a non-finite loss before anything of this step is kept
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+            ema_update(ema, model, opts.ema_decay, iteration)
+            iteration += 1
         last_loss = float(loss.detach())
-        now = time.perf_counter()
-        samples_per_s = len(idx) / max(now - t0, 1e-9)
-        rows.append({"iteration": iteration, "loss": f"{last_loss:.6g}", "samples_per_s": f"{samples_per_s:.2f}",
-                     "elapsed_s": f"{now - start:.1f}"})
-        bar.update(1)
-        bar.set_postfix(loss=f"{last_loss:.4f}", samples_s=f"{samples_per_s:.1f}")
-        stop = deadline is not None and now > deadline
-        if iteration % opts.checkpoint_every == 0 or iteration == opts.iterations or stop:
-            append_csv(out / LOG_CSV, rows, CSV_FIELDS)
-            rows = []
-            checkpoint()
-        if stop:
-            break
-    bar.close()
-    return TrainResult(iteration, last_loss, samples_per_s, time.perf_counter() - start)
+        return last_loss
+
+    validate = None
+    if val is not None:
+        # The EMA weights' noise error at fixed noise and steps, as R2-Diff's trainer logs it.
+        val_motions = torch.from_numpy(normaliser.normalise(val.motions)).to(torch.float32)
+        val_gen = torch.Generator().manual_seed(12345)
+        val_steps = torch.randint(1, schedule.steps + 1, (len(val_motions),), generator=val_gen)
+        val_eps = torch.randn(val_motions.shape, generator=val_gen)
+        val_noisy = scheduler.add_noise(val_motions, val_eps, val_steps)
+
+        @torch.no_grad()
+        def validate() -> float:
+            pred = torch.cat([ema(val.images[i : i + 64], val_noisy[i : i + 64], val_steps[i : i + 64])
+                              for i in range(0, len(val_noisy), 64)])
+            return float(F.mse_loss(pred, val_eps))
+
+    def checkpoint(it: int) -> None:
+        atomic_save({"iteration": it, "last_loss": last_loss, "settings": settings, "arch": _arch(opts),
+                     "model": model.state_dict(), "ema": ema.state_dict(), "optimizer": optimizer.state_dict(),
+                     "order": order.state(), "noise_gen": noise_gen.get_state()}, ckpt_path)
+
+    return fit(opts, out, iteration, step, checkpoint, validate, KIND)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -300,7 +287,7 @@ class DiffusionPolicy:
         self.scheduler = Scheduler(self.schedule, clip_sample=1.0)
 
     @torch.no_grad()
-    def predict(self, image: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+    def predict(self, image: torch.Tensor, generator: torch.Generator | None = None) -> Prediction:
         if image.ndim != 4 or image.shape[0] != 1 or image.shape[1] != 4:
             raise ValueError(f"image must be (1, 4, S, S), got {tuple(image.shape)}")
         feature = self.net.encoder(image.to(torch.float32))  # the condition is the same at every step
@@ -309,7 +296,7 @@ class DiffusionPolicy:
             eps = self.net.unet(x, torch.tensor([n]), feature)
             z = torch.randn(x.shape, generator=generator) if n > 1 else None  # step 1 adds no noise
             x = self.scheduler.step(eps, n, n - 1, x, z)
-        return x[0]
+        return Prediction(x[0])
 
 
 def load(run_dir: str) -> DiffusionPolicy:

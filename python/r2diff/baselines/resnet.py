@@ -56,5 +56,9 @@ class ResNet18GN(nn.Module):
         self.stages = nn.Sequential(*stages)
         self.feature_dim = cin
 
+    def feature_map(self, image: torch.Tensor) -> torch.Tensor:
+        """(B, 8 width, S / 32, S / 32): the last stage's cells, before the pool."""
+        return self.stages(self.stem(image))
+
     def forward(self, image: torch.Tensor) -> torch.Tensor:
-        return self.stages(self.stem(image)).mean(dim=(2, 3))
+        return self.feature_map(image).mean(dim=(2, 3))

@@ -30,7 +30,6 @@ import argparse
 import copy
 import json
 import math
-import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -38,19 +37,17 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
-from tqdm import tqdm
 
-from r2diff.baselines import RUN_INFO, BaselineOptions, add_common_arguments, common_options
+from r2diff.baselines import RUN_INFO, BaselineOptions, Prediction, add_common_arguments, common_options
+from r2diff.baselines.fit import LOG_CSV, FitResult, fit, validation_split
 from r2diff.baselines.resnet import ResNet18GN, fixed_groups
 from r2diff.errors import InputError
 from r2diff.model import data as data_io
-from r2diff.model.train import BatchOrder, append_csv, atomic_save, truncate_csv
+from r2diff.model.train import BatchOrder, atomic_save
 from r2diff.schedule import Normaliser
 
 CHECKPOINT = "checkpoint.pt"
 INDEX = "index.pt"
-LOG_CSV = "train.csv"
-CSV_FIELDS = ["iteration", "loss", "s_per_it", "elapsed_s"]
 FEATURE_DIM = 512
 PROJECTION_HIDDEN, PROJECTION_DIM = 1024, 256
 # Options a resumed run must share with its checkpoint: they change the weights or the indexed episodes.
@@ -167,10 +164,11 @@ def nearest(features: torch.Tensor, query: torch.Tensor, k: int) -> tuple[torch.
     return idx, dist, torch.softmax(-dist, dim=0)
 
 
-def knn_motion(features: torch.Tensor, motions: torch.Tensor, query: torch.Tensor, k: int) -> torch.Tensor:
-    """The softmax(-distance)-weighted mean of the k nearest episodes' motions (N, T, D) -> (T, D)."""
+def knn_motion(features: torch.Tensor, motions: torch.Tensor, query: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The softmax(-distance)-weighted mean of the k nearest episodes' motions (N, T, D) -> (T, D), and the
+    indices of those episodes, nearest first."""
     idx, _, weights = nearest(features, query, k)
-    return (weights[:, None, None] * motions[idx]).sum(dim=0)
+    return (weights[:, None, None] * motions[idx]).sum(dim=0), idx
 
 
 @torch.no_grad()
@@ -199,9 +197,11 @@ class VinnPolicy:
         idx, dist, _ = nearest(self.features, self._feature(image), self.k)
         return idx, dist
 
-    def predict(self, image: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
-        """(T, 10) normalised motion; GENERATOR is unused, VINN is deterministic."""
-        return knn_motion(self.features, self.motions, self._feature(image), self.k)
+    def predict(self, image: torch.Tensor, generator: torch.Generator | None = None) -> Prediction:
+        """The weighted mean of the k nearest episodes' normalised motions, executed over the mean of their
+        durations; GENERATOR is unused, VINN is deterministic."""
+        motion, idx = knn_motion(self.features, self.motions, self._feature(image), self.k)
+        return Prediction(motion, [int(i) for i in idx])
 
 
 def load(run_dir: str, k: int | None = None) -> VinnPolicy:
@@ -222,14 +222,6 @@ def load(run_dir: str, k: int | None = None) -> VinnPolicy:
 # --------------------------------------------------------------------------------------------------
 # Training
 # --------------------------------------------------------------------------------------------------
-
-
-@dataclass
-class VinnResult:
-    iteration: int
-    last_loss: float
-    seconds_per_iteration: float
-    wall_s: float
 
 
 def _build_index(out: Path, online: nn.ModuleDict, images: torch.Tensor, motions: torch.Tensor, iteration: int) -> None:
@@ -254,18 +246,20 @@ def _index_iteration(out: Path) -> int | None:
     return torch.load(path, map_location="cpu", weights_only=True)["iteration"] if path.exists() else None
 
 
-def train(opts: VinnOptions) -> VinnResult:
+def train(opts: VinnOptions) -> FitResult:
     """BYOL on the train images into OPTS.out, then the kNN index of their features and motions."""
     if opts.threads:
         torch.set_num_threads(opts.threads)
     info = data_io.read_info(opts.data)
     out = Path(opts.out)
     out.mkdir(parents=True, exist_ok=True)
-    split = data_io.read_split(opts.data, "train", opts.image_size, opts.limit_episodes)
+    count = data_io.training_episodes(opts.data, opts.limit_episodes, opts.val_episodes)
+    split = data_io.read_split(opts.data, "train", opts.image_size, count)
     normaliser = data_io.normaliser_for(split.motions)
     motions = torch.from_numpy(normaliser.normalise(split.motions)).to(torch.float32)
     if not 1 <= opts.k <= len(motions):
         raise ValueError(f"k = {opts.k} must be between 1 and the {len(motions)} training episodes")
+    val = validation_split(opts, opts.image_size, count)
 
     torch.manual_seed(opts.seed)
     online = make_online()
@@ -295,51 +289,40 @@ def train(opts: VinnOptions) -> VinnResult:
     if iteration >= opts.iterations:  # already trained (the evaluation suite calls train again after a restart)
         if _index_iteration(out) != iteration:
             _build_index(out, online, split.images, motions, iteration)
-        return VinnResult(iteration, float("nan"), float("nan"), 0.0)
+        return FitResult(iteration, float("nan"), float("nan"), float("nan"), 0.0)
 
-    def checkpoint() -> None:
-        atomic_save({"iteration": iteration, "options": asdict(opts), "online": online.state_dict(),
-                      "target": target.state_dict(), "optimizer": optimizer.state_dict(), "order": order.state(),
-                      "aug_gen": aug_gen.get_state(), "torch_rng": torch.get_rng_state()}, ckpt_path)
-
-    start = time.perf_counter()
-    deadline = start + 60 * opts.max_minutes if opts.max_minutes else None
-    rows: list[dict] = []
-    truncate_csv(out / LOG_CSV, iteration, CSV_FIELDS)  # rows of a previous run past this point (all, when fresh)
-    last_loss, step_times = float("nan"), []
-    bar = tqdm(total=opts.iterations, initial=iteration, desc="vinn byol", unit="it", disable=not opts.progress,
-               dynamic_ncols=True)
-    online.train()
-    target.train()
-    while iteration < opts.iterations:
-        t0 = time.perf_counter()
+    def step() -> float:
         images = split.images[order.next()]
+        online.train()
+        target.train()
         loss = byol_loss(online, target, augment(images, aug_gen), augment(images, aug_gen))
-        if not torch.isfinite(loss):
-            raise FloatingPointError(f"BYOL loss is {float(loss)} at iteration {iteration + 1}; try a lower --lr")
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        optimizer.step()
-        ema_update(target, online, opts.tau)
-        iteration += 1
-        last_loss = float(loss.detach())
-        now = time.perf_counter()
-        step_times.append(now - t0)
-        rows.append({"iteration": iteration, "loss": f"{last_loss:.6g}", "s_per_it": f"{now - t0:.3f}",
-                     "elapsed_s": f"{now - start:.1f}"})
-        bar.update(1)
-        bar.set_postfix(loss=f"{last_loss:.4f}")
-        stop = deadline is not None and now > deadline
-        if iteration % opts.checkpoint_every == 0 or iteration == opts.iterations or stop:
-            append_csv(out / LOG_CSV, rows, CSV_FIELDS)
-            rows = []
-            checkpoint()
-        if stop:
-            break
-    bar.close()
-    _build_index(out, online, split.images, motions, iteration)
-    wall = time.perf_counter() - start
-    return VinnResult(iteration, last_loss, float(np.mean(step_times)) if step_times else float("nan"), wall)
+        if torch.isfinite(loss):  # fit() stops at a non-finite loss before anything of this step is kept
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+            ema_update(target, online, opts.tau)
+        return float(loss.detach())
+
+    validate = None
+    if val is not None:
+        # BYOL's loss on two fixed views of each validation image, the networks in eval mode.
+        val_gen = torch.Generator().manual_seed(12345)
+        views = (augment(val.images, val_gen), augment(val.images, val_gen))
+
+        @torch.no_grad()
+        def validate() -> float:
+            online.eval()
+            target.eval()
+            return float(byol_loss(online, target, *views))
+
+    def checkpoint(it: int) -> None:
+        atomic_save({"iteration": it, "options": asdict(opts), "online": online.state_dict(),
+                     "target": target.state_dict(), "optimizer": optimizer.state_dict(), "order": order.state(),
+                     "aug_gen": aug_gen.get_state(), "torch_rng": torch.get_rng_state()}, ckpt_path)
+
+    result = fit(opts, out, iteration, step, checkpoint, validate, "vinn byol")
+    _build_index(out, online, split.images, motions, result.iteration)
+    return result
 
 
 # --------------------------------------------------------------------------------------------------

@@ -38,6 +38,9 @@ METHODS = {
     "cheat-refine": ("model", "Cheat retrieval, then R2-Diff's refinement from n"),
     "dp": ("dp_run", "Diffusion-Policy-style: ResNet-18 (GroupNorm) global condition, 1-D U-Net, cosine schedule"),
     "vinn": ("vinn_run", "VINN: BYOL image features, distance-weighted k nearest training motions"),
+    "rt1": ("rt1_run", "RT1 from scratch: the whole motion as k bins per dimension and waypoint, classified at once"),
+    "dmo-ebm": ("dmo_ebm_run", "DMO-EBM: an STE energy model ranks the training motions, a Deep Motion Optimizer refines "
+                               "the best"),
 }
 
 
@@ -198,9 +201,12 @@ class MethodRunner:
         if needs not in ("model", "basic_model"):
             policy = self.models[needs]
             image = data_io.preprocess_images(query.rgb[None], query.depth[None], policy.image_size)
-            normalised = policy.predict(image, generator).detach().numpy().astype(np.float64)
+            prediction = policy.predict(image, generator)
             latency = (time.perf_counter() - start_time) * 1e3
-            return MethodOutput(policy.normaliser.denormalise(normalised), normalised, None, None, latency)
+            normalised = prediction.motion.detach().numpy().astype(np.float64)
+            neighbours = prediction.neighbours
+            return MethodOutput(policy.normaliser.denormalise(normalised), normalised, None,
+                                neighbours[0] if neighbours else None, latency, neighbours)
         model: DiffusionModel = self.models[needs]
         model.encode(query)
         index = neighbours = None
