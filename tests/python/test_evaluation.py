@@ -215,6 +215,7 @@ def test_suite_runs_every_stage_writes_tables_and_resumes(setup, tmp_path):
                         "--results", str(tmp_path / "results"), "--train-episodes", "11", "--val-episodes", "0", "--test-episodes", "3",
                         "--eval-episodes", "2", "--iterations", "2", "--batch-size", "4", "--jobs", "1",
                         "--sweep-n-tasks", "reach-v3", "--sweep-schedule-tasks", "reach-v3",
+                        "--baseline-tasks", "reach-v3", "--baselines", "vinn", "--vinn-iterations", "2", "--vinn-flags", "--batch-size 4",
                         "--ship", "reach-v3", "--ship-dir", str(tmp_path / "ship")]
     env = dict(os.environ, MUJOCO_GL="egl")
     first = subprocess.run(command, capture_output=True, text=True, env=env, timeout=900)
@@ -273,7 +274,11 @@ def test_suite_runs_every_stage_writes_tables_and_resumes(setup, tmp_path):
     # Another machine that has only the results directory (no datasets, no work directory) takes the
     # finished task from its record and writes the same tables.
     records = tmp_path / "results" / "runs" / "reach-v3"
-    assert sorted(p.name for p in records.iterdir()) == ["diffusion.json", "sweep-n.json", "sweep-schedule.json"]
+    assert sorted(p.name for p in records.iterdir()) == ["baseline-vinn.json", "diffusion.json", "sweep-n.json", "sweep-schedule.json"]
+    baseline = json.loads((records / "baseline-vinn.json").read_text())
+    assert set(baseline["files"]) == {"eval-vinn.json", "training-vinn.json"}
+    assert baseline["files"]["training-vinn.json"]["vinn"]["iterations"] == 2
+    assert summary["tasks"]["reach-v3"]["vinn"]["episodes"] == 2  # the baseline's rows join the tables
     record = json.loads((records / "diffusion.json").read_text())
     assert {"eval.json", "retrieval-mean.json", "ddim-10.json", "denoise-check.json", "training.json"} <= set(record["files"])
     assert len(record["commit"]) == 40 and record["options"]["iterations"] == 2
@@ -289,7 +294,7 @@ def test_suite_runs_every_stage_writes_tables_and_resumes(setup, tmp_path):
     elsewhere = [str(tmp_path / "other") if a in (str(tmp_path / "work"), str(data_dir)) else a for a in command]
     third = subprocess.run(elsewhere, capture_output=True, text=True, env=env, timeout=900)
     assert third.returncode == 0, third.stderr[-3000:]
-    assert "diffusion finished earlier" in third.stdout and "sweep-schedule finished earlier" in third.stdout
+    assert all(f"{part} finished earlier" in third.stdout for part in ("diffusion", "baseline-vinn", "sweep-n", "sweep-schedule"))
     assert "train" not in third.stdout and not (tmp_path / "other" / "reach-v3.h5").exists()
     def without_command(text):
         return [line for line in text.splitlines() if not line.startswith("r2diff suite")]
@@ -532,7 +537,7 @@ def test_suite_trains_the_chosen_preset_and_flags_and_records_them_in_the_parts_
     assert [[p.name for p in phase] for phase in phases] == [["diffusion"], ["baseline-dp", "baseline-vinn"],
                                                              ["demonstrations-25", "demonstrations-50"]]
     assert phases[1][0].options == {"train_episodes": 400, "val_episodes": 100, "test_episodes": 100, "eval_episodes": 50,
-                                    "iterations": 5}
+                                    "iterations": 5, "cap_minutes": None, "flags": []}
     assert phases[2][1].options["episodes"] == 50 and phases[2][1].options["baseline_iterations"] == 6
 
 

@@ -17,8 +17,8 @@ from r2diff.model import model_file
 
 # Rows of the main table, in the paper's order: baselines first, R2-Diff last; replay is the ceiling.
 TABLE_ROWS = [
-    ("basic-rand", "Basic diffusion (rand)"), ("basic-ret", "Basic diffusion (ret)"), ("dp", "Diffusion-Policy-style"),
-    ("vinn", "VINN"), ("mse", "Retrieval only (MSE)"),
+    ("basic-rand", "Basic diffusion (rand)"), ("basic-ret", "Basic diffusion (ret)"), ("rt1", "RT1"),
+    ("dp", "Diffusion-Policy-style"), ("vinn", "VINN"), ("dmo-ebm", "DMO-EBM"), ("mse", "Retrieval only (MSE)"),
     ("mse-mean", f"Retrieval only (MSE, mean of {RETRIEVAL_MEAN_NEIGHBOURS})"), ("ste", "Retrieval only (STE)"),
     ("r2diff-start", "Retrieval only (R2-Diff's start)"),
     ("r2diff-rand", "R2-Diff (rand)"), ("r2diff-ret", "R2-Diff (ret)"),

@@ -87,6 +87,10 @@ class SuiteOptions:
     # The learned baselines trained on each of baseline_tasks, and the iterations of each.
     baselines: tuple[str, ...] = ()
     baseline_iterations: dict = field(default_factory=dict)
+    # More `r2diff baseline KIND` options of each kind, e.g. {"vinn": ("--batch-size", "32")}.
+    baseline_flags: dict = field(default_factory=dict)
+    # The common cap of wall clock (minutes, one core) of each baseline's training; None: none.
+    baseline_minutes: float | None = None
     sweep_n_tasks: tuple[str, ...] = ()
     # R2-Diff's start step n chosen per task on the validation episodes, written into its model file.
     choose_n: bool = False
@@ -157,6 +161,15 @@ def train_args(data: str, out: str, schedule: str, opts: SuiteOptions, extra: li
     return args + (["--resume"] if os.path.isfile(os.path.join(out, "checkpoint.pt")) else [])
 
 
+def baseline_args(kind: str, data: str, out: str, opts: SuiteOptions, episodes: int) -> list[str]:
+    """`r2diff baseline KIND` of the suite: on the first `episodes`, the validation episodes after them held out
+    (their loss judges the plateau), at most opts.baseline_minutes of wall clock."""
+    args = ["baseline", kind, "--data", data, "--out", out, "--iterations", str(opts.baseline_iterations[kind]),
+            "--limit-episodes", str(episodes), "--val-episodes", str(opts.val_episodes), "--threads", "1", "--no-progress",
+            *(["--max-minutes", f"{opts.baseline_minutes:g}"] if opts.baseline_minutes else []), *opts.baseline_flags.get(kind, ())]
+    return args + (["--resume"] if os.path.isfile(os.path.join(out, "checkpoint.pt")) else [])
+
+
 def is_stale(output: str, source: str) -> bool:
     """True when `output` is missing or older than the `source` it is made from."""
     return not os.path.isfile(output) or os.path.getmtime(output) < os.path.getmtime(source)
@@ -203,7 +216,8 @@ def task_parts(run: "TaskRun") -> list[list[Part]]:
     the learned baselines, then the sweeps."""
     opts, task = run.opts, run.task
     diffusion = diffusion_options(opts)
-    baselines = [Part(f"baseline-{kind}", {**split_options(opts), "iterations": opts.baseline_iterations[kind]},
+    baselines = [Part(f"baseline-{kind}", {**split_options(opts), "iterations": opts.baseline_iterations[kind],
+                                           "cap_minutes": opts.baseline_minutes, "flags": list(opts.baseline_flags.get(kind, ()))},
                       lambda kind=kind: run.baseline(kind))
                  for kind in opts.baselines if task in opts.baseline_tasks]
     sweeps = []
@@ -214,7 +228,9 @@ def task_parts(run: "TaskRun") -> list[list[Part]]:
     if task in opts.demonstration_tasks:
         kind = opts.demonstration_baseline
         sweeps += [Part(f"demonstrations-{e}", {**diffusion, "episodes": e, "baseline": kind,
-                                                "baseline_iterations": opts.baseline_iterations.get(kind)},
+                                                "baseline_iterations": opts.baseline_iterations.get(kind),
+                                                "baseline_flags": list(opts.baseline_flags.get(kind, ())),
+                                                "cap_minutes": opts.baseline_minutes},
                         lambda e=e: run.demonstrations(e))
                    for e in opts.demonstration_sizes]
     return [[Part("diffusion", diffusion, run.diffusion)], baselines, sweeps]
@@ -363,7 +379,10 @@ def training_summary(run_dir: str) -> dict:
     if not rows:
         return {}
     last = rows[-1]
-    out = {"iterations": int(last["iteration"]), "minutes": round(float(last.get("elapsed_s") or "nan") / 60, 2)}
+    # elapsed_s restarts with each process of a resumed run: the wall time is the sum over its segments.
+    elapsed = [float(r["elapsed_s"]) for r in rows if r.get("elapsed_s")]
+    wall = sum(a for a, b in zip(elapsed, elapsed[1:] + [0.0]) if b < a)
+    out = {"iterations": int(last["iteration"]), "minutes": round(wall / 60, 2)}
     val = [(int(r["iteration"]), float(r["val_loss"])) for r in rows if r.get("val_loss")]
     out["plateau"] = None  # unknown: fewer than two validation losses
     if len(val) >= 2:
@@ -520,10 +539,7 @@ class TaskRun:
         """One learned baseline trained on the same demonstrations and evaluated on the same test starts."""
         data = self.dataset()
         run_dir = self.path(kind)
-        resume = ["--resume"] if os.path.isfile(os.path.join(run_dir, "checkpoint.pt")) else []
-        self.stage(f"train-{kind}", ["baseline", kind, "--data", data, "--out", run_dir,
-                                     "--iterations", str(self.opts.baseline_iterations[kind]),
-                                     "--limit-episodes", str(self.opts.train_episodes), "--threads", "1", "--no-progress", *resume])
+        self.stage(f"train-{kind}", baseline_args(kind, data, run_dir, self.opts, self.opts.train_episodes))
         with open(self.path(f"training-{kind}.json"), "w") as f:
             json.dump({kind: training_summary(run_dir)}, f, indent=1)
         return [self.eval(f"eval-{kind}", f"eval-{kind}.json", [f"--{kind}-run", run_dir], [kind]), f"training-{kind}.json"]
@@ -559,10 +575,7 @@ class TaskRun:
         kind = self.opts.demonstration_baseline
         if kind:
             run_dir = self.path(f"{kind}-E{episodes}")
-            resume = ["--resume"] if os.path.isfile(os.path.join(run_dir, "checkpoint.pt")) else []
-            self.stage(f"train-{kind}-E{episodes}", ["baseline", kind, "--data", self.data, "--out", run_dir,
-                                                      "--iterations", str(self.opts.baseline_iterations[kind]),
-                                                      "--limit-episodes", str(episodes), "--threads", "1", "--no-progress", *resume])
+            self.stage(f"train-{kind}-E{episodes}", baseline_args(kind, self.data, run_dir, self.opts, episodes))
             files.append(self.eval(f"eval-{kind}-E{episodes}", f"demonstrations-{episodes}-{kind}.json",
                                    [f"--{kind}-run", run_dir], [kind]))
         with open(self.path(f"training-E{episodes}.json"), "w") as f:
@@ -613,6 +626,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     for kind in KINDS:
         p.add_argument(f"--{kind}-iterations", type=int, default=BASELINE_ITERATIONS[kind],
                        help=f"training iterations of the {kind} baseline")
+        p.add_argument(f"--{kind}-flags", default="", help=f"more `r2diff baseline {kind}` options, one string; recorded")
+    p.add_argument("--baseline-minutes", type=float, default=None,
+                   help="cap of wall clock (minutes) of each baseline's training on one core; the table marks a run it stopped")
     p.add_argument("--sweep-n-tasks", default="", help="tasks whose r2diff-ret is swept over n = 0, N/4, N/2, 3N/4, N")
     p.add_argument("--choose-n", action="store_true",
                    help="choose R2-Diff's start step n per task on the validation episodes (R2-Diff (ret) from N/4, N/2, "
@@ -680,6 +696,8 @@ def options_from_args(args: argparse.Namespace) -> SuiteOptions:
                         *((f"--{kind}-iterations", getattr(args, f"{kind.replace('-', '_')}_iterations")) for kind in KINDS)):
         if value < 1:
             raise InputError(f"{flag} must be at least 1, got {value}")
+    if args.baseline_minutes is not None and not (math.isfinite(args.baseline_minutes) and args.baseline_minutes > 0):
+        raise InputError(f"--baseline-minutes must be a positive number of minutes, got {args.baseline_minutes}")
     for flag, value in (("--val-episodes", args.val_episodes), ("--eval-episodes", args.eval_episodes),
                         ("--ddim-steps", args.ddim_steps), ("--overlay-count", args.overlay_count)):
         if value < 0:
@@ -689,6 +707,9 @@ def options_from_args(args: argparse.Namespace) -> SuiteOptions:
                         eval_episodes=args.eval_episodes or None, iterations=args.iterations, batch_size=args.batch_size,
                         lr=args.lr, lr_schedule=args.lr_schedule, baseline_tasks=split(args.baseline_tasks), baselines=baselines,
                         baseline_iterations={kind: getattr(args, f"{kind.replace('-', '_')}_iterations") for kind in KINDS},
+                        baseline_minutes=args.baseline_minutes,
+                        baseline_flags={kind: tuple(shlex.split(getattr(args, f"{kind.replace('-', '_')}_flags")))
+                                        for kind in KINDS if getattr(args, f"{kind.replace('-', '_')}_flags")},
                         sweep_n_tasks=split(args.sweep_n_tasks), choose_n=args.choose_n, choose_correction=args.choose_correction,
                         sweep_schedule_tasks=split(args.sweep_schedule_tasks), schedule_variants=variants,
                         demonstration_tasks=split(args.demonstration_tasks), demonstration_sizes=sizes,
