@@ -637,3 +637,42 @@ def test_suite_chooses_the_correction_terms_on_validation_writes_them_into_the_m
     row = next(line for line in table.splitlines() if line.startswith("| reach-v3 |") and line.endswith(f"| {label} |"))
     assert row.count(" mm") == 1 + len(CORRECTION_CANDIDATES)
     assert summary["final_step_averages"]["r2diff-ret"] == 0.25
+
+
+def test_comparison_report_averages_with_standard_errors_and_judges_the_targets(tmp_path):
+    from r2diff.evaluation.comparison import write_comparison_report
+    from r2diff.evaluation.suite import SuiteOptions
+
+    def result(successes: dict) -> dict:
+        return {"methods": {m: {"episodes": 100, "successes": s, "success_rate": s / 100, "latency_ms_median": 10.0}
+                            for m, s in successes.items()}}
+
+    runs = {"a-v3": {"r2diff-ret": 90, "basic-rand": 70, "r2diff-start": 80, "mse": 60, "cheat": 50, "cheat-refine": 60,
+                     "r2diff-rand": 10, "replay": 100},
+            "b-v3": {"r2diff-ret": 50, "basic-rand": 50, "r2diff-start": 50, "mse": 60, "cheat": 40, "cheat-refine": 50,
+                     "r2diff-rand": 40, "replay": 100}}
+    for task, successes in runs.items():
+        (tmp_path / "work" / task).mkdir(parents=True)
+        (tmp_path / "work" / task / "eval.json").write_text(json.dumps(result(successes)))
+    (tmp_path / "work" / "a-v3" / "eval-rt1.json").write_text(json.dumps(result({"rt1": 20})))
+    (tmp_path / "work" / "a-v3" / "training.json").write_text(json.dumps(
+        {"r2diff": {"iterations": 3600, "minutes": 44.0, "plateau": True}}))
+    opts = SuiteOptions(tasks=["a-v3", "b-v3", "c-v3"], out=str(tmp_path / "work"), data_dir="", results=str(tmp_path / "res"),
+                        ddim_steps=0)
+    summary = write_comparison_report(opts, "r2diff suite --task-set x")
+    ret = summary["averages"]["r2diff-ret"]
+    assert ret["mean"] == pytest.approx(70.0) and ret["tasks"] == 2
+    assert ret["se"] == pytest.approx(100 * np.sqrt(0.9 * 0.1 / 100 + 0.5 * 0.5 / 100) / 2)
+    assert "rt1" not in summary["averages"]  # on one of the two finished tasks only: no average
+    assert summary["tasks"]["a-v3"]["rt1"]["successes"] == 20
+    met = {g["target"]: g["met"] for g in summary["targets"]}
+    assert met["R2-Diff (ret) >= Basic diffusion (rand) + 8.5"] is True  # 70 against 60
+    assert met["R2-Diff (ret) >= its start unrefined + 5"] is True  # 70 against 65
+    assert met["Cheat + refinement >= Cheat + 5"] is True and met["R2-Diff (ret) >= Retrieval only (MSE)"] is True
+    assert met["R2-Diff (rand) <= R2-Diff (ret) - 20"] is True  # 25 against 70
+    assert met["R2-Diff (ret) >= RT1 + 6"] is None  # not measured on every task
+    readme = (tmp_path / "res" / "README.md").read_text()
+    assert "| R2-Diff (ret) | 70.0 ± 2.9 | 62.9 | 90 | 50 |" in readme
+    assert "**Partial: 2 of 3 tasks finished**" in readme and "3600 it, 44 min, plateau" in readme
+    assert (tmp_path / "res" / "table2.png").stat().st_size > 0
+    assert json.loads((tmp_path / "res" / "results.json").read_text())["tasks"]["b-v3"]["mse"]["success_rate"] == 0.6

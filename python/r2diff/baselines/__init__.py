@@ -30,6 +30,15 @@ BASELINE_ITERATIONS = {"rt1": 150, "vinn": 60, "dmo-ebm": 150, "dp": 150}
 RUN_INFO = "baseline.json"
 
 
+def trained_episodes(run_dir: str) -> int:
+    """How many leading train episodes the baseline in RUN_DIR trained on: its validation episodes follow them."""
+    with open(os.path.join(run_dir, RUN_INFO)) as f:
+        dataset = json.load(f).get("dataset", {})
+    if "train_episodes" not in dataset:
+        raise ValueError(f"{os.path.join(run_dir, RUN_INFO)} does not say how many episodes it trained on")
+    return int(dataset["train_episodes"])
+
+
 @dataclass
 class Prediction:
     motion: torch.Tensor  # (T, 10), normalised

@@ -100,10 +100,13 @@ def run(args: argparse.Namespace) -> int:
     first_episode = 0
     if args.split == "validation":
         trained = models.get("model") or models.get("basic_model")
-        if trained is None:
-            raise InputError("--split validation needs --model or --basic-model: their training says where validation starts")
         try:
-            first_episode = trained.file.validation_offset(trained.path)
+            if trained is not None:
+                first_episode = trained.file.validation_offset(trained.path)
+            else:  # a learned baseline's run: baseline.json names the episodes it trained on
+                from r2diff import baselines
+
+                first_episode = baselines.trained_episodes(paths[sorted(needed)[0]])
         except ValueError as err:
             raise InputError(str(err)) from None
     settings = EvalSettings(data=os.path.abspath(args.data), methods=methods, engine=args.engine, episodes=args.episodes,

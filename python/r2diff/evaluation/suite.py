@@ -621,7 +621,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--lr", type=float, default=1e-3, help="learning rate of the diffusion models")
     p.add_argument("--lr-schedule", default="step", choices=["step", "cosine"],
                    help="learning-rate schedule of the diffusion models (see r2diff train --help)")
-    p.add_argument("--baseline-tasks", default="", help="tasks that also train and evaluate the --baselines")
+    p.add_argument("--baseline-tasks", default="", help="tasks that also train and evaluate the --baselines (all: every task)")
     p.add_argument("--baselines", default="dp,vinn", help=f"comma-separated learned baselines of --baseline-tasks ({', '.join(KINDS)})")
     for kind in KINDS:
         p.add_argument(f"--{kind}-iterations", type=int, default=BASELINE_ITERATIONS[kind],
@@ -656,6 +656,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--collect-workers", type=int, default=1, help="simulator workers of each collection")
     p.add_argument("--ship", default="", help="tasks whose R2-Diff model file is copied to SHIP_DIR/<task>.safetensors")
     p.add_argument("--ship-dir", default="models", help="where --ship puts the model files (the README's default model)")
+    p.add_argument("--report", choices=["suite", "comparison"], default="suite",
+                   help="suite: every table of the suite's results; comparison: the paper's comparison (its five methods, "
+                   "the diffusion and retrieval tables with task averages, standard errors and the paper's averages, the "
+                   "training budgets, the demonstration sweep, the targets)")
     p.add_argument("--report-only", action="store_true",
                    help="only rewrite the tables and charts from the recorded parts (runs and ships nothing)")
     p.set_defaults(func=run)
@@ -705,7 +709,8 @@ def options_from_args(args: argparse.Namespace) -> SuiteOptions:
     opts = SuiteOptions(tasks=tasks, out=args.out, data_dir=args.data_dir, results=args.results,
                         train_episodes=args.train_episodes, val_episodes=args.val_episodes, test_episodes=args.test_episodes,
                         eval_episodes=args.eval_episodes or None, iterations=args.iterations, batch_size=args.batch_size,
-                        lr=args.lr, lr_schedule=args.lr_schedule, baseline_tasks=split(args.baseline_tasks), baselines=baselines,
+                        lr=args.lr, lr_schedule=args.lr_schedule, baselines=baselines,
+                        baseline_tasks=tuple(tasks) if args.baseline_tasks == "all" else split(args.baseline_tasks),
                         baseline_iterations={kind: getattr(args, f"{kind.replace('-', '_')}_iterations") for kind in KINDS},
                         baseline_minutes=args.baseline_minutes,
                         baseline_flags={kind: tuple(shlex.split(getattr(args, f"{kind.replace('-', '_')}_flags")))
@@ -771,7 +776,12 @@ def run(args: argparse.Namespace) -> int:
             except Exception as err:  # one task's failure must not lose the others' results
                 failures.setdefault(task, str(err))
                 print(f"[suite] {task}: FAILED: {err}", file=sys.stderr, flush=True)
-    write_report(opts, command)
+    if args.report == "comparison":
+        from r2diff.evaluation.comparison import write_comparison_report
+
+        write_comparison_report(opts, command)
+    else:
+        write_report(opts, command)
     for task in () if args.report_only else opts.ship:
         model = os.path.join(opts.out, task, "r2diff.safetensors")
         if task in failures or not os.path.isfile(model):

@@ -1,0 +1,277 @@
+"""The paper's comparison as a report (`r2diff suite --report comparison`): its tables with every method's success on
+every task, the task average with its binomial standard error beside the paper's RLBench average, the training
+budgets each learned method ran under, the demonstration sweep and the targets, as README.md, results.json and one
+chart per table. Every sentence that states a result is written from the numbers it states."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+
+import numpy as np
+
+# The paper's averages over its sixteen RLBench tasks (Tables 1-4 of seed/r2-diff-paper.tex).
+PAPER_AVERAGE = {"rt1": 20.5, "vinn": 18.7, "dmo-ebm": 56.6, "dp": 46.0, "r2diff-ret": 62.9, "basic-rand": 54.4,
+                 "basic-ret": 52.2, "r2diff-rand": 21.6, "cheat": 60.6, "ste": 58.5, "mse": 58.2, "cheat-refine": 70.4}
+LABELS = {
+    "rt1": "RT1", "vinn": "VINN", "dmo-ebm": "DMO-EBM", "dp": "Diffusion-Policy-style", "r2diff-ret": "R2-Diff (ret)",
+    "basic-rand": "Basic diffusion (rand)", "basic-ret": "Basic diffusion (ret)", "r2diff-rand": "R2-Diff (rand)",
+    "r2diff-start": "R2-Diff's start (unrefined)", "ste": "Retrieval only (STE)", "mse": "Retrieval only (MSE)",
+    "cheat": "Cheat retrieval", "cheat-refine": "Cheat + R2-Diff refinement", "replay": "Ground-truth replay (ceiling)",
+    "r2diff-ret-ddim": "R2-Diff (ret), DDIM",
+}
+# The tables, in the paper's layout: (title, file stem, methods).
+TABLES = (
+    ("Table 1: the five methods", "table1", ("rt1", "vinn", "dmo-ebm", "dp", "r2diff-ret")),
+    ("Table 2: diffusion from noise and from a retrieved motion, the same denoiser architecture", "table2",
+     ("basic-rand", "basic-ret", "r2diff-rand", "r2diff-ret")),
+    ("Retrieval executed as retrieved, and refinement of the oracle's retrieval", "retrieval",
+     ("cheat", "ste", "mse", "r2diff-start", "cheat-refine")),
+)
+LEARNED = ("r2diff", "basic", "rt1", "vinn", "dmo-ebm", "dp")  # the trained models of a task
+BASELINES = ("rt1", "vinn", "dmo-ebm", "dp")
+DEMONSTRATION_METHODS = ("r2diff-ret", "basic-rand")
+
+
+def _load(path: str) -> dict | None:
+    if not os.path.isfile(path):
+        return None
+    with open(path) as f:
+        return json.load(f)
+
+
+def _counts(result: dict) -> dict:
+    return {"episodes": result["episodes"], "successes": result["successes"], "success_rate": result["success_rate"]}
+
+
+def task_results(opts, task: str) -> dict:
+    """method -> {episodes, successes, success_rate, ...} of one task's finished evaluations."""
+    folder = os.path.join(opts.out, task)
+    out = {}
+    if main := _load(os.path.join(folder, "eval.json")):
+        for method, r in main["methods"].items():
+            out[method] = {**_counts(r), "latency_ms_median": r["latency_ms_median"]}
+    if opts.ddim_steps and (ddim := _load(os.path.join(folder, f"ddim-{opts.ddim_steps}.json"))):
+        r = ddim["methods"]["r2diff-ret"]
+        out["r2diff-ret-ddim"] = {**_counts(r), "latency_ms_median": r["latency_ms_median"], "steps": opts.ddim_steps}
+    for kind in BASELINES:
+        if result := _load(os.path.join(folder, f"eval-{kind}.json")):
+            r = result["methods"][kind]
+            out[kind] = {**_counts(r), "latency_ms_median": r["latency_ms_median"]}
+    return out
+
+
+def training_results(opts, task: str) -> dict:
+    """model -> {iterations, minutes, plateau, ...} of one task's trained models."""
+    folder = os.path.join(opts.out, task)
+    out = dict(_load(os.path.join(folder, "training.json")) or {})
+    for kind in BASELINES:
+        out.update(_load(os.path.join(folder, f"training-{kind}.json")) or {})
+    return out
+
+
+def demonstration_results(opts) -> dict:
+    """task -> method -> E -> counts, the full runs' E = train_episodes included."""
+    out = {}
+    for task in opts.demonstration_tasks:
+        folder = os.path.join(opts.out, task)
+        full = task_results(opts, task)
+        rows: dict[str, dict] = {}
+        for e in (*opts.demonstration_sizes, opts.train_episodes):
+            if e == opts.train_episodes:
+                found = {m: full[m] for m in (*DEMONSTRATION_METHODS, opts.demonstration_baseline) if m and m in full}
+            else:
+                found = {m: _counts(r) for m, r in ((_load(os.path.join(folder, f"demonstrations-{e}.json")) or {})
+                                                    .get("methods", {})).items()}
+                kind = opts.demonstration_baseline
+                if kind and (b := _load(os.path.join(folder, f"demonstrations-{e}-{kind}.json"))):
+                    found[kind] = _counts(b["methods"][kind])
+            for method, counts in found.items():
+                rows.setdefault(method, {})[str(e)] = {k: counts[k] for k in ("episodes", "successes", "success_rate")}
+        if rows:
+            out[task] = rows
+    return out
+
+
+def average(tasks: dict, method: str, over: list[str]) -> dict | None:
+    """The mean success (%) of `method` over the tasks `over` and its binomial standard error; None unless every one
+    of them has it."""
+    if not over or any(method not in tasks.get(t, {}) for t in over):
+        return None
+    rates = np.array([tasks[t][method]["success_rate"] for t in over])
+    counts = np.array([tasks[t][method]["episodes"] for t in over])
+    se = math.sqrt(float(np.sum(rates * (1 - rates) / counts))) / len(over)
+    return {"mean": 100 * float(rates.mean()), "se": 100 * se, "tasks": len(over)}
+
+
+def _cell(result: dict | None) -> str:
+    return "–" if result is None else f"{100 * result['success_rate']:.0f}"
+
+
+def _avg_cell(a: dict | None) -> str:
+    return "–" if a is None else f"{a['mean']:.1f} ± {a['se']:.1f}"
+
+
+def _table(tasks: dict, order: list[str], methods: tuple[str, ...], averages: dict) -> list[str]:
+    """Methods as rows, tasks as columns in blocks of eight (the paper's layout); the first block carries the average
+    with its standard error and the paper's RLBench average."""
+    lines = []
+    for block in range(0, len(order), 8):
+        names = order[block : block + 8]
+        head = ["method", *(["average ± SE", "paper (RLBench)"] if block == 0 else []), *(t.replace("-v3", "") for t in names)]
+        lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+        for m in methods:
+            lead = [_avg_cell(averages.get(m)), f"{PAPER_AVERAGE[m]:.1f}" if m in PAPER_AVERAGE else "–"] if block == 0 else []
+            lines.append("| " + " | ".join([LABELS[m], *lead, *(_cell(tasks.get(t, {}).get(m)) for t in names)]) + " |")
+        lines.append("")
+    return lines
+
+
+def targets(averages: dict, demonstration_averages: dict, size: int) -> list[dict]:
+    """The comparison's targets on the task averages; `met` is None where a side is not measured yet."""
+    rows = []
+
+    def compare(name: str, a: dict | None, b: dict | None, margin: float, below: bool = False) -> None:
+        if a is None or b is None:
+            rows.append({"target": name, "measured": "not yet measured", "met": None})
+            return
+        met = a["mean"] <= b["mean"] - margin if below else a["mean"] >= b["mean"] + margin
+        rows.append({"target": name, "measured": f"{a['mean']:.1f} against {b['mean']:.1f}", "met": bool(met),
+                     "difference": round(a["mean"] - b["mean"], 1)})
+
+    ret = averages.get("r2diff-ret")
+    compare("R2-Diff (ret) >= Basic diffusion (rand) + 8.5", ret, averages.get("basic-rand"), 8.5)
+    for kind in BASELINES:
+        compare(f"R2-Diff (ret) >= {LABELS[kind]} + 6", ret, averages.get(kind), 6)
+    compare("R2-Diff (ret) >= its start unrefined + 5", ret, averages.get("r2diff-start"), 5)
+    compare("R2-Diff (ret) >= Retrieval only (MSE)", ret, averages.get("mse"), 0)
+    compare("Cheat + refinement >= Cheat + 5", averages.get("cheat-refine"), averages.get("cheat"), 5)
+    compare("R2-Diff (rand) <= R2-Diff (ret) - 20", averages.get("r2diff-rand"), ret, 20, below=True)
+    compare(f"with {size} demonstrations, the sweep tasks' average: R2-Diff (ret) >= Basic diffusion (rand) + 10",
+            demonstration_averages.get("r2diff-ret"), demonstration_averages.get("basic-rand"), 10)
+    return rows
+
+
+def _budget_rows(training: dict, order: list[str], cap: float | None) -> list[str]:
+    lines = ["| task | " + " | ".join(LABELS.get(m, m) if m not in ("r2diff", "basic") else
+                                     {"r2diff": "R2-Diff", "basic": "Basic diffusion"}[m] for m in LEARNED) + " |",
+             "|" + "---|" * (len(LEARNED) + 1)]
+    for task in order:
+        cells = []
+        for model in LEARNED:
+            t = training.get(task, {}).get(model)
+            if not t:
+                cells.append("–")
+                continue
+            plateau = {True: "plateau", False: "not at plateau", None: "plateau unknown"}[t.get("plateau")]
+            capped = cap is not None and t["minutes"] >= 0.98 * cap
+            cells.append(f"{t['iterations']} it, {t['minutes']:.0f} min, {plateau}{', stopped by the cap' if capped else ''}")
+        lines.append(f"| {task.replace('-v3', '')} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def demonstration_chart(demonstrations: dict, path: str, labels: dict) -> None:
+    """Success against the number of demonstrations, one line per method (mean over the sweep's tasks, bars of one
+    binomial standard error) and a thin line per task."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    methods = sorted({m for rows in demonstrations.values() for m in rows})
+    sizes = sorted({int(e) for rows in demonstrations.values() for r in rows.values() for e in r})
+    colours = plt.get_cmap("tab10").colors
+    fig, ax = plt.subplots(figsize=(7, 4.5), dpi=110)
+    for i, method in enumerate(methods):
+        means, errors, shown = [], [], []
+        for e in sizes:
+            at = {t: {method: rows[method][str(e)]} for t, rows in demonstrations.items() if str(e) in rows.get(method, {})}
+            if len(at) == len(demonstrations) and (a := average(at, method, list(at))):
+                means.append(a["mean"])
+                errors.append(a["se"])
+                shown.append(e)
+        if shown:
+            ax.errorbar(shown, means, yerr=errors, marker="o", capsize=3, color=colours[i % 10], label=labels.get(method, method))
+    ax.set_xscale("log")
+    ax.set_xticks(sizes, [str(e) for e in sizes])
+    ax.set_xlabel("training demonstrations E")
+    ax.set_ylabel(f"success %, mean over {len(demonstrations)} tasks (± SE)")
+    ax.set_ylim(0, 105)
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=8)
+    ax.set_title("How many demonstrations it takes")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def write_comparison_report(opts, command: str) -> dict:
+    from r2diff.evaluation.report import success_chart
+
+    os.makedirs(opts.results, exist_ok=True)
+    tasks = {t: r for t in opts.tasks if (r := task_results(opts, t))}
+    training = {t: r for t in opts.tasks if (r := training_results(opts, t))}
+    order = [t for t in opts.tasks if t in tasks]
+    finished = [t for t in order if "r2diff-ret" in tasks[t]]
+    methods = sorted({m for r in tasks.values() for m in r})
+    averages = {m: a for m in methods if (a := average(tasks, m, finished))}
+    demonstrations = demonstration_results(opts)
+    size = 50 if 50 in opts.demonstration_sizes else (opts.demonstration_sizes[0] if opts.demonstration_sizes else 0)
+    at = {t: {m: r[str(size)] for m, r in rows.items() if str(size) in r} for t, rows in demonstrations.items()}
+    sweep_tasks = [t for t in at if all(m in at[t] for m in DEMONSTRATION_METHODS)]
+    demonstration_averages = {m: a for m in DEMONSTRATION_METHODS if (a := average(at, m, sweep_tasks))}
+    goals = targets(averages, demonstration_averages, size)
+    summary = {"command": command, "tasks": tasks, "averages": averages, "averaged_over": finished,
+               "paper_average": PAPER_AVERAGE, "training": training, "baseline_cap_minutes": opts.baseline_minutes,
+               "demonstrations": demonstrations, "targets": goals}
+
+    lines = [f"# The paper's comparison on {len(opts.tasks)} Meta-World tasks", "", "Produced by:", "", "```bash", command, "```", ""]
+    pending = [t for t in opts.tasks if t not in finished]
+    lines += [f"Success % on {opts.test_episodes} test starts per task (evaluated: "
+              f"{'all' if not opts.eval_episodes else f'the first {opts.eval_episodes}'}), every learned method trained on the "
+              f"same {opts.train_episodes} demonstrations, {opts.val_episodes} more held out for validation. Averages over the "
+              f"{len(finished)} tasks whose diffusion rows are finished; a row without every one of them has no average. "
+              "SE: the binomial standard error of the average.", ""]
+    if pending:
+        lines += [f"**Partial: {len(finished)} of {len(opts.tasks)} tasks finished**; still to run: {', '.join(pending)}. "
+                  "The same command resumes them.", ""]
+    for title, stem, rows in TABLES:
+        present = tuple(m for m in rows if m in methods)
+        if not present:
+            continue
+        lines += [f"## {title}", "", *_table(tasks, order, present, averages), f"![{title}]({stem}.png)", ""]
+        chart = {t: {"methods": {m: tasks[t][m] for m in (*present, "replay") if m in tasks[t]}} for t in order}
+        success_chart(chart, [(m, LABELS[m]) for m in (*present, "replay")], os.path.join(opts.results, f"{stem}.png"),
+                      title.split(":")[0] + f" ({len(order)} Meta-World tasks)")
+    lines += ["## The ceiling and the sampler", "",
+              *_table(tasks, order, tuple(m for m in ("replay", "r2diff-ret", "r2diff-ret-ddim") if m in methods), averages)]
+    latency = {m: float(np.median([tasks[t][m]["latency_ms_median"] for t in finished]))
+               for m in ("r2diff-ret", "r2diff-ret-ddim") if m in averages}
+    if len(latency) == 2:
+        lines += [f"Median prediction latency over the tasks' medians (ms, one thread, through the engine's bindings): DDPM "
+                  f"{latency['r2diff-ret']:.0f}, DDIM-{opts.ddim_steps} {latency['r2diff-ret-ddim']:.0f}.", ""]
+    summary["latency_ms"] = latency
+    lines += ["## Training budgets", "",
+              f"Iterations, minutes of one core and whether the validation loss reached its plateau (it fell by less than 1 % "
+              f"over the last 20 % of the run). Common cap: {f'{opts.baseline_minutes:g} minutes' if opts.baseline_minutes else 'none'} "
+              "per baseline; R2-Diff and Basic diffusion train their fixed recipe of "
+              f"{opts.iterations} iterations.", "", *_budget_rows(training, order, opts.baseline_minutes), ""]
+    if demonstrations:
+        lines += ["## How many demonstrations it takes", "",
+                  "The same test starts, each method trained on the first E demonstrations; success %:", "",
+                  "| task | method | " + " | ".join(f"E = {e}" for e in (*opts.demonstration_sizes, opts.train_episodes)) + " |",
+                  "|" + "---|" * (2 + len(opts.demonstration_sizes) + 1)]
+        for task, rows in demonstrations.items():
+            for method, r in rows.items():
+                cells = [_cell(r.get(str(e))) for e in (*opts.demonstration_sizes, opts.train_episodes)]
+                lines.append(f"| {task.replace('-v3', '')} | {LABELS.get(method, method)} | " + " | ".join(cells) + " |")
+        demonstration_chart(demonstrations, os.path.join(opts.results, "demonstrations.png"), LABELS)
+        lines += ["", "![success against demonstrations](demonstrations.png)", ""]
+    lines += ["## Targets", "", "| target | measured | met |", "|---|---|---|"]
+    lines += [f"| {g['target']} | {g['measured']} | {'–' if g['met'] is None else 'yes' if g['met'] else '**no**'} |" for g in goals]
+    with open(os.path.join(opts.results, "README.md"), "w") as f:
+        f.write("\n".join(lines) + "\n")
+    with open(os.path.join(opts.results, "results.json"), "w") as f:
+        json.dump(summary, f, indent=1)
+    return summary
