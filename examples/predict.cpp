@@ -31,7 +31,8 @@ constexpr const char* kUsage = R"(usage: predict --model MODEL.safetensors --rgb
   --start-step N      noising step n of the retrieved motion (default: the model's, N / 2)
   --threads N         threads working on the prediction (default 1)
   --out PATH          write the motion as .csv or .json (default: none)
-  --overlay PATH      draw the retrieved (dim) and the refined motion on the colour image, PNG (default: none)
+  --overlay PATH      PNG of the colour image enlarged to >= 512 px with the retrieved (dim) and refined motion
+                      drawn on it and a legend beside it (default: none)
   --no-self-test      skip the model file's self-test at load
   --index-fp16        store the retrieval index features as float16 (half the memory; see docs/engine.md)
   --help              print this help
@@ -178,8 +179,7 @@ int run(const Options& o) {
   if (ends_with(o.out, ".csv")) write_csv(o.out, adapter, p);
   else if (ends_with(o.out, ".json")) write_json(o.out, adapter, p);
   if (!o.overlay.empty()) {
-    cv::Mat canvas = frame.bgr.clone();
-    r2diff::draw_prediction(canvas, adapter, p);
+    const cv::Mat canvas = r2diff::overlay_image(frame.bgr, adapter, p);
     if (!cv::imwrite(o.overlay, canvas)) throw std::runtime_error("cannot write the overlay '" + o.overlay + "'");
   }
 

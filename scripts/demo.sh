@@ -4,4 +4,4 @@ set -euo pipefail
 source "$(dirname "$0")/bootstrap.sh"
 cd "$R2DIFF_ROOT"
 r2diff doctor
-r2diff demo --model models/push-v3.safetensors "$@"
+r2diff demo --model models/push-v3.safetensors --threads 2 "$@"

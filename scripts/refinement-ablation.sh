@@ -66,7 +66,7 @@ row() {
     --iterations "$ITERATIONS" --threads 1 --limit-episodes 400 --val-episodes 100 --checkpoint-every 100 --out "$run"
     ${train_flags[@]+"${train_flags[@]}"})
   local export_cmd=(r2diff export "$run" --data "$data" --out "$model" ${export_flags[@]+"${export_flags[@]}"})
-  local check_cmd=(r2diff denoise-check "$model" --data "$data" --episodes "$EPISODES" --out "$check")
+  local check_cmd=(r2diff denoise-check --model "$model" --data "$data" --episodes "$EPISODES" --out "$check")
   local eval_cmd=(r2diff eval --model "$model" --data "$data" --methods r2diff-ret,ste,mse,cheat,cheat-refine
     --episodes "$EPISODES" --threads 1 --out "$eval")
   if [[ ! -f $model ]]; then

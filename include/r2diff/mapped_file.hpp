@@ -27,6 +27,10 @@ class MappedFile {
       ::close(fd);
       throw Error("cannot stat '" + path + "': " + std::strerror(saved));
     }
+    if (!S_ISREG(info.st_mode)) {
+      ::close(fd);
+      throw Error(path + (S_ISDIR(info.st_mode) ? ": is a directory, not a model file" : ": is not a regular file"));
+    }
     size_ = static_cast<std::size_t>(info.st_size);
     if (size_ > 0) {
       // MAP_POPULATE faults the whole file in at once: the loader reads all of it anyway.

@@ -80,7 +80,7 @@ class Model {
         schedule_(read_betas(file_, meta_)),
         scheduler_(schedule_, config_.prediction_type),
         encoder_(file_, "denoiser", config_),
-        denoiser_(file_, "denoiser", config_, scheduler_.residual_scales(), std::max<Index>(1, options.max_batch)),
+        denoiser_(file_, "denoiser", config_, scheduler_.residual_scales(), checked_batch(options.max_batch)),
         correction_(MotionBasisKind::kDct, config_.motion_length, config_.correction_terms, config_.state_dim) {
     const std::string& where = file_.path();
     refine_step_ = metadata_field(meta_, where, "schedule", "refine_step", schedule_.steps() / 2);
@@ -144,6 +144,18 @@ class Model {
   const Preprocessor<T>& preprocessor() const { return preprocessor_; }
   int refine_step() const { return refine_step_; }
   Index max_batch() const { return denoiser_.max_batch(); }
+
+ private:
+  // The most motions refined together, checked against the index size before any buffer is sized by it.
+  Index checked_batch(Index max_batch) const {
+    const Index count = metadata_field(meta_, file_.path(), "retrieval", "count", Index{0});
+    if (max_batch < 1 || max_batch > count)
+      throw Error(file_.path() + ": max_batch (top_k) " + std::to_string(max_batch) + " outside 1..J = " +
+                  std::to_string(count) + ", the index size");
+    return max_batch;
+  }
+
+ public:
   const nlohmann::json& metadata(const std::string& key) const { return meta_.at(key); }
   const T* feature_map() const { return feature_map_.data(); }
   Denoiser<T>& denoiser() { return denoiser_; }
@@ -255,8 +267,14 @@ class Model {
     }
     refine(x.data(), 1, n, Start::kRetrieved, Sampler::kDdpm, 0,
            [&](int j, T* out) { std::copy_n(noise.data() + j * states, states, out); });
-    for (Index i = 0; i < states; ++i)
-      result.max_abs_error = std::max(result.max_abs_error, std::abs(static_cast<double>(x[i]) - expected[i]));
+    for (Index i = 0; i < states; ++i) {  // std::max would drop a NaN: a NaN error is kept, and fails the check
+      const double error = std::abs(static_cast<double>(x[i]) - expected[i]);
+      if (std::isnan(error)) {
+        result.max_abs_error = error;
+        break;
+      }
+      result.max_abs_error = std::max(result.max_abs_error, error);
+    }
     return result;
   }
 
@@ -276,7 +294,43 @@ class Model {
     if (text != std::to_string(kModelFormatVersion))
       throw Error(file.path() + ": format_version " + text + " is not supported (this engine reads version " +
                   std::to_string(kModelFormatVersion) + ")");
+    check_section_fields(meta, file.path());
     return meta;
+  }
+
+  // The fields of each section the engine reads (docs/model-format.md), required and optional: a field it does not
+  // know, or a missing one it needs, would otherwise fall back to a default and change the prediction silently
+  // (a `motion` section without `point` reads as the hand). `schedule` keeps free provenance fields.
+  static void check_section_fields(const nlohmann::json& meta, const std::string& path) {
+    struct Section {
+      const char* name;
+      std::vector<const char*> required, optional;
+    };
+    static const std::vector<Section> sections = {
+        {"normaliser", {"min", "max"}, {}},
+        {"camera", {"intrinsics", "extrinsics"}, {"name", "stored_image_size"}},
+        {"preprocess", {"stored_image_size"}, {"network_image_size", "box_factor", "rgb_scale", "depth"}},
+        {"retrieval", {"count", "motions", "features"}, {"distance", "rule", "neighbours", "pool", "pooled_maps"}},
+        {"selftest", {"refine_step", "retrieved_index", "tolerance"}, {"mode", "top_k", "neighbours"}},
+        {"motion", {"point"}, {"durations"}},
+    };
+    for (const Section& s : sections) {
+      if (!meta.contains(s.name)) continue;  // the required sections are checked above; motion is optional
+      const auto& object = meta.at(s.name);
+      const std::string where = path + ": metadata field '" + s.name + "'";
+      if (!object.is_object()) throw Error(where + " is not a JSON object");
+      std::string known;
+      for (const auto* list : {&s.required, &s.optional})
+        for (const char* field : *list) known += (known.empty() ? "" : ", ") + std::string(field);
+      for (const auto& item : object.items()) {
+        const auto named = [&](const char* field) { return item.key() == field; };
+        if (std::none_of(s.required.begin(), s.required.end(), named) &&
+            std::none_of(s.optional.begin(), s.optional.end(), named))
+          throw Error(where + " has an unknown field '" + item.key() + "' (known: " + known + ")");
+      }
+      for (const char* field : s.required)
+        if (!object.contains(field)) throw Error(where + " lacks its field '" + field + "'");
+    }
   }
 
   // The config's own errors name the field; the file's path says which model holds it.

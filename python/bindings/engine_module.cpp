@@ -137,18 +137,48 @@ py::array_t<T> array(const std::vector<T>& values, std::vector<py::ssize_t> shap
   return out;
 }
 
-void check_image(const ByteArray& rgb, const FloatArray& depth) {
-  if (rgb.ndim() != 3 || rgb.shape(2) != 3) throw py::value_error("rgb must be (H, W, 3) uint8");
+// The arrays the bindings take are checked, never cast: a float image in [0, 1] cast to uint8 is a black image,
+// integer depth is millimetres or a mistake, and either would give a plausible wrong motion.
+std::string dtype_of(const py::handle& value) {
+  if (!py::isinstance<py::array>(value)) return std::string(py::str(py::type::of(value).attr("__name__")));
+  return std::string(py::str(py::reinterpret_borrow<py::array>(value).dtype()));
+}
+
+std::string shape_of(const py::array& a) {
+  std::string s = "(";
+  for (py::ssize_t i = 0; i < a.ndim(); ++i) s += (i ? ", " : "") + std::to_string(a.shape(i));
+  return s + (a.ndim() == 1 ? ",)" : ")");
+}
+
+ByteArray rgb_array(const py::handle& value) {
+  if (!py::isinstance<py::array_t<std::uint8_t>>(value))
+    throw py::type_error("rgb must be a numpy uint8 array (H, W, 3), values 0..255; got " + dtype_of(value));
+  ByteArray rgb = py::reinterpret_borrow<py::array>(value);
+  if (rgb.ndim() != 3 || rgb.shape(2) != 3) throw py::value_error("rgb must be (H, W, 3) uint8, got shape " + shape_of(rgb));
+  return rgb;
+}
+
+// float32 or float64 values (a float64 array is rounded to float32, the engine's precision); anything else is refused.
+FloatArray float_array(const py::handle& value, const std::string& what) {
+  if (!py::isinstance<py::array_t<float>>(value) && !py::isinstance<py::array_t<double>>(value))
+    throw py::type_error(what + " must be a numpy float32 or float64 array; got " + dtype_of(value));
+  return FloatArray(py::reinterpret_borrow<py::array>(value));
+}
+
+FloatArray depth_array(const py::handle& value, const ByteArray& rgb) {
+  FloatArray depth = float_array(value, "depth (metres)");
   if (depth.ndim() != 2 || depth.shape(0) != rgb.shape(0) || depth.shape(1) != rgb.shape(1))
-    throw py::value_error("depth must be (H, W) float32 metres, the size of rgb");
+    throw py::value_error("depth must be (H, W) metres, the size of rgb " + shape_of(rgb) + ", got shape " + shape_of(depth));
+  return depth;
 }
 
 void raise_on(r2diff::Status status) {
   if (status != r2diff::Status::kOk) throw py::value_error(std::string("predict: ") + r2diff::to_string(status));
 }
 
-py::dict predict(Predictor& predictor, const ByteArray& rgb, const FloatArray& depth) {
-  check_image(rgb, depth);
+py::dict predict(Predictor& predictor, const py::handle& rgb_in, const py::handle& depth_in) {
+  const ByteArray rgb = rgb_array(rgb_in);
+  const FloatArray depth = depth_array(depth_in, rgb);
   const r2diff::Prediction<float>* out = nullptr;
   {
     py::gil_scoped_release release;
@@ -196,8 +226,11 @@ py::tuple nearest(Predictor& p, r2diff::Index k, void (r2diff::Model<float>::*se
 // normalised `start` noised to step n, or with start = None rand mode (x = noise[0], n = N); DDPM uses
 // every draw, DDIM (eta 0) over `ddim_steps` steps only noise[0].
 // The engine's side of the parity tests and of `r2diff eval --engine cpp`.
-py::array_t<float> refine(Predictor& predictor, const std::optional<FloatArray>& start, const FloatArray& noise, int n,
+py::array_t<float> refine(Predictor& predictor, const py::object& start_in, const py::handle& noise_in, int n,
                           r2diff::Sampler kind, int ddim_steps) {
+  const std::optional<FloatArray> start =
+      start_in.is_none() ? std::nullopt : std::optional<FloatArray>(float_array(start_in, "start"));
+  const FloatArray noise = float_array(noise_in, "noise");
   if (kind == r2diff::Sampler::kDdim && ddim_steps < 1) throw py::value_error("ddim_steps must be >= 1");
   auto& model = predictor.model();
   const auto& config = model.config();
@@ -228,14 +261,15 @@ py::array_t<float> refine(Predictor& predictor, const std::optional<FloatArray>&
 
 // A camera frame of any square size -> the stored size (r2diff/frame_resampler.hpp, as the OpenCV adapter
 // does): rgb (H, W, 3) uint8, depth (H, W) float32 metres or uint16 millimetres.
-py::tuple resample_frame(const ByteArray& rgb, const py::array& depth, r2diff::Index side) {
-  if (rgb.ndim() != 3 || rgb.shape(2) != 3) throw py::value_error("rgb must be (H, W, 3) uint8");
-  if (depth.ndim() != 2 || depth.shape(0) != rgb.shape(0) || depth.shape(1) != rgb.shape(1))
-    throw py::value_error("depth must be (H, W), the size of rgb");
+py::tuple resample_frame(const py::handle& rgb_in, const py::handle& depth_in, r2diff::Index side) {
+  const ByteArray rgb = rgb_array(rgb_in);
+  const bool millimetres = py::isinstance<py::array_t<std::uint16_t>>(depth_in);
+  const py::array contiguous = millimetres ? py::array(py::array_t<std::uint16_t, py::array::c_style>(
+                                                 py::reinterpret_borrow<py::array>(depth_in)))
+                                           : py::array(float_array(depth_in, "depth (float metres, or uint16 millimetres)"));
+  if (contiguous.ndim() != 2 || contiguous.shape(0) != rgb.shape(0) || contiguous.shape(1) != rgb.shape(1))
+    throw py::value_error("depth must be (H, W), the size of rgb " + shape_of(rgb) + ", got shape " + shape_of(contiguous));
   if (side < 1) throw py::value_error("side must be at least 1");
-  const bool millimetres = py::isinstance<py::array_t<std::uint16_t>>(depth);
-  const py::array contiguous = millimetres ? py::array(py::array_t<std::uint16_t, py::array::c_style | py::array::forcecast>(depth))
-                                           : py::array(FloatArray(depth));
   r2diff::FrameView frame;
   frame.colour = rgb.data();
   frame.colour_stride = static_cast<std::size_t>(rgb.shape(1) * 3);
@@ -299,11 +333,13 @@ void bind(py::module_& m) {
            "ddim_steps"_a = 10, "top_k"_a = 1, "start"_a = r2diff::Start::kRetrieved, "depth_min"_a = 0.0, "depth_max"_a = 1000.0, "self_test"_a = true,
            "index_precision"_a = r2diff::IndexPrecision::kScalar)
       .def("predict", &predict, "rgb"_a, "depth"_a,
-           "rgb (H, W, 3) uint8 and depth (H, W) metres -> dict of the k refined motions and their poses")
+           "rgb (H, W, 3) uint8 and depth (H, W) float32/float64 metres, the model's stored image size -> dict of the "
+           "k refined motions and their poses; any other dtype is a TypeError, a bad shape or value a ValueError")
       .def(
           "encode",
-          [](Predictor& p, const ByteArray& rgb, const FloatArray& depth) {
-            check_image(rgb, depth);
+          [](Predictor& p, const py::handle& rgb_in, const py::handle& depth_in) {
+            const ByteArray rgb = rgb_array(rgb_in);
+            const FloatArray depth = depth_array(depth_in, rgb);
             r2diff::Status status;
             {
               py::gil_scoped_release release;

@@ -8,6 +8,7 @@ import time
 
 import numpy as np
 
+from r2diff.commands import HelpFormatter, add_threads, summary
 from r2diff.errors import InputError
 from r2diff.model.model_file import read_metadata
 from r2diff.predict_cli import open_predictor
@@ -20,7 +21,7 @@ FRESH_SEED_BASE = 10_000_000
 def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
         "demo",
-        help="predict motions for fresh Meta-World scenes with the C++ engine and execute them",
+        help=summary("demo"), formatter_class=HelpFormatter,
         description="Builds fresh seeded scenes of the model's task, renders each first frame, predicts a "
         "motion with the C++ engine (retrieve, noise to n, refine) and executes it open-loop in the simulator "
         "with the data toolchain's executor; prints the success rate and the engine's latency.",
@@ -34,7 +35,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--ddim-steps", type=int, default=10, help="DDIM steps S (default: %(default)s)")
     parser.add_argument("--start-step", type=int, default=-1,
                         help="noising step n of the retrieved motion; -1 takes the file's (N/2) (default: %(default)s)")
-    parser.add_argument("--threads", type=int, default=2, help="engine threads (default: %(default)s)")
+    add_threads(parser)
     parser.add_argument("--noise-seed", type=int, default=0, help="seed of the engine's noise (default: %(default)s)")
     parser.set_defaults(func=run)
 

@@ -6,11 +6,13 @@ import argparse
 import os
 import time
 
+from r2diff.commands import HelpFormatter, summary
+
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
         "doctor",
-        help="check the installation: engine bindings, PyTorch, headless Meta-World rendering",
+        help=summary("doctor"), formatter_class=HelpFormatter,
         description="Imports the C++ engine bindings and PyTorch, then builds one Meta-World scene, "
         "renders its first frame headless and reports what each step took. Exits non-zero on the first "
         "layer that does not work.",

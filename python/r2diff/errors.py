@@ -20,3 +20,10 @@ def check_output_path(path: str, what: str = "output", create_parents: bool = Fa
         raise InputError(f"{path}: {ancestor} is a file, not a folder")
     if ancestor != parent and not create_parents:
         raise InputError(f"{path}: the folder {parent} does not exist")
+
+
+def engine_message(path: str, err: Exception) -> str:
+    """The first line of an engine error about the file at `path`, named once: the engine's messages already begin
+    with the path when they are about the file."""
+    text = str(err).splitlines()[0] if str(err) else err.__class__.__name__
+    return text if text.startswith(str(path)) else f"{path}: {text}"

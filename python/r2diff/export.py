@@ -4,19 +4,20 @@ from __future__ import annotations
 
 import argparse
 
+from r2diff.commands import HelpFormatter, summary
 from r2diff.errors import InputError
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "export",
-        help="write the model file (docs/model-format.md) of a run, or golden vectors for the engine tests",
+        help=summary("export"),
         description="With RUN_DIR: write MODEL.safetensors from RUN_DIR/checkpoint.pt (EMA weights) and DATASET "
         "(retrieval index of the training motions, their STE features and, for the feature-map-mean rule, their "
         "pooled feature maps; camera; self-test from a test image), "
         "then reload it and re-run its self-test. With --golden DIR: write DIR/model.safetensors, "
         "DIR/layers_f32.safetensors and DIR/layers_f64.safetensors from a small random model regenerated from --seed.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=HelpFormatter,
     )
     p.add_argument("run_dir", nargs="?", help="training run directory (r2diff train --out)")
     p.add_argument("--data", help="the dataset HDF5 file the run trained on")

@@ -16,7 +16,8 @@ import time
 
 import numpy as np
 
-from r2diff.errors import InputError, check_output_path
+from r2diff.commands import HelpFormatter, add_threads, summary
+from r2diff.errors import InputError, check_output_path, engine_message
 
 COLOUR_SUFFIXES = (".png", ".jpg", ".jpeg")
 DEPTH_SUFFIXES = (".png", ".npy", ".exr")
@@ -26,17 +27,19 @@ COLUMNS = ["t", "u", "v", "z", *(f"r6d_{i}" for i in range(6)), "g", "x", "y", "
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "predict",
-        help="predict a motion from RGB-D image files with the C++ engine",
+        help=summary("predict"),
         description="Loads MODEL with the C++ engine, reads the colour and depth images (or every pair of two "
         "directories, matched by file name stem), predicts the motion (retrieve, noise to n, refine) and "
         "prints the latency; writes the motion as JSON or CSV and an overlay PNG of the retrieved and refined "
         "motion on the colour image. " + __doc__.split("\n\n")[1].replace("\n", " "),
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=HelpFormatter,
     )
-    p.add_argument("model", help="model file (r2diff export)")
-    p.add_argument("--rgb", required=True, help="colour image (PNG/JPEG), or a directory of them")
+    p.add_argument("--model", required=True, help="model file (r2diff export)")
+    p.add_argument("--rgb", required=True,
+                   help="colour image, 8-bit RGB (or RGBA) PNG/JPEG, square, any size; or a directory of them")
     p.add_argument("--depth", required=True,
-                   help="depth image of the same size (16-bit PNG mm, .npy, .exr metres), or a directory with one per colour image")
+                   help="depth image of the same size: 16-bit PNG or uint16 .npy in millimetres, or float .npy/.exr in "
+                   "metres; or a directory with one per colour image (same file stem)")
     p.add_argument("--camera", default=None,
                    help="camera.json with 'intrinsics' (3x3, pixels of the input frame) and 'extrinsics' (4x4 world->camera) "
                    "for the world poses (default: the model's camera)")
@@ -46,33 +49,65 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="overlay PNG (retrieved dashed, refined solid); with directories, a directory of <stem>.png")
     p.add_argument("--sampler", choices=["ddpm", "ddim"], default="ddpm", help="reverse process")
     p.add_argument("--ddim-steps", type=int, default=10, help="DDIM steps S (with --sampler ddim)")
-    p.add_argument("--start-step", type=int, default=-1, help="noising step n; 0 executes the retrieved motion; -1: the file's N/2")
-    p.add_argument("--seed", type=int, default=0, help="seed of the engine's noise: one seed gives one motion")
-    p.add_argument("--threads", type=int, default=1, help="engine threads")
+    p.add_argument("--start-step", type=int, default=-1, help="noising step n; 0 executes the retrieved motion; -1: the file's")
+    p.add_argument("--top-k", type=int, default=1,
+                   help="retrieved candidates refined together (STE rule); the nearest one's motion is written")
+    p.add_argument("--seed", type=int, default=0, help="seed of the engine's noise (>= 0): one seed gives one motion")
+    add_threads(p)
+    p.add_argument("--index-fp16", action="store_true",
+                   help="hold the retrieval index features as float16 (half the memory, docs/engine.md)")
+    p.add_argument("--no-self-test", action="store_true", help="skip the model file's self-test at load")
     p.add_argument("--no-progress", action="store_true", help="no progress bar over a directory")
     p.set_defaults(func=run)
 
 
+# A 16-bit PNG holds at most 65535 mm: a pixel at that value was clipped when the image was written.
+DEPTH_PNG_MAX_MM = 65535
+# Below this largest value (mm) a uint16 depth image is metres written as integers, not millimetres; above this
+# median (m) a float one is millimetres, not metres: no camera in front of a robot sees either.
+SMALLEST_PLAUSIBLE_MM, LARGEST_PLAUSIBLE_MEDIAN_M = 100, 50.0
+
+
 def read_colour(path: str) -> np.ndarray:
+    """8-bit RGB (an RGBA image's alpha is dropped); grayscale, palette and other modes are refused, not converted."""
     from PIL import Image, UnidentifiedImageError
 
     try:
         with Image.open(path) as image:
-            if image.mode not in ("RGB", "RGBA", "L", "P"):
-                raise InputError(f"{path}: colour image mode {image.mode} is not 8-bit")
+            if image.mode not in ("RGB", "RGBA"):
+                raise InputError(f"{path}: colour image mode {image.mode} is not 8-bit RGB (or RGBA); the model sees "
+                                 "colour: write the camera's RGB frame")
             return np.asarray(image.convert("RGB"), dtype=np.uint8)
     except (UnidentifiedImageError, OSError) as err:
         raise InputError(f"{path}: not a readable PNG/JPEG colour image ({err.__class__.__name__})") from None
+
+
+def check_depth_units(path: str, depth: np.ndarray) -> None:
+    """Refuse depth that was clipped or written in the wrong unit: either gives a plausible wrong motion."""
+    if depth.dtype == np.uint16:
+        clipped = int(np.count_nonzero(depth == DEPTH_PNG_MAX_MM))
+        if clipped:
+            raise InputError(f"{path}: {clipped} pixels at {DEPTH_PNG_MAX_MM} mm, the largest 16-bit value: their depth "
+                             "was clipped when written; write the depth as .npy or .exr float metres")
+        if int(depth.max()) < SMALLEST_PLAUSIBLE_MM:
+            raise InputError(f"{path}: the largest depth is {int(depth.max())} mm: this looks like metres written as "
+                             "integers; 16-bit depth must be millimetres (or write float metres to .npy/.exr)")
+    elif np.isfinite(depth).any() and float(np.nanmedian(depth)) > LARGEST_PLAUSIBLE_MEDIAN_M:
+        raise InputError(f"{path}: the median depth is {float(np.nanmedian(depth)):.4g} m: this looks like millimetres "
+                         "written as floats; float depth must be metres (or write uint16 millimetres)")
 
 
 def read_depth(path: str) -> np.ndarray:
     """Depth as float32 metres or uint16 millimetres (the engine converts the latter)."""
     suffix = os.path.splitext(path)[1].lower()
     if suffix == ".npy":
+        with open(path, "rb") as f:
+            if f.read(6) != b"\x93NUMPY":
+                raise InputError(f"{path}: not a .npy array (no NumPy header; write it with numpy.save)")
         try:
             depth = np.load(path, allow_pickle=False)
         except (ValueError, OSError) as err:
-            raise InputError(f"{path}: not a readable .npy array ({err})") from None
+            raise InputError(f"{path}: not a readable .npy array ({str(err).splitlines()[0]})") from None
     elif suffix == ".exr":
         depth = _read_exr(path)
     elif suffix == ".png":
@@ -83,18 +118,19 @@ def read_depth(path: str) -> np.ndarray:
                 depth = np.asarray(image)
         except (UnidentifiedImageError, OSError):
             raise InputError(f"{path}: not a readable PNG depth image") from None
-        if depth.dtype not in (np.uint16, np.int32) or depth.ndim != 2:
+        # PIL reads 16-bit grayscale PNGs as I;16 (uint16) or I (int32 holding 0..65535).
+        if depth.dtype not in (np.uint16, np.int32) or depth.ndim != 2 or (depth.dtype == np.int32 and
+                                                                        (depth.min() < 0 or depth.max() > DEPTH_PNG_MAX_MM)):
             raise InputError(f"{path}: a PNG depth image must be 16-bit single-channel millimetres, got {depth.dtype} {depth.shape}")
         depth = depth.astype(np.uint16)
     else:
         raise InputError(f"{path}: depth must be .png (16-bit mm), .npy or .exr (metres)")
     if depth.ndim != 2:
         raise InputError(f"{path}: depth must be one channel (H, W), got shape {depth.shape}")
-    if depth.dtype == np.uint16:
-        return depth
-    if not np.issubdtype(depth.dtype, np.floating):
+    if depth.dtype != np.uint16 and not np.issubdtype(depth.dtype, np.floating):
         raise InputError(f"{path}: depth must be float metres or uint16 millimetres, got {depth.dtype}")
-    return depth.astype(np.float32)
+    check_depth_units(path, depth)
+    return depth if depth.dtype == np.uint16 else depth.astype(np.float32)
 
 
 def _read_exr(path: str) -> np.ndarray:
@@ -118,6 +154,15 @@ def read_camera(path: str) -> tuple[np.ndarray, np.ndarray]:
         raise InputError(f"{path}: not a camera JSON with 'intrinsics' (3x3) and 'extrinsics' (4x4) ({err})") from None
     if intrinsics.shape != (3, 3) or extrinsics.shape != (4, 4):
         raise InputError(f"{path}: intrinsics must be 3x3 and extrinsics 4x4, got {intrinsics.shape} and {extrinsics.shape}")
+    if not (np.isfinite(intrinsics).all() and np.isfinite(extrinsics).all()):
+        raise InputError(f"{path}: the camera holds a NaN or infinite value")
+    if not (intrinsics[0, 0] > 0 and intrinsics[1, 1] > 0 and np.allclose(intrinsics[2], [0, 0, 1])):
+        raise InputError(f"{path}: intrinsics must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0")
+    rotation = extrinsics[:3, :3]
+    if not np.allclose(extrinsics[3], [0, 0, 0, 1]) or not np.allclose(rotation @ rotation.T, np.eye(3), atol=1e-6) \
+            or not np.linalg.det(rotation) > 0:
+        raise InputError(f"{path}: extrinsics must be a rigid world->camera transform [[R, t], [0, 0, 0, 1]] with R a "
+                         "rotation (orthonormal, det +1)")
     return intrinsics, extrinsics
 
 
@@ -203,26 +248,42 @@ def write_motion(path: str, result: dict) -> None:
 
 
 def write_overlay(path: str, rgb: np.ndarray, start: np.ndarray, motion: np.ndarray, title: str) -> None:
+    """The colour image enlarged by an integer factor to at least 512 px with the retrieved start (dashed) and the refined
+    motion (solid, coloured by time) drawn on it, and the legend and title in a panel beside the scene."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     h, w = rgb.shape[:2]
-    fig = plt.figure(figsize=(w / 100, h / 100), dpi=100)
-    ax = fig.add_axes([0, 0, 1, 1])
-    ax.imshow(rgb)
-    ax.plot(start[:, 0], start[:, 1], "--", color="tab:cyan", lw=1.5, label="retrieved")
-    ax.plot(motion[:, 0], motion[:, 1], color="tab:red", lw=1.2, label="refined")
-    ax.scatter(motion[:1, 0], motion[:1, 1], c="white", s=12, zorder=3, label="start")
+    scale = max(1, -(-512 // max(h, w)))
+    panel, dpi = 260, 100
+    fig = plt.figure(figsize=((w * scale + panel) / dpi, h * scale / dpi), dpi=dpi)
+    ax = fig.add_axes([0, 0, w * scale / (w * scale + panel), 1])
+    ax.imshow(rgb, interpolation="nearest", extent=(-0.5, w - 0.5, h - 0.5, -0.5))
+    ax.plot(start[:, 0], start[:, 1], "--", color="tab:cyan", lw=2, label="retrieved start")
+    time = np.linspace(0, 1, len(motion))
+    for i in range(len(motion) - 1):
+        ax.plot(motion[i : i + 2, 0], motion[i : i + 2, 1], color=plt.cm.plasma(time[i]), lw=2.5)
+    ax.plot([], [], color=plt.cm.plasma(0.5), lw=2.5, label="refined (start -> end: dark -> bright)")
+    ax.scatter(motion[:1, 0], motion[:1, 1], c="white", edgecolors="black", s=40, zorder=3, label="first waypoint")
     closes = np.flatnonzero((motion[:-1, 9] >= 0.5) & (motion[1:, 9] < 0.5)) + 1
-    ax.scatter(motion[closes, 0], motion[closes, 1], marker="x", c="white", s=30, zorder=4, label="grasp closes")
+    opens = np.flatnonzero((motion[:-1, 9] < 0.5) & (motion[1:, 9] >= 0.5)) + 1
+    ax.scatter(motion[closes, 0], motion[closes, 1], marker="x", c="white", s=70, linewidths=2, zorder=4, label="gripper closes")
+    ax.scatter(motion[opens, 0], motion[opens, 1], marker="s", facecolors="none", edgecolors="white", s=70, linewidths=2,
+               zorder=4, label="gripper opens")
     ax.set_xlim(-0.5, w - 0.5)
     ax.set_ylim(h - 0.5, -0.5)
     ax.set_axis_off()
-    ax.legend(loc="lower left", fontsize=6, framealpha=0.6, title=title, title_fontsize=6)
+    handles, labels = ax.get_legend_handles_labels()
+    side = fig.add_axes([w * scale / (w * scale + panel), 0, panel / (w * scale + panel), 1])
+    side.set_axis_off()
+    side.legend(handles, labels, loc="upper left", fontsize=8, frameon=False)
+    import textwrap
+
+    side.text(0.05, 0.45, "\n".join(textwrap.wrap(title, 34)), fontsize=8, va="top", transform=side.transAxes)
     tmp = path + ".partial.png"
-    fig.savefig(tmp, dpi=100)
+    fig.savefig(tmp, dpi=dpi)
     plt.close(fig)
     os.replace(tmp, path)
 
@@ -236,7 +297,7 @@ def open_predictor(path: str, sampler: str = "ddpm", **options):
     try:
         return _engine.Predictor(path, sampler=getattr(_engine.Sampler, sampler), **options)
     except (_engine.EngineError, ValueError) as err:
-        raise InputError(f"{path}: {str(err).splitlines()[0]}") from None
+        raise InputError(engine_message(path, err)) from None
 
 
 def predict_pair(predictor, side: int, rgb: np.ndarray, rgb_path: str, depth_path: str, camera) -> tuple[dict, np.ndarray]:
@@ -282,13 +343,21 @@ def describe_start(result: dict) -> str:
 def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
+    for flag, value, lowest in (("--seed", args.seed, 0), ("--start-step", args.start_step, -1), ("--top-k", args.top_k, 1),
+                                ("--threads", args.threads, 1), ("--ddim-steps", args.ddim_steps, 1)):
+        if value < lowest:
+            raise InputError(f"{flag} must be at least {lowest}, got {value}")
     found = pairs(args.rgb, args.depth)
     many = os.path.isdir(args.rgb)
     check_output(args.out, many, (".json", ".csv"), "--out")
     check_output(args.overlay, many, (".png",), "--overlay")
     camera = read_camera(args.camera) if args.camera else None
+    from r2diff import _engine
+
     predictor = open_predictor(args.model, threads=args.threads, seed=args.seed, start_step=args.start_step,
-                               sampler=args.sampler, ddim_steps=args.ddim_steps)
+                               sampler=args.sampler, ddim_steps=args.ddim_steps, top_k=args.top_k,
+                               self_test=not args.no_self_test,
+                               index_precision=_engine.IndexPrecision.float16 if args.index_fp16 else _engine.IndexPrecision.float32)
     side = predictor.stored_image_size
     for directory in (args.out, args.overlay) if many else ():
         if directory:

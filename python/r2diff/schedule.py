@@ -24,6 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from r2diff.commands import HelpFormatter, summary
 from r2diff.errors import InputError
 from r2diff.motion_state import ROT, ROTATION_COLUMNS, ROTATION_CONVENTIONS, STATE_DIM, rot6d_transposed
 
@@ -431,9 +432,7 @@ def load_train_motions(path: str) -> np.ndarray:
     """The train split's motions (E, T, 10) as float64, from a dataset HDF5 file."""
     from r2diff.data.storage import open_dataset
 
-    with open_dataset(path) as f:
-        if "train" not in f or "motion" not in f["train"]:
-            raise ValueError(f"{path}: no /train/motion dataset (is this an r2diff dataset file?)")
+    with open_dataset(path, needs=("motion",)) as f:
         motions = np.asarray(f["train/motion"][...], dtype=np.float64)
     if motions.ndim != 3 or motions.shape[2] != STATE_DIM:
         raise ValueError(f"{path}: /train/motion must be (E, T, {STATE_DIM}), got {motions.shape}")
@@ -483,7 +482,7 @@ def _summary(values: np.ndarray) -> dict:
 def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
         "schedule",
-        help="tune the R2-Diff noise schedule of a dataset to its nearest-neighbour distances",
+        help=summary("schedule"), formatter_class=HelpFormatter,
         description="Normalises the train split's motions to [-1, 1] (per-dimension min/max), finds each "
         "motion's rank-k nearest neighbour among the others by the paper's weighted squared distance, "
         "turns a statistic of the squared differences into alpha_bar_N, and solves beta_n = beta_0 + "

@@ -8,6 +8,7 @@ import math
 import os
 from dataclasses import fields
 
+from r2diff.commands import HelpFormatter, add_threads, summary
 from r2diff.data.storage import open_dataset
 from r2diff.errors import InputError
 
@@ -19,12 +20,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     d = TrainOptions(data="", out="")
     p = subparsers.add_parser(
         "train",
-        help="train the denoiser under a tuned, linear or cosine schedule",
+        help=summary("train"),
         description="Trains the R2-Diff denoiser on the train split of DATASET and writes RUN_DIR/checkpoint.pt "
         "(weights, EMA weights, optimiser, RNG state, schedule, normaliser), train.csv, TensorBoard logs, "
         "run.json and loss.png. Multi-GPU / multi-node: launch under torchrun "
         "(`torchrun --nproc_per_node G -m r2diff.cli train ...`); each process takes batch/G samples.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=HelpFormatter,
     )
     p.add_argument("--data", required=True, help="dataset HDF5 file (r2diff collect)")
     p.add_argument("--out", required=True, help="run directory for checkpoints and logs")
@@ -86,7 +87,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="hold out the V train episodes after the first E as validation (logged loss, denoise-check); "
                    "0: log the loss on the first 64 test motions")
     p.add_argument("--model", default="{}", help='JSON object of ModelConfig overrides, e.g. \'{"num_layers": 2}\'')
-    p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
+    add_threads(p)
     p.add_argument("--resume", action="store_true", help="continue from RUN_DIR/checkpoint.pt")
     p.add_argument("--compile", action="store_true",
                    help="run the network under torch.compile (faster iterations after minutes of compilation at the start; "

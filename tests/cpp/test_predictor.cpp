@@ -370,6 +370,14 @@ TEST(Predictor, InvalidOptionsThrowAtConstruction) {
   PredictorOptions o = options(1, 0);
   o.top_k = 1000;
   EXPECT_THROW(Predictor<float>(model_path(), o), Error);
+  // Checked before any buffer is sized by it: a named error, not std::bad_alloc.
+  o.top_k = 1'000'000'000;
+  try {
+    Predictor<float> predictor(model_path(), o);
+    ADD_FAILURE() << "top_k 1e9 was accepted";
+  } catch (const Error& e) {
+    EXPECT_NE(std::string(e.what()).find("outside 1..J"), std::string::npos) << e.what();
+  }
   o = options(0, 0);
   EXPECT_THROW(Predictor<float>(model_path(), o), Error);
   o = options(1, 0, Sampler::kDdim);

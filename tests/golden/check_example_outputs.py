@@ -89,10 +89,18 @@ def main(argv: list[str]) -> None:
         from PIL import Image
 
         with Image.open(out) as image, Image.open(args[2]) as rgb:
-            if image.format != "PNG" or image.size != rgb.size:
-                fail(f"overlay is {image.format} {image.size}, expected PNG {rgb.size} (the colour image's size)")
-            if image.convert("RGB").tobytes() == rgb.convert("RGB").tobytes():
+            # The scene enlarged by an integer factor to >= 512 px on its left, a legend panel on its right.
+            scale = max(1, -(-512 // max(rgb.size)))
+            w, h = rgb.size[0] * scale, rgb.size[1] * scale
+            if image.format != "PNG" or image.size[1] != h or image.size[0] <= w:
+                fail(f"overlay is {image.format} {image.size}, expected PNG of height {h} and wider than {w} "
+                     "(the enlarged scene and the legend beside it)")
+            scene = image.convert("RGB").crop((0, 0, w, h))
+            enlarged = rgb.convert("RGB").resize((w, h), Image.NEAREST)
+            if scene.tobytes() == enlarged.tobytes():
                 fail("overlay is the colour image unchanged: no motion was drawn")
+            if len(set(image.convert("RGB").crop((w, 0, image.size[0], h)).getdata())) < 3:
+                fail("overlay has no legend beside the scene")
     elif kind in ("succeeds", "fails"):
         result = run(command)
         output = result.stdout + result.stderr

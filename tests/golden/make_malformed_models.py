@@ -146,6 +146,20 @@ def unknown_motion_point(raw, header, data):
     return join(header, data)
 
 
+def unknown_motion_field(raw, header, data):
+    header["__metadata__"]["motion"] = json.dumps({"a": 1})  # read with defaults, it would switch to the hand
+    return join(header, data)
+
+
+def motion_without_point(raw, header, data):
+    header["__metadata__"]["motion"] = json.dumps({"durations": "retrieval.durations"})
+    return join(header, data)
+
+
+def unknown_retrieval_field(raw, header, data):
+    return with_metadata(header, data, "retrieval", neighbors=3)  # a misspelt field would be ignored
+
+
 def unknown_retrieval_rule(raw, header, data):
     return with_metadata(header, data, "retrieval", rule="dtw")
 
@@ -179,7 +193,8 @@ CASES = [truncated, header_past_end, header_over_cap, invalid_json, overlapping_
          wrong_shape, nan_weight, wrong_format_version, wrong_metadata_type, float_integer_config,
          fractional_metadata_integer, unknown_rotation, wrong_noise_spectrum, unknown_config_field, unknown_basis_kind,
          too_few_bsplines, too_many_correction_terms,
-         unknown_motion_point, unknown_retrieval_rule, failed_selftest]
+         unknown_motion_point, unknown_motion_field, motion_without_point, unknown_retrieval_field,
+         unknown_retrieval_rule, failed_selftest]
 MEAN_CASES = [too_many_neighbours, pool_not_dividing, missing_pooled_maps, missing_selftest_neighbours]
 
 

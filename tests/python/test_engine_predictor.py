@@ -133,3 +133,71 @@ def test_native_bindings_use_the_cpus_vector_units():
                 if flag in flags]
     reported = _engine.simd.split(", ")
     assert all(name in reported for name in expected), f"CPU has {expected}, bindings report {_engine.simd}"
+
+
+@pytest.mark.parametrize("rgb_dtype, depth_dtype, error, message", [
+    (np.float64, np.float32, TypeError, "rgb must be a numpy uint8 array"),  # an image in [0, 1]
+    (np.bool_, np.float32, TypeError, "rgb must be a numpy uint8 array"),
+    (np.int16, np.float32, TypeError, "rgb must be a numpy uint8 array"),
+    (np.uint8, np.int32, TypeError, "depth (metres) must be a numpy float32 or float64 array"),
+    (np.uint8, np.uint16, TypeError, "depth (metres) must be a numpy float32 or float64 array"),
+])
+def test_bindings_refuse_other_dtypes_instead_of_casting_them(golden, rgb_dtype, depth_dtype, error, message):
+    layers = load_file(str(golden / "layers_f32.safetensors"))
+    predictor = _engine.Predictor(str(golden / "model.safetensors"))
+    rgb = layers["input.rgb"].astype(rgb_dtype) / (255 if rgb_dtype is np.float64 else 1)
+    depth = layers["input.depth"].astype(depth_dtype)
+    for call in (predictor.predict, predictor.encode):
+        with pytest.raises(error, match=message.replace("(", r"\(").replace(")", r"\)")):
+            call(rgb.astype(rgb_dtype), depth)
+    with pytest.raises(TypeError, match="rgb must be a numpy uint8 array"):
+        predictor.predict(layers["input.rgb"].tolist(), layers["input.depth"])
+
+
+def test_float64_depth_in_metres_gives_the_float32_prediction(golden):
+    layers = load_file(str(golden / "layers_f32.safetensors"))
+    predictor = _engine.Predictor(str(golden / "model.safetensors"))
+    a = predictor.predict(layers["input.rgb"], layers["input.depth"])
+    b = predictor.predict(layers["input.rgb"], layers["input.depth"].astype(np.float64))
+    np.testing.assert_array_equal(a["normalised"], b["normalised"])
+
+
+def test_top_k_is_checked_before_anything_is_allocated(golden):
+    with pytest.raises(_engine.EngineError, match=r"outside 1\.\.J"):
+        _engine.Predictor(str(golden / "model.safetensors"), top_k=10**9)
+
+
+def test_refine_refuses_integer_noise(golden):
+    layers = load_file(str(golden / "layers_f32.safetensors"))
+    predictor = _engine.Predictor(str(golden / "model.safetensors"))
+    predictor.encode(layers["input.rgb"], layers["input.depth"])
+    noise = layers["e2e.noise"][:, None]
+    with pytest.raises(TypeError, match="noise must be a numpy float32 or float64 array"):
+        predictor.refine(None, noise.astype(np.int32), predictor.steps)
+
+
+def test_any_array_is_predicted_or_refused_with_a_named_error(golden):
+    from hypothesis import HealthCheck, given, settings
+    from hypothesis import strategies as st
+    from hypothesis.extra import numpy as hnp
+
+    layers = load_file(str(golden / "layers_f32.safetensors"))
+    predictor = _engine.Predictor(str(golden / "model.safetensors"))
+    size = layers["input.rgb"].shape[0]
+    dtypes = st.sampled_from([np.uint8, np.int8, np.int32, np.uint16, np.float32, np.float64, np.bool_])
+    shapes = st.sampled_from([(size, size, 3), (size, size), (size, size, 4), (size - 1, size, 3), (3,), ()])
+
+    @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+    @given(rgb=hnp.arrays(dtypes, shapes), depth=hnp.arrays(dtypes, shapes))
+    def check(rgb, depth):
+        try:
+            out = predictor.predict(rgb, depth)
+        except (TypeError, ValueError) as err:
+            assert str(err), "an error without a message"
+            return
+        # Accepted only as documented: uint8 colour and float metres of the model's size, all finite and in range.
+        assert rgb.dtype == np.uint8 and rgb.shape == (size, size, 3)
+        assert depth.dtype in (np.float32, np.float64) and depth.shape == (size, size)
+        assert np.isfinite(out["normalised"]).all()
+
+    check()

@@ -126,9 +126,9 @@ def test_mse_mean_averages_the_k_nearest_feature_maps(setup):
     index = model.index_motions.numpy().astype(np.float64)
     np.testing.assert_allclose(mean.normalised, index[nearest].mean(axis=0), atol=1e-6)
     np.testing.assert_allclose(mean.motion, mean.retrieved, atol=1e-9)
-    # The executor spreads the mean over the mean length of the episodes it averages.
-    lengths = np.array([40.0, 50, 60, 70, 80, 90, 100, 110, 120, 130, 140])
-    assert duration_of("mse-mean", mean, 99, lengths) == pytest.approx(lengths[nearest].mean())
+    # The executor spreads the mean over the mean length of the episodes it averages, as the model file records them.
+    lengths = data_io.read_split(data, "train", model.model.cfg.image_size, len(model.index_motions)).lengths
+    assert duration_of(mean, 99) == pytest.approx(lengths[nearest].mean()) == model.file.mean_duration(nearest)
     # Refinement starts from that mean: n = 0 returns it unchanged.
     unchanged = MethodRunner(run.models, data, 0, seed=7, neighbours=3).run("mse-mean-refine", query)
     np.testing.assert_allclose(unchanged.normalised, mean.normalised, atol=1e-6)
@@ -339,7 +339,7 @@ def test_denoise_check_bands_partition_the_steps(steps):
 def test_denoise_check_refines_ground_truth_and_names_bad_input(setup, tmp_path):
     _, data, models = setup
     out = tmp_path / "check.json"
-    result = subprocess.run(R2DIFF + ["denoise-check", models["model"], "--data", data, "--split", "test",
+    result = subprocess.run(R2DIFF + ["denoise-check", "--model", models["model"], "--data", data, "--split", "test",
                                       "--start-steps", "1,30", "--out", str(out)], capture_output=True, text=True)
     assert result.returncode == 0, result.stderr
     assert "ground truth noised to n and refined" in result.stdout
@@ -372,14 +372,14 @@ def test_denoise_check_refines_ground_truth_and_names_bad_input(setup, tmp_path)
         for key in ("position_error", "roughness"):
             assert rules[("mse-mean", k)][f"{key}_m"] == pytest.approx(np.mean([e[key] for e in errs]), rel=1e-5)
     assert "mse-mean k =  3" in result.stdout
-    bad = subprocess.run(R2DIFF + ["denoise-check", models["model"], "--data", data, "--split", "test", "--start-steps", "31"],
+    bad = subprocess.run(R2DIFF + ["denoise-check", "--model", models["model"], "--data", data, "--split", "test", "--start-steps", "31"],
                          capture_output=True, text=True)
     assert bad.returncode != 0 and "outside 1..N = 30" in bad.stderr
-    missing = subprocess.run(R2DIFF + ["denoise-check", str(tmp_path / "none.safetensors"), "--data", data],
+    missing = subprocess.run(R2DIFF + ["denoise-check", "--model", str(tmp_path / "none.safetensors"), "--data", data],
                              capture_output=True, text=True)
     assert missing.returncode != 0 and "none.safetensors" in missing.stderr
     # A model trained on the whole train split has no validation episodes, and says so.
-    no_val = subprocess.run(R2DIFF + ["denoise-check", models["model"], "--data", data], capture_output=True, text=True)
+    no_val = subprocess.run(R2DIFF + ["denoise-check", "--model", models["model"], "--data", data], capture_output=True, text=True)
     assert no_val.returncode != 0 and "no validation episodes" in no_val.stderr
 
 
@@ -394,7 +394,7 @@ def test_denoise_check_on_the_held_out_validation_episodes(setup, tmp_path):
 
     _engine.Predictor(model)  # loading runs the file's self-test: the engine's motion convolution equals PyTorch's
     out = tmp_path / "val.json"
-    result = subprocess.run(R2DIFF + ["denoise-check", model, "--data", data, "--out", str(out)], capture_output=True, text=True)
+    result = subprocess.run(R2DIFF + ["denoise-check", "--model", model, "--data", data, "--out", str(out)], capture_output=True, text=True)
     assert result.returncode == 0, result.stderr
     r = json.loads(out.read_text())
     # Trained on the first 8 train episodes; the last 3 are the validation split.
@@ -414,7 +414,7 @@ def test_denoise_check_on_the_held_out_validation_episodes(setup, tmp_path):
     assert "keeping 3 DCT terms of its correction" in exported.stdout
     _engine.Predictor(kept)
     sweep_out = tmp_path / "sweep.json"
-    result = subprocess.run(R2DIFF + ["denoise-check", model, "--data", data, "--correction-terms", "0,3",
+    result = subprocess.run(R2DIFF + ["denoise-check", "--model", model, "--data", data, "--correction-terms", "0,3",
                                       "--out", str(sweep_out)], capture_output=True, text=True)
     assert result.returncode == 0, result.stderr
     assert "keeping the first K DCT terms" in result.stdout
@@ -422,7 +422,7 @@ def test_denoise_check_on_the_held_out_validation_episodes(setup, tmp_path):
     assert [row["terms"] for row in sweep] == [0, 3]
     assert sweep[0]["refined"] == r["retrieval"]["refined"] and sweep[0]["round_trips"] == r["round_trips"]
     check_kept = tmp_path / "kept.json"
-    assert subprocess.run(R2DIFF + ["denoise-check", kept, "--data", data, "--out", str(check_kept)]).returncode == 0
+    assert subprocess.run(R2DIFF + ["denoise-check", "--model", kept, "--data", data, "--out", str(check_kept)]).returncode == 0
     k = json.loads(check_kept.read_text())
     assert k["correction_terms"] == 3 and k["retrieval"]["refined"] == sweep[1]["refined"]
     assert k["round_trips"] == sweep[1]["round_trips"]
@@ -453,17 +453,22 @@ def test_denoise_check_on_the_held_out_validation_episodes(setup, tmp_path):
     assert whole.returncode != 0 and "none from 11 on for the validation starts" in whole.stderr  # it trained on all 11
 
 
-def test_each_method_is_executed_over_the_duration_it_inherits():
-    """Replay over its own demo's length, a retrieving method over its retrieved demo's, the rest over the
-    training split's upper median (the engine's MotionTiming::fallback)."""
+def test_each_method_is_executed_over_the_duration_its_model_gives(setup):
+    """Replay over its own demo's length; every other method over what the model that made it says: the retrieved
+    entry's length from the model file, the rest the index's upper median (the engine's MotionTiming::fallback)."""
     from r2diff.evaluation.harness import duration_of
     from r2diff.evaluation.methods import MethodOutput
+    from r2diff.model.export import fallback_duration
 
-    lengths = np.array([50, 120, 80, 61])
-    out = lambda index: MethodOutput(np.zeros((4, 10)), np.zeros((4, 10)), None, index, 0.0)  # noqa: E731
-    assert duration_of("replay", out(None), 77, lengths) == 77.0
-    assert duration_of("ste", out(1), 77, lengths) == 120.0 and duration_of("r2diff-ret", out(3), 77, lengths) == 61.0
-    assert duration_of("r2diff-rand", out(None), 77, lengths) == 80.0 and duration_of("dp", out(None), 77, lengths) == 80.0
+    _, data, models = setup
+    run = runner(models, "cpp", data)
+    query = next(queries(data))
+    durations = run.models["model"].file.index_durations
+    assert duration_of(run.run("replay", query), 77) == 77.0
+    ste = run.run("ste", query)
+    assert duration_of(ste, 77) == durations[ste.index]
+    assert duration_of(run.run("r2diff-rand", query), 77) == fallback_duration(durations)
+    assert duration_of(MethodOutput(np.zeros((4, 10)), np.zeros((4, 10)), None, None, 0.0, None, 61.5), 77) == 61.5
 
 
 def test_refinement_targets_compare_averages_and_validation_checks():
@@ -676,3 +681,43 @@ def test_comparison_report_averages_with_standard_errors_and_judges_the_targets(
     assert "**Partial: 2 of 3 tasks finished**" in readme and "3600 it, 44 min, plateau" in readme
     assert (tmp_path / "res" / "table2.png").stat().st_size > 0
     assert json.loads((tmp_path / "res" / "results.json").read_text())["tasks"]["b-v3"]["mse"]["success_rate"] == 0.6
+
+
+def test_eval_on_a_dataset_the_model_did_not_train_on_takes_everything_from_the_model(setup, tmp_path):
+    """Fresh scenes (another seed base, one training episode): durations come from the model file's index, MSE retrieval
+    from the images the model trained on, and without those an error that names them."""
+    from r2diff.evaluation.methods import is_training_dataset
+    from r2diff.model.export import load_model_file
+
+    root, data, models = setup
+    fresh = str(tmp_path / "fresh.h5")
+    subprocess.run(R2DIFF + ["collect", "--task", "reach-v3", "--out", fresh, "--train", "1", "--test", "2", "--seed-base",
+                             "5000", "--image-size", "64", "--no-progress"], check=True, capture_output=True,
+                   env=dict(os.environ, MUJOCO_GL="egl"), timeout=600)
+    model_file = load_model_file(models["model"])
+    assert is_training_dataset(model_file, data) and not is_training_dataset(model_file, fresh)
+    out = tmp_path / "fresh.json"
+    result = subprocess.run(R2DIFF + ["eval", "--model", models["model"], "--data", fresh, "--methods", "ste,cheat,mse,r2diff-ret",
+                                      "--out", str(out), "--no-progress"], capture_output=True, text=True,
+                            env=dict(os.environ, MUJOCO_GL="egl"), timeout=600)
+    assert result.returncode == 0, result.stderr[-2000:]
+    methods = json.loads(out.read_text())["methods"]
+    for method in ("ste", "cheat", "mse"):
+        for r in methods[method]["records"]:
+            assert r["duration"] == model_file.index_durations[r["retrieved"]], method
+    # Without the training dataset, MSE retrieval is refused by name.
+    copy = tmp_path / "copy.h5"
+    copy.write_bytes(open(data, "rb").read())
+    moved = str(tmp_path / "moved.safetensors")
+    export_run(str(root / "model"), str(copy), moved)
+    copy.unlink()
+    result = subprocess.run(R2DIFF + ["eval", "--model", moved, "--data", fresh, "--methods", "mse", "--out",
+                                      str(tmp_path / "mse.json"), "--no-progress"], capture_output=True, text=True,
+                            env=dict(os.environ, MUJOCO_GL="egl"), timeout=600)
+    assert result.returncode == 2 and "not the model's training dataset" in result.stderr, result.stderr[-2000:]
+    assert "Traceback" not in result.stderr
+    # Validation episodes are the model's training dataset's: on another dataset they are refused.
+    result = subprocess.run(R2DIFF + ["eval", "--model", models["model"], "--data", fresh, "--split", "validation",
+                                      "--methods", "ste", "--out", str(tmp_path / "v.json"), "--no-progress"],
+                            capture_output=True, text=True, env=dict(os.environ, MUJOCO_GL="egl"), timeout=600)
+    assert result.returncode == 2 and "not the model's training dataset" in result.stderr, result.stderr[-2000:]

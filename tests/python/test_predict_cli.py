@@ -39,8 +39,9 @@ def scene(tmp_path_factory):
             "depth": depth, "millimetres": millimetres, "layers": layers}
 
 
-def predict(*args, check=True):
-    result = subprocess.run(R2DIFF + ["predict", *map(str, args)], capture_output=True, text=True, timeout=300)
+def predict(model, *args, check=True):
+    result = subprocess.run(R2DIFF + ["predict", "--model", str(model), *map(str, args)], capture_output=True, text=True,
+                            timeout=300)
     if check:
         assert result.returncode == 0, result.stderr[-2000:]
     return result
@@ -90,8 +91,12 @@ def test_larger_frame_is_resampled_and_overlaid(scene, tmp_path):
     np.testing.assert_allclose([s["x"] for s in b], [s["x"] for s in a], atol=1e-12)
     np.testing.assert_allclose([s["u"] for s in b], [(s["u"] + 0.5) * 2 - 0.5 for s in a], atol=1e-9)
     with Image.open(tmp_path / "large.png") as overlay, Image.open(images / "large.png") as frame:
-        assert overlay.size == frame.size
-        assert np.abs(np.asarray(overlay.convert("RGB"), int) - np.asarray(frame.convert("RGB"), int)).sum() > 0
+        # The frame enlarged to >= 512 px with the motions drawn on it, the legend in a panel beside it.
+        scale = -(-512 // frame.size[0])
+        w, h = frame.size[0] * scale, frame.size[1] * scale
+        assert overlay.size[1] == h and overlay.size[0] > w
+        scene = np.asarray(overlay.convert("RGB").crop((0, 0, w, h)), int)
+        assert np.abs(scene - np.asarray(frame.convert("RGB").resize((w, h), Image.NEAREST), int)).sum() > 0
 
 
 def test_user_camera_gives_world_poses(scene, tmp_path):
@@ -144,15 +149,20 @@ def test_bad_input_is_one_line_and_exit_2(scene, tmp_path, capsys):
         ([model, "--rgb", images / "large.png", "--depth", images / "scene.npy"], "depth is 64x64, the colour image 128x128"),
         ([model, "--rgb", images / "scene.png", "--depth", tmp_path / "depth8.png"], "16-bit"),
         ([model, "--rgb", images / "scene.png", "--depth", tmp_path / "nan.npy"], "NaN"),
-        ([model, *good, "--threads", "0"], "threads"),
+        ([model, *good, "--threads", "0"], "--threads: must be at least 1"),
+        ([model, *good, "--seed", "-1"], "--seed must be at least 0"),
+        ([model, *good, "--start-step", "-2"], "--start-step must be at least -1"),
         ([model, *good, "--start-step", "100000"], "start_step"),
-        ([model, *good, "--sampler", "ddim", "--ddim-steps", "0"], "ddim_steps"),
+        ([model, *good, "--sampler", "ddim", "--ddim-steps", "0"], "--ddim-steps must be at least 1"),
         ([model, *good, "--out", tmp_path / "no" / "such" / "dir" / "m.json"], "does not exist"),
         ([model, *good, "--out", tmp_path / "m.txt"], "must end in .json or .csv"),
         ([model, "--rgb", images, "--depth", images / "scene.npy"], "both be files or both be directories"),
     ]
     for args, message in cases:
-        code = cli.main(["predict", *map(str, args)])  # an uncaught exception fails the test here
+        try:
+            code = cli.main(["predict", "--model", *map(str, args)])  # an uncaught exception fails the test here
+        except SystemExit as exit:  # argparse's own errors (a bad number) end the parse this way
+            code = exit.code
         err = capsys.readouterr().err
         assert code == 2 and len(err.strip().splitlines()) == 1 and message in err, (args, err)
     assert not (tmp_path / "m.txt").exists()

@@ -52,7 +52,7 @@ struct TransformerEncoderLayer {
     const Index rows = batch * length;
     T* normed = workspace;                  // rows x dim
     T* scratch = normed + rows * shape.dim;  // attention scratch, or the rows x feedforward hidden layer
-    const Epilogue add{std::nullopt, true};
+    const Epilogue add{std::nullopt, true, std::nullopt};
     if (shape.norm_first) {
       norm1(x, rows, normed);
       self_attn(normed, batch, length, x, scratch, add);
@@ -69,7 +69,7 @@ struct TransformerEncoderLayer {
  private:
   // y = FF(x), or y += FF(x) with an accumulating epilogue; y may be x only then (linear2 reads hidden).
   void feedforward(const T* x, Index rows, T* y, T* hidden, const Epilogue& output) const {
-    linear1(x, rows, hidden, Epilogue{shape.activation, false});
+    linear1(x, rows, hidden, Epilogue{shape.activation, false, std::nullopt});
     linear2(hidden, rows, y, output);
   }
 };

@@ -17,8 +17,12 @@ import argparse
 import json
 import os
 from dataclasses import dataclass, fields
+from typing import TYPE_CHECKING
 
-import torch
+from r2diff.commands import add_threads
+
+if TYPE_CHECKING:
+    import torch
 
 # kind -> the module that trains and loads it; its `r2diff eval` method has the kind's name and reads
 # `--<kind>-run`.
@@ -41,10 +45,12 @@ def trained_episodes(run_dir: str) -> int:
 
 @dataclass
 class Prediction:
-    motion: torch.Tensor  # (T, 10), normalised
-    # The training episodes the motion was retrieved from, nearest first: it is executed over the mean of their
-    # durations, as R2-Diff's retrieved starts are; None: over the training split's median duration.
+    motion: "torch.Tensor"  # (T, 10), normalised
+    # The training episodes the motion was retrieved from, nearest first (None: it was retrieved from none).
     neighbours: list[int] | None = None
+    # Env steps it is executed over, from the run's own training episodes: the mean of its neighbours' demonstration
+    # lengths, as R2-Diff's retrieved starts, or the training split's upper median (the engine's fallback).
+    duration: float | None = None
 
 
 def load(run_dir: str):
@@ -97,7 +103,7 @@ def add_common_arguments(parser: argparse.ArgumentParser, defaults) -> None:
     parser.add_argument("--limit-episodes", type=int, default=None, help="use only the first E training episodes")
     parser.add_argument("--val-episodes", type=int, default=0,
                         help="train episodes after the first E held out: their loss is logged at every checkpoint (train.csv)")
-    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
+    add_threads(parser)
     parser.add_argument("--resume", action="store_true", help="continue from RUN_DIR/checkpoint.pt")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 

@@ -5,13 +5,15 @@ from __future__ import annotations
 import argparse
 import importlib
 
+from r2diff.commands import HelpFormatter, summary
+
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     from r2diff.baselines import KINDS, MODULES
 
     parser = subparsers.add_parser(
         "baseline",
-        help=f"train an evaluation baseline ({', '.join(KINDS)})",
+        help=summary("baseline"), formatter_class=HelpFormatter,
         description="Trains one of the learned baselines that `r2diff eval` compares R2-Diff with, on the train "
         "split of a dataset, into a run directory that `r2diff eval --<kind>-run` reads (e.g. --rt1-run).",
     )

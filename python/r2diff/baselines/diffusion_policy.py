@@ -27,11 +27,13 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from r2diff import schedule as sched
+from r2diff.commands import HelpFormatter
 from r2diff.baselines import RUN_INFO, BaselineOptions, Prediction, add_common_arguments, common_options
 from r2diff.baselines.fit import FitResult, fit, validation_split
 from r2diff.baselines.resnet import ResNet18GN, channels_per_group
 from r2diff.errors import InputError
 from r2diff.model import data as data_io
+from r2diff.model.export import fallback_duration
 from r2diff.model.scheduler import Scheduler
 from r2diff.model.train import BatchOrder, atomic_save, ema_update
 
@@ -221,6 +223,7 @@ def train(opts: DiffusionPolicyOptions) -> FitResult:
         "kind": KIND, "options": asdict(opts), "arch": _arch(opts),
         "normaliser": {"minimum": normaliser.minimum.tolist(), "maximum": normaliser.maximum.tolist()},
         "image_size": opts.image_size, "motion_length": int(motions.shape[1]), "diffusion_steps": schedule.steps,
+        "duration": fallback_duration(split.durations()),
         "schedule": "squaredcos_cap_v2", "sampler": "ddpm", "prediction": "epsilon",
         "dataset": {"path": info.path, "task": info.task, "train_episodes": len(motions), "val_episodes": opts.val_episodes,
                     "stored_image_size": info.stored_image_size},
@@ -277,8 +280,9 @@ class DiffusionPolicy:
     """The EMA weights of a run; predict() samples a whole normalised motion by DDPM from pure noise."""
 
     def __init__(self, net: DiffusionPolicyNet, normaliser: sched.Normaliser, motion_length: int, steps: int,
-                 image_size: int) -> None:
+                 image_size: int, duration: float | None = None) -> None:
         self.net = net.eval().requires_grad_(False)
+        self.duration = duration  # env steps a motion is executed over: the training split's upper median
         self.normaliser = normaliser
         self.motion_length = motion_length
         self.image_size = image_size  # side of the preprocessed image predict() takes
@@ -296,7 +300,7 @@ class DiffusionPolicy:
             eps = self.net.unet(x, torch.tensor([n]), feature)
             z = torch.randn(x.shape, generator=generator) if n > 1 else None  # step 1 adds no noise
             x = self.scheduler.step(eps, n, n - 1, x, z)
-        return Prediction(x[0])
+        return Prediction(x[0], duration=self.duration)
 
 
 def load(run_dir: str) -> DiffusionPolicy:
@@ -312,7 +316,8 @@ def load(run_dir: str) -> DiffusionPolicy:
     net = DiffusionPolicyNet(ckpt["arch"])
     net.load_state_dict(ckpt["ema"])
     normaliser = sched.Normaliser(np.asarray(info["normaliser"]["minimum"]), np.asarray(info["normaliser"]["maximum"]))
-    return DiffusionPolicy(net, normaliser, int(info["motion_length"]), int(info["diffusion_steps"]), int(info["image_size"]))
+    return DiffusionPolicy(net, normaliser, int(info["motion_length"]), int(info["diffusion_steps"]), int(info["image_size"]),
+                           info.get("duration"))
 
 
 # --------------------------------------------------------------------------------------------------
@@ -329,7 +334,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "ResNet-18 with GroupNorm encodes the RGB-D image, a FiLM-conditioned 1-D temporal U-Net predicts the "
         "noise of the whole normalised motion under the squaredcos_cap_v2 schedule (MSE, AdamW, EMA weights). "
         "Writes RUN_DIR/checkpoint.pt, train.csv and baseline.json.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=HelpFormatter,
     )
     add_common_arguments(p, d)
     p.add_argument("--weight-decay", type=float, default=d.weight_decay, help="AdamW weight decay")

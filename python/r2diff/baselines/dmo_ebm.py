@@ -43,6 +43,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from r2diff.commands import HelpFormatter
 from r2diff.baselines import RUN_INFO, BaselineOptions, Prediction, add_common_arguments, common_options
 from r2diff.baselines.fit import fit, validation_split
 from r2diff.errors import InputError
@@ -272,7 +273,8 @@ def train(opts: DmoEbmOptions):
         atomic_save({"iteration": it, "options": asdict(opts), "ebm": ebm.state_dict(), "dmo": dmo.state_dict(),
                      "optimizers": [o.state_dict() for o in optimizers], "lr_schedulers": [s.state_dict() for s in schedulers],
                      "order": order.state(), "noise_gen": noise_gen.get_state(),
-                     "motions": motions}, ckpt_path)  # the training motions the EBM ranks at inference
+                     # the training motions the EBM ranks at inference, and the env steps each spans
+                     "motions": motions, "durations": torch.from_numpy(split.durations())}, ckpt_path)
 
     return fit(opts, out, iteration, step, checkpoint, validate, KIND)
 
@@ -283,10 +285,11 @@ def train(opts: DmoEbmOptions):
 
 
 class DmoEbmPolicy:
-    def __init__(self, ebm: EnergyModel, dmo: MotionOptimizer, motions: torch.Tensor, normaliser: Normaliser,
-                 candidates: int, refine_passes: int) -> None:
+    def __init__(self, ebm: EnergyModel, dmo: MotionOptimizer, motions: torch.Tensor, durations: torch.Tensor,
+                 normaliser: Normaliser, candidates: int, refine_passes: int) -> None:
         self.ebm, self.dmo = ebm.eval(), dmo.eval()
         self.motions = motions  # (J, T, 10) normalised training motions
+        self.durations = durations  # (J,) env steps of each
         self.normaliser, self.image_size = normaliser, ebm.body.cfg.image_size
         self.candidates, self.refine_passes = min(candidates, len(motions)), refine_passes
 
@@ -308,7 +311,8 @@ class DmoEbmPolicy:
             versions.append(x)
         pool = torch.cat(versions, dim=1)  # (1, K (passes + 1), T, 10), pass-major
         winner = int(torch.argmin(self.ebm.energies(coarse, pool)[0]))
-        return Prediction(pool[0, winner], [int(best[winner % self.candidates])])
+        source = int(best[winner % self.candidates])
+        return Prediction(pool[0, winner], [source], float(self.durations[source]))
 
 
 def load(run_dir: str) -> DmoEbmPolicy:
@@ -326,7 +330,7 @@ def load(run_dir: str) -> DmoEbmPolicy:
     dmo.load_state_dict(ckpt["dmo"])
     normaliser = Normaliser(np.asarray(info["normaliser"]["minimum"]), np.asarray(info["normaliser"]["maximum"]))
     opts = info["options"]
-    return DmoEbmPolicy(ebm, dmo, ckpt["motions"], normaliser, opts["candidates"], opts["refine_passes"])
+    return DmoEbmPolicy(ebm, dmo, ckpt["motions"], ckpt["durations"], normaliser, opts["candidates"], opts["refine_passes"])
 
 
 # --------------------------------------------------------------------------------------------------
@@ -344,7 +348,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "Deep Motion Optimizer that regresses a perturbed motion back to the ground truth in unrolled passes. A "
         "prediction refines the lowest-energy training motions and executes the lowest-energy result. Writes "
         "RUN_DIR/checkpoint.pt, train.csv and baseline.json.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=HelpFormatter,
     )
     add_common_arguments(p, d)
     p.add_argument("--negatives", type=int, default=d.negatives,

@@ -37,11 +37,13 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from r2diff.commands import HelpFormatter
 from r2diff.baselines import RUN_INFO, BaselineOptions, Prediction, add_common_arguments, common_options
 from r2diff.baselines.fit import fit, validation_split
 from r2diff.baselines.resnet import ResNet18GN, fixed_groups
 from r2diff.errors import InputError
 from r2diff.model import data as data_io
+from r2diff.model.export import fallback_duration
 from r2diff.model.train import BatchOrder, atomic_save
 from r2diff.schedule import STATE_DIM, Normaliser
 
@@ -170,6 +172,7 @@ def train(opts: Rt1Options):
     out.mkdir(parents=True, exist_ok=True)
     (out / RUN_INFO).write_text(json.dumps({
         "kind": KIND, "options": asdict(opts), "arch": arch, "image_size": opts.image_size,
+        "duration": fallback_duration(split.durations()),
         "normaliser": {"minimum": normaliser.minimum.tolist(), "maximum": normaliser.maximum.tolist()},
         "dataset": {"path": info.path, "task": info.task, "train_episodes": count, "val_episodes": opts.val_episodes},
         "parameters": sum(p.numel() for p in net.parameters()),
@@ -209,8 +212,9 @@ def train(opts: Rt1Options):
 
 
 class Rt1Policy:
-    def __init__(self, net: Rt1Net, normaliser: Normaliser, image_size: int) -> None:
+    def __init__(self, net: Rt1Net, normaliser: Normaliser, image_size: int, duration: float | None = None) -> None:
         self.net, self.normaliser, self.image_size = net.eval(), normaliser, image_size
+        self.duration = duration  # env steps a motion is executed over: the training split's upper median
 
     @torch.no_grad()
     def predict(self, image: torch.Tensor, generator: torch.Generator | None = None) -> Prediction:
@@ -219,7 +223,7 @@ class Rt1Policy:
         if tuple(image.shape) != expected:
             raise ValueError(f"image must be {expected} (r2diff.model.data.preprocess_images), got {tuple(image.shape)}")
         logits = self.net(image.to(torch.float32))[0]
-        return Prediction(bin_centres(logits.argmax(dim=-1), self.net.bins))
+        return Prediction(bin_centres(logits.argmax(dim=-1), self.net.bins), duration=self.duration)
 
 
 def load(run_dir: str) -> Rt1Policy:
@@ -233,7 +237,7 @@ def load(run_dir: str) -> Rt1Policy:
     net = Rt1Net(info["arch"])
     net.load_state_dict(torch.load(run / CHECKPOINT, map_location="cpu", weights_only=False)["model"])
     normaliser = Normaliser(np.asarray(info["normaliser"]["minimum"]), np.asarray(info["normaliser"]["maximum"]))
-    return Rt1Policy(net, normaliser, int(info["image_size"]))
+    return Rt1Policy(net, normaliser, int(info["image_size"]), info.get("duration"))
 
 
 # --------------------------------------------------------------------------------------------------
@@ -250,7 +254,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "image, TokenLearner tokens, a transformer, and logits over k bins for every dimension of every waypoint, "
         "trained by cross-entropy; a prediction is the centre of each most likely bin. Writes RUN_DIR/checkpoint.pt, "
         "train.csv and baseline.json.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=HelpFormatter,
     )
     add_common_arguments(p, d)
     p.add_argument("--bins", type=int, default=d.bins, help="bins per dimension over the normalised range [-1, 1]")

@@ -38,6 +38,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from r2diff.commands import HelpFormatter
 from r2diff.baselines import RUN_INFO, BaselineOptions, Prediction, add_common_arguments, common_options
 from r2diff.baselines.fit import LOG_CSV, FitResult, fit, validation_split
 from r2diff.baselines.resnet import ResNet18GN, fixed_groups
@@ -181,9 +182,10 @@ class VinnPolicy:
     """The trained baseline: encoder, index of train features and normalised motions, and the normaliser."""
 
     def __init__(self, encoder: nn.Module, features: torch.Tensor, motions: torch.Tensor, k: int,
-                 normaliser: Normaliser, image_size: int) -> None:
+                 normaliser: Normaliser, image_size: int, durations: torch.Tensor) -> None:
         self.encoder = encoder.eval()
         self.features, self.motions, self.k = features, motions, k
+        self.durations = durations  # (N,) env steps each indexed motion spans
         self.normaliser, self.image_size = normaliser, image_size
 
     def _feature(self, image: torch.Tensor) -> torch.Tensor:
@@ -201,7 +203,7 @@ class VinnPolicy:
         """The weighted mean of the k nearest episodes' normalised motions, executed over the mean of their
         durations; GENERATOR is unused, VINN is deterministic."""
         motion, idx = knn_motion(self.features, self.motions, self._feature(image), self.k)
-        return Prediction(motion, [int(i) for i in idx])
+        return Prediction(motion, [int(i) for i in idx], float(self.durations[idx].mean()))
 
 
 def load(run_dir: str, k: int | None = None) -> VinnPolicy:
@@ -216,7 +218,7 @@ def load(run_dir: str, k: int | None = None) -> VinnPolicy:
     encoder.load_state_dict(index["encoder"])
     normaliser = Normaliser(np.asarray(info["normaliser"]["minimum"]), np.asarray(info["normaliser"]["maximum"]))
     return VinnPolicy(encoder, index["features"], index["motions"], k if k is not None else info["k"], normaliser,
-                      info["image_size"])
+                      info["image_size"], index["durations"])
 
 
 # --------------------------------------------------------------------------------------------------
@@ -224,12 +226,12 @@ def load(run_dir: str, k: int | None = None) -> VinnPolicy:
 # --------------------------------------------------------------------------------------------------
 
 
-def _build_index(out: Path, online: nn.ModuleDict, images: torch.Tensor, motions: torch.Tensor, iteration: int) -> None:
-    features = embed(online["encoder"], images)
+def _build_index(out: Path, online: nn.ModuleDict, split: data_io.Split, motions: torch.Tensor, iteration: int) -> None:
+    features = embed(online["encoder"], split.images)
     if not torch.isfinite(features).all():
         raise FloatingPointError(f"the encoder at iteration {iteration} gives non-finite features")
     atomic_save({"iteration": iteration, "encoder": online["encoder"].state_dict(), "features": features,
-                  "motions": motions}, out / INDEX)
+                 "motions": motions, "durations": torch.from_numpy(split.durations())}, out / INDEX)
 
 
 def _write_run_info(out: Path, opts: VinnOptions, normaliser: Normaliser, info: data_io.DatasetInfo, episodes: int) -> None:
@@ -288,7 +290,7 @@ def train(opts: VinnOptions) -> FitResult:
     _write_run_info(out, opts, normaliser, info, len(motions))
     if iteration >= opts.iterations:  # already trained (the evaluation suite calls train again after a restart)
         if _index_iteration(out) != iteration:
-            _build_index(out, online, split.images, motions, iteration)
+            _build_index(out, online, split, motions, iteration)
         return FitResult(iteration, float("nan"), float("nan"), float("nan"), 0.0)
 
     def step() -> float:
@@ -321,7 +323,7 @@ def train(opts: VinnOptions) -> FitResult:
                      "aug_gen": aug_gen.get_state(), "torch_rng": torch.get_rng_state()}, ckpt_path)
 
     result = fit(opts, out, iteration, step, checkpoint, validate, "vinn byol")
-    _build_index(out, online, split.images, motions, result.iteration)
+    _build_index(out, online, split, motions, result.iteration)
     return result
 
 
@@ -339,7 +341,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "features of all train images with their normalised motions. A prediction is the softmax(-distance)-"
         "weighted mean of the motions of the k nearest train episodes. Writes RUN_DIR/checkpoint.pt, train.csv, "
         "index.pt and baseline.json.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=HelpFormatter,
     )
     add_common_arguments(p, d)
     p.add_argument("--tau", type=float, default=d.tau, help="EMA decay of the target network")

@@ -15,6 +15,7 @@ import time
 from collections import deque
 from concurrent.futures import Future, ProcessPoolExecutor
 
+from r2diff.commands import HelpFormatter, summary
 from r2diff.data import storage
 from r2diff.errors import InputError, check_output_path
 
@@ -148,7 +149,7 @@ def collect(task: str, out: str, train: int = 1000, test: int = 100, image_size:
 def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
         "collect",
-        help="collect expert demonstrations of a Meta-World v3 task into an HDF5 dataset",
+        help=summary("collect"), formatter_class=HelpFormatter,
         description="Runs the task's scripted Meta-World policy from distinct seeded start states, keeps the "
         "episodes where it succeeded and stores, per episode, the start state, the first RGB-D frame of a "
         "fixed camera, full-rate hand/fingertip/gripper trajectories and the resampled motion (docs/data.md).",

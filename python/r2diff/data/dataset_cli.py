@@ -5,25 +5,26 @@ from __future__ import annotations
 import argparse
 import os
 
+from r2diff.commands import HelpFormatter, summary
 from r2diff.data import storage
 from r2diff.errors import InputError, check_output_path
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    parser = subparsers.add_parser("dataset", help="summarise, validate or draw a collected dataset",
+    parser = subparsers.add_parser("dataset", help=summary("dataset"), formatter_class=HelpFormatter,
                                    description="Inspect an HDF5 dataset written by `r2diff collect`.")
     actions = parser.add_subparsers(dest="action", metavar="ACTION", required=True)
 
-    p = actions.add_parser("info", help="print the collection parameters and per-split summaries")
+    p = actions.add_parser("info", formatter_class=HelpFormatter, help="print the collection parameters and per-split summaries")
     p.add_argument("path", help="dataset file (.h5)")
     p.set_defaults(func=run_info)
 
-    p = actions.add_parser("check", help="validate shapes, ranges, NaNs and train/test disjointness",
+    p = actions.add_parser("check", formatter_class=HelpFormatter, help="validate shapes, ranges, NaNs and train/test disjointness",
                            description="Exits 1 and names every problem found, or prints 'ok'.")
     p.add_argument("path", help="dataset file (.h5)")
     p.set_defaults(func=run_check)
 
-    p = actions.add_parser("show", help="draw an episode's motion on its first frame into a PNG")
+    p = actions.add_parser("show", formatter_class=HelpFormatter, help="draw an episode's motion on its first frame into a PNG")
     p.add_argument("path", help="dataset file (.h5)")
     p.add_argument("--split", default="train", choices=storage.SPLITS, help="split (default: %(default)s)")
     p.add_argument("--index", type=int, default=0, help="episode index within the split (default: %(default)s)")

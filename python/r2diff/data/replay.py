@@ -8,6 +8,7 @@ import time
 
 import numpy as np
 
+from r2diff.commands import HelpFormatter, summary
 from r2diff.data import storage
 from r2diff.errors import InputError
 
@@ -18,7 +19,7 @@ def replay(path: str, split: str = "test", limit: int | None = None, controller=
 
     from r2diff.data.executor import Controller, Executor, frame_strip
 
-    with storage.open_dataset(path) as f:
+    with storage.open_dataset(path, storage.SIMULATION) as f:
         task, camera_name, size = f.attrs["task"], f.attrs["camera_name"], int(f.attrs["image_size"])
     data = storage.read_stored_split(path, split)
     camera = storage.read_camera(path)
@@ -89,10 +90,10 @@ def controller_from_args(args: argparse.Namespace):
 def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
         "replay",
-        help="replay a dataset's ground-truth motions open-loop and print the success rate",
+        help=summary("replay"),
         description="Rebuilds each episode's start state, maps its stored motion (u, v, z) back to world "
         "waypoints through the stored camera and tracks them with the open-loop executor (docs/data.md).",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=HelpFormatter,
     )
     parser.add_argument("path", help="dataset file (.h5)")
     parser.add_argument("--split", default="test", choices=storage.SPLITS, help="split")

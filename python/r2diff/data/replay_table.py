@@ -17,6 +17,7 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict
 from pathlib import Path
 
+from r2diff.commands import HelpFormatter, summary
 from r2diff.data.storage import MOTION_POINTS
 from r2diff.errors import InputError
 
@@ -118,9 +119,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
     p = subparsers.add_parser(
         "replay-table",
-        help="collect a small dataset of every Meta-World v3 task and tabulate open-loop replay success",
+        help=summary("replay-table"),
         description=__doc__.split("\n\n", 1)[1].strip(),
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=HelpFormatter,
     )
     p.add_argument("--tasks", default="all", help="comma-separated task names, or 'all' (every task with a scripted policy)")
     p.add_argument("--data-dir", default="data/replay-all", help="folder of the small datasets (<task>.h5)")

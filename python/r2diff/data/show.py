@@ -14,8 +14,6 @@ def overlay(path: str, split: str, index: int, out: str) -> None:
     import matplotlib.pyplot as plt
 
     with open_dataset(path) as f:
-        if split not in f:
-            raise ValueError(f"{path} has no split {split!r}")
         n = f[split]["seed"].shape[0]
         if not 0 <= index < n:
             raise ValueError(f"index {index} is outside {split} (0..{n - 1})")

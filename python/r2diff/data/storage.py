@@ -187,9 +187,35 @@ class StoredSplit:
     motion_point: str  # what the motion's (u, v, z) follow: "mocap" (commanded) or "hand" (schema 1)
 
 
-def open_dataset(path: str) -> h5py.File:
-    """A dataset file opened for reading. A path that is missing, a folder, not HDF5, or a dataset of another
-    schema is an InputError naming the path and the problem."""
+# What a reader needs of each split: training and prediction read the first frame and the motion; replaying
+# and evaluating in the simulator also the start state and the demonstration's length.
+FRAMES_AND_MOTIONS = ("rgb", "depth", "motion", "seed")
+SIMULATION = (*FRAMES_AND_MOTIONS, "rand_vec", "length")
+_ROOT_ATTRS = ("task", "camera_name", "image_size", "motion_length", "collection")
+
+
+def layout_problem(f: h5py.File, needs: tuple[str, ...]) -> str | None:
+    """The first part of the layout a reader needs (`needs` of each split; with the images, also the root attributes
+    and the camera they are read with) that an open dataset lacks, or None."""
+    for key in _ROOT_ATTRS if "rgb" in needs else ():
+        if key not in f.attrs:
+            return f"root attribute {key!r} is missing"
+    for name in ("camera/intrinsics", "camera/extrinsics") if "rgb" in needs else ():
+        if name not in f:
+            return f"{name} is missing"
+    for split in SPLITS:
+        if split not in f or not isinstance(f[split], h5py.Group):
+            return f"split {split!r} is missing (an r2diff dataset has {' and '.join(SPLITS)})"
+        missing = [name for name in needs if name not in f[split]]
+        if missing:
+            return f"{split}: datasets missing: {', '.join(missing)}"
+    return None
+
+
+def open_dataset(path: str, needs: tuple[str, ...] = FRAMES_AND_MOTIONS) -> h5py.File:
+    """A dataset file opened for reading. A path that is missing, a folder, not HDF5, a dataset of another schema
+    or one that lacks the attributes, camera or per-split datasets `needs` names is an InputError naming the path
+    and the problem."""
     if os.path.isdir(path):
         raise InputError(f"{path}: is a directory, not a dataset file")
     if not os.path.exists(path):
@@ -203,12 +229,23 @@ def open_dataset(path: str) -> h5py.File:
         found = "no schema_version attribute: not an r2diff dataset" if version is None else f"dataset schema {version}"
         raise InputError(f"{path}: {found}; this r2diff reads schemas {', '.join(map(str, READABLE_SCHEMAS))} "
                          "(collect it again)")
+    problem = layout_problem(f, needs)
+    if problem:
+        f.close()
+        raise InputError(f"{path}: {problem}: not a complete r2diff dataset (`r2diff dataset check` lists every problem)")
     return f
 
 
 def motion_point_of(f: h5py.File) -> str:
     """What an open dataset's motions follow: its collection's `motion_point` ("hand" for schema 1)."""
-    return json.loads(f.attrs["collection"]).get("motion_point", "hand")
+    try:
+        collection = json.loads(f.attrs["collection"])
+    except (KeyError, TypeError, ValueError):
+        raise InputError(f"{f.filename}: root attribute 'collection' is missing or not JSON") from None
+    point = collection.get("motion_point", "hand") if isinstance(collection, dict) else None
+    if point not in MOTION_POINTS:
+        raise InputError(f"{f.filename}: collection motion_point {point!r} is not one of {', '.join(MOTION_POINTS)}")
+    return point
 
 
 def read_camera(path: str):
@@ -220,9 +257,9 @@ def read_camera(path: str):
 
 
 def read_stored_split(path: str, split: str) -> StoredSplit:
-    with open_dataset(path) as f:
-        if split not in f:
-            raise ValueError(f"{path} has no split {split!r}; it has {', '.join(k for k in f if k in SPLITS)}")
+    if split not in SPLITS:
+        raise ValueError(f"unknown split {split!r}; a dataset has {' and '.join(SPLITS)}")
+    with open_dataset(path, SIMULATION) as f:
         g = f[split]
         return StoredSplit(g["seed"][()], g["rand_vec"][()], g["motion"][()], g["length"][()], motion_point_of(f))
 
@@ -230,18 +267,18 @@ def read_stored_split(path: str, split: str) -> StoredSplit:
 def info(path: str) -> str:
     """A human-readable summary of a dataset file."""
     lines = [f"{path}"]
-    with open_dataset(path) as f:
+    with open_dataset(path, (*FRAMES_AND_MOTIONS, "length")) as f:
         a = f.attrs
         lines.append(f"  schema {a['schema_version']}  task {a['task']}  motion follows {motion_point_of(f)}  "
                      f"camera {a['camera_name']}  "
-                     f"image {a['image_size']}x{a['image_size']}  T {a['motion_length']}  seed base {a['seed_base']}"
+                     f"image {a['image_size']}x{a['image_size']}  T {a['motion_length']}  seed base {a.get('seed_base', '?')}"
                      f"  complete {bool(a.get('complete', False))}")
         lines.append(f"  collection {a['collection']}")
-        lines.append(f"  versions {a['versions']}")
+        lines.append(f"  versions {a.get('versions', '?')}")
         for split in SPLITS:
             g = f[split]
             n = g["seed"].shape[0]
-            failed = json.loads(g.attrs["failed_seeds"])
+            failed = json.loads(g.attrs.get("failed_seeds", "[]"))
             line = f"  {split:5s} {n} episodes, {len(failed)} expert failures"
             if n:
                 length = g["length"][()]

@@ -12,6 +12,7 @@ import json
 import os
 import sys
 
+from r2diff.commands import HelpFormatter, summary
 from r2diff.evaluation.harness import write_json_atomic
 from r2diff.evaluation.report import success_chart
 
@@ -86,8 +87,8 @@ def write(manifest_path: str, out: str, chart: str | None) -> None:
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    p = subparsers.add_parser("ablation", help="write the table and chart of a recipe ablation from its results",
-                              description=__doc__.split("\n\n", 1)[1], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p = subparsers.add_parser("ablation", help=summary("ablation"),
+                              description=__doc__.split("\n\n", 1)[1], formatter_class=HelpFormatter)
     p.add_argument("manifest", help="manifest JSON: title, intro (lines), rows (task, recipe, train, check, eval, and "
                    "optionally short, the chart's label), notes")
     p.add_argument("--out", required=True, help="markdown file to write")

@@ -7,8 +7,9 @@ import os
 import shlex
 import sys
 
+from r2diff.commands import HelpFormatter, add_threads, summary
 from r2diff.baselines import KINDS
-from r2diff.errors import InputError, check_output_path
+from r2diff.errors import InputError, check_output_path, engine_message
 from r2diff.evaluation.methods import METHODS, run_key
 
 DEFAULT_METHODS = "replay,r2diff-ret,r2diff-rand,ste,mse,cheat,cheat-refine"
@@ -18,12 +19,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     listing = "; ".join(f"{name}: {text}" for name, (_, text) in METHODS.items())
     p = subparsers.add_parser(
         "eval",
-        help="evaluate R2-Diff and baselines on a dataset's test starts in Meta-World",
+        help=summary("eval"),
         description="For every test start of DATASET: predict a motion from the stored first frame with each "
         "method, execute it open-loop with the data toolchain's executor, and record success, the task's final "
         "distance and the prediction latency. Results are written after each episode and resumed on restart. "
         f"Methods: {listing}.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=HelpFormatter,
     )
     p.add_argument("--model", help="R2-Diff model file (r2diff export), for r2diff-*, ste, mse, cheat*")
     p.add_argument("--basic-model", help="Basic-diffusion model file (trained with --schedule linear), for basic-*")
@@ -48,7 +49,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="DDIM steps S (capped at the start step n of a refining method)")
     p.add_argument("--neighbours", type=int, default=5,
                    help="k of mse-mean and mse-mean-refine: the retrieved training motions their start averages")
-    p.add_argument("--threads", type=int, default=1, help="engine and torch threads")
+    add_threads(p)
     p.add_argument("--overlays", default=None, help="directory for overlay PNGs of the first test episodes")
     p.add_argument("--overlay-count", type=int, default=3, help="test episodes with an overlay PNG")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -90,7 +91,7 @@ def run(args: argparse.Namespace) -> int:
             try:
                 models[key] = DiffusionModel(paths[key], args.engine, args.threads)
             except (RuntimeError, ValueError) as err:  # the engine's EngineError is a RuntimeError
-                raise InputError(f"--{key.replace('_', '-')} {paths[key]}: {str(err).splitlines()[0]}") from None
+                raise InputError(f"--{key.replace('_', '-')} {engine_message(paths[key], err)}") from None
         else:
             from r2diff import baselines
 
@@ -102,6 +103,12 @@ def run(args: argparse.Namespace) -> int:
         trained = models.get("model") or models.get("basic_model")
         try:
             if trained is not None:
+                from r2diff.evaluation.methods import is_training_dataset
+
+                if not is_training_dataset(trained.file, args.data):
+                    raise ValueError(f"--split validation: {args.data} is not the model's training dataset (its first "
+                                     f"train motions are not the index of {trained.path}): its validation episodes are "
+                                     "those after the training episodes of the dataset the model trained on")
                 first_episode = trained.file.validation_offset(trained.path)
             else:  # a learned baseline's run: baseline.json names the episodes it trained on
                 from r2diff import baselines
@@ -114,6 +121,11 @@ def run(args: argparse.Namespace) -> int:
                             sampler=args.sampler, ddim_steps=args.ddim_steps, neighbours=args.neighbours,
                             models={k: os.path.abspath(v) for k, v in paths.items() if k in needed})
     runner = MethodRunner(models, args.data, args.start_step, args.seed, args.sampler, args.ddim_steps, args.neighbours)
+    if any(METHODS[m][0] == "model" and m.startswith("mse") for m in methods):
+        try:  # the training images MSE retrieval compares with: named before any episode runs
+            runner.training_images(models["model"])
+        except ValueError as err:
+            raise InputError(f"{err}") from None
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
     command = "r2diff " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     try:

@@ -22,6 +22,7 @@ import json
 
 import numpy as np
 
+from r2diff.commands import HelpFormatter, add_threads, summary
 from r2diff.errors import InputError
 
 
@@ -49,6 +50,11 @@ def check(model_path: str, data: str, episodes: int, start_steps: list[int] | No
         model.cfg.replace(correction_terms=k)  # the config's own range check, before any work
     steps = scheduler.steps
     if split == "validation":
+        from r2diff.evaluation.methods import is_training_dataset
+
+        if not is_training_dataset(mf, data):
+            raise ValueError(f"--split validation: {data} is not the model's training dataset (its first train motions "
+                             f"are not the index of {model_path})")
         motions = read_validation(data, model.cfg.image_size, mf.validation_offset(model_path), episodes)
     elif split == "test":
         motions = read_split(data, "test", model.cfg.image_size, episodes)
@@ -142,7 +148,7 @@ def retrieval_rules(mf, model, data: str, maps, errors) -> list[dict]:
     from r2diff.model.predict import feature_map_mse, feature_maps
 
     motions = mf.index_motions
-    train_maps = feature_maps(model, index_images(data, model.cfg.image_size, len(motions)), batch=8)
+    train_maps = feature_maps(model, index_images(mf, data), batch=8)
     distances = torch.stack([feature_map_mse(train_maps, maps[i : i + 1]) for i in range(len(maps))])
     order = torch.sort(distances, dim=1, stable=True).indices
     return [{"rule": "mse-mean", "neighbours": k, **errors(motions[order[:, :k]].mean(1))}
@@ -195,11 +201,11 @@ def format_result(r: dict) -> str:
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "denoise-check",
-        help="measure a model's noise-prediction error per step band and its refinement of ground-truth motions",
+        help=summary("denoise-check"),
         description=__doc__.split("\n\n", 1)[1],
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=HelpFormatter,
     )
-    p.add_argument("model", help="model file (r2diff export)")
+    p.add_argument("--model", required=True, help="model file (r2diff export)")
     p.add_argument("--data", required=True, help="dataset HDF5 (r2diff collect) the model was trained on")
     p.add_argument("--split", default="validation", choices=["validation", "test"],
                    help="validation: the train episodes the run held out (train --val-episodes), for choosing recipes; "
@@ -214,7 +220,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    "only the first K DCT terms of each correction (r2diff export --correction-terms), from the same "
                    "refinements; 0 keeps the whole correction")
     p.add_argument("--seed", type=int, default=0, help="seed of the noise")
-    p.add_argument("--threads", type=int, default=1, help="torch threads")
+    add_threads(p)
     p.add_argument("--out", default=None, help="also write the figures as JSON here")
     p.set_defaults(func=run)
 

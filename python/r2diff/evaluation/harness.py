@@ -53,20 +53,11 @@ def motion_errors(motion: np.ndarray, truth: np.ndarray, camera) -> dict:
             "roughness": float(np.linalg.norm(np.diff(positions, 2, axis=0), axis=1).mean())}
 
 
-def duration_of(method: str, output: MethodOutput, test_length: int, train_lengths: np.ndarray) -> float:
-    """Env steps the executor spreads a method's motion over (mode commanded): the demonstration's own length
-    for replay, the retrieved training episode's for the methods that start from one (the index holds the
-    first J training episodes; the mean of theirs for a mean of retrieved motions), else the training split's
-    (upper) median, as the engine does."""
-    from r2diff.model.export import fallback_duration
-
-    if method == "replay":
-        return float(test_length)
-    if output.neighbours is not None:
-        return float(np.mean(train_lengths[output.neighbours]))
-    if output.index is not None:
-        return float(train_lengths[output.index])
-    return fallback_duration(train_lengths)
+def duration_of(output: MethodOutput, test_length: int) -> float:
+    """Env steps the executor spreads a method's motion over (mode commanded): what the model that made it says (its
+    retrieved demonstration's length, the mean of the averaged ones', else its training split's upper median), or
+    the test demonstration's own length for replay."""
+    return float(test_length) if output.duration is None else float(output.duration)
 
 
 def summarise(records: list[dict]) -> dict:
@@ -136,7 +127,6 @@ def evaluate(settings: EvalSettings, runner: MethodRunner, out: str, overlay_dir
     group = "test" if settings.split == "test" else "train"
     first = settings.first_episode
     starts = storage.read_stored_split(settings.data, group)
-    train_lengths = storage.read_stored_split(settings.data, "train").length
     available = len(starts.seed) - first
     if available <= 0:
         raise ValueError(f"{settings.data}: the {group} split holds {len(starts.seed)} episodes, none from {first} on "
@@ -170,7 +160,7 @@ def evaluate(settings: EvalSettings, runner: MethodRunner, out: str, overlay_dir
                         continue
                     output = runner.run(method, query)
                     outputs[method] = output
-                    duration = duration_of(method, output, int(starts.length[episode]), train_lengths)
+                    duration = duration_of(output, int(starts.length[episode]))
                     result = executor.run(output.motion, starts.rand_vec[episode], camera, duration=duration)
                     records.append({"episode": episode, "seed": query.seed, "success": bool(result.success),
                                     "final_success": result.final_success,

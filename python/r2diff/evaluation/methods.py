@@ -8,6 +8,7 @@ PyTorch, with the model file's weights; mse-mean-refine's refinement runs on the
 
 from __future__ import annotations
 
+import os
 import time
 import zlib
 from dataclasses import dataclass
@@ -67,6 +68,9 @@ class MethodOutput:
     index: int | None  # retrieved training episode (the nearest of the averaged ones)
     latency_ms: float
     neighbours: list[int] | None = None  # the training episodes a mean of retrieved motions averages
+    # Env steps the executor spreads the motion over, from the model that made it (its index's demonstration
+    # lengths), never from the evaluated dataset; None: the test episode's own length (replay).
+    duration: float | None = None
 
 
 def noise_seed(seed: int, episode_seed: int, method: str) -> int:
@@ -74,14 +78,30 @@ def noise_seed(seed: int, episode_seed: int, method: str) -> int:
     return zlib.crc32(f"{seed}:{episode_seed}:{method}".encode())
 
 
-def index_images(data: str, image_size: int, count: int) -> torch.Tensor:
-    """The training images of a model's index: its J motions are the first J training episodes (r2diff export,
-    --limit-episodes of the run)."""
-    images = data_io.read_split(data, "train", image_size, count).images
-    if len(images) != count:
-        raise ValueError(f"{data}: {len(images)} training images for an index of {count} motions: "
-                         "not the dataset the model was exported from")
-    return images
+def is_training_dataset(model_file, data: str) -> bool:
+    """Whether `data`'s first J train episodes are the model's index: its motions, normalised by the model, equal the
+    file's index motions (float32). A model's index is the first J train episodes it was exported with."""
+    from r2diff.data import storage
+
+    count = len(model_file.index_motions)
+    with storage.open_dataset(data) as f:
+        if f["train/motion"].shape[0] < count or tuple(f["train/motion"].shape[1:]) != tuple(model_file.index_motions.shape[1:]):
+            return False
+        motions = np.asarray(f["train/motion"][:count], dtype=np.float64)
+    index = model_file.index_motions.numpy().astype(np.float64)
+    return bool(np.allclose(model_file.normaliser.normalise(motions), index, rtol=0, atol=1e-5))
+
+
+def index_images(model_file, data: str) -> torch.Tensor:
+    """The training images of a model's index, which the file does not hold: from `data` when it is the model's
+    training dataset, else from the dataset its training recorded; an error naming both when neither is."""
+    recorded = str(model_file.metadata.get("training", {}).get("dataset", ""))
+    for candidate in dict.fromkeys(c for c in (data, recorded) if c):
+        if os.path.isfile(candidate) and is_training_dataset(model_file, candidate):
+            return data_io.read_split(candidate, "train", model_file.model.cfg.image_size, len(model_file.index_motions)).images
+    raise ValueError(f"MSE retrieval compares the query with the images the model trained on, which the model file does "
+                     f"not hold: {data} is not the model's training dataset and its own ({recorded or 'not recorded'}) "
+                     "is not here")
 
 
 class DiffusionModel:
@@ -180,11 +200,11 @@ class MethodRunner:
         self._train_images_path = train_images_path
         self._train_images: torch.Tensor | None = None
 
-    def _train_images_for(self, model: DiffusionModel) -> torch.Tensor:
+    def training_images(self, model: DiffusionModel) -> torch.Tensor:
         if self._train_images is None:
             if self._train_images_path is None:
                 raise ValueError("MSE retrieval needs the dataset's training images")
-            self._train_images = index_images(self._train_images_path, model.model.cfg.image_size, len(model.index_motions))
+            self._train_images = index_images(model.file, self._train_images_path)
         return self._train_images
 
     def run(self, method: str, query: Query) -> MethodOutput:
@@ -193,7 +213,7 @@ class MethodRunner:
         needs = METHODS[method][0]
         if method == "replay":
             normalised = np.full_like(query.truth, np.nan)  # in no model's normalisation
-            return MethodOutput(query.truth, normalised, None, None, 0.0)
+            return MethodOutput(query.truth, normalised, None, None, 0.0)  # over the demonstration's own length
         if self.models.get(needs) is None:
             raise ValueError(f"method {method} needs --{needs.replace('_', '-')}")
         generator = torch.Generator().manual_seed(noise_seed(self.seed, query.seed, method))
@@ -206,7 +226,7 @@ class MethodRunner:
             normalised = prediction.motion.detach().numpy().astype(np.float64)
             neighbours = prediction.neighbours
             return MethodOutput(policy.normaliser.denormalise(normalised), normalised, None,
-                                neighbours[0] if neighbours else None, latency, neighbours)
+                                neighbours[0] if neighbours else None, latency, neighbours, prediction.duration)
         model: DiffusionModel = self.models[needs]
         model.encode(query)
         index = neighbours = None
@@ -215,9 +235,9 @@ class MethodRunner:
         elif method == "ste":
             index = model.retrieve_ste()
         elif method == "mse":
-            index = model.retrieve_mse(self._train_images_for(model))[0]
+            index = model.retrieve_mse(self.training_images(model))[0]
         elif method in ("mse-mean", "mse-mean-refine"):
-            neighbours = model.retrieve_mse(self._train_images_for(model), self.neighbours)
+            neighbours = model.retrieve_mse(self.training_images(model), self.neighbours)
             index = neighbours[0]
         elif method in ("cheat", "cheat-refine"):
             index = model.retrieve_cheat(query.truth)
@@ -236,4 +256,6 @@ class MethodRunner:
             normalised = model.refine(start, n, noise, self.sampler, min(self.ddim_steps, max(n, 1))).astype(np.float64)
         latency = (time.perf_counter() - start_time) * 1e3
         retrieved = None if start is None else model.normaliser.denormalise(start.numpy())
-        return MethodOutput(model.normaliser.denormalise(normalised), normalised, retrieved, index, latency, neighbours)
+        duration = model.file.mean_duration(neighbours) if neighbours is not None else model.file.duration(index)
+        return MethodOutput(model.normaliser.denormalise(normalised), normalised, retrieved, index, latency, neighbours,
+                            duration)

@@ -31,6 +31,7 @@ from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
+from r2diff.commands import HelpFormatter, summary
 from r2diff.errors import InputError
 
 # Named task sets, so one command reproduces a whole comparison. easy8: the eight tasks of the first
@@ -299,7 +300,7 @@ def choose_correction_terms(stage: Stage, run_dir: str, task_dir: str, data: str
     candidates = [k for k in CORRECTION_CANDIDATES if k <= model_file.model.cfg.motion_length]
     sweep = os.path.join(task_dir, "choose-correction-sweep.json")
     if is_stale(sweep, os.path.join(run_dir, "checkpoint.pt")):
-        stage("choose-correction", ["denoise-check", model, "--data", data, "--split", "validation",
+        stage("choose-correction", ["denoise-check", "--model", model, "--data", data, "--split", "validation",
                                     "--episodes", str(opts.val_episodes), "--correction-terms", ",".join(map(str, candidates)),
                                     "--out", sweep])
     with open(sweep) as f:
@@ -517,7 +518,8 @@ class TaskRun:
         check = self.path("denoise-check.json")
         if is_stale(check, models["r2diff"]):
             split = "validation" if opts.val_episodes else "test"
-            self.stage("denoise-check", ["denoise-check", models["r2diff"], "--data", self.data, "--split", split, "--out", check])
+            self.stage("denoise-check", ["denoise-check", "--model", models["r2diff"], "--data", self.data, "--split", split,
+                                         "--out", check])
         files.append("denoise-check.json")
         with open(self.path("alpha-bar.json"), "w") as f:
             # alpha_bar_N of the dataset by neighbour rank and of each model file's schedule: the report needs both
@@ -590,7 +592,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
     p = subparsers.add_parser(
         "suite",
-        help="collect, train, export and evaluate several tasks; write the result tables and charts",
+        help=summary("suite"),
         description="For each task: collect the dataset (kept if DATA_DIR/<task>.h5 already holds enough episodes), "
         "train R2-Diff (tuned schedule) and Basic diffusion (linear schedule) at a preset (default cpu), export both, "
         "measure R2-Diff's denoising of ground-truth motions (r2diff denoise-check) and run `r2diff eval`; then, on "
@@ -599,7 +601,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "kill. Each finished part of a task (its diffusion rows, each baseline, each sweep) is recorded in "
         "RESULTS/runs/<task>/<part>.json with the options and the commit that produced it, and reused by a later "
         "suite with the same options, on this machine or another one.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=HelpFormatter,
     )
     tasks = p.add_mutually_exclusive_group()
     tasks.add_argument("--tasks", default=None, help="comma-separated Meta-World v3 tasks (default: the easy8 set)")

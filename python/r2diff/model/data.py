@@ -38,6 +38,13 @@ class Split:
     images: torch.Tensor  # (E, 4, S, S) float32
     motions: np.ndarray  # (E, T, 10) float64, raw
     seeds: np.ndarray  # (E,) int64
+    lengths: np.ndarray | None = None  # (E,) demonstration lengths, env steps (None: the file holds none)
+
+    def durations(self) -> np.ndarray:
+        """The env steps each motion spans: its demonstration's length, or T - 1 (a waypoint a step) without one."""
+        if self.lengths is None:
+            return np.full(len(self.motions), float(self.motions.shape[1] - 1))
+        return self.lengths.astype(np.float64)
 
 
 @dataclass
@@ -89,7 +96,8 @@ def read_split(path: str, split: str, image_size: int, limit: int | None = None,
         images = torch.cat([preprocess_images(group["rgb"][i : min(i + 64, stop)], group["depth"][i : min(i + 64, stop)], image_size)
                             for i in range(offset, stop, 64)]) if stop > offset else torch.zeros((0, 4, image_size, image_size))
         seeds = np.asarray(group["seed"][offset:stop], dtype=np.int64)
-    return Split(images, motions, seeds)
+        lengths = np.asarray(group["length"][offset:stop], dtype=np.int64) if "length" in group else None
+    return Split(images, motions, seeds, lengths)
 
 
 def _train_size(path: str) -> int:

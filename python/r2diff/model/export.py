@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 from dataclasses import dataclass
 
 import numpy as np
@@ -15,7 +16,7 @@ from r2diff.data import storage
 from r2diff.model import data as data_io
 from r2diff.model.config import ModelConfig
 from r2diff.model.network import R2DiffNetwork
-from r2diff.model.model_file import FORMAT_VERSION, read_metadata
+from r2diff.model.model_file import FORMAT_VERSION, permissions_as_open, read_metadata
 from r2diff.model.predict import RetrievalRule, index_features, index_pooled_maps, predict
 from r2diff.model.scheduler import Scheduler
 from r2diff.schedule import Normaliser, Schedule, ddpm_schedule
@@ -184,7 +185,10 @@ def write_model_file(path: str, model: R2DiffNetwork, schedule: Schedule, schedu
         "motion": json.dumps(motion),
         "training": json.dumps(dict(training, r2diff=__version__), sort_keys=True, default=str),
     }
-    save_file(tensors, path, metadata=metadata)
+    partial = f"{path}.partial"  # a failed or killed export leaves an existing file as it was
+    save_file(tensors, partial, metadata=metadata)
+    permissions_as_open(partial)
+    os.replace(partial, path)
 
 
 def export_run(run_dir: str, data: str, out: str, selftest_episode: int = 0, selftest_steps: int = 3,
@@ -206,10 +210,12 @@ def export_run(run_dir: str, data: str, out: str, selftest_episode: int = 0, sel
     model.load_state_dict(ckpt["ema"])
     model.eval()
     info = data_io.read_info(data)
-    if info.motion_length != cfg.motion_length:
-        raise ValueError(f"{data}: motion length {info.motion_length} differs from the model's {cfg.motion_length}")
     opts = ckpt["options"]
     imported = ckpt.get("imported")  # r2diff import-checkpoint: a fixed normaliser, no training options
+    if info.motion_length != cfg.motion_length:
+        hint = (f" (import the checkpoint again with --data {data} or --motion-length {info.motion_length})" if imported
+                else "")
+        raise ValueError(f"{data}: motion length {info.motion_length} differs from the run's {cfg.motion_length}{hint}")
     train_count = data_io.training_episodes(data, opts.get("limit_episodes"), opts.get("val_episodes", 0))
     train = data_io.read_split(data, "train", cfg.image_size, train_count)
     retrieval = retrieval_rule(retrieval, cfg.image_size, len(train.motions), neighbours, pool)
@@ -295,6 +301,6 @@ def run_selftest(mf: ModelFile) -> float:
     if mf.retrieval.name == "feature-map-mean" and [int(i) for i in pred.indices] != st["meta"]["neighbours"]:
         raise ValueError(f"self-test: averaged {[int(i) for i in pred.indices]}, the file expects {st['meta']['neighbours']}")
     err = float(np.abs(pred.motion[0].numpy() - st["expected"]).max())
-    if err > float(st["meta"]["tolerance"]):
+    if not err <= float(st["meta"]["tolerance"]):  # NaN fails too
         raise ValueError(f"self-test: max abs error {err:.3g} exceeds the tolerance {st['meta']['tolerance']}")
     return err
