@@ -27,3 +27,17 @@ def engine_message(path: str, err: Exception) -> str:
     with the path when they are about the file."""
     text = str(err).splitlines()[0] if str(err) else err.__class__.__name__
     return text if text.startswith(str(path)) else f"{path}: {text}"
+
+
+def check_run_dir(path: str, option: str = "--out") -> None:
+    """A run directory can be made or reused at `path`: it is not a file, and no file stands where a folder above it
+    would be."""
+    import os
+
+    if os.path.exists(path) and not os.path.isdir(path):
+        raise InputError(f"{option} {path}: is a file; it is the run directory to write")
+    ancestor = os.path.dirname(os.path.abspath(path))
+    while not os.path.exists(ancestor):
+        ancestor = os.path.dirname(ancestor)
+    if not os.path.isdir(ancestor):
+        raise InputError(f"{option} {path}: {ancestor} is a file, not a folder")

@@ -10,7 +10,7 @@ from dataclasses import fields
 
 from r2diff.commands import HelpFormatter, add_threads, summary
 from r2diff.data.storage import open_dataset
-from r2diff.errors import InputError
+from r2diff.errors import InputError, check_run_dir
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -134,6 +134,7 @@ def run(args: argparse.Namespace) -> int:
         torch.set_num_threads(args.threads)
     overrides = model_overrides_from_args(args)
     open_dataset(args.data).close()  # a bad dataset is named before the run directory is made
+    check_run_dir(args.out)
     opts = options_from_args(args, overrides)
     distributed = int(os.environ.get("WORLD_SIZE", "1")) > 1
     if distributed:

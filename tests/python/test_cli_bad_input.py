@@ -154,3 +154,21 @@ def test_the_listing_starts_without_the_toolchain(capsys):
             "print('torch' in sys.modules, 'h5py' in sys.modules)")
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=dict(os.environ))
     assert result.stdout.strip().splitlines()[-1] == "False False", result.stdout + result.stderr
+
+
+def test_outputs_that_cannot_be_written_and_unknown_names_are_refused(inputs, tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    data, text = str(inputs / "synthetic.h5"), str(inputs / "text.h5")
+    cases = [(["train", "--data", data, "--out", text], "is a file; it is the run directory"),
+             (["baseline", "rt1", "--data", data, "--out", text], "is a file; it is the run directory"),
+             (["baseline", "vinn", "--data", data, "--out", "run", "--k", "100"], "k = 100 must be between 1 and the 4"),
+             (["collect", "--task", "reach-v3", "--out", str(inputs / "folder")], "is a directory"),
+             (["collect", "--task", "nosuch-v3", "--out", "x.h5"], "unknown Meta-World v3 task 'nosuch-v3'"),
+             (["suite", "--tasks", "nosuch-v3", "--report-only"], "nosuch-v3 not among the"),
+             (["ablation", str(inputs / "missing.json"), "--out", "x.md"], "missing.json: No such file"),
+             (["ablation", text, "--out", "x.md"], "not a JSON manifest"),
+             (["dataset", "show", data, "--index", "99", "--out", "s.png"], "index 99 is outside train")]
+    for argv, message in cases:
+        code, err = run(argv, capsys)
+        assert_named_error(argv, code, err, message)
+    assert list(tmp_path.iterdir()) == []

@@ -109,6 +109,12 @@ def add_common_arguments(parser: argparse.ArgumentParser, defaults) -> None:
 
 
 def common_options(args: argparse.Namespace) -> dict:
-    """The shared options of parsed arguments, as keyword arguments of an options dataclass."""
+    """The shared options of parsed arguments, as keyword arguments of an options dataclass; a run directory that
+    cannot be one, or a dataset that cannot be read, is named here, before any work."""
+    from r2diff.data.storage import open_dataset
+    from r2diff.errors import check_run_dir
+
+    open_dataset(args.data).close()
+    check_run_dir(args.out)
     shared = {f.name for f in fields(BaselineOptions)} - {"progress"}
     return {name: getattr(args, name) for name in shared} | {"progress": not args.no_progress}

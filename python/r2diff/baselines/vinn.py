@@ -254,7 +254,6 @@ def train(opts: VinnOptions) -> FitResult:
         torch.set_num_threads(opts.threads)
     info = data_io.read_info(opts.data)
     out = Path(opts.out)
-    out.mkdir(parents=True, exist_ok=True)
     count = data_io.training_episodes(opts.data, opts.limit_episodes, opts.val_episodes)
     split = data_io.read_split(opts.data, "train", opts.image_size, count)
     normaliser = data_io.normaliser_for(split.motions)
@@ -262,6 +261,7 @@ def train(opts: VinnOptions) -> FitResult:
     if not 1 <= opts.k <= len(motions):
         raise ValueError(f"k = {opts.k} must be between 1 and the {len(motions)} training episodes")
     val = validation_split(opts, opts.image_size, count)
+    out.mkdir(parents=True, exist_ok=True)
 
     torch.manual_seed(opts.seed)
     online = make_online()

@@ -13,6 +13,7 @@ import os
 import sys
 
 from r2diff.commands import HelpFormatter, summary
+from r2diff.errors import InputError
 from r2diff.evaluation.harness import write_json_atomic
 from r2diff.evaluation.report import success_chart
 
@@ -108,12 +109,9 @@ def run(args: argparse.Namespace) -> int:
             add_row(args.manifest, row)
         write(args.manifest, args.out, args.chart)
     except OSError as err:
-        print(f"ablation: {err}", file=sys.stderr)
-        return 2
+        raise InputError(f"{err.filename or args.manifest}: {err.strerror or err}") from None
     except (KeyError, StopIteration) as err:
-        print(f"ablation: {args.manifest}: a row or result lacks the field {err}", file=sys.stderr)
-        return 2
+        raise InputError(f"{args.manifest}: a row or result lacks the field {err}") from None
     except ValueError as err:  # json.JSONDecodeError included
-        print(f"ablation: {args.manifest}: {err}", file=sys.stderr)
-        return 2
+        raise InputError(f"{args.manifest}: not a JSON manifest of ablation rows ({err})") from None
     return 0

@@ -680,6 +680,14 @@ def options_from_args(args: argparse.Namespace) -> SuiteOptions:
     unknown = [t for t in tasks if tasks.count(t) > 1]
     if unknown:
         raise InputError(f"--tasks names {unknown[0]} twice")
+    if not args.task_set:
+        from r2diff.data.replay_table import all_tasks
+
+        known = all_tasks()
+        unknown = [t for t in tasks if t not in known]
+        if unknown:
+            raise InputError(f"--tasks: {', '.join(unknown)} not among the {len(known)} Meta-World v3 tasks with a "
+                             "scripted policy")
     baselines = split(args.baselines)
     for kind in baselines:
         if kind not in KINDS:
