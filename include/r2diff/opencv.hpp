@@ -101,7 +101,7 @@ void draw_motion(cv::Mat& image, const double* states, Index count, double brigh
     const bool was_open = states[(t - 1) * 10 + 9] >= 0.5, is_open = states[t * 10 + 9] >= 0.5;
     if (was_open != is_open)
       cv::drawMarker(image, point(t, 0), cv::Scalar(255, 255, 255) * brightness,
-                     is_open ? cv::MARKER_SQUARE : cv::MARKER_TILTED_CROSS, 5 * thickness, thickness);
+                     is_open ? cv::MARKER_SQUARE : cv::MARKER_TILTED_CROSS, 5 + 3 * (thickness - 1), thickness);
   }
 }
 
@@ -133,11 +133,11 @@ cv::Mat overlay_image(const cv::Mat& frame, const OpenCvPredictor<T>& adapter, c
     const cv::Point2d p = adapter.to_frame(u, v);
     return cv::Point2d((p.x + 0.5) * scale - 0.5, (p.y + 0.5) * scale - 0.5);
   };
-  const int thickness = std::max(2, scale);
+  const int thickness = std::max(2, scale / 2);
   draw_motion(scene, start.data(), count, 0.5, to_scene, thickness);
   draw_motion(scene, prediction.motion.data(), count, 1.0, to_scene, thickness);
 
-  constexpr int kPanel = 240, kLine = 22;
+  constexpr int kPanel = 280, kLine = 22;
   cv::Mat canvas(scene.rows, scene.cols + kPanel, CV_8UC3, cv::Scalar(32, 32, 32));
   scene.copyTo(canvas(cv::Rect(0, 0, scene.cols, scene.rows)));
   const int x = scene.cols + 12;

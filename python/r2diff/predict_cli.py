@@ -278,12 +278,14 @@ def write_overlay(path: str, rgb: np.ndarray, start: np.ndarray, motion: np.ndar
     handles, labels = ax.get_legend_handles_labels()
     side = fig.add_axes([w * scale / (w * scale + panel), 0, panel / (w * scale + panel), 1])
     side.set_axis_off()
-    side.legend(handles, labels, loc="upper left", fontsize=8, frameon=False)
+    fig.patch.set_facecolor("#202020")  # the panel: dark, so that the white markers of the legend show
+    side.legend(handles, labels, loc="upper left", fontsize=8, frameon=False, labelcolor="white")
     import textwrap
 
-    side.text(0.05, 0.45, "\n".join(textwrap.wrap(title, 34)), fontsize=8, va="top", transform=side.transAxes)
+    side.text(0.05, 0.45, "\n".join(textwrap.wrap(title, 40)), fontsize=8, va="top", color="white",
+              transform=side.transAxes)
     tmp = path + ".partial.png"
-    fig.savefig(tmp, dpi=dpi)
+    fig.savefig(tmp, dpi=dpi, facecolor=fig.get_facecolor())
     plt.close(fig)
     os.replace(tmp, path)
 

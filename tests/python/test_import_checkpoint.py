@@ -2,6 +2,7 @@
 read from their code) into the paper preset, round-tripped from a random network of ours."""
 
 import json
+import os
 import math
 import re
 from pathlib import Path
@@ -187,3 +188,34 @@ def test_imported_model_file_speaks_columns_in_both_engines(network, authors_fil
     predictor = _engine.Predictor(str(out))
     x = np.random.default_rng(0).uniform(-1, 1, (T, 10)).astype(np.float32)
     np.testing.assert_allclose(predictor.denormalise(x), mf.normaliser.denormalise(x.astype(np.float64)), atol=1e-9)
+
+
+def test_import_finds_the_config_beside_a_symlink_and_changes_nothing_it_did_not_finish(authors_files, tmp_path, capsys):
+    from r2diff.model.synthetic import write_synthetic_dataset
+
+    store, given = tmp_path / "store", tmp_path / "given"
+    store.mkdir()
+    given.mkdir()
+    (store / "ckpt.pth").write_bytes(authors_files.read_bytes())  # no forward_config.json near the target
+    (given / "forward_config.json").write_text((authors_files.parents[1] / "forward_config.json").read_text())
+    (given / "ckpt.pth").symlink_to(store / "ckpt.pth")
+    run = tmp_path / "run"
+    assert main(["import-checkpoint", str(given / "ckpt.pth"), "--out", str(run), "--motion-length", str(T)]) == 0
+    capsys.readouterr()
+    # An existing run is refused unless --force replaces it.
+    assert main(["import-checkpoint", str(given / "ckpt.pth"), "--out", str(run), "--motion-length", str(T)]) == 2
+    assert "holds a run already" in capsys.readouterr().err
+    assert main(["import-checkpoint", str(given / "ckpt.pth"), "--out", str(run), "--motion-length", str(T), "--force"]) == 0
+    # A failed export leaves neither the run it made nor a model file.
+    data = write_synthetic_dataset(str(tmp_path / "synthetic.h5"), train=3, test=1, image_size=256, motion_length=T)
+    model = tmp_path / "m.safetensors"
+    assert main(["import-checkpoint", str(authors_files), "--out", str(tmp_path / "new"), "--data", data, "--model-file",
+                 str(model), "--selftest-episode", "5"]) == 2
+    assert "--selftest-episode 5" in capsys.readouterr().err
+    assert not (tmp_path / "new").exists() and not model.exists() and not list(tmp_path.glob("m.safetensors*"))
+    # A model file is written as open() writes files (safetensors itself writes 0600).
+    assert main(["import-checkpoint", str(authors_files), "--out", str(tmp_path / "new"), "--data", data, "--model-file",
+                 str(model)]) == 0
+    umask = os.umask(0)
+    os.umask(umask)
+    assert model.stat().st_mode & 0o777 == 0o666 & ~umask

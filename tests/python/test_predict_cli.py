@@ -140,6 +140,14 @@ def test_bad_input_is_one_line_and_exit_2(scene, tmp_path, capsys):
     np.save(tmp_path / "nan.npy", nan)
     (tmp_path / "not-a-model.safetensors").write_bytes(b"garbage")
     good = ["--rgb", images / "scene.png", "--depth", images / "scene.npy"]
+    (tmp_path / "flat.json").write_text(json.dumps({"intrinsics": [[0, 0, 0], [0, 0, 0], [0, 0, 1]], "extrinsics": np.eye(4).tolist()}))
+    skew = np.eye(4)
+    skew[0, 1] = 0.5
+    (tmp_path / "skew.json").write_text(json.dumps({"intrinsics": np.eye(3).tolist(), "extrinsics": skew.tolist()}))
+    Image.fromarray(scene["rgb"]).convert("L").save(tmp_path / "gray.png")
+    np.save(tmp_path / "metres16.npy", np.round(scene["depth"]).astype(np.uint16))
+    np.save(tmp_path / "clipped.npy", np.full(scene["depth"].shape, 65535, np.uint16))
+    np.save(tmp_path / "mm-float.npy", scene["depth"] * 1000)
     cases = [
         ([tmp_path / "missing.safetensors", *good], "no such model file"),
         ([tmp_path / "not-a-model.safetensors", *good], "not-a-model.safetensors"),
@@ -149,6 +157,12 @@ def test_bad_input_is_one_line_and_exit_2(scene, tmp_path, capsys):
         ([model, "--rgb", images / "large.png", "--depth", images / "scene.npy"], "depth is 64x64, the colour image 128x128"),
         ([model, "--rgb", images / "scene.png", "--depth", tmp_path / "depth8.png"], "16-bit"),
         ([model, "--rgb", images / "scene.png", "--depth", tmp_path / "nan.npy"], "NaN"),
+        ([model, *good, "--camera", tmp_path / "flat.json"], "fx, fy > 0"),
+        ([model, *good, "--camera", tmp_path / "skew.json"], "R a rotation"),
+        ([model, "--rgb", tmp_path / "gray.png", "--depth", images / "scene.npy"], "mode L is not 8-bit RGB"),
+        ([model, "--rgb", images / "scene.png", "--depth", tmp_path / "metres16.npy"], "looks like metres written as integers"),
+        ([model, "--rgb", images / "scene.png", "--depth", tmp_path / "clipped.npy"], "clipped when written"),
+        ([model, "--rgb", images / "scene.png", "--depth", tmp_path / "mm-float.npy"], "looks like millimetres"),
         ([model, *good, "--threads", "0"], "--threads: must be at least 1"),
         ([model, *good, "--seed", "-1"], "--seed must be at least 0"),
         ([model, *good, "--start-step", "-2"], "--start-step must be at least -1"),
