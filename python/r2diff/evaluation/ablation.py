@@ -10,7 +10,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import sys
 
 from r2diff.commands import HelpFormatter, summary
 from r2diff.errors import InputError

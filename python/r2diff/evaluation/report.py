@@ -11,8 +11,8 @@ import numpy as np
 
 from r2diff.baselines import KINDS
 from r2diff.evaluation.methods import METHODS
-from r2diff.evaluation.suite import (CORRECTION_RULE, RETRIEVAL_MEAN_NEIGHBOURS, ROUGHNESS_LIMIT, SCHEDULE_VARIANTS,
-                                     SWEEP_ALPHA_BAR)
+from r2diff.evaluation.protocol import (CORRECTION_RULE, RETRIEVAL_MEAN_NEIGHBOURS, ROUGHNESS_LIMIT, SCHEDULE_VARIANTS,
+                                        SWEEP_ALPHA_BAR)
 from r2diff.model import model_file
 
 # Rows of the main table, in the paper's order: baselines first, R2-Diff last; replay is the ceiling.

@@ -1,0 +1,24 @@
+"""The evaluation protocol's fixed choices, shared by the suite that runs it and the reports that tabulate it: the
+sweeps' variants, the rule K' is chosen by, the methods of a task's main evaluation, the plateau rule."""
+
+# The N / rank variants of --sweep-schedule-tasks: run name, train flags, table label.
+SCHEDULE_VARIANTS = (("N100", ["--diffusion-steps", "100"], "N = 100, rank 1"),
+                     ("N500", ["--diffusion-steps", "500"], "N = 500, rank 1"),
+                     ("rank5", ["--rank", "5"], "N = 1000, rank 5"),
+                     ("rank10", ["--rank", "10"], "N = 1000, rank 10"))
+# K' of --choose-correction: the DCT terms of each refinement's correction that the model file keeps (0: the
+# whole correction, the paper's), and the roughness the ground-truth round trip may reach, as a multiple of the
+# demonstrations' own, for a K' to be eligible.
+CORRECTION_CANDIDATES = (0, 2, 4, 6, 8, 12)
+ROUGHNESS_LIMIT = 2.0
+CORRECTION_RULE = (f"least retrieved-start distance after refinement among the K' whose every ground-truth round trip "
+                   f"is at most {ROUGHNESS_LIMIT:g}x as rough as the demonstrations; ties to the smaller K'; when none is, "
+                   "the smoothest")
+# k of the mse-mean start (the mean of the k feature-map-MSE-nearest training motions), chosen on validation by
+# denoise-check's retrieval rules (docs/results/retrieval-mean).
+RETRIEVAL_MEAN_NEIGHBOURS = 5
+MAIN_METHODS = ["replay", "r2diff-ret", "r2diff-start", "r2diff-rand", "basic-rand", "basic-ret", "ste", "mse", "cheat",
+                "cheat-refine"]
+SWEEP_ALPHA_BAR = "sweep-schedule-alpha-bar.json"
+# A run is at its plateau when its validation loss fell by less than PLATEAU_DROP over its last PLATEAU_SHARE.
+PLATEAU_DROP, PLATEAU_SHARE = 0.01, 0.2
