@@ -721,3 +721,24 @@ def test_eval_on_a_dataset_the_model_did_not_train_on_takes_everything_from_the_
                                       "--methods", "ste", "--out", str(tmp_path / "v.json"), "--no-progress"],
                             capture_output=True, text=True, env=dict(os.environ, MUJOCO_GL="egl"), timeout=600)
     assert result.returncode == 2 and "not the model's training dataset" in result.stderr, result.stderr[-2000:]
+
+
+def test_the_eight_task_report_rebuilds_from_its_committed_records(tmp_path):
+    """docs/results/cpu-100-s2 holds compact records only; its own command with --report-only writes its README again."""
+    import shlex
+    import shutil
+
+    source = Path(__file__).parents[2] / "docs" / "results" / "cpu-100-s2"
+    shutil.copytree(source, tmp_path / "results")
+    readme = (source / "README.md").read_text()
+    command = readme.split("```bash\n", 1)[1].split("\n", 1)[0]
+    args = shlex.split(command)[2:]
+    args[args.index("--results") + 1] = str(tmp_path / "results")
+    args[args.index("--out") + 1] = str(tmp_path / "work")
+    result = subprocess.run(R2DIFF + ["suite", *args, "--report-only"], capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, result.stderr[-2000:]
+
+    def body(text):
+        return [line for line in text.splitlines() if not line.startswith("r2diff suite")]
+
+    assert body((tmp_path / "results" / "README.md").read_text()) == body(readme)
