@@ -86,7 +86,7 @@ class BaselineOptions:
     val_episodes: int = 0
     resume: bool = False
     progress: bool = True
-    threads: int | None = None
+    threads: int = 1  # torch CPU threads, as --threads
 
 
 def add_common_arguments(parser: argparse.ArgumentParser, defaults) -> None:
@@ -108,13 +108,16 @@ def add_common_arguments(parser: argparse.ArgumentParser, defaults) -> None:
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
-def common_options(args: argparse.Namespace) -> dict:
-    """The shared options of parsed arguments, as keyword arguments of an options dataclass; a run directory that
-    cannot be one, or a dataset that cannot be read, is named here, before any work."""
+def check_inputs(args: argparse.Namespace) -> None:
+    """A dataset that cannot be read, or a run directory that cannot be one, named before any work."""
     from r2diff.data.storage import open_dataset
     from r2diff.errors import check_run_dir
 
     open_dataset(args.data).close()
     check_run_dir(args.out)
+
+
+def common_options(args: argparse.Namespace) -> dict:
+    """The shared options of parsed arguments, as keyword arguments of an options dataclass."""
     shared = {f.name for f in fields(BaselineOptions)} - {"progress"}
     return {name: getattr(args, name) for name in shared} | {"progress": not args.no_progress}

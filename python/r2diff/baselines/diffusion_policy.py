@@ -28,7 +28,8 @@ import torch.nn.functional as F
 
 from r2diff import schedule as sched
 from r2diff.commands import HelpFormatter
-from r2diff.baselines import RUN_INFO, BaselineOptions, Prediction, add_common_arguments, common_options
+from r2diff.baselines import (RUN_INFO, BaselineOptions, Prediction, add_common_arguments, check_inputs,
+                              common_options)
 from r2diff.baselines.fit import FitResult, fit, validation_split
 from r2diff.baselines.resnet import ResNet18GN, channels_per_group
 from r2diff.errors import InputError
@@ -357,6 +358,7 @@ def options_from_args(args: argparse.Namespace) -> DiffusionPolicyOptions:
 
 
 def run(args: argparse.Namespace) -> int:
+    check_inputs(args)
     try:
         result = train(options_from_args(args))
     except (ValueError, FileNotFoundError, FloatingPointError) as err:

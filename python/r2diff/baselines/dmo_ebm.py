@@ -44,7 +44,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from r2diff.commands import HelpFormatter
-from r2diff.baselines import RUN_INFO, BaselineOptions, Prediction, add_common_arguments, common_options
+from r2diff.baselines import (RUN_INFO, BaselineOptions, Prediction, add_common_arguments, check_inputs,
+                              common_options)
 from r2diff.baselines.fit import fit, validation_split
 from r2diff.errors import InputError
 from r2diff.model import data as data_io
@@ -364,6 +365,7 @@ def options_from_args(args: argparse.Namespace) -> DmoEbmOptions:
 
 
 def run(args: argparse.Namespace) -> int:
+    check_inputs(args)
     opts = options_from_args(args)
     for flag, value in (("--refine-passes", opts.refine_passes), ("--candidates", opts.candidates)):
         if value < 1:

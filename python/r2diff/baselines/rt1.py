@@ -38,7 +38,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from r2diff.commands import HelpFormatter
-from r2diff.baselines import RUN_INFO, BaselineOptions, Prediction, add_common_arguments, common_options
+from r2diff.baselines import (RUN_INFO, BaselineOptions, Prediction, add_common_arguments, check_inputs,
+                              common_options)
 from r2diff.baselines.fit import fit, validation_split
 from r2diff.baselines.resnet import ResNet18GN, fixed_groups
 from r2diff.errors import InputError
@@ -273,6 +274,7 @@ def options_from_args(args: argparse.Namespace) -> Rt1Options:
 
 
 def run(args: argparse.Namespace) -> int:
+    check_inputs(args)
     opts = options_from_args(args)
     if opts.model_dim % opts.heads:
         raise InputError(f"--model-dim {opts.model_dim} must be divisible by --heads {opts.heads}")

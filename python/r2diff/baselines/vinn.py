@@ -39,7 +39,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from r2diff.commands import HelpFormatter
-from r2diff.baselines import RUN_INFO, BaselineOptions, Prediction, add_common_arguments, common_options
+from r2diff.baselines import (RUN_INFO, BaselineOptions, Prediction, add_common_arguments, check_inputs,
+                              common_options)
 from r2diff.baselines.fit import LOG_CSV, FitResult, fit, validation_split
 from r2diff.baselines.resnet import ResNet18GN, fixed_groups
 from r2diff.errors import InputError
@@ -354,6 +355,7 @@ def options_from_args(args: argparse.Namespace) -> VinnOptions:
 
 
 def run(args: argparse.Namespace) -> int:
+    check_inputs(args)
     try:
         result = train(options_from_args(args))
     except (ValueError, FileNotFoundError, FloatingPointError) as err:
