@@ -452,4 +452,8 @@ class Model {
   Buffer<T> start_;  // max_batch x T x 10: the retrieved starts, when the correction is kept to K' terms
 };
 
+#ifdef R2DIFF_EXTERN_TEMPLATES  // compiled once, in the translation unit that includes r2diff/instantiate.hpp
+extern template class Model<float>;
+#endif
+
 }  // namespace r2diff

@@ -184,4 +184,8 @@ class Predictor {
   Prediction<T> out_;
 };
 
+#ifdef R2DIFF_EXTERN_TEMPLATES  // compiled once, in the translation unit that includes r2diff/instantiate.hpp
+extern template class Predictor<float>;
+#endif
+
 }  // namespace r2diff

@@ -1,5 +1,6 @@
 // A consumer's program: it includes the installed umbrella header, instantiates the predictor and the double
-// model (so the templates compile with this project's warnings as errors) and names a missing model file.
+// model (so the templates compile with this project's warnings as errors) and names a missing model file. It is
+// built with R2DIFF_EXTERN_TEMPLATES: Predictor<float> links from instances.cpp, Model<double> instantiates here.
 #include <r2diff/r2diff.hpp>
 
 #include <cstdio>

@@ -1,23 +1,29 @@
 find_package(GTest REQUIRED)
 include(GoogleTest)
 
-# Every public header must compile on its own: one translation unit per header.
-file(GLOB_RECURSE R2DIFF_PUBLIC_HEADERS RELATIVE ${PROJECT_SOURCE_DIR}/include CONFIGURE_DEPENDS
-     ${PROJECT_SOURCE_DIR}/include/r2diff/*.hpp)
-if(NOT OpenCV_FOUND)
-  list(REMOVE_ITEM R2DIFF_PUBLIC_HEADERS r2diff/opencv.hpp)
-endif()
-set(R2DIFF_HEADER_TUS)
-foreach(header IN LISTS R2DIFF_PUBLIC_HEADERS)
-  string(MAKE_C_IDENTIFIER ${header} stem)
-  set(tu ${CMAKE_CURRENT_BINARY_DIR}/header_tus/${stem}.cpp)
-  file(CONFIGURE OUTPUT ${tu} CONTENT "#include \"${header}\"\n#include \"${header}\"  // include guard\n")
-  list(APPEND R2DIFF_HEADER_TUS ${tu})
-endforeach()
-add_library(r2diff_header_check OBJECT ${R2DIFF_HEADER_TUS})
-target_link_libraries(r2diff_header_check PRIVATE r2diff::r2diff)
-if(OpenCV_FOUND)
-  target_link_libraries(r2diff_header_check PRIVATE ${OpenCV_LIBS})
+# Every public header must compile on its own: one translation unit per header. A compile-only check, so the
+# sanitizer presets, whose flags cannot change its answer, turn it off.
+option(R2DIFF_HEADER_CHECK "Compile each public header in a translation unit of its own" ON)
+if(R2DIFF_HEADER_CHECK)
+  file(GLOB_RECURSE R2DIFF_PUBLIC_HEADERS RELATIVE ${PROJECT_SOURCE_DIR}/include CONFIGURE_DEPENDS
+       ${PROJECT_SOURCE_DIR}/include/r2diff/*.hpp)
+  if(NOT OpenCV_FOUND)
+    list(REMOVE_ITEM R2DIFF_PUBLIC_HEADERS r2diff/opencv.hpp)
+  endif()
+  # instantiate.hpp compiles the whole float model; the consumer test builds it, once is enough.
+  list(REMOVE_ITEM R2DIFF_PUBLIC_HEADERS r2diff/instantiate.hpp)
+  set(R2DIFF_HEADER_TUS)
+  foreach(header IN LISTS R2DIFF_PUBLIC_HEADERS)
+    string(MAKE_C_IDENTIFIER ${header} stem)
+    set(tu ${CMAKE_CURRENT_BINARY_DIR}/header_tus/${stem}.cpp)
+    file(CONFIGURE OUTPUT ${tu} CONTENT "#include \"${header}\"\n#include \"${header}\"  // include guard\n")
+    list(APPEND R2DIFF_HEADER_TUS ${tu})
+  endforeach()
+  add_library(r2diff_header_check OBJECT ${R2DIFF_HEADER_TUS})
+  target_link_libraries(r2diff_header_check PRIVATE r2diff::r2diff)
+  if(OpenCV_FOUND)
+    target_link_libraries(r2diff_header_check PRIVATE ${OpenCV_LIBS})
+  endif()
 endif()
 
 # The kernels pick their panel widths from the SIMD level they are compiled for (docs/engine.md): the
@@ -50,7 +56,9 @@ foreach(source IN LISTS R2DIFF_TEST_SOURCES)
   target_compile_definitions(r2diff_${topic} PRIVATE
     R2DIFF_CMAKE_VERSION="${PROJECT_VERSION}" R2DIFF_GOLDEN_DIR="${R2DIFF_GOLDEN_DIR}"
     R2DIFF_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
-  add_dependencies(r2diff_${topic} r2diff_header_check)
+  if(R2DIFF_HEADER_CHECK)
+    add_dependencies(r2diff_${topic} r2diff_header_check)
+  endif()
   if(R2DIFF_TESTS_NATIVE)
     target_compile_options(r2diff_${topic} PRIVATE -march=native)
   endif()
