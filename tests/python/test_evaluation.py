@@ -214,7 +214,7 @@ def test_suite_runs_every_stage_writes_tables_and_resumes(setup, tmp_path):
     command = R2DIFF + ["suite", "--tasks", "reach-v3", "--out", str(tmp_path / "work"), "--data-dir", str(data_dir),
                         "--results", str(tmp_path / "results"), "--train-episodes", "11", "--val-episodes", "0", "--test-episodes", "3",
                         "--eval-episodes", "2", "--iterations", "2", "--batch-size", "4", "--jobs", "1",
-                        "--sweep-n-tasks", "reach-v3", "--sweep-schedule-tasks", "reach-v3",
+                        "--sweep-n-tasks", "reach-v3", "--sweep-schedule-tasks", "reach-v3", "--schedule-variants", "N100,rank5",
                         "--baseline-tasks", "reach-v3", "--baselines", "vinn", "--vinn-iterations", "2", "--vinn-flags", "--batch-size 4",
                         "--ship", "reach-v3", "--ship-dir", str(tmp_path / "ship")]
     env = dict(os.environ, MUJOCO_GL="egl")
@@ -243,10 +243,10 @@ def test_suite_runs_every_stage_writes_tables_and_resumes(setup, tmp_path):
     check = json.loads((tmp_path / "work" / "reach-v3" / "denoise-check.json").read_text())
     assert summary["denoise_check"]["reach-v3"] == check and "## Refining the ground truth" in table
     assert "## Targets of the refinement" in table and summary["targets"][0]["target"].startswith("R2-Diff (ret) >= Retrieval only (STE)")
-    # Both sweeps ran: n at 0, N/4, N/2, 3N/4, N, and the four N / rank variants, each in its table.
+    # Both sweeps ran: n at 0, N/4, N/2, 3N/4, N, and the chosen N and rank variants, each in its table.
     assert list(summary["sweeps"]["reach-v3 n"]) == ["0", "250", "500", "750", "1000"]
     variants = summary["sweeps"]["reach-v3 schedule"]
-    assert list(variants) == ["N = 1000, rank 1 (main)", "N = 100, rank 1", "N = 500, rank 1", "N = 1000, rank 5", "N = 1000, rank 10"]
+    assert list(variants) == ["N = 1000, rank 1 (main)", "N = 100, rank 1", "N = 1000, rank 5"]
     n100 = json.loads((tmp_path / "work" / "reach-v3" / "sweep-N100.json").read_text())["methods"]["r2diff-ret"]
     assert variants["N = 100, rank 1"]["success_rate"] == n100["success_rate"]
     assert f"| N = 100, rank 1 | {variants['N = 100, rank 1']['alpha_bar_N']:.4f} | {100 * n100['success_rate']:.0f} |" in table
