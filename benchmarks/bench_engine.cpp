@@ -29,8 +29,12 @@ std::string model_path() {
 
 r2diff::Model<float>& model(r2diff::Index max_batch) {
   static std::unique_ptr<r2diff::Model<float>> instance;
-  if (!instance || instance->max_batch() < max_batch)
-    instance = std::make_unique<r2diff::Model<float>>(model_path(), r2diff::LoadOptions{max_batch, false});
+  if (!instance || instance->max_batch() < max_batch) {
+    r2diff::LoadOptions options;
+    options.max_batch = max_batch;
+    options.run_self_test = false;
+    instance = std::make_unique<r2diff::Model<float>>(model_path(), options);
+  }
   return *instance;
 }
 
@@ -164,9 +168,10 @@ void BM_PredictDdim10(benchmark::State& state) {
 BENCHMARK(BM_PredictDdim10)->ArgName("threads")->Arg(1)->Arg(2)->Unit(benchmark::kMillisecond);
 
 void BM_ModelLoad(benchmark::State& state) {
-  const bool self_test = state.range(0) != 0;
+  r2diff::LoadOptions options;
+  options.run_self_test = state.range(0) != 0;
   for (auto _ : state) {
-    r2diff::Model<float> m(model_path(), r2diff::LoadOptions{1, self_test});
+    r2diff::Model<float> m(model_path(), options);
     benchmark::DoNotOptimize(m.feature_map());
   }
 }

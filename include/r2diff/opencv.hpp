@@ -14,6 +14,7 @@
 #include <vector>
 
 #include "r2diff/frame_resampler.hpp"
+#include "r2diff/motion_state.hpp"
 #include "r2diff/predictor.hpp"
 
 namespace r2diff {
@@ -81,7 +82,7 @@ class OpenCvPredictor {
 // Colour of time s in [0, 1] along a drawn motion: blue at the start, red at the end (BGR).
 inline cv::Scalar motion_colour(double s, double brightness) { return cv::Scalar(255 * (1 - s), 64, 255 * s) * brightness; }
 
-// Draw a motion (count states of 10 values, (u, v) in stored-size pixels) on a BGR image: a polyline
+// Draw a motion (count states of kStateDim values, (u, v) in stored-size pixels) on a BGR image: a polyline
 // coloured by time, `thickness` pixels wide, the grasp closing marked by a cross and opening by a square.
 // `to_image` maps stored-size pixels onto the image (OpenCvPredictor::to_frame, or the identity). Allocates:
 // not for the real-time path.
@@ -90,7 +91,7 @@ void draw_motion(cv::Mat& image, const double* states, Index count, double brigh
                  int thickness = 1) {
   constexpr int kShift = 4;  // sub-pixel precision: coordinates in 1/16 pixel
   auto point = [&](Index t, int shift) {
-    const cv::Point2d p = to_image(states[t * 10], states[t * 10 + 1]);
+    const cv::Point2d p = to_image(states[t * kStateDim + kStateU], states[t * kStateDim + kStateV]);
     return cv::Point(static_cast<int>(std::lround(p.x * (1 << shift))), static_cast<int>(std::lround(p.y * (1 << shift))));
   };
   for (Index t = 0; t + 1 < count; ++t) {
@@ -98,7 +99,8 @@ void draw_motion(cv::Mat& image, const double* states, Index count, double brigh
     cv::line(image, point(t, kShift), point(t + 1, kShift), motion_colour(s, brightness), thickness, cv::LINE_AA, kShift);
   }
   for (Index t = 1; t < count; ++t) {
-    const bool was_open = states[(t - 1) * 10 + 9] >= 0.5, is_open = states[t * 10 + 9] >= 0.5;
+    const bool was_open = states[(t - 1) * kStateDim + kStateGrasp] >= 0.5,
+               is_open = states[t * kStateDim + kStateGrasp] >= 0.5;
     if (was_open != is_open)
       cv::drawMarker(image, point(t, 0), cv::Scalar(255, 255, 255) * brightness,
                      is_open ? cv::MARKER_SQUARE : cv::MARKER_TILTED_CROSS, 5 + 3 * (thickness - 1), thickness);
@@ -110,7 +112,7 @@ void draw_motion(cv::Mat& image, const double* states, Index count, double brigh
 template <typename T>
 void draw_prediction(cv::Mat& frame, const OpenCvPredictor<T>& adapter, const Prediction<T>& prediction) {
   const Index count = prediction.states;
-  std::vector<double> start(static_cast<std::size_t>(count * 10));
+  std::vector<double> start(static_cast<std::size_t>(count * kStateDim));
   adapter.predictor().model().denormalise(prediction.start.data(), count, start.data());
   auto to_frame = [&](double u, double v) { return adapter.to_frame(u, v); };
   draw_motion(frame, start.data(), count, 0.5, to_frame);
@@ -127,7 +129,7 @@ cv::Mat overlay_image(const cv::Mat& frame, const OpenCvPredictor<T>& adapter, c
   cv::Mat scene;
   cv::resize(frame, scene, cv::Size(frame.cols * scale, frame.rows * scale), 0, 0, cv::INTER_NEAREST);
   const Index count = prediction.states;
-  std::vector<double> start(static_cast<std::size_t>(count * 10));
+  std::vector<double> start(static_cast<std::size_t>(count * kStateDim));
   adapter.predictor().model().denormalise(prediction.start.data(), count, start.data());
   auto to_scene = [&](double u, double v) {  // frame pixel centres onto the enlarged scene's
     const cv::Point2d p = adapter.to_frame(u, v);

@@ -10,6 +10,7 @@
 #include <vector>
 
 #include "r2diff/model.hpp"
+#include "r2diff/motion_state.hpp"
 #include "r2diff/random.hpp"
 #include "r2diff/rotation.hpp"
 #include "r2diff/thread_pool.hpp"
@@ -167,12 +168,12 @@ class Predictor {
     const Camera& camera = model_.camera();
     for (Index s = 0; s < states; ++s) {
       const double* m = &out_.motion[static_cast<std::size_t>(s * D)];
-      const Eigen::Vector3d p = camera.unproject(m[0], m[1], m[2]);
-      const Eigen::Quaterniond q = quaternion_from_rotation(camera.rotation_to_world(rotation_from_6d(m + 3)));
+      const Eigen::Vector3d p = camera.unproject(m[kStateU], m[kStateV], m[kStateZ]);
+      const Eigen::Quaterniond q = quaternion_from_rotation(camera.rotation_to_world(rotation_from_6d(m + kStateRotation)));
       for (int i = 0; i < 3; ++i) out_.position[static_cast<std::size_t>(s * 3 + i)] = p[i];
       const double wxyz[4] = {q.w(), q.x(), q.y(), q.z()};
       for (int i = 0; i < 4; ++i) out_.quaternion[static_cast<std::size_t>(s * 4 + i)] = wxyz[i];
-      out_.grasp[static_cast<std::size_t>(s)] = m[9];
+      out_.grasp[static_cast<std::size_t>(s)] = m[kStateGrasp];
     }
   }
 

@@ -27,9 +27,9 @@ namespace r2diff {
 // DDPM quantities
 // ---------------------------------------------------------------------------------------------------
 
-// Everything the forward noising and the ancestral step need, derived once from the betas:
-//   noising to n:  m_n = sqrt_alpha_bar(n) m_0 + sqrt_one_minus_alpha_bar(n) eps
-//   step n -> n-1: m_{n-1} = sqrt_recip_alpha(n) (m_n - eps_coef(n) eps_theta) + sqrt(posterior_variance(n)) z
+// The betas of a schedule and the cumulative products every sampler reads (Scheduler<T> derives its step
+// coefficients from them): alpha_bar_n = prod_{i<=n} (1 - beta_i) and 1 - alpha_bar_n, the latter from expm1 of
+// the summed log1p so that small 1 - alpha_bar keep their digits.
 template <typename Scalar>
 class DdpmSchedule {
  public:
@@ -48,29 +48,13 @@ class DdpmSchedule {
         throw Error(message.str());
       }
     }
-    const std::size_t count = betas_.size();
-    alphas_.resize(count);
-    alpha_bars_.resize(count);
-    one_minus_alpha_bars_.resize(count);
-    posterior_variances_.assign(count, Scalar(0));
-    eps_coefs_.assign(count, Scalar(0));
-    sqrt_alpha_bars_.resize(count);
-    sqrt_one_minus_alpha_bars_.resize(count);
-    sqrt_recip_alphas_.resize(count);
-    // Accumulate log(1 - beta) so that 1 - alpha_bar comes from expm1, without cancellation.
+    alpha_bars_.resize(betas_.size());
+    one_minus_alpha_bars_.resize(betas_.size());
     Scalar log_alpha_bar = 0;
-    for (std::size_t n = 0; n < count; ++n) {
+    for (std::size_t n = 0; n < betas_.size(); ++n) {
       log_alpha_bar += std::log1p(-betas_[n]);
-      alphas_[n] = Scalar(1) - betas_[n];
       alpha_bars_[n] = std::exp(log_alpha_bar);
       one_minus_alpha_bars_[n] = -std::expm1(log_alpha_bar);
-      sqrt_alpha_bars_[n] = std::sqrt(alpha_bars_[n]);
-      sqrt_one_minus_alpha_bars_[n] = std::sqrt(one_minus_alpha_bars_[n]);
-      sqrt_recip_alphas_[n] = Scalar(1) / std::sqrt(alphas_[n]);
-      if (n > 0) {
-        posterior_variances_[n] = betas_[n] * one_minus_alpha_bars_[n - 1] / one_minus_alpha_bars_[n];
-        eps_coefs_[n] = betas_[n] / std::sqrt(one_minus_alpha_bars_[n]);
-      }
     }
   }
 
@@ -78,21 +62,11 @@ class DdpmSchedule {
   Scalar alpha_bar_N() const { return alpha_bars_.back(); }
 
   const std::vector<Scalar>& betas() const { return betas_; }
-  const std::vector<Scalar>& alphas() const { return alphas_; }
   const std::vector<Scalar>& alpha_bars() const { return alpha_bars_; }
-  // 1 - alpha_bar_n, from expm1 without cancellation.
   const std::vector<Scalar>& one_minus_alpha_bars() const { return one_minus_alpha_bars_; }
-  // beta_tilde_n = beta_n (1 - alpha_bar_{n-1}) / (1 - alpha_bar_n) (Ho et al.); 0 at n = 0 and n = 1.
-  const std::vector<Scalar>& posterior_variances() const { return posterior_variances_; }
-  const std::vector<Scalar>& sqrt_alpha_bars() const { return sqrt_alpha_bars_; }
-  const std::vector<Scalar>& sqrt_one_minus_alpha_bars() const { return sqrt_one_minus_alpha_bars_; }
-  const std::vector<Scalar>& sqrt_recip_alphas() const { return sqrt_recip_alphas_; }
-  // beta_n / sqrt(1 - alpha_bar_n); 0 at n = 0.
-  const std::vector<Scalar>& eps_coefs() const { return eps_coefs_; }
 
  private:
-  std::vector<Scalar> betas_, alphas_, alpha_bars_, one_minus_alpha_bars_, posterior_variances_, eps_coefs_;
-  std::vector<Scalar> sqrt_alpha_bars_, sqrt_one_minus_alpha_bars_, sqrt_recip_alphas_;
+  std::vector<Scalar> betas_, alpha_bars_, one_minus_alpha_bars_;
 };
 
 // ---------------------------------------------------------------------------------------------------
@@ -259,8 +233,8 @@ std::vector<Scalar> dimension_weights(Scalar w_rot, Scalar w_grasp) {
                 ", w_grasp = " + schedule_detail::format(static_cast<double>(w_grasp)));
   }
   std::vector<Scalar> weights(kStateDim, Scalar(1));
-  for (int d = 3; d < 9; ++d) weights[static_cast<std::size_t>(d)] = w_rot;
-  weights[9] = w_grasp;
+  for (int d = kStateRotation; d < kStateRotation + 6; ++d) weights[static_cast<std::size_t>(d)] = w_rot;
+  weights[kStateGrasp] = w_grasp;
   return weights;
 }
 

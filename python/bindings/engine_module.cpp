@@ -39,13 +39,8 @@ std::vector<double> to_vector(const DoubleArray& values) {
 py::dict ddpm_dict(const r2diff::DdpmSchedule<double>& ddpm) {
   py::dict out;
   out["betas"] = to_array(ddpm.betas());
-  out["alphas"] = to_array(ddpm.alphas());
   out["alpha_bars"] = to_array(ddpm.alpha_bars());
-  out["posterior_variances"] = to_array(ddpm.posterior_variances());
-  out["sqrt_alpha_bars"] = to_array(ddpm.sqrt_alpha_bars());
-  out["sqrt_one_minus_alpha_bars"] = to_array(ddpm.sqrt_one_minus_alpha_bars());
-  out["sqrt_recip_alphas"] = to_array(ddpm.sqrt_recip_alphas());
-  out["eps_coefs"] = to_array(ddpm.eps_coefs());
+  out["one_minus_alpha_bars"] = to_array(ddpm.one_minus_alpha_bars());
   return out;
 }
 
@@ -248,7 +243,7 @@ py::array_t<float> refine(Predictor& predictor, const py::object& start_in, cons
   py::array_t<float> x({b, T, py::ssize_t{r2diff::kStateDim}});
   float* data = x.mutable_data();
   if (start) std::copy(start->data(), start->data() + start->size(), data);
-  const py::ssize_t per_step = b * T * 10;
+  const py::ssize_t per_step = b * T * r2diff::kStateDim;
   const float* draws = noise.data();
   {
     py::gil_scoped_release release;

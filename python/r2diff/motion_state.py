@@ -5,7 +5,8 @@ its camera-frame rotation as the first two columns of the rotation matrix, and t
 import numpy as np
 
 STATE_DIM = 10
-UV, Z, ROT, GRIP = slice(0, 2), 2, slice(3, 9), 9
+U, V, Z, GRIP = 0, 1, 2, 9
+UV, ROT = slice(U, V + 1), slice(3, 9)
 
 # How a network's 6-D rotation reads: our datasets store the first two columns of the matrix; the authors'
 # R2-Diff stores the first two rows (pytorch3d's matrix_to_rotation_6d). A model's config names its own.

@@ -29,7 +29,12 @@ class ModelParity : public ::testing::Test {
   }
   // The double build checks the arithmetic, not the float32 self-test; it is skipped there.
   static Model<T>& model() {
-    static Model<T> instance(golden_path("model.safetensors"), LoadOptions{2, sizeof(T) == 4});
+    static Model<T> instance(golden_path("model.safetensors"), [] {
+      LoadOptions options;
+      options.max_batch = 2;
+      options.run_self_test = sizeof(T) == 4;
+      return options;
+    }());
     return instance;
   }
   void encode() {

@@ -116,8 +116,11 @@ TEST(Retrieval, Float16RejectsFeaturesBeyondTheHalfRange) {
 // float32 sums on both sides.
 TEST(Retrieval, Float16DistancesStayWithinTheRoundingBoundAndKeepASeparatedTop1) {
   const std::string path = std::string(R2DIFF_GOLDEN_DIR) + "/model.safetensors";
-  Model<float> full(path, LoadOptions{1, false});
-  Model<float> half(path, LoadOptions{1, false, 1, IndexPrecision::kFloat16});
+  LoadOptions options;
+  options.run_self_test = false;
+  Model<float> full(path, options);
+  options.index_precision = IndexPrecision::kFloat16;
+  Model<float> half(path, options);
   ASSERT_EQ(half.index().precision(), IndexPrecision::kFloat16);
   const Index J = full.index().count, n = full.index().states * full.index().channels;
   const auto features = SafetensorsFile(path).read<float>("retrieval.features");
@@ -205,7 +208,10 @@ TEST(Retrieval, ANonFiniteIndexValueRefusesToLoadInPlaceOrCopied) {
     const std::string path = patched_model(c.tensor, c.element, c.value);
     for (const bool in_place : {true, false})
       for (const auto precision : {IndexPrecision::kScalar, IndexPrecision::kFloat16}) {
-        LoadOptions options{1, false, 1, precision, in_place};
+        LoadOptions options;
+        options.run_self_test = false;
+        options.index_precision = precision;
+        options.index_in_place = in_place;
         try {
           Model<float> model(path, options);
           ADD_FAILURE() << c.tensor << " loaded with a non-finite value";

@@ -114,16 +114,12 @@ TEST(Schedule, DdpmQuantitiesFollowHoEtAl) {
   long double alpha_bar = 1;
   for (int n = 1; n <= 1000; ++n) {
     const auto i = static_cast<std::size_t>(n);
-    const long double previous = alpha_bar;
     alpha_bar *= 1.0L - b[i];
     EXPECT_NEAR(ddpm.alpha_bars()[i] / static_cast<double>(alpha_bar), 1.0, 1e-12);
-    EXPECT_NEAR(ddpm.alphas()[i], 1 - b[i], 1e-16);
-    const double posterior = static_cast<double>(b[i] * (1 - previous) / (1 - alpha_bar));
-    EXPECT_NEAR(ddpm.posterior_variances()[i], posterior, 1e-12 * posterior + 1e-300);
-    EXPECT_NEAR(ddpm.eps_coefs()[i], b[i] / std::sqrt(static_cast<double>(1 - alpha_bar)), 1e-12);
+    EXPECT_NEAR(ddpm.one_minus_alpha_bars()[i] / static_cast<double>(1.0L - alpha_bar), 1.0, 1e-12);
   }
-  EXPECT_EQ(ddpm.posterior_variances()[1], 0.0);
   EXPECT_EQ(ddpm.alpha_bars()[0], 1.0);
+  EXPECT_EQ(ddpm.one_minus_alpha_bars()[0], 0.0);
   EXPECT_LT(ddpm.alpha_bar_N(), 1e-4);
 }
 

@@ -6,8 +6,7 @@ import pytest
 from r2diff import _engine
 from r2diff import schedule as sch
 
-DDPM_FIELDS = ("betas", "alphas", "alpha_bars", "posterior_variances", "sqrt_alpha_bars",
-               "sqrt_one_minus_alpha_bars", "sqrt_recip_alphas", "eps_coefs")
+DDPM_FIELDS = ("betas", "alpha_bars")
 
 
 def engine_statistic(name: str):
@@ -18,6 +17,7 @@ def engine_statistic(name: str):
 def assert_ddpm_equal(cpp, py_schedule, tol=1e-10):
     for field in DDPM_FIELDS:
         np.testing.assert_allclose(cpp[field], getattr(py_schedule, field), rtol=tol, atol=1e-300, err_msg=field)
+    np.testing.assert_allclose(cpp["one_minus_alpha_bars"], py_schedule.sqrt_one_minus_alpha_bars ** 2, rtol=tol, atol=1e-300)
 
 
 def random_motion_set(seed):

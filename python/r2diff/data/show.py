@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from r2diff.data.storage import open_dataset
+from r2diff.motion_state import GRIP, U, UV, V
 
 
 def overlay(path: str, split: str, index: int, out: str) -> None:
@@ -25,13 +26,13 @@ def overlay(path: str, split: str, index: int, out: str) -> None:
     fig, ax = plt.subplots(figsize=(5, 5), dpi=max(100, size // 5 * 2))
     ax.imshow(rgb, extent=(-0.5, size - 0.5, size - 0.5, -0.5))
     time = np.linspace(0, 1, len(motion))
-    ax.plot(motion[:, 0], motion[:, 1], color="white", linewidth=0.8, alpha=0.6)
+    ax.plot(motion[:, U], motion[:, V], color="white", linewidth=0.8, alpha=0.6)
     # Rings behind the time-coloured dots, so that both stay visible.
-    closed = motion[:, 9] < 0.5
-    ax.scatter(motion[closed, 0], motion[closed, 1], facecolors="none", edgecolors="red", s=70, linewidths=0.8,
+    closed = motion[:, GRIP] < 0.5
+    ax.scatter(motion[closed, U], motion[closed, V], facecolors="none", edgecolors="red", s=70, linewidths=0.8,
                zorder=3, label="gripper closed (g < 0.5)")
-    points = ax.scatter(motion[:, 0], motion[:, 1], c=time, cmap="viridis", s=12, zorder=4)
-    ax.scatter(*motion[0, :2], marker="s", color="white", edgecolors="black", s=50, zorder=5, label="start")
+    points = ax.scatter(motion[:, U], motion[:, V], c=time, cmap="viridis", s=12, zorder=4)
+    ax.scatter(*motion[0, UV], marker="s", color="white", edgecolors="black", s=50, zorder=5, label="start")
     ax.set_xlim(-0.5, size - 0.5)
     ax.set_ylim(size - 0.5, -0.5)
     ax.set_title(f"{task} {split}[{index}] seed {seed}")

@@ -24,6 +24,7 @@ import h5py
 import numpy as np
 
 from r2diff.errors import InputError
+from r2diff.motion_state import GRIP, ROT, STATE_DIM, U, V, Z
 
 SCHEMA_VERSION = 2
 READABLE_SCHEMAS = (1, 2)
@@ -33,7 +34,7 @@ SPLITS = ("train", "test")
 _PER_EPISODE = {
     "rgb": (np.uint8, lambda s: (s["image_size"], s["image_size"], 3)),
     "depth": (np.float32, lambda s: (s["image_size"], s["image_size"])),
-    "motion": (np.float32, lambda s: (s["motion_length"], 10)),
+    "motion": (np.float32, lambda s: (s["motion_length"], STATE_DIM)),
     "seed": (np.int64, lambda s: ()),
     "rand_vec": (np.float64, lambda s: (s["rand_vec_dim"],)),
     "start_qpos": (np.float64, lambda s: (s["nq"],)),
@@ -285,10 +286,10 @@ def info(path: str) -> str:
                 seeds = g["seed"][()]
                 motion = g["motion"][()]
                 line += (f", length {length.min()}-{length.max()} (mean {length.mean():.1f}) steps, "
-                         f"seeds {seeds.min()}-{seeds.max()}, u {motion[..., 0].min():.1f}..{motion[..., 0].max():.1f}"
-                         f" v {motion[..., 1].min():.1f}..{motion[..., 1].max():.1f}"
-                         f" z {motion[..., 2].min():.3f}..{motion[..., 2].max():.3f} m"
-                         f", closed-gripper share {(motion[..., 9] < 0.5).mean():.2f}")
+                         f"seeds {seeds.min()}-{seeds.max()}, u {motion[..., U].min():.1f}..{motion[..., U].max():.1f}"
+                         f" v {motion[..., V].min():.1f}..{motion[..., V].max():.1f}"
+                         f" z {motion[..., Z].min():.3f}..{motion[..., Z].max():.3f} m"
+                         f", closed-gripper share {(motion[..., GRIP] < 0.5).mean():.2f}")
             lines.append(line)
     return "\n".join(lines)
 
@@ -343,7 +344,7 @@ def check(path: str) -> list[str]:
             if n == 0:
                 problems.append(f"{split}: no episodes")
                 continue
-            expected = {"rgb": (n, size, size, 3), "depth": (n, size, size), "motion": (n, T, 10)}
+            expected = {"rgb": (n, size, size, 3), "depth": (n, size, size), "motion": (n, T, STATE_DIM)}
             for name in _PER_EPISODE:
                 if g[name].shape[0] != n:
                     problems.append(f"{split}/{name} has {g[name].shape[0]} episodes, {split}/seed has {n}")
@@ -366,19 +367,19 @@ def check(path: str) -> list[str]:
             if not np.all(np.isfinite(motion)):
                 problems.append(f"{split}/motion has {np.sum(~np.isfinite(motion))} NaN or infinite values")
             else:
-                for dim, label, low, high in ((0, "u", -0.5, size - 0.5), (1, "v", -0.5, size - 0.5)):
+                for dim, label, low, high in ((U, "u", -0.5, size - 0.5), (V, "v", -0.5, size - 0.5)):
                     outside = np.sum((motion[..., dim] < low) | (motion[..., dim] > high))
                     if outside:
                         problems.append(f"{split}/motion: {outside} states have {label} outside the image "
                                         f"[{low}, {high}]")
-                if motion[..., 2].min() <= 0:
+                if motion[..., Z].min() <= 0:
                     problems.append(f"{split}/motion: depth z <= 0 in some state")
-                columns = motion[..., 3:9].reshape(-1, 2, 3)
+                columns = motion[..., ROT].reshape(-1, 2, 3)
                 norms = np.linalg.norm(columns, axis=-1)
                 if np.abs(norms - 1).max() > 1e-3:
                     problems.append(f"{split}/motion: rotation columns are not unit vectors "
                                     f"(largest error {np.abs(norms - 1).max():.2e})")
-                if motion[..., 9].min() < 0 or motion[..., 9].max() > 1:
+                if motion[..., GRIP].min() < 0 or motion[..., GRIP].max() > 1:
                     problems.append(f"{split}/motion: g outside [0, 1]")
             length = g["length"][()]
             if length.min() < 1:

@@ -33,6 +33,7 @@ from r2diff.model.export import make_selftest, write_model_file
 from r2diff.model.predict import RetrievalRule, index_features, index_pooled_maps, predict
 from r2diff.model.scheduler import Scheduler
 from r2diff.model.ste import grid_transform
+from r2diff.motion_state import STATE_DIM
 from r2diff.schedule import Normaliser, tune
 
 GOLDEN_CONFIG = ModelConfig(
@@ -138,7 +139,7 @@ def write_golden(directory: str, seed: int = 0) -> list[Path]:
         layers = _layer_outputs(net, images[-1:].expand(2, -1, -1, -1), index_motions[:2], steps)
         tensors.update(layers)
         feats = index_features(net, images[:-1], index_motions)
-        noise = torch.randn((REFINE_STEP + 1, 1, GOLDEN_CONFIG.motion_length, 10), generator=torch.Generator().manual_seed(seed + 2))
+        noise = torch.randn((REFINE_STEP + 1, 1, GOLDEN_CONFIG.motion_length, STATE_DIM), generator=torch.Generator().manual_seed(seed + 2))
         pred = predict(net, images[-1:], Scheduler(schedule, "epsilon", dtype), mode="ste", n=REFINE_STEP,
                        index_motions=index_motions, index_feats=feats, noise=noise.to(dtype))
         tensors.update({"e2e.index_motions": index_motions, "e2e.index_features": feats, "e2e.noise": noise[:, 0].to(dtype),
