@@ -5,6 +5,8 @@ find_package(Threads REQUIRED)  # the engine's thread pool uses std::thread
 
 add_executable(minimal minimal.cpp)
 target_link_libraries(minimal PRIVATE r2diff::r2diff Threads::Threads)
+add_executable(tune_schedule tune_schedule.cpp)
+target_link_libraries(tune_schedule PRIVATE r2diff::r2diff)
 
 if(OpenCV_FOUND)
   add_executable(predict predict.cpp)
@@ -19,15 +21,25 @@ if(NOT R2DIFF_BUILD_TESTS)
   return()
 endif()
 
-# docs/engine.md quotes minimal.cpp; the quote and the file must not drift apart.
+# docs/engine.md quotes minimal.cpp and tune_schedule.cpp; the quotes and the files must not drift apart.
 add_test(NAME docs_engine_example
   COMMAND ${CMAKE_COMMAND} -DDOC=${PROJECT_SOURCE_DIR}/docs/engine.md -DSOURCE=${CMAKE_CURRENT_SOURCE_DIR}/minimal.cpp
+          -P ${CMAKE_CURRENT_SOURCE_DIR}/check_docs_quote.cmake)
+add_test(NAME docs_engine_tune_schedule
+  COMMAND ${CMAKE_COMMAND} -DDOC=${PROJECT_SOURCE_DIR}/docs/engine.md -DSOURCE=${CMAKE_CURRENT_SOURCE_DIR}/tune_schedule.cpp
           -P ${CMAKE_CURRENT_SOURCE_DIR}/check_docs_quote.cmake)
 set(check ${R2DIFF_PYTHON} ${PROJECT_SOURCE_DIR}/tests/golden/check_example_outputs.py)
 add_test(NAME example_minimal
   COMMAND ${check} succeeds "first waypoint \\([-0-9.]+, [-0-9.]+, [-0-9.]+\\) m"
           -- $<TARGET_FILE:minimal> ${R2DIFF_GOLDEN_DIR}/model.safetensors)
 set_tests_properties(example_minimal PROPERTIES FIXTURES_REQUIRED golden TIMEOUT 60)
+# The C++ solver against python/r2diff/schedule.py's tune() on the same motions.
+add_test(NAME example_tune_schedule
+  COMMAND ${check} schedule ${R2DIFF_GOLDEN_DIR}/model.safetensors 200
+          -- $<TARGET_FILE:tune_schedule> ${R2DIFF_GOLDEN_DIR}/model.safetensors 200)
+add_test(NAME example_tune_schedule_bad_model
+  COMMAND ${check} fails "cannot open" -- $<TARGET_FILE:tune_schedule> ${R2DIFF_GOLDEN_DIR}/missing.safetensors)
+set_tests_properties(example_tune_schedule example_tune_schedule_bad_model PROPERTIES FIXTURES_REQUIRED golden TIMEOUT 60)
 
 if(NOT OpenCV_FOUND)
   return()

@@ -3,6 +3,7 @@
 usage: check_example_outputs.py csv OUT.csv MODEL -- COMMAND...
        check_example_outputs.py json OUT.json MODEL LAYERS_F32 -- COMMAND...
        check_example_outputs.py overlay OUT.png MODEL RGB.png -- COMMAND...
+       check_example_outputs.py schedule MODEL STEPS -- COMMAND...  (tune_schedule agrees with Python's tune())
        check_example_outputs.py succeeds REGEX -- COMMAND...   (exit 0, output matches REGEX)
        check_example_outputs.py fails REGEX -- COMMAND...      (non-zero exit, one line matching REGEX)
 """
@@ -101,6 +102,25 @@ def main(argv: list[str]) -> None:
                 fail("overlay is the colour image unchanged: no motion was drawn")
             if len(set(image.convert("RGB").crop((w, 0, image.size[0], h)).getdata())) < 3:
                 fail("overlay has no legend beside the scene")
+    elif kind == "schedule":
+        model, steps = args[0], int(args[1])
+        result = run(command)
+        if result.returncode != 0:
+            fail(f"exit code {result.returncode}: {result.stderr.strip()}")
+        import numpy as np
+        from safetensors.numpy import load_file
+
+        from r2diff.schedule import tune
+
+        reference = tune(load_file(model)["retrieval.motions"].astype(np.float64), steps=steps, lower_beta0=True)
+        printed = dict(re.findall(r"(D|beta0|gamma|alpha_bar_N) = ([-0-9.e+]+)", result.stdout))
+        expected = {"D": reference.distance, "beta0": reference.schedule.beta0, "gamma": reference.schedule.gamma,
+                    "alpha_bar_N": reference.schedule.alpha_bar_N}
+        for name, value in expected.items():
+            if name not in printed or not math.isclose(float(printed[name]), value, rel_tol=1e-9):
+                fail(f"{name} = {printed.get(name)}, python/r2diff/schedule.py's tune() gives {value!r}")
+        if f"N = {steps}," not in result.stdout:
+            fail(f"the output names no N = {steps}: {result.stdout!r}")
     elif kind in ("succeeds", "fails"):
         result = run(command)
         output = result.stdout + result.stderr
