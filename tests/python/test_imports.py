@@ -1,5 +1,5 @@
-"""The package's modules import each other without a cycle, function-level imports included: a layer uses the ones
-below it (data -> model -> export -> evaluation -> the commands), never the other way round."""
+"""The package's modules import each other without a cycle, function-level imports included, and the product's
+modules never import the studies (docs/architecture.md, "The repository, layer by layer")."""
 
 import ast
 from pathlib import Path
@@ -29,10 +29,30 @@ def imports_of(path: Path, modules: set[str]) -> set[str]:
     return {m for m in found if m in modules and m != name}
 
 
-def test_no_module_imports_itself_through_others():
+def import_graph() -> dict[str, set[str]]:
     paths = sorted(PACKAGE.rglob("*.py"))
     modules = {module_name(p) for p in paths}
-    graph = {module_name(p): imports_of(p, modules) for p in paths}
+    return {module_name(p): imports_of(p, modules) for p in paths}
+
+
+STUDIES = ("r2diff.evaluation", "r2diff.baselines")
+
+
+def test_the_product_does_not_import_the_studies():
+    """docs/architecture.md: the studies use the product, never the other way round; the command table, which
+    loads every subcommand by name, is the one module outside them that names them."""
+    def is_study(module: str) -> bool:
+        return any(module == s or module.startswith(s + ".") for s in STUDIES)
+
+    graph = import_graph()
+    product = [m for m in graph if not is_study(m) and m != "r2diff.commands"]
+    assert "r2diff.model.export" in product and "r2diff.data.storage" in product
+    leaks = {m: sorted(filter(is_study, graph[m])) for m in product if any(map(is_study, graph[m]))}
+    assert not leaks, f"product modules importing the studies: {leaks}"
+
+
+def test_no_module_imports_itself_through_others():
+    graph = import_graph()
     assert "r2diff.evaluation.suite" in graph and "r2diff.model.export" in graph["r2diff.evaluation.methods"]
     cycles = []
 
