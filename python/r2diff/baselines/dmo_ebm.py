@@ -46,7 +46,7 @@ from torch import nn
 from r2diff.commands import HelpFormatter
 from r2diff.baselines import (RUN_INFO, BaselineOptions, Prediction, add_common_arguments, check_inputs,
                               common_options)
-from r2diff.baselines.fit import fit, validation_split
+from r2diff.baselines.fit import fit, resumed_checkpoint, validation_split
 from r2diff.errors import InputError
 from r2diff.model import data as data_io
 from r2diff.model.config import ModelConfig, preset
@@ -209,12 +209,7 @@ def train(opts: DmoEbmOptions):
     iteration = 0
     ckpt_path = out / CHECKPOINT
     if opts.resume:
-        if not ckpt_path.exists():
-            raise FileNotFoundError(f"--resume: no checkpoint at {ckpt_path}")
-        ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=False)
-        differ = [key for key in RESUME_KEYS if ckpt["options"].get(key) != getattr(opts, key)]
-        if differ:
-            raise ValueError(f"--resume: {', '.join(differ)} differ from the checkpoint's ({ckpt_path})")
+        ckpt = resumed_checkpoint(ckpt_path, opts, RESUME_KEYS)
         ebm.load_state_dict(ckpt["ebm"])
         dmo.load_state_dict(ckpt["dmo"])
         for o, s, state, sched_state in zip(optimizers, schedulers, ckpt["optimizers"], ckpt["lr_schedulers"]):

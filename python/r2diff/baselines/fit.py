@@ -13,6 +13,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+import torch
 from tqdm import tqdm
 
 from r2diff.model import data as data_io
@@ -74,6 +75,18 @@ def fit(opts, out: Path, iteration: int, step: Callable[[], float], checkpoint: 
     bar.close()
     wall = time.perf_counter() - start
     return FitResult(iteration, last_loss, val_loss, wall / steps_run if steps_run else float("nan"), wall)
+
+
+def resumed_checkpoint(ckpt_path: Path, opts, keys: tuple[str, ...]) -> dict:
+    """The training state `--resume` continues from: a missing checkpoint, or one whose options named in `keys`
+    differ from this run's, is an error that names them."""
+    if not ckpt_path.exists():
+        raise FileNotFoundError(f"--resume: no checkpoint at {ckpt_path}")
+    ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+    differ = [key for key in keys if ckpt["options"].get(key) != getattr(opts, key)]
+    if differ:
+        raise ValueError(f"--resume: {', '.join(differ)} differ from the checkpoint's ({ckpt_path})")
+    return ckpt
 
 
 def validation_split(opts, image_size: int, train_count: int) -> data_io.Split | None:
