@@ -661,9 +661,11 @@ def test_comparison_report_averages_with_standard_errors_and_judges_the_targets(
         (tmp_path / "work" / task / "eval.json").write_text(json.dumps(result(successes)))
     (tmp_path / "work" / "a-v3" / "eval-rt1.json").write_text(json.dumps(result({"rt1": 20})))
     (tmp_path / "work" / "a-v3" / "training.json").write_text(json.dumps(
-        {"r2diff": {"iterations": 3600, "minutes": 44.0, "plateau": True}}))
+        {"r2diff": {"iterations": 3600, "minutes": 44.5, "plateau": True}}))
+    (tmp_path / "work" / "a-v3" / "training-rt1.json").write_text(json.dumps(
+        {"rt1": {"iterations": 900, "minutes": 45.0, "plateau": False}}))
     opts = SuiteOptions(tasks=["a-v3", "b-v3", "c-v3"], out=str(tmp_path / "work"), data_dir="", results=str(tmp_path / "res"),
-                        ddim_steps=0)
+                        ddim_steps=0, baseline_minutes=45)
     summary = write_comparison_report(opts, "r2diff suite --task-set x")
     ret = summary["averages"]["r2diff-ret"]
     assert ret["mean"] == pytest.approx(70.0) and ret["tasks"] == 2
@@ -678,7 +680,9 @@ def test_comparison_report_averages_with_standard_errors_and_judges_the_targets(
     assert met["R2-Diff (ret) >= RT1 + 6"] is None  # not measured on every task
     readme = (tmp_path / "res" / "README.md").read_text()
     assert "| R2-Diff (ret) | 70.0 ± 2.9 | 62.9 | 90 | 50 |" in readme
-    assert "**Partial: 2 of 3 tasks finished**" in readme and "3600 it, 44 min, plateau" in readme
+    assert "**Partial: 2 of 3 tasks finished**" in readme
+    # The cap binds the baselines only: R2-Diff's fixed recipe near the cap's length is not marked stopped by it.
+    assert "| 3600 it, 44 min, plateau | – | 900 it, 45 min, not at plateau, stopped by the cap |" in readme
     assert (tmp_path / "res" / "table2.png").stat().st_size > 0
     assert json.loads((tmp_path / "res" / "results.json").read_text())["tasks"]["b-v3"]["mse"]["success_rate"] == 0.6
 

@@ -165,7 +165,8 @@ def _budget_rows(training: dict, order: list[str], cap: float | None) -> list[st
                 cells.append("–")
                 continue
             plateau = {True: "plateau", False: "not at plateau", None: "plateau unknown"}[t.get("plateau")]
-            capped = cap is not None and t["minutes"] >= 0.98 * cap
+            # The cap binds the baselines only; the diffusion models train their fixed recipe to its end.
+            capped = model not in ("r2diff", "basic") and cap is not None and t["minutes"] >= 0.98 * cap
             cells.append(f"{t['iterations']} it, {t['minutes']:.0f} min, {plateau}{', stopped by the cap' if capped else ''}")
         lines.append(f"| {task.replace('-v3', '')} | " + " | ".join(cells) + " |")
     return lines
