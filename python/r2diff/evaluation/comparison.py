@@ -29,7 +29,8 @@ TABLES = (
     ("Retrieval executed as retrieved, and refinement of the oracle's retrieval", "retrieval",
      ("cheat", "ste", "mse", "r2diff-start", "cheat-refine")),
 )
-LEARNED = ("r2diff", "basic", "rt1", "vinn", "dmo-ebm", "dp")  # the trained models of a task
+DIFFUSION_MODELS = ("r2diff", "basic")  # trained by their fixed recipe; the wall-clock cap binds the rest
+LEARNED = (*DIFFUSION_MODELS, "rt1", "vinn", "dmo-ebm", "dp")  # the trained models of a task
 BASELINES = ("rt1", "vinn", "dmo-ebm", "dp")
 DEMONSTRATION_METHODS = ("r2diff-ret", "basic-rand")
 
@@ -154,7 +155,7 @@ def targets(averages: dict, demonstration_averages: dict, size: int) -> list[dic
 
 
 def _budget_rows(training: dict, order: list[str], cap: float | None) -> list[str]:
-    lines = ["| task | " + " | ".join(LABELS.get(m, m) if m not in ("r2diff", "basic") else
+    lines = ["| task | " + " | ".join(LABELS.get(m, m) if m not in DIFFUSION_MODELS else
                                      {"r2diff": "R2-Diff", "basic": "Basic diffusion"}[m] for m in LEARNED) + " |",
              "|" + "---|" * (len(LEARNED) + 1)]
     for task in order:
@@ -165,8 +166,7 @@ def _budget_rows(training: dict, order: list[str], cap: float | None) -> list[st
                 cells.append("–")
                 continue
             plateau = {True: "plateau", False: "not at plateau", None: "plateau unknown"}[t.get("plateau")]
-            # The cap binds the baselines only; the diffusion models train their fixed recipe to its end.
-            capped = model not in ("r2diff", "basic") and cap is not None and t["minutes"] >= 0.98 * cap
+            capped = model not in DIFFUSION_MODELS and cap is not None and t["minutes"] >= 0.98 * cap
             cells.append(f"{t['iterations']} it, {t['minutes']:.0f} min, {plateau}{', stopped by the cap' if capped else ''}")
         lines.append(f"| {task.replace('-v3', '')} | " + " | ".join(cells) + " |")
     return lines
