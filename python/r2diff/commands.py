@@ -12,7 +12,7 @@ import argparse
 COMMANDS = {
     "doctor": ("r2diff.doctor", "check the installation: engine bindings, PyTorch, headless Meta-World rendering"),
     "collect": ("r2diff.data.collect", "collect expert demonstrations of a Meta-World v3 task into an HDF5 dataset"),
-    "dataset": ("r2diff.data.dataset_cli", "summarise, validate or draw a collected dataset"),
+    "dataset": ("r2diff.data.dataset_cli", "summarise, validate or draw a dataset; convert it to and from LeRobot v3.0"),
     "replay": ("r2diff.data.replay", "replay a dataset's ground-truth motions open-loop and print the success rate"),
     "replay-table": ("r2diff.data.replay_table",
                      "collect a small dataset of every Meta-World v3 task and tabulate open-loop replay success"),

@@ -47,6 +47,7 @@ BAD_MODELS = ["missing.safetensors", "folder", "empty.safetensors", "text.safete
 
 def commands_with_data(data: str, out: str) -> list[list[str]]:
     return [["dataset", "info", data], ["dataset", "show", data, "--out", f"{out}/show.png"], ["replay", data],
+            ["dataset", "export-lerobot", data, f"{out}/lerobot"],
             ["schedule", data], ["train", "--data", data, "--out", f"{out}/run", "--iterations", "1"],
             ["baseline", "rt1", "--data", data, "--out", f"{out}/rt1", "--iterations", "1"],
             ["baseline", "dmo-ebm", "--data", data, "--out", f"{out}/dmo", "--iterations", "1"]]

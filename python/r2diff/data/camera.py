@@ -17,9 +17,12 @@ Conventions (docs/data.md, "Camera"):
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
-import mujoco
 import numpy as np
+
+if TYPE_CHECKING:  # MuJoCo is needed only to model a simulator camera; the pinhole model works without it
+    import mujoco
 
 # OpenCV axes from MuJoCo camera axes (x right, y up, z backward).
 _CV_FROM_MJ = np.diag([1.0, -1.0, -1.0])
@@ -75,6 +78,8 @@ class Camera:
 
 
 def camera_id(model: mujoco.MjModel, name: str) -> int:
+    import mujoco
+
     cam = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, name)
     if cam < 0:
         names = [model.camera(i).name for i in range(model.ncam)]
@@ -89,6 +94,8 @@ def is_upside_down(data: mujoco.MjData, cam: int) -> bool:
 
 def camera_model(model: mujoco.MjModel, data: mujoco.MjData, name: str, width: int, height: int) -> Camera:
     """The stored (upright) camera for a fixed MuJoCo camera rendered at width x height."""
+    import mujoco
+
     cam = camera_id(model, name)
     if model.cam_mode[cam] != mujoco.mjtCamLight.mjCAMLIGHT_FIXED:
         raise ValueError(f"camera {name!r} moves with a body; the dataset needs a fixed camera")

@@ -15,13 +15,15 @@ warnings.filterwarnings("ignore", message=r"Constant\(s\) may be too high", cate
 
 
 def run_expert(env, task: str, seed: int, camera_name: str, camera: Camera, motion_length: int,
-               post_success_steps: int, motion_point: str = "mocap") -> dict:
+               post_success_steps: int, motion_point: str = "mocap", render_states: bool = False) -> dict:
     """Run the task's scripted policy from the start state drawn with `seed`.
 
     Stops `post_success_steps` steps after the first step with info["success"] == 1 (or at the task's
     horizon). Returns {"success": False, "seed": seed} when the expert never succeeded, else every stored
     field of the episode. The motion follows `motion_point`: "mocap", the position the expert commanded
-    (what its actions moved), or "hand", the hand body that trails it.
+    (what its actions moved), or "hand", the hand body that trails it. With `render_states` the episode also
+    holds every state's RGB-D frame (`frames_rgb` (L+1, H, W, 3), `frames_depth` (L+1, H, W)) and hand rotation
+    (`hand_rotation` (L+1, 3, 3)): the expert is deterministic, so a stored episode's seed renders its whole video.
     """
     if motion_point not in storage.MOTION_POINTS:
         raise ValueError(f"motion_point must be one of {storage.MOTION_POINTS}, got {motion_point!r}")
@@ -35,6 +37,7 @@ def run_expert(env, task: str, seed: int, camera_name: str, camera: Camera, moti
     hand, tcp, rot, opening, command = [sim.hand_pos(env)], [env.tcp_center.copy()], [sim.hand_rotation(env)], \
         [obs[3]], []
     mocap = [sim.mocap_pos(env)]
+    frames = [(episode["rgb"], episode["depth"])]
     success_step = None
     for step in range(env.max_path_length):
         action = np.clip(policy.get_action(obs), -1.0, 1.0)
@@ -45,6 +48,8 @@ def run_expert(env, task: str, seed: int, camera_name: str, camera: Camera, moti
         tcp.append(env.tcp_center.copy())
         rot.append(sim.hand_rotation(env))
         opening.append(obs[3])
+        if render_states:
+            frames.append(render_rgbd(env, camera_name))
         if success_step is None and info["success"] >= 1:
             success_step = step + 1
         if truncated or (success_step is not None and step + 1 >= success_step + post_success_steps):
@@ -64,4 +69,7 @@ def run_expert(env, task: str, seed: int, camera_name: str, camera: Camera, moti
         gripper_command=command,
         motion=motion_lib.encode(camera, mocap if motion_point == "mocap" else hand, rot, command, motion_length),
     )
+    if render_states:
+        episode.update(frames_rgb=np.stack([f[0] for f in frames]), frames_depth=np.stack([f[1] for f in frames]),
+                       hand_rotation=np.array(rot))
     return episode

@@ -56,6 +56,9 @@ _FULL_RATE = {
 # Schema 1 had no commanded position.
 _FULL_RATE_V1 = ("hand_pos", "tcp_pos", "gripper_opening", "gripper_command")
 _COMPRESSED = {"rgb", "depth"}
+# What a dataset imported from another robot's demonstrations holds (`collection` source "lerobot"): no
+# simulator start states, no full-rate trajectories; enough to train and predict, not to replay in Meta-World.
+IMPORTED_PER_EPISODE = ("rgb", "depth", "motion", "seed", "length")
 
 
 def package_versions() -> dict[str, str]:
@@ -317,6 +320,9 @@ def check(path: str) -> list[str]:
         except ValueError:
             problems.append("root attribute 'collection' is not JSON")
             return problems
+        simulated = json.loads(f.attrs["collection"]).get("source") != "lerobot"
+        per_episode = tuple(_PER_EPISODE) if simulated else IMPORTED_PER_EPISODE
+        full_rate = full_rate if simulated else ()
         if point not in MOTION_POINTS or (version == 1 and point != "hand"):
             problems.append(f"collection motion_point is {point!r}; schema {version} allows "
                             f"{'hand' if version == 1 else ' or '.join(MOTION_POINTS)}")
@@ -336,7 +342,7 @@ def check(path: str) -> list[str]:
                 problems.append(f"split {split!r} is missing")
                 continue
             g = f[split]
-            missing = [n for n in _PER_EPISODE if n not in g] + [f"traj/{n}" for n in full_rate if f"traj/{n}" not in g]
+            missing = [n for n in per_episode if n not in g] + [f"traj/{n}" for n in full_rate if f"traj/{n}" not in g]
             if missing:
                 problems.append(f"{split}: datasets missing: {', '.join(missing)}")
                 continue
@@ -345,7 +351,7 @@ def check(path: str) -> list[str]:
                 problems.append(f"{split}: no episodes")
                 continue
             expected = {"rgb": (n, size, size, 3), "depth": (n, size, size), "motion": (n, T, STATE_DIM)}
-            for name in _PER_EPISODE:
+            for name in per_episode:
                 if g[name].shape[0] != n:
                     problems.append(f"{split}/{name} has {g[name].shape[0]} episodes, {split}/seed has {n}")
             for name, shape in expected.items():
@@ -384,29 +390,31 @@ def check(path: str) -> list[str]:
             length = g["length"][()]
             if length.min() < 1:
                 problems.append(f"{split}/length has episodes with no steps")
-            start = g["traj_start"][()]
-            rows = g["traj/hand_pos"].shape[0]
-            if np.any(start != np.concatenate([[0], np.cumsum(length + 1)[:-1]])) or rows != int(np.sum(length + 1)):
-                problems.append(f"{split}/traj_start and length do not tile the {rows} full-rate rows")
-            for name in full_rate:
-                data = g["traj"][name][()]
-                if data.shape[0] != rows:
-                    problems.append(f"{split}/traj/{name} has {data.shape[0]} rows, traj/hand_pos has {rows}")
-                if not np.all(np.isfinite(data)):
-                    problems.append(f"{split}/traj/{name} has NaN or infinite values")
-            step = g["success_step"][()]
-            if np.any(step < 1) or np.any(step > length):
-                problems.append(f"{split}/success_step outside 1..length")
+            if simulated:  # the simulator's start states and full-rate trajectories
+                start = g["traj_start"][()]
+                rows = g["traj/hand_pos"].shape[0]
+                if np.any(start != np.concatenate([[0], np.cumsum(length + 1)[:-1]])) or rows != int(np.sum(length + 1)):
+                    problems.append(f"{split}/traj_start and length do not tile the {rows} full-rate rows")
+                for name in full_rate:
+                    data = g["traj"][name][()]
+                    if data.shape[0] != rows:
+                        problems.append(f"{split}/traj/{name} has {data.shape[0]} rows, traj/hand_pos has {rows}")
+                    if not np.all(np.isfinite(data)):
+                        problems.append(f"{split}/traj/{name} has NaN or infinite values")
+                step = g["success_step"][()]
+                if np.any(step < 1) or np.any(step > length):
+                    problems.append(f"{split}/success_step outside 1..length")
             seed = g["seed"][()]
             if len(np.unique(seed)) != n:
                 problems.append(f"{split}/seed has repeated seeds")
             seeds[split] = seed
-            vecs[split] = g["rand_vec"][()]
+            if simulated:
+                vecs[split] = g["rand_vec"][()]
         if len(seeds) == 2:
             shared = np.intersect1d(seeds["train"], seeds["test"])
             if shared.size:
                 problems.append(f"train and test share {shared.size} seeds (e.g. {shared[:5].tolist()})")
-            same = (vecs["train"][:, None, :] == vecs["test"][None, :, :]).all(-1)
+            same = (vecs["train"][:, None, :] == vecs["test"][None, :, :]).all(-1) if vecs else np.zeros(1, bool)
             if same.any():
                 problems.append(f"train and test share {int(same.any(1).sum())} start states (identical rand_vec)")
     return problems
