@@ -245,6 +245,11 @@ def test_import_needs_a_calibration_and_a_v3_dataset(tmp_path, capsys):
         assert cli.main(["dataset", "import-lerobot", str(tmp_path), str(tmp_path / "own.h5"), *IMPORT_OPTIONS[:-8], *args]) == 2
         assert message in capsys.readouterr().err
     info = json.load(open(tmp_path / "meta/info.json"))
+    rgb_only = {k: v for k, v in info["features"].items() if not k.endswith("_depth")}
+    json.dump(info | {"features": rgb_only}, open(tmp_path / "meta/info.json", "w"))
+    assert cli.main(["dataset", "import-lerobot", str(tmp_path), str(tmp_path / "own.h5"), *IMPORT_OPTIONS[:-8],
+                     "--calibration", str(tmp_path / "calibration.json")]) == 2
+    assert "no depth video" in capsys.readouterr().err
     json.dump(info | {"codebase_version": "v2.1"}, open(tmp_path / "meta/info.json", "w"))
     assert cli.main(["dataset", "import-lerobot", str(tmp_path), str(tmp_path / "own.h5")]) == 2
     assert "codebase_version 'v2.1'" in capsys.readouterr().err

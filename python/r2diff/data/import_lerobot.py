@@ -111,6 +111,9 @@ def _with_video_keys(mapping: Mapping, features: dict, root: str) -> Mapping:
     for field, option, depth in (("image_key", "--image-key", False), ("depth_key", "--depth-key", True)):
         if getattr(mapping, field) is None:
             keys = sorted(k for k, v in features.items() if v.get("dtype") == "video" and _is_depth(v) == depth)
+            if depth and not keys:
+                raise InputError(f"{root}: no depth video (a video feature marked is_depth_map): the model's encoder "
+                                 "takes RGB-D images, and RGB-only models are not built yet")
             if len(keys) != 1:
                 kind = "depth" if depth else "RGB"
                 raise InputError(f"{root}: {len(keys)} {kind} videos ({', '.join(keys) or 'none'}); name one with {option}")
