@@ -53,7 +53,7 @@ struct FrameView {
   const std::uint8_t* colour = nullptr;  // 3 bytes per pixel in `order`
   std::size_t colour_stride = 0;
   ColourOrder order = ColourOrder::kRgb;
-  const void* depth = nullptr;           // one value per pixel in `unit`
+  const void* depth = nullptr;           // one value per pixel in `unit`; null: a colour frame alone
   std::size_t depth_stride = 0;
   DepthUnit unit = DepthUnit::kMetres32;
   int rows = 0, cols = 0;
@@ -68,7 +68,7 @@ class FrameResampler {
   // is refused (kAspectMismatch: the stored image is square, another aspect would need a crop the model
   // was not trained on). May allocate (std::bad_alloc) only when the frame size changes.
   Status resample(const FrameView& frame) {
-    if (frame.colour == nullptr || frame.depth == nullptr || frame.rows < 1 || frame.cols < 1) return Status::kInvalidArgument;
+    if (frame.colour == nullptr || frame.rows < 1 || frame.cols < 1) return Status::kInvalidArgument;
     if (frame.rows != frame.cols) return Status::kAspectMismatch;
     if (frame.rows != rows_ || frame.cols != cols_) {
       rows_taps_.build(frame.rows, side_);
@@ -78,7 +78,7 @@ class FrameResampler {
       cols_ = frame.cols;
     }
     resample_colour(frame);
-    resample_depth(frame);
+    if (frame.depth != nullptr) resample_depth(frame);
     return Status::kOk;
   }
 

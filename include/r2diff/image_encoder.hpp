@@ -88,7 +88,7 @@ class ImageEncoder {
     for (std::size_t i = 0; i < image_mean_.size(); ++i) image[i] -= image_mean_[i];
   }
 
-  // image: S x S x 4, centred (RGB in [0, 1], depth in metres), feature_map: S x S x C. No allocation.
+  // image: S x S x in_channels, centred (RGB in [0, 1], depth in metres), feature_map: S x S x C. No allocation.
   void operator()(const T* image, T* feature_map) {
     const Index levels = config_.levels(), S = config_.image_size;
     const auto& dims = config_.dims;

@@ -98,6 +98,7 @@ class Model {
       for (int c = 0; c < 4; ++c) camera_.world_to_camera(r, c) = E[static_cast<std::size_t>(r * 4 + c)];
     preprocessor_.stored_size = metadata_field(meta_, where, "preprocess", "stored_image_size", Index{0});
     preprocessor_.network_size = config_.image_size;
+    preprocessor_.channels = config_.in_channels;
     if (preprocessor_.stored_size < config_.image_size || preprocessor_.stored_size % config_.image_size)
       throw Error(where + ": preprocess.stored_image_size " + std::to_string(preprocessor_.stored_size) +
                   " is not a positive multiple of the network image size " + std::to_string(config_.image_size));
@@ -109,7 +110,7 @@ class Model {
     check_every_weight_used();
 
     const Index S = config_.image_size, C = config_.feature_dim, states = config_.motion_length * config_.state_dim;
-    image_.resize(static_cast<std::size_t>(S * S * 4));
+    image_.resize(static_cast<std::size_t>(S * S * config_.in_channels));
     feature_map_.resize(static_cast<std::size_t>(S * S * C));
     retrieval_ = index_.workspace(std::max(options.threads, 1));
     pooled_query_.resize(static_cast<std::size_t>(feature_maps_.map_values()));
@@ -160,7 +161,8 @@ class Model {
   const T* feature_map() const { return feature_map_.data(); }
   Denoiser<T>& denoiser() { return denoiser_; }
 
-  // Step 1: validate and preprocess the stored RGB-D image, run the encoder into the feature map.
+  // Step 1: validate and preprocess the stored RGB-D image, run the encoder into the feature map. An RGB-only
+  // model reads no depth (it may be null).
   Status encode(const std::uint8_t* rgb, const float* depth, Index height, Index width,
                 DepthRange range = {}) noexcept {
     const Status status = preprocessor_.validate(rgb, depth, height, width, range);
@@ -247,12 +249,12 @@ class Model {
     const int n = metadata_field(meta_, file_.path(), "selftest", "refine_step", refine_step_);
     if (n < 0 || n > schedule_.steps()) throw Error(file_.path() + ": selftest.refine_step outside 0..N");
     const auto rgb = file_.read<std::uint8_t>("selftest.rgb", {S, S, 3});
-    const auto depth = file_.read<float>("selftest.depth", {S, S});
+    const auto depth = preprocessor_.reads_depth() ? file_.read<float>("selftest.depth", {S, S}) : Buffer<float>{};
     const auto noise = file_.read<T>("selftest.noise", {n + 1, config_.motion_length, config_.state_dim});
     const auto expected = file_.read<double>("selftest.expected", {config_.motion_length, config_.state_dim});
     SelfTestResult result;
     result.tolerance = metadata_field(meta_, file_.path(), "selftest", "tolerance", 1e-4);
-    if (encode(rgb.data(), depth.data(), S, S, DepthRange{-1e30, 1e30}) != Status::kOk)
+    if (encode(rgb.data(), preprocessor_.reads_depth() ? depth.data() : nullptr, S, S, DepthRange{-1e30, 1e30}) != Status::kOk)
       throw Error(file_.path() + ": selftest image is not usable");
     const std::string mode = selftest_mode();
     if ((mode == "feature-map-mean") != (rule_ == RetrievalRule::kFeatureMapMean))

@@ -40,7 +40,7 @@ bool json_holds_integers_for(const nlohmann::json& value) {
 struct ModelConfig {
   std::string preset;
   Index image_size = 0;  // the network's square input side S
-  Index in_channels = 4;
+  Index in_channels = 4;  // 4: RGB + depth; 3: an RGB-only model, which reads no depth
   std::vector<Index> dims, enc_depths, dec_depths;
   Index feature_dim = 0;  // C, also the transformer width d
   Index num_layers = 0;
@@ -149,7 +149,8 @@ struct ModelConfig {
   void validate() const {
     auto fail = [](const std::string& what) { throw Error("config: " + what); };
     if (state_dim != kStateDim) fail("state_dim must be " + std::to_string(kStateDim) + " ([u, v, z, r6d, g]), got " + std::to_string(state_dim));
-    if (in_channels != 4) fail("in_channels must be 4 (RGB + depth), got " + std::to_string(in_channels));
+    if (in_channels != 3 && in_channels != 4)
+      fail("in_channels must be 4 (RGB + depth) or 3 (RGB only), got " + std::to_string(in_channels));
     if (dims.empty() || dims.size() != enc_depths.size() || dec_depths.size() + 1 != dims.size())
       fail("dims, enc_depths and dec_depths must have n, n and n - 1 entries");
     for (const Index d : dims)

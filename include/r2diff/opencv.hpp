@@ -30,29 +30,12 @@ class OpenCvPredictor {
   // of another type (kUnsupportedImageFormat), a depth of another size (kWrongImageSize) or a frame that
   // is not square (kAspectMismatch) is refused without predicting.
   const Prediction<T>& predict(const cv::Mat& colour, const cv::Mat& depth, ColourOrder order = ColourOrder::kBgr) noexcept {
-    Status status = check(colour, depth);
-    if (status == Status::kOk) {
-      FrameView frame;
-      frame.colour = colour.ptr<std::uint8_t>();
-      frame.colour_stride = colour.step[0];
-      frame.order = order;
-      frame.depth = depth.ptr();
-      frame.depth_stride = depth.step[0];
-      frame.unit = depth.type() == CV_16UC1 ? DepthUnit::kMillimetres16 : DepthUnit::kMetres32;
-      frame.rows = colour.rows;
-      frame.cols = colour.cols;
-      try {
-        status = resampler_.resample(frame);
-      } catch (...) {  // std::bad_alloc sizing the tables of a new frame size
-        status = Status::kInvalidArgument;
-      }
-    }
-    if (status != Status::kOk) {
-      refused_.status = status;
-      return refused_;
-    }
-    const Index side = resampler_.side();
-    return predictor_.predict(resampler_.rgb().data(), resampler_.depth().data(), side, side);
+    return predict_frame(colour, &depth, order);
+  }
+
+  // An RGB-only model's prediction from the colour frame alone (an RGB-D model answers kInvalidArgument).
+  const Prediction<T>& predict(const cv::Mat& colour, ColourOrder order = ColourOrder::kBgr) noexcept {
+    return predict_frame(colour, nullptr, order);
   }
 
   // Stored-size pixel (u, v) of a motion -> pixel of the last accepted frame.
@@ -66,11 +49,42 @@ class OpenCvPredictor {
   const Predictor<T>& predictor() const { return predictor_; }
 
  private:
-  static Status check(const cv::Mat& colour, const cv::Mat& depth) {
-    if (colour.empty() || depth.empty() || colour.dims != 2 || depth.dims != 2) return Status::kInvalidArgument;
-    if (colour.type() != CV_8UC3 || (depth.type() != CV_16UC1 && depth.type() != CV_32FC1))
+  const Prediction<T>& predict_frame(const cv::Mat& colour, const cv::Mat* depth, ColourOrder order) noexcept {
+    const bool reads_depth = predictor_.model().preprocessor().reads_depth();
+    Status status = reads_depth && depth == nullptr ? Status::kInvalidArgument : check(colour, reads_depth ? depth : nullptr);
+    if (status == Status::kOk) {
+      FrameView frame;
+      frame.colour = colour.ptr<std::uint8_t>();
+      frame.colour_stride = colour.step[0];
+      frame.order = order;
+      if (reads_depth) {
+        frame.depth = depth->ptr();
+        frame.depth_stride = depth->step[0];
+        frame.unit = depth->type() == CV_16UC1 ? DepthUnit::kMillimetres16 : DepthUnit::kMetres32;
+      }
+      frame.rows = colour.rows;
+      frame.cols = colour.cols;
+      try {
+        status = resampler_.resample(frame);
+      } catch (...) {  // std::bad_alloc sizing the tables of a new frame size
+        status = Status::kInvalidArgument;
+      }
+    }
+    if (status != Status::kOk) {
+      refused_.status = status;
+      return refused_;
+    }
+    const Index side = resampler_.side();
+    return predictor_.predict(resampler_.rgb().data(), reads_depth ? resampler_.depth().data() : nullptr, side, side);
+  }
+
+  // depth: null for an RGB-only model, which reads none.
+  static Status check(const cv::Mat& colour, const cv::Mat* depth) {
+    if (colour.empty() || colour.dims != 2 || (depth != nullptr && (depth->empty() || depth->dims != 2)))
+      return Status::kInvalidArgument;
+    if (colour.type() != CV_8UC3 || (depth != nullptr && depth->type() != CV_16UC1 && depth->type() != CV_32FC1))
       return Status::kUnsupportedImageFormat;
-    if (depth.rows != colour.rows || depth.cols != colour.cols) return Status::kWrongImageSize;
+    if (depth != nullptr && (depth->rows != colour.rows || depth->cols != colour.cols)) return Status::kWrongImageSize;
     return Status::kOk;
   }
 

@@ -107,7 +107,14 @@ class Predictor {
   // refine) installs it around them with ThreadPool::Scope to get the same threads.
   ThreadPool& pool() { return pool_; }
 
-  // rgb: height x width x 3 (uint8), depth: height x width (metres), the stored image size of the model.
+  // An RGB-only model's prediction (model().preprocessor().reads_depth() is false): the image alone. An RGB-D
+  // model answers kInvalidArgument.
+  const Prediction<T>& predict(const std::uint8_t* rgb, Index height, Index width) noexcept {
+    return predict(rgb, nullptr, height, width);
+  }
+
+  // rgb: height x width x 3 (uint8), depth: height x width (metres), the stored image size of the model; an
+  // RGB-only model reads no depth.
   const Prediction<T>& predict(const std::uint8_t* rgb, const float* depth, Index height, Index width) noexcept {
     using Clock = std::chrono::steady_clock;
     const auto t0 = Clock::now();

@@ -1,5 +1,6 @@
 // Stored RGB-D image -> network input (docs/model-format.md, Preprocessing): RGB / 255 and depth in
-// metres, each averaged over f x f blocks (f = stored side / network side), channels-last S x S x 4.
+// metres, each averaged over f x f blocks (f = stored side / network side), channels-last S x S x 4; an
+// RGB-only model's input is the RGB alone, S x S x 3, and no depth is read.
 #pragma once
 
 #include <cmath>
@@ -19,23 +20,26 @@ template <typename T>
 struct Preprocessor {
   Index stored_size = 0;   // side of the image the caller passes
   Index network_size = 0;  // S
+  Index channels = 4;      // 4: RGB + depth; 3: RGB only
 
   Index factor() const { return stored_size / network_size; }
+  bool reads_depth() const { return channels == 4; }
 
-  // rgb: stored x stored x 3 (uint8), depth: stored x stored (metres). Checks every pixel.
+  // rgb: stored x stored x 3 (uint8), depth: stored x stored (metres; not read, and may be null, for RGB only).
+  // Checks every pixel.
   Status validate(const std::uint8_t* rgb, const float* depth, Index height, Index width, DepthRange range) const {
-    if (rgb == nullptr || depth == nullptr) return Status::kInvalidArgument;
+    if (rgb == nullptr || (reads_depth() && depth == nullptr)) return Status::kInvalidArgument;
     if (height != stored_size || width != stored_size) return Status::kWrongImageSize;
-    for (Index i = 0; i < height * width; ++i) {
+    for (Index i = 0; reads_depth() && i < height * width; ++i) {
       if (!std::isfinite(depth[i])) return Status::kNonFinitePixel;
       if (depth[i] < range.min || depth[i] > range.max) return Status::kDepthOutOfRange;
     }
     return Status::kOk;
   }
 
-  // out: network_size x network_size x 4. The caller validated the input.
+  // out: network_size x network_size x channels. The caller validated the input.
   void operator()(const std::uint8_t* rgb, const float* depth, T* out) const {
-    const Index f = factor(), S = network_size, W = stored_size;
+    const Index f = factor(), S = network_size, W = stored_size, C = channels;
     const T inv_area = T(1) / T(f * f);
     for (Index y = 0; y < S; ++y)
       for (Index x = 0; x < S; ++x) {
@@ -44,9 +48,9 @@ struct Preprocessor {
           for (Index dx = 0; dx < f; ++dx) {
             const Index p = (y * f + dy) * W + (x * f + dx);
             for (int c = 0; c < 3; ++c) sum[c] += T(rgb[p * 3 + c]) / T(255);
-            sum[3] += T(depth[p]);
+            if (C == 4) sum[3] += T(depth[p]);
           }
-        for (int c = 0; c < 4; ++c) out[(y * S + x) * 4 + c] = sum[c] * inv_area;
+        for (Index c = 0; c < C; ++c) out[(y * S + x) * C + c] = sum[c] * inv_area;
       }
   }
 };

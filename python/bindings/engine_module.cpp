@@ -167,17 +167,24 @@ FloatArray depth_array(const py::handle& value, const ByteArray& rgb) {
   return depth;
 }
 
+// The depth a predictor's model reads, checked: none for an RGB-only model (a depth given is not read).
+std::optional<FloatArray> model_depth(const Predictor& predictor, const py::handle& value, const ByteArray& rgb) {
+  if (!predictor.model().preprocessor().reads_depth()) return std::nullopt;
+  if (value.is_none()) throw py::value_error("depth is needed: the model reads RGB-D images (depth (H, W) metres)");
+  return depth_array(value, rgb);
+}
+
 void raise_on(r2diff::Status status) {
   if (status != r2diff::Status::kOk) throw py::value_error(std::string("predict: ") + r2diff::to_string(status));
 }
 
 py::dict predict(Predictor& predictor, const py::handle& rgb_in, const py::handle& depth_in) {
   const ByteArray rgb = rgb_array(rgb_in);
-  const FloatArray depth = depth_array(depth_in, rgb);
+  const std::optional<FloatArray> depth = model_depth(predictor, depth_in, rgb);
   const r2diff::Prediction<float>* out = nullptr;
   {
     py::gil_scoped_release release;
-    out = &predictor.predict(rgb.data(), depth.data(), rgb.shape(0), rgb.shape(1));
+    out = &predictor.predict(rgb.data(), depth ? depth->data() : nullptr, rgb.shape(0), rgb.shape(1));
   }
   raise_on(out->status);
   const py::ssize_t k = out->candidates, T = out->states;
@@ -255,29 +262,33 @@ py::array_t<float> refine(Predictor& predictor, const py::object& start_in, cons
 }
 
 // A camera frame of any square size -> the stored size (r2diff/frame_resampler.hpp, as the OpenCV adapter
-// does): rgb (H, W, 3) uint8, depth (H, W) float32 metres or uint16 millimetres.
+// does): rgb (H, W, 3) uint8, depth (H, W) float32 metres or uint16 millimetres, or None (a colour frame alone,
+// for an RGB-only model: the depth returned is None).
 py::tuple resample_frame(const py::handle& rgb_in, const py::handle& depth_in, r2diff::Index side) {
   const ByteArray rgb = rgb_array(rgb_in);
-  const bool millimetres = py::isinstance<py::array_t<std::uint16_t>>(depth_in);
-  const py::array contiguous = millimetres ? py::array(py::array_t<std::uint16_t, py::array::c_style>(
-                                                 py::reinterpret_borrow<py::array>(depth_in)))
-                                           : py::array(float_array(depth_in, "depth (float metres, or uint16 millimetres)"));
-  if (contiguous.ndim() != 2 || contiguous.shape(0) != rgb.shape(0) || contiguous.shape(1) != rgb.shape(1))
-    throw py::value_error("depth must be (H, W), the size of rgb " + shape_of(rgb) + ", got shape " + shape_of(contiguous));
   if (side < 1) throw py::value_error("side must be at least 1");
   r2diff::FrameView frame;
   frame.colour = rgb.data();
   frame.colour_stride = static_cast<std::size_t>(rgb.shape(1) * 3);
   frame.order = r2diff::ColourOrder::kRgb;
-  frame.depth = contiguous.data();
-  frame.unit = millimetres ? r2diff::DepthUnit::kMillimetres16 : r2diff::DepthUnit::kMetres32;
-  frame.depth_stride = static_cast<std::size_t>(rgb.shape(1)) * (millimetres ? 2 : 4);
   frame.rows = static_cast<int>(rgb.shape(0));
   frame.cols = static_cast<int>(rgb.shape(1));
+  py::array contiguous;
+  if (!depth_in.is_none()) {
+    const bool millimetres = py::isinstance<py::array_t<std::uint16_t>>(depth_in);
+    contiguous = millimetres ? py::array(py::array_t<std::uint16_t, py::array::c_style>(py::reinterpret_borrow<py::array>(depth_in)))
+                             : py::array(float_array(depth_in, "depth (float metres, or uint16 millimetres)"));
+    if (contiguous.ndim() != 2 || contiguous.shape(0) != rgb.shape(0) || contiguous.shape(1) != rgb.shape(1))
+      throw py::value_error("depth must be (H, W), the size of rgb " + shape_of(rgb) + ", got shape " + shape_of(contiguous));
+    frame.depth = contiguous.data();
+    frame.unit = millimetres ? r2diff::DepthUnit::kMillimetres16 : r2diff::DepthUnit::kMetres32;
+    frame.depth_stride = static_cast<std::size_t>(rgb.shape(1)) * (millimetres ? 2 : 4);
+  }
   r2diff::FrameResampler resampler(side);
   const r2diff::Status status = resampler.resample(frame);
   if (status != r2diff::Status::kOk) throw py::value_error(std::string("resample_frame: ") + r2diff::to_string(status));
-  return py::make_tuple(array(resampler.rgb(), {side, side, 3}), array(resampler.depth(), {side, side}));
+  return py::make_tuple(array(resampler.rgb(), {side, side, 3}),
+                        depth_in.is_none() ? py::object(py::none()) : py::object(array(resampler.depth(), {side, side})));
 }
 
 // Seconds of each of `iterations` denoiser calls on `batch` index motions, on the encoded image, with the
@@ -327,23 +338,25 @@ void bind(py::module_& m) {
            "path"_a, "threads"_a = 1, "seed"_a = 0, "start_step"_a = -1, "sampler"_a = r2diff::Sampler::kDdpm,
            "ddim_steps"_a = 10, "top_k"_a = 1, "start"_a = r2diff::Start::kRetrieved, "depth_min"_a = 0.0, "depth_max"_a = 1000.0, "self_test"_a = true,
            "index_precision"_a = r2diff::IndexPrecision::kScalar)
-      .def("predict", &predict, "rgb"_a, "depth"_a,
+      .def("predict", &predict, "rgb"_a, "depth"_a = py::none(),
            "rgb (H, W, 3) uint8 and depth (H, W) float32/float64 metres, the model's stored image size -> dict of the "
-           "k refined motions and their poses; any other dtype is a TypeError, a bad shape or value a ValueError")
+           "k refined motions and their poses; any other dtype is a TypeError, a bad shape or value a ValueError. An "
+           "RGB-only model (reads_depth False) needs no depth and reads none")
       .def(
           "encode",
           [](Predictor& p, const py::handle& rgb_in, const py::handle& depth_in) {
             const ByteArray rgb = rgb_array(rgb_in);
-            const FloatArray depth = depth_array(depth_in, rgb);
+            const std::optional<FloatArray> depth = model_depth(p, depth_in, rgb);
             r2diff::Status status;
             {
               py::gil_scoped_release release;
               r2diff::ThreadPool::Scope scope(&p.pool());
-              status = p.model().encode(rgb.data(), depth.data(), rgb.shape(0), rgb.shape(1), p.options().depth_range);
+              status = p.model().encode(rgb.data(), depth ? depth->data() : nullptr, rgb.shape(0), rgb.shape(1),
+                                        p.options().depth_range);
             }
             raise_on(status);
           },
-          "rgb"_a, "depth"_a, "run the encoder on an image (the input of retrieve and refine)")
+          "rgb"_a, "depth"_a = py::none(), "run the encoder on an image (the input of retrieve and refine)")
       .def(
           "retrieve",
           [](Predictor& p, r2diff::Index k) { return nearest(p, k, &r2diff::Model<float>::retrieve); },
@@ -379,6 +392,8 @@ void bind(py::module_& m) {
       .def_property_readonly("stored_image_size", [](const Predictor& p) { return p.model().preprocessor().stored_size; })
       .def_property_readonly("motion_length", [](const Predictor& p) { return p.model().config().motion_length; })
       .def_property_readonly("index_size", [](const Predictor& p) { return p.model().index().count; })
+      .def_property_readonly("reads_depth", [](const Predictor& p) { return p.model().preprocessor().reads_depth(); },
+                             "False for an RGB-only model, which takes the colour image alone")
       .def_property_readonly("motion_point",
                              [](const Predictor& p) {
                                return p.model().timing().point() == r2diff::MotionPoint::kMocap ? "mocap" : "hand";

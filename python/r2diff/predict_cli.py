@@ -37,8 +37,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--model", required=True, help="model file (r2diff export)")
     p.add_argument("--rgb", required=True,
                    help="colour image, 8-bit RGB (or RGBA) PNG/JPEG, square, any size; or a directory of them")
-    p.add_argument("--depth", required=True,
-                   help="depth image of the same size: 16-bit PNG or uint16 .npy in millimetres, or float .npy/.exr in "
+    p.add_argument("--depth",
+                   help="(an RGB-D model: required; an RGB-only model reads none) depth image of the same size: 16-bit PNG or uint16 .npy in millimetres, or float .npy/.exr in "
                    "metres; or a directory with one per colour image (same file stem)")
     p.add_argument("--camera", default=None,
                    help="camera.json with 'intrinsics' (3x3, pixels of the input frame) and 'extrinsics' (4x4 world->camera) "
@@ -166,8 +166,19 @@ def read_camera(path: str) -> tuple[np.ndarray, np.ndarray]:
     return intrinsics, extrinsics
 
 
-def pairs(rgb: str, depth: str) -> list[tuple[str, str, str]]:
-    """(stem, colour path, depth path) of one image pair or of every pair of two directories."""
+def pairs(rgb: str, depth: str | None) -> list[tuple[str, str, str | None]]:
+    """(stem, colour path, depth path) of one image pair or of every pair of two directories; without depth (an
+    RGB-only model), the colour images with None."""
+    if depth is None:
+        if not os.path.isdir(rgb):
+            if not os.path.isfile(rgb):
+                raise InputError(f"{rgb}: no such file")
+            return [(os.path.splitext(os.path.basename(rgb))[0], rgb, None)]
+        found = [(os.path.splitext(n)[0], os.path.join(rgb, n), None) for n in sorted(os.listdir(rgb))
+                 if os.path.splitext(n)[1].lower() in COLOUR_SUFFIXES]
+        if not found:
+            raise InputError(f"{rgb}: no PNG/JPEG colour images")
+        return found
     if os.path.isdir(rgb) != os.path.isdir(depth):
         raise InputError("--rgb and --depth must both be files or both be directories")
     if not os.path.isdir(rgb):
@@ -307,8 +318,8 @@ def predict_pair(predictor, side: int, rgb: np.ndarray, rgb_path: str, depth_pat
     retrieved start in the same pixels."""
     from r2diff import _engine
 
-    depth = read_depth(depth_path)
-    if depth.shape != rgb.shape[:2]:
+    depth = None if depth_path is None else read_depth(depth_path)
+    if depth is not None and depth.shape != rgb.shape[:2]:
         raise InputError(f"{depth_path}: depth is {depth.shape[1]}x{depth.shape[0]}, the colour image {rgb.shape[1]}x{rgb.shape[0]}")
     if rgb.shape[0] != rgb.shape[1]:
         raise InputError(f"{rgb_path}: the image is {rgb.shape[1]}x{rgb.shape[0]}; the model takes square images "
@@ -318,7 +329,7 @@ def predict_pair(predictor, side: int, rgb: np.ndarray, rgb_path: str, depth_pat
     try:
         out = predictor.predict(stored_rgb, stored_depth)
     except ValueError as err:  # NaN or out-of-range depth: the engine's status
-        raise InputError(f"{depth_path}: {err}") from None
+        raise InputError(f"{depth_path or rgb_path}: {err}") from None
     latency = (time.perf_counter() - start_time) * 1e3
     scale = np.array([rgb.shape[1] / side, rgb.shape[0] / side])
 
@@ -361,6 +372,8 @@ def run(args: argparse.Namespace) -> int:
                                self_test=not args.no_self_test,
                                index_precision=_engine.IndexPrecision.float16 if args.index_fp16 else _engine.IndexPrecision.float32)
     side = predictor.stored_image_size
+    if args.depth is None and predictor.reads_depth:
+        raise InputError(f"{args.model}: an RGB-D model: --depth is needed")
     for directory in (args.out, args.overlay) if many else ():
         if directory:
             os.makedirs(directory, exist_ok=True)

@@ -62,6 +62,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--center-image", action=argparse.BooleanOptionalAction, default=None,
                    help="subtract the training images' per-pixel mean before the encoder, so that it sees what differs "
                    "between scenes (docs/architecture.md; default: the preset's, on for cpu)")
+    p.add_argument("--rgb-only", dest="in_channels", action="store_const", const=3, default=None,
+                   help="an RGB-only model: the encoder reads no depth (a dataset without depth trains one anyway)")
     p.add_argument("--ema-decay", type=float, default=d.ema_decay, help="EMA decay of the exported weights")
     p.add_argument("--seed", type=int, default=d.seed, help="seed of initial weights, batch order and noise")
     p.add_argument("--diffusion-steps", type=int, default=d.diffusion_steps, help="N, the number of diffusion steps")
@@ -107,7 +109,7 @@ def options_from_args(args: argparse.Namespace, model_overrides: dict):
 
 
 # Options that set a ModelConfig field of their name (None: the preset's).
-MODEL_OPTIONS = ("prediction_type", "motion_basis", "motion_basis_kind", "motion_conv_kernel", "center_image")
+MODEL_OPTIONS = ("prediction_type", "motion_basis", "motion_basis_kind", "motion_conv_kernel", "center_image", "in_channels")
 
 
 def model_overrides_from_args(args: argparse.Namespace) -> dict:

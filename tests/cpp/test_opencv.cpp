@@ -150,6 +150,31 @@ TEST(OpenCvAdapter, RefusedFramesAreAStatus) {
   EXPECT_EQ(adapter.predict(f.bgr, f.metres).normalised, plain(f.rgb, f.metres));
 }
 
+// An RGB-only model: the colour frame alone gives the plain API's motion of the same pixels (a larger frame
+// resampled, after the first frame of its size, with no allocation); an RGB-D model asked without depth refuses.
+TEST(OpenCvAdapter, RgbOnlyModelsTakeTheColourFrameAlone) {
+  const Frame& f = golden_frame();
+  const std::string rgb_model = std::string(R2DIFF_GOLDEN_DIR) + "/model_rgb.safetensors";
+  Predictor<float> plain_predictor(rgb_model, options());
+  const cv::Mat rgb_c = f.rgb.clone();
+  const std::vector<float> want = plain_predictor.predict(rgb_c.ptr<std::uint8_t>(), f.rgb.rows, f.rgb.cols).normalised;
+  Predictor<float> predictor(rgb_model, options());
+  OpenCvPredictor<float> adapter(predictor);
+  EXPECT_EQ(adapter.predict(f.bgr).normalised, want);
+  EXPECT_EQ(adapter.predict(f.bgr, f.metres).normalised, want);  // a depth given is not read
+  const cv::Mat bgr = repeated(f.bgr, 2);
+  EXPECT_EQ(adapter.predict(bgr).normalised, want);
+  allocations = 0;
+  counting = true;
+  const Status status = adapter.predict(bgr).status;
+  counting = false;
+  EXPECT_EQ(status, Status::kOk);
+  EXPECT_EQ(allocations.load(), 0);
+  Predictor<float> rgbd(model_path(), options());
+  OpenCvPredictor<float> rgbd_adapter(rgbd);
+  EXPECT_EQ(rgbd_adapter.predict(f.bgr).status, Status::kInvalidArgument);
+}
+
 TEST(OpenCvAdapter, DrawsThePredictionOnTheFrame) {
   const Frame& f = golden_frame();
   Predictor<float> predictor(model_path(), options());

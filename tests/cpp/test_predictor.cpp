@@ -29,6 +29,8 @@ std::string conv_model_path() { return std::string(R2DIFF_GOLDEN_DIR) + "/model_
 std::string spectrum_model_path() { return std::string(R2DIFF_GOLDEN_DIR) + "/model_spectrum.safetensors"; }
 std::string bspline_model_path() { return std::string(R2DIFF_GOLDEN_DIR) + "/model_bspline.safetensors"; }
 std::string correction_model_path() { return std::string(R2DIFF_GOLDEN_DIR) + "/model_correction.safetensors"; }
+// model.safetensors' weights read by an RGB-only model: the stem's colour weights, no depth.
+std::string rgb_model_path() { return std::string(R2DIFF_GOLDEN_DIR) + "/model_rgb.safetensors"; }
 // model.safetensors' weights under the feature-map-mean retrieval rule: the mean of 3 entries' motions, by
 // feature maps pooled over 4 x 4 windows.
 std::string mean_model_path() { return std::string(R2DIFF_GOLDEN_DIR) + "/model_mean.safetensors"; }
@@ -61,7 +63,7 @@ TEST(Predictor, AllocationCounterSeesAllocations) {
 TEST(Predictor, PredictAllocatesNothingAfterTheFirstCall) {
   for (const auto& path : {model_path(), basis_model_path(), sample_model_path(), v_model_path(), centred_model_path(),
                            conv_model_path(), spectrum_model_path(), bspline_model_path(), correction_model_path(),
-                           mean_model_path()}) {
+                           mean_model_path(), rgb_model_path()}) {
   for (const int threads : {1, 2}) {
     for (const Sampler sampler : {Sampler::kDdpm, Sampler::kDdim}) {
       Predictor<float> predictor(path, options(threads, 7, sampler, path == mean_model_path() ? 1 : 3));
@@ -85,7 +87,8 @@ TEST(Predictor, PredictAllocatesNothingAfterTheFirstCall) {
 // different motions from one seed.
 TEST(Predictor, VariantsPassTheirSelfTestsAndDiffer) {
   std::vector<std::vector<float>> motions;
-  for (const auto& path : {model_path(), sample_model_path(), v_model_path(), centred_model_path(), conv_model_path()}) {
+  for (const auto& path : {model_path(), sample_model_path(), v_model_path(), centred_model_path(), conv_model_path(),
+                           rgb_model_path()}) {
     Predictor<float> predictor(path, options(1, 4));
     motions.push_back(predict_once(predictor));
     for (const float v : motions.back()) ASSERT_TRUE(std::isfinite(v)) << path;
@@ -364,6 +367,24 @@ TEST(Predictor, BadInputIsAStatus) {
   EXPECT_EQ(predictor.predict(in.rgb.data(), in.depth.data(), in.size, in.size).status, Status::kNonFinitePixel);
   in.depth[17] = -0.5f;
   EXPECT_EQ(predictor.predict(in.rgb.data(), in.depth.data(), in.size, in.size).status, Status::kDepthOutOfRange);
+}
+
+// The RGB-only file loads with its self-test (PyTorch's refinement from the colour image alone, to 1e-4) and
+// reads no depth: the image alone, or with any depth at all (NaN too), gives the same motion. An RGB-D model
+// asked without depth refuses.
+TEST(Predictor, RgbOnlyModelReadsNoDepth) {
+  Predictor<float> rgb_only(rgb_model_path(), options(1, 4));
+  EXPECT_FALSE(rgb_only.model().preprocessor().reads_depth());
+  testing::GoldenScene in = testing::golden_scene();
+  const std::vector<float> alone = rgb_only.predict(in.rgb.data(), in.size, in.size).normalised;
+  EXPECT_EQ(rgb_only.predict(in.rgb.data(), in.size, in.size).status, Status::kOk);
+  std::fill(in.depth.begin(), in.depth.end(), std::numeric_limits<float>::quiet_NaN());
+  const auto& with_depth = rgb_only.predict(in.rgb.data(), in.depth.data(), in.size, in.size);
+  EXPECT_EQ(with_depth.status, Status::kOk);
+  EXPECT_EQ(with_depth.normalised, alone);
+  Predictor<float> rgbd(model_path(), options(1, 4));
+  EXPECT_TRUE(rgbd.model().preprocessor().reads_depth());
+  EXPECT_EQ(rgbd.predict(in.rgb.data(), in.size, in.size).status, Status::kInvalidArgument);
 }
 
 TEST(Predictor, InvalidOptionsThrowAtConstruction) {

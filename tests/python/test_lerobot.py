@@ -34,8 +34,11 @@ def train_export_predict(data, root):
     model = str(root / "model.safetensors")
     assert cli.main(["export", str(root / "run"), "--data", data, "--out", model]) == 0
     with h5py.File(data, "r") as f:
-        rgb, depth, T = f["test/rgb"][0], f["test/depth"][0], int(f.attrs["motion_length"])
-    prediction = _engine.Predictor(model).predict(rgb, depth)
+        rgb, T = f["test/rgb"][0], int(f.attrs["motion_length"])
+        depth = f["test/depth"][0] if "depth" in f["test"] else None
+    predictor = _engine.Predictor(model)
+    assert predictor.reads_depth == (depth is not None)
+    prediction = predictor.predict(rgb, depth)
     assert prediction["motion"].shape == (1, T, 10) and np.all(np.isfinite(prediction["motion"]))
     return prediction
 
@@ -50,8 +53,17 @@ def metaworld(tmp_path_factory):
     return root, data, exported
 
 
+def lapack_is_sound():
+    """numpy's QR of a 100 x 24 matrix is finite and exact: it is NaN in a thread whose x87 registers an MMX routine
+    left full (PyAV's x265 does, on the thread that calls its encoder)."""
+    a = np.random.default_rng(0).standard_normal((100, 24))
+    q, r = np.linalg.qr(a)
+    return bool(np.all(np.isfinite(r))) and float(np.abs(q @ r - a).max()) < 1e-12
+
+
 def test_export_writes_lerobot_v3(metaworld):
     _, data, exported = metaworld
+    assert lapack_is_sound()  # the export's depth video was encoded on the writer's own thread
     info = json.load(open(os.path.join(exported, "meta/info.json")))
     assert info["codebase_version"] == "v3.0" and info["fps"] == 80 and info["splits"] == {"train": "0:4", "test": "4:6"}
     features = info["features"]
@@ -100,6 +112,7 @@ def test_round_trip_gives_the_same_motions_and_images_and_trains(metaworld):
             deepest = math.ceil(max(a[s]["depth"][()].max() for s in storage.SPLITS)) + 1
             bound = (depth + 3.5) * math.log((deepest + 3.5) / 3.51) / 8190 * 1.001 + 1e-6
             assert np.all(np.abs(b[split]["depth"][()] - depth) <= bound)
+    assert lapack_is_sound()  # decoding the depth video (FFmpeg's HEVC decoder) leaves this thread sound too
     train_export_predict(back, root)
 
 
@@ -117,6 +130,14 @@ def _project(points):
 
 
 def _write_independent_lerobot(root, episodes=12, seed=0):
+    """On a thread of its own: PyAV's x265 leaves the encoding thread's x87 state unusable (lerobot_format.VideoFileWriter)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(max_workers=1) as thread:
+        return thread.submit(_write_independent_lerobot_here, root, episodes, seed).result()
+
+
+def _write_independent_lerobot_here(root, episodes, seed):
     rng = np.random.default_rng(seed)
     os.makedirs(root / "meta/episodes/chunk-000")
     os.makedirs(root / "data/chunk-000")
@@ -245,11 +266,6 @@ def test_import_needs_a_calibration_and_a_v3_dataset(tmp_path, capsys):
         assert cli.main(["dataset", "import-lerobot", str(tmp_path), str(tmp_path / "own.h5"), *IMPORT_OPTIONS[:-8], *args]) == 2
         assert message in capsys.readouterr().err
     info = json.load(open(tmp_path / "meta/info.json"))
-    rgb_only = {k: v for k, v in info["features"].items() if not k.endswith("_depth")}
-    json.dump(info | {"features": rgb_only}, open(tmp_path / "meta/info.json", "w"))
-    assert cli.main(["dataset", "import-lerobot", str(tmp_path), str(tmp_path / "own.h5"), *IMPORT_OPTIONS[:-8],
-                     "--calibration", str(tmp_path / "calibration.json")]) == 2
-    assert "no depth video" in capsys.readouterr().err
     json.dump(info | {"codebase_version": "v2.1"}, open(tmp_path / "meta/info.json", "w"))
     assert cli.main(["dataset", "import-lerobot", str(tmp_path), str(tmp_path / "own.h5")]) == 2
     assert "codebase_version 'v2.1'" in capsys.readouterr().err
@@ -275,3 +291,24 @@ def test_export_refuses_a_folder_in_use(metaworld, capsys):
     assert cli.main(["dataset", "export-lerobot", data, exported]) == 2
     assert "exists and is not an empty folder" in capsys.readouterr().err
     assert sorted(os.listdir(exported)) == before
+
+
+def test_a_dataset_of_an_rgb_camera_trains_an_rgb_only_model(tmp_path):
+    """No depth video: the import holds no depth, training makes an RGB-only model, and the engine predicts from the
+    colour image alone. `--depth-key none` drops a depth video the dataset has."""
+    _write_independent_lerobot(tmp_path)
+    info = json.load(open(tmp_path / "meta/info.json"))
+    json.dump(info | {"features": {k: v for k, v in info["features"].items() if not k.endswith("_depth")}},
+              open(tmp_path / "meta/info.json", "w"))
+    out = str(tmp_path / "rgb.h5")
+    assert cli.main(["dataset", "import-lerobot", str(tmp_path), out, "--calibration", str(tmp_path / "calibration.json"),
+                     *IMPORT_OPTIONS]) == 0
+    assert storage.check(out) == []
+    with h5py.File(out, "r") as f:
+        assert "depth" not in f["train"] and "depth" not in f["test"]
+    train_export_predict(out, tmp_path)
+    json.dump(info, open(tmp_path / "meta/info.json", "w"))
+    assert cli.main(["dataset", "import-lerobot", str(tmp_path), out, "--force", "--depth-key", "none",
+                     "--calibration", str(tmp_path / "calibration.json"), *IMPORT_OPTIONS]) == 0
+    with h5py.File(out, "r") as f:
+        assert "depth" not in f["train"]

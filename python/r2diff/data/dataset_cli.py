@@ -55,7 +55,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("dataset_dir", help="LeRobot v3.0 dataset folder (with meta/info.json)")
     p.add_argument("out", help="dataset file (.h5) to write")
     p.add_argument("--image-key", help="RGB video feature (default: the dataset's only RGB video)")
-    p.add_argument("--depth-key", help="depth video feature, marked is_depth_map (default: the dataset's only depth video)")
+    p.add_argument("--depth-key", help="depth video feature, marked is_depth_map; 'none' for RGB only, which trains an "
+                   "RGB-only model (default: the dataset's only depth video, or none when it has none)")
     p.add_argument("--position", default=Mapping.position, help="end-effector position columns, metres, in the frame the "
                    "calibration's extrinsics map to the camera (default: %(default)s)")
     p.add_argument("--position-unit", default=Mapping.position_unit, choices=POSITION_UNITS, help="unit of the position "

@@ -1,7 +1,8 @@
 """`r2diff dataset import-lerobot`: a LeRobot v3.0 dataset that holds an end-effector pose, as a project
 dataset a model trains on (docs/own-robot.md).
 
-Each episode gives one training example, as a collected one does: its first frame (RGB and depth, cropped to a
+Each episode gives one training example, as a collected one does: its first frame (RGB, and depth where the
+dataset has a depth video; an RGB-only dataset trains an RGB-only model), cropped to a
 centred square and resized to `image_size`) and its motion, the end-effector's L + 1 poses resampled to T states
 [u, v, z, r6d, g] through the camera calibration, with its length L kept as the motion's duration. Columns are
 named `FEATURE:SELECTION`, the selection being indices or the feature's dimension names, e.g.
@@ -24,6 +25,7 @@ from r2diff.data import storage
 from r2diff.data.camera import Camera
 from r2diff.errors import InputError
 
+NO_DEPTH = "none"
 ROTATION_FORMATS = ("quat-xyzw", "quat-wxyz", "matrix", "rotvec", "euler-xyz", "euler-XYZ", "euler-zyx", "euler-ZYX")
 POSITION_UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001}
 ROTATION_WIDTH = {"quat-xyzw": 4, "quat-wxyz": 4, "matrix": 9, "rotvec": 3}
@@ -68,7 +70,7 @@ class Mapping:
     """What the importer takes from each row, and how to read it."""
 
     image_key: str | None = None  # None: the dataset's only RGB video
-    depth_key: str | None = None  # None: its only depth video
+    depth_key: str | None = None  # None: its only depth video, or none; NO_DEPTH: RGB only
     position: str = "observation.state:x,y,z"
     position_unit: str = "m"
     rotation: str | None = "observation.state:qx,qy,qz,qw"  # None: a fixed orientation
@@ -112,8 +114,7 @@ def _with_video_keys(mapping: Mapping, features: dict, root: str) -> Mapping:
         if getattr(mapping, field) is None:
             keys = sorted(k for k, v in features.items() if v.get("dtype") == "video" and _is_depth(v) == depth)
             if depth and not keys:
-                raise InputError(f"{root}: no depth video (a video feature marked is_depth_map): the model's encoder "
-                                 "takes RGB-D images, and RGB-only models are not built yet")
+                keys = [NO_DEPTH]  # an RGB camera: the dataset trains an RGB-only model
             if len(keys) != 1:
                 kind = "depth" if depth else "RGB"
                 raise InputError(f"{root}: {len(keys)} {kind} videos ({', '.join(keys) or 'none'}); name one with {option}")
@@ -197,17 +198,19 @@ def import_lerobot(root: str, out: str, mapping: Mapping, calibration_path: str 
         raise InputError(f"{root}/{fmt.INFO_PATH}: needs a features object and a positive fps")
 
     mapping = _with_video_keys(mapping, features, root)
-    for key, what in ((mapping.image_key, "--image-key"), (mapping.depth_key, "--depth-key")):
+    video_keys = [mapping.image_key] + ([] if mapping.depth_key == NO_DEPTH else [mapping.depth_key])
+    for key, what in zip(video_keys, ("--image-key", "--depth-key")):
         spec = features.get(key)
         if spec is None:
             videos = sorted(k for k, v in features.items() if v.get("dtype") == "video")
             raise InputError(f"{what} {key}: the dataset has no feature {key!r} (its videos: {', '.join(videos) or 'none'})")
         if spec.get("dtype") != "video":
             raise InputError(f"{what} {key}: feature {key!r} is {spec.get('dtype')!r}; the importer reads video features")
-    depth_info = features[mapping.depth_key].get("info") or {}
-    if not _is_depth(features[mapping.depth_key]):
-        raise InputError(f"--depth-key {mapping.depth_key}: the feature is not marked is_depth_map")
-    depth_codec = fmt.DepthCodec.from_info(depth_info, mapping.depth_key)
+    depth_codec = None
+    if mapping.depth_key != NO_DEPTH:
+        if not _is_depth(features[mapping.depth_key]):
+            raise InputError(f"--depth-key {mapping.depth_key}: the feature is not marked is_depth_map")
+        depth_codec = fmt.DepthCodec.from_info(features[mapping.depth_key].get("info") or {}, mapping.depth_key)
     position = Column.parse(mapping.position, "--position", features, 3)
     if mapping.position_unit not in POSITION_UNITS:
         raise InputError(f"--position-unit {mapping.position_unit}: one of {', '.join(POSITION_UNITS)}")
@@ -238,7 +241,7 @@ def import_lerobot(root: str, out: str, mapping: Mapping, calibration_path: str 
     camera = Camera(square.intrinsics, square.extrinsics, size, size)
 
     episodes = _read_parquet(sorted(glob.glob(os.path.join(root, "meta/episodes/*/*.parquet"))), None, "episodes")
-    video_columns = [f"videos/{k}/{c}" for k in (mapping.image_key, mapping.depth_key)
+    video_columns = [f"videos/{k}/{c}" for k in video_keys
                      for c in ("chunk_index", "file_index", "from_timestamp")]
     missing = [c for c in ("episode_index", "length", *video_columns) if c not in episodes.column_names]
     if missing:
@@ -268,8 +271,8 @@ def import_lerobot(root: str, out: str, mapping: Mapping, calibration_path: str 
 
     result = {}
     for split, indices in chosen.items():
-        rgb, depth, motions, lengths = [], [], [], []
-        firsts = {key: {} for key in (mapping.image_key, mapping.depth_key)}
+        motions, lengths = [], []
+        firsts = {key: {} for key in video_keys}
         for e in indices:
             if e not in bounds or bounds[e][1] - bounds[e][0] < 2:
                 raise InputError(f"{root}: episode {e} has {0 if e not in bounds else bounds[e][1] - bounds[e][0]} "
@@ -309,13 +312,15 @@ def import_lerobot(root: str, out: str, mapping: Mapping, calibration_path: str 
                         raise InputError(f"{path}: frames are {frame.shape[1]}x{frame.shape[0]}, the feature says {width}x{height}")
                     frames[key][slot] = frame
         rgb = np.clip(np.rint(_square(np.stack(frames[mapping.image_key]), crop, size)), 0, 255).astype(np.uint8)
-        depth = _square(depth_codec.dequantise(np.stack(frames[mapping.depth_key])), crop, size)
+        arrays = {"rgb": rgb}
+        if depth_codec is not None:
+            arrays["depth"] = _square(depth_codec.dequantise(np.stack(frames[mapping.depth_key])), crop, size).astype(np.float32)
         uv = np.stack(motions)[..., :2]
         if np.mean((uv < -0.5) | (uv > size - 0.5)) > 0.5:
             raise InputError(f"{split}: most end-effector positions project outside the image: check the calibration "
                              "(world -> camera) and the position columns")
-        result[split] = dict(rgb=rgb, depth=depth.astype(np.float32), motion=np.stack(motions),
-                             seed=np.asarray(list(indices), dtype=np.int64), length=np.asarray(lengths, dtype=np.int32))
+        result[split] = arrays | dict(motion=np.stack(motions), seed=np.asarray(list(indices), dtype=np.int64),
+                                      length=np.asarray(lengths, dtype=np.int32))
 
     tasks_path = os.path.join(root, fmt.TASKS_PATH)
     task_name = task or (_read_parquet([tasks_path], None, "tasks").column("task")[0].as_py()

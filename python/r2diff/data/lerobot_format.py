@@ -114,21 +114,34 @@ DEPTH_VIDEO = VideoSettings(codec="libx265", pix_fmt="gray12le", crf=None, optio
 
 
 class VideoFileWriter:
-    """Frames appended to one mp4 (episodes one after another); `seconds` is the time of the next frame."""
+    """Frames appended to one mp4 (episodes one after another); `seconds` is the time of the next frame.
+
+    Every encoder call runs on the writer's own thread: the x265 that PyAV bundles returns from its MMX code without
+    EMMS, which leaves the calling thread's x87 registers full, and LAPACK's x87 code in that thread then computes
+    NaN (numpy.linalg.qr of a 100 x 24 matrix, measured; tests/python/test_lerobot.py checks it)."""
 
     def __init__(self, path: str, settings: VideoSettings, width: int, height: int, fps: int):
-        import av
+        from concurrent.futures import ThreadPoolExecutor
 
         os.makedirs(os.path.dirname(path), exist_ok=True)
         self.path, self.settings, self.frames, self.fps = path, settings, 0, fps
-        self.container = av.open(path, "w", format="mp4")
-        self.stream = self.container.add_stream(settings.codec, rate=fps)
-        self.stream.width, self.stream.height, self.stream.pix_fmt = width, height, settings.pix_fmt
-        options = dict(settings.options)
-        if settings.crf is not None:
-            options["crf"] = str(settings.crf)
+        self._thread = ThreadPoolExecutor(max_workers=1, thread_name_prefix="video-encoder")
+        self._run(self._open, width, height)
+
+    def _run(self, fn, *args):
+        return self._thread.submit(fn, *args).result()
+
+    def _open(self, width: int, height: int) -> None:
+        import av
+
+        self.container = av.open(self.path, "w", format="mp4")
+        self.stream = self.container.add_stream(self.settings.codec, rate=self.fps)
+        self.stream.width, self.stream.height, self.stream.pix_fmt = width, height, self.settings.pix_fmt
+        options = dict(self.settings.options)
+        if self.settings.crf is not None:
+            options["crf"] = str(self.settings.crf)
         self.stream.options = options
-        self.stream.codec_context.gop_size = settings.gop
+        self.stream.codec_context.gop_size = self.settings.gop
 
     @property
     def seconds(self) -> float:
@@ -136,18 +149,25 @@ class VideoFileWriter:
 
     def add(self, frame: np.ndarray) -> None:
         """An RGB uint8 (H, W, 3) frame, or 12-bit codes uint16 (H, W) for a gray12le stream."""
+        self._run(self._encode, frame)
+        self.frames += 1
+
+    def _encode(self, frame: np.ndarray) -> None:
         import av
 
         image = av.VideoFrame.from_ndarray(frame, format="rgb24" if frame.ndim == 3 else "gray12le")
         image.pts = self.frames
         for packet in self.stream.encode(image):
             self.container.mux(packet)
-        self.frames += 1
 
     def size_mb(self) -> float:
         return os.path.getsize(self.path) / 2**20 if os.path.exists(self.path) else 0.0
 
     def close(self) -> None:
+        self._run(self._close)
+        self._thread.shutdown()
+
+    def _close(self) -> None:
         for packet in self.stream.encode():
             self.container.mux(packet)
         self.container.close()

@@ -58,7 +58,8 @@ _FULL_RATE_V1 = ("hand_pos", "tcp_pos", "gripper_opening", "gripper_command")
 _COMPRESSED = {"rgb", "depth"}
 # What a dataset imported from another robot's demonstrations holds (`collection` source "lerobot"): no
 # simulator start states, no full-rate trajectories; enough to train and predict, not to replay in Meta-World.
-IMPORTED_PER_EPISODE = ("rgb", "depth", "motion", "seed", "length")
+# `depth` too, unless the camera had none.
+IMPORTED_PER_EPISODE = ("rgb", "motion", "seed", "length")
 
 
 def package_versions() -> dict[str, str]:
@@ -191,10 +192,11 @@ class StoredSplit:
     motion_point: str  # what the motion's (u, v, z) follow: "mocap" (commanded) or "hand" (schema 1)
 
 
-# What a reader needs of each split: training and prediction read the first frame and the motion; replaying
-# and evaluating in the simulator also the start state and the demonstration's length.
-FRAMES_AND_MOTIONS = ("rgb", "depth", "motion", "seed")
-SIMULATION = (*FRAMES_AND_MOTIONS, "rand_vec", "length")
+# What a reader needs of each split: training and prediction read the first frame (and its depth, where the
+# camera gave one: an RGB-D model asks for it) and the motion; replaying and evaluating in the simulator also the
+# depth, the start state and the demonstration's length.
+FRAMES_AND_MOTIONS = ("rgb", "motion", "seed")
+SIMULATION = (*FRAMES_AND_MOTIONS, "depth", "rand_vec", "length")
 _ROOT_ATTRS = ("task", "camera_name", "image_size", "motion_length", "collection")
 
 
@@ -350,7 +352,8 @@ def check(path: str) -> list[str]:
             if n == 0:
                 problems.append(f"{split}: no episodes")
                 continue
-            expected = {"rgb": (n, size, size, 3), "depth": (n, size, size), "motion": (n, T, STATE_DIM)}
+            expected = {"rgb": (n, size, size, 3), "motion": (n, T, STATE_DIM)} | \
+                ({"depth": (n, size, size)} if "depth" in g else {})
             for name in per_episode:
                 if g[name].shape[0] != n:
                     problems.append(f"{split}/{name} has {g[name].shape[0]} episodes, {split}/seed has {n}")
@@ -360,7 +363,7 @@ def check(path: str) -> list[str]:
             if g["rgb"].dtype != np.uint8:
                 problems.append(f"{split}/rgb has dtype {g['rgb'].dtype}, expected uint8")
             bad_depth, low_depth = 0, np.inf
-            for first in range(0, n, 100):  # in blocks: a split's depth maps do not need to fit in memory
+            for first in range(0, n if "depth" in g else 0, 100):  # in blocks: a split's depth maps do not need to fit in memory
                 depth = g["depth"][first:first + 100]
                 finite = np.isfinite(depth)
                 bad_depth += int(np.sum(~finite))

@@ -21,13 +21,18 @@ BSPLINE_DEGREE = 3
 HEAD_GROUPS = (("uv", 0, 2), ("z", 2, 3), ("rotation", 3, 9), ("grasp_state", 9, 10))
 
 
+# Network input channels: RGB + depth, or an RGB-only model's colour alone.
+RGB_CHANNELS, RGBD_CHANNELS = 3, 4
+
+
 @dataclass(frozen=True)
 class ModelConfig:
     """Every number that shapes the denoiser. See docs/architecture.md for the op sequence."""
 
     preset: str
-    # Network input: a square image of `image_size` pixels with 4 channels (RGB in [0,1], depth in metres),
-    # obtained from the stored image by an integer box down-sampling (stored size = factor * image_size).
+    # Network input: a square image of `image_size` pixels with 4 channels (RGB in [0,1], depth in metres), or 3
+    # for an RGB-only model, obtained from the stored image by an integer box down-sampling (stored size = factor *
+    # image_size).
     image_size: int
     in_channels: int = 4
     # U-Net encoder (ConvNeXt blocks) and decoder.
@@ -89,6 +94,8 @@ class ModelConfig:
                 f"config: {len(self.dims)} dims need {len(self.dims)} encoder depths and {len(self.dims) - 1} "
                 f"decoder depths, got {len(self.enc_depths)} and {len(self.dec_depths)}"
             )
+        if self.in_channels not in (RGB_CHANNELS, RGBD_CHANNELS):
+            raise ValueError(f"config: in_channels must be {RGBD_CHANNELS} (RGB-D) or {RGB_CHANNELS} (RGB only), got {self.in_channels}")
         reduction = 4 * 2 ** (len(self.dims) - 1)
         if self.image_size % reduction:
             raise ValueError(f"config: image_size {self.image_size} must be a multiple of {reduction} (the encoder's total stride)")

@@ -17,18 +17,23 @@ from r2diff.data.storage import open_dataset
 from r2diff.schedule import STATE_DIM, Normaliser
 
 
-def preprocess_images(rgb: np.ndarray, depth: np.ndarray, size: int, dtype: torch.dtype = torch.float32) -> torch.Tensor:
-    """(E, H, W, 3) uint8 and (E, H, W) metres -> (E, 4, size, size): RGB / 255, depth, then f x f box means."""
+def preprocess_images(rgb: np.ndarray, depth: np.ndarray | None, size: int, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+    """(E, H, W, 3) uint8 and (E, H, W) metres -> (E, 4, size, size): RGB / 255, depth, then f x f box means.
+    Without depth (a dataset of an RGB camera), (E, 3, size, size)."""
     rgb = np.asarray(rgb)
-    depth = np.asarray(depth, dtype=np.float32)
     if rgb.ndim != 4 or rgb.shape[-1] != 3 or rgb.dtype != np.uint8:
         raise ValueError(f"rgb must be (E, H, W, 3) uint8, got {rgb.shape} {rgb.dtype}")
-    if depth.shape != rgb.shape[:3]:
-        raise ValueError(f"depth must be (E, H, W) = {rgb.shape[:3]}, got {depth.shape}")
+    if depth is not None:
+        depth = np.asarray(depth, dtype=np.float32)
+        if depth.shape != rgb.shape[:3]:
+            raise ValueError(f"depth must be (E, H, W) = {rgb.shape[:3]}, got {depth.shape}")
     stored = rgb.shape[1]
     if rgb.shape[2] != stored or stored % size:
         raise ValueError(f"images must be square with a side ({rgb.shape[1]}x{rgb.shape[2]}) that is a multiple of {size}")
-    image = torch.cat([torch.from_numpy(rgb).permute(0, 3, 1, 2).to(dtype) / 255.0, torch.from_numpy(depth)[:, None].to(dtype)], dim=1)
+    channels = [torch.from_numpy(rgb).permute(0, 3, 1, 2).to(dtype) / 255.0]
+    if depth is not None:
+        channels.append(torch.from_numpy(depth)[:, None].to(dtype))
+    image = torch.cat(channels, dim=1)
     factor = stored // size
     return F.avg_pool2d(image, factor) if factor > 1 else image.contiguous()
 
@@ -82,9 +87,10 @@ def read_split(path: str, split: str, image_size: int, limit: int | None = None,
         if split not in f:
             raise ValueError(f"{path}: no /{split} group")
         group = f[split]
-        for key in ("rgb", "depth", "motion", "seed"):
+        for key in ("rgb", "motion", "seed"):
             if key not in group:
                 raise ValueError(f"{path}: /{split}/{key} missing")
+        depth = group["depth"] if "depth" in group else None  # none in a dataset of an RGB camera
         total = group["motion"].shape[0]
         if not 0 <= offset <= total:
             raise ValueError(f"{path}: /{split} holds {total} episodes, offset {offset} is past its end")
@@ -93,8 +99,10 @@ def read_split(path: str, split: str, image_size: int, limit: int | None = None,
         if motions.ndim != 3 or motions.shape[2] != STATE_DIM:
             raise ValueError(f"{path}: /{split}/motion must be (E, T, {STATE_DIM}), got {motions.shape}")
         # In chunks: the full-resolution float copy of a whole split would not fit in memory.
-        images = torch.cat([preprocess_images(group["rgb"][i : min(i + 64, stop)], group["depth"][i : min(i + 64, stop)], image_size)
-                            for i in range(offset, stop, 64)]) if stop > offset else torch.zeros((0, 4, image_size, image_size))
+        images = torch.cat([preprocess_images(group["rgb"][i : min(i + 64, stop)],
+                                              None if depth is None else depth[i : min(i + 64, stop)], image_size)
+                            for i in range(offset, stop, 64)]) if stop > offset else \
+            torch.zeros((0, 3 if depth is None else 4, image_size, image_size))
         seeds = np.asarray(group["seed"][offset:stop], dtype=np.int64)
         lengths = np.asarray(group["length"][offset:stop], dtype=np.int64) if "length" in group else None
     return Split(images, motions, seeds, lengths)

@@ -14,7 +14,7 @@ from safetensors.numpy import save_file
 from r2diff import __version__
 from r2diff.data import storage
 from r2diff.model import data as data_io
-from r2diff.model.config import ModelConfig
+from r2diff.model.config import RGBD_CHANNELS, ModelConfig
 from r2diff.model.network import R2DiffNetwork
 from r2diff.model.model_file import FORMAT_VERSION, permissions_as_open, read_metadata
 from r2diff.model.predict import RetrievalRule, index_features, index_pooled_maps, predict
@@ -103,11 +103,12 @@ def fallback_duration(lengths: np.ndarray) -> float:
     return float(np.sort(np.asarray(lengths, dtype=np.float64))[len(lengths) // 2])
 
 
-def make_selftest(model: R2DiffNetwork, schedule: Schedule, normaliser: Normaliser, rgb: np.ndarray, depth: np.ndarray,
+def make_selftest(model: R2DiffNetwork, schedule: Schedule, normaliser: Normaliser, rgb: np.ndarray, depth: np.ndarray | None,
                   index_motions: torch.Tensor, index_feats: torch.Tensor, refine_step: int, seed: int, top_k: int = 3,
                   rule: RetrievalRule = RetrievalRule(), index_pooled: torch.Tensor | None = None) -> dict:
-    """Retrieval by `rule` and DDPM refinement of one stored image with recorded noise (docs/model-format.md)."""
-    image = data_io.preprocess_images(rgb[None], depth[None], model.cfg.image_size)
+    """Retrieval by `rule` and DDPM refinement of one stored image with recorded noise (docs/model-format.md); an
+    RGB-only model's self-test has no depth."""
+    image = data_io.preprocess_images(rgb[None], None if depth is None else depth[None], model.cfg.image_size)
     t, d = model.cfg.motion_length, model.cfg.state_dim
     noise = torch.randn((refine_step + 1, 1, t, d), generator=torch.Generator().manual_seed(seed))
     pred = predict(model, image, Scheduler(schedule, model.cfg.prediction_type), mode=rule.name, n=refine_step,
@@ -121,7 +122,7 @@ def make_selftest(model: R2DiffNetwork, schedule: Schedule, normaliser: Normalis
         meta["neighbours"] = [int(i) for i in pred.indices]
     return {
         "rgb": np.ascontiguousarray(rgb, dtype=np.uint8),
-        "depth": np.ascontiguousarray(depth, dtype=np.float32),
+        **({} if depth is None else {"depth": np.ascontiguousarray(depth, dtype=np.float32)}),
         "noise": noise[:, 0].numpy(),
         "distances": pred.distances.numpy().astype(np.float32),
         "expected": expected.numpy(),
@@ -157,8 +158,11 @@ def write_model_file(path: str, model: R2DiffNetwork, schedule: Schedule, schedu
         tensors["retrieval.pooled_maps"] = index_pooled.to(torch.float32).contiguous().numpy()
     if selftest["meta"].get("mode", "ste") != rule.name:
         raise ValueError(f"the self-test retrieves by {selftest['meta'].get('mode')!r}, the file by {rule.name!r}")
+    if ("depth" in selftest) != (cfg.in_channels == RGBD_CHANNELS):
+        raise ValueError(f"a model of {cfg.in_channels} input channels needs a self-test {'with' if cfg.in_channels == RGBD_CHANNELS else 'without'} depth")
     for key in ("rgb", "depth", "noise", "distances", "expected", "expected_motion"):
-        tensors[f"selftest.{key}"] = np.ascontiguousarray(selftest[key])
+        if key in selftest:
+            tensors[f"selftest.{key}"] = np.ascontiguousarray(selftest[key])
     if motion_point not in storage.MOTION_POINTS:
         raise ValueError(f"motion_point must be one of {storage.MOTION_POINTS}, got {motion_point!r}")
     motion = {"point": motion_point}
@@ -178,7 +182,8 @@ def write_model_file(path: str, model: R2DiffNetwork, schedule: Schedule, schedu
         "camera": json.dumps({"name": camera["name"], "intrinsics": "camera.intrinsics", "extrinsics": "camera.extrinsics",
                               "stored_image_size": stored}),
         "preprocess": json.dumps({"stored_image_size": stored, "network_image_size": cfg.image_size,
-                                  "box_factor": stored // cfg.image_size, "rgb_scale": 1.0 / 255.0, "depth": "metres"}),
+                                  "box_factor": stored // cfg.image_size, "rgb_scale": 1.0 / 255.0,
+                                  "depth": "metres" if cfg.in_channels == RGBD_CHANNELS else "none"}),
         "retrieval": json.dumps({"count": int(index_motions.shape[0]), "motions": "retrieval.motions",
                                  "features": "retrieval.features", "distance": "euclidean over (T, C)", **rule.metadata()}),
         "selftest": json.dumps(selftest["meta"], sort_keys=True),
@@ -235,7 +240,7 @@ def export_run(run_dir: str, data: str, out: str, selftest_episode: int = 0, sel
         if selftest_episode >= f["test/rgb"].shape[0]:
             raise ValueError(f"--selftest-episode {selftest_episode}: the test split has {f['test/rgb'].shape[0]} episodes")
         rgb = f["test/rgb"][selftest_episode]
-        depth = f["test/depth"][selftest_episode]
+        depth = f["test/depth"][selftest_episode] if cfg.in_channels == RGBD_CHANNELS else None
     selftest = make_selftest(model, schedule, normaliser, rgb, depth, index_motions, feats, selftest_steps, seed,
                              rule=retrieval, index_pooled=pooled)
     camera = {"name": info.camera_name, "intrinsics": info.intrinsics, "extrinsics": info.extrinsics,
@@ -294,7 +299,8 @@ def run_selftest(mf: ModelFile) -> float:
     """Re-run the recorded self-test; returns the max abs error, raises if retrieval or output disagree."""
     st = mf.selftest
     n = int(st["meta"]["refine_step"])
-    image = data_io.preprocess_images(st["rgb"][None], st["depth"][None], mf.model.cfg.image_size)
+    depth = st.get("depth")
+    image = data_io.preprocess_images(st["rgb"][None], None if depth is None else depth[None], mf.model.cfg.image_size)
     pred = mf.predict_by_rule(image, n, torch.from_numpy(st["noise"].copy())[:, None])
     if int(pred.indices[0]) != int(st["meta"]["retrieved_index"]):
         raise ValueError(f"self-test: retrieved {int(pred.indices[0])}, the file expects {st['meta']['retrieved_index']}")

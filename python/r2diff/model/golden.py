@@ -27,7 +27,7 @@ import torch
 from safetensors.numpy import save_file
 
 from r2diff.model import data as data_io
-from r2diff.model.config import ModelConfig
+from r2diff.model.config import RGB_CHANNELS, ModelConfig
 from r2diff.model.network import R2DiffNetwork
 from r2diff.model.export import make_selftest, write_model_file
 from r2diff.model.predict import RetrievalRule, index_features, index_pooled_maps, predict
@@ -58,7 +58,9 @@ VARIANTS = {"model_basis": {"motion_basis": 3}, "model_sample": {"prediction_typ
             # 4 clamped cubic B-splines without interior knots: the cubic polynomials over the motion.
             "model_bspline": {"motion_basis": 4, "motion_basis_kind": "bspline"},
             # Refinement keeps the first 2 DCT terms of its correction to the retrieved motion.
-            "model_correction": {"correction_terms": 2}}
+            "model_correction": {"correction_terms": 2},
+            # An RGB-only model: the stem reads the colour channels alone (the first three of the stem's weights).
+            "model_rgb": {"in_channels": RGB_CHANNELS}}
 
 
 def golden_model(seed: int) -> R2DiffNetwork:
@@ -173,12 +175,16 @@ def write_golden(directory: str, seed: int = 0) -> list[Path]:
             for name, change in VARIANTS.items():
                 torch.manual_seed(seed + 3)  # the weights only a variant has (the motion convolution's)
                 variant = R2DiffNetwork(GOLDEN_CONFIG.replace(**change)).use_scheduler(Scheduler(schedule, change.get("prediction_type", "epsilon")))
-                variant.load_state_dict({**variant.state_dict(), **net.state_dict()})
+                weights = net.state_dict()
+                if variant.cfg.in_channels == RGB_CHANNELS:
+                    weights["enc.stem.0.weight"] = weights["enc.stem.0.weight"][:, :RGB_CHANNELS]
+                variant.load_state_dict({**variant.state_dict(), **weights})
                 if variant.cfg.center_image:
                     variant.set_image_mean(images[:-1])
                 variant.eval()
-                selftest = make_selftest(variant, schedule, normaliser, rgb[-1], depth[-1], index_motions, feats, REFINE_STEP,
-                                         seed + 2)
+                selftest = make_selftest(variant, schedule, normaliser, rgb[-1],
+                                         depth[-1] if variant.cfg.in_channels != RGB_CHANNELS else None, index_motions,
+                                         feats, REFINE_STEP, seed + 2)
                 path = out_dir / f"{name}.safetensors"
                 write_model_file(str(path), variant, schedule, schedule_info, normaliser, camera, index_motions, feats,
                                  selftest, {"golden_seed": seed})

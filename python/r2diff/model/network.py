@@ -18,7 +18,7 @@ import math
 import torch
 from torch import nn
 
-from r2diff.model.config import HEAD_GROUPS, ModelConfig
+from r2diff.model.config import HEAD_GROUPS, RGB_CHANNELS, RGBD_CHANNELS, ModelConfig
 from r2diff.model.encoder import Decoder, Encoder
 from r2diff.model.motion_basis import motion_basis, project, shape
 from r2diff.model.ste import sample_features, sample_patch_expanded
@@ -180,10 +180,17 @@ class R2DiffNetwork(nn.Module):
         self.grid_scale.copy_(torch.as_tensor(scale, dtype=torch.float32))
         self.grid_offset.copy_(torch.as_tensor(offset, dtype=torch.float32))
 
-    def _check_image(self, image: torch.Tensor) -> None:
+    def _input(self, image: torch.Tensor) -> torch.Tensor:
+        """The channels the network reads of an image batch: all four of RGB-D, or the RGB of an RGB-only model
+        (which takes RGB-D batches too: the one place where depth is dropped)."""
         expected = (self.cfg.in_channels, self.cfg.image_size, self.cfg.image_size)
+        if image.dim() == 4 and self.cfg.in_channels == RGB_CHANNELS and image.shape[1] == RGBD_CHANNELS:
+            image = image[:, :RGB_CHANNELS]
         if image.dim() != 4 or tuple(image.shape[1:]) != expected:
-            raise ValueError(f"R2DiffNetwork: expected images (B, {expected[0]}, {expected[1]}, {expected[2]}), got {tuple(image.shape)}")
+            needs = " (an RGB-D model needs depth)" if image.dim() == 4 and image.shape[1] == RGB_CHANNELS else ""
+            raise ValueError(f"R2DiffNetwork: expected images (B, {expected[0]}, {expected[1]}, {expected[2]}), "
+                             f"got {tuple(image.shape)}{needs}")
+        return image
 
     def _check(self, motion: torch.Tensor, steps: torch.Tensor) -> None:
         if motion.dim() != 3 or motion.shape[1:] != (self.cfg.motion_length, self.cfg.state_dim):
@@ -195,12 +202,11 @@ class R2DiffNetwork(nn.Module):
 
     def encode(self, image: torch.Tensor) -> torch.Tensor:
         """Feature map F (B, feature_dim, S, S) of an image batch (B, 4, S, S)."""
-        self._check_image(image)
-        return self.dec(self.enc(self._centre(image)))
+        return self.dec(self.enc(self._centre(self._input(image))))
 
     def set_image_mean(self, images: torch.Tensor) -> None:
-        """The per-pixel mean (4, S, S) of the training images (B, 4, S, S), for center_image."""
-        self.image_mean.copy_(images.to(torch.float64).mean(dim=0).to(self.image_mean.dtype))
+        """The per-pixel mean (C, S, S) of the training images (B, C or 4, S, S), for center_image."""
+        self.image_mean.copy_(self._input(images).to(torch.float64).mean(dim=0).to(self.image_mean.dtype))
 
     def _centre(self, image: torch.Tensor) -> torch.Tensor:
         return image - self.image_mean if self.cfg.center_image else image
@@ -243,8 +249,7 @@ class R2DiffNetwork(nn.Module):
         """Training path: the same output as model_output(encode(image), ...), but F is only evaluated at the
         STE sample points (ste.sample_patch_expanded), never materialised at full resolution."""
         self._check(motion, steps)
-        self._check_image(image)
-        coarse = self.dec.coarse(self.enc(self._centre(image)))
+        coarse = self.dec.coarse(self.enc(self._centre(self._input(image))))
         last = self.dec.last_upsample[0]
         grid = motion[..., 0:2] * self.grid_scale + self.grid_offset
         return self.project(self.predictor(sample_patch_expanded(coarse, last.weight, last.bias, grid), motion, steps,

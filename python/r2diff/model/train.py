@@ -22,7 +22,7 @@ import torch.distributed as dist
 from tqdm import tqdm
 
 from r2diff.model import data as data_io
-from r2diff.model.config import HEAD_GROUPS, ModelConfig, preset
+from r2diff.model.config import HEAD_GROUPS, RGB_CHANNELS, ModelConfig, preset
 from r2diff.model.motion_basis import SPECTRUM_FLOOR, neighbour_spectrum
 from r2diff.model.network import R2DiffNetwork
 from r2diff.model.scheduler import Scheduler
@@ -265,6 +265,10 @@ def train(opts: TrainOptions) -> TrainResult:
     cfg: ModelConfig = base
     train_count = data_io.training_episodes(opts.data, opts.limit_episodes, opts.val_episodes)
     train_split = data_io.read_split(opts.data, "train", cfg.image_size, train_count)
+    if train_split.images.shape[1] == RGB_CHANNELS and cfg.in_channels != RGB_CHANNELS:
+        if rank == 0:
+            print(f"{opts.data} holds no depth: training an RGB-only model")
+        cfg = cfg.replace(in_channels=RGB_CHANNELS)
     normaliser = data_io.normaliser_for(train_split.motions)
     normalised_motions = normaliser.normalise(train_split.motions)
     motions = torch.from_numpy(normalised_motions).to(torch.float32)
