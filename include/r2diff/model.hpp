@@ -64,11 +64,10 @@ struct LoadOptions {
   bool index_in_place = true;
 };
 
-struct SelfTestResult {
-  bool retrieved_match = false;  // the recorded entries (STE: the nearest; feature-map-mean: the k neighbours)
-  double max_abs_error = 0;  // against selftest.expected, normalised units
-  double tolerance = 0;
-};
+template <typename T>
+class Model;
+template <typename T>
+void check_self_test(Model<T>& model);  // r2diff/self_test.hpp
 
 template <typename T>
 class Model {
@@ -119,14 +118,7 @@ class Model {
     work_.noise.resize(static_cast<std::size_t>(denoiser_.max_batch() * states));
     work_.taus.resize(static_cast<std::size_t>(schedule_.steps() + 1));
     if (config_.correction_terms > 0) start_.resize(static_cast<std::size_t>(denoiser_.max_batch() * states));
-    if (options.run_self_test) {
-      const SelfTestResult result = self_test();
-      if (!result.retrieved_match || !(result.max_abs_error <= result.tolerance))
-        throw Error(where + ": self-test failed: " +
-                    (result.retrieved_match ? "" : std::string("retrieved a different motion; ")) +
-                    "max abs error " + std::to_string(result.max_abs_error) + " (tolerance " +
-                    std::to_string(result.tolerance) + ")");
-    }
+    if (options.run_self_test) check_self_test(*this);
   }
 
   Model(const Model&) = delete;
@@ -158,6 +150,11 @@ class Model {
 
  public:
   const nlohmann::json& metadata(const std::string& key) const { return meta_.at(key); }
+  const nlohmann::json& raw_metadata() const { return meta_; }  // every section, parsed
+  const SafetensorsFile& file() const { return file_; }
+  const std::string& path() const { return file_.path(); }
+  // Every entry's distance of the last retrieve_by_feature_map (J values).
+  const T* feature_map_distances() const { return map_distances_.data(); }
   const T* feature_map() const { return feature_map_.data(); }
   Denoiser<T>& denoiser() { return denoiser_; }
 
@@ -241,43 +238,6 @@ class Model {
         out[t * D + i] = (static_cast<double>(x[t * D + i]) + 1.0) / 2.0 * (norm_max_[i] - norm_min_[i]) + norm_min_[i];
       if (config_.rotation_6d == Rotation6d::kRows) rotation_6d_transposed(out + t * D + kStateRotation, out + t * D + kStateRotation);
     }
-  }
-
-  // The file's own check: preprocess selftest.rgb/depth, retrieve, refine with selftest.noise.
-  SelfTestResult self_test() {
-    const Index S = preprocessor_.stored_size, states = config_.motion_length * config_.state_dim;
-    const int n = metadata_field(meta_, file_.path(), "selftest", "refine_step", refine_step_);
-    if (n < 0 || n > schedule_.steps()) throw Error(file_.path() + ": selftest.refine_step outside 0..N");
-    const auto rgb = file_.read<std::uint8_t>("selftest.rgb", {S, S, 3});
-    const auto depth = preprocessor_.reads_depth() ? file_.read<float>("selftest.depth", {S, S}) : Buffer<float>{};
-    const auto noise = file_.read<T>("selftest.noise", {n + 1, config_.motion_length, config_.state_dim});
-    const auto expected = file_.read<double>("selftest.expected", {config_.motion_length, config_.state_dim});
-    SelfTestResult result;
-    result.tolerance = metadata_field(meta_, file_.path(), "selftest", "tolerance", 1e-4);
-    if (encode(rgb.data(), preprocessor_.reads_depth() ? depth.data() : nullptr, S, S, DepthRange{-1e30, 1e30}) != Status::kOk)
-      throw Error(file_.path() + ": selftest image is not usable");
-    const std::string mode = selftest_mode();
-    if ((mode == "feature-map-mean") != (rule_ == RetrievalRule::kFeatureMapMean))
-      throw Error(file_.path() + ": the self-test retrieves by '" + mode + "', the file's retrieval.rule differs");
-    std::vector<T> x(static_cast<std::size_t>(states));
-    if (rule_ == RetrievalRule::kFeatureMapMean) {
-      const std::vector<Index> entries = self_test_neighbours(result.retrieved_match);
-      mean_motion(entries.data(), neighbours_, x.data());
-    } else {
-      const Index best = self_test_nearest(result.retrieved_match);
-      std::copy_n(index_.motion(best), states, x.data());
-    }
-    refine(x.data(), 1, n, Start::kRetrieved, Sampler::kDdpm, 0,
-           [&](int j, T* out) { std::copy_n(noise.data() + j * states, states, out); });
-    for (Index i = 0; i < states; ++i) {  // std::max would drop a NaN: a NaN error is kept, and fails the check
-      const double error = std::abs(static_cast<double>(x[i]) - expected[i]);
-      if (std::isnan(error)) {
-        result.max_abs_error = error;
-        break;
-      }
-      result.max_abs_error = std::max(result.max_abs_error, error);
-    }
-    return result;
   }
 
  private:
@@ -378,51 +338,6 @@ class Model {
     return object.at(key).get<std::string>();
   }
 
-  std::string selftest_mode() const { return string_field(meta_.at("selftest"), "selftest", "mode", "ste"); }
-
-  // The STE rule's self-test retrieval: the nearest entry, or the recorded one when a float16 index swapped
-  // two entries within its rounding bound of each other (then refine what the exporter refined).
-  Index self_test_nearest(bool& match) {
-    Index best = -1;
-    T distance = 0;
-    retrieve(1, &best, &distance);
-    const Index expected = metadata_field(meta_, file_.path(), "selftest", "retrieved_index", Index{-2});
-    match = best == expected;
-    if (!match && best >= 0 && expected >= 0 && expected < index_.count) {
-      sample(index_.motion(expected), retrieval_.samples.data());
-      const double d_expected = double(index_.distance(expected, retrieval_.samples.data()));
-      match = d_expected - double(distance) <= index_.rounding_bound(expected, d_expected) + index_.rounding_bound(best, distance);
-      if (match) best = expected;
-    }
-    return std::max<Index>(best, 0);
-  }
-
-  // The feature-map-mean rule's: the k nearest entries against selftest.neighbours, the recorded k entries. A
-  // recorded entry the engine ranks just outside the k (its distance within a relative 1e-5 of the k-th:
-  // float32 pooling sums in another order than PyTorch's) still matches, and the recorded entries are averaged.
-  std::vector<Index> self_test_neighbours(bool& match) {
-    const auto& section = meta_.at("selftest");
-    const Index k = neighbours_;
-    if (!section.contains("neighbours") || !section.at("neighbours").is_array() ||
-        static_cast<Index>(section.at("neighbours").size()) != k)
-      throw Error(file_.path() + ": selftest.neighbours must list the " + std::to_string(k) + " entries the self-test averages");
-    std::vector<Index> expected;
-    for (const auto& entry : section.at("neighbours")) {
-      if (!entry.is_number_integer() || entry.get<Index>() < 0 || entry.get<Index>() >= index_.count)
-        throw Error(file_.path() + ": selftest.neighbours holds an entry outside 0..J-1");
-      expected.push_back(entry.get<Index>());
-    }
-    std::vector<Index> found(static_cast<std::size_t>(k));
-    std::vector<T> distances(static_cast<std::size_t>(k));
-    retrieve_by_feature_map(k, found.data(), distances.data());
-    const double kth = double(distances.back());
-    match = true;
-    for (Index entry : expected)
-      if (std::find(found.begin(), found.end(), entry) == found.end())
-        match = match && double(map_distances_[static_cast<std::size_t>(entry)]) <= kth * (1 + 1e-5);
-    return match ? expected : found;
-  }
-
   // A weight the engine does not consume means the file and the engine disagree about the architecture.
   void check_every_weight_used() const {
     for (const auto& [name, entry] : file_.tensors())
@@ -459,3 +374,5 @@ extern template class Model<float>;
 #endif
 
 }  // namespace r2diff
+
+#include "r2diff/self_test.hpp"  // the load-time check, on the model's public stages

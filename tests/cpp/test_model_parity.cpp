@@ -50,7 +50,7 @@ using Scalars = ::testing::Types<float, double>;
 TYPED_TEST_SUITE(ModelParity, Scalars);
 
 TYPED_TEST(ModelParity, SelfTestPassesAtLoad) {
-  const SelfTestResult result = this->model().self_test();
+  const SelfTestResult result = self_test(this->model());
   EXPECT_TRUE(result.retrieved_match);
   std::printf("  self-test max abs error %.3e (tolerance %.1e)\n", result.max_abs_error, result.tolerance);
   if (sizeof(TypeParam) == 4) {
