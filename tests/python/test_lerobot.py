@@ -93,7 +93,7 @@ def test_export_writes_lerobot_v3(metaworld):
     np.testing.assert_allclose(stats["observation.state"]["mean"], state.mean(0))
 
 
-def test_round_trip_gives_the_same_motions_and_images_and_trains(metaworld):
+def test_round_trip_gives_the_same_motions_and_images_and_trains(metaworld, capsys):
     root, data, exported = metaworld
     back = str(root / "back.h5")
     assert cli.main(["dataset", "import-lerobot", exported, back, "-T", "20"]) == 0
@@ -113,6 +113,10 @@ def test_round_trip_gives_the_same_motions_and_images_and_trains(metaworld):
             bound = (depth + 3.5) * math.log((deepest + 3.5) / 3.51) / 8190 * 1.001 + 1e-6
             assert np.all(np.abs(b[split]["depth"][()] - depth) <= bound)
     assert lapack_is_sound()  # decoding the depth video (FFmpeg's HEVC decoder) leaves this thread sound too
+    capsys.readouterr()
+    assert cli.main(["replay", back]) == 2
+    assert "imported from a LeRobot dataset, it holds no Meta-World start states" in capsys.readouterr().err
+
     train_export_predict(back, root)
 
 

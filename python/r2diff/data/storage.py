@@ -237,9 +237,22 @@ def open_dataset(path: str, needs: tuple[str, ...] = FRAMES_AND_MOTIONS) -> h5py
                          "(collect it again)")
     problem = layout_problem(f, needs)
     if problem:
+        imported = _is_imported(f)
         f.close()
+        if imported and any(name in needs for name in SIMULATION[len(FRAMES_AND_MOTIONS):]):
+            raise InputError(f"{path}: imported from a LeRobot dataset, it holds no Meta-World start states: it trains "
+                             "and predicts, but cannot be replayed or evaluated in the simulator")
         raise InputError(f"{path}: {problem}: not a complete r2diff dataset (`r2diff dataset check` lists every problem)")
     return f
+
+
+def _is_imported(f: h5py.File) -> bool:
+    """A dataset `r2diff dataset import-lerobot` wrote (its collection's source is "lerobot")."""
+    try:
+        collection = json.loads(f.attrs.get("collection", "{}"))
+    except (TypeError, ValueError):
+        return False
+    return isinstance(collection, dict) and collection.get("source") == "lerobot"
 
 
 def motion_point_of(f: h5py.File) -> str:
@@ -322,7 +335,7 @@ def check(path: str) -> list[str]:
         except ValueError:
             problems.append("root attribute 'collection' is not JSON")
             return problems
-        simulated = json.loads(f.attrs["collection"]).get("source") != "lerobot"
+        simulated = not _is_imported(f)
         per_episode = tuple(_PER_EPISODE) if simulated else IMPORTED_PER_EPISODE
         full_rate = full_rate if simulated else ()
         if point not in MOTION_POINTS or (version == 1 and point != "hand"):
