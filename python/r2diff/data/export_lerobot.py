@@ -137,7 +137,10 @@ def export_lerobot(path: str, out: str, rgb_video: fmt.VideoSettings = fmt.RGB_V
     rgb_key, depth_key = f"observation.images.{camera_name}", f"observation.images.{camera_name}_depth"
     videos = {rgb_key: _Videos(tmp, rgb_key, rgb_video, size, fps), depth_key: _Videos(tmp, depth_key, fmt.DEPTH_VIDEO, size, fps)}
     columns = {name: [] for name in ("observation.state", "action", *fmt.INDEX_COLUMNS)}
-    episodes, sampled_rgb, sampled_depth = [], [], []
+    episodes = []
+    # Image statistics from the code counts of every episode's sampled frames: summed, the dataset's.
+    rgb_levels, depth_levels = np.arange(256) / 255.0, depth_codec.dequantise(np.arange(fmt.DEPTH_QMAX + 1))
+    rgb_counts, depth_counts, sampled_frames = 0, 0, 0
     total = sum(len(s["seed"]) for s in splits.values())
     bar = tqdm(total=total, desc=f"export {task}", unit="episode", disable=not progress)
     try:
@@ -159,9 +162,10 @@ def export_lerobot(path: str, out: str, rgb_video: fmt.VideoSettings = fmt.RGB_V
                           "data/file_index": 0, "dataset_from_index": first, "dataset_to_index": first + length + 1,
                           "meta/episodes/chunk_index": 0, "meta/episodes/file_index": 0}
                 record |= videos[rgb_key].start_episode() | videos[depth_key].start_episode()
-                for rgb, depth in zip(episode["frames_rgb"], episode["frames_depth"]):
+                depth_codes = depth_codec.quantise(episode["frames_depth"])
+                for rgb, codes in zip(episode["frames_rgb"], depth_codes):
                     videos[rgb_key].writer.add(rgb)
-                    videos[depth_key].writer.add(depth_codec.quantise(depth))
+                    videos[depth_key].writer.add(codes)
                 record |= videos[rgb_key].end_episode() | videos[depth_key].end_episode()
                 columns["observation.state"] += list(state)
                 columns["action"] += list(action)
@@ -171,11 +175,13 @@ def export_lerobot(path: str, out: str, rgb_video: fmt.VideoSettings = fmt.RGB_V
                 columns["episode_index"] += [index] * (length + 1)
                 columns["index"] += list(range(first, first + length + 1))
                 columns["task_index"] += [0] * (length + 1)
-                rgb_sample = episode["frames_rgb"][::STATS_FRAME_STRIDE]
-                depth_sample = depth_codec.dequantise(depth_codec.quantise(episode["frames_depth"][::STATS_FRAME_STRIDE]))[..., None]
-                sampled_rgb.append(rgb_sample)
-                sampled_depth.append(depth_sample)
-                record |= _episode_stats(state, action, timestamps, first, index, rgb_key, rgb_sample, depth_key, depth_sample)
+                frames = len(episode["frames_rgb"][::STATS_FRAME_STRIDE])
+                episode_rgb = fmt.code_counts(episode["frames_rgb"][::STATS_FRAME_STRIDE], 256)
+                episode_depth = fmt.code_counts(depth_codes[::STATS_FRAME_STRIDE][..., None], fmt.DEPTH_QMAX + 1)
+                rgb_counts, depth_counts, sampled_frames = rgb_counts + episode_rgb, depth_counts + episode_depth, sampled_frames + frames
+                record |= _episode_stats(state, action, timestamps, first, index,
+                                         {rgb_key: fmt.image_stats(episode_rgb, rgb_levels, frames),
+                                          depth_key: fmt.image_stats(episode_depth, depth_levels, frames)})
                 episodes.append(record)
                 bar.update(1)
     finally:
@@ -217,8 +223,8 @@ def export_lerobot(path: str, out: str, rgb_video: fmt.VideoSettings = fmt.RGB_V
     }
     stats = {"observation.state": fmt.feature_stats(np.array(columns["observation.state"])),
              "action": fmt.feature_stats(np.array(columns["action"])),
-             rgb_key: fmt.image_stats(np.concatenate(sampled_rgb), 255.0),
-             depth_key: fmt.image_stats(np.concatenate(sampled_depth), 1.0),
+             rgb_key: fmt.image_stats(rgb_counts, rgb_levels, sampled_frames),
+             depth_key: fmt.image_stats(depth_counts, depth_levels, sampled_frames),
              **{name: fmt.feature_stats(np.array(columns[name])[:, None]) for name in fmt.INDEX_COLUMNS}}
     for name, content in ((fmt.INFO_PATH, info), (fmt.STATS_PATH, stats)):
         with open(os.path.join(tmp, name), "w") as handle:
@@ -229,11 +235,10 @@ def export_lerobot(path: str, out: str, rgb_video: fmt.VideoSettings = fmt.RGB_V
     return {"episodes": len(episodes), "frames": len(columns["index"]), "fps": fps}
 
 
-def _episode_stats(state, action, timestamps, first, index, rgb_key, rgb_sample, depth_key, depth_sample) -> dict:
-    """The per-episode `stats/<feature>/<statistic>` columns of meta/episodes."""
+def _episode_stats(state, action, timestamps, first, index, images: dict) -> dict:
+    """The per-episode `stats/<feature>/<statistic>` columns of meta/episodes; `images`: each video's image_stats."""
     rows = len(timestamps)
-    per_feature = {"observation.state": fmt.feature_stats(state), "action": fmt.feature_stats(action),
-                   rgb_key: fmt.image_stats(rgb_sample, 255.0), depth_key: fmt.image_stats(depth_sample, 1.0),
+    per_feature = {"observation.state": fmt.feature_stats(state), "action": fmt.feature_stats(action), **images,
                    "timestamp": fmt.feature_stats(timestamps[:, None]),
                    "frame_index": fmt.feature_stats(np.arange(rows)[:, None]),
                    "episode_index": fmt.feature_stats(np.full((rows, 1), index)),

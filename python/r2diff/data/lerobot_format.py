@@ -284,9 +284,32 @@ def feature_stats(values: np.ndarray) -> dict:
     return {name: np.asarray(value).tolist() for name, value in stats.items()}
 
 
-def image_stats(frames: np.ndarray, scale: float) -> dict:
-    """Per-channel statistics of (N, H, W, C) frames divided by `scale`, shaped (C, 1, 1) as LeRobot stores them."""
-    channels = frames.shape[-1]
-    stats = feature_stats(np.asarray(frames, dtype=np.float64).reshape(-1, channels) / scale)
-    shaped = {name: np.reshape(value, (channels, 1, 1)).tolist() for name, value in stats.items() if name != "count"}
-    return shaped | {"count": [len(frames)]}
+def code_counts(codes: np.ndarray, levels: int) -> np.ndarray:
+    """(..., C) integer codes in 0..levels-1 (8-bit colour, 12-bit depth codes) -> their counts per channel (C, levels)."""
+    flat = np.asarray(codes).reshape(-1, codes.shape[-1])
+    return np.stack([np.bincount(flat[:, c], minlength=levels) for c in range(flat.shape[1])])
+
+
+def image_stats(counts: np.ndarray, values: np.ndarray, frames: int) -> dict:
+    """LeRobot's per-channel statistics, shaped (C, 1, 1), of pixels that take one of `values` (L,), from their counts
+    (C, L) (code_counts): the same numbers as over the pixels themselves (quantiles interpolated between order
+    statistics as numpy's), in memory that does not grow with the frames; counts of episodes add up."""
+    counts, values = np.asarray(counts, dtype=np.int64), np.asarray(values, dtype=np.float64)
+    total = counts.sum(axis=1)
+    mean = counts @ values / total
+    stats = {"min": [values[np.flatnonzero(c)[0]] for c in counts], "max": [values[np.flatnonzero(c)[-1]] for c in counts],
+             "mean": mean, "std": np.sqrt((counts * (values[None] - mean[:, None]) ** 2).sum(axis=1) / total)}
+    cumulative = np.cumsum(counts, axis=1)
+
+    def order_statistic(channel: int, k: int) -> float:  # the k-th smallest pixel (from 0) of a channel
+        return values[np.searchsorted(cumulative[channel], k, side="right")]
+
+    for q in QUANTILES:
+        row = []
+        for channel, n in enumerate(total):
+            position = q * (n - 1)
+            low = int(np.floor(position))
+            a, b = order_statistic(channel, low), order_statistic(channel, min(low + 1, n - 1))
+            row.append(a + (b - a) * (position - low))
+        stats[f"q{round(q * 100):02d}"] = row
+    return {name: np.reshape(value, (-1, 1, 1)).tolist() for name, value in stats.items()} | {"count": [frames]}
