@@ -28,6 +28,7 @@ from r2diff.errors import InputError
 NO_DEPTH = "none"
 ROTATION_FORMATS = ("quat-xyzw", "quat-wxyz", "matrix", "rotvec", "euler-xyz", "euler-XYZ", "euler-zyx", "euler-ZYX")
 POSITION_UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001}
+NUMERIC_DTYPES = ("float32", "float64", "int32", "int64")
 ROTATION_WIDTH = {"quat-xyzw": 4, "quat-wxyz": 4, "matrix": 9, "rotvec": 3}
 
 
@@ -42,10 +43,10 @@ class Column:
     def parse(cls, text: str, option: str, features: dict, width: int | None) -> Column:
         feature, _, selection = text.partition(":")
         if feature not in features:
-            numeric = sorted(k for k, v in features.items() if v.get("dtype") in ("float32", "float64", "int64", "int32"))
+            numeric = sorted(k for k, v in features.items() if v.get("dtype") in NUMERIC_DTYPES)
             raise InputError(f"{option} {text}: the dataset has no feature {feature!r} (its numeric features: {', '.join(numeric)})")
         spec = features[feature]
-        if spec.get("dtype") not in ("float32", "float64", "int32", "int64"):
+        if spec.get("dtype") not in NUMERIC_DTYPES:
             raise InputError(f"{option} {text}: feature {feature!r} is {spec.get('dtype')}, not numeric")
         size = int(np.prod(spec.get("shape", [1])))
         names = spec.get("names")
@@ -266,8 +267,8 @@ def import_lerobot(root: str, out: str, mapping: Mapping, calibration_path: str 
     episode_of = np.asarray(data["episode_index"])[order]
     values = {name: np.asarray(data[name], dtype=np.float64)[order].reshape(len(order), -1)
               for name in columns if name not in ("episode_index", "frame_index")}
-    bounds = {int(e): (int(a), int(b)) for e, a, b in zip(*np.unique(episode_of, return_index=True),
-                                                             np.cumsum(np.unique(episode_of, return_counts=True)[1]))}
+    present, starts, counts = np.unique(episode_of, return_index=True, return_counts=True)
+    bounds = {int(e): (int(a), int(a + n)) for e, a, n in zip(present, starts, counts)}
 
     result = {}
     for split, indices in chosen.items():
@@ -329,7 +330,7 @@ def import_lerobot(root: str, out: str, mapping: Mapping, calibration_path: str 
     with h5py.File(tmp, "w") as f:
         f.attrs.update(schema_version=2, task=str(task_name), camera_name=mapping.image_key, image_size=size,
                        motion_length=motion_length, seed_base=0, complete=True,
-                       collection=json.dumps({"source": "lerobot", "dataset": os.path.abspath(root), "motion_point": "mocap",
+                       collection=json.dumps({"source": storage.IMPORTED_SOURCE, "dataset": os.path.abspath(root), "motion_point": "mocap",
                                               "fps": fps, "mapping": mapping.__dict__, "train": f"{chosen['train'].start}:{chosen['train'].stop}",
                                               "test": f"{chosen['test'].start}:{chosen['test'].stop}"}),
                        versions=json.dumps(storage.package_versions()))

@@ -60,6 +60,7 @@ _COMPRESSED = {"rgb", "depth"}
 # simulator start states, no full-rate trajectories; enough to train and predict, not to replay in Meta-World.
 # `depth` too, unless the camera had none.
 IMPORTED_PER_EPISODE = ("rgb", "motion", "seed", "length")
+IMPORTED_SOURCE = "lerobot"  # the `collection` source of such a dataset
 
 
 def package_versions() -> dict[str, str]:
@@ -252,7 +253,7 @@ def _is_imported(f: h5py.File) -> bool:
         collection = json.loads(f.attrs.get("collection", "{}"))
     except (TypeError, ValueError):
         return False
-    return isinstance(collection, dict) and collection.get("source") == "lerobot"
+    return isinstance(collection, dict) and collection.get("source") == IMPORTED_SOURCE
 
 
 def motion_point_of(f: h5py.File) -> str:
@@ -430,7 +431,8 @@ def check(path: str) -> list[str]:
             shared = np.intersect1d(seeds["train"], seeds["test"])
             if shared.size:
                 problems.append(f"train and test share {shared.size} seeds (e.g. {shared[:5].tolist()})")
-            same = (vecs["train"][:, None, :] == vecs["test"][None, :, :]).all(-1) if vecs else np.zeros(1, bool)
-            if same.any():
-                problems.append(f"train and test share {int(same.any(1).sum())} start states (identical rand_vec)")
+            if vecs:  # simulated datasets: their start states
+                same = (vecs["train"][:, None, :] == vecs["test"][None, :, :]).all(-1)
+                if same.any():
+                    problems.append(f"train and test share {int(same.any(1).sum())} start states (identical rand_vec)")
     return problems
