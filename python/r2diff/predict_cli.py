@@ -169,25 +169,15 @@ def read_camera(path: str) -> tuple[np.ndarray, np.ndarray]:
 def pairs(rgb: str, depth: str | None) -> list[tuple[str, str, str | None]]:
     """(stem, colour path, depth path) of one image pair or of every pair of two directories; without depth (an
     RGB-only model), the colour images with None."""
-    if depth is None:
-        if not os.path.isdir(rgb):
-            if not os.path.isfile(rgb):
-                raise InputError(f"{rgb}: no such file")
-            return [(os.path.splitext(os.path.basename(rgb))[0], rgb, None)]
-        found = [(os.path.splitext(n)[0], os.path.join(rgb, n), None) for n in sorted(os.listdir(rgb))
-                 if os.path.splitext(n)[1].lower() in COLOUR_SUFFIXES]
-        if not found:
-            raise InputError(f"{rgb}: no PNG/JPEG colour images")
-        return found
-    if os.path.isdir(rgb) != os.path.isdir(depth):
+    if depth is not None and os.path.isdir(rgb) != os.path.isdir(depth):
         raise InputError("--rgb and --depth must both be files or both be directories")
     if not os.path.isdir(rgb):
-        for path in (rgb, depth):
+        for path in (rgb, depth) if depth is not None else (rgb,):
             if not os.path.isfile(path):
                 raise InputError(f"{path}: no such file")
         return [(os.path.splitext(os.path.basename(rgb))[0], rgb, depth)]
     depths = {}
-    for name in sorted(os.listdir(depth)):
+    for name in sorted(os.listdir(depth)) if depth is not None else ():
         stem, suffix = os.path.splitext(name)
         if suffix.lower() in DEPTH_SUFFIXES:
             depths.setdefault(stem, os.path.join(depth, name))
@@ -195,9 +185,9 @@ def pairs(rgb: str, depth: str | None) -> list[tuple[str, str, str | None]]:
     for name in sorted(os.listdir(rgb)):
         stem, suffix = os.path.splitext(name)
         if suffix.lower() in COLOUR_SUFFIXES:
-            if stem not in depths:
+            if depth is not None and stem not in depths:
                 raise InputError(f"{os.path.join(rgb, name)}: no depth image {stem}.(png|npy|exr) in {depth}")
-            found.append((stem, os.path.join(rgb, name), depths[stem]))
+            found.append((stem, os.path.join(rgb, name), depths.get(stem)))
     if not found:
         raise InputError(f"{rgb}: no PNG/JPEG colour images")
     return found

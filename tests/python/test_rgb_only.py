@@ -83,11 +83,35 @@ def test_an_rgbd_model_asks_for_depth_and_configs_name_their_channels():
         preset("cpu", motion_length=8, in_channels=5)
 
 
-def test_the_engine_refuses_an_rgbd_prediction_without_depth(tmp_path):
+def test_the_engine_refuses_an_rgbd_prediction_without_depth(tmp_path, capsys):
+    from PIL import Image
+
     data = write_synthetic_dataset(str(tmp_path / "syn.h5"), train=10, test=3, image_size=64, motion_length=8)
-    predictor = _engine.Predictor(train_and_export(data, tmp_path))
+    model = train_and_export(data, tmp_path)
+    predictor = _engine.Predictor(model)
     assert predictor.reads_depth is True
     with h5py.File(data, "r") as f:
         rgb = f["test/rgb"][0]
     with pytest.raises(ValueError, match="depth is needed"):
         predictor.predict(rgb)
+    Image.fromarray(rgb).save(tmp_path / "a.png")
+    capsys.readouterr()
+    assert cli.main(["predict", "--model", model, "--rgb", str(tmp_path / "a.png"), "--out", str(tmp_path / "a.json")]) == 2
+    assert "an RGB-D model: --depth is needed" in capsys.readouterr().err and not (tmp_path / "a.json").exists()
+
+
+def test_r2diff_predict_takes_no_depth_for_an_rgb_only_model(rgb_model, tmp_path, capsys):
+    from PIL import Image
+
+    data, model = rgb_model
+    with h5py.File(data, "r") as f:
+        rgb = f["test/rgb"][1]
+    (tmp_path / "frames").mkdir()
+    Image.fromarray(rgb).save(tmp_path / "frames" / "a.png")
+    assert cli.main(["predict", "--model", model, "--rgb", str(tmp_path / "frames" / "a.png"), "--out", str(tmp_path / "a.json")]) == 0
+    assert cli.main(["predict", "--model", model, "--rgb", str(tmp_path / "frames"), "--out", str(tmp_path / "out"),
+                     "--no-progress"]) == 0
+    single, listed = (json.load(open(p)) for p in (tmp_path / "a.json", tmp_path / "out" / "a.json"))
+    engine = _engine.Predictor(model).predict(rgb)["motion"][0]
+    np.testing.assert_allclose([row["u"] for row in single["motion"]], engine[:, 0], rtol=0, atol=1e-4)
+    assert single["motion"] == listed["motion"]
