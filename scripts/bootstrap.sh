@@ -40,9 +40,11 @@ install_debian_packages() {
   DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -qq --no-install-recommends "${missing[@]}" >/dev/null
 }
 
-# Everything the editable install compiles or reads: a change to any of it re-runs pip.
+# Everything the editable install compiles or reads: a change to any of it re-runs pip. The editable install maps
+# each Python module by name, so a module added, moved or removed re-runs it too.
 python_inputs_hash() {
-  (cd "$R2DIFF_ROOT" && cat pyproject.toml CMakeLists.txt $(git ls-files -co --exclude-standard include python/bindings cmake | sort)) |
+  (cd "$R2DIFF_ROOT" && cat pyproject.toml CMakeLists.txt $(git ls-files -co --exclude-standard include python/bindings cmake | sort) &&
+    git ls-files -co --exclude-standard python/r2diff | sort) |
     sha256sum | cut -d' ' -f1
 }
 

@@ -1,6 +1,5 @@
 """The Diffusion-Policy-style baseline: its encoder, schedule, sampler, resume exactness, learning and CLI."""
 
-import argparse
 import csv
 import json
 import math
@@ -150,16 +149,19 @@ def test_missing_dataset_names_the_path(tmp_path):
         dp.train(dp.DiffusionPolicyOptions(str(tmp_path / "nowhere.h5"), str(tmp_path / "run"), **TINY))
 
 
-def test_register_parses_every_option_with_help():
-    parser = argparse.ArgumentParser()
-    dp.register(parser.add_subparsers(dest="kind"))
-    args = parser.parse_args(["dp", "--data", "d.h5", "--out", "run", "--iterations", "7", "--lr", "3e-4", "--threads", "1",
-                              "--max-minutes", "2.5", "--limit-episodes", "40", "--down-dims", "16", "32", "--resume",
-                              "--no-progress"])
-    opts = dp.options_from_args(args)
+def test_command_parses_every_option_with_help():
+    from r2diff.cli import build_parser
+    from r2diff.commands.baseline import options_from_args
+
+    parser = build_parser("baseline")
+    args = parser.parse_args(["baseline", "dp", "--data", "d.h5", "--out", "run", "--iterations", "7", "--lr", "3e-4",
+                              "--threads", "1", "--max-minutes", "2.5", "--limit-episodes", "40", "--down-dims", "16", "32",
+                              "--resume", "--no-progress"])
+    opts = options_from_args(args)
     assert (opts.data, opts.out, opts.iterations, opts.lr, opts.threads) == ("d.h5", "run", 7, 3e-4, 1)
     assert (opts.max_minutes, opts.limit_episodes, opts.down_dims, opts.resume, opts.progress) == (2.5, 40, (16, 32), True, False)
-    defaults = dp.options_from_args(parser.parse_args(["dp", "--data", "d.h5", "--out", "run"]))
+    defaults = options_from_args(parser.parse_args(["baseline", "dp", "--data", "d.h5", "--out", "run"]))
     assert defaults == dp.DiffusionPolicyOptions("d.h5", "run")
-    sub = parser._subparsers._group_actions[0].choices["dp"]
+    baseline = parser._subparsers._group_actions[0].choices["baseline"]
+    sub = baseline._subparsers._group_actions[0].choices["dp"]
     assert all(action.help for action in sub._actions)

@@ -1,6 +1,5 @@
 """The VINN baseline: BYOL training resumes exactly and learns, and the kNN rule is softmax(-d) over the k nearest."""
 
-import argparse
 import csv
 import json
 
@@ -10,6 +9,7 @@ import torch
 
 from r2diff.baselines import load as load_baseline
 from r2diff.baselines import vinn
+from r2diff.baselines.fit import LOG_CSV
 from r2diff.errors import InputError
 from r2diff.model.data import read_split
 from r2diff.model.synthetic import write_synthetic_dataset
@@ -41,7 +41,7 @@ def test_resumed_run_matches_uninterrupted(dataset, tmp_path):
             assert torch.equal(a[part][key], b[part][key]), f"{part}.{key} differs after resume"
     ia, ib = (torch.load(tmp_path / run / vinn.INDEX, weights_only=True) for run in ("split", "straight"))
     assert ia["iteration"] == 4 and torch.equal(ia["features"], ib["features"])
-    with open(tmp_path / "split" / vinn.LOG_CSV, newline="") as f:
+    with open(tmp_path / "split" / LOG_CSV, newline="") as f:
         assert [int(r["iteration"]) for r in csv.DictReader(f)] == [1, 2, 3, 4]
 
     # A finished run called again only rebuilds a missing index, from the same weights.
@@ -104,22 +104,26 @@ def test_trained_policy_retrieves_a_training_image_first(dataset, tmp_path):
 
 def test_byol_loss_decreases(dataset, tmp_path):
     vinn.train(_opts(dataset, tmp_path / "run", 30))
-    with open(tmp_path / "run" / vinn.LOG_CSV, newline="") as f:
+    with open(tmp_path / "run" / LOG_CSV, newline="") as f:
         loss = [float(r["loss"]) for r in csv.DictReader(f)]
     assert len(loss) == 30 and np.isfinite(loss).all()
     assert np.mean(loss[-5:]) < 0.7 * np.mean(loss[:5]), loss
 
 
-def test_register_parses_every_option():
-    parser = argparse.ArgumentParser()
-    vinn.register(parser.add_subparsers(dest="kind"))
-    args = parser.parse_args(["vinn", "--data", "d.h5", "--out", "run", "--iterations", "7", "--k", "9", "--resume",
-                              "--threads", "1", "--max-minutes", "2.5", "--limit-episodes", "40", "--no-progress"])
-    opts = vinn.options_from_args(args)
+def test_command_parses_every_option():
+    from r2diff.cli import build_parser
+    from r2diff.commands.baseline import options_from_args
+
+    parser = build_parser("baseline")
+    args = parser.parse_args(["baseline", "vinn", "--data", "d.h5", "--out", "run", "--iterations", "7", "--k", "9",
+                              "--resume", "--threads", "1", "--max-minutes", "2.5", "--limit-episodes", "40", "--no-progress"])
+    opts = options_from_args(args)
+    assert isinstance(opts, vinn.VinnOptions)
     assert (opts.data, opts.out, opts.iterations, opts.k, opts.resume, opts.threads, opts.max_minutes,
             opts.limit_episodes, opts.progress) == ("d.h5", "run", 7, 9, True, 1, 2.5, 40, False)
     assert opts.batch_size == 64 and opts.lr == 3e-4 and opts.image_size == 64
-    help_text = parser._subparsers._group_actions[0].choices["vinn"].format_help()
+    baseline = parser._subparsers._group_actions[0].choices["baseline"]
+    help_text = baseline._subparsers._group_actions[0].choices["vinn"].format_help()
     assert "--limit-episodes" in help_text and "softmax" in help_text
 
 

@@ -1,5 +1,6 @@
-"""The package's modules import each other without a cycle, function-level imports included, and the product's
-modules never import the studies (docs/architecture.md, "The repository, layer by layer")."""
+"""The package's modules import each other without a cycle, function-level imports included; the product's modules
+never import the studies; and only the commands parse arguments (docs/architecture.md, "The repository, layer by
+layer")."""
 
 import ast
 from pathlib import Path
@@ -36,16 +37,21 @@ def import_graph() -> dict[str, set[str]]:
 
 
 STUDIES = ("r2diff.evaluation", "r2diff.baselines")
+COMMANDS = ("r2diff.commands", "r2diff.cli")
+
+
+def within(module: str, packages: tuple[str, ...]) -> bool:
+    return any(module == p or module.startswith(p + ".") for p in packages)
 
 
 def test_the_product_does_not_import_the_studies():
-    """docs/architecture.md: the studies use the product, never the other way round; the command table, which
-    loads every subcommand by name, is the one module outside them that names them."""
+    """docs/architecture.md: the studies use the product, never the other way round; the commands, which call
+    both, are the one layer above them."""
     def is_study(module: str) -> bool:
-        return any(module == s or module.startswith(s + ".") for s in STUDIES)
+        return within(module, STUDIES)
 
     graph = import_graph()
-    product = [m for m in graph if not is_study(m) and m != "r2diff.commands"]
+    product = [m for m in graph if not is_study(m) and not within(m, COMMANDS)]
     assert "r2diff.model.export" in product and "r2diff.data.storage" in product
     leaks = {m: sorted(filter(is_study, graph[m])) for m in product if any(map(is_study, graph[m]))}
     assert not leaks, f"product modules importing the studies: {leaks}"
@@ -70,3 +76,24 @@ def test_no_module_imports_itself_through_others():
     for node in sorted(graph):
         visit(node, [], done)
     assert not cycles, "import cycles: " + "; ".join(" -> ".join(c) for c in cycles[:5])
+
+
+def test_only_the_commands_parse_arguments():
+    """Every option is defined in r2diff.commands; the library below it takes values, never a parser or its
+    namespace, and never imports the commands."""
+    graph = import_graph()
+    assert "r2diff.commands.train" in graph and "r2diff.commands" in graph["r2diff.commands.train"]
+    library = [m for m in graph if not within(m, COMMANDS)]
+    uses_commands = {m: sorted(d for d in graph[m] if within(d, COMMANDS)) for m in library
+                     if any(within(d, COMMANDS) for d in graph[m])}
+    assert not uses_commands, f"library modules importing the commands: {uses_commands}"
+    parsing = []
+    for path in sorted(PACKAGE.rglob("*.py")):
+        if within(module_name(path), COMMANDS):
+            continue
+        for node in ast.walk(ast.parse(path.read_text())):
+            names = [a.name for a in node.names] if isinstance(node, ast.Import) else \
+                [node.module] if isinstance(node, ast.ImportFrom) else []
+            if "argparse" in names:
+                parsing.append(module_name(path))
+    assert not parsing, f"library modules that import argparse: {sorted(set(parsing))}"

@@ -13,7 +13,7 @@ from r2diff.model.network import R2DiffNetwork
 from r2diff.model.predict import index_features, predict
 from r2diff.model.scheduler import Scheduler
 from r2diff.schedule import linear_schedule
-from r2diff.train import model_overrides_from_args
+from r2diff.commands.train import model_overrides_from_args
 
 
 def times(length):

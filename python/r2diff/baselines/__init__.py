@@ -1,25 +1,22 @@
 """Learned baselines of the evaluation (issue: Evaluation on Meta-World), each trained on a dataset's train split.
 
-Every baseline module offers the same three things, so `r2diff eval` treats them alike:
+Every baseline module offers the same two things, so `r2diff eval` treats them alike (and `r2diff baseline
+KIND`, in r2diff.commands.baseline, trains each):
 
 - ``train(opts)``: train on ``opts.data`` into ``opts.out`` (atomic checkpoints, ``resume`` continues to the
   same weights), writing ``baseline.json`` (kind, options, normaliser, image size) next to the checkpoint;
 - ``load(run_dir)``: the trained policy, an object with ``predict(image, generator) -> Prediction`` (a (T, 10)
   normalised motion, and the training episodes it was retrieved from, if any) for one preprocessed image
   ``(1, 4, S, S)`` (r2diff.model.data.preprocess_images), an ``image_size`` and a ``normaliser``
-  (r2diff.schedule.Normaliser) that maps the motion back to the dataset's units;
-- ``register(subparsers)``: its ``r2diff baseline <kind>`` training command.
+  (r2diff.schedule.Normaliser) that maps the motion back to the dataset's units.
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from typing import TYPE_CHECKING
-
-from r2diff.commands import add_threads
 
 if TYPE_CHECKING:
     import torch
@@ -89,35 +86,7 @@ class BaselineOptions:
     threads: int = 1  # torch CPU threads, as --threads
 
 
-def add_common_arguments(parser: argparse.ArgumentParser, defaults) -> None:
-    """The shared training options; `defaults` is the kind's options dataclass with its defaults."""
-    parser.add_argument("--data", required=True, help="dataset HDF5 file (r2diff collect)")
-    parser.add_argument("--out", required=True, help="run directory: checkpoint.pt, train.csv, baseline.json")
-    parser.add_argument("--iterations", type=int, default=defaults.iterations, help="total optimiser steps")
-    parser.add_argument("--batch-size", type=int, default=defaults.batch_size, help="training episodes per batch")
-    parser.add_argument("--lr", type=float, default=defaults.lr, help="learning rate")
-    parser.add_argument("--seed", type=int, default=defaults.seed, help="seed of initial weights, batch order and random draws")
-    parser.add_argument("--image-size", type=int, default=defaults.image_size, help="network image side (divides the stored one)")
-    parser.add_argument("--checkpoint-every", type=int, default=defaults.checkpoint_every, help="iterations between checkpoints")
-    parser.add_argument("--max-minutes", type=float, default=None, help="stop (with a checkpoint) after this many minutes")
-    parser.add_argument("--limit-episodes", type=int, default=None, help="use only the first E training episodes")
-    parser.add_argument("--val-episodes", type=int, default=0,
-                        help="train episodes after the first E held out: their loss is logged at every checkpoint (train.csv)")
-    add_threads(parser)
-    parser.add_argument("--resume", action="store_true", help="continue from RUN_DIR/checkpoint.pt")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
-def check_inputs(args: argparse.Namespace) -> None:
-    """A dataset that cannot be read, or a run directory that cannot be one, named before any work."""
-    from r2diff.data.storage import open_dataset
-    from r2diff.errors import check_run_dir
-
-    open_dataset(args.data).close()
-    check_run_dir(args.out)
 
 
-def common_options(args: argparse.Namespace) -> dict:
-    """The shared options of parsed arguments, as keyword arguments of an options dataclass."""
-    shared = {f.name for f in fields(BaselineOptions)} - {"progress"}
-    return {name: getattr(args, name) for name in shared} | {"progress": not args.no_progress}

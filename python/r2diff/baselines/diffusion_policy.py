@@ -13,7 +13,6 @@ Step n runs 1..N with n = 0 the clean motion, as r2diff.schedule's arrays (diffu
 
 from __future__ import annotations
 
-import argparse
 import copy
 import json
 import math
@@ -27,12 +26,9 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from r2diff import schedule as sched
-from r2diff.commands import HelpFormatter
-from r2diff.baselines import (RUN_INFO, BaselineOptions, Prediction, add_common_arguments, check_inputs,
-                              common_options)
+from r2diff.baselines import (RUN_INFO, BaselineOptions, Prediction)
 from r2diff.baselines.fit import FitResult, fit, validation_split
 from r2diff.baselines.resnet import ResNet18GN, channels_per_group
-from r2diff.errors import InputError
 from r2diff.model import data as data_io
 from r2diff.model.export import fallback_duration
 from r2diff.model.scheduler import Scheduler
@@ -326,43 +322,7 @@ def load(run_dir: str) -> DiffusionPolicy:
 # --------------------------------------------------------------------------------------------------
 
 
-def register(subparsers: argparse._SubParsersAction) -> None:
-    d = DiffusionPolicyOptions(data="", out="")
-    p = subparsers.add_parser(
-        "dp",
-        help="train the Diffusion-Policy-style baseline (ResNet-18-GN + conditional 1-D U-Net, cosine schedule)",
-        description="Trains the Diffusion-Policy-style baseline end to end on the train split of DATASET: a "
-        "ResNet-18 with GroupNorm encodes the RGB-D image, a FiLM-conditioned 1-D temporal U-Net predicts the "
-        "noise of the whole normalised motion under the squaredcos_cap_v2 schedule (MSE, AdamW, EMA weights). "
-        "Writes RUN_DIR/checkpoint.pt, train.csv and baseline.json.",
-        formatter_class=HelpFormatter,
-    )
-    add_common_arguments(p, d)
-    p.add_argument("--weight-decay", type=float, default=d.weight_decay, help="AdamW weight decay")
-    p.add_argument("--ema-decay", type=float, default=d.ema_decay, help="EMA decay of the weights that prediction uses")
-    p.add_argument("--diffusion-steps", type=int, default=d.diffusion_steps, help="N, the diffusion steps of training and sampling")
-    p.add_argument("--encoder-width", type=int, default=d.encoder_width, help="ResNet-18 stem channels (feature = 8x)")
-    p.add_argument("--down-dims", type=int, nargs="+", default=list(d.down_dims), help="U-Net channels per level")
-    p.add_argument("--kernel-size", type=int, default=d.kernel_size, help="U-Net temporal convolution kernel")
-    p.add_argument("--n-groups", type=int, default=d.n_groups, help="U-Net GroupNorm groups")
-    p.add_argument("--step-embed-dim", type=int, default=d.step_embed_dim, help="diffusion-step embedding size")
-    p.set_defaults(func=run)
 
 
-def options_from_args(args: argparse.Namespace) -> DiffusionPolicyOptions:
-    return DiffusionPolicyOptions(
-        **common_options(args), weight_decay=args.weight_decay, ema_decay=args.ema_decay,
-        diffusion_steps=args.diffusion_steps, encoder_width=args.encoder_width, down_dims=tuple(args.down_dims),
-        kernel_size=args.kernel_size, n_groups=args.n_groups, step_embed_dim=args.step_embed_dim,
-    )
 
 
-def run(args: argparse.Namespace) -> int:
-    check_inputs(args)
-    try:
-        result = train(options_from_args(args))
-    except (ValueError, FileNotFoundError, FloatingPointError) as err:
-        raise InputError(f"{err}")
-    print(f"trained to iteration {result.iteration}: loss {result.last_loss:.5g}; "
-          f"checkpoint {os.path.join(args.out, CHECKPOINT)}")
-    return 0

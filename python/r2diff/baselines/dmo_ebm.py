@@ -32,7 +32,6 @@ train.csv and baseline.json.
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 from dataclasses import asdict, dataclass
@@ -43,11 +42,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from r2diff.commands import HelpFormatter
-from r2diff.baselines import (RUN_INFO, BaselineOptions, Prediction, add_common_arguments, check_inputs,
-                              common_options)
+from r2diff.baselines import (RUN_INFO, BaselineOptions, Prediction)
 from r2diff.baselines.fit import fit, resumed_checkpoint, validation_split
-from r2diff.errors import InputError
 from r2diff.model import data as data_io
 from r2diff.model.config import ModelConfig, preset
 from r2diff.model.encoder import Decoder, Encoder
@@ -334,42 +330,7 @@ def load(run_dir: str) -> DmoEbmPolicy:
 # --------------------------------------------------------------------------------------------------
 
 
-def register(subparsers: argparse._SubParsersAction) -> None:
-    d = DmoEbmOptions(data="", out="")
-    p = subparsers.add_parser(
-        "dmo-ebm",
-        help="DMO-EBM: an STE energy model ranks the training motions, a Deep Motion Optimizer refines the best",
-        description="Trains the DMO-EBM baseline on the train split of DATASET: an energy-based model over (image, "
-        "motion) with STE features (cross-entropy against other training motions and perturbed ground truths) and a "
-        "Deep Motion Optimizer that regresses a perturbed motion back to the ground truth in unrolled passes. A "
-        "prediction refines the lowest-energy training motions and executes the lowest-energy result. Writes "
-        "RUN_DIR/checkpoint.pt, train.csv and baseline.json.",
-        formatter_class=HelpFormatter,
-    )
-    add_common_arguments(p, d)
-    p.add_argument("--negatives", type=int, default=d.negatives,
-                   help="negatives per image: the batch's other motions, the rest perturbed ground truths")
-    p.add_argument("--refine-passes", type=int, default=d.refine_passes, help="DMO passes (unrolled in training)")
-    p.add_argument("--candidates", type=int, default=d.candidates, help="lowest-energy training motions refined at inference")
-    p.set_defaults(func=run)
 
 
-def options_from_args(args: argparse.Namespace) -> DmoEbmOptions:
-    return DmoEbmOptions(**common_options(args), negatives=args.negatives, refine_passes=args.refine_passes,
-                         candidates=args.candidates)
 
 
-def run(args: argparse.Namespace) -> int:
-    check_inputs(args)
-    opts = options_from_args(args)
-    for flag, value in (("--refine-passes", opts.refine_passes), ("--candidates", opts.candidates)):
-        if value < 1:
-            raise InputError(f"{flag} must be at least 1, got {value}")
-    try:
-        result = train(opts)
-    except (ValueError, FileNotFoundError, FloatingPointError) as err:
-        raise InputError(f"{err}")
-    val = "" if math.isnan(result.val_loss) else f", validation loss {result.val_loss:.5g}"
-    print(f"dmo-ebm: trained to iteration {result.iteration}, loss {result.last_loss:.5g}{val}, "
-          f"{result.seconds_per_iteration:.2f} s/iteration; checkpoint {Path(args.out) / CHECKPOINT}")
-    return 0

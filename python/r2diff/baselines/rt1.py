@@ -26,9 +26,7 @@ The run directory holds checkpoint.pt (weights, optimiser, batch order), train.c
 
 from __future__ import annotations
 
-import argparse
 import json
-import math
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -37,12 +35,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from r2diff.commands import HelpFormatter
-from r2diff.baselines import (RUN_INFO, BaselineOptions, Prediction, add_common_arguments, check_inputs,
-                              common_options)
+from r2diff.baselines import (RUN_INFO, BaselineOptions, Prediction)
 from r2diff.baselines.fit import fit, resumed_checkpoint, validation_split
 from r2diff.baselines.resnet import ResNet18GN, fixed_groups
-from r2diff.errors import InputError
 from r2diff.model import data as data_io
 from r2diff.model.export import fallback_duration
 from r2diff.model.train import BatchOrder, atomic_save
@@ -241,43 +236,7 @@ def load(run_dir: str) -> Rt1Policy:
 # --------------------------------------------------------------------------------------------------
 
 
-def register(subparsers: argparse._SubParsersAction) -> None:
-    d = Rt1Options(data="", out="")
-    p = subparsers.add_parser(
-        "rt1",
-        help="RT1 from scratch: the whole motion as k bins per dimension and waypoint, classified from the image",
-        description="Trains the paper's RT1 variant on the train split of DATASET: a ResNet-18-GN map of the RGB-D "
-        "image, TokenLearner tokens, a transformer, and logits over k bins for every dimension of every waypoint, "
-        "trained by cross-entropy; a prediction is the centre of each most likely bin. Writes RUN_DIR/checkpoint.pt, "
-        "train.csv and baseline.json.",
-        formatter_class=HelpFormatter,
-    )
-    add_common_arguments(p, d)
-    p.add_argument("--bins", type=int, default=d.bins, help="bins per dimension over the normalised range [-1, 1]")
-    p.add_argument("--width", type=int, default=d.width, help="ResNet-18 stem channels (the cells have 8x as many)")
-    p.add_argument("--tokens", type=int, default=d.tokens, help="TokenLearner's tokens")
-    p.add_argument("--layers", type=int, default=d.layers, help="transformer layers")
-    p.add_argument("--heads", type=int, default=d.heads, help="attention heads")
-    p.add_argument("--model-dim", type=int, default=d.model_dim, help="transformer width")
-    p.add_argument("--waypoint-dim", type=int, default=d.waypoint_dim, help="per-waypoint code the logits are read from")
-    p.set_defaults(func=run)
 
 
-def options_from_args(args: argparse.Namespace) -> Rt1Options:
-    return Rt1Options(**common_options(args), bins=args.bins, width=args.width, tokens=args.tokens, layers=args.layers,
-                      heads=args.heads, model_dim=args.model_dim, waypoint_dim=args.waypoint_dim)
 
 
-def run(args: argparse.Namespace) -> int:
-    check_inputs(args)
-    opts = options_from_args(args)
-    if opts.model_dim % opts.heads:
-        raise InputError(f"--model-dim {opts.model_dim} must be divisible by --heads {opts.heads}")
-    try:
-        result = train(opts)
-    except (ValueError, FileNotFoundError, FloatingPointError) as err:
-        raise InputError(f"{err}")
-    val = "" if math.isnan(result.val_loss) else f", validation loss {result.val_loss:.5g}"
-    print(f"rt1: trained to iteration {result.iteration}, loss {result.last_loss:.5g}{val}, "
-          f"{result.seconds_per_iteration:.2f} s/iteration; checkpoint {Path(args.out) / CHECKPOINT}")
-    return 0

@@ -26,7 +26,6 @@ normalised motions) and baseline.json.
 
 from __future__ import annotations
 
-import argparse
 import copy
 import json
 import math
@@ -38,12 +37,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from r2diff.commands import HelpFormatter
-from r2diff.baselines import (RUN_INFO, BaselineOptions, Prediction, add_common_arguments, check_inputs,
-                              common_options)
-from r2diff.baselines.fit import FitResult, LOG_CSV, fit, resumed_checkpoint, validation_split
+from r2diff.baselines import (RUN_INFO, BaselineOptions, Prediction)
+from r2diff.baselines.fit import FitResult, fit, resumed_checkpoint, validation_split
 from r2diff.baselines.resnet import ResNet18GN, fixed_groups
-from r2diff.errors import InputError
 from r2diff.model import data as data_io
 from r2diff.model.train import BatchOrder, atomic_save
 from r2diff.schedule import Normaliser
@@ -328,33 +324,7 @@ def train(opts: VinnOptions) -> FitResult:
 # --------------------------------------------------------------------------------------------------
 
 
-def register(subparsers: argparse._SubParsersAction) -> None:
-    d = VinnOptions(data="", out="")
-    p = subparsers.add_parser(
-        "vinn",
-        help="VINN: BYOL-trained ResNet-18 features, k-nearest-neighbour motion regression",
-        description="Trains a ResNet-18 RGB-D encoder with BYOL on the train images of DATASET, then indexes the "
-        "features of all train images with their normalised motions. A prediction is the softmax(-distance)-"
-        "weighted mean of the motions of the k nearest train episodes. Writes RUN_DIR/checkpoint.pt, train.csv, "
-        "index.pt and baseline.json.",
-        formatter_class=HelpFormatter,
-    )
-    add_common_arguments(p, d)
-    p.add_argument("--tau", type=float, default=d.tau, help="EMA decay of the target network")
-    p.add_argument("--k", type=int, default=d.k, help="neighbours averaged per prediction (load can override it)")
-    p.set_defaults(func=run)
 
 
-def options_from_args(args: argparse.Namespace) -> VinnOptions:
-    return VinnOptions(**common_options(args), tau=args.tau, k=args.k)
 
 
-def run(args: argparse.Namespace) -> int:
-    check_inputs(args)
-    try:
-        result = train(options_from_args(args))
-    except (ValueError, FileNotFoundError, FloatingPointError) as err:
-        raise InputError(f"{err}")
-    print(f"vinn: trained to iteration {result.iteration}, loss {result.last_loss:.5g}, "
-          f"{result.seconds_per_iteration:.2f} s/iteration; index {Path(args.out) / INDEX}")
-    return 0

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import os
 
-import numpy as np
 
 # method -> colour; the retrieved start of r2diff-ret is drawn too, dashed
 COLOURS = {"r2diff-ret": "tab:red", "basic-rand": "tab:purple", "cheat-refine": "tab:orange", "dp": "tab:brown",

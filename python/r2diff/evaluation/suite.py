@@ -1,4 +1,4 @@
-"""`r2diff suite`: collect -> train -> export -> eval for each task, then the tables and charts of the results.
+"""The suite (`r2diff suite`): collect -> train -> export -> eval for each task, then the tables and charts of the results.
 
 Every stage is an `r2diff` command that is idempotent and resumable by itself (collect --resume, train
 --resume to a fixed iteration count, export skipped when newer than its checkpoint, eval resuming its results
@@ -15,7 +15,6 @@ version control), without its datasets, checkpoints or model files.
 
 from __future__ import annotations
 
-import argparse
 import csv
 import fcntl
 import json
@@ -31,8 +30,6 @@ from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
-from r2diff.commands import HelpFormatter, summary
-from r2diff.errors import InputError
 from r2diff.evaluation.protocol import (CORRECTION_CANDIDATES, CORRECTION_RULE, MAIN_METHODS, PLATEAU_DROP, PLATEAU_SHARE,
                                         RETRIEVAL_MEAN_NEIGHBOURS, ROUGHNESS_LIMIT, SCHEDULE_VARIANTS, SWEEP_ALPHA_BAR)
 
@@ -47,12 +44,14 @@ TASK_SETS = {
                "peg-insert-side-v3", "sweep-into-v3", "assembly-v3", "hand-insert-v3", "pick-out-of-hole-v3",
                "pick-place-v3", "push-v3", "disassemble-v3", "shelf-place-v3", "stick-push-v3"),
 }
+
+
 @dataclass
 class SuiteOptions:
     tasks: list[str]
-    out: str
-    data_dir: str
-    results: str
+    out: str = "runs/suite"
+    data_dir: str = "data"
+    results: str = "docs/results"
     train_episodes: int = 400
     # Train episodes after the first train_episodes, held out: denoise-check runs on them (on the test
     # split when 0).
@@ -565,162 +564,10 @@ class TaskRun:
         return files + [f"training-E{episodes}.json"]
 
 
-def register(subparsers: argparse._SubParsersAction) -> None:
-    from r2diff.baselines import BASELINE_ITERATIONS, KINDS
-    from r2diff.model.config import PRESETS
-
-    p = subparsers.add_parser(
-        "suite",
-        help=summary("suite"),
-        description="For each task: collect the dataset (kept if DATA_DIR/<task>.h5 already holds enough episodes), "
-        "train R2-Diff (tuned schedule) and Basic diffusion (linear schedule) at a preset (default cpu), export both, "
-        "measure R2-Diff's denoising of ground-truth motions (r2diff denoise-check) and run `r2diff eval`; then, on "
-        "--baseline-tasks, train and evaluate the learned baselines; then the sweeps. Writes RESULTS/README.md (tables "
-        "in the paper's layout), RESULTS/results.json and PNG charts. Resumable: run the same command again after a "
-        "kill. Each finished part of a task (its diffusion rows, each baseline, each sweep) is recorded in "
-        "RESULTS/runs/<task>/<part>.json with the options and the commit that produced it, and reused by a later "
-        "suite with the same options, on this machine or another one.",
-        formatter_class=HelpFormatter,
-    )
-    tasks = p.add_mutually_exclusive_group()
-    tasks.add_argument("--tasks", default=None, help="comma-separated Meta-World v3 tasks (default: the easy8 set)")
-    tasks.add_argument("--task-set", choices=sorted(TASK_SETS), default=None,
-                       help="a named set: " + "; ".join(f"{k}: {', '.join(v)}" for k, v in TASK_SETS.items()))
-    p.add_argument("--out", default="runs/suite", help="work directory: runs, model files, eval results, logs")
-    p.add_argument("--data-dir", default="data", help="datasets DATA_DIR/<task>.h5 (collected when missing)")
-    p.add_argument("--results", default="docs/results", help="where the tables, JSON, charts and records go")
-    p.add_argument("--train-episodes", type=int, default=400, help="training demonstrations per task")
-    p.add_argument("--val-episodes", type=int, default=100,
-                   help="demonstrations after the training ones, held out for validation (denoise-check; collected into the train split)")
-    p.add_argument("--test-episodes", type=int, default=100, help="test starts collected per task")
-    p.add_argument("--eval-episodes", type=int, default=50, help="test starts evaluated per task (0: all)")
-    p.add_argument("--iterations", type=int, default=1000, help="training iterations of each diffusion model")
-    p.add_argument("--batch-size", type=int, default=64, help="batch size of the diffusion models")
-    p.add_argument("--preset", default="cpu", choices=sorted(PRESETS), help="architecture preset of the diffusion models")
-    p.add_argument("--train-flags", default="", help="more r2diff train options of both diffusion models, one string "
-                   "(e.g. '--motion-conv 5 --snr-gamma 5'); recorded with the task's results")
-    p.add_argument("--lr", type=float, default=1e-3, help="learning rate of the diffusion models")
-    p.add_argument("--lr-schedule", default="step", choices=["step", "cosine"],
-                   help="learning-rate schedule of the diffusion models (see r2diff train --help)")
-    p.add_argument("--baseline-tasks", default="", help="tasks that also train and evaluate the --baselines (all: every task)")
-    p.add_argument("--baselines", default="dp,vinn", help=f"comma-separated learned baselines of --baseline-tasks ({', '.join(KINDS)})")
-    for kind in KINDS:
-        p.add_argument(f"--{kind}-iterations", type=int, default=BASELINE_ITERATIONS[kind],
-                       help=f"training iterations of the {kind} baseline")
-        p.add_argument(f"--{kind}-flags", default="", help=f"more `r2diff baseline {kind}` options, one string; recorded")
-    p.add_argument("--baseline-minutes", type=float, default=None,
-                   help="cap of wall clock (minutes) of each baseline's training on one core; the table marks a run it stopped")
-    p.add_argument("--sweep-n-tasks", default="", help="tasks whose r2diff-ret is swept over n = 0, N/4, N/2, 3N/4, N")
-    p.add_argument("--choose-n", action="store_true",
-                   help="choose R2-Diff's start step n per task on the validation episodes (R2-Diff (ret) from N/4, N/2, "
-                   "3N/4 and N; the most successes, ties to N/2) and write it into the model file, which every "
-                   "evaluation then starts from (default: the paper's N/2)")
-    p.add_argument("--choose-correction", action="store_true",
-                   help="choose the kept correction terms K' of R2-Diff per task on the validation episodes "
-                   f"(r2diff denoise-check --correction-terms {','.join(map(str, CORRECTION_CANDIDATES))}; the "
-                   f"{CORRECTION_RULE}) and write it into the model file (r2diff export --correction-terms); with "
-                   "--choose-n, n is chosen after it (default: the whole correction, the paper's)")
-    p.add_argument("--sweep-schedule-tasks", default="", help="tasks that train and evaluate the --schedule-variants")
-    p.add_argument("--schedule-variants", default=",".join(name for name, _, _ in SCHEDULE_VARIANTS),
-                   help="R2-Diff variants of --sweep-schedule-tasks: " + "; ".join(f"{n}: {label}" for n, _, label in SCHEDULE_VARIANTS))
-    p.add_argument("--demonstration-tasks", default="", help="tasks whose R2-Diff (ret), Basic diffusion (rand) and "
-                   "--demonstration-baseline are trained again on the first E demonstrations of each --demonstration-sizes")
-    p.add_argument("--demonstration-sizes", default="25,50,100", help="the E of --demonstration-tasks (below --train-episodes)")
-    p.add_argument("--demonstration-baseline", default=None, choices=KINDS,
-                   help="the baseline trained again on E demonstrations (default: none)")
-    p.add_argument("--ddim-steps", type=int, default=10,
-                   help="also evaluate R2-Diff (ret) with DDIM over this many steps (success and latency; 0: not)")
-    p.add_argument("--no-retrieval-mean", action="store_true",
-                   help="do not evaluate the MSE-mean start (mse-mean) and its refinement (mse-mean-refine)")
-    p.add_argument("--overlay-count", type=int, default=3, help="test episodes per task drawn into RESULTS/overlays")
-    p.add_argument("--jobs", type=int, default=2, help="tasks processed in parallel (one process each)")
-    p.add_argument("--collect-workers", type=int, default=1, help="simulator workers of each collection")
-    p.add_argument("--ship", default="", help="tasks whose R2-Diff model file is copied to SHIP_DIR/<task>.safetensors")
-    p.add_argument("--ship-dir", default="models", help="where --ship puts the model files (the README's default model)")
-    p.add_argument("--report", choices=["suite", "comparison"], default="suite",
-                   help="suite: every table of the suite's results; comparison: the paper's comparison (its five methods, "
-                   "the diffusion and retrieval tables with task averages, standard errors and the paper's averages, the "
-                   "training budgets, the demonstration sweep, the targets)")
-    p.add_argument("--report-only", action="store_true",
-                   help="only rewrite the tables and charts from the recorded parts (runs and ships nothing)")
-    p.set_defaults(func=run)
 
 
-def split(text: str) -> tuple[str, ...]:
-    return tuple(t.strip() for t in text.split(",") if t.strip())
 
 
-def options_from_args(args: argparse.Namespace) -> SuiteOptions:
-    from r2diff.baselines import KINDS
-
-    tasks = list(TASK_SETS[args.task_set] if args.task_set else split(args.tasks) if args.tasks is not None else TASK_SETS["easy8"])
-    if not tasks:
-        raise InputError("--tasks is empty")
-    unknown = [t for t in tasks if tasks.count(t) > 1]
-    if unknown:
-        raise InputError(f"--tasks names {unknown[0]} twice")
-    if not args.task_set:
-        from r2diff.data.replay_table import all_tasks
-
-        known = all_tasks()
-        unknown = [t for t in tasks if t not in known]
-        if unknown:
-            raise InputError(f"--tasks: {', '.join(unknown)} not among the {len(known)} Meta-World v3 tasks with a "
-                             "scripted policy")
-    baselines = split(args.baselines)
-    for kind in baselines:
-        if kind not in KINDS:
-            raise InputError(f"--baselines: unknown baseline {kind!r}; known: {', '.join(KINDS)}")
-    variants = split(args.schedule_variants)
-    known_variants = [name for name, _, _ in SCHEDULE_VARIANTS]
-    for name in variants:
-        if name not in known_variants:
-            raise InputError(f"--schedule-variants: unknown variant {name!r}; known: {', '.join(known_variants)}")
-    try:
-        sizes = tuple(int(e) for e in split(args.demonstration_sizes))
-    except ValueError:
-        raise InputError(f"--demonstration-sizes must be comma-separated integers, got {args.demonstration_sizes!r}") from None
-    if split(args.demonstration_tasks) and (not sizes or any(not 0 < e < args.train_episodes for e in sizes)):
-        raise InputError(f"--demonstration-sizes must lie in 1..{args.train_episodes - 1} (the full runs train on "
-                         f"--train-episodes {args.train_episodes}), got {args.demonstration_sizes}")
-    for flag, value in (("--iterations", args.iterations), ("--batch-size", args.batch_size), ("--jobs", args.jobs),
-                        ("--train-episodes", args.train_episodes), ("--test-episodes", args.test_episodes),
-                        ("--collect-workers", args.collect_workers),
-                        *((f"--{kind}-iterations", getattr(args, f"{kind.replace('-', '_')}_iterations")) for kind in KINDS)):
-        if value < 1:
-            raise InputError(f"{flag} must be at least 1, got {value}")
-    if args.baseline_minutes is not None and not (math.isfinite(args.baseline_minutes) and args.baseline_minutes > 0):
-        raise InputError(f"--baseline-minutes must be a positive number of minutes, got {args.baseline_minutes}")
-    for flag, value in (("--val-episodes", args.val_episodes), ("--eval-episodes", args.eval_episodes),
-                        ("--ddim-steps", args.ddim_steps), ("--overlay-count", args.overlay_count)):
-        if value < 0:
-            raise InputError(f"{flag} must not be negative, got {value}")
-    opts = SuiteOptions(tasks=tasks, out=args.out, data_dir=args.data_dir, results=args.results,
-                        train_episodes=args.train_episodes, val_episodes=args.val_episodes, test_episodes=args.test_episodes,
-                        eval_episodes=args.eval_episodes or None, iterations=args.iterations, batch_size=args.batch_size,
-                        lr=args.lr, lr_schedule=args.lr_schedule, baselines=baselines,
-                        baseline_tasks=tuple(tasks) if args.baseline_tasks == "all" else split(args.baseline_tasks),
-                        baseline_iterations={kind: getattr(args, f"{kind.replace('-', '_')}_iterations") for kind in KINDS},
-                        baseline_minutes=args.baseline_minutes,
-                        baseline_flags={kind: tuple(shlex.split(getattr(args, f"{kind.replace('-', '_')}_flags")))
-                                        for kind in KINDS if getattr(args, f"{kind.replace('-', '_')}_flags")},
-                        sweep_n_tasks=split(args.sweep_n_tasks), choose_n=args.choose_n, choose_correction=args.choose_correction,
-                        sweep_schedule_tasks=split(args.sweep_schedule_tasks), schedule_variants=variants,
-                        demonstration_tasks=split(args.demonstration_tasks), demonstration_sizes=sizes,
-                        demonstration_baseline=args.demonstration_baseline, ddim_steps=args.ddim_steps,
-                        retrieval_mean=not args.no_retrieval_mean, overlay_count=args.overlay_count, jobs=args.jobs,
-                        collect_workers=args.collect_workers, ship=split(args.ship), ship_dir=args.ship_dir,
-                        preset=args.preset, train_flags=tuple(shlex.split(args.train_flags)))
-    for flag, named in (("--baseline-tasks", opts.baseline_tasks), ("--sweep-n-tasks", opts.sweep_n_tasks),
-                        ("--sweep-schedule-tasks", opts.sweep_schedule_tasks), ("--demonstration-tasks", opts.demonstration_tasks),
-                        ("--ship", opts.ship)):
-        outside = [t for t in named if t not in tasks]
-        if outside:
-            raise InputError(f"{flag} names {', '.join(outside)}, not among the suite's tasks")
-    for flag, on in (("--choose-n", opts.choose_n), ("--choose-correction", opts.choose_correction)):
-        if on and not opts.val_episodes:
-            raise InputError(f"{flag} chooses on the validation episodes: it needs --val-episodes > 0")
-    return opts
 
 
 def run_parts(run: TaskRun, parts: list[Part], lock: threading.Lock, report_only: bool = False) -> None:
@@ -742,13 +589,12 @@ def run_parts(run: TaskRun, parts: list[Part], lock: threading.Lock, report_only
                     print(f"[suite] {run.task}: {part.name} done", flush=True)
 
 
-def run(args: argparse.Namespace) -> int:
-    from r2diff.evaluation.report import write_report
 
-    opts = options_from_args(args)
+
+def run_suite(opts: SuiteOptions, command: str, report: str = "suite", report_only: bool = False) -> None:
+    """Every part of every task, phase by phase (resumed from the records), then the report; `command` is the suite
+    command the tables name."""
     os.makedirs(opts.out, exist_ok=True)
-    # The tables are those of the suite command itself, also when --report-only rewrites them.
-    command = "r2diff " + " ".join(shlex.quote(a) for a in sys.argv[1:] if a != "--report-only")
     with open(os.path.join(opts.out, "suite.json"), "w") as f:
         json.dump({"command": command, "options": opts.__dict__}, f, indent=1, default=list)
     runs = {task: TaskRun(task, opts) for task in opts.tasks}
@@ -756,8 +602,8 @@ def run(args: argparse.Namespace) -> int:
     phases = [(task, parts) for phase in zip(*(task_parts(runs[t]) for t in opts.tasks)) for task, parts in zip(opts.tasks, phase)]
     failures = {}
     # Phase by phase over all tasks (a later phase of a task waits for its earlier ones through the task's lock).
-    with ThreadPoolExecutor(max_workers=1 if args.report_only else opts.jobs) as pool:
-        futures = [(task, pool.submit(run_parts, runs[task], parts, locks[task], args.report_only))
+    with ThreadPoolExecutor(max_workers=1 if report_only else opts.jobs) as pool:
+        futures = [(task, pool.submit(run_parts, runs[task], parts, locks[task], report_only))
                    for task, parts in phases if parts]
         for task, future in futures:
             try:
@@ -765,13 +611,15 @@ def run(args: argparse.Namespace) -> int:
             except Exception as err:  # one task's failure must not lose the others' results
                 failures.setdefault(task, str(err))
                 print(f"[suite] {task}: FAILED: {err}", file=sys.stderr, flush=True)
-    if args.report == "comparison":
+    if report == "comparison":
         from r2diff.evaluation.comparison import write_comparison_report
 
         write_comparison_report(opts, command)
     else:
+        from r2diff.evaluation.report import write_report
+
         write_report(opts, command)
-    for task in () if args.report_only else opts.ship:
+    for task in () if report_only else opts.ship:
         model = os.path.join(opts.out, task, "r2diff.safetensors")
         if task in failures or not os.path.isfile(model):
             print(f"[suite] not shipping {task}: no finished model", file=sys.stderr)
@@ -781,4 +629,3 @@ def run(args: argparse.Namespace) -> int:
         print(f"[suite] shipped {model} -> {os.path.join(opts.ship_dir, f'{task}.safetensors')}")
     if failures:
         raise SystemExit(f"suite: {len(failures)} task(s) failed: {', '.join(failures)} (rerun the same command to resume)")
-    return 0

@@ -8,7 +8,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 # Per-state layout of a motion (the dataset contract): [u, v, z, r6d(6), g].
 from r2diff.motion_state import ROTATION_COLUMNS, ROTATION_CONVENTIONS, STATE_DIM

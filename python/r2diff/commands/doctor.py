@@ -49,7 +49,7 @@ def run(args: argparse.Namespace) -> int:
         import metaworld  # noqa: F401  (registers the Meta-World environments)
         import numpy as np
 
-        env = gym.make(f"Meta-World/MT1", env_name=args.task, render_mode="rgb_array",
+        env = gym.make("Meta-World/MT1", env_name=args.task, render_mode="rgb_array",
                        camera_name=args.camera, width=args.size, height=args.size)
         env.reset(seed=0)
         frame = np.asarray(env.render())

@@ -1,7 +1,10 @@
-"""The `r2diff` subcommands: the module that defines each and its one-line summary, and the help format they share.
+"""The `r2diff` subcommands, one module each in this package: the table of them with their one-line summaries, and
+the help format and shared options they use.
 
-This module imports nothing of the toolchain, so `r2diff --help` lists every command at once and `r2diff CMD`
-imports the modules of CMD alone.
+Each module defines `register(subparsers)` (its argparse options) and `run(args)`, which turns the options into
+calls of the library (r2diff.data, r2diff.schedule, r2diff.model, r2diff.evaluation, r2diff.baselines); no library
+module parses arguments. This module imports nothing of the toolchain, so `r2diff --help` lists every command at
+once and `r2diff CMD` imports the modules of CMD alone.
 """
 
 from __future__ import annotations
@@ -10,25 +13,25 @@ import argparse
 
 # In the order of the data flow: data -> train -> export -> engine -> evaluation.
 COMMANDS = {
-    "doctor": ("r2diff.doctor", "check the installation: engine bindings, PyTorch, headless Meta-World rendering"),
-    "collect": ("r2diff.data.collect", "collect expert demonstrations of a Meta-World v3 task into an HDF5 dataset"),
-    "dataset": ("r2diff.data.dataset_cli", "summarise, validate or draw a dataset; convert it to and from LeRobot v3.0"),
-    "replay": ("r2diff.data.replay", "replay a dataset's ground-truth motions open-loop and print the success rate"),
-    "replay-table": ("r2diff.data.replay_table",
+    "doctor": ("r2diff.commands.doctor", "check the installation: engine bindings, PyTorch, headless Meta-World rendering"),
+    "collect": ("r2diff.commands.collect", "collect expert demonstrations of a Meta-World v3 task into an HDF5 dataset"),
+    "dataset": ("r2diff.commands.dataset", "summarise, validate or draw a dataset; convert it to and from LeRobot v3.0"),
+    "replay": ("r2diff.commands.replay", "replay a dataset's ground-truth motions open-loop and print the success rate"),
+    "replay-table": ("r2diff.commands.replay_table",
                      "collect a small dataset of every Meta-World v3 task and tabulate open-loop replay success"),
-    "schedule": ("r2diff.schedule", "tune the R2-Diff noise schedule of a dataset to its nearest-neighbour distances"),
-    "train": ("r2diff.train", "train the denoiser under a tuned, linear or cosine schedule"),
-    "import-checkpoint": ("r2diff.import_checkpoint",
+    "schedule": ("r2diff.commands.schedule", "tune the R2-Diff noise schedule of a dataset to its nearest-neighbour distances"),
+    "train": ("r2diff.commands.train", "train the denoiser under a tuned, linear or cosine schedule"),
+    "import-checkpoint": ("r2diff.commands.import_checkpoint",
                           "import a checkpoint of the authors' R2-Diff (Obat2343/R2Diff) into the paper preset"),
-    "export": ("r2diff.export", "write the model file (docs/model-format.md) of a run, or golden vectors for the engine tests"),
-    "baseline": ("r2diff.baselines.cli", "train an evaluation baseline (rt1, vinn, dmo-ebm, dp)"),
-    "predict": ("r2diff.predict_cli", "predict a motion from RGB-D image files with the C++ engine"),
-    "demo": ("r2diff.demo", "predict motions for fresh Meta-World scenes with the C++ engine and execute them"),
-    "eval": ("r2diff.evaluation.cli", "evaluate R2-Diff and baselines on a dataset's test starts in Meta-World"),
-    "denoise-check": ("r2diff.evaluation.denoise_check",
+    "export": ("r2diff.commands.export", "write the model file (docs/model-format.md) of a run, or golden vectors for the engine tests"),
+    "baseline": ("r2diff.commands.baseline", "train an evaluation baseline (rt1, vinn, dmo-ebm, dp)"),
+    "predict": ("r2diff.commands.predict", "predict a motion from RGB-D image files with the C++ engine"),
+    "demo": ("r2diff.commands.demo", "predict motions for fresh Meta-World scenes with the C++ engine and execute them"),
+    "eval": ("r2diff.commands.eval", "evaluate R2-Diff and baselines on a dataset's test starts in Meta-World"),
+    "denoise-check": ("r2diff.commands.denoise_check",
                       "measure a model's noise-prediction error per step band and its refinement of ground-truth motions"),
-    "suite": ("r2diff.evaluation.suite", "collect, train, export and evaluate several tasks; write the result tables and charts"),
-    "ablation": ("r2diff.evaluation.ablation", "write the table and chart of a recipe ablation from its results"),
+    "suite": ("r2diff.commands.suite", "collect, train, export and evaluate several tasks; write the result tables and charts"),
+    "ablation": ("r2diff.commands.ablation", "write the table and chart of a recipe ablation from its results"),
 }
 
 

@@ -11,7 +11,7 @@ import numpy as np
 from r2diff.commands import HelpFormatter, add_threads, summary
 from r2diff.errors import InputError
 from r2diff.model.model_file import read_metadata
-from r2diff.predict_cli import open_predictor
+from r2diff.commands.predict import open_predictor
 
 # Seeds of the demo's scenes start here: far above the seeds `r2diff collect` gives its train and test
 # splits (seed_base + 2k and + 2k + 1), so the scenes are new to the model.
