@@ -674,8 +674,8 @@ def test_comparison_report_averages_with_standard_errors_and_judges_the_targets(
     assert summary["tasks"]["a-v3"]["rt1"]["successes"] == 20
     met = {g["target"]: g["met"] for g in summary["targets"]}
     assert met["R2-Diff (ret) >= Basic diffusion (rand) + 8.5"] is True  # 70 against 60
-    assert met["R2-Diff (ret) >= its start unrefined + 5"] is True  # 70 against 65
-    assert met["Cheat + refinement >= Cheat + 5"] is True and met["R2-Diff (ret) >= Retrieval only (MSE)"] is True
+    assert met["R2-Diff (ret) >= R2-Diff's start (unrefined) + 5"] is True  # 70 against 65
+    assert met["Cheat + R2-Diff refinement >= Cheat retrieval + 5"] is True and met["R2-Diff (ret) >= Retrieval only (MSE)"] is True
     assert met["R2-Diff (rand) <= R2-Diff (ret) - 20"] is True  # 25 against 70
     assert met["R2-Diff (ret) >= RT1 + 6"] is None  # not measured on every task
     readme = (tmp_path / "res" / "README.md").read_text()

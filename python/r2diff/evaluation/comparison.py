@@ -11,6 +11,8 @@ import os
 
 import numpy as np
 
+from r2diff.evaluation.protocol import COMPARISON_TARGETS, DEMONSTRATION_TARGET, target_met, target_name
+
 # The paper's averages over its sixteen RLBench tasks (Tables 1-4 of seed/r2-diff-paper.tex).
 PAPER_AVERAGE = {"rt1": 20.5, "vinn": 18.7, "dmo-ebm": 56.6, "dp": 46.0, "r2diff-ret": 62.9, "basic-rand": 54.4,
                  "basic-ret": 52.2, "r2diff-rand": 21.6, "cheat": 60.6, "ste": 58.5, "mse": 58.2, "cheat-refine": 70.4}
@@ -133,24 +135,19 @@ def targets(averages: dict, demonstration_averages: dict, size: int) -> list[dic
     """The comparison's targets on the task averages; `met` is None where a side is not measured yet."""
     rows = []
 
-    def compare(name: str, a: dict | None, b: dict | None, margin: float, below: bool = False) -> None:
+    def compare(target: tuple, of: dict, prefix: str = "") -> None:
+        method, _, other, _ = target
+        a, b = of.get(method), of.get(other)
+        name = prefix + target_name(target, LABELS)
         if a is None or b is None:
             rows.append({"target": name, "measured": "not yet measured", "met": None})
             return
-        met = a["mean"] <= b["mean"] - margin if below else a["mean"] >= b["mean"] + margin
-        rows.append({"target": name, "measured": f"{a['mean']:.1f} against {b['mean']:.1f}", "met": bool(met),
-                     "difference": round(a["mean"] - b["mean"], 1)})
+        rows.append({"target": name, "measured": f"{a['mean']:.1f} against {b['mean']:.1f}",
+                     "met": target_met(target, a["mean"], b["mean"]), "difference": round(a["mean"] - b["mean"], 1)})
 
-    ret = averages.get("r2diff-ret")
-    compare("R2-Diff (ret) >= Basic diffusion (rand) + 8.5", ret, averages.get("basic-rand"), 8.5)
-    for kind in BASELINES:
-        compare(f"R2-Diff (ret) >= {LABELS[kind]} + 6", ret, averages.get(kind), 6)
-    compare("R2-Diff (ret) >= its start unrefined + 5", ret, averages.get("r2diff-start"), 5)
-    compare("R2-Diff (ret) >= Retrieval only (MSE)", ret, averages.get("mse"), 0)
-    compare("Cheat + refinement >= Cheat + 5", averages.get("cheat-refine"), averages.get("cheat"), 5)
-    compare("R2-Diff (rand) <= R2-Diff (ret) - 20", averages.get("r2diff-rand"), ret, 20, below=True)
-    compare(f"with {size} demonstrations, the sweep tasks' average: R2-Diff (ret) >= Basic diffusion (rand) + 10",
-            demonstration_averages.get("r2diff-ret"), demonstration_averages.get("basic-rand"), 10)
+    for target in COMPARISON_TARGETS:
+        compare(target, averages)
+    compare(DEMONSTRATION_TARGET, demonstration_averages, f"with {size} demonstrations, the sweep tasks' average: ")
     return rows
 
 

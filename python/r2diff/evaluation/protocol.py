@@ -1,5 +1,8 @@
 """The evaluation protocol's fixed choices, shared by the suite that runs it and the reports that tabulate it: the
-sweeps' variants, the rule K' is chosen by, the methods of a task's main evaluation, the plateau rule."""
+sweeps' variants, the rule K' is chosen by, the methods of a task's main evaluation, the plateau rule, the targets the
+reports judge."""
+
+from r2diff.baselines import KINDS
 
 # The N / rank variants of --sweep-schedule-tasks: run name, train flags, table label.
 SCHEDULE_VARIANTS = (("N100", ["--diffusion-steps", "100"], "N = 100, rank 1"),
@@ -22,3 +25,31 @@ MAIN_METHODS = ["replay", "r2diff-ret", "r2diff-start", "r2diff-rand", "basic-ra
 SWEEP_ALPHA_BAR = "sweep-schedule-alpha-bar.json"
 # A run is at its plateau when its validation loss fell by less than PLATEAU_DROP over its last PLATEAU_SHARE.
 PLATEAU_DROP, PLATEAU_SHARE = 0.01, 0.2
+
+# The success targets the reports judge, each (method, relation, other, margin) on task averages of success in
+# points: "at least" the other's plus the margin, or "at most" the other's minus it. SUITE_TARGETS: whether
+# refinement pays for itself (r2diff suite); COMPARISON_TARGETS: the paper's claims (--report comparison), with
+# DEMONSTRATION_TARGET on the demonstration sweep's tasks.
+SUITE_TARGETS = (("r2diff-ret", "at least", "ste", 5), ("r2diff-ret", "at least", "mse", 0),
+                 ("cheat-refine", "at least", "cheat", 0), ("r2diff-ret", "at least", "basic-rand", 10))
+COMPARISON_TARGETS = (("r2diff-ret", "at least", "basic-rand", 8.5),
+                      *(("r2diff-ret", "at least", kind, 6) for kind in KINDS),
+                      ("r2diff-ret", "at least", "r2diff-start", 5), ("r2diff-ret", "at least", "mse", 0),
+                      ("cheat-refine", "at least", "cheat", 5), ("r2diff-rand", "at most", "r2diff-ret", 20))
+DEMONSTRATION_TARGET = ("r2diff-ret", "at least", "basic-rand", 10)
+# On the validation motions: the share of tasks on which refinement must lower the retrieved start's distance.
+REFINEMENT_LOWERS_SHARE = 0.75
+
+
+def target_name(target: tuple, labels: dict) -> str:
+    """A target as the reports write it, e.g. "R2-Diff (ret) >= Retrieval only (STE) + 5"."""
+    method, relation, other, margin = target
+    sign, offset = (">=", "+") if relation == "at least" else ("<=", "-")
+    return f"{labels[method]} {sign} {labels[other]}" + (f" {offset} {margin:g}" if margin else "")
+
+
+def target_met(target: tuple, value: float, other_value: float) -> bool:
+    """Whether `value` (the method's average, points) meets the target against `other_value` (the other's)."""
+    _, relation, _, margin = target
+    eps = 1e-9  # averages of whole successes: a tie at the margin counts as met
+    return value >= other_value + margin - eps if relation == "at least" else value <= other_value - margin + eps

@@ -11,8 +11,9 @@ import numpy as np
 
 from r2diff.baselines import KINDS
 from r2diff.evaluation.methods import METHODS
-from r2diff.evaluation.protocol import (CORRECTION_RULE, RETRIEVAL_MEAN_NEIGHBOURS, ROUGHNESS_LIMIT, SCHEDULE_VARIANTS,
-                                        SWEEP_ALPHA_BAR)
+from r2diff.evaluation.protocol import (CORRECTION_RULE, REFINEMENT_LOWERS_SHARE, RETRIEVAL_MEAN_NEIGHBOURS,
+                                        ROUGHNESS_LIMIT, SCHEDULE_VARIANTS, SUITE_TARGETS, SWEEP_ALPHA_BAR, target_met,
+                                        target_name)
 from r2diff.model import model_file
 
 # Rows of the main table, in the paper's order: baselines first, R2-Diff last; replay is the ceiling.
@@ -114,21 +115,17 @@ def refinement_targets(averages: dict, checks: dict) -> list[dict]:
     alone and against diffusion from noise, and on the checked (validation) motions whether refinement lowers
     the retrieved start's distance to the demonstration and keeps the ground-truth round trip smooth."""
     rows = []
-
-    def compare(name, method, other, margin):
+    for target in SUITE_TARGETS:
+        method, _, other, margin = target
         a, b = averages.get(method), averages.get(other)
         if a is not None and b is not None:
-            rows.append({"target": name, "measured": f"{_pct(a)} against {_pct(b)}{f' + {margin}' if margin else ''}",
-                         "met": bool(100 * a >= 100 * b + margin - 1e-9)})
-
-    compare("R2-Diff (ret) >= Retrieval only (STE) + 5", "r2diff-ret", "ste", 5)
-    compare("R2-Diff (ret) >= Retrieval only (MSE)", "r2diff-ret", "mse", 0)
-    compare("Cheat + R2-Diff refinement >= Cheat retrieval", "cheat-refine", "cheat", 0)
-    compare("R2-Diff (ret) >= Basic diffusion (rand) + 10", "r2diff-ret", "basic-rand", 10)
+            rows.append({"target": target_name(target, dict(TABLE_ROWS)),
+                         "measured": f"{_pct(a)} against {_pct(b)}{f' + {margin:g}' if margin else ''}",
+                         "met": target_met(target, 100 * a, 100 * b)})
     retrieval = {t: c["retrieval"] for t, c in checks.items() if c.get("retrieval")}
     if retrieval:
         lowered = [t for t, r in retrieval.items() if r["refined"]["position_error_m"] < r["retrieved"]["position_error_m"]]
-        need = math.ceil(0.75 * len(retrieval))  # 6 of 8
+        need = math.ceil(REFINEMENT_LOWERS_SHARE * len(retrieval))
         rows.append({"target": f"refinement lowers the retrieved start's distance on >= {need} of {len(retrieval)} tasks (validation)",
                      "measured": f"{len(lowered)} of {len(retrieval)}", "met": len(lowered) >= need})
         ratios = {}
