@@ -134,7 +134,7 @@ class DiffusionModel:
         """Encode the query image; PyTorch's feature map is computed only when a step needs it."""
         if self.engine == "cpp":
             self.predictor.encode(query.rgb, query.depth)
-        self._image = data_io.preprocess_images(query.rgb[None], query.depth[None], self.model.cfg.image_size)
+        self._image = data_io.preprocess_image(query.rgb, query.depth, self.model.cfg.image_size)
         self._feature_map = None
 
     def _torch_feature_map(self) -> torch.Tensor:
@@ -220,7 +220,7 @@ class MethodRunner:
         start_time = time.perf_counter()
         if needs not in ("model", "basic_model"):
             policy = self.models[needs]
-            image = data_io.preprocess_images(query.rgb[None], query.depth[None], policy.image_size)
+            image = data_io.preprocess_image(query.rgb, query.depth, policy.image_size)
             prediction = policy.predict(image, generator)
             latency = (time.perf_counter() - start_time) * 1e3
             normalised = prediction.motion.detach().numpy().astype(np.float64)

@@ -38,6 +38,11 @@ def preprocess_images(rgb: np.ndarray, depth: np.ndarray | None, size: int, dtyp
     return F.avg_pool2d(image, factor) if factor > 1 else image.contiguous()
 
 
+def preprocess_image(rgb: np.ndarray, depth: np.ndarray | None, size: int, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+    """One (H, W, 3) uint8 image and its (H, W) depth in metres (or None) -> (1, C, size, size), as preprocess_images."""
+    return preprocess_images(np.asarray(rgb)[None], None if depth is None else np.asarray(depth)[None], size, dtype)
+
+
 @dataclass
 class Split:
     images: torch.Tensor  # (E, 4, S, S) float32

@@ -108,7 +108,7 @@ def make_selftest(model: R2DiffNetwork, schedule: Schedule, normaliser: Normalis
                   rule: RetrievalRule = RetrievalRule(), index_pooled: torch.Tensor | None = None) -> dict:
     """Retrieval by `rule` and DDPM refinement of one stored image with recorded noise (docs/model-format.md); an
     RGB-only model's self-test has no depth."""
-    image = data_io.preprocess_images(rgb[None], None if depth is None else depth[None], model.cfg.image_size)
+    image = data_io.preprocess_image(rgb, depth, model.cfg.image_size)
     t, d = model.cfg.motion_length, model.cfg.state_dim
     noise = torch.randn((refine_step + 1, 1, t, d), generator=torch.Generator().manual_seed(seed))
     pred = predict(model, image, Scheduler(schedule, model.cfg.prediction_type), mode=rule.name, n=refine_step,
@@ -300,7 +300,7 @@ def run_selftest(mf: ModelFile) -> float:
     st = mf.selftest
     n = int(st["meta"]["refine_step"])
     depth = st.get("depth")
-    image = data_io.preprocess_images(st["rgb"][None], None if depth is None else depth[None], mf.model.cfg.image_size)
+    image = data_io.preprocess_image(st["rgb"], depth, mf.model.cfg.image_size)
     pred = mf.predict_by_rule(image, n, torch.from_numpy(st["noise"].copy())[:, None])
     if int(pred.indices[0]) != int(st["meta"]["retrieved_index"]):
         raise ValueError(f"self-test: retrieved {int(pred.indices[0])}, the file expects {st['meta']['retrieved_index']}")
