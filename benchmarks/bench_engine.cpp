@@ -70,12 +70,13 @@ void BM_DenoiseStep(benchmark::State& state) {
   r2diff::ThreadPool pool(static_cast<int>(state.range(1)));
   r2diff::ThreadPool::Scope scope(&pool);
   const Image im = image(m);
-  m.encode(im.rgb.data(), im.depth.data(), im.size, im.size);
+  auto encoded = m.make_encoded_image();
+  m.encode(im.rgb.data(), im.depth.data(), im.size, im.size, encoded);
   const r2diff::Index count = batch * m.config().motion_length * 10;
   std::vector<float> x(static_cast<std::size_t>(count)), eps(x.size());
   for (r2diff::Index b = 0; b < batch; ++b) std::copy_n(m.index().motion(b), count / batch, x.data() + b * count / batch);
   for (auto _ : state) {
-    m.denoiser()(m.feature_map(), x.data(), batch, m.refine_step(), eps.data());
+    m.denoiser()(encoded.data(), x.data(), batch, m.refine_step(), eps.data());
     benchmark::DoNotOptimize(eps.data());
   }
   state.counters["GFLOP/s"] =
@@ -89,7 +90,8 @@ void BM_Encoder(benchmark::State& state) {
   r2diff::ThreadPool pool(static_cast<int>(state.range(0)));
   r2diff::ThreadPool::Scope scope(&pool);
   const Image im = image(m);
-  for (auto _ : state) benchmark::DoNotOptimize(m.encode(im.rgb.data(), im.depth.data(), im.size, im.size));
+  auto encoded = m.make_encoded_image();
+  for (auto _ : state) benchmark::DoNotOptimize(m.encode(im.rgb.data(), im.depth.data(), im.size, im.size, encoded));
 }
 BENCHMARK(BM_Encoder)->ArgName("threads")->Arg(1)->Arg(2)->Unit(benchmark::kMillisecond);
 
@@ -172,7 +174,7 @@ void BM_ModelLoad(benchmark::State& state) {
   options.run_self_test = state.range(0) != 0;
   for (auto _ : state) {
     r2diff::Model<float> m(model_path(), options);
-    benchmark::DoNotOptimize(m.feature_map());
+    benchmark::DoNotOptimize(m.max_batch());
   }
 }
 BENCHMARK(BM_ModelLoad)->ArgName("self_test")->Arg(0)->Arg(1)->Unit(benchmark::kMillisecond);

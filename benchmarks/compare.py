@@ -116,8 +116,8 @@ def compare(model_path: str, threads_list: list[int], iterations: int, predict_i
         session = ort.InferenceSession(str(onnx_path), options, providers=["CPUExecutionProvider"])
         onnx_s = time_calls(lambda: session.run(None, feeds), iterations)
         engine = _engine.Predictor(model_path, threads=threads, self_test=False)
-        engine.encode(st["rgb"], st["depth"])
-        engine_s = engine.time_denoise_step(1, step, iterations + 10)[10:]
+        encoded = engine.encode(st["rgb"], st["depth"])
+        engine_s = engine.time_denoise_step(encoded, 1, step, iterations + 10)[10:]
         for name, seconds in (("pytorch eager", torch_s), ("onnxruntime", onnx_s), ("r2diff", engine_s)):
             add(threads, "denoise step", name, seconds, flops / np.median(seconds) * 1e-9, peak * 1e-9)
 
@@ -125,7 +125,7 @@ def compare(model_path: str, threads_list: list[int], iterations: int, predict_i
         with torch.inference_mode():
             add(threads, "encoder", "pytorch eager", time_calls(lambda: model.encode(image), encoder_iterations, warmup=2))
         add(threads, "encoder", "r2diff",
-            time_calls(lambda: engine.encode(st["rgb"], st["depth"]), encoder_iterations, warmup=2))
+            time_calls(lambda: engine.encode(st["rgb"], st["depth"], out=encoded), encoder_iterations, warmup=2))
 
         for sampler, label in (("ddpm", f"predict, DDPM from n = {step}"), ("ddim", f"predict, DDIM-10 from n = {step}")) if predict_iterations else ():
             generator = torch.Generator().manual_seed(0)

@@ -36,8 +36,7 @@ def compare(model: str, dataset: str, limit: int | None) -> dict:
     for image, d in zip(rgb, depth):
         distances = []
         for predictor in (full, half):
-            predictor.encode(image, d)
-            order, dist = predictor.retrieve(J)
+            order, dist = predictor.retrieve(predictor.encode(image, d), J)
             by_index = np.empty(J)
             by_index[order] = dist
             distances.append((order[0], by_index))

@@ -1,4 +1,4 @@
-# The example programs, each built and run by a test. minimal needs only the engine; predict and
+# The example programs, each built and run by a test. minimal and stages need only the engine; predict and
 # controller_loop read images with OpenCV and predict through its adapter (r2diff/opencv.hpp); they are
 # skipped without it.
 find_package(Threads REQUIRED)  # the engine's thread pool uses std::thread
@@ -7,6 +7,8 @@ add_executable(minimal minimal.cpp)
 target_link_libraries(minimal PRIVATE r2diff::r2diff Threads::Threads)
 add_executable(tune_schedule tune_schedule.cpp)
 target_link_libraries(tune_schedule PRIVATE r2diff::r2diff)
+add_executable(stages stages.cpp)
+target_link_libraries(stages PRIVATE r2diff::r2diff Threads::Threads)
 
 if(OpenCV_FOUND)
   add_executable(predict predict.cpp)
@@ -21,9 +23,12 @@ if(NOT R2DIFF_BUILD_TESTS)
   return()
 endif()
 
-# docs/engine.md quotes minimal.cpp and tune_schedule.cpp; the quotes and the files must not drift apart.
+# docs/engine.md quotes minimal.cpp, stages.cpp and tune_schedule.cpp; the quotes and the files must not drift apart.
 add_test(NAME docs_engine_example
   COMMAND ${CMAKE_COMMAND} -DDOC=${PROJECT_SOURCE_DIR}/docs/engine.md -DSOURCE=${CMAKE_CURRENT_SOURCE_DIR}/minimal.cpp
+          -P ${CMAKE_CURRENT_SOURCE_DIR}/check_docs_quote.cmake)
+add_test(NAME docs_engine_stages
+  COMMAND ${CMAKE_COMMAND} -DDOC=${PROJECT_SOURCE_DIR}/docs/engine.md -DSOURCE=${CMAKE_CURRENT_SOURCE_DIR}/stages.cpp
           -P ${CMAKE_CURRENT_SOURCE_DIR}/check_docs_quote.cmake)
 add_test(NAME docs_engine_tune_schedule
   COMMAND ${CMAKE_COMMAND} -DDOC=${PROJECT_SOURCE_DIR}/docs/engine.md -DSOURCE=${CMAKE_CURRENT_SOURCE_DIR}/tune_schedule.cpp
@@ -33,6 +38,11 @@ add_test(NAME example_minimal
   COMMAND ${check} succeeds "first waypoint \\([-0-9.]+, [-0-9.]+, [-0-9.]+\\) m"
           -- $<TARGET_FILE:minimal> ${R2DIFF_GOLDEN_DIR}/model.safetensors)
 set_tests_properties(example_minimal PROPERTIES FIXTURES_REQUIRED golden TIMEOUT 60)
+# Two encoded images of one model, each retrieved and refined on its own.
+add_test(NAME example_stages
+  COMMAND ${check} succeeds "camera 1: retrieved [0-9]+ \\(distance [-0-9.e+]+\\); first waypoint u [-0-9.]+ px"
+          -- $<TARGET_FILE:stages> ${R2DIFF_GOLDEN_DIR}/model.safetensors)
+set_tests_properties(example_stages PROPERTIES FIXTURES_REQUIRED golden TIMEOUT 60)
 # The C++ solver against python/r2diff/schedule.py's tune() on the same motions.
 add_test(NAME example_tune_schedule
   COMMAND ${check} schedule ${R2DIFF_GOLDEN_DIR}/model.safetensors 200

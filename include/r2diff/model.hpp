@@ -12,6 +12,7 @@
 
 #include "r2diff/camera.hpp"
 #include "r2diff/denoiser.hpp"
+#include "r2diff/encoded_image.hpp"
 #include "r2diff/feature_map_index.hpp"
 #include "r2diff/image_encoder.hpp"
 #include "r2diff/preprocess.hpp"
@@ -52,6 +53,17 @@ V metadata_field(const nlohmann::json& meta, const std::string& path, const char
   } catch (const nlohmann::json::exception&) {
     throw Error(path + ": metadata field '" + section + "." + key + "' has the wrong type");
   }
+}
+
+// metadata[section][key] as a string, or fallback when the key is absent; any other JSON type is an Error that
+// names the field.
+inline std::string metadata_string(const nlohmann::json& meta, const std::string& path, const char* section,
+                                   const char* key, const char* fallback) {
+  const auto& object = meta.at(section);
+  if (!object.is_object()) throw Error(path + ": metadata field '" + section + "' is not a JSON object");
+  if (!object.contains(key)) return fallback;
+  if (!object.at(key).is_string()) throw Error(path + ": metadata field '" + section + "." + key + "' is not a string");
+  return object.at(key).get<std::string>();
 }
 
 struct LoadOptions {
@@ -108,9 +120,8 @@ class Model {
                                  config_.motion_length);
     check_every_weight_used();
 
-    const Index S = config_.image_size, C = config_.feature_dim, states = config_.motion_length * config_.state_dim;
+    const Index S = config_.image_size, states = config_.motion_length * config_.state_dim;
     image_.resize(static_cast<std::size_t>(S * S * config_.in_channels));
-    feature_map_.resize(static_cast<std::size_t>(S * S * C));
     retrieval_ = index_.workspace(std::max(options.threads, 1));
     pooled_query_.resize(static_cast<std::size_t>(feature_maps_.map_values()));
     map_distances_.resize(static_cast<std::size_t>(feature_maps_.count));
@@ -153,33 +164,38 @@ class Model {
   const nlohmann::json& raw_metadata() const { return meta_; }  // every section, parsed
   const SafetensorsFile& file() const { return file_; }
   const std::string& path() const { return file_.path(); }
-  // Every entry's distance of the last retrieve_by_feature_map (J values).
-  const T* feature_map_distances() const { return map_distances_.data(); }
-  const T* feature_map() const { return feature_map_.data(); }
   Denoiser<T>& denoiser() { return denoiser_; }
 
-  // Step 1: validate and preprocess the stored RGB-D image, run the encoder into the feature map. An RGB-only
-  // model reads no depth (it may be null).
-  Status encode(const std::uint8_t* rgb, const float* depth, Index height, Index width,
+  // The caller's storage of one encoded image (allocates: make it once, outside the control loop). Every
+  // stage below that takes an EncodedImage expects one of these, written by encode().
+  EncodedImage<T> make_encoded_image() const { return EncodedImage<T>(config_.image_size, config_.feature_dim); }
+
+  // Step 1: validate and preprocess the stored RGB-D image, run the encoder into `out`. An RGB-only model reads
+  // no depth (it may be null). An `out` not made by this model is kInvalidArgument.
+  Status encode(const std::uint8_t* rgb, const float* depth, Index height, Index width, EncodedImage<T>& out,
                 DepthRange range = {}) noexcept {
+    if (!out.fits(config_.image_size, config_.feature_dim)) return Status::kInvalidArgument;
     const Status status = preprocessor_.validate(rgb, depth, height, width, range);
     if (status != Status::kOk) return status;
     preprocessor_(rgb, depth, image_.data());
     encoder_.centre(image_.data());
-    encoder_(image_.data(), feature_map_.data());
+    encoder_(image_.data(), out.data());
     return Status::kOk;
   }
 
   // Step 2: the k nearest index entries to the encoded image, best first (on the current thread pool).
-  void retrieve(Index k, Index* indices, T* distances) noexcept {
-    index_.search(denoiser_.ste(), feature_map_.data(), k, indices, distances, retrieval_);
+  void retrieve(const EncodedImage<T>& image, Index k, Index* indices, T* distances) noexcept {
+    index_.search(denoiser_.ste(), image.data(), k, indices, distances, retrieval_);
   }
 
   // Step 2 of the feature-map-mean rule: the k entries whose pooled feature maps lie nearest the encoded
-  // image's (mean squared difference), best first. Precondition: retrieval_rule() is kFeatureMapMean, 1 <= k <= J.
-  void retrieve_by_feature_map(Index k, Index* indices, T* distances) noexcept {
-    feature_maps_.pool_map(feature_map_.data(), pooled_query_.data());
-    feature_maps_.search(pooled_query_.data(), k, indices, distances, map_distances_.data());
+  // image's (mean squared difference), best first; every entry's distance (J values) into `every_distance`
+  // when it is not null. Precondition: retrieval_rule() is kFeatureMapMean, 1 <= k <= J.
+  void retrieve_by_feature_map(const EncodedImage<T>& image, Index k, Index* indices, T* distances,
+                               T* every_distance = nullptr) noexcept {
+    feature_maps_.pool_map(image.data(), pooled_query_.data());
+    feature_maps_.search(pooled_query_.data(), k, indices, distances,
+                         every_distance ? every_distance : map_distances_.data());
   }
 
   // The mean of k index motions (T x 10, normalised): the normalisation is affine per dimension, so it is the
@@ -195,11 +211,11 @@ class Model {
   }
 
   // STE features of the encoded image along one normalised motion (T x 10 -> T x C).
-  void sample(const T* motion, T* features) const noexcept {
-    denoiser_.ste()(feature_map_.data(), motion, config_.motion_length, config_.state_dim, features);
+  void sample(const EncodedImage<T>& image, const T* motion, T* features) const noexcept {
+    denoiser_.ste()(image.data(), motion, config_.motion_length, config_.state_dim, features);
   }
 
-  // Step 3: refine `batch` normalised motions x (batch x T x 10) to step 0. From a retrieved start, x is
+  // Step 3: refine `batch` normalised motions x (batch x T x 10) to step 0, conditioned on `image`. From a retrieved start, x is
   // noised to step n with noise(0, ...); from random, x = noise(0, ...) at n = N. noise(j, out) fills
   // batch x T x 10 standard normal draws, j = 1.. for the steps (refinement.hpp), each shaped by the noise
   // spectrum when the model has one. Preconditions: 0 <= n <= N, batch <=
@@ -207,7 +223,8 @@ class Model {
   // n = 0 from a retrieved start leaves x as it is: the retrieved motion, not even projected onto the basis.
   // With correction_terms K' > 0, a retrieved start keeps all but its first K' DCT terms: x = start + P (x - start).
   template <typename Noise>
-  void refine(T* x, Index batch, int n, Start start, Sampler sampler, int ddim_steps, Noise&& noise) noexcept {
+  void refine(const EncodedImage<T>& image, T* x, Index batch, int n, Start start, Sampler sampler, int ddim_steps,
+              Noise&& noise) noexcept {
     const Index count = batch * config_.motion_length * config_.state_dim;
     if (start == Start::kRetrieved && n == 0) return;
     const bool keep_correction = start == Start::kRetrieved && config_.correction_terms > 0;
@@ -222,7 +239,7 @@ class Model {
       scheduler_.add_noise(x, work_.noise.data(), n, count, x);
     }
     denoiser_.project(x, batch);
-    r2diff::refine(denoiser_, scheduler_, feature_map_.data(), x, batch, n, sampler, ddim_steps, noise, work_);
+    r2diff::refine(denoiser_, scheduler_, image.data(), x, batch, n, sampler, ddim_steps, noise, work_);
     if (keep_correction) {
       for (Index i = 0; i < count; ++i) x[i] -= start_[static_cast<std::size_t>(i)];
       correction_.project(x, batch);
@@ -315,9 +332,7 @@ class Model {
   // retrieval.rule and, for feature-map-mean, its neighbours, pool and pooled maps.
   void read_retrieval_rule() {
     const std::string& where = file_.path();
-    const auto& section = meta_.at("retrieval");
-    if (!section.is_object()) throw Error(where + ": metadata field 'retrieval' is not a JSON object");
-    const std::string rule = string_field(section, "retrieval", "rule", "ste");
+    const std::string rule = metadata_string(meta_, where, "retrieval", "rule", "ste");
     if (rule == "ste") return;
     if (rule != "feature-map-mean")
       throw Error(where + ": retrieval.rule '" + rule + "' is not known (this engine reads 'ste' and 'feature-map-mean')");
@@ -326,16 +341,9 @@ class Model {
     if (neighbours_ < 1 || neighbours_ > index_.count)
       throw Error(where + ": retrieval.neighbours " + std::to_string(neighbours_) + " outside 1..J = " +
                   std::to_string(index_.count));
-    feature_maps_ = FeatureMapIndex<T>::load(file_, string_field(section, "retrieval", "pooled_maps", "retrieval.pooled_maps"),
+    feature_maps_ = FeatureMapIndex<T>::load(file_, metadata_string(meta_, where, "retrieval", "pooled_maps", "retrieval.pooled_maps"),
                                              index_.count, config_.image_size, config_.feature_dim,
                                              metadata_field(meta_, where, "retrieval", "pool", Index{0}));
-  }
-
-  std::string string_field(const nlohmann::json& object, const char* section, const char* key, const char* fallback) const {
-    if (!object.contains(key)) return fallback;
-    if (!object.at(key).is_string())
-      throw Error(file_.path() + ": metadata field '" + section + "." + key + "' is not a string");
-    return object.at(key).get<std::string>();
   }
 
   // A weight the engine does not consume means the file and the engine disagree about the architecture.
@@ -362,9 +370,9 @@ class Model {
   Camera camera_;
   Buffer<double> norm_min_, norm_max_;
   int refine_step_ = 0;
-  Buffer<T> image_, feature_map_;
+  Buffer<T> image_;  // the preprocessed network input of encode()
   RetrievalWorkspace<T> retrieval_;
-  Buffer<T> pooled_query_, map_distances_;  // the feature-map-mean rule's: P x P x C and J
+  Buffer<T> pooled_query_, map_distances_;  // the feature-map-mean rule's scratch: P x P x C and J
   RefinementWorkspace<T> work_;
   Buffer<T> start_;  // max_batch x T x 10: the retrieved starts, when the correction is kept to K' terms
 };

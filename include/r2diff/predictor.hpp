@@ -64,6 +64,7 @@ class Predictor {
   Predictor(const std::string& model_path, PredictorOptions options)
       : options_(validated(options)),
         model_(model_path, load_options(options)),
+        image_(model_.make_encoded_image()),
         pool_(options.threads) {
     const int steps = model_.schedule().steps();
     n_ = options_.start == Start::kRandom ? steps : (options_.start_step < 0 ? model_.refine_step() : options_.start_step);
@@ -119,19 +120,19 @@ class Predictor {
     using Clock = std::chrono::steady_clock;
     const auto t0 = Clock::now();
     ThreadPool::Scope scope(&pool_);
-    out_.status = model_.encode(rgb, depth, height, width, options_.depth_range);
+    out_.status = model_.encode(rgb, depth, height, width, image_, options_.depth_range);
     if (out_.status != Status::kOk) return out_;
     const auto t1 = Clock::now();
     const Index k = options_.top_k, count = out_.states * model_.config().state_dim;
     if (!out_.neighbours.empty()) {
       const Index m = model_.neighbours();
-      model_.retrieve_by_feature_map(m, out_.neighbours.data(), out_.neighbour_distances.data());
+      model_.retrieve_by_feature_map(image_, m, out_.neighbours.data(), out_.neighbour_distances.data());
       model_.mean_motion(out_.neighbours.data(), m, out_.start.data());
       out_.retrieved[0] = out_.neighbours[0];
       out_.distances[0] = out_.neighbour_distances[0];
       out_.duration[0] = model_.timing().mean_duration(out_.neighbours.data(), m);
     } else if (options_.start == Start::kRetrieved) {
-      model_.retrieve(k, out_.retrieved.data(), out_.distances.data());
+      model_.retrieve(image_, k, out_.retrieved.data(), out_.distances.data());
       for (Index c = 0; c < k; ++c)
         std::copy_n(model_.index().motion(out_.retrieved[static_cast<std::size_t>(c)]), count, &out_.start[c * count]);
       for (Index c = 0; c < k; ++c)
@@ -141,7 +142,7 @@ class Predictor {
     rng_.reseed(options_.seed);
     auto noise = [this, k, count](int, T* out) { rng_.fill(out, k * count); };
     std::copy(out_.start.begin(), out_.start.end(), out_.normalised.begin());
-    model_.refine(out_.normalised.data(), k, n_, options_.start, options_.sampler, options_.ddim_steps, noise);
+    model_.refine(image_, out_.normalised.data(), k, n_, options_.start, options_.sampler, options_.ddim_steps, noise);
     to_world();
     const auto t3 = Clock::now();
     auto ms = [](auto a, auto b) { return std::chrono::duration<double, std::milli>(b - a).count(); };
@@ -186,6 +187,7 @@ class Predictor {
 
   PredictorOptions options_;
   Model<T> model_;
+  EncodedImage<T> image_;  // the image of the prediction in progress
   ThreadPool pool_;
   NormalGenerator rng_;
   int n_ = 0;

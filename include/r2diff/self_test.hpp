@@ -24,16 +24,16 @@ namespace self_test_detail {
 // The STE rule's retrieval: the nearest entry, or the recorded one when a float16 index swapped two entries
 // within its rounding bound of each other (then refine what the exporter refined).
 template <typename T>
-Index nearest(Model<T>& model, bool& match) {
+Index nearest(Model<T>& model, const EncodedImage<T>& image, bool& match) {
   Index best = -1;
   T distance = 0;
-  model.retrieve(1, &best, &distance);
+  model.retrieve(image, 1, &best, &distance);
   const Index expected = metadata_field(model.raw_metadata(), model.path(), "selftest", "retrieved_index", Index{-2});
   const RetrievalIndex<T>& index = model.index();
   match = best == expected;
   if (!match && best >= 0 && expected >= 0 && expected < index.count) {
     std::vector<T> samples(static_cast<std::size_t>(model.config().motion_length * model.config().feature_dim));
-    model.sample(index.motion(expected), samples.data());
+    model.sample(image, index.motion(expected), samples.data());
     const double d_expected = double(index.distance(expected, samples.data()));
     match = d_expected - double(distance) <= index.rounding_bound(expected, d_expected) + index.rounding_bound(best, distance);
     if (match) best = expected;
@@ -45,7 +45,7 @@ Index nearest(Model<T>& model, bool& match) {
 // recorded entry the engine ranks just outside the k (its distance within a relative 1e-5 of the k-th: float32
 // pooling sums in another order than PyTorch's) still matches, and the recorded entries are averaged.
 template <typename T>
-std::vector<Index> neighbours(Model<T>& model, bool& match) {
+std::vector<Index> neighbours(Model<T>& model, const EncodedImage<T>& image, bool& match) {
   const auto& section = model.metadata("selftest");
   const Index k = model.neighbours(), count = model.index().count;
   if (!section.contains("neighbours") || !section.at("neighbours").is_array() ||
@@ -58,19 +58,19 @@ std::vector<Index> neighbours(Model<T>& model, bool& match) {
     expected.push_back(entry.template get<Index>());
   }
   std::vector<Index> found(static_cast<std::size_t>(k));
-  std::vector<T> distances(static_cast<std::size_t>(k));
-  model.retrieve_by_feature_map(k, found.data(), distances.data());
+  std::vector<T> distances(static_cast<std::size_t>(k)), every(static_cast<std::size_t>(count));
+  model.retrieve_by_feature_map(image, k, found.data(), distances.data(), every.data());
   const double kth = double(distances.back());
   match = true;
   for (Index entry : expected)
     if (std::find(found.begin(), found.end(), entry) == found.end())
-      match = match && double(model.feature_map_distances()[entry]) <= kth * (1 + 1e-5);
+      match = match && double(every[static_cast<std::size_t>(entry)]) <= kth * (1 + 1e-5);
   return match ? expected : found;
 }
 
 }  // namespace self_test_detail
 
-// Runs the check on `model` (its encoded image and feature map are the self-test's afterwards).
+// Runs the check on `model`: encodes the file's self-test image, retrieves and refines from it.
 template <typename T>
 SelfTestResult self_test(Model<T>& model) {
   const SafetensorsFile& file = model.file();
@@ -86,24 +86,22 @@ SelfTestResult self_test(Model<T>& model) {
   const auto expected = file.template read<double>("selftest.expected", {config.motion_length, config.state_dim});
   SelfTestResult result;
   result.tolerance = metadata_field(model.raw_metadata(), path, "selftest", "tolerance", 1e-4);
-  if (model.encode(rgb.data(), reads_depth ? depth.data() : nullptr, S, S, DepthRange{-1e30, 1e30}) != Status::kOk)
+  EncodedImage<T> image = model.make_encoded_image();
+  if (model.encode(rgb.data(), reads_depth ? depth.data() : nullptr, S, S, image, DepthRange{-1e30, 1e30}) != Status::kOk)
     throw Error(path + ": selftest image is not usable");
-  const auto& section = model.metadata("selftest");
-  if (section.contains("mode") && !section.at("mode").is_string())
-    throw Error(path + ": metadata field 'selftest.mode' is not a string");
-  const std::string mode = section.contains("mode") ? section.at("mode").template get<std::string>() : "ste";
+  const std::string mode = metadata_string(model.raw_metadata(), path, "selftest", "mode", "ste");
   const bool by_mean = model.retrieval_rule() == RetrievalRule::kFeatureMapMean;
   if ((mode == "feature-map-mean") != by_mean)
     throw Error(path + ": the self-test retrieves by '" + mode + "', the file's retrieval.rule differs");
   std::vector<T> x(static_cast<std::size_t>(states));
   if (by_mean) {
-    const std::vector<Index> entries = self_test_detail::neighbours(model, result.retrieved_match);
+    const std::vector<Index> entries = self_test_detail::neighbours(model, image, result.retrieved_match);
     model.mean_motion(entries.data(), model.neighbours(), x.data());
   } else {
-    const Index best = self_test_detail::nearest(model, result.retrieved_match);
+    const Index best = self_test_detail::nearest(model, image, result.retrieved_match);
     std::copy_n(model.index().motion(best), states, x.data());
   }
-  model.refine(x.data(), 1, n, Start::kRetrieved, Sampler::kDdpm, 0,
+  model.refine(image, x.data(), 1, n, Start::kRetrieved, Sampler::kDdpm, 0,
                [&](int j, T* out) { std::copy_n(noise.data() + j * states, states, out); });
   for (Index i = 0; i < states; ++i) {  // std::max would drop a NaN: a NaN error is kept, and fails the check
     const double error = std::abs(static_cast<double>(x[i]) - expected[i]);

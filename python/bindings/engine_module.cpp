@@ -122,6 +122,7 @@ void bind(py::module_& m) {
 namespace predictor_bindings {
 
 using Predictor = r2diff::Predictor<float>;
+using EncodedImage = r2diff::EncodedImage<float>;
 using FloatArray = py::array_t<float, py::array::c_style | py::array::forcecast>;
 using ByteArray = py::array_t<std::uint8_t, py::array::c_style | py::array::forcecast>;
 
@@ -211,25 +212,41 @@ py::dict predict(Predictor& predictor, const py::handle& rgb_in, const py::handl
   return result;
 }
 
-// The k index entries nearest the encoded image by one of the model's searches, and their distances.
-py::tuple nearest(Predictor& p, r2diff::Index k, void (r2diff::Model<float>::*search)(r2diff::Index, r2diff::Index*, float*) noexcept) {
+// An EncodedImage another model's encode() wrote is a ValueError: its feature map has another shape.
+const EncodedImage& own_image(const Predictor& p, const EncodedImage& image) {
+  const auto& config = p.model().config();
+  if (!image.fits(config.image_size, config.feature_dim))
+    throw py::value_error("image: an encoded image of " + std::to_string(image.side()) + " x " + std::to_string(image.side()) +
+                          " x " + std::to_string(image.channels()) + ", this model's are " + std::to_string(config.image_size) +
+                          " x " + std::to_string(config.image_size) + " x " + std::to_string(config.feature_dim) +
+                          " (encode the image with this predictor)");
+  return image;
+}
+
+// The k index entries nearest the encoded image by the model's STE search, or by pooled feature maps.
+py::tuple nearest(Predictor& p, const EncodedImage& image, r2diff::Index k, bool by_feature_map) {
   if (k < 1 || k > p.model().index().count) throw py::value_error("k outside 1..J");
+  own_image(p, image);
   std::vector<r2diff::Index> indices(static_cast<std::size_t>(k));
   std::vector<float> distances(static_cast<std::size_t>(k));
   {
     py::gil_scoped_release release;
     r2diff::ThreadPool::Scope scope(&p.pool());
-    (p.model().*search)(k, indices.data(), distances.data());
+    if (by_feature_map)
+      p.model().retrieve_by_feature_map(image, k, indices.data(), distances.data());
+    else
+      p.model().retrieve(image, k, indices.data(), distances.data());
   }
   return py::make_tuple(array(std::vector<std::int64_t>(indices.begin(), indices.end()), {k}), array(distances, {k}));
 }
 
-// Refinement with injected noise (n + 1, b, T, 10) on the image last passed to encode(): the (b, T, 10)
+// Refinement with injected noise (n + 1, b, T, 10), conditioned on an encoded image: the (b, T, 10)
 // normalised `start` noised to step n, or with start = None rand mode (x = noise[0], n = N); DDPM uses
 // every draw, DDIM (eta 0) over `ddim_steps` steps only noise[0].
 // The engine's side of the parity tests and of `r2diff eval --engine cpp`.
-py::array_t<float> refine(Predictor& predictor, const py::object& start_in, const py::handle& noise_in, int n,
-                          r2diff::Sampler kind, int ddim_steps) {
+py::array_t<float> refine(Predictor& predictor, const EncodedImage& image, const py::object& start_in,
+                          const py::handle& noise_in, int n, r2diff::Sampler kind, int ddim_steps) {
+  own_image(predictor, image);
   const std::optional<FloatArray> start =
       start_in.is_none() ? std::nullopt : std::optional<FloatArray>(float_array(start_in, "start"));
   const FloatArray noise = float_array(noise_in, "noise");
@@ -256,7 +273,7 @@ py::array_t<float> refine(Predictor& predictor, const py::object& start_in, cons
     py::gil_scoped_release release;
     r2diff::ThreadPool::Scope scope(&predictor.pool());
     auto injected = [&](int j, float* out) { std::copy_n(draws + j * per_step, per_step, out); };
-    model.refine(data, b, n, start ? r2diff::Start::kRetrieved : r2diff::Start::kRandom, kind, ddim_steps, injected);
+    model.refine(image, data, b, n, start ? r2diff::Start::kRetrieved : r2diff::Start::kRandom, kind, ddim_steps, injected);
   }
   return x;
 }
@@ -291,9 +308,11 @@ py::tuple resample_frame(const py::handle& rgb_in, const py::handle& depth_in, r
                         depth_in.is_none() ? py::object(py::none()) : py::object(array(resampler.depth(), {side, side})));
 }
 
-// Seconds of each of `iterations` denoiser calls on `batch` index motions, on the encoded image, with the
+// Seconds of each of `iterations` denoiser calls on `batch` index motions, on an encoded image, with the
 // predictor's thread count: the engine's side of benchmarks/compare.py, timed without Python in the loop.
-py::array_t<double> time_denoise_step(Predictor& predictor, r2diff::Index batch, int step, int iterations) {
+py::array_t<double> time_denoise_step(Predictor& predictor, const EncodedImage& image, r2diff::Index batch, int step,
+                                      int iterations) {
+  own_image(predictor, image);
   auto& model = predictor.model();
   if (batch < 1 || batch > model.max_batch()) throw py::value_error("batch outside 1..top_k");
   if (step < 0 || step > model.schedule().steps()) throw py::value_error("step outside 0..N");
@@ -307,7 +326,7 @@ py::array_t<double> time_denoise_step(Predictor& predictor, r2diff::Index batch,
     r2diff::ThreadPool::Scope scope(&predictor.pool());
     for (auto& s : seconds) {
       const auto t0 = std::chrono::steady_clock::now();
-      model.denoiser()(model.feature_map(), x.data(), batch, step, eps.data());
+      model.denoiser()(image.data(), x.data(), batch, step, eps.data());
       s = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
     }
   }
@@ -318,6 +337,19 @@ void bind(py::module_& m) {
   using namespace pybind11::literals;
   m.def("resample_frame", &resample_frame, "rgb"_a, "depth"_a, "side"_a,
         "a square frame of any size -> (rgb, depth metres) at side x side: colour area-averaged, depth nearest");
+  py::class_<EncodedImage>(m, "EncodedImage",
+                           "One image as the encoder left it (Predictor.encode): the input of retrieve and refine")
+      .def_property_readonly("side", &EncodedImage::side)
+      .def_property_readonly("channels", &EncodedImage::channels)
+      .def_property_readonly(
+          "feature_map",
+          [](const EncodedImage& image) {
+            const py::ssize_t S = image.side(), C = image.channels();
+            py::array_t<float> out({S, S, C});
+            std::copy_n(image.data(), S * S * C, out.mutable_data());
+            return out;
+          },
+          "a copy of the (S, S, C) channels-last feature map");
   py::class_<Predictor>(m, "Predictor", "An r2diff model file loaded for prediction (float32).")
       .def(py::init([](const std::string& path, int threads, std::uint64_t seed, int start_step,
                        r2diff::Sampler sampler, int ddim_steps, r2diff::Index top_k, r2diff::Start start,
@@ -344,35 +376,43 @@ void bind(py::module_& m) {
            "RGB-only model (reads_depth False) needs no depth and reads none")
       .def(
           "encode",
-          [](Predictor& p, const py::handle& rgb_in, const py::handle& depth_in) {
+          [](Predictor& p, const py::handle& rgb_in, const py::handle& depth_in, const py::object& out) {
             const ByteArray rgb = rgb_array(rgb_in);
             const std::optional<FloatArray> depth = model_depth(p, depth_in, rgb);
+            py::object image = out.is_none() ? py::cast(p.model().make_encoded_image()) : out;
+            EncodedImage& target = image.cast<EncodedImage&>();
+            own_image(p, target);
             r2diff::Status status;
             {
               py::gil_scoped_release release;
               r2diff::ThreadPool::Scope scope(&p.pool());
-              status = p.model().encode(rgb.data(), depth ? depth->data() : nullptr, rgb.shape(0), rgb.shape(1),
+              status = p.model().encode(rgb.data(), depth ? depth->data() : nullptr, rgb.shape(0), rgb.shape(1), target,
                                         p.options().depth_range);
             }
             raise_on(status);
+            return image;
           },
-          "rgb"_a, "depth"_a = py::none(), "run the encoder on an image (the input of retrieve and refine)")
+          "rgb"_a, "depth"_a = py::none(), "out"_a = py::none(),
+          "run the encoder on an image -> EncodedImage, the input of retrieve and refine; into `out` (an EncodedImage "
+          "this predictor returned earlier) when given, so a loop allocates nothing")
       .def(
           "retrieve",
-          [](Predictor& p, r2diff::Index k) { return nearest(p, k, &r2diff::Model<float>::retrieve); },
-          "k"_a, "the k nearest index entries of the encoded image and their STE distances")
+          [](Predictor& p, const EncodedImage& image, r2diff::Index k) { return nearest(p, image, k, false); },
+          "image"_a, "k"_a, "the k nearest index entries of an encoded image and their STE distances")
       .def(
           "retrieve_by_feature_map",
-          [](Predictor& p, r2diff::Index k) {
+          [](Predictor& p, const EncodedImage& image, r2diff::Index k) {
             if (p.model().retrieval_rule() != r2diff::RetrievalRule::kFeatureMapMean)
               throw py::value_error("the model file holds no pooled feature maps (retrieval.rule is ste)");
-            return nearest(p, k, &r2diff::Model<float>::retrieve_by_feature_map);
+            return nearest(p, image, k, true);
           },
-          "k"_a, "the k index entries of nearest pooled feature maps and their mean squared differences")
-      .def("refine", &refine, "start"_a, "noise"_a, "n"_a, "sampler"_a = r2diff::Sampler::kDdpm, "ddim_steps"_a = 10,
-           "refinement with injected noise (DDPM, or DDIM over ddim_steps); start None = rand mode from N")
-      .def("time_denoise_step", &time_denoise_step, "batch"_a, "step"_a, "iterations"_a,
-           "seconds of each denoiser call on the encoded image (benchmarks)")
+          "image"_a, "k"_a, "the k index entries of nearest pooled feature maps and their mean squared differences")
+      .def("refine", &refine, "image"_a, "start"_a, "noise"_a, "n"_a, "sampler"_a = r2diff::Sampler::kDdpm,
+           "ddim_steps"_a = 10,
+           "refinement with injected noise (DDPM, or DDIM over ddim_steps) conditioned on an encoded image; start None = "
+           "rand mode from N")
+      .def("time_denoise_step", &time_denoise_step, "image"_a, "batch"_a, "step"_a, "iterations"_a,
+           "seconds of each denoiser call on an encoded image (benchmarks)")
       .def(
           "denormalise",
           [](const Predictor& p, const FloatArray& x) {

@@ -2,6 +2,8 @@
 // STE samples, epsilon, retrieval and one DDPM refinement with injected noise, in float and double.
 #include <gtest/gtest.h>
 
+#include <algorithm>
+
 #include "golden.hpp"
 #include "r2diff/model.hpp"
 
@@ -37,12 +39,15 @@ class ModelParity : public ::testing::Test {
     }());
     return instance;
   }
-  void encode() {
+  // The golden input image, encoded.
+  static EncodedImage<T> encode() {
     const auto& g = layers();
     const auto rgb = g.template read<std::uint8_t>("input.rgb");
     const auto depth = g.template read<float>("input.depth");
     const Index S = model().preprocessor().stored_size;
-    ASSERT_EQ(model().encode(rgb.data(), depth.data(), S, S), Status::kOk);
+    EncodedImage<T> image = model().make_encoded_image();
+    EXPECT_EQ(model().encode(rgb.data(), depth.data(), S, S, image), Status::kOk);
+    return image;
   }
 };
 
@@ -59,17 +64,33 @@ TYPED_TEST(ModelParity, SelfTestPassesAtLoad) {
 }
 
 TYPED_TEST(ModelParity, EncoderFeatureMap) {
-  this->encode();
+  const auto image = this->encode();
   const auto& entry = this->layers().tensor("layer.dec.last_upsample");
   const auto want = to_channels_last(this->layers().template read<double>(entry.name), entry.shape, 0);
-  const auto& m = this->model();
-  std::vector<TypeParam> got(m.feature_map(), m.feature_map() + want.size());
+  std::vector<TypeParam> got(image.data(), image.data() + want.size());
   expect_close("encoder feature map", got, want);
+}
+
+TYPED_TEST(ModelParity, EncodeWritesOnlyTheImageItIsGiven) {
+  using T = TypeParam;
+  auto& m = this->model();
+  const auto first = this->encode();
+  const std::vector<T> before(first.data(), first.data() + first.side() * first.side() * first.channels());
+  auto rgb = this->layers().template read<std::uint8_t>("input.rgb");
+  const auto depth = this->layers().template read<float>("input.depth");
+  for (auto& v : rgb) v = static_cast<std::uint8_t>(255 - v);
+  const Index S = m.preprocessor().stored_size;
+  EncodedImage<T> second = m.make_encoded_image();
+  ASSERT_EQ(m.encode(rgb.data(), depth.data(), S, S, second), Status::kOk);
+  EXPECT_TRUE(std::equal(before.begin(), before.end(), first.data()));
+  EXPECT_FALSE(std::equal(before.begin(), before.end(), second.data()));
+  EncodedImage<T> other_shape(m.config().image_size, m.config().feature_dim + 1);
+  EXPECT_EQ(m.encode(rgb.data(), depth.data(), S, S, other_shape), Status::kInvalidArgument);
 }
 
 TYPED_TEST(ModelParity, SteSamplesAndEpsilon) {
   using T = TypeParam;
-  this->encode();
+  const auto image = this->encode();
   auto& m = this->model();
   const Index states = m.config().motion_length, D = m.config().state_dim, C = m.config().feature_dim;
   const auto motion = this->layers().template read<T>("input.motion");
@@ -78,9 +99,9 @@ TYPED_TEST(ModelParity, SteSamplesAndEpsilon) {
   const auto want_eps = this->layers().template read<double>("eps");
   std::vector<T> ste(want_ste.size()), eps(want_eps.size());
   for (Index b = 0; b < 2; ++b) {
-    m.denoiser()(m.feature_map(), motion.data() + b * states * D, 1, static_cast<int>(steps[static_cast<std::size_t>(b)]),
+    m.denoiser()(image.data(), motion.data() + b * states * D, 1, static_cast<int>(steps[static_cast<std::size_t>(b)]),
                  eps.data() + b * states * D);
-    m.sample(motion.data() + b * states * D, ste.data() + b * states * C);
+    m.sample(image, motion.data() + b * states * D, ste.data() + b * states * C);
   }
   expect_close("STE samples", ste, want_ste);
   expect_close("epsilon", eps, want_eps);
@@ -88,7 +109,7 @@ TYPED_TEST(ModelParity, SteSamplesAndEpsilon) {
 
 TYPED_TEST(ModelParity, RetrievalAndRefinement) {
   using T = TypeParam;
-  this->encode();
+  const auto image = this->encode();
   auto& m = this->model();
   const auto& g = this->layers();
   const Index states = m.config().motion_length * m.config().state_dim;
@@ -96,7 +117,7 @@ TYPED_TEST(ModelParity, RetrievalAndRefinement) {
     const auto want = g.template read<double>("e2e.distances");
     std::vector<Index> order(static_cast<std::size_t>(m.index().count));
     std::vector<T> distances(order.size());
-    m.retrieve(m.index().count, order.data(), distances.data());
+    m.retrieve(image, m.index().count, order.data(), distances.data());
     std::vector<T> by_entry(order.size());
     for (std::size_t i = 0; i < order.size(); ++i) by_entry[static_cast<std::size_t>(order[i])] = distances[i];
     expect_close("STE distances", by_entry, want);
@@ -107,7 +128,7 @@ TYPED_TEST(ModelParity, RetrievalAndRefinement) {
   const auto noise = g.template read<T>("e2e.noise");
   std::vector<T> x(motions.begin() + retrieved * states, motions.begin() + (retrieved + 1) * states);
   const int n = std::stoi(g.metadata_value("refine_step"));
-  m.refine(x.data(), 1, n, Start::kRetrieved, Sampler::kDdpm, 0,
+  m.refine(image, x.data(), 1, n, Start::kRetrieved, Sampler::kDdpm, 0,
            [&](int j, T* out) { std::copy_n(noise.data() + j * states, states, out); });
   const auto want = g.template read<double>("e2e.output");
   const auto stats = testing::compare(x, want);

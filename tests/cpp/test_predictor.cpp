@@ -285,12 +285,14 @@ TEST(Predictor, FeatureMapMeanStartsFromTheMeanOfTheNearestPooledMaps) {
   PredictorOptions o = options(2, 5);
   o.start_step = 0;
   Predictor<float> predictor(mean_model_path(), o);
-  const Model<float>& model = predictor.model();
+  Model<float>& model = predictor.model();
   ASSERT_EQ(model.retrieval_rule(), RetrievalRule::kFeatureMapMean);
   ASSERT_EQ(model.neighbours(), 3);
   const auto& in = testing::golden_scene();
   const auto& out = predictor.predict(in.rgb.data(), in.depth.data(), in.size, in.size);
   ASSERT_EQ(out.status, Status::kOk);
+  EncodedImage<float> image = model.make_encoded_image();  // the same image, encoded again for the reference
+  ASSERT_EQ(model.encode(in.rgb.data(), in.depth.data(), in.size, in.size, image), Status::kOk);
 
   const SafetensorsFile file(mean_model_path());
   const Index J = model.index().count, S = model.config().image_size, C = model.config().feature_dim, pool = 4,
@@ -301,7 +303,7 @@ TEST(Predictor, FeatureMapMeanStartsFromTheMeanOfTheNearestPooledMaps) {
     for (Index x = 0; x < S; ++x)
       for (Index c = 0; c < C; ++c)
         query[static_cast<std::size_t>(((y / pool) * P + x / pool) * C + c)] +=
-            model.feature_map()[(y * S + x) * C + c] / double(pool * pool);
+            image.data()[(y * S + x) * C + c] / double(pool * pool);
   std::vector<std::pair<double, Index>> ranked;
   for (Index j = 0; j < J; ++j) {
     double sum = 0;

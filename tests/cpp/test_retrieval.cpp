@@ -134,17 +134,18 @@ TEST(Retrieval, Float16DistancesStayWithinTheRoundingBoundAndKeepASeparatedTop1)
   const Index side = golden.tensor("input.depth").shape[0];
   std::mt19937 gen(3);
   int separated = 0, changed = 0;
+  EncodedImage<float> encoded32 = full.make_encoded_image(), encoded16 = half.make_encoded_image();
   for (int query = 0; query < 20; ++query) {
     auto image = rgb;  // query 0 is the golden image, the others perturb its colours
     std::uniform_int_distribution<int> shift(-60, 60);
     if (query > 0)
       for (auto& v : image) v = static_cast<std::uint8_t>(std::clamp(int(v) + shift(gen), 0, 255));
-    ASSERT_EQ(full.encode(image.data(), depth.data(), side, side), Status::kOk);
-    ASSERT_EQ(half.encode(image.data(), depth.data(), side, side), Status::kOk);
+    ASSERT_EQ(full.encode(image.data(), depth.data(), side, side, encoded32), Status::kOk);
+    ASSERT_EQ(half.encode(image.data(), depth.data(), side, side, encoded16), Status::kOk);
     std::vector<Index> i32(J), i16(J);
     std::vector<float> d32(J), d16(J);
-    full.retrieve(J, i32.data(), d32.data());
-    half.retrieve(J, i16.data(), d16.data());
+    full.retrieve(encoded32, J, i32.data(), d32.data());
+    half.retrieve(encoded16, J, i16.data(), d16.data());
     std::vector<double> by_index32(J), by_index16(J);
     for (Index r = 0; r < J; ++r) {
       by_index32[i32[r]] = d32[r];

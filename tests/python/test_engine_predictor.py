@@ -32,13 +32,36 @@ def test_predict_returns_consistent_motions(golden):
 def test_refine_with_injected_noise_equals_pytorch(golden):
     layers = load_file(str(golden / "layers_f32.safetensors"))
     predictor = _engine.Predictor(str(golden / "model.safetensors"))
-    predictor.encode(layers["input.rgb"], layers["input.depth"])
-    indices, distances = predictor.retrieve(3)
+    image = predictor.encode(layers["input.rgb"], layers["input.depth"])
+    indices, distances = predictor.retrieve(image, 3)
     np.testing.assert_allclose(distances, np.sort(layers["e2e.distances"])[:3], rtol=1e-5)
     start = layers["e2e.index_motions"][indices[:1]]
     n = layers["e2e.noise"].shape[0] - 1
-    motion = predictor.refine(start, layers["e2e.noise"][:, None], n)
+    motion = predictor.refine(image, start, layers["e2e.noise"][:, None], n)
     assert np.abs(motion[0] - layers["e2e.output"]).max() <= 1e-4
+
+
+def test_each_stage_works_on_the_encoded_image_it_is_given(golden):
+    """The caller owns each encoded image: encoding a second image changes nothing of the first's retrieval or
+    refinement, and encode(out=) writes into an image it returned earlier."""
+    layers = load_file(str(golden / "layers_f32.safetensors"))
+    predictor = _engine.Predictor(str(golden / "model.safetensors"))
+    first = predictor.encode(layers["input.rgb"], layers["input.depth"])
+    assert first.feature_map.shape == (first.side, first.side, first.channels)
+    start = layers["e2e.index_motions"][[int(layers["e2e.retrieved"][0])]]
+    noise = layers["e2e.noise"][:, None]
+    n = noise.shape[0] - 1
+    before = (predictor.retrieve(first, 3), predictor.refine(first, start, noise, n))
+    other = predictor.encode(np.ascontiguousarray(layers["input.rgb"][::-1]), np.ascontiguousarray(layers["input.depth"][::-1]))
+    assert np.abs(other.feature_map - first.feature_map).max() > 1e-3  # really another image
+    assert not np.array_equal(predictor.refine(other, start, noise, n), before[1])
+    after = (predictor.retrieve(first, 3), predictor.refine(first, start, noise, n))
+    np.testing.assert_array_equal(before[0][0], after[0][0])
+    np.testing.assert_array_equal(before[0][1], after[0][1])
+    np.testing.assert_array_equal(before[1], after[1])
+    np.testing.assert_allclose(after[1][0], layers["e2e.output"], atol=1e-4)
+    assert predictor.encode(layers["input.rgb"], layers["input.depth"], out=other) is other
+    np.testing.assert_array_equal(other.feature_map, first.feature_map)
 
 
 def test_bad_input_raises_value_error(golden):
@@ -77,22 +100,21 @@ def test_eval_refinement_of_both_engines_agrees(golden, sampler):
     """`r2diff eval`'s refine through the bindings and through PyTorch, same start, noise and sampler."""
     from types import SimpleNamespace
 
-    from r2diff.evaluation.methods import DiffusionModel
+    from r2diff.evaluation.methods import open_diffusion_model
 
     layers = load_file(str(golden / "layers_f32.safetensors"))
     query = SimpleNamespace(rgb=layers["input.rgb"], depth=layers["input.depth"])
-    engines = {name: DiffusionModel(str(golden / "model.safetensors"), name) for name in ("cpp", "torch")}
+    engines = {name: open_diffusion_model(str(golden / "model.safetensors"), name) for name in ("cpp", "torch")}
     start = torch.from_numpy(layers["e2e.index_motions"][0])
     n = engines["cpp"].refine_step
     noise = torch.randn((n + 1, 1, *start.shape), generator=torch.Generator().manual_seed(5))
     motions = {}
     for name, model in engines.items():
-        model.encode(query)
-        motions[name] = model.refine(start, n, noise, sampler, ddim_steps=4)
+        motions[name] = model.refine(model.encode(query), start, n, noise, sampler, ddim_steps=4)
     assert np.abs(motions["cpp"] - motions["torch"]).max() <= 1e-4
     assert np.abs(motions["cpp"] - start.numpy()).max() > 1e-3  # the start really was refined
     with pytest.raises(ValueError, match="exceeds the start step"):
-        engines["cpp"].refine(start, 2, noise[:3], "ddim", ddim_steps=4)
+        engines["cpp"].refine(engines["cpp"].encode(query), start, 2, noise[:3], "ddim", ddim_steps=4)
 
 
 def test_stage_calls_run_on_the_predictors_threads_and_agree_with_one(golden):
@@ -102,12 +124,12 @@ def test_stage_calls_run_on_the_predictors_threads_and_agree_with_one(golden):
     results = []
     for threads in (1, 2):
         predictor = _engine.Predictor(str(golden / "model.safetensors"), threads=threads, top_k=2)
-        predictor.encode(layers["input.rgb"], layers["input.depth"])
-        indices, distances = predictor.retrieve(2)
+        image = predictor.encode(layers["input.rgb"], layers["input.depth"])
+        indices, distances = predictor.retrieve(image, 2)
         start = layers["e2e.index_motions"][indices]
         noise = np.repeat(layers["e2e.noise"][:, None], 2, axis=1)
-        motion = predictor.refine(start, noise, layers["e2e.noise"].shape[0] - 1)
-        steps = predictor.time_denoise_step(2, 3, 2)
+        motion = predictor.refine(image, start, noise, layers["e2e.noise"].shape[0] - 1)
+        steps = predictor.time_denoise_step(image, 2, 3, 2)
         assert steps.shape == (2,) and np.all(steps > 0)
         results.append((indices, distances, motion))
     for one, two in zip(*results):
@@ -170,10 +192,10 @@ def test_top_k_is_checked_before_anything_is_allocated(golden):
 def test_refine_refuses_integer_noise(golden):
     layers = load_file(str(golden / "layers_f32.safetensors"))
     predictor = _engine.Predictor(str(golden / "model.safetensors"))
-    predictor.encode(layers["input.rgb"], layers["input.depth"])
+    image = predictor.encode(layers["input.rgb"], layers["input.depth"])
     noise = layers["e2e.noise"][:, None]
     with pytest.raises(TypeError, match="noise must be a numpy float32 or float64 array"):
-        predictor.refine(None, noise.astype(np.int32), predictor.steps)
+        predictor.refine(image, None, noise.astype(np.int32), predictor.steps)
 
 
 def test_any_array_is_predicted_or_refused_with_a_named_error(golden):

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from r2diff.evaluation.harness import EvalSettings, evaluate
-from r2diff.evaluation.methods import DiffusionModel, MethodRunner, Query
+from r2diff.evaluation.methods import DiffusionModel, MethodRunner, Query, open_diffusion_model
 from r2diff.model.export import export_run
 from r2diff.model.train import TrainOptions, train
 
@@ -44,7 +44,7 @@ def setup(tmp_path_factory):
 
 
 def runner(models: dict, engine: str, data: str, start_step=None) -> MethodRunner:
-    return MethodRunner({k: DiffusionModel(v, engine) for k, v in models.items()}, data, start_step, seed=7)
+    return MethodRunner({k: open_diffusion_model(v, engine) for k, v in models.items()}, data, start_step, seed=7)
 
 
 def queries(data: str):
@@ -362,12 +362,12 @@ def test_denoise_check_refines_ground_truth_and_names_bad_input(setup, tmp_path)
     rules = {(x["rule"], x["neighbours"]): x for x in r["retrieval_rules"]}
     assert sorted(k for rule, k in rules if rule == "mse-mean") == [1, 3, 5, 10]
     camera = storage.read_camera(data)
-    run = MethodRunner({"model": DiffusionModel(models["model"], "torch")}, data)
+    run = MethodRunner({"model": DiffusionModel(models["model"])}, data)
     for method, figures in (("r2diff-start", r["retrieval"]["retrieved"]), ("ste", rules[("ste", 1)])):
         errs = [motion_errors(run.run(method, q).motion, q.truth, camera) for q in queries(data)]
         assert figures["position_error_m"] == pytest.approx(np.mean([e["position_error"] for e in errs]), rel=1e-5)
     for k in (1, 3):
-        run = MethodRunner({"model": DiffusionModel(models["model"], "torch")}, data, neighbours=k)
+        run = MethodRunner({"model": DiffusionModel(models["model"])}, data, neighbours=k)
         errs = [motion_errors(run.run("mse-mean", q).motion, q.truth, camera) for q in queries(data)]
         for key in ("position_error", "roughness"):
             assert rules[("mse-mean", k)][f"{key}_m"] == pytest.approx(np.mean([e[key] for e in errs]), rel=1e-5)

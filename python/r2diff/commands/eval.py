@@ -16,7 +16,7 @@ DEFAULT_METHODS = "replay,r2diff-ret,r2diff-rand,ste,mse,cheat,cheat-refine"
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    listing = "; ".join(f"{name}: {text}" for name, (_, text) in METHODS.items())
+    listing = "; ".join(f"{name}: {method.description}" for name, method in METHODS.items())
     p = subparsers.add_parser(
         "eval",
         help=summary("eval"),
@@ -60,7 +60,7 @@ def run(args: argparse.Namespace) -> int:
     import torch
 
     from r2diff.evaluation.harness import EvalSettings, evaluate
-    from r2diff.evaluation.methods import DiffusionModel, MethodRunner
+    from r2diff.evaluation.methods import MethodRunner, open_diffusion_model
 
     torch.set_num_threads(args.threads)
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
@@ -69,10 +69,10 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"unknown method(s) {', '.join(unknown) or '(none given)'}; known: {', '.join(METHODS)}")
     paths = {"model": args.model, "basic_model": args.basic_model,
              **{run_key(kind): getattr(args, run_key(kind)) for kind in KINDS}}
-    needed = {METHODS[m][0] for m in methods} - {None}
+    needed = {METHODS[m].needs for m in methods} - {None}
     for key in sorted(needed):
         if not paths[key]:
-            raise InputError(f"methods {', '.join(m for m in methods if METHODS[m][0] == key)} need --{key.replace('_', '-')}")
+            raise InputError(f"methods {', '.join(m for m in methods if METHODS[m].needs == key)} need --{key.replace('_', '-')}")
         if not os.path.exists(paths[key]):
             raise InputError(f"--{key.replace('_', '-')} {paths[key]} does not exist")
     if args.ddim_steps < 1:
@@ -89,7 +89,7 @@ def run(args: argparse.Namespace) -> int:
     for key in needed:
         if key in ("model", "basic_model"):
             try:
-                models[key] = DiffusionModel(paths[key], args.engine, args.threads)
+                models[key] = open_diffusion_model(paths[key], args.engine, args.threads)
             except (RuntimeError, ValueError) as err:  # the engine's EngineError is a RuntimeError
                 raise InputError(f"--{key.replace('_', '-')} {engine_message(paths[key], err)}") from None
         else:
@@ -121,7 +121,7 @@ def run(args: argparse.Namespace) -> int:
                             sampler=args.sampler, ddim_steps=args.ddim_steps, neighbours=args.neighbours,
                             models={k: os.path.abspath(v) for k, v in paths.items() if k in needed})
     runner = MethodRunner(models, args.data, args.start_step, args.seed, args.sampler, args.ddim_steps, args.neighbours)
-    if any(METHODS[m][0] == "model" and m.startswith("mse") for m in methods):
+    if any(METHODS[m].start in ("mse", "mse-mean") for m in methods):
         try:  # the training images MSE retrieval compares with: named before any episode runs
             runner.training_images(models["model"])
         except ValueError as err:

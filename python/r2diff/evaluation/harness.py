@@ -134,7 +134,7 @@ def evaluate(settings: EvalSettings, runner: MethodRunner, out: str, overlay_dir
     count = available if settings.episodes is None else min(settings.episodes, available)
     results = load_results(out, settings) or {
         "version": RESULTS_VERSION, "task": info.task, "command": command, "settings": asdict(settings),
-        "methods": {m: {"description": METHODS[m][1], "records": []} for m in settings.methods},
+        "methods": {m: {"description": METHODS[m].description, "records": []} for m in settings.methods},
     }
     # The start each model file's prediction refines (its retrieval rule): R2-Diff (ret) means that start.
     results["retrieval"] = {key: model.file.retrieval.metadata() for key, model in runner.models.items()

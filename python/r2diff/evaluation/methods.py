@@ -21,27 +21,44 @@ from r2diff.model.export import load_model_file
 from r2diff.model.predict import (cheat_distances, feature_map_mse, feature_maps, mean_start, noise_and_refine,
                                   ste_distances, top_k)
 
-# name -> (model the method needs, one-line description)
+@dataclass(frozen=True)
+class Method:
+    """What one method of `r2diff eval` runs on and how it makes its motion."""
+
+    needs: str | None  # the models key it runs on: "model", "basic_model", a baseline's run_key; None: nothing
+    description: str
+    # A diffusion model's start: one of RETRIEVALS (a retrieved motion) or "noise" (pure noise at N); None: the
+    # method is no diffusion model's (replay, a learned baseline's own prediction).
+    start: str | None = None
+    refines: bool = False  # whether the start is refined (from n; a noise start from N)
+    file_step: bool = False  # refined from the model file's n even where `r2diff eval --start-step` sets another
+
+
+# The retrieval rules a start can name (MethodRunner.retrieve).
+RETRIEVALS = ("rule", "ste", "mse", "mse-mean", "cheat")
 METHODS = {
-    "replay": (None, "the demonstration's own motion (the executor's ceiling, not a prediction)"),
-    "r2diff-ret": ("model", "R2-Diff: the model file's start (its retrieval rule: the mean of the nearest pooled "
-                            "feature maps' motions, or STE's nearest motion) noised to n and refined (tuned schedule)"),
-    "r2diff-start": ("model", "retrieval only: the start r2diff-ret refines, unrefined"),
-    "r2diff-rand": ("model", "R2-Diff's denoiser from pure noise at N, no retrieval"),
-    "basic-rand": ("basic_model", "Basic diffusion: same architecture, linear schedule, from pure noise at N"),
-    "basic-ret": ("basic_model", "Basic diffusion refining its own model file's start from n = N/2"),
-    "ste": ("model", "retrieval only: the training motion of the smallest STE distance"),
-    "mse": ("model", "retrieval only: the training image of the smallest feature-map MSE"),
-    "mse-mean": ("model", "retrieval only: the mean of the k training motions of the smallest feature-map MSE "
-                          "(k: eval --neighbours)"),
-    "mse-mean-refine": ("model", "the mse-mean motion, then R2-Diff's refinement from n"),
-    "cheat": ("model", "retrieval only: the training motion nearest the ground truth (oracle)"),
-    "cheat-refine": ("model", "Cheat retrieval, then R2-Diff's refinement from n"),
-    "dp": ("dp_run", "Diffusion-Policy-style: ResNet-18 (GroupNorm) global condition, 1-D U-Net, cosine schedule"),
-    "vinn": ("vinn_run", "VINN: BYOL image features, distance-weighted k nearest training motions"),
-    "rt1": ("rt1_run", "RT1 from scratch: the whole motion as k bins per dimension and waypoint, classified at once"),
-    "dmo-ebm": ("dmo_ebm_run", "DMO-EBM: an STE energy model ranks the training motions, a Deep Motion Optimizer refines "
-                               "the best"),
+    "replay": Method(None, "the demonstration's own motion (the executor's ceiling, not a prediction)"),
+    "r2diff-ret": Method("model", "R2-Diff: the model file's start (its retrieval rule: the mean of the nearest pooled "
+                                  "feature maps' motions, or STE's nearest motion) noised to n and refined (tuned schedule)",
+                         "rule", refines=True),
+    "r2diff-start": Method("model", "retrieval only: the start r2diff-ret refines, unrefined", "rule"),
+    "r2diff-rand": Method("model", "R2-Diff's denoiser from pure noise at N, no retrieval", "noise", refines=True),
+    "basic-rand": Method("basic_model", "Basic diffusion: same architecture, linear schedule, from pure noise at N", "noise",
+                         refines=True),
+    "basic-ret": Method("basic_model", "Basic diffusion refining its own model file's start from n = N/2", "rule",
+                        refines=True, file_step=True),
+    "ste": Method("model", "retrieval only: the training motion of the smallest STE distance", "ste"),
+    "mse": Method("model", "retrieval only: the training image of the smallest feature-map MSE", "mse"),
+    "mse-mean": Method("model", "retrieval only: the mean of the k training motions of the smallest feature-map MSE "
+                                "(k: eval --neighbours)", "mse-mean"),
+    "mse-mean-refine": Method("model", "the mse-mean motion, then R2-Diff's refinement from n", "mse-mean", refines=True),
+    "cheat": Method("model", "retrieval only: the training motion nearest the ground truth (oracle)", "cheat"),
+    "cheat-refine": Method("model", "Cheat retrieval, then R2-Diff's refinement from n", "cheat", refines=True),
+    "dp": Method("dp_run", "Diffusion-Policy-style: ResNet-18 (GroupNorm) global condition, 1-D U-Net, cosine schedule"),
+    "vinn": Method("vinn_run", "VINN: BYOL image features, distance-weighted k nearest training motions"),
+    "rt1": Method("rt1_run", "RT1 from scratch: the whole motion as k bins per dimension and waypoint, classified at once"),
+    "dmo-ebm": Method("dmo_ebm_run", "DMO-EBM: an STE energy model ranks the training motions, a Deep Motion Optimizer "
+                                     "refines the best"),
 }
 
 
@@ -104,23 +121,36 @@ def index_images(model_file, data: str) -> torch.Tensor:
                      "is not here")
 
 
-class DiffusionModel:
-    """A model file's denoiser and index, run by the C++ engine ("cpp") or the PyTorch reference ("torch")."""
+class EncodedQuery:
+    """One query image as a DiffusionModel encoded it: the engine's EncodedImage (engine cpp) and the network's
+    PyTorch input, whose feature map is computed only when a step needs it."""
 
-    def __init__(self, path: str, engine: str, threads: int = 1):
-        if engine not in ("cpp", "torch"):
-            raise ValueError(f"engine must be cpp or torch, got {engine!r}")
-        self.path, self.engine = path, engine
+    def __init__(self, network, engine_image, image: torch.Tensor):
+        self._network, self.engine_image, self._image = network, engine_image, image
+        self._feature_map: torch.Tensor | None = None
+
+    def feature_map(self) -> torch.Tensor:
+        if self._feature_map is None:
+            with torch.no_grad():
+                self._feature_map = self._network.encode(self._image)
+        return self._feature_map
+
+
+class DiffusionModel:
+    """A model file's denoiser and index in the PyTorch reference (engine "torch"); EngineDiffusionModel runs the same
+    stages in the C++ engine. Each stage after encode() takes the EncodedQuery that encode() returned. MSE and Cheat
+    retrieval, which need what the model file does not hold, run here for both."""
+
+    engine = "torch"
+
+    def __init__(self, path: str):
+        self.path = path
         self.file = load_model_file(path)
         self.model = self.file.model.eval()
         self.scheduler = self.file.scheduler()
         self.normaliser = self.file.normaliser
         self.index_motions = self.file.index_motions
-        if engine == "cpp":
-            from r2diff import _engine
-
-            self.predictor = _engine.Predictor(path, threads=threads, self_test=False)
-        self._image = self._feature_map = self._train_maps = None
+        self._train_maps = None
 
     @property
     def steps(self) -> int:
@@ -130,61 +160,86 @@ class DiffusionModel:
     def refine_step(self) -> int:
         return self.file.refine_step
 
-    def encode(self, query: Query) -> None:
-        """Encode the query image; PyTorch's feature map is computed only when a step needs it."""
-        if self.engine == "cpp":
-            self.predictor.encode(query.rgb, query.depth)
-        self._image = data_io.preprocess_image(query.rgb, query.depth, self.model.cfg.image_size)
-        self._feature_map = None
+    def encode(self, query: Query) -> EncodedQuery:
+        return EncodedQuery(self.model, None, data_io.preprocess_image(query.rgb, query.depth, self.model.cfg.image_size))
 
-    def _torch_feature_map(self) -> torch.Tensor:
-        if self._feature_map is None:
-            with torch.no_grad():
-                self._feature_map = self.model.encode(self._image)
-        return self._feature_map
-
-    def retrieve_ste(self) -> int:
-        if self.engine == "cpp":
-            indices, _ = self.predictor.retrieve(1)
-            return int(indices[0])
-        distances = ste_distances(self.model, self._torch_feature_map(), self.index_motions, self.file.index_features)
+    def retrieve_ste(self, query: EncodedQuery) -> int:
+        distances = ste_distances(self.model, query.feature_map(), self.index_motions, self.file.index_features)
         return int(top_k(distances, 1)[0])
 
-    def retrieve_by_rule(self) -> tuple[int, list[int] | None]:
+    def retrieve_by_rule(self, query: EncodedQuery) -> tuple[int, list[int] | None]:
         """The model file's start: (its nearest entry, the entries its mean averages, None under STE)."""
         rule = self.file.retrieval
         if rule.name == "ste":
-            return self.retrieve_ste(), None
-        if self.engine == "cpp":
-            indices, _ = self.predictor.retrieve_by_feature_map(rule.neighbours)
-        else:
-            _, indices, _ = mean_start(self.index_motions, self.file.index_pooled, self._torch_feature_map(), rule)
-        neighbours = [int(i) for i in indices]
+            return self.retrieve_ste(query), None
+        neighbours = [int(i) for i in self._feature_map_neighbours(query)]
         return neighbours[0], neighbours
 
-    def retrieve_mse(self, train_images: torch.Tensor, k: int = 1) -> list[int]:
+    def _feature_map_neighbours(self, query: EncodedQuery):
+        """The feature-map-mean rule's k entries, nearest first."""
+        _, indices, _ = mean_start(self.index_motions, self.file.index_pooled, query.feature_map(), self.file.retrieval)
+        return indices
+
+    def retrieve_mse(self, query: EncodedQuery, train_images: torch.Tensor, k: int = 1) -> list[int]:
         """The k training episodes of the smallest feature-map MSE, nearest first; the training images' feature
         maps are encoded once and kept for every query."""
         if self._train_maps is None:
             self._train_maps = feature_maps(self.model, train_images)
-        return [int(i) for i in top_k(feature_map_mse(self._train_maps, self._torch_feature_map()), k)]
+        return [int(i) for i in top_k(feature_map_mse(self._train_maps, query.feature_map()), k)]
 
     def retrieve_cheat(self, truth: np.ndarray) -> int:
         truth_n = torch.from_numpy(self.normaliser.normalise(truth)).to(self.index_motions.dtype)
         return int(top_k(cheat_distances(truth_n, self.index_motions), 1)[0])
 
-    def refine(self, start: torch.Tensor | None, n: int, noise: torch.Tensor, sampler: str = "ddpm",
+    def refine(self, query: EncodedQuery, start: torch.Tensor | None, n: int, noise: torch.Tensor, sampler: str = "ddpm",
                ddim_steps: int = 10) -> np.ndarray:
         """DDPM (or DDIM over ddim_steps) from `start` (T, 10) noised to n, or from pure noise at N when start
         is None; noise (n + 1, 1, T, 10)."""
-        if self.engine == "cpp":
-            first = None if start is None else start[None].numpy()
-            from r2diff import _engine
-
-            return np.asarray(self.predictor.refine(first, noise.numpy(), n, getattr(_engine.Sampler, sampler), ddim_steps))[0]
         first = None if start is None else start[None]
-        return noise_and_refine(self.model, self._torch_feature_map(), first, self.scheduler, n, noise, sampler,
+        return noise_and_refine(self.model, query.feature_map(), first, self.scheduler, n, noise, sampler,
                                 ddim_steps)[0].numpy()
+
+
+class EngineDiffusionModel(DiffusionModel):
+    """The model file's encoder, STE and feature-map retrieval and refinement in the C++ engine (engine "cpp"), with
+    the injected noise of the PyTorch reference, so both give the same motions."""
+
+    engine = "cpp"
+
+    def __init__(self, path: str, threads: int = 1):
+        from r2diff import _engine
+
+        super().__init__(path)
+        self.predictor = _engine.Predictor(path, threads=threads, self_test=False)
+        self._samplers = {"ddpm": _engine.Sampler.ddpm, "ddim": _engine.Sampler.ddim}
+
+    def encode(self, query: Query) -> EncodedQuery:
+        return EncodedQuery(self.model, self.predictor.encode(query.rgb, query.depth),
+                            data_io.preprocess_image(query.rgb, query.depth, self.model.cfg.image_size))
+
+    def retrieve_ste(self, query: EncodedQuery) -> int:
+        indices, _ = self.predictor.retrieve(query.engine_image, 1)
+        return int(indices[0])
+
+    def _feature_map_neighbours(self, query: EncodedQuery):
+        indices, _ = self.predictor.retrieve_by_feature_map(query.engine_image, self.file.retrieval.neighbours)
+        return indices
+
+    def refine(self, query: EncodedQuery, start: torch.Tensor | None, n: int, noise: torch.Tensor, sampler: str = "ddpm",
+               ddim_steps: int = 10) -> np.ndarray:
+        first = None if start is None else start[None].numpy()
+        return np.asarray(self.predictor.refine(query.engine_image, first, noise.numpy(), n, self._samplers[sampler],
+                                                ddim_steps))[0]
+
+
+ENGINES = {"torch": DiffusionModel, "cpp": EngineDiffusionModel}
+
+
+def open_diffusion_model(path: str, engine: str, threads: int = 1) -> DiffusionModel:
+    """The model file at `path` run by the C++ engine ("cpp") or the PyTorch reference ("torch")."""
+    if engine not in ENGINES:
+        raise ValueError(f"engine must be one of {', '.join(ENGINES)}, got {engine!r}")
+    return EngineDiffusionModel(path, threads) if engine == "cpp" else DiffusionModel(path)
 
 
 class MethodRunner:
@@ -207,19 +262,34 @@ class MethodRunner:
             self._train_images = index_images(model.file, self._train_images_path)
         return self._train_images
 
-    def run(self, method: str, query: Query) -> MethodOutput:
-        if method not in METHODS:
-            raise ValueError(f"unknown method {method!r}; known: {', '.join(METHODS)}")
-        needs = METHODS[method][0]
-        if method == "replay":
+    def retrieve(self, rule: str, model: DiffusionModel, encoded: EncodedQuery, query: Query) -> tuple[int, list[int] | None]:
+        """A start by one of RETRIEVALS: (the retrieved entry, the entries a mean averages or None)."""
+        if rule == "rule":
+            return model.retrieve_by_rule(encoded)
+        if rule == "ste":
+            return model.retrieve_ste(encoded), None
+        if rule == "mse":
+            return model.retrieve_mse(encoded, self.training_images(model))[0], None
+        if rule == "mse-mean":
+            neighbours = model.retrieve_mse(encoded, self.training_images(model), self.neighbours)
+            return neighbours[0], neighbours
+        if rule == "cheat":
+            return model.retrieve_cheat(query.truth), None
+        raise ValueError(f"unknown retrieval {rule!r}; known: {', '.join(RETRIEVALS)}")
+
+    def run(self, name: str, query: Query) -> MethodOutput:
+        if name not in METHODS:
+            raise ValueError(f"unknown method {name!r}; known: {', '.join(METHODS)}")
+        method = METHODS[name]
+        if method.needs is None:  # replay
             normalised = np.full_like(query.truth, np.nan)  # in no model's normalisation
             return MethodOutput(query.truth, normalised, None, None, 0.0)  # over the demonstration's own length
-        if self.models.get(needs) is None:
-            raise ValueError(f"method {method} needs --{needs.replace('_', '-')}")
-        generator = torch.Generator().manual_seed(noise_seed(self.seed, query.seed, method))
+        if self.models.get(method.needs) is None:
+            raise ValueError(f"method {name} needs --{method.needs.replace('_', '-')}")
+        generator = torch.Generator().manual_seed(noise_seed(self.seed, query.seed, name))
         start_time = time.perf_counter()
-        if needs not in ("model", "basic_model"):
-            policy = self.models[needs]
+        if method.start is None:  # a learned baseline's own prediction
+            policy = self.models[method.needs]
             image = data_io.preprocess_image(query.rgb, query.depth, policy.image_size)
             prediction = policy.predict(image, generator)
             latency = (time.perf_counter() - start_time) * 1e3
@@ -227,33 +297,23 @@ class MethodRunner:
             neighbours = prediction.neighbours
             return MethodOutput(policy.normaliser.denormalise(normalised), normalised, None,
                                 neighbours[0] if neighbours else None, latency, neighbours, prediction.duration)
-        model: DiffusionModel = self.models[needs]
-        model.encode(query)
-        index = neighbours = None
-        if method in ("r2diff-ret", "r2diff-start", "basic-ret"):
-            index, neighbours = model.retrieve_by_rule()
-        elif method == "ste":
-            index = model.retrieve_ste()
-        elif method == "mse":
-            index = model.retrieve_mse(self.training_images(model))[0]
-        elif method in ("mse-mean", "mse-mean-refine"):
-            neighbours = model.retrieve_mse(self.training_images(model), self.neighbours)
-            index = neighbours[0]
-        elif method in ("cheat", "cheat-refine"):
-            index = model.retrieve_cheat(query.truth)
+        model: DiffusionModel = self.models[method.needs]
+        encoded = model.encode(query)
+        index = neighbours = start = None
+        if method.start != "noise":
+            index, neighbours = self.retrieve(method.start, model, encoded, query)
+            # The normalisation is affine per dimension, so the mean of normalised motions is that of raw ones.
+            start = model.index_motions[index] if neighbours is None else model.index_motions[neighbours].mean(0)
         t, d = model.index_motions.shape[1:]
-        # The normalisation is affine per dimension, so the mean of normalised motions is that of raw ones.
-        start = None if index is None else (model.index_motions[index] if neighbours is None
-                                            else model.index_motions[neighbours].mean(0))
-        if method in ("ste", "r2diff-start", "mse", "mse-mean", "cheat"):
+        if not method.refines:
             normalised = start.numpy().astype(np.float64)
-        elif method in ("r2diff-rand", "basic-rand"):
+        elif start is None:
             noise = torch.randn((model.steps + 1, 1, t, d), generator=generator)
-            normalised = model.refine(None, model.steps, noise, self.sampler, self.ddim_steps).astype(np.float64)
+            normalised = model.refine(encoded, None, model.steps, noise, self.sampler, self.ddim_steps).astype(np.float64)
         else:
-            n = model.refine_step if self.start_step is None or method == "basic-ret" else self.start_step
+            n = model.refine_step if self.start_step is None or method.file_step else self.start_step
             noise = torch.randn((n + 1, 1, t, d), generator=generator)
-            normalised = model.refine(start, n, noise, self.sampler, min(self.ddim_steps, max(n, 1))).astype(np.float64)
+            normalised = model.refine(encoded, start, n, noise, self.sampler, min(self.ddim_steps, max(n, 1))).astype(np.float64)
         latency = (time.perf_counter() - start_time) * 1e3
         retrieved = None if start is None else model.normaliser.denormalise(start.numpy())
         duration = model.file.mean_duration(neighbours) if neighbours is not None else model.file.duration(index)

@@ -199,7 +199,7 @@ def write_report(opts, command: str) -> dict:
             ref = {m: float(np.mean([evals[t]["methods"][m]["success_rate"] for t in tasks_with if m in evals[t]["methods"]]))
                    for m in ("r2diff-ret", "ste", "basic-rand")}
             summary.setdefault("baseline_subsets", {})[method] = {"tasks": tasks_with, "average": float(np.mean(values)), **ref}
-            lines += ["", f"{METHODS[method][1]}: average {_pct(float(np.mean(values)))} % over {', '.join(tasks_with)} "
+            lines += ["", f"{METHODS[method].description}: average {_pct(float(np.mean(values)))} % over {', '.join(tasks_with)} "
                       f"(same tasks: R2-Diff (ret) {_pct(ref['r2diff-ret'])}, STE {_pct(ref['ste'])}, Basic (rand) {_pct(ref['basic-rand'])})."]
     lines += [] if not evals else ["", "Mean final distance (the task's own obj_to_target at the last step) and median prediction latency "
               f"(one thread, through the bindings, while the suite ran {opts.jobs} tasks at once on this machine: "
