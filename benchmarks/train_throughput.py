@@ -1,6 +1,6 @@
 """Training samples per second of a preset on this machine: what a recipe's iteration budget costs.
 
-  python benchmarks/train_throughput.py [--preset cpu] [--model '{"num_layers": 4}'] [--threads 1 2]
+  python benchmarks/train_throughput.py [--preset cpu] [--model-config '{"num_layers": 4}'] [--threads 1 2]
       [--batch-size 64] [--iterations 20] [--compile]
 
 Times the trainer's own iteration (model/train.py's optimisation_step: noising, forward through the image encoder and STE patch
@@ -53,15 +53,15 @@ def iteration_seconds(cfg, batch: int, iterations: int, compiled: bool, warmup: 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--preset", default="cpu", choices=sorted(PRESETS), help="architecture preset")
-    p.add_argument("--model", default="{}", help="JSON object of ModelConfig overrides, e.g. '{\"num_layers\": 4}'")
+    p.add_argument("--model-config", default="{}", help="JSON object of ModelConfig overrides, e.g. '{\"num_layers\": 4}'")
     p.add_argument("--threads", type=int, nargs="+", default=[1, 2], help="torch thread counts to time")
     p.add_argument("--batch-size", type=int, default=64, help="motions per iteration (r2diff train's default)")
     p.add_argument("--iterations", type=int, default=20, help="timed iterations per setting (after 3 warm-up ones)")
     p.add_argument("--compile", action="store_true", help="also time the network under torch.compile")
     args = p.parse_args()
-    cfg = preset(args.preset, motion_length=100, **json.loads(args.model))
+    cfg = preset(args.preset, motion_length=100, **json.loads(args.model_config))
     load = os.getloadavg()
-    print(f"preset {args.preset} {args.model}: d {cfg.feature_dim}, {cfg.num_layers} layers, ff {cfg.ff_dim}, "
+    print(f"preset {args.preset} {args.model_config}: d {cfg.feature_dim}, {cfg.num_layers} layers, ff {cfg.ff_dim}, "
           f"{cfg.image_size} px, dims {list(cfg.dims)}, batch {args.batch_size}, T {cfg.motion_length}; torch {torch.__version__}; "
           f"load average before {load[0]:.2f} / {load[1]:.2f} / {load[2]:.2f}")
     for compiled in (False, True) if args.compile else (False,):

@@ -21,7 +21,7 @@ TINY = '{"image_size": 32, "dims": [8, 16, 32, 64], "feature_dim": 16, "num_laye
 
 def train_and_export(data, root, *flags):
     assert cli.main(["train", "--data", data, "--out", str(root / "run"), "--iterations", "3", "--batch-size", "4",
-                     "--checkpoint-every", "3", "--diffusion-steps", "20", "--model", TINY, "--no-progress", *flags]) == 0
+                     "--checkpoint-every", "3", "--diffusion-steps", "20", "--model-config", TINY, "--no-progress", *flags]) == 0
     model = str(root / "model.safetensors")
     assert cli.main(["export", str(root / "run"), "--data", data, "--out", model]) == 0
     return model

@@ -338,9 +338,9 @@ def test_cli_reports_unreachable_targets_and_lowering(tmp_path, capsys):
     raw[1, 0, :] = -1.0
     path = tmp_path / "tight.h5"
     write_dataset(path, raw)
-    assert cli.main(["schedule", str(path), "--steps", "1000", "--beta0", "0.01"]) == 2
+    assert cli.main(["schedule", str(path), "--diffusion-steps", "1000", "--beta0", "0.01"]) == 2
     assert "no linear schedule" in capsys.readouterr().err
-    assert cli.main(["schedule", str(path), "--steps", "1000", "--beta0", "0.01", "--lower-beta0"]) == 0
+    assert cli.main(["schedule", str(path), "--diffusion-steps", "1000", "--beta0", "0.01", "--lower-beta0"]) == 0
     assert "lowered to" in capsys.readouterr().out
 
 

@@ -18,7 +18,7 @@ TINY = {"image_size": 32, "dims": [8, 16, 32, 64], "feature_dim": 16, "num_layer
 def _train_cmd(data, out, iterations, *extra):
     return [sys.executable, "-m", "r2diff.cli", "train", "--data", str(data), "--out", str(out), "--iterations", str(iterations),
             "--batch-size", "4", "--checkpoint-every", "3", "--log-every", "1", "--diffusion-steps", "50", "--seed", "3",
-            "--threads", "1", "--no-progress", "--model", json.dumps(TINY), *extra]
+            "--threads", "1", "--no-progress", "--model-config", json.dumps(TINY), *extra]
 
 
 def _load(run):

@@ -45,7 +45,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="sigma of the code formula (default: %(default)s, the authors' configuration)")
     parser.add_argument("--statistic", choices=STATISTICS, default="max",
                         help="statistic D of the per-motion maxima (default: %(default)s, as the paper)")
-    parser.add_argument("--steps", type=int, default=DEFAULT_STEPS, help="number of noise steps N (default: %(default)s)")
+    parser.add_argument("--diffusion-steps", type=int, default=DEFAULT_STEPS,
+                        help="N, the number of diffusion steps (default: %(default)s)")
     parser.add_argument("--beta0", type=float, default=DEFAULT_BETA0,
                         help="beta_0 of beta_n = beta_0 + gamma n (default: %(default)s)")
     parser.add_argument("--lower-beta0", action="store_true",
@@ -60,7 +61,7 @@ def run(args: argparse.Namespace) -> int:
         raw = load_train_motions(args.dataset)
         motions = Normaliser.from_motions(raw).normalise(raw)
         result = tune(motions, args.rank, args.w_rot, args.w_grasp, args.formula, args.statistic, args.sigma,
-                      args.steps, args.beta0, args.lower_beta0, progress=not args.json)
+                      args.diffusion_steps, args.beta0, args.lower_beta0, progress=not args.json)
     except (OSError, ValueError) as error:
         raise InputError(str(error)) from None
     stats, schedule = result.stats, result.schedule

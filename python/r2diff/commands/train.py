@@ -88,7 +88,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--val-episodes", type=int, default=d.val_episodes,
                    help="hold out the V train episodes after the first E as validation (logged loss, denoise-check); "
                    "0: log the loss on the first 64 test motions")
-    p.add_argument("--model", default="{}", help='JSON object of ModelConfig overrides, e.g. \'{"num_layers": 2}\'')
+    p.add_argument("--model-config", default="{}", help='JSON object of ModelConfig overrides, e.g. \'{"num_layers": 2}\'')
     add_threads(p)
     p.add_argument("--resume", action="store_true", help="continue from RUN_DIR/checkpoint.pt")
     p.add_argument("--compile", action="store_true",
@@ -113,13 +113,13 @@ MODEL_OPTIONS = ("prediction_type", "motion_basis", "motion_basis_kind", "motion
 
 
 def model_overrides_from_args(args: argparse.Namespace) -> dict:
-    """ModelConfig overrides: --model's JSON object, then each of MODEL_OPTIONS that is given."""
+    """ModelConfig overrides: --model-config's JSON object, then each of MODEL_OPTIONS that is given."""
     try:
-        overrides = json.loads(args.model)
+        overrides = json.loads(args.model_config)
     except json.JSONDecodeError as err:
-        raise InputError(f"--model is not a JSON object: {err}") from None
+        raise InputError(f"--model-config is not a JSON object: {err}") from None
     if not isinstance(overrides, dict):
-        raise InputError("--model must be a JSON object")
+        raise InputError("--model-config must be a JSON object")
     for key in MODEL_OPTIONS:
         if getattr(args, key) is not None:
             overrides[key] = getattr(args, key)
