@@ -3,6 +3,7 @@ an independent writer (pyarrow and PyAV, not the exporter) of a synthetic scene 
 motions its camera gives, trains, exports and predicts in the C++ engine; every bad input is one line, exit 2,
 nothing written."""
 
+import io
 import json
 import math
 import os
@@ -316,3 +317,49 @@ def test_a_dataset_of_an_rgb_camera_trains_an_rgb_only_model(tmp_path):
                      "--calibration", str(tmp_path / "calibration.json"), *IMPORT_OPTIONS]) == 0
     with h5py.File(out, "r") as f:
         assert "depth" not in f["train"]
+
+
+def test_a_colour_image_feature_of_the_data_rows_is_read_frame_for_frame(tmp_path, capsys):
+    """LeRobot's `image` features (PNG bytes in the data rows, as {bytes, path}): each episode's first row is its
+    image, exactly (lossless: no resize at --image-size 80, the centred crop of the 96 x 80 frame); a grayscale
+    image is refused by name."""
+    from PIL import Image
+
+    _write_independent_lerobot(tmp_path)
+    info = json.load(open(tmp_path / "meta/info.json"))
+    info["features"] = {k: v for k, v in info["features"].items() if not k.startswith("observation.images.")}
+    info["features"]["observation.images.png"] = {"dtype": "image", "shape": [HEIGHT, WIDTH, 3],
+                                                  "names": ["height", "width", "channels"]}
+    json.dump(info, open(tmp_path / "meta/info.json", "w"))
+    path = tmp_path / "data/chunk-000/file-000.parquet"
+    table = pq.read_table(path)
+    rng = np.random.default_rng(3)
+    images = rng.integers(0, 256, (table.num_rows, HEIGHT, WIDTH, 3), dtype=np.uint8)
+
+    def png(array, mode="RGB"):
+        buffer = io.BytesIO()
+        Image.fromarray(array if mode == "RGB" else array[..., 0], mode).save(buffer, format="PNG")
+        return {"bytes": buffer.getvalue(), "path": None}
+
+    cells = [png(image) for image in images]
+    column = pa.array(cells, pa.struct([("bytes", pa.binary()), ("path", pa.string())]))
+    pq.write_table(table.append_column("observation.images.png", column), path)
+    out = str(tmp_path / "png.h5")
+    options = [o if o != "64" else "80" for o in IMPORT_OPTIONS]
+    assert cli.main(["dataset", "import-lerobot", str(tmp_path), out, "--calibration", str(tmp_path / "calibration.json"),
+                     *options]) == 0
+    episode, frame = table["episode_index"].to_numpy(), table["frame_index"].to_numpy()
+    with h5py.File(out, "r") as f:
+        assert "depth" not in f["train"]
+        for split, episodes in (("train", range(0, 9)), ("test", range(9, 12))):
+            for slot, e in enumerate(episodes):
+                first = np.flatnonzero((episode == e) & (frame == 0))[0]
+                np.testing.assert_array_equal(f[split]["rgb"][slot], images[first][:, 8:88])
+    cells[int(np.flatnonzero(episode == 2)[0])] = png(images[0], "L")
+    column = pa.array(cells, pa.struct([("bytes", pa.binary()), ("path", pa.string())]))
+    pq.write_table(table.append_column("observation.images.png", column), path)
+    assert cli.main(["dataset", "import-lerobot", str(tmp_path), str(tmp_path / "gray.h5"), "--calibration",
+                     str(tmp_path / "calibration.json"), *options]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "a L image; the colour image must be 8-bit RGB" in err and "episode 2, frame 0" in err and len(err.splitlines()) == 1
+    assert not (tmp_path / "gray.h5").exists()

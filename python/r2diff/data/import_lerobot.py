@@ -1,8 +1,8 @@
 """`r2diff dataset import-lerobot`: a LeRobot v3.0 dataset that holds an end-effector pose, as a project
 dataset a model trains on (docs/own-robot.md).
 
-Each episode gives one training example, as a collected one does: its first frame (RGB, and depth where the
-dataset has a depth video; an RGB-only dataset trains an RGB-only model), cropped to a
+Each episode gives one training example, as a collected one does: its first frame (RGB from a video or an image
+feature, and depth where the dataset has a depth video; an RGB-only dataset trains an RGB-only model), cropped to a
 centred square and resized to `image_size`) and its motion, the end-effector's L + 1 poses resampled to T states
 [u, v, z, r6d, g] through the camera calibration, with its length L kept as the motion's duration. Columns are
 named `FEATURE:SELECTION`, the selection being indices or the feature's dimension names, e.g.
@@ -13,6 +13,7 @@ selection of the wrong width, a convention that does not fit or a frame that is 
 from __future__ import annotations
 
 import glob
+import io
 import json
 import os
 from dataclasses import dataclass
@@ -29,6 +30,8 @@ NO_DEPTH = "none"
 ROTATION_FORMATS = ("quat-xyzw", "quat-wxyz", "matrix", "rotvec", "euler-xyz", "euler-XYZ", "euler-zyx", "euler-ZYX")
 POSITION_UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001}
 NUMERIC_DTYPES = ("float32", "float64", "int32", "int64")
+# The features a colour image is read from: a video, or an image stored in the data rows (PNG/JPEG bytes).
+IMAGE_DTYPES = ("video", "image")
 ROTATION_WIDTH = {"quat-xyzw": 4, "quat-wxyz": 4, "matrix": 9, "rotvec": 3}
 
 
@@ -106,21 +109,64 @@ def _is_depth(spec: dict) -> bool:
     return bool(info.get("is_depth_map") or info.get("video.is_depth_map"))
 
 
-def _with_video_keys(mapping: Mapping, features: dict, root: str) -> Mapping:
-    """The mapping with its image and depth keys chosen where it leaves them out: the dataset's only RGB and only
-    depth video."""
+def _with_camera_keys(mapping: Mapping, features: dict, root: str) -> Mapping:
+    """The mapping with its image and depth keys chosen where it leaves them out: the dataset's only colour image
+    (video or image feature) and only depth video."""
     from dataclasses import replace
 
     for field, option, depth in (("image_key", "--image-key", False), ("depth_key", "--depth-key", True)):
         if getattr(mapping, field) is None:
-            keys = sorted(k for k, v in features.items() if v.get("dtype") == "video" and _is_depth(v) == depth)
+            dtypes = ("video",) if depth else IMAGE_DTYPES
+            keys = sorted(k for k, v in features.items() if v.get("dtype") in dtypes and _is_depth(v) == depth)
             if depth and not keys:
                 keys = [NO_DEPTH]  # an RGB camera: the dataset trains an RGB-only model
             if len(keys) != 1:
-                kind = "depth" if depth else "RGB"
-                raise InputError(f"{root}: {len(keys)} {kind} videos ({', '.join(keys) or 'none'}); name one with {option}")
+                kind = "depth videos" if depth else "colour images (video or image features)"
+                raise InputError(f"{root}: {len(keys)} {kind} ({', '.join(keys) or 'none'}); name one with {option}")
             mapping = replace(mapping, **{field: keys[0]})
     return mapping
+
+
+def _decode_image(cell, root: str, where: str) -> np.ndarray:
+    """One image feature's value (LeRobot stores {bytes, path}) -> (H, W, 3) uint8; RGBA loses its alpha, any other
+    mode is refused."""
+    from PIL import Image, UnidentifiedImageError
+
+    data = cell.get("bytes") if isinstance(cell, dict) else cell
+    if data is None and isinstance(cell, dict) and cell.get("path"):
+        path = cell["path"] if os.path.isabs(cell["path"]) else os.path.join(root, cell["path"])
+        if not os.path.isfile(path):
+            raise InputError(f"{where}: its image {path} is missing")
+        with open(path, "rb") as f:
+            data = f.read()
+    if not isinstance(data, (bytes, bytearray)):
+        raise InputError(f"{where}: the image holds neither bytes nor a path")
+    try:
+        image = Image.open(io.BytesIO(data))
+        image.load()
+    except (UnidentifiedImageError, OSError) as error:
+        raise InputError(f"{where}: not a readable image ({error})") from None
+    if image.mode not in ("RGB", "RGBA"):
+        raise InputError(f"{where}: a {image.mode} image; the colour image must be 8-bit RGB")
+    return np.asarray(image.convert("RGB"))
+
+
+def _read_image_frames(paths: list[str], key: str, wanted: list[tuple[int, int]], root: str) -> dict:
+    """The image feature `key` of the data rows (episode, frame) in `wanted` -> {(episode, frame): (H, W, 3) uint8};
+    only those rows' images are read."""
+    import pyarrow.parquet as pq
+
+    frames, wanted_set = {}, set(wanted)
+    for path in paths:
+        table = pq.read_table(path, columns=["episode_index", "frame_index", key],
+                              filters=[("frame_index", "in", sorted({f for _, f in wanted}))])
+        for e, f, cell in zip(table["episode_index"].to_pylist(), table["frame_index"].to_pylist(), table[key].to_pylist()):
+            if (e, f) in wanted_set:
+                frames[(e, f)] = _decode_image(cell, root, f"{path}: {key} of episode {e}, frame {f}")
+    missing = [w for w in wanted if w not in frames]
+    if missing:
+        raise InputError(f"{root}: no {key} image in the data rows of episode {missing[0][0]}, frame {missing[0][1]}")
+    return frames
 
 
 def _read_json(path: str, what: str):
@@ -142,13 +188,14 @@ def _read_parquet(paths: list[str], columns: list[str] | None, what: str):
     tables = []
     for path in paths:
         try:
-            table = pq.read_table(path)
+            names = pq.read_schema(path).names
+            missing = [c for c in columns or () if c not in names]
+            if missing:
+                raise InputError(f"{path}: {what} has no column {', '.join(missing)}")
+            table = pq.read_table(path, columns=columns)  # only these: image features can be most of the file
         except (pa.ArrowInvalid, OSError) as error:
             raise InputError(f"{path}: not a readable parquet file ({error})") from None
-        missing = [c for c in columns or () if c not in table.column_names]
-        if missing:
-            raise InputError(f"{path}: {what} has no column {', '.join(missing)}")
-        tables.append(table.select(columns) if columns else table)
+        tables.append(table)
     return pa.concat_tables(tables, promote_options="default")
 
 
@@ -198,15 +245,18 @@ def import_lerobot(root: str, out: str, mapping: Mapping, calibration_path: str 
     if not isinstance(features, dict) or not isinstance(fps, (int, float)) or fps <= 0:
         raise InputError(f"{root}/{fmt.INFO_PATH}: needs a features object and a positive fps")
 
-    mapping = _with_video_keys(mapping, features, root)
-    video_keys = [mapping.image_key] + ([] if mapping.depth_key == NO_DEPTH else [mapping.depth_key])
-    for key, what in zip(video_keys, ("--image-key", "--depth-key")):
+    mapping = _with_camera_keys(mapping, features, root)
+    camera_keys = [mapping.image_key] + ([] if mapping.depth_key == NO_DEPTH else [mapping.depth_key])
+    for key, what, dtypes in zip(camera_keys, ("--image-key", "--depth-key"), (IMAGE_DTYPES, ("video",))):
         spec = features.get(key)
         if spec is None:
-            videos = sorted(k for k, v in features.items() if v.get("dtype") == "video")
-            raise InputError(f"{what} {key}: the dataset has no feature {key!r} (its videos: {', '.join(videos) or 'none'})")
-        if spec.get("dtype") != "video":
-            raise InputError(f"{what} {key}: feature {key!r} is {spec.get('dtype')!r}; the importer reads video features")
+            images = sorted(k for k, v in features.items() if v.get("dtype") in IMAGE_DTYPES)
+            raise InputError(f"{what} {key}: the dataset has no feature {key!r} (its images and videos: "
+                             f"{', '.join(images) or 'none'})")
+        if spec.get("dtype") not in dtypes:
+            raise InputError(f"{what} {key}: feature {key!r} is {spec.get('dtype')!r}; the importer reads "
+                             f"{' or '.join(dtypes)} features here")
+    video_keys = [k for k in camera_keys if features[k].get("dtype") == "video"]
     depth_codec = None
     if mapping.depth_key != NO_DEPTH:
         if not _is_depth(features[mapping.depth_key]):
@@ -262,9 +312,11 @@ def import_lerobot(root: str, out: str, mapping: Mapping, calibration_path: str 
                          f"{chosen['test'].start}:{chosen['test'].stop} share episodes")
 
     columns = sorted({"episode_index", "frame_index", position.feature, gripper.feature} | ({rotation.feature} if rotation else set()))
-    data = _read_parquet(sorted(glob.glob(os.path.join(root, "data/*/*.parquet"))), columns, "data").to_pydict()
+    data_paths = sorted(glob.glob(os.path.join(root, "data/*/*.parquet")))
+    data = _read_parquet(data_paths, columns, "data").to_pydict()
     order = np.lexsort((np.asarray(data["frame_index"]), np.asarray(data["episode_index"])))
     episode_of = np.asarray(data["episode_index"])[order]
+    frame_of = np.asarray(data["frame_index"])[order]
     values = {name: np.asarray(data[name], dtype=np.float64)[order].reshape(len(order), -1)
               for name in columns if name not in ("episode_index", "frame_index")}
     present, starts, counts = np.unique(episode_of, return_index=True, return_counts=True)
@@ -302,6 +354,14 @@ def import_lerobot(root: str, out: str, mapping: Mapping, calibration_path: str 
                 location = (ep[f"videos/{key}/chunk_index"], ep[f"videos/{key}/file_index"])
                 firsts[key].setdefault(location, []).append((len(motions) - 1, float(ep[f"videos/{key}/from_timestamp"])))
         frames = {}
+        if mapping.image_key not in video_keys:  # an image feature of the data rows: each episode's first row
+            first_rows = [(int(e), int(frame_of[bounds[e][0]])) for e in indices]
+            images = _read_image_frames(data_paths, mapping.image_key, first_rows, root)
+            frames[mapping.image_key] = [images[row] for row in first_rows]
+            for row, frame in zip(first_rows, frames[mapping.image_key]):
+                if frame.shape[:2] != (height, width):
+                    raise InputError(f"{root}: the {mapping.image_key} image of episode {row[0]} is "
+                                     f"{frame.shape[1]}x{frame.shape[0]}, the feature says {width}x{height}")
         for key, by_file in firsts.items():
             frames[key] = [None] * len(motions)
             for (chunk, file), wanted in by_file.items():
