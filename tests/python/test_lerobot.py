@@ -277,6 +277,19 @@ def test_import_needs_a_calibration_and_a_v3_dataset(tmp_path, capsys):
     assert not (tmp_path / "own.h5").exists()
 
 
+def test_episode_lengths_must_match_the_data_rows(tmp_path, capsys):
+    _write_independent_lerobot(tmp_path, episodes=12)
+    path = tmp_path / "meta/episodes/chunk-000/file-000.parquet"
+    records = pq.read_table(path).to_pylist()
+    records[4]["length"] += 1
+    pq.write_table(pa.Table.from_pylist(records), path)
+    assert cli.main(["dataset", "import-lerobot", str(tmp_path), str(tmp_path / "own.h5"), "--calibration",
+                     str(tmp_path / "calibration.json"), *IMPORT_OPTIONS]) == 2
+    err = capsys.readouterr().err.strip()
+    assert f"episode 4: meta/episodes says {records[4]['length']} frames, the data rows hold {records[4]['length'] - 1}" in err
+    assert not (tmp_path / "own.h5").exists()
+
+
 def test_a_folder_that_is_not_a_lerobot_dataset_is_named(tmp_path, capsys):
     (tmp_path / "empty").mkdir()
     (tmp_path / "file").write_text("x")

@@ -331,6 +331,9 @@ def import_lerobot(root: str, out: str, mapping: Mapping, calibration_path: str 
                 raise InputError(f"{root}: episode {e} has {0 if e not in bounds else bounds[e][1] - bounds[e][0]} "
                                  "data rows; a demonstration needs at least 2")
             a, b = bounds[e]
+            if episodes[e]["length"] != b - a:
+                raise InputError(f"{root}: episode {e}: meta/episodes says {episodes[e]['length']} frames, the data rows "
+                                 f"hold {b - a}")
             pos = values[position.feature][a:b][:, list(position.indices)] * POSITION_UNITS[mapping.position_unit]
             rot = (values[rotation.feature][a:b][:, list(rotation.indices)] if rotation else None)
             grip = values[gripper.feature][a:b][:, gripper.indices[0]]
