@@ -464,9 +464,3 @@ def tune(
     target = target_alpha_bar(distance, formula, sigma)
     schedule = tuned_schedule(target, steps, beta0, lower_beta0)
     return TuningResult(stats, formula, statistic, float(sigma), distance, schedule)
-
-
-
-
-
-

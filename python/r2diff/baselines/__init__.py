@@ -84,9 +84,3 @@ class BaselineOptions:
     resume: bool = False
     progress: bool = True
     threads: int = 1  # torch CPU threads, as --threads
-
-
-
-
-
-

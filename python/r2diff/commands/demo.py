@@ -77,4 +77,3 @@ def run(args: argparse.Namespace) -> int:
     print(f"success {successes}/{args.episodes} = {100.0 * successes / args.episodes:.0f}%; engine latency median "
           f"{np.median(latencies):.1f} ms, p90 {np.percentile(latencies, 90):.1f} ms per prediction")
     return 0
-

@@ -141,7 +141,3 @@ def collect(task: str, out: str, train: int = 1000, test: int = 100, image_size:
         if workers == 1:
             _worker.pop("env").close()
     return dict(counts, wall_s=time.perf_counter() - start, path=out)
-
-
-
-

@@ -43,11 +43,3 @@ def replay(path: str, split: str = "test", limit: int | None = None, controller=
                 mean_object_goal_distance=float(np.mean([r.object_goal_distance for r in results])),
                 mean_tracking_error=float(np.mean([r.tracking_error for r in results])),
                 wall_s=time.perf_counter() - start)
-
-
-
-
-
-
-
-

@@ -16,7 +16,6 @@ from dataclasses import asdict
 from pathlib import Path
 
 
-
 def all_tasks() -> list[str]:
     """Every Meta-World v3 task that has a scripted policy, in name order."""
     from r2diff.data import sim
@@ -107,7 +106,3 @@ def markdown(rows: list[dict], settings: dict, command: str, missing: list[str])
         lines.append(f"| {r['task']} | {r['expert_kept']} / {r['expert_attempted']} | {p['success_rate']:.0%} of {p['episodes']} "
                      f"| {p['mean_final_distance']:.3f} | {1000 * p['mean_tracking_error']:.1f} |")
     return "\n".join(lines) + "\n"
-
-
-
-

@@ -81,7 +81,3 @@ def write(manifest_path: str, out: str, chart: str | None) -> None:
              *manifest.get("notes", [])]
     with open(out, "w") as f:
         f.write("\n".join(text).rstrip() + "\n")
-
-
-
-

@@ -21,7 +21,6 @@ from __future__ import annotations
 import numpy as np
 
 
-
 def noise_bands(steps: int) -> list[tuple[int, int]]:
     """Contiguous bands (first, last) covering 1..N: up to N/10, N/4, N/2, 3N/4, N (the small-noise end first)."""
     edges = sorted({0, steps // 10, steps // 4, steps // 2, 3 * steps // 4, steps})
@@ -192,7 +191,3 @@ def format_result(r: dict) -> str:
             trips = ", ".join(f"n = {t['start_step']} {mm(t)}" for t in row["round_trips"])
             lines.append(f"  K = {row['terms']:>3}: start refined: {mm(row['refined'])}; round trips: {trips}")
     return "\n".join(lines)
-
-
-
-

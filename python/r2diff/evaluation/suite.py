@@ -564,12 +564,6 @@ class TaskRun:
         return files + [f"training-E{episodes}.json"]
 
 
-
-
-
-
-
-
 def run_parts(run: TaskRun, parts: list[Part], lock: threading.Lock, report_only: bool = False) -> None:
     """Each part of one phase of a task: restored from its record, or run and recorded. Parts of one task never run
     at once (they share its dataset and run directories); a lock file keeps two suites apart."""
@@ -587,8 +581,6 @@ def run_parts(run: TaskRun, parts: list[Part], lock: threading.Lock, report_only
                 write_part_record(run.opts, run.task, part, run.dir, part.run())
                 with Stage.lock:
                     print(f"[suite] {run.task}: {part.name} done", flush=True)
-
-
 
 
 def run_suite(opts: SuiteOptions, command: str, report: str = "suite", report_only: bool = False) -> None:
