@@ -361,10 +361,6 @@ def import_lerobot(root: str, out: str, mapping: Mapping, calibration_path: str 
             first_rows = [(int(e), int(frame_of[bounds[e][0]])) for e in indices]
             images = _read_image_frames(data_paths, mapping.image_key, first_rows, root)
             frames[mapping.image_key] = [images[row] for row in first_rows]
-            for row, frame in zip(first_rows, frames[mapping.image_key]):
-                if frame.shape[:2] != (height, width):
-                    raise InputError(f"{root}: the {mapping.image_key} image of episode {row[0]} is "
-                                     f"{frame.shape[1]}x{frame.shape[0]}, the feature says {width}x{height}")
         for key, by_file in firsts.items():
             frames[key] = [None] * len(motions)
             for (chunk, file), wanted in by_file.items():
@@ -372,9 +368,12 @@ def import_lerobot(root: str, out: str, mapping: Mapping, calibration_path: str 
                     video_key=key, chunk_index=chunk, file_index=file))
                 decoded = fmt.read_video_frames(path, [t for _, t in wanted], depth=key == mapping.depth_key)
                 for (slot, _), frame in zip(wanted, decoded):
-                    if frame.shape[:2] != (height, width):
-                        raise InputError(f"{path}: frames are {frame.shape[1]}x{frame.shape[0]}, the feature says {width}x{height}")
                     frames[key][slot] = frame
+        for key, stack in frames.items():
+            for e, frame in zip(indices, stack):
+                if frame.shape[:2] != (height, width):
+                    raise InputError(f"{root}: the {key} frame of episode {e} is {frame.shape[1]}x{frame.shape[0]}, "
+                                     f"the feature says {width}x{height}")
         rgb = np.clip(np.rint(_square(np.stack(frames[mapping.image_key]), crop, size)), 0, 255).astype(np.uint8)
         arrays = {"rgb": rgb}
         if depth_codec is not None:
