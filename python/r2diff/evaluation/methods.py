@@ -232,14 +232,13 @@ class EngineDiffusionModel(DiffusionModel):
                                                 ddim_steps))[0]
 
 
-ENGINES = {"torch": DiffusionModel, "cpp": EngineDiffusionModel}
-
-
 def open_diffusion_model(path: str, engine: str, threads: int = 1) -> DiffusionModel:
     """The model file at `path` run by the C++ engine ("cpp") or the PyTorch reference ("torch")."""
-    if engine not in ENGINES:
-        raise ValueError(f"engine must be one of {', '.join(ENGINES)}, got {engine!r}")
-    return EngineDiffusionModel(path, threads) if engine == "cpp" else DiffusionModel(path)
+    if engine == "cpp":
+        return EngineDiffusionModel(path, threads)
+    if engine == "torch":
+        return DiffusionModel(path)
+    raise ValueError(f"engine must be cpp or torch, got {engine!r}")
 
 
 class MethodRunner:

@@ -114,12 +114,12 @@ def refinement_targets(averages: dict, checks: dict) -> list[dict]:
     """Whether refinement pays for itself: the success averages (over the same tasks) against the retrieval
     alone and against diffusion from noise, and on the checked (validation) motions whether refinement lowers
     the retrieved start's distance to the demonstration and keeps the ground-truth round trip smooth."""
-    rows = []
+    rows, labels = [], dict(TABLE_ROWS)
     for target in SUITE_TARGETS:
         method, _, other, margin = target
         a, b = averages.get(method), averages.get(other)
         if a is not None and b is not None:
-            rows.append({"target": target_name(target, dict(TABLE_ROWS)),
+            rows.append({"target": target_name(target, labels),
                          "measured": f"{_pct(a)} against {_pct(b)}{f' + {margin:g}' if margin else ''}",
                          "met": target_met(target, 100 * a, 100 * b)})
     retrieval = {t: c["retrieval"] for t, c in checks.items() if c.get("retrieval")}
