@@ -82,9 +82,12 @@ class ImageEncoder {
     scratch_.resize(static_cast<std::size_t>(scratch));
   }
 
-  // The network's input from a preprocessed image (S x S x 4), in place: minus the training images' mean
-  // when the config centres images, else unchanged.
-  void centre(T* image) const noexcept {
+  // The network's input from a preprocessed image (S x S x in_channels), in place: depth clipped at the config's
+  // depth_clip when it sets one, then minus the training images' mean when the config centres images.
+  void network_input(T* image) const noexcept {
+    const Index C = config_.in_channels, pixels = config_.image_size * config_.image_size;
+    if (config_.depth_clip > 0 && C == 4)
+      for (Index p = 0; p < pixels; ++p) image[p * C + 3] = std::min(image[p * C + 3], T(config_.depth_clip));
     for (std::size_t i = 0; i < image_mean_.size(); ++i) image[i] -= image_mean_[i];
   }
 

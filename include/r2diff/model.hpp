@@ -178,7 +178,7 @@ class Model {
     const Status status = preprocessor_.validate(rgb, depth, height, width, range);
     if (status != Status::kOk) return status;
     preprocessor_(rgb, depth, image_.data());
-    encoder_.centre(image_.data());
+    encoder_.network_input(image_.data());
     encoder_(image_.data(), out.data());
     return Status::kOk;
   }

@@ -1,6 +1,7 @@
 // The denoiser's architecture, read from the model file's `config` metadata (docs/architecture.md).
 #pragma once
 
+#include <cmath>
 #include <nlohmann/json.hpp>
 #include <string>
 #include <type_traits>
@@ -55,6 +56,9 @@ struct ModelConfig {
   double transformer_norm_eps = 1e-5;
   PredictionType prediction_type = PredictionType::kEpsilon;  // what the network outputs (scheduler.hpp)
   bool center_image = false;  // subtract the training images' per-pixel mean (denoiser.image_mean) first
+  // > 0: depth is clipped at depth_clip metres before centring, so a far background does not swamp the workspace;
+  // 0: depth as preprocessed (files written before the option).
+  double depth_clip = 0;
   Index motion_conv_kernel = 0;  // K > 0 (odd): a 1-D convolution over neighbouring states added to the motion tokens
   Index motion_basis = 0;  // K > 0: diffusion within K smooth functions over the T states (motion_basis.hpp)
   MotionBasisKind motion_basis_kind = MotionBasisKind::kDct;  // which functions: DCT-II vectors or cubic B-splines
@@ -116,6 +120,7 @@ struct ModelConfig {
       c.motion_basis_kind = motion_basis_kind_from_string(name);
     }
     if (json.contains("center_image")) get("center_image", c.center_image);
+    if (json.contains("depth_clip")) get("depth_clip", c.depth_clip);
     if (json.contains("rotation_6d")) {
       std::string name;
       get("rotation_6d", name);
@@ -140,7 +145,7 @@ struct ModelConfig {
         "layer_scale_init", "feature_dim", "num_layers", "num_heads", "ff_dim", "motion_length", "state_dim",
         "step_max_period", "pos_max_period", "block_norm_eps", "group_norm_eps", "transformer_norm_eps",
         "motion_basis", "motion_basis_kind", "noise_spectrum", "correction_terms", "motion_conv_kernel", "prediction_type",
-        "center_image", "rotation_6d", "notes"};
+        "center_image", "depth_clip", "rotation_6d", "notes"};
     for (const char* field : kFields)
       if (key == field) return true;
     return false;
@@ -178,6 +183,8 @@ struct ModelConfig {
            std::to_string(noise_spectrum.size()));
     for (const double s : noise_spectrum)
       if (!(s > 0 && s <= 1)) fail("noise_spectrum scales must lie in (0, 1], got " + std::to_string(s));
+    if (!(depth_clip >= 0 && std::isfinite(depth_clip)))
+      fail("depth_clip must be a finite number of metres >= 0 (0: no clip), got " + std::to_string(depth_clip));
   }
 };
 

@@ -17,14 +17,15 @@ namespace {
 
 std::string model_path() { return std::string(R2DIFF_GOLDEN_DIR) + "/model.safetensors"; }
 // The same weights under other options (VARIANTS of python/r2diff/model/golden.py): a motion basis of 3 DCT
-// terms, the output read as the clean motion or as v, centred images, and a convolution of kernel 3 over
-// neighbouring states added to the motion tokens (its weights the only new ones), the basis with a noise
-// spectrum of (1, 0.4, 0.05), a basis of 4 cubic B-splines, and a refinement that keeps 2 DCT terms of its
-// correction to the retrieved motion.
+// terms, the output read as the clean motion or as v, centred images (also with depth clipped at 1.25 m), a
+// convolution of kernel 3 over neighbouring states added to the motion tokens (its weights the only new ones), the
+// basis with a noise spectrum of (1, 0.4, 0.05), a basis of 4 cubic B-splines, and a refinement that keeps 2 DCT
+// terms of its correction to the retrieved motion.
 std::string basis_model_path() { return std::string(R2DIFF_GOLDEN_DIR) + "/model_basis.safetensors"; }
 std::string sample_model_path() { return std::string(R2DIFF_GOLDEN_DIR) + "/model_sample.safetensors"; }
 std::string v_model_path() { return std::string(R2DIFF_GOLDEN_DIR) + "/model_v.safetensors"; }
 std::string centred_model_path() { return std::string(R2DIFF_GOLDEN_DIR) + "/model_centred.safetensors"; }
+std::string depth_clip_model_path() { return std::string(R2DIFF_GOLDEN_DIR) + "/model_depth_clip.safetensors"; }
 std::string conv_model_path() { return std::string(R2DIFF_GOLDEN_DIR) + "/model_conv.safetensors"; }
 std::string spectrum_model_path() { return std::string(R2DIFF_GOLDEN_DIR) + "/model_spectrum.safetensors"; }
 std::string bspline_model_path() { return std::string(R2DIFF_GOLDEN_DIR) + "/model_bspline.safetensors"; }
@@ -62,8 +63,8 @@ TEST(Predictor, AllocationCounterSeesAllocations) {
 
 TEST(Predictor, PredictAllocatesNothingAfterTheFirstCall) {
   for (const auto& path : {model_path(), basis_model_path(), sample_model_path(), v_model_path(), centred_model_path(),
-                           conv_model_path(), spectrum_model_path(), bspline_model_path(), correction_model_path(),
-                           mean_model_path(), rgb_model_path()}) {
+                           depth_clip_model_path(), conv_model_path(), spectrum_model_path(), bspline_model_path(),
+                           correction_model_path(), mean_model_path(), rgb_model_path()}) {
   for (const int threads : {1, 2}) {
     for (const Sampler sampler : {Sampler::kDdpm, Sampler::kDdim}) {
       Predictor<float> predictor(path, options(threads, 7, sampler, path == mean_model_path() ? 1 : 3));
@@ -87,8 +88,8 @@ TEST(Predictor, PredictAllocatesNothingAfterTheFirstCall) {
 // different motions from one seed.
 TEST(Predictor, VariantsPassTheirSelfTestsAndDiffer) {
   std::vector<std::vector<float>> motions;
-  for (const auto& path : {model_path(), sample_model_path(), v_model_path(), centred_model_path(), conv_model_path(),
-                           rgb_model_path()}) {
+  for (const auto& path : {model_path(), sample_model_path(), v_model_path(), centred_model_path(),
+                           depth_clip_model_path(), conv_model_path(), rgb_model_path()}) {
     Predictor<float> predictor(path, options(1, 4));
     motions.push_back(predict_once(predictor));
     for (const float v : motions.back()) ASSERT_TRUE(std::isfinite(v)) << path;

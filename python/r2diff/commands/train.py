@@ -64,6 +64,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    "between scenes (docs/architecture.md; default: the preset's, on for cpu)")
     p.add_argument("--rgb-only", dest="in_channels", action="store_const", const=3, default=None,
                    help="an RGB-only model: the encoder reads no depth (a dataset without depth trains one anyway)")
+    p.add_argument("--depth-clip", type=float, default=None, metavar="METRES",
+                   help="an RGB-D model reads depth clipped at METRES, so a far background (a simulator's far plane) "
+                   "does not drown the workspace; 0: depth as rendered; default: 1.25 x the farthest camera depth the "
+                   "training motions reach")
     p.add_argument("--ema-decay", type=float, default=d.ema_decay, help="EMA decay of the exported weights")
     p.add_argument("--seed", type=int, default=d.seed, help="seed of initial weights, batch order and noise")
     p.add_argument("--diffusion-steps", type=int, default=d.diffusion_steps, help="N, the number of diffusion steps")
@@ -108,8 +112,9 @@ def options_from_args(args: argparse.Namespace, model_overrides: dict):
                         model_overrides=model_overrides)
 
 
-# Options that set a ModelConfig field of their name (None: the preset's).
-MODEL_OPTIONS = ("prediction_type", "motion_basis", "motion_basis_kind", "motion_conv_kernel", "center_image", "in_channels")
+# Options that set a ModelConfig field of their name (None: the preset's; depth_clip's: model/train.py's rule).
+MODEL_OPTIONS = ("prediction_type", "motion_basis", "motion_basis_kind", "motion_conv_kernel", "center_image", "in_channels",
+                 "depth_clip")
 
 
 def model_overrides_from_args(args: argparse.Namespace) -> dict:
@@ -123,6 +128,15 @@ def model_overrides_from_args(args: argparse.Namespace) -> dict:
     for key in MODEL_OPTIONS:
         if getattr(args, key) is not None:
             overrides[key] = getattr(args, key)
+    from r2diff.model.config import ModelConfig, preset
+
+    unknown = sorted(set(overrides) - {f.name for f in fields(ModelConfig)})
+    if unknown:
+        raise InputError(f"--model-config: unknown ModelConfig fields {unknown} (docs/architecture.md lists them)")
+    try:  # a bad value is named before the run directory is made (the dataset's T is checked again in train)
+        preset(args.preset, **overrides)
+    except (ValueError, TypeError) as err:
+        raise InputError(str(err)) from None
     return overrides
 
 

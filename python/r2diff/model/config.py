@@ -83,12 +83,18 @@ class ModelConfig:
     # Subtract the training images' per-pixel mean (the `image_mean` buffer) before the encoder: the scenes of
     # one task share their background, so what is left is what differs between them (objects, their places).
     center_image: bool = False
+    # > 0: the network reads depth clipped at `depth_clip` metres (after the box average, before centring). A
+    # simulator's background lies at its far plane (~80 m in Meta-World) and would otherwise swamp the workspace's
+    # metre or two and the colour channels (docs/results/rgb-only); r2diff train sets it from the training motions
+    # (model/train.py workspace_depth). 0: depth as rendered (files written before it).
+    depth_clip: float = 0.0
     # How the network reads the 6-D rotation (motion_state.py): "columns", as our datasets store it, or "rows",
     # a network trained by the authors' code (r2diff import-checkpoint). The normaliser converts at the boundary.
     rotation_6d: str = ROTATION_COLUMNS
     notes: str = ""
 
     def __post_init__(self) -> None:
+        self._check_types()
         if len(self.dims) != len(self.enc_depths) or len(self.dec_depths) != len(self.dims) - 1:
             raise ValueError(
                 f"config: {len(self.dims)} dims need {len(self.dims)} encoder depths and {len(self.dims) - 1} "
@@ -127,8 +133,26 @@ class ModelConfig:
         if self.noise_spectrum and len(self.noise_spectrum) != self.motion_basis:
             raise ValueError(f"config: noise_spectrum needs one scale per term of the motion basis ({self.motion_basis}), "
                              f"got {len(self.noise_spectrum)}")
+        if not (isinstance(self.depth_clip, (int, float)) and math.isfinite(self.depth_clip) and self.depth_clip >= 0):
+            raise ValueError(f"config: depth_clip must be a finite number of metres >= 0 (0: no clip), got {self.depth_clip!r}")
         if not all(isinstance(s, (int, float)) and math.isfinite(s) and 0 < s <= 1 for s in self.noise_spectrum):
             raise ValueError(f"config: noise_spectrum scales must lie in (0, 1], got {list(self.noise_spectrum)}")
+
+    def _check_types(self) -> None:
+        """Each field holds the kind of value its annotation names (an int is a float too, a bool is no number), so
+        a JSON override of the wrong kind is named here rather than deep in a layer."""
+        numbers = {"int": (int,), "float": (int, float)}
+        for f in dataclasses.fields(self):
+            value, kind = getattr(self, f.name), str(f.type)
+            if kind in numbers:
+                ok = isinstance(value, numbers[kind]) and not isinstance(value, bool)
+            elif kind.startswith("tuple["):
+                element = numbers[kind[len("tuple["):].split(",")[0]]
+                ok = isinstance(value, (tuple, list)) and all(isinstance(v, element) and not isinstance(v, bool) for v in value)
+            else:
+                ok = isinstance(value, {"bool": bool, "str": str}[kind])
+            if not ok:
+                raise ValueError(f"config: {f.name} must be {kind.replace('tuple[', 'a list of ').rstrip(', ...]')}, got {value!r}")
 
     @property
     def head_hidden(self) -> int:

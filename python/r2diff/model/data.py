@@ -1,7 +1,8 @@
 """Reading a dataset file (docs of the contract: the data package) into network inputs.
 
 Images become (E, 4, S, S) float32: RGB / 255 and depth in metres, box-averaged by the integer factor
-stored_size / S (docs/model-format.md, Preprocessing). Motions stay raw (E, T, 10) float64; the train
+stored_size / S (docs/model-format.md, Preprocessing); the networks clip that depth at the workspace's
+(clip_depth, workspace_depth). Motions stay raw (E, T, 10) float64; the train
 split's min/max make the normaliser.
 """
 
@@ -14,6 +15,8 @@ import torch
 import torch.nn.functional as F
 
 from r2diff.data.storage import open_dataset
+from r2diff.model.config import RGB_CHANNELS, RGBD_CHANNELS
+from r2diff.motion_state import Z
 from r2diff.schedule import STATE_DIM, Normaliser
 
 
@@ -41,6 +44,30 @@ def preprocess_images(rgb: np.ndarray, depth: np.ndarray | None, size: int, dtyp
 def preprocess_image(rgb: np.ndarray, depth: np.ndarray | None, size: int, dtype: torch.dtype = torch.float32) -> torch.Tensor:
     """One (H, W, 3) uint8 image and its (H, W) depth in metres (or None) -> (1, C, size, size), as preprocess_images."""
     return preprocess_images(np.asarray(rgb)[None], None if depth is None else np.asarray(depth)[None], size, dtype)
+
+
+# The depth an RGB-D model reads is clipped this many times beyond the farthest camera depth a training motion
+# reaches: what the hand works on lies within its reach, anything farther is background (ModelConfig.depth_clip;
+# the baselines clip alike).
+WORKSPACE_DEPTH_MARGIN = 1.25
+
+
+def workspace_depth(motions: np.ndarray) -> float:
+    """The depth_clip of motions (E, T, 10) raw: WORKSPACE_DEPTH_MARGIN times their largest camera depth, metres,
+    rounded up to a millimetre."""
+    farthest = float(np.max(motions[..., Z]))
+    if not (np.isfinite(farthest) and farthest > 0):
+        raise ValueError(f"the training motions' largest camera depth is {farthest}: no workspace to clip depth to "
+                         "(give --depth-clip, or 0 for none)")
+    return float(np.ceil(WORKSPACE_DEPTH_MARGIN * farthest * 1000.0) / 1000.0)
+
+
+def clip_depth(images: torch.Tensor, depth_clip: float) -> torch.Tensor:
+    """Network images (B, 4, S, S) with their depth clipped at depth_clip metres; unchanged for depth_clip 0 or
+    RGB images (B, 3, S, S)."""
+    if not depth_clip or images.shape[1] != RGBD_CHANNELS:
+        return images
+    return torch.cat([images[:, :RGB_CHANNELS], images[:, RGB_CHANNELS:].clamp(max=depth_clip)], dim=1)
 
 
 @dataclass

@@ -53,6 +53,8 @@ DIFFUSION_STEPS = 50
 # adds weights (seeded, see write_golden).
 VARIANTS = {"model_basis": {"motion_basis": 3}, "model_sample": {"prediction_type": "sample"},
             "model_v": {"prediction_type": "v_prediction"}, "model_centred": {"center_image": True},
+            # Depth clipped at 1.25 m: about half the golden scene's box-averaged depth (0.5-2 m per pixel) is farther.
+            "model_depth_clip": {"center_image": True, "depth_clip": 1.25},
             "model_conv": {"motion_conv_kernel": 3},
             "model_spectrum": {"motion_basis": 3, "noise_spectrum": (1.0, 0.4, 0.05)},
             # 4 clamped cubic B-splines without interior knots: the cubic polynomials over the motion.

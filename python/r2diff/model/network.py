@@ -19,6 +19,7 @@ import torch
 from torch import nn
 
 from r2diff.model.config import HEAD_GROUPS, RGB_CHANNELS, RGBD_CHANNELS, ModelConfig
+from r2diff.model.data import clip_depth
 from r2diff.model.encoder import Decoder, Encoder
 from r2diff.model.motion_basis import motion_basis, project, shape
 from r2diff.model.ste import sample_features, sample_patch_expanded
@@ -181,8 +182,9 @@ class R2DiffNetwork(nn.Module):
         self.grid_offset.copy_(torch.as_tensor(offset, dtype=torch.float32))
 
     def _input(self, image: torch.Tensor) -> torch.Tensor:
-        """The channels the network reads of an image batch: all four of RGB-D, or the RGB of an RGB-only model
-        (which takes RGB-D batches too: the one place where depth is dropped)."""
+        """The channels the network reads of an image batch: all four of RGB-D, depth clipped at depth_clip when the
+        config sets one, or the RGB of an RGB-only model (which takes RGB-D batches too: the one place where depth
+        is dropped)."""
         expected = (self.cfg.in_channels, self.cfg.image_size, self.cfg.image_size)
         if image.dim() == 4 and self.cfg.in_channels == RGB_CHANNELS and image.shape[1] == RGBD_CHANNELS:
             image = image[:, :RGB_CHANNELS]
@@ -190,7 +192,7 @@ class R2DiffNetwork(nn.Module):
             needs = " (an RGB-D model needs depth)" if image.dim() == 4 and image.shape[1] == RGB_CHANNELS else ""
             raise ValueError(f"R2DiffNetwork: expected images (B, {expected[0]}, {expected[1]}, {expected[2]}), "
                              f"got {tuple(image.shape)}{needs}")
-        return image
+        return clip_depth(image, self.cfg.depth_clip)
 
     def _check(self, motion: torch.Tensor, steps: torch.Tensor) -> None:
         if motion.dim() != 3 or motion.shape[1:] != (self.cfg.motion_length, self.cfg.state_dim):

@@ -269,6 +269,8 @@ def train(opts: TrainOptions) -> TrainResult:
         if rank == 0:
             print(f"{opts.data} holds no depth: training an RGB-only model")
         cfg = cfg.replace(in_channels=RGB_CHANNELS)
+    if cfg.in_channels != RGB_CHANNELS and "depth_clip" not in opts.model_overrides:
+        cfg = cfg.replace(depth_clip=data_io.workspace_depth(train_split.motions))
     normaliser = data_io.normaliser_for(train_split.motions)
     normalised_motions = normaliser.normalise(train_split.motions)
     motions = torch.from_numpy(normalised_motions).to(torch.float32)
