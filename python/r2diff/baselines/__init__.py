@@ -84,3 +84,6 @@ class BaselineOptions:
     resume: bool = False
     progress: bool = True
     threads: int = 1  # torch CPU threads, as --threads
+    # Metres the encoder clips depth at (R2-Diff's ModelConfig.depth_clip); None: the training motions' workspace
+    # (data_io.workspace_depth), as r2diff train's default; 0: depth as rendered.
+    depth_clip: float | None = None

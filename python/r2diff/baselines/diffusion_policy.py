@@ -27,7 +27,7 @@ import torch.nn.functional as F
 
 from r2diff import schedule as sched
 from r2diff.baselines import (RUN_INFO, BaselineOptions, Prediction)
-from r2diff.baselines.fit import FitResult, fit, validation_split
+from r2diff.baselines.fit import FitResult, depth_clip_for, fit, validation_split
 from r2diff.baselines.resnet import ResNet18GN, channels_per_group
 from r2diff.model import data as data_io
 from r2diff.model.export import fallback_duration
@@ -142,7 +142,7 @@ class ConditionalUnet1D(nn.Module):
 class DiffusionPolicyNet(nn.Module):
     def __init__(self, arch: dict) -> None:
         super().__init__()
-        self.encoder = ResNet18GN(4, arch["encoder_width"], channels_per_group(16))  # Diffusion Policy's replace_bn_with_gn
+        self.encoder = ResNet18GN(4, arch["encoder_width"], channels_per_group(16), arch.get("depth_clip", 0.0))  # Diffusion Policy's replace_bn_with_gn
         self.unet = ConditionalUnet1D(sched.STATE_DIM, self.encoder.feature_dim, tuple(arch["down_dims"]), arch["kernel_size"],
                                       arch["n_groups"], arch["step_embed_dim"])
 
@@ -150,8 +150,8 @@ class DiffusionPolicyNet(nn.Module):
         return self.unet(x, steps, self.encoder(image))
 
 
-def _arch(opts: DiffusionPolicyOptions) -> dict:
-    return {"encoder_width": opts.encoder_width, "down_dims": list(opts.down_dims), "kernel_size": opts.kernel_size,
+def _arch(opts: DiffusionPolicyOptions, depth_clip: float) -> dict:
+    return {"depth_clip": depth_clip, "encoder_width": opts.encoder_width, "down_dims": list(opts.down_dims), "kernel_size": opts.kernel_size,
             "n_groups": opts.n_groups, "step_embed_dim": opts.step_embed_dim}
 
 
@@ -194,12 +194,13 @@ def train(opts: DiffusionPolicyOptions) -> FitResult:
     normaliser = data_io.normaliser_for(split.motions)
     motions = torch.from_numpy(normaliser.normalise(split.motions)).to(torch.float32)
     images = split.images
+    depth_clip = depth_clip_for(opts, split.motions)
     val = validation_split(opts, opts.image_size, count)
     schedule = noise_schedule(opts.diffusion_steps)
     scheduler = Scheduler(schedule)
 
     torch.manual_seed(opts.seed)
-    model = DiffusionPolicyNet(_arch(opts))
+    model = DiffusionPolicyNet(_arch(opts, depth_clip))
     ema = copy.deepcopy(model).eval().requires_grad_(False)
     optimizer = torch.optim.AdamW(model.parameters(), lr=opts.lr, weight_decay=opts.weight_decay)
     order = BatchOrder(len(motions), opts.batch_size, opts.seed)
@@ -217,7 +218,7 @@ def train(opts: DiffusionPolicyOptions) -> FitResult:
 
     out.mkdir(parents=True, exist_ok=True)
     run_info = {
-        "kind": KIND, "options": asdict(opts), "arch": _arch(opts),
+        "kind": KIND, "options": asdict(opts), "arch": _arch(opts, depth_clip),
         "normaliser": {"minimum": normaliser.minimum.tolist(), "maximum": normaliser.maximum.tolist()},
         "image_size": opts.image_size, "motion_length": int(motions.shape[1]), "diffusion_steps": schedule.steps,
         "duration": fallback_duration(split.durations()),
@@ -261,7 +262,7 @@ def train(opts: DiffusionPolicyOptions) -> FitResult:
             return float(F.mse_loss(pred, val_eps))
 
     def checkpoint(it: int) -> None:
-        atomic_save({"iteration": it, "last_loss": last_loss, "settings": settings, "arch": _arch(opts),
+        atomic_save({"iteration": it, "last_loss": last_loss, "settings": settings, "arch": _arch(opts, depth_clip),
                      "model": model.state_dict(), "ema": ema.state_dict(), "optimizer": optimizer.state_dict(),
                      "order": order.state(), "noise_gen": noise_gen.get_state()}, ckpt_path)
 

@@ -43,7 +43,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from r2diff.baselines import (RUN_INFO, BaselineOptions, Prediction)
-from r2diff.baselines.fit import fit, resumed_checkpoint, validation_split
+from r2diff.baselines.fit import depth_clip_for, fit, resumed_checkpoint, validation_split
 from r2diff.model import data as data_io
 from r2diff.model.config import ModelConfig, preset
 from r2diff.model.encoder import Decoder, Encoder
@@ -95,7 +95,7 @@ class MotionBody(nn.Module):
 
     def features(self, image: torch.Tensor) -> torch.Tensor:
         """The image's full-resolution feature map (B, d, S, S), computed once for all its motions."""
-        return self.dec(self.enc(image - self.image_mean))
+        return self.dec(self.enc(data_io.clip_depth(image, self.cfg.depth_clip) - self.image_mean))
 
     def tokens(self, feature_map: torch.Tensor, motions: torch.Tensor) -> torch.Tensor:
         b, k, t, _ = motions.shape
@@ -187,6 +187,7 @@ def train(opts: DmoEbmOptions):
     split = data_io.read_split(opts.data, "train", cfg.image_size, count)
     if count < opts.batch_size:
         raise ValueError(f"batch size {opts.batch_size} exceeds the {count} training episodes")
+    cfg = cfg.replace(depth_clip=depth_clip_for(opts, split.motions))
     normaliser = data_io.normaliser_for(split.motions)
     motions = torch.from_numpy(normaliser.normalise(split.motions)).to(torch.float32)
     val = validation_split(opts, cfg.image_size, count)
@@ -195,7 +196,8 @@ def train(opts: DmoEbmOptions):
     torch.manual_seed(opts.seed)
     ebm, dmo = EnergyModel(cfg), MotionOptimizer(cfg)
     for model in (ebm, dmo):
-        model.body.image_mean.copy_(split.images.to(torch.float64).mean(dim=0).to(torch.float32))
+        clipped = data_io.clip_depth(split.images, cfg.depth_clip)
+        model.body.image_mean.copy_(clipped.to(torch.float64).mean(dim=0).to(torch.float32))
         model.body.grid_scale.copy_(torch.as_tensor(scale, dtype=torch.float32))
         model.body.grid_offset.copy_(torch.as_tensor(offset, dtype=torch.float32))
     optimizers = [torch.optim.Adam(m.parameters(), lr=opts.lr) for m in (ebm, dmo)]

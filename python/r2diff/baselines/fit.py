@@ -89,6 +89,16 @@ def resumed_checkpoint(ckpt_path: Path, opts, keys: tuple[str, ...]) -> dict:
     return ckpt
 
 
+def depth_clip_for(opts, motions) -> float:
+    """The depth a baseline's encoder clips at: opts.depth_clip, or R2-Diff's rule on the training motions (raw
+    (E, T, 10)) when it is None, so that every method sees the same image."""
+    if opts.depth_clip is None:
+        return data_io.workspace_depth(motions)
+    if not (math.isfinite(opts.depth_clip) and opts.depth_clip >= 0):
+        raise ValueError(f"--depth-clip must be a finite number of metres >= 0 (0: no clip), got {opts.depth_clip}")
+    return float(opts.depth_clip)
+
+
 def validation_split(opts, image_size: int, train_count: int) -> data_io.Split | None:
     """The opts.val_episodes train episodes after the `train_count` a run trains on, or None without them."""
     if not opts.val_episodes:

@@ -14,6 +14,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from r2diff.model import data as data_io
+
 Norm = Callable[[int], nn.Module]
 
 
@@ -45,8 +47,9 @@ class ResNet18GN(nn.Module):
     """(B, in_channels, S, S) -> (B, 8 width): the ResNet-18 layout (7x7/2 stem, max pool, 4 stages of 2 basic
     blocks of widths w, 2w, 4w, 8w), global average pool."""
 
-    def __init__(self, in_channels: int, width: int, norm: Norm) -> None:
+    def __init__(self, in_channels: int, width: int, norm: Norm, depth_clip: float = 0.0) -> None:
         super().__init__()
+        self.depth_clip = depth_clip  # metres, as R2-Diff's (data_io.clip_depth); 0: depth as given
         self.stem = nn.Sequential(nn.Conv2d(in_channels, width, 7, 2, 3, bias=False), norm(width), nn.ReLU(),
                                   nn.MaxPool2d(3, 2, 1))
         stages, cin = [], width
@@ -58,7 +61,7 @@ class ResNet18GN(nn.Module):
 
     def feature_map(self, image: torch.Tensor) -> torch.Tensor:
         """(B, 8 width, S / 32, S / 32): the last stage's cells, before the pool."""
-        return self.stages(self.stem(image))
+        return self.stages(self.stem(data_io.clip_depth(image, self.depth_clip)))
 
     def forward(self, image: torch.Tensor) -> torch.Tensor:
         return self.feature_map(image).mean(dim=(2, 3))

@@ -36,7 +36,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from r2diff.baselines import (RUN_INFO, BaselineOptions, Prediction)
-from r2diff.baselines.fit import fit, resumed_checkpoint, validation_split
+from r2diff.baselines.fit import depth_clip_for, fit, resumed_checkpoint, validation_split
 from r2diff.baselines.resnet import ResNet18GN, fixed_groups
 from r2diff.model import data as data_io
 from r2diff.model.export import fallback_duration
@@ -88,7 +88,7 @@ class Rt1Net(nn.Module):
     def __init__(self, arch: dict) -> None:
         super().__init__()
         self.motion_length, self.bins = arch["motion_length"], arch["bins"]
-        self.encoder = ResNet18GN(4, arch["width"], fixed_groups(8))
+        self.encoder = ResNet18GN(4, arch["width"], fixed_groups(8), arch.get("depth_clip", 0.0))  # runs before it: none
         cell_dim = self.encoder.feature_dim
         self.tokens = TokenLearner(cell_dim, arch["tokens"])
         self.project = nn.Linear(cell_dim, arch["model_dim"])
@@ -144,7 +144,7 @@ def train(opts: Rt1Options):
     normaliser = data_io.normaliser_for(split.motions)
     targets = discretise(torch.from_numpy(normaliser.normalise(split.motions)), opts.bins)
     val = validation_split(opts, opts.image_size, count)
-    arch = _arch(opts, split.motions.shape[1])
+    arch = {**_arch(opts, split.motions.shape[1]), "depth_clip": depth_clip_for(opts, split.motions)}
 
     torch.manual_seed(opts.seed)
     net = Rt1Net(arch)

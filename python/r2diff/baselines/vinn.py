@@ -38,7 +38,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from r2diff.baselines import (RUN_INFO, BaselineOptions, Prediction)
-from r2diff.baselines.fit import FitResult, fit, resumed_checkpoint, validation_split
+from r2diff.baselines.fit import FitResult, depth_clip_for, fit, resumed_checkpoint, validation_split
 from r2diff.baselines.resnet import ResNet18GN, fixed_groups
 from r2diff.model import data as data_io
 from r2diff.model.train import BatchOrder, atomic_save
@@ -67,17 +67,17 @@ class VinnOptions(BaselineOptions):
 # --------------------------------------------------------------------------------------------------
 
 
-def _encoder() -> ResNet18GN:
-    return ResNet18GN(4, FEATURE_DIM // 8, fixed_groups(32))  # stem width 64, the feature 8x as wide
+def _encoder(depth_clip: float) -> ResNet18GN:
+    return ResNet18GN(4, FEATURE_DIM // 8, fixed_groups(32), depth_clip)  # stem width 64, the feature 8x as wide
 
 
 def _mlp(cin: int, hidden: int, cout: int) -> nn.Sequential:
     return nn.Sequential(nn.Linear(cin, hidden), nn.BatchNorm1d(hidden), nn.ReLU(inplace=True), nn.Linear(hidden, cout))
 
 
-def make_online() -> nn.ModuleDict:
+def make_online(depth_clip: float = 0.0) -> nn.ModuleDict:
     return nn.ModuleDict({
-        "encoder": _encoder(),
+        "encoder": _encoder(depth_clip),
         "projector": _mlp(FEATURE_DIM, PROJECTION_HIDDEN, PROJECTION_DIM),
         "predictor": _mlp(PROJECTION_DIM, PROJECTION_HIDDEN, PROJECTION_DIM),
     })
@@ -211,7 +211,7 @@ def load(run_dir: str, k: int | None = None) -> VinnPolicy:
             raise FileNotFoundError(f"{run}: no {name} (train it with `r2diff baseline vinn --out {run_dir}`)")
     info = json.loads((run / RUN_INFO).read_text())
     index = torch.load(run / INDEX, map_location="cpu", weights_only=True)
-    encoder = _encoder()
+    encoder = _encoder(info.get("depth_clip", 0.0))  # runs written before it: none
     encoder.load_state_dict(index["encoder"])
     normaliser = Normaliser(np.asarray(info["normaliser"]["minimum"]), np.asarray(info["normaliser"]["maximum"]))
     return VinnPolicy(encoder, index["features"], index["motions"], k if k is not None else info["k"], normaliser,
@@ -231,11 +231,12 @@ def _build_index(out: Path, online: nn.ModuleDict, split: data_io.Split, motions
                  "motions": motions, "durations": torch.from_numpy(split.durations())}, out / INDEX)
 
 
-def _write_run_info(out: Path, opts: VinnOptions, normaliser: Normaliser, info: data_io.DatasetInfo, episodes: int) -> None:
+def _write_run_info(out: Path, opts: VinnOptions, normaliser: Normaliser, info: data_io.DatasetInfo, episodes: int,
+                    depth_clip: float) -> None:
     (out / RUN_INFO).write_text(json.dumps({
         "kind": "vinn", "options": asdict(opts),
         "normaliser": {"minimum": normaliser.minimum.tolist(), "maximum": normaliser.maximum.tolist()},
-        "k": opts.k, "image_size": opts.image_size, "motion_length": info.motion_length,
+        "k": opts.k, "image_size": opts.image_size, "motion_length": info.motion_length, "depth_clip": depth_clip,
         "dataset": {"path": info.path, "task": info.task, "train_episodes": episodes},
     }, indent=2))
 
@@ -261,7 +262,7 @@ def train(opts: VinnOptions) -> FitResult:
     out.mkdir(parents=True, exist_ok=True)
 
     torch.manual_seed(opts.seed)
-    online = make_online()
+    online = make_online(depth_clip_for(opts, split.motions))
     target = make_target(online)
     optimizer = torch.optim.Adam(online.parameters(), lr=opts.lr)
     order = BatchOrder(len(motions), opts.batch_size, opts.seed)
@@ -279,7 +280,7 @@ def train(opts: VinnOptions) -> FitResult:
         iteration = ckpt["iteration"]
     else:
         (out / INDEX).unlink(missing_ok=True)  # a previous run's index must not outlive its weights
-    _write_run_info(out, opts, normaliser, info, len(motions))
+    _write_run_info(out, opts, normaliser, info, len(motions), online["encoder"].depth_clip)
     if iteration >= opts.iterations:  # already trained (the evaluation suite calls train again after a restart)
         if _index_iteration(out) != iteration:
             _build_index(out, online, split, motions, iteration)

@@ -27,6 +27,9 @@ def add_common_arguments(parser: argparse.ArgumentParser, defaults) -> None:
     parser.add_argument("--val-episodes", type=int, default=0,
                         help="train episodes after the first E held out: their loss is logged at every checkpoint (train.csv)")
     add_threads(parser)
+    parser.add_argument("--depth-clip", type=float, default=None, metavar="METRES",
+                        help="the encoder reads depth clipped at METRES, as R2-Diff's does (r2diff train --depth-clip); "
+                        "0: depth as rendered; default: 1.25 x the farthest camera depth the training motions reach")
     parser.add_argument("--resume", action="store_true", help="continue from RUN_DIR/checkpoint.pt")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
