@@ -6,6 +6,7 @@ import json
 import math
 import os
 import shlex
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -140,23 +141,75 @@ def refinement_targets(averages: dict, checks: dict) -> list[dict]:
     return rows
 
 
-def write_report(opts, command: str) -> dict:
-    os.makedirs(opts.results, exist_ok=True)
+@dataclass
+class Report:
+    """What every section of a suite report reads (the options, each finished task's evaluation, the methods they
+    hold) and the JSON summary the sections add their figures to."""
+
+    opts: object
+    evals: dict
+    present: list[str]
+    summary: dict
+    averages: dict = field(default_factory=dict)
+
+    @property
+    def pending(self) -> list[str]:
+        return [t for t in self.opts.tasks if t not in self.evals]
+
+    def load(self, task: str, name: str) -> dict | None:
+        return _load(os.path.join(self.opts.out, task, name))
+
+    def header(self, columns: str) -> list[str]:
+        """A table's first two lines: the method column, one per finished task, then `columns`."""
+        return ["| method | " + " | ".join(self.evals) + f" |{columns}", "|" + "---|" * (len(self.evals) + 1 + columns.count("|"))]
+
+
+def finished_evaluations(opts) -> dict:
+    """Each task's eval.json, completed by its EXTRA_RESULTS files."""
     evals = {t: r for t in opts.tasks if (r := _load(os.path.join(opts.out, t, "eval.json")))}
-    summary = {"command": command, "tasks": {}, "sweeps": {}, "alpha_bar_N": {}}
+    for task, result in evals.items():
+        for name, _ in EXTRA_RESULTS:
+            if extra := _load(os.path.join(opts.out, task, name)):
+                result["methods"].update(extra["methods"])
+    return evals
+
+
+def task_summaries(opts, evals: dict) -> dict:
+    """results.json's tasks: each method's figures (not its per-episode records) and the commands behind them."""
+    tasks = {}
     for task, result in evals.items():
         commands = {"eval_command": result.get("command")}
         for name, key in EXTRA_RESULTS:
-            if extra := _load(os.path.join(opts.out, task, name)):
-                result["methods"].update(extra["methods"])
-                if extra.get("command"):
-                    commands[key] = extra["command"]
-        summary["tasks"][task] = {m: {k: v for k, v in r.items() if k not in ("records", "description")}
-                                  for m, r in result["methods"].items()}
-        summary["tasks"][task].update(commands)
+            if (extra := _load(os.path.join(opts.out, task, name))) and extra.get("command"):
+                commands[key] = extra["command"]
+        tasks[task] = {m: {k: v for k, v in r.items() if k not in ("records", "description")}
+                       for m, r in result["methods"].items()}
+        tasks[task].update(commands)
+    return tasks
+
+
+def write_report(opts, command: str) -> dict:
+    """README.md, results.json and success.png of a suite's results directory, section by section."""
+    os.makedirs(opts.results, exist_ok=True)
+    evals = finished_evaluations(opts)
+    present = [m for m, _ in TABLE_ROWS if any(m in r["methods"] for r in evals.values())]
+    report = Report(opts, evals, present, {"command": command, "tasks": task_summaries(opts, evals), "sweeps": {},
+                                           "alpha_bar_N": {}})
+    lines = []
+    for section in SECTIONS:
+        lines += section(report)
+    with open(os.path.join(opts.results, "README.md"), "w") as f:
+        f.write("\n".join(lines) + "\n")
+    with open(os.path.join(opts.results, "results.json"), "w") as f:
+        json.dump(report.summary, f, indent=1, default=str)
+    return report.summary
+
+
+def _introduction(r: Report) -> list[str]:
+    opts, evals = r.opts, r.evals
     lines = [
         f"# Evaluation on Meta-World ({opts.preset} preset)", "",
-        "Produced by:", "", "```bash", command, "```", "",
+        "Produced by:", "", "```bash", r.summary["command"], "```", "",
         "Each task: R2-Diff (tuned schedule) and Basic diffusion (linear schedule, same architecture) trained at the "
         f"{opts.preset} preset{f' ({shlex.join(opts.train_flags)})' if opts.train_flags else ''} for {opts.iterations} iterations on {opts.train_episodes} demonstrations, exported, and evaluated "
         f"by `r2diff eval` on {f'the first {opts.eval_episodes}' if opts.eval_episodes else 'all'} test starts through the C++ engine (DDPM, "
@@ -169,224 +222,288 @@ def write_report(opts, command: str) -> dict:
     if evals:
         lines += ["Executed open-loop with " + "; ".join(f"{k} ({', '.join(v)})" for k, v in by_executor.items())
                   + " (docs/data.md, \"Executor\").", ""]
-    present = [m for m, _ in TABLE_ROWS if any(m in r["methods"] for r in evals.values())]
-    if "mse-mean" in present or "mse-mean-refine" in present:
+    if "mse-mean" in r.present or "mse-mean-refine" in r.present:
         lines += [f"The MSE-mean rows start from the mean of the {RETRIEVAL_MEAN_NEIGHBOURS} training motions whose images' "
                   "feature maps are nearest in mean squared difference (`r2diff eval --methods mse-mean,mse-mean-refine`; "
                   "its retrieval runs in PyTorch, the refinement in the engine).", ""]
-    pending = [t for t in opts.tasks if t not in evals]
-    if evals and pending:
-        lines += [f"**Partial: {len(evals)} of {len(opts.tasks)} tasks finished**; still to run: {', '.join(pending)} "
+    if evals and r.pending:
+        lines += [f"**Partial: {len(evals)} of {len(opts.tasks)} tasks finished**; still to run: {', '.join(r.pending)} "
                   "(the same command resumes them). Averages are over the finished tasks only.", ""]
     if not evals:
         lines += ["No task has finished its evaluation yet.", ""]
-    header = "| method | " + " | ".join(evals) + " | average |"
-    lines += [header, "|" + "---|" * (len(evals) + 2)] if evals else []
-    table, averages = success_table(evals, present, "success_rate")
+    return lines
+
+
+def _success(r: Report) -> list[str]:
+    """Success at any step (the main table) and at the last step."""
+    lines = r.header(" average |") if r.evals else []
+    table, r.averages = success_table(r.evals, r.present, "success_rate")
     lines += table
-    summary["averages"] = averages
-    final_table, final_averages = success_table(evals, present, "final_success_rate")
+    r.summary["averages"] = r.averages
+    final_table, final_averages = success_table(r.evals, r.present, "final_success_rate")
     if any(a is not None for a in final_averages.values()):
-        summary["final_step_averages"] = final_averages
+        r.summary["final_step_averages"] = final_averages
         lines += ["", "Success at the last step (the task's success flag when the motion has ended; results recorded "
                   "before it was measured show –). Meta-World, and the table above, count success at any step, so a "
                   "motion that passes through the goal region and leaves it counts there and not here:", "",
-                  header, "|" + "---|" * (len(evals) + 2), *final_table]
+                  *r.header(" average |"), *final_table]
+    return lines
+
+
+def _baseline_subsets(r: Report) -> list[str]:
+    """Baselines trained on some of the tasks only, against R2-Diff and the retrievals on the same tasks."""
+    lines = []
     for method in ("dp", "vinn"):
-        values = [r["methods"][method]["success_rate"] for r in evals.values() if method in r["methods"]]
+        values = [e["methods"][method]["success_rate"] for e in r.evals.values() if method in e["methods"]]
         if values:
-            tasks_with = [t for t, r in evals.items() if method in r["methods"]]
-            ref = {m: float(np.mean([evals[t]["methods"][m]["success_rate"] for t in tasks_with if m in evals[t]["methods"]]))
+            tasks_with = [t for t, e in r.evals.items() if method in e["methods"]]
+            ref = {m: float(np.mean([r.evals[t]["methods"][m]["success_rate"] for t in tasks_with if m in r.evals[t]["methods"]]))
                    for m in ("r2diff-ret", "ste", "basic-rand")}
-            summary.setdefault("baseline_subsets", {})[method] = {"tasks": tasks_with, "average": float(np.mean(values)), **ref}
+            r.summary.setdefault("baseline_subsets", {})[method] = {"tasks": tasks_with, "average": float(np.mean(values)), **ref}
             lines += ["", f"{METHODS[method].description}: average {_pct(float(np.mean(values)))} % over {', '.join(tasks_with)} "
                       f"(same tasks: R2-Diff (ret) {_pct(ref['r2diff-ret'])}, STE {_pct(ref['ste'])}, Basic (rand) {_pct(ref['basic-rand'])})."]
-    lines += [] if not evals else ["", "Mean final distance (the task's own obj_to_target at the last step) and median prediction latency "
-              f"(one thread, through the bindings, while the suite ran {opts.jobs} tasks at once on this machine: "
-              "for comparing methods with each other, not as the engine's speed, which benchmarks/ measures):",
-              "", "| method | " + " | ".join(evals) + " | latency ms |",
-              "|" + "---|" * (len(evals) + 2)]
+    return lines
+
+
+def _distance_and_latency(r: Report) -> list[str]:
+    if not r.evals:
+        return []
+    lines = ["", "Mean final distance (the task's own obj_to_target at the last step) and median prediction latency "
+             f"(one thread, through the bindings, while the suite ran {r.opts.jobs} tasks at once on this machine: "
+             "for comparing methods with each other, not as the engine's speed, which benchmarks/ measures):",
+             "", *r.header(" latency ms |")]
     for method, label in TABLE_ROWS:
-        if method not in present:
+        if method not in r.present:
             continue
-        cells = [f"{r['methods'][method]['mean_final_distance']:.3f}" if method in r["methods"] else "–" for r in evals.values()]
-        latency = [r["methods"][method]["latency_ms_median"] for r in evals.values() if method in r["methods"]]
+        cells = [f"{e['methods'][method]['mean_final_distance']:.3f}" if method in e["methods"] else "–" for e in r.evals.values()]
+        latency = [e["methods"][method]["latency_ms_median"] for e in r.evals.values() if method in e["methods"]]
         lines.append(f"| {label} | " + " | ".join(cells) + f" | {np.median(latency):.0f} |")
-    if evals:
-        lines += ["", "Mean hand-position distance of the predicted motion to the demonstration (cm) / mean norm of its "
-                  "second difference, the roughness the executor has to track (mm per step^2):", "",
-                  "| method | " + " | ".join(evals) + " |", "|" + "---|" * (len(evals) + 1)]
-        for method, label in TABLE_ROWS:
-            if method in present and method != "replay":
-                cells = [f"{100 * r['methods'][method]['mean_position_error']:.1f} / {1000 * r['methods'][method]['mean_roughness']:.2f}"
-                         if method in r["methods"] and "mean_roughness" in r["methods"][method] else "–" for r in evals.values()]
-                lines.append(f"| {label} | " + " | ".join(cells) + " |")
-        replay = [f"{1000 * r['methods']['replay']['mean_roughness']:.2f}" if "replay" in r["methods"] and "mean_roughness" in r["methods"]["replay"]
-                  else "–" for r in evals.values()]
-        lines.append("| Ground truth (roughness only) | " + " | ".join(f"0 / {c}" for c in replay) + " |")
-    checks = {task: c for task in opts.tasks if (c := _load(os.path.join(opts.out, task, "denoise-check.json")))}
-    targets = refinement_targets(averages, {t: c for t, c in checks.items() if t in evals})
-    if targets:
-        summary["targets"] = targets
-        lines += _section("Targets of the refinement", "Averages over the tasks above (success on the test starts); the "
-                          "last two on the checked motions of `r2diff denoise-check` (validation episodes)"
-                          + (" — partial: not every task has finished" if pending else "") + ".",
-                          ["target", "measured", "met"],
-                          [[r["target"], r["measured"], "yes" if r["met"] else "no"] for r in targets])
-    effect = refinement_effect(evals)
-    if effect:
-        summary["refinement_effect"] = effect
+    return lines
 
-        def cheat_cells(e):
-            if "cheat" not in e:
-                return ["–", "–"]
-            return [f"{e['cheat']['lost']} / {e['cheat']['gained']}",
-                    f"{100 * e['cheat']['error_before']:.1f} -> {100 * e['cheat']['error_after']:.1f}"]
 
+def _position_and_roughness(r: Report) -> list[str]:
+    if not r.evals:
+        return []
+    lines = ["", "Mean hand-position distance of the predicted motion to the demonstration (cm) / mean norm of its "
+             "second difference, the roughness the executor has to track (mm per step^2):", "", *r.header("")]
+    for method, label in TABLE_ROWS:
+        if method in r.present and method != "replay":
+            cells = [f"{100 * e['methods'][method]['mean_position_error']:.1f} / {1000 * e['methods'][method]['mean_roughness']:.2f}"
+                     if method in e["methods"] and "mean_roughness" in e["methods"][method] else "–" for e in r.evals.values()]
+            lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    replay = [f"{1000 * e['methods']['replay']['mean_roughness']:.2f}" if "replay" in e["methods"] and "mean_roughness" in e["methods"]["replay"]
+              else "–" for e in r.evals.values()]
+    lines.append("| Ground truth (roughness only) | " + " | ".join(f"0 / {c}" for c in replay) + " |")
+    return lines
+
+
+def _denoise_checks(r: Report) -> dict:
+    return {task: c for task in r.opts.tasks if (c := r.load(task, "denoise-check.json"))}
+
+
+def _targets(r: Report) -> list[str]:
+    targets = refinement_targets(r.averages, {t: c for t, c in _denoise_checks(r).items() if t in r.evals})
+    if not targets:
+        return []
+    r.summary["targets"] = targets
+    return _section("Targets of the refinement", "Averages over the tasks above (success on the test starts); the "
+                    "last two on the checked motions of `r2diff denoise-check` (validation episodes)"
+                    + (" — partial: not every task has finished" if r.pending else "") + ".",
+                    ["target", "measured", "met"],
+                    [[t["target"], t["measured"], "yes" if t["met"] else "no"] for t in targets])
+
+
+def _refinement_effect(r: Report) -> list[str]:
+    """Per test start, what refining a start lost and gained, and the starts it gained."""
+    effect = refinement_effect(r.evals)
+    if not effect:
+        return []
+    r.summary["refinement_effect"] = effect
+
+    def cheat_cells(e):
+        if "cheat" not in e:
+            return ["–", "–"]
+        return [f"{e['cheat']['lost']} / {e['cheat']['gained']}",
+                f"{100 * e['cheat']['error_before']:.1f} -> {100 * e['cheat']['error_after']:.1f}"]
+
+    lines = _section(
+        "What refinement does",
+        "Per test start, the start executed as it is (R2-Diff's own: r2diff-start, or STE for results recorded "
+        "before it; Cheat) against the same start refined by R2-Diff from n: successes only without refinement / "
+        "only with it, and the mean hand-position distance to the demonstration (cm) before -> after.",
+        ["task", "start", "start: lost / gained by refining", "start position error -> R2-Diff (ret)",
+         "Cheat: lost / gained", "Cheat -> Cheat+refine error"],
+        [[task, e["start"]["method"], f"{e['start']['lost']} / {e['start']['gained']}",
+          f"{100 * e['start']['error_before']:.1f} -> {100 * e['start']['error_after']:.1f}", *cheat_cells(e)]
+         for task, e in effect.items()])
+
+    def gained_cells(e: dict, key: str, scale: float, digits: int) -> str:
+        before, after = e["gained_starts"][f"{key}_before"], e["gained_starts"][f"{key}_after"]
+        return "–" if before is None or after is None else f"{scale * before:.{digits}f} -> {scale * after:.{digits}f}"
+
+    gained_rows = [[task, str(e["start"]["gained"]), gained_cells(e["start"], "position_error", 100, 1),
+                    gained_cells(e["start"], "final_distance", 1, 3), gained_cells(e["start"], "roughness", 1000, 2)]
+                   for task, e in effect.items() if e["start"]["gained"]]
+    if gained_rows:
         lines += _section(
-            "What refinement does",
-            "Per test start, the start executed as it is (R2-Diff's own: r2diff-start, or STE for results recorded "
-            "before it; Cheat) against the same start refined by R2-Diff from n: successes only without refinement / "
-            "only with it, and the mean hand-position distance to the demonstration (cm) before -> after.",
-            ["task", "start", "start: lost / gained by refining", "start position error -> R2-Diff (ret)",
-             "Cheat: lost / gained", "Cheat -> Cheat+refine error"],
-            [[task, e["start"]["method"], f"{e['start']['lost']} / {e['start']['gained']}",
-              f"{100 * e['start']['error_before']:.1f} -> {100 * e['start']['error_after']:.1f}", *cheat_cells(e)]
-             for task, e in effect.items()])
+            "The starts refinement gained",
+            "The test starts that R2-Diff's start (the table above's) fails when executed as it is and R2-Diff (ret) "
+            "solves, start -> refined: mean "
+            "hand-position distance to the demonstration (cm), the task's final distance, roughness (mm per "
+            "step^2). A nearer motion and final distance is a corrected motion; an equal distance with a rougher "
+            "motion is a near miss whose jitter brushed the goal (success counts at any step).",
+            ["task", "gained", "hand distance (cm)", "final distance", "roughness (mm)"], gained_rows)
+    return lines
 
-        def gained_cells(e: dict, key: str, scale: float, digits: int) -> str:
-            before, after = e["gained_starts"][f"{key}_before"], e["gained_starts"][f"{key}_after"]
-            return "–" if before is None or after is None else f"{scale * before:.{digits}f} -> {scale * after:.{digits}f}"
 
-        gained_rows = [[task, str(e["start"]["gained"]), gained_cells(e["start"], "position_error", 100, 1),
-                        gained_cells(e["start"], "final_distance", 1, 3), gained_cells(e["start"], "roughness", 1000, 2)]
-                       for task, e in effect.items() if e["start"]["gained"]]
-        if gained_rows:
-            lines += _section(
-                "The starts refinement gained",
-                "The test starts that R2-Diff's start (the table above's) fails when executed as it is and R2-Diff (ret) "
-                "solves, start -> refined: mean "
-                "hand-position distance to the demonstration (cm), the task's final distance, roughness (mm per "
-                "step^2). A nearer motion and final distance is a corrected motion; an equal distance with a rougher "
-                "motion is a near miss whose jitter brushed the goal (success counts at any step).",
-                ["task", "gained", "hand distance (cm)", "final distance", "roughness (mm)"], gained_rows)
-    if checks:
-        summary["denoise_check"] = checks
+def _denoise_check(r: Report) -> list[str]:
+    """r2diff denoise-check's round trips of the ground truth and refinements of the retrieved start."""
+    checks = _denoise_checks(r)
+    if not checks:
+        return []
+    r.summary["denoise_check"] = checks
+    lines = _section(
+        "Refining the ground truth (r2diff denoise-check)",
+        "R2-Diff with a perfect retrieval: the checked motions (the held-out validation episodes, or the first test "
+        "episodes when the suite holds none out) noised to n and refined by DDPM (PyTorch, seeded), "
+        "against the demonstration; and the mean |eps error| of the noise prediction on the smallest-noise band "
+        "(n up to N/10) and the largest (from 3N/4).",
+        ["task", "ground-truth roughness (mm)", "n", "position error (mm)", "roughness (mm)", "eps error, small n",
+         "eps error, large n"],
+        [[task, f"{1000 * c['truth_roughness_m']:.2f}", str(trip["start_step"]), f"{1000 * trip['position_error_m']:.1f}",
+          f"{1000 * trip['roughness_m']:.1f}", f"{c['bands'][0]['eps_abs_error']:.3f}", f"{c['bands'][-1]['eps_abs_error']:.3f}"]
+         for task, c in checks.items() for trip in c["round_trips"]])
+    retrieval = {task: c["retrieval"] for task, c in checks.items() if c.get("retrieval")}
+    if retrieval:
         lines += _section(
-            "Refining the ground truth (r2diff denoise-check)",
-            "R2-Diff with a perfect retrieval: the checked motions (the held-out validation episodes, or the first test "
-            "episodes when the suite holds none out) noised to n and refined by DDPM (PyTorch, seeded), "
-            "against the demonstration; and the mean |eps error| of the noise prediction on the smallest-noise band "
-            "(n up to N/10) and the largest (from 3N/4).",
-            ["task", "ground-truth roughness (mm)", "n", "position error (mm)", "roughness (mm)", "eps error, small n",
-             "eps error, large n"],
-            [[task, f"{1000 * c['truth_roughness_m']:.2f}", str(trip["start_step"]), f"{1000 * trip['position_error_m']:.1f}",
-              f"{1000 * trip['roughness_m']:.1f}", f"{c['bands'][0]['eps_abs_error']:.3f}", f"{c['bands'][-1]['eps_abs_error']:.3f}"]
-             for task, c in checks.items() for trip in c["round_trips"]])
-        retrieval = {task: c["retrieval"] for task, c in checks.items() if c.get("retrieval")}
-        if retrieval:
-            lines += _section(
-                "Refining the retrieved motion, on the checked motions (r2diff denoise-check)",
-                "The start the model file retrieves for each checked image (its retrieval rule; STE for files made before "
-                "the rule) before and after R2-Diff's refinement from n: "
-                "mean hand-position distance to the demonstration and roughness (mm). The validation target: refinement "
-                "lowers the distance.",
-                ["task", "n", "distance retrieved -> refined (mm)", "roughness retrieved -> refined (mm)", "lowered"],
-                [[task, str(r["start_step"]), f"{1000 * r['retrieved']['position_error_m']:.1f} -> {1000 * r['refined']['position_error_m']:.1f}",
-                  f"{1000 * r['retrieved']['roughness_m']:.2f} -> {1000 * r['refined']['roughness_m']:.2f}",
-                  "yes" if r["refined"]["position_error_m"] < r["retrieved"]["position_error_m"] else "no"]
-                 for task, r in retrieval.items()])
-    # Sweeps
-    sweep_rows = []
-    for task in opts.sweep_n_tasks:
-        rows = []
-        for name in sorted(os.listdir(os.path.join(opts.out, task))) if os.path.isdir(os.path.join(opts.out, task)) else []:
-            if name.startswith("sweep-n-") and name.endswith(".json"):
-                r = _load(os.path.join(opts.out, task, name))
-                if r:
-                    rows.append((int(name[8:-5]), r["methods"]["r2diff-ret"]))
-        if rows:
-            rows.sort()
-            summary["sweeps"][f"{task} n"] = {n: r["success_rate"] for n, r in rows}
-            sweep_rows.append([task, *(f"{_pct(r['success_rate'])} (n = {n})" for n, r in rows)])
-    if sweep_rows:
-        lines += _section("Start step n of R2-Diff (ret)", "n = 0 executes the retrieved motion; n = N starts from "
-                          "the retrieved motion noised to alpha_bar_N. Success %:",
-                          ["task", "n = 0", "N/4", "N/2", "3N/4", "N"], sweep_rows)
-    chosen = {task: r for task in evals if (r := _load(os.path.join(opts.out, task, "choose-n.json")))}
-    if chosen:
-        summary["chosen_n"] = chosen
-        lines += _section("Start step n chosen on validation", "R2-Diff (ret) from each candidate n on the validation "
-                          "episodes (`r2diff suite --choose-n`): the most successes wins, a tie goes to the n nearest N/2. "
-                          "The chosen n is in the model file; every R2-Diff figure above starts from it. Validation success %:",
-                          ["task", "N/4", "N/2", "3N/4", "N", "chosen n"],
-                          [[task, *(f"{_pct(v['success_rate'])} (n = {n})" for n, v in r["validation"].items()), str(r["chosen"])]
-                           for task, r in chosen.items()])
-    corrections = {task: r for task in evals if (r := _load(os.path.join(opts.out, task, "choose-correction.json")))}
-    if corrections:
-        summary["chosen_correction_terms"] = corrections
-        candidates = sorted({int(k) for r in corrections.values() for k in r["candidates"]})
+            "Refining the retrieved motion, on the checked motions (r2diff denoise-check)",
+            "The start the model file retrieves for each checked image (its retrieval rule; STE for files made before "
+            "the rule) before and after R2-Diff's refinement from n: "
+            "mean hand-position distance to the demonstration and roughness (mm). The validation target: refinement "
+            "lowers the distance.",
+            ["task", "n", "distance retrieved -> refined (mm)", "roughness retrieved -> refined (mm)", "lowered"],
+            [[task, str(x["start_step"]), f"{1000 * x['retrieved']['position_error_m']:.1f} -> {1000 * x['refined']['position_error_m']:.1f}",
+              f"{1000 * x['retrieved']['roughness_m']:.2f} -> {1000 * x['refined']['roughness_m']:.2f}",
+              "yes" if x["refined"]["position_error_m"] < x["retrieved"]["position_error_m"] else "no"]
+             for task, x in retrieval.items()])
+    return lines
 
-        def cell(r: dict, k: int) -> str:
-            c = r["candidates"].get(str(k))
-            return "–" if c is None else f"{1000 * c['refined_position_error_m']:.1f} mm, {c['round_trip_roughness_ratio']:.1f}x"
 
-        lines += _section("Kept correction terms K' chosen on validation",
-                          "`r2diff suite --choose-correction`: `r2diff denoise-check --correction-terms` on the validation "
-                          "episodes. Per candidate K' (the DCT terms of each refinement's correction the model file keeps; "
-                          "whole: the paper's refinement), the retrieved start's distance to the demonstration after "
-                          "refinement, and the roughest ground-truth round trip as a multiple of the demonstrations' roughness. "
-                          f"Chosen: the {CORRECTION_RULE}; the chosen K' is in the model file and every R2-Diff figure "
-                          "above refines with it.",
-                          ["task", "retrieved", *("whole" if k == 0 else f"K' = {k}" for k in candidates), "chosen K'"],
-                          [[task, f"{1000 * r['retrieved_position_error_m']:.1f} mm", *(cell(r, k) for k in candidates),
-                            "whole" if r["chosen"] == 0 else str(r["chosen"])] for task, r in corrections.items()])
-    ddim = {task: r["methods"]["r2diff-ret"] for task in evals
-            if (r := _load(os.path.join(opts.out, task, f"ddim-{opts.ddim_steps}.json")))}
-    if ddim:
-        summary["sampler"] = {task: {"ddpm": {k: evals[task]["methods"]["r2diff-ret"][k] for k in ("success_rate", "latency_ms_median")},
-                                     f"ddim-{opts.ddim_steps}": {k: r[k] for k in ("success_rate", "latency_ms_median")}}
-                              for task, r in ddim.items()}
-        lines += _section(f"DDPM against DDIM-{opts.ddim_steps}, R2-Diff (ret)",
-                          f"The same model, retrieval and start step; DDIM (eta 0) over {opts.ddim_steps} steps instead of "
-                          "every step from n. Success % / median prediction latency (ms, one thread, through the bindings):",
-                          ["task", "DDPM", f"DDIM-{opts.ddim_steps}"],
-                          [[task, f"{_pct(evals[task]['methods']['r2diff-ret']['success_rate'])} / "
-                                  f"{evals[task]['methods']['r2diff-ret']['latency_ms_median']:.0f}",
-                            f"{_pct(r['success_rate'])} / {r['latency_ms_median']:.0f}"] for task, r in ddim.items()])
-    for task in opts.sweep_schedule_tasks:
+def _n_sweeps(r: Report) -> list[str]:
+    rows = []
+    for task in r.opts.sweep_n_tasks:
+        directory = os.path.join(r.opts.out, task)
+        found = []
+        for name in sorted(os.listdir(directory)) if os.path.isdir(directory) else []:
+            if name.startswith("sweep-n-") and name.endswith(".json") and (result := r.load(task, name)):
+                found.append((int(name[8:-5]), result["methods"]["r2diff-ret"]))
+        if found:
+            found.sort()
+            r.summary["sweeps"][f"{task} n"] = {n: x["success_rate"] for n, x in found}
+            rows.append([task, *(f"{_pct(x['success_rate'])} (n = {n})" for n, x in found)])
+    if not rows:
+        return []
+    return _section("Start step n of R2-Diff (ret)", "n = 0 executes the retrieved motion; n = N starts from "
+                    "the retrieved motion noised to alpha_bar_N. Success %:", ["task", "n = 0", "N/4", "N/2", "3N/4", "N"], rows)
+
+
+def _chosen_n(r: Report) -> list[str]:
+    chosen = {task: x for task in r.evals if (x := r.load(task, "choose-n.json"))}
+    if not chosen:
+        return []
+    r.summary["chosen_n"] = chosen
+    return _section("Start step n chosen on validation", "R2-Diff (ret) from each candidate n on the validation "
+                    "episodes (`r2diff suite --choose-n`): the most successes wins, a tie goes to the n nearest N/2. "
+                    "The chosen n is in the model file; every R2-Diff figure above starts from it. Validation success %:",
+                    ["task", "N/4", "N/2", "3N/4", "N", "chosen n"],
+                    [[task, *(f"{_pct(v['success_rate'])} (n = {n})" for n, v in x["validation"].items()), str(x["chosen"])]
+                     for task, x in chosen.items()])
+
+
+def _chosen_correction_terms(r: Report) -> list[str]:
+    corrections = {task: x for task in r.evals if (x := r.load(task, "choose-correction.json"))}
+    if not corrections:
+        return []
+    r.summary["chosen_correction_terms"] = corrections
+    candidates = sorted({int(k) for x in corrections.values() for k in x["candidates"]})
+
+    def cell(x: dict, k: int) -> str:
+        c = x["candidates"].get(str(k))
+        return "–" if c is None else f"{1000 * c['refined_position_error_m']:.1f} mm, {c['round_trip_roughness_ratio']:.1f}x"
+
+    return _section("Kept correction terms K' chosen on validation",
+                    "`r2diff suite --choose-correction`: `r2diff denoise-check --correction-terms` on the validation "
+                    "episodes. Per candidate K' (the DCT terms of each refinement's correction the model file keeps; "
+                    "whole: the paper's refinement), the retrieved start's distance to the demonstration after "
+                    "refinement, and the roughest ground-truth round trip as a multiple of the demonstrations' roughness. "
+                    f"Chosen: the {CORRECTION_RULE}; the chosen K' is in the model file and every R2-Diff figure "
+                    "above refines with it.",
+                    ["task", "retrieved", *("whole" if k == 0 else f"K' = {k}" for k in candidates), "chosen K'"],
+                    [[task, f"{1000 * x['retrieved_position_error_m']:.1f} mm", *(cell(x, k) for k in candidates),
+                      "whole" if x["chosen"] == 0 else str(x["chosen"])] for task, x in corrections.items()])
+
+
+def _sampler(r: Report) -> list[str]:
+    steps, evals = r.opts.ddim_steps, r.evals
+    ddim = {task: x["methods"]["r2diff-ret"] for task in evals if (x := r.load(task, f"ddim-{steps}.json"))}
+    if not ddim:
+        return []
+    r.summary["sampler"] = {task: {"ddpm": {k: evals[task]["methods"]["r2diff-ret"][k] for k in ("success_rate", "latency_ms_median")},
+                                   f"ddim-{steps}": {k: x[k] for k in ("success_rate", "latency_ms_median")}}
+                            for task, x in ddim.items()}
+    return _section(f"DDPM against DDIM-{steps}, R2-Diff (ret)",
+                    f"The same model, retrieval and start step; DDIM (eta 0) over {steps} steps instead of "
+                    "every step from n. Success % / median prediction latency (ms, one thread, through the bindings):",
+                    ["task", "DDPM", f"DDIM-{steps}"],
+                    [[task, f"{_pct(evals[task]['methods']['r2diff-ret']['success_rate'])} / "
+                            f"{evals[task]['methods']['r2diff-ret']['latency_ms_median']:.0f}",
+                      f"{_pct(x['success_rate'])} / {x['latency_ms_median']:.0f}"] for task, x in ddim.items()])
+
+
+def _schedule_sweeps(r: Report) -> list[str]:
+    lines = []
+    for task in r.opts.sweep_schedule_tasks:
         rows = []
-        variants = [("r2diff", "N = 1000, rank 1 (main)", evals.get(task))]
-        variants += [(f"r2diff-{name}", label, _load(os.path.join(opts.out, task, f"sweep-{name}.json")))
-                     for name, _, label in SCHEDULE_VARIANTS]
-        for model, label, r in variants:
-            result = (r or {}).get("methods", {}).get("r2diff-ret")
+        variants = [("r2diff", "N = 1000, rank 1 (main)", r.evals.get(task))]
+        variants += [(f"r2diff-{name}", label, r.load(task, f"sweep-{name}.json")) for name, _, label in SCHEDULE_VARIANTS]
+        for model, label, x in variants:
+            result = (x or {}).get("methods", {}).get("r2diff-ret")
             if result:
-                rows.append((label, result, _alpha_bar_N(opts.out, task, model)))
+                rows.append((label, result, _alpha_bar_N(r.opts.out, task, model)))
         if rows:
-            summary["sweeps"][f"{task} schedule"] = {label: {"success_rate": r["success_rate"], "alpha_bar_N": a,
-                                                             "mean_position_error": r["mean_position_error"],
-                                                             "mean_roughness": r["mean_roughness"]} for label, r, a in rows}
+            r.summary["sweeps"][f"{task} schedule"] = {label: {"success_rate": x["success_rate"], "alpha_bar_N": a,
+                                                               "mean_position_error": x["mean_position_error"],
+                                                               "mean_roughness": x["mean_roughness"]} for label, x, a in rows}
             lines += _section(f"Diffusion steps N and neighbour rank k, {task}, R2-Diff (ret)", None,
                               ["variant", "alpha_bar_N", "success %", "position error (mm)", "roughness (mm)"],
-                              [[label, f"{a:.4f}", _pct(r["success_rate"]), f"{1000 * r['mean_position_error']:.1f}",
-                                f"{1000 * r['mean_roughness']:.1f}"] for label, r, a in rows])
-    alpha = alpha_bar_table(opts)
-    summary["alpha_bar_N"] = alpha
-    if alpha:
-        lines += _section(f"alpha_bar_N of the tuned schedule ({opts.train_episodes} training motions, paper formula, max)", None,
-                          ["task", "rank 1", "rank 5", "rank 10"],
-                          [[t, *(f"{a[r]:.4f}" if r in a else "–" for r in (1, 5, 10))] for t, a in alpha.items()])
-    if evals:
-        success_chart(evals, [(m, label) for m, label in TABLE_ROWS if m in present], os.path.join(opts.results, "success.png"),
-                      f"Meta-World success per task ({opts.preset} preset)")
-        lines += ["", "![success per task and method](success.png)", "",
-                  "Overlays of the first test episodes (first frame; ground truth, retrieved, refined): `overlays/`."]
-    with open(os.path.join(opts.results, "README.md"), "w") as f:
-        f.write("\n".join(lines) + "\n")
-    with open(os.path.join(opts.results, "results.json"), "w") as f:
-        json.dump(summary, f, indent=1, default=str)
-    return summary
+                              [[label, f"{a:.4f}", _pct(x["success_rate"]), f"{1000 * x['mean_position_error']:.1f}",
+                                f"{1000 * x['mean_roughness']:.1f}"] for label, x, a in rows])
+    return lines
+
+
+def _alpha_bars(r: Report) -> list[str]:
+    alpha = alpha_bar_table(r.opts)
+    r.summary["alpha_bar_N"] = alpha
+    if not alpha:
+        return []
+    return _section(f"alpha_bar_N of the tuned schedule ({r.opts.train_episodes} training motions, paper formula, max)", None,
+                    ["task", "rank 1", "rank 5", "rank 10"],
+                    [[t, *(f"{a[k]:.4f}" if k in a else "–" for k in (1, 5, 10))] for t, a in alpha.items()])
+
+
+def _chart(r: Report) -> list[str]:
+    if not r.evals:
+        return []
+    success_chart(r.evals, [(m, label) for m, label in TABLE_ROWS if m in r.present], os.path.join(r.opts.results, "success.png"),
+                  f"Meta-World success per task ({r.opts.preset} preset)")
+    return ["", "![success per task and method](success.png)", "",
+            "Overlays of the first test episodes (first frame; ground truth, retrieved, refined): `overlays/`."]
+
+
+# The report's sections in order; each returns its markdown lines and adds its figures to the summary.
+SECTIONS = (_introduction, _success, _baseline_subsets, _distance_and_latency, _position_and_roughness, _targets,
+            _refinement_effect, _denoise_check, _n_sweeps, _chosen_n, _chosen_correction_terms, _sampler,
+            _schedule_sweeps, _alpha_bars, _chart)
 
 
 def success_table(evals: dict, present: list[str], key: str) -> tuple[list[str], dict]:
