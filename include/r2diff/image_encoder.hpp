@@ -86,8 +86,9 @@ class ImageEncoder {
   // depth_clip when it sets one, then minus the training images' mean when the config centres images.
   void network_input(T* image) const noexcept {
     const Index C = config_.in_channels, pixels = config_.image_size * config_.image_size;
-    if (config_.depth_clip > 0 && C == 4)
-      for (Index p = 0; p < pixels; ++p) image[p * C + 3] = std::min(image[p * C + 3], T(config_.depth_clip));
+    if (config_.depth_clip > 0 && C == kRgbdChannels)
+      for (Index p = 0; p < pixels; ++p)
+        image[p * C + kRgbChannels] = std::min(image[p * C + kRgbChannels], T(config_.depth_clip));
     for (std::size_t i = 0; i < image_mean_.size(); ++i) image[i] -= image_mean_[i];
   }
 

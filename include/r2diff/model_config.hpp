@@ -10,6 +10,7 @@
 #include "r2diff/error.hpp"
 #include "r2diff/motion_basis.hpp"
 #include "r2diff/motion_state.hpp"
+#include "r2diff/preprocess.hpp"
 #include "r2diff/scheduler.hpp"
 #include "r2diff/tensor.hpp"
 
@@ -41,7 +42,7 @@ bool json_holds_integers_for(const nlohmann::json& value) {
 struct ModelConfig {
   std::string preset;
   Index image_size = 0;  // the network's square input side S
-  Index in_channels = 4;  // 4: RGB + depth; 3: an RGB-only model, which reads no depth
+  Index in_channels = kRgbdChannels;  // or kRgbChannels: an RGB-only model, which reads no depth
   std::vector<Index> dims, enc_depths, dec_depths;
   Index feature_dim = 0;  // C, also the transformer width d
   Index num_layers = 0;
@@ -154,7 +155,7 @@ struct ModelConfig {
   void validate() const {
     auto fail = [](const std::string& what) { throw Error("config: " + what); };
     if (state_dim != kStateDim) fail("state_dim must be " + std::to_string(kStateDim) + " ([u, v, z, r6d, g]), got " + std::to_string(state_dim));
-    if (in_channels != 3 && in_channels != 4)
+    if (in_channels != kRgbChannels && in_channels != kRgbdChannels)
       fail("in_channels must be 4 (RGB + depth) or 3 (RGB only), got " + std::to_string(in_channels));
     if (dims.empty() || dims.size() != enc_depths.size() || dec_depths.size() + 1 != dims.size())
       fail("dims, enc_depths and dec_depths must have n, n and n - 1 entries");

@@ -11,6 +11,9 @@
 
 namespace r2diff {
 
+// Channels of the network image: RGB and depth, or an RGB-only model's colour (python/r2diff/model/config.py).
+constexpr Index kRgbChannels = 3, kRgbdChannels = 4;
+
 struct DepthRange {
   double min = 0.0;   // metres, inclusive
   double max = 1000.0;  // metres, inclusive: simulators put the background at the far plane (80 m in Meta-World)
@@ -20,10 +23,10 @@ template <typename T>
 struct Preprocessor {
   Index stored_size = 0;   // side of the image the caller passes
   Index network_size = 0;  // S
-  Index channels = 4;      // 4: RGB + depth; 3: RGB only
+  Index channels = kRgbdChannels;  // or kRgbChannels: RGB only
 
   Index factor() const { return stored_size / network_size; }
-  bool reads_depth() const { return channels == 4; }
+  bool reads_depth() const { return channels == kRgbdChannels; }
 
   // rgb: stored x stored x 3 (uint8), depth: stored x stored (metres; not read, and may be null, for RGB only).
   // Checks every pixel.
@@ -43,12 +46,12 @@ struct Preprocessor {
     const T inv_area = T(1) / T(f * f);
     for (Index y = 0; y < S; ++y)
       for (Index x = 0; x < S; ++x) {
-        T sum[4] = {0, 0, 0, 0};
+        T sum[kRgbdChannels] = {0, 0, 0, 0};
         for (Index dy = 0; dy < f; ++dy)
           for (Index dx = 0; dx < f; ++dx) {
             const Index p = (y * f + dy) * W + (x * f + dx);
-            for (int c = 0; c < 3; ++c) sum[c] += T(rgb[p * 3 + c]) / T(255);
-            if (C == 4) sum[3] += T(depth[p]);
+            for (Index c = 0; c < kRgbChannels; ++c) sum[c] += T(rgb[p * kRgbChannels + c]) / T(255);
+            if (C == kRgbdChannels) sum[kRgbChannels] += T(depth[p]);
           }
         for (Index c = 0; c < C; ++c) out[(y * S + x) * C + c] = sum[c] * inv_area;
       }
