@@ -1,4 +1,5 @@
-"""Shared fixtures: diffusers' schedulers run in double precision, as references at 1e-12."""
+"""Shared fixtures: diffusers' schedulers run in double precision, as references at 1e-12; a tiny model trained and
+exported through the CLI."""
 
 import types
 
@@ -36,3 +37,24 @@ def float64_diffusers(monkeypatch):
         return scheduler
 
     return make
+
+
+# A model of a few thousand weights on 32 px images: trains in seconds, enough to hold the engine to PyTorch.
+TINY_MODEL = '{"image_size": 32, "dims": [8, 16, 32, 64], "feature_dim": 16, "num_layers": 1, "num_heads": 2, "ff_dim": 32}'
+
+
+@pytest.fixture(scope="session")
+def train_tiny_model():
+    """train(data, root, *flags) -> the model file of `r2diff train` (3 iterations of TINY_MODEL, more flags
+    appended) and `r2diff export` under ROOT."""
+    from r2diff import cli
+
+    def train(data, root, *flags):
+        assert cli.main(["train", "--data", data, "--out", str(root / "run"), "--iterations", "3", "--batch-size", "4",
+                         "--checkpoint-every", "3", "--diffusion-steps", "20", "--model-config", TINY_MODEL,
+                         "--no-progress", *flags]) == 0
+        model = str(root / "model.safetensors")
+        assert cli.main(["export", str(root / "run"), "--data", data, "--out", model]) == 0
+        return model
+
+    return train

@@ -19,17 +19,6 @@ from r2diff.model.synthetic import write_synthetic_dataset
 from r2diff.model.data import WORKSPACE_DEPTH_MARGIN, workspace_depth
 from r2diff.motion_state import Z
 
-TINY = '{"image_size": 32, "dims": [8, 16, 32, 64], "feature_dim": 16, "num_layers": 1, "num_heads": 2, "ff_dim": 32}'
-
-
-def train_and_export(data, root, *flags):
-    assert cli.main(["train", "--data", data, "--out", str(root / "run"), "--iterations", "3", "--batch-size", "4",
-                     "--checkpoint-every", "3", "--diffusion-steps", "20", "--model-config", TINY, "--no-progress", *flags]) == 0
-    model = str(root / "model.safetensors")
-    assert cli.main(["export", str(root / "run"), "--data", data, "--out", model]) == 0
-    return model
-
-
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
     root = tmp_path_factory.mktemp("depth-clip")
@@ -37,8 +26,8 @@ def dataset(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def clipped_model(dataset, tmp_path_factory):
-    return train_and_export(dataset, tmp_path_factory.mktemp("clipped"))
+def clipped_model(train_tiny_model, dataset, tmp_path_factory):
+    return train_tiny_model(dataset, tmp_path_factory.mktemp("clipped"))
 
 
 def test_train_clips_depth_beyond_the_reach_of_the_training_motions(dataset, clipped_model):
@@ -72,8 +61,8 @@ def test_pytorch_and_the_engine_read_any_depth_beyond_depth_clip_alike(dataset, 
     np.testing.assert_array_equal(motions[0], motions[1])
 
 
-def test_without_depth_clip_the_background_changes_the_prediction(dataset, tmp_path):
-    model = train_and_export(dataset, tmp_path, "--depth-clip", "0")
+def test_without_depth_clip_the_background_changes_the_prediction(train_tiny_model, dataset, tmp_path):
+    model = train_tiny_model(dataset, tmp_path, "--depth-clip", "0")
     mf = load_model_file(model)
     assert mf.model.cfg.depth_clip == 0
     with h5py.File(dataset, "r") as f:

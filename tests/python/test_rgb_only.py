@@ -16,22 +16,11 @@ from r2diff.model.export import load_model_file, run_selftest
 from r2diff.model.network import R2DiffNetwork
 from r2diff.model.synthetic import write_synthetic_dataset
 
-TINY = '{"image_size": 32, "dims": [8, 16, 32, 64], "feature_dim": 16, "num_layers": 1, "num_heads": 2, "ff_dim": 32}'
-
-
-def train_and_export(data, root, *flags):
-    assert cli.main(["train", "--data", data, "--out", str(root / "run"), "--iterations", "3", "--batch-size", "4",
-                     "--checkpoint-every", "3", "--diffusion-steps", "20", "--model-config", TINY, "--no-progress", *flags]) == 0
-    model = str(root / "model.safetensors")
-    assert cli.main(["export", str(root / "run"), "--data", data, "--out", model]) == 0
-    return model
-
-
 @pytest.fixture(scope="module")
-def rgb_model(tmp_path_factory):
+def rgb_model(train_tiny_model, tmp_path_factory):
     root = tmp_path_factory.mktemp("rgb-only")
     data = write_synthetic_dataset(str(root / "syn.h5"), train=10, test=3, image_size=64, motion_length=8)
-    return data, train_and_export(data, root, "--rgb-only")
+    return data, train_tiny_model(data, root, "--rgb-only")
 
 
 def test_the_file_says_rgb_only_and_its_self_test_has_no_depth(rgb_model):
@@ -66,11 +55,11 @@ def test_the_engine_predicts_from_the_colour_image_alone_as_pytorch_does(rgb_mod
     assert int(mf.predict_by_rule(preprocess_images(rgb[None], None, 32), 0, torch.zeros(1, 1, 8, 10)).indices[0]) == int(alone["retrieved"][0])
 
 
-def test_a_dataset_without_depth_trains_an_rgb_only_model(tmp_path, capsys):
+def test_a_dataset_without_depth_trains_an_rgb_only_model(train_tiny_model, tmp_path, capsys):
     data = write_synthetic_dataset(str(tmp_path / "syn.h5"), train=10, test=3, image_size=64, motion_length=8)
     with h5py.File(data, "a") as f:
         del f["train/depth"], f["test/depth"]
-    model = train_and_export(data, tmp_path)
+    model = train_tiny_model(data, tmp_path)
     assert "holds no depth: training an RGB-only model" in capsys.readouterr().out
     assert _engine.Predictor(model).reads_depth is False
 
@@ -83,11 +72,11 @@ def test_an_rgbd_model_asks_for_depth_and_configs_name_their_channels():
         preset("cpu", motion_length=8, in_channels=5)
 
 
-def test_the_engine_refuses_an_rgbd_prediction_without_depth(tmp_path, capsys):
+def test_the_engine_refuses_an_rgbd_prediction_without_depth(train_tiny_model, tmp_path, capsys):
     from PIL import Image
 
     data = write_synthetic_dataset(str(tmp_path / "syn.h5"), train=10, test=3, image_size=64, motion_length=8)
-    model = train_and_export(data, tmp_path)
+    model = train_tiny_model(data, tmp_path)
     predictor = _engine.Predictor(model)
     assert predictor.reads_depth is True
     with h5py.File(data, "r") as f:
