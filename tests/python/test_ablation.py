@@ -1,6 +1,7 @@
 """`r2diff ablation` turns denoise-check and eval results into the table and chart a reader compares."""
 
 import json
+import os
 import subprocess
 import sys
 
@@ -61,3 +62,82 @@ def test_added_rows_join_their_task_and_replace_a_rerun(tmp_path):
     failed = subprocess.run(command + [json.dumps(row("push-v3", "d", "failed"))], capture_output=True, text=True)
     assert failed.returncode == 2 and "d-check.json, d-eval.json do not exist" in failed.stderr
     assert len(json.loads(manifest.read_text())["rows"]) == 3
+
+
+MANIFEST = "docs/results/refinement/manifest.json"
+
+
+def test_a_run_records_the_rows_the_committed_manifest_holds():
+    """row_entry writes what the shell script that made docs/results/refinement wrote: the recipe text, its label and
+    the train and export commands of each of its rows (schema-1 and schema-2 data), derived rows (correct4) included."""
+    from r2diff.evaluation.ablation import RECIPES, AblationRun, row_entry
+
+    with open(MANIFEST) as f:
+        rows = [r for r in json.load(f)["rows"] if "bash scripts/" in r["train"]]
+    run = AblationRun(MANIFEST, "README.md", None, ("reach-v3", "pick-place-v3"), tuple(RECIPES.values()))
+    checked = 0
+    for row in rows:
+        name = row["short"].split(" ")[0]
+        entry = row_entry(run, row["task"], RECIPES[name], schema=2 if "(schema 2)" in row["short"] else 1)
+        assert (entry["recipe"], entry["short"]) == (row["recipe"], row["short"])
+        assert entry["train"].splitlines()[1:3] == row["train"].splitlines()[1:3]  # train, export
+        assert (entry["check"], entry["eval"]) == (row["check"], row["eval"])
+        checked += 1
+    assert checked >= 15 and any(r["short"].startswith("correct4") for r in rows)
+
+
+def test_a_run_trains_each_recipe_once_exports_derived_rows_after_it_and_resumes(tmp_path, monkeypatch):
+    """The stages of every row (a fake Stage writes what each command would), trained recipes before the rows that
+    export them, the manifest and table written; a second run finds every output and runs nothing."""
+    import h5py
+
+    from r2diff.evaluation import ablation, suite
+
+    calls = []
+
+    class FakeStage:
+        def __init__(self, log_dir):
+            pass
+
+        def __call__(self, name, args):
+            calls.append(name)
+            out = args[args.index("--out") + 1]
+            os.makedirs(os.path.dirname(out), exist_ok=True)
+            if args[0] == "train":
+                os.makedirs(out, exist_ok=True)
+                open(os.path.join(out, "checkpoint.pt"), "w").close()
+            elif args[0] == "export":
+                open(out, "w").close()
+            else:
+                doc = _check(0.015, 0.008) if args[0] == "denoise-check" else _eval({"r2diff-ret": 0.9, "ste": 0.7})
+                with open(out, "w") as f:
+                    json.dump(doc, f)
+
+    monkeypatch.setattr(suite, "Stage", FakeStage)
+    for task in ("a-v3", "b-v3"):
+        with h5py.File(tmp_path / f"{task}.h5", "w") as f:
+            f.attrs["schema_version"] = 2
+    recipes = tuple(ablation.RECIPES[n] for n in ("correct4", "default", "conv5"))
+    run = ablation.AblationRun(str(tmp_path / "results" / "manifest.json"), str(tmp_path / "results" / "README.md"), None,
+                               ("a-v3", "b-v3"), recipes, data_dir=str(tmp_path), run_dir=str(tmp_path / "runs"), jobs=1)
+    ablation.run_ablation(run)
+    assert calls.index("a-v3-correct4-export") > calls.index("a-v3-default-check")  # after its base's row
+    assert calls.count("a-v3-default-train") == 1  # correct4 only resumes the finished run (nothing to do)
+    with open(run.manifest) as f:
+        rows = json.load(f)["rows"]
+    assert [(r["task"], r["short"]) for r in rows] == [
+        (t, f"{n} (schema 2)") for t in ("a-v3", "b-v3") for n in ("default", "conv5", "correct4")]
+    assert "| a-v3 |" in open(run.out).read() or "a-v3" in open(run.out).read()
+    calls.clear()
+    ablation.run_ablation(run)
+    assert calls == []
+
+
+def test_a_run_names_a_missing_dataset_and_an_unknown_recipe(tmp_path):
+    for flags, message in ((["--tasks", "nope-v3"], "no dataset"), (["--recipes", "default,huge"], "unknown recipe huge")):
+        result = subprocess.run([sys.executable, "-m", "r2diff.cli", "ablation", str(tmp_path / "m.json"), "--out",
+                                 str(tmp_path / "README.md"), "--run", "--data-dir", str(tmp_path), *flags],
+                                capture_output=True, text=True)
+        assert result.returncode == 2 and message in result.stderr and "Traceback" not in result.stderr, result.stderr
+        assert len(result.stderr.strip().splitlines()) == 1
+    assert list(tmp_path.iterdir()) == []

@@ -1,14 +1,21 @@
-"""The table and chart of a recipe ablation, from its denoise-check and eval results (`r2diff ablation`).
+"""A recipe ablation: its rows run (`r2diff ablation --run`), and its table and chart from their denoise-check and
+eval results (`r2diff ablation`).
 
-A manifest (JSON) lists one row per (task, recipe): the command that trained it, its `r2diff denoise-check`
+A manifest (JSON) lists one row per (task, recipe): the commands that made it, its `r2diff denoise-check`
 result on the validation episodes (what recipes are chosen on) and its `r2diff eval` result on the test
-starts (what is reported). Paths are relative to the manifest's folder.
+starts (what is reported). Paths are relative to the manifest's folder. A row's recipe is the cpu default's
+training with some flags added (REFINEMENT_RECIPES); each of its four stages (train, export, check, eval) is
+skipped when its output exists, and training resumes from its checkpoint, so a run continues where it stopped.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import shlex
+import threading
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
 
 from r2diff.evaluation.harness import write_json_atomic
 from r2diff.evaluation.report import success_chart
@@ -81,3 +88,127 @@ def write(manifest_path: str, out: str, chart: str | None) -> None:
              *manifest.get("notes", [])]
     with open(out, "w") as f:
         f.write("\n".join(text).rstrip() + "\n")
+
+
+@dataclass(frozen=True)
+class Recipe:
+    """A row's recipe: the flags it adds to the cpu default's training; or, with `base`, another recipe's trained run
+    exported with `export_flags` (no training of its own)."""
+
+    name: str
+    train_flags: tuple[str, ...] = ()
+    base: str | None = None
+    export_flags: tuple[str, ...] = ()
+
+
+# The refinement levers of docs/results/refinement, each alone on top of the cpu default, in the order they run.
+REFINEMENT_RECIPES = (
+    Recipe("default"),  # the cpu default itself: the reference row of a new dataset
+    Recipe("conv5", ("--motion-conv", "5")),
+    Recipe("sample", ("--prediction-type", "sample")),
+    Recipe("seed1", ("--seed", "1")),  # the default from other weights, batch order and noise: the rows' noise floor
+    Recipe("spectrum", ("--noise-spectrum", "neighbours")),  # noise per DCT term as the neighbour differences spread
+    Recipe("spectrum30", ("--noise-spectrum", "neighbours", "--spectrum-floor", "0.3")),  # every term keeps >= 30 %
+    Recipe("basis12", ("--motion-basis", "12")),  # half the DCT terms: the fast ones, where roughness lives, are gone
+    Recipe("bspline24", ("--motion-basis-kind", "bspline")),  # 24 cubic B-splines for the 24 DCT terms: no ringing
+    Recipe("bspline12", ("--motion-basis", "12", "--motion-basis-kind", "bspline")),
+    Recipe("mid", ("--preset", "mid")),  # d 64 x 4 layers (the later --preset wins), 2x the cost per iteration
+    Recipe("v", ("--prediction-type", "v_prediction")),
+    Recipe("snr5", ("--snr-gamma", "5")),
+    Recipe("l2", ("--loss", "l2")),
+    # Keep the first K DCT terms of each refinement's correction to the retrieved motion.
+    Recipe("correct4", base="default", export_flags=("--correction-terms", "4")),
+    Recipe("correct6", base="default", export_flags=("--correction-terms", "6")),
+)
+RECIPES = {recipe.name: recipe for recipe in REFINEMENT_RECIPES}
+DEFAULT_RECIPE_TEXT = "basis 24 + centred (the cpu default)"
+NEW_MANIFEST = {"title": "Refinement levers on top of the cpu default", "rows": []}
+
+
+@dataclass
+class AblationRun:
+    manifest: str  # results go beside it
+    out: str  # its README
+    chart: str | None
+    tasks: tuple[str, ...]
+    recipes: tuple[Recipe, ...]
+    data_dir: str = "data"
+    run_dir: str = "runs/ablation"
+    iterations: int = 3600  # the rows' budget; smaller only to try a run
+    episodes: int = 100  # validation episodes and test starts
+    jobs: int = 2  # rows at once, one torch thread each
+
+
+def row_commands(run: AblationRun, task: str, recipe: Recipe) -> dict[str, list[str]]:
+    """The four `r2diff` commands of one row, as the manifest records them (progress and resume flags aside)."""
+    trained = RECIPES[recipe.base] if recipe.base else recipe
+    data, results = os.path.join(run.data_dir, f"{task}.h5"), os.path.dirname(run.manifest)
+    run_dir = os.path.join(run.run_dir, f"{task}-{trained.name}")
+    model = os.path.join(run.run_dir, "models", f"{task}-{recipe.name}.safetensors")
+    return {
+        "train": ["train", "--data", data, "--preset", "cpu", "--schedule", "tuned", "--lower-beta0", "--lr", "1e-3",
+                  "--lr-schedule", "cosine", "--iterations", str(run.iterations), "--threads", "1", "--limit-episodes", "400",
+                  "--val-episodes", "100", "--checkpoint-every", "100", "--out", run_dir, *trained.train_flags],
+        "export": ["export", run_dir, "--data", data, "--out", model, *recipe.export_flags],
+        "check": ["denoise-check", "--model", model, "--data", data, "--episodes", str(run.episodes),
+                  "--out", os.path.join(results, f"{task}-{recipe.name}-check.json")],
+        "eval": ["eval", "--model", model, "--data", data, "--methods", "r2diff-ret,ste,mse,cheat,cheat-refine",
+                 "--episodes", str(run.episodes), "--threads", "1",
+                 "--out", os.path.join(results, f"{task}-{recipe.name}-eval.json")],
+    }
+
+
+def row_entry(run: AblationRun, task: str, recipe: Recipe, schema: int) -> dict:
+    """The manifest row of a finished (task, recipe); a row on data of another schema than 1 says so (it is read
+    only against rows on the same data)."""
+    commands = row_commands(run, task, recipe)
+    trained = RECIPES[recipe.base] if recipe.base else recipe
+    flags = " ".join(trained.train_flags) + (f" exported with {' '.join(recipe.export_flags)}" if recipe.export_flags else "")
+    text, short = DEFAULT_RECIPE_TEXT + (f" {flags.lstrip()}" if flags else ""), recipe.name
+    if schema != 1:
+        text, short = f"schema-{schema} data: {text}", f"{recipe.name} (schema {schema})"
+    lines = ["# r2diff ablation --run runs these four:", *(f"r2diff {shlex.join(commands[k])}" for k in commands)]
+    return {"task": task, "recipe": text, "short": short, "train": "\n".join(lines),
+            "check": os.path.basename(commands["check"][-1]), "eval": os.path.basename(commands["eval"][-1])}
+
+
+def run_row(run: AblationRun, task: str, recipe: Recipe, stage, lock: threading.Lock) -> None:
+    """One row's stages, each skipped when its output exists; then the row goes into the manifest and the table is
+    rewritten (one writer at a time)."""
+    import h5py
+
+    commands = row_commands(run, task, recipe)
+    run_dir, model = commands["export"][1], commands["export"][5]
+    name = f"{task}-{recipe.name}"
+    if not os.path.isfile(model):
+        resume = ["--resume"] if os.path.isfile(os.path.join(run_dir, "checkpoint.pt")) else []
+        stage(f"{name}-train", [*commands["train"], "--no-progress", *resume])
+        stage(f"{name}-export", commands["export"])
+    if not os.path.isfile(commands["check"][-1]):
+        stage(f"{name}-check", commands["check"])
+    if not os.path.isfile(commands["eval"][-1]):
+        stage(f"{name}-eval", [*commands["eval"], "--no-progress"])
+    with h5py.File(commands["train"][2], "r") as f:
+        schema = int(f.attrs["schema_version"])
+    with lock:
+        add_row(run.manifest, row_entry(run, task, recipe, schema))
+        write(run.manifest, run.out, run.chart)
+
+
+def run_ablation(run: AblationRun) -> None:
+    """Every (task, recipe) row, JOBS at once: the trained recipes first, then the rows that export one of them."""
+    from r2diff.evaluation.suite import Stage
+
+    missing = [task for task in run.tasks if not os.path.isfile(os.path.join(run.data_dir, f"{task}.h5"))]
+    if missing:
+        raise FileNotFoundError(f"no dataset {', '.join(os.path.join(run.data_dir, f'{t}.h5') for t in missing)} "
+                                f"(r2diff collect --task TASK --out {run.data_dir}/TASK.h5 --train 500 --test 100)")
+    os.makedirs(run.run_dir, exist_ok=True)
+    os.makedirs(os.path.dirname(os.path.abspath(run.manifest)), exist_ok=True)
+    if not os.path.isfile(run.manifest):
+        write_json_atomic(run.manifest, NEW_MANIFEST)
+    stage, lock = Stage(run.run_dir), threading.Lock()
+    for phase in ([r for r in run.recipes if r.base is None], [r for r in run.recipes if r.base]):
+        with ThreadPoolExecutor(max_workers=run.jobs) as pool:
+            for future in [pool.submit(run_row, run, task, recipe, stage, lock) for task in run.tasks for recipe in phase]:
+                future.result()
