@@ -242,8 +242,9 @@ def write_comparison_report(opts, command: str) -> dict:
         chart = {t: {"methods": {m: tasks[t][m] for m in (*present, "replay") if m in tasks[t]}} for t in order}
         success_chart(chart, [(m, LABELS[m]) for m in (*present, "replay")], os.path.join(opts.results, f"{stem}.png"),
                       title.split(":")[0] + f" ({len(order)} Meta-World tasks)")
-    lines += ["## The ceiling and the sampler", "",
-              *_table(tasks, order, tuple(m for m in ("replay", "r2diff-ret", "r2diff-ret-ddim") if m in methods), averages)]
+    ceiling = tuple(m for m in ("replay", "r2diff-ret", "r2diff-ret-ddim") if m in methods)
+    if ceiling:
+        lines += ["## The ceiling and the sampler", "", *_table(tasks, order, ceiling, averages)]
     latency = {m: float(np.median([tasks[t][m]["latency_ms_median"] for t in finished]))
                for m in ("r2diff-ret", "r2diff-ret-ddim") if m in averages}
     if len(latency) == 2:
