@@ -150,6 +150,7 @@ class Report:
     evals: dict
     present: list[str]
     summary: dict
+    checks: dict  # each task's denoise-check.json
     averages: dict = field(default_factory=dict)
 
     @property
@@ -159,42 +160,37 @@ class Report:
     def load(self, task: str, name: str) -> dict | None:
         return _load(os.path.join(self.opts.out, task, name))
 
-    def header(self, columns: str) -> list[str]:
+    def header(self, *columns: str) -> list[str]:
         """A table's first two lines: the method column, one per finished task, then `columns`."""
-        return ["| method | " + " | ".join(self.evals) + f" |{columns}", "|" + "---|" * (len(self.evals) + 1 + columns.count("|"))]
+        names = ["method", *self.evals, *columns]
+        return ["| " + " | ".join(names) + " |", "|" + "---|" * len(names)]
 
 
-def finished_evaluations(opts) -> dict:
-    """Each task's eval.json, completed by its EXTRA_RESULTS files."""
+def finished_evaluations(opts) -> tuple[dict, dict]:
+    """Each task's eval.json completed by its EXTRA_RESULTS files, and results.json's tasks: each method's figures
+    (not its per-episode records) and the commands behind them."""
     evals = {t: r for t in opts.tasks if (r := _load(os.path.join(opts.out, t, "eval.json")))}
-    for task, result in evals.items():
-        for name, _ in EXTRA_RESULTS:
-            if extra := _load(os.path.join(opts.out, task, name)):
-                result["methods"].update(extra["methods"])
-    return evals
-
-
-def task_summaries(opts, evals: dict) -> dict:
-    """results.json's tasks: each method's figures (not its per-episode records) and the commands behind them."""
     tasks = {}
     for task, result in evals.items():
         commands = {"eval_command": result.get("command")}
         for name, key in EXTRA_RESULTS:
-            if (extra := _load(os.path.join(opts.out, task, name))) and extra.get("command"):
-                commands[key] = extra["command"]
+            if extra := _load(os.path.join(opts.out, task, name)):
+                result["methods"].update(extra["methods"])
+                if extra.get("command"):
+                    commands[key] = extra["command"]
         tasks[task] = {m: {k: v for k, v in r.items() if k not in ("records", "description")}
                        for m, r in result["methods"].items()}
         tasks[task].update(commands)
-    return tasks
+    return evals, tasks
 
 
 def write_report(opts, command: str) -> dict:
     """README.md, results.json and success.png of a suite's results directory, section by section."""
     os.makedirs(opts.results, exist_ok=True)
-    evals = finished_evaluations(opts)
+    evals, tasks = finished_evaluations(opts)
     present = [m for m, _ in TABLE_ROWS if any(m in r["methods"] for r in evals.values())]
-    report = Report(opts, evals, present, {"command": command, "tasks": task_summaries(opts, evals), "sweeps": {},
-                                           "alpha_bar_N": {}})
+    checks = {task: c for task in opts.tasks if (c := _load(os.path.join(opts.out, task, "denoise-check.json")))}
+    report = Report(opts, evals, present, {"command": command, "tasks": tasks, "sweeps": {}, "alpha_bar_N": {}}, checks)
     lines = []
     for section in SECTIONS:
         lines += section(report)
@@ -236,7 +232,7 @@ def _introduction(r: Report) -> list[str]:
 
 def _success(r: Report) -> list[str]:
     """Success at any step (the main table) and at the last step."""
-    lines = r.header(" average |") if r.evals else []
+    lines = r.header("average") if r.evals else []
     table, r.averages = success_table(r.evals, r.present, "success_rate")
     lines += table
     r.summary["averages"] = r.averages
@@ -246,7 +242,7 @@ def _success(r: Report) -> list[str]:
         lines += ["", "Success at the last step (the task's success flag when the motion has ended; results recorded "
                   "before it was measured show –). Meta-World, and the table above, count success at any step, so a "
                   "motion that passes through the goal region and leaves it counts there and not here:", "",
-                  *r.header(" average |"), *final_table]
+                  *r.header("average"), *final_table]
     return lines
 
 
@@ -271,7 +267,7 @@ def _distance_and_latency(r: Report) -> list[str]:
     lines = ["", "Mean final distance (the task's own obj_to_target at the last step) and median prediction latency "
              f"(one thread, through the bindings, while the suite ran {r.opts.jobs} tasks at once on this machine: "
              "for comparing methods with each other, not as the engine's speed, which benchmarks/ measures):",
-             "", *r.header(" latency ms |")]
+             "", *r.header("latency ms")]
     for method, label in TABLE_ROWS:
         if method not in r.present:
             continue
@@ -285,7 +281,7 @@ def _position_and_roughness(r: Report) -> list[str]:
     if not r.evals:
         return []
     lines = ["", "Mean hand-position distance of the predicted motion to the demonstration (cm) / mean norm of its "
-             "second difference, the roughness the executor has to track (mm per step^2):", "", *r.header("")]
+             "second difference, the roughness the executor has to track (mm per step^2):", "", *r.header()]
     for method, label in TABLE_ROWS:
         if method in r.present and method != "replay":
             cells = [f"{100 * e['methods'][method]['mean_position_error']:.1f} / {1000 * e['methods'][method]['mean_roughness']:.2f}"
@@ -297,12 +293,8 @@ def _position_and_roughness(r: Report) -> list[str]:
     return lines
 
 
-def _denoise_checks(r: Report) -> dict:
-    return {task: c for task in r.opts.tasks if (c := r.load(task, "denoise-check.json"))}
-
-
 def _targets(r: Report) -> list[str]:
-    targets = refinement_targets(r.averages, {t: c for t, c in _denoise_checks(r).items() if t in r.evals})
+    targets = refinement_targets(r.averages, {t: c for t, c in r.checks.items() if t in r.evals})
     if not targets:
         return []
     r.summary["targets"] = targets
@@ -358,7 +350,7 @@ def _refinement_effect(r: Report) -> list[str]:
 
 def _denoise_check(r: Report) -> list[str]:
     """r2diff denoise-check's round trips of the ground truth and refinements of the retrieved start."""
-    checks = _denoise_checks(r)
+    checks = r.checks
     if not checks:
         return []
     r.summary["denoise_check"] = checks
