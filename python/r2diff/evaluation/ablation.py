@@ -139,22 +139,37 @@ class AblationRun:
     jobs: int = 2  # rows at once, one torch thread each
 
 
+@dataclass(frozen=True)
+class RowPaths:
+    data: str  # the task's dataset
+    run_dir: str  # the trained recipe's run (the base's, for a derived row)
+    model: str
+    check: str
+    eval: str
+
+
+def row_paths(run: AblationRun, task: str, recipe: Recipe) -> RowPaths:
+    trained = RECIPES[recipe.base] if recipe.base else recipe
+    results = os.path.dirname(run.manifest)
+    return RowPaths(os.path.join(run.data_dir, f"{task}.h5"), os.path.join(run.run_dir, f"{task}-{trained.name}"),
+                    os.path.join(run.run_dir, "models", f"{task}-{recipe.name}.safetensors"),
+                    os.path.join(results, f"{task}-{recipe.name}-check.json"),
+                    os.path.join(results, f"{task}-{recipe.name}-eval.json"))
+
+
 def row_commands(run: AblationRun, task: str, recipe: Recipe) -> dict[str, list[str]]:
     """The four `r2diff` commands of one row, as the manifest records them (progress and resume flags aside)."""
     trained = RECIPES[recipe.base] if recipe.base else recipe
-    data, results = os.path.join(run.data_dir, f"{task}.h5"), os.path.dirname(run.manifest)
-    run_dir = os.path.join(run.run_dir, f"{task}-{trained.name}")
-    model = os.path.join(run.run_dir, "models", f"{task}-{recipe.name}.safetensors")
+    at = row_paths(run, task, recipe)
     return {
-        "train": ["train", "--data", data, "--preset", "cpu", "--schedule", "tuned", "--lower-beta0", "--lr", "1e-3",
+        "train": ["train", "--data", at.data, "--preset", "cpu", "--schedule", "tuned", "--lower-beta0", "--lr", "1e-3",
                   "--lr-schedule", "cosine", "--iterations", str(run.iterations), "--threads", "1", "--limit-episodes", "400",
-                  "--val-episodes", "100", "--checkpoint-every", "100", "--out", run_dir, *trained.train_flags],
-        "export": ["export", run_dir, "--data", data, "--out", model, *recipe.export_flags],
-        "check": ["denoise-check", "--model", model, "--data", data, "--episodes", str(run.episodes),
-                  "--out", os.path.join(results, f"{task}-{recipe.name}-check.json")],
-        "eval": ["eval", "--model", model, "--data", data, "--methods", "r2diff-ret,ste,mse,cheat,cheat-refine",
-                 "--episodes", str(run.episodes), "--threads", "1",
-                 "--out", os.path.join(results, f"{task}-{recipe.name}-eval.json")],
+                  "--val-episodes", "100", "--checkpoint-every", "100", "--out", at.run_dir, *trained.train_flags],
+        "export": ["export", at.run_dir, "--data", at.data, "--out", at.model, *recipe.export_flags],
+        "check": ["denoise-check", "--model", at.model, "--data", at.data, "--episodes", str(run.episodes),
+                  "--out", at.check],
+        "eval": ["eval", "--model", at.model, "--data", at.data, "--methods", "r2diff-ret,ste,mse,cheat,cheat-refine",
+                 "--episodes", str(run.episodes), "--threads", "1", "--out", at.eval],
     }
 
 
@@ -168,8 +183,9 @@ def row_entry(run: AblationRun, task: str, recipe: Recipe, schema: int) -> dict:
     if schema != 1:
         text, short = f"schema-{schema} data: {text}", f"{recipe.name} (schema {schema})"
     lines = ["# r2diff ablation --run runs these four:", *(f"r2diff {shlex.join(commands[k])}" for k in commands)]
+    at = row_paths(run, task, recipe)
     return {"task": task, "recipe": text, "short": short, "train": "\n".join(lines),
-            "check": os.path.basename(commands["check"][-1]), "eval": os.path.basename(commands["eval"][-1])}
+            "check": os.path.basename(at.check), "eval": os.path.basename(at.eval)}
 
 
 def run_row(run: AblationRun, task: str, recipe: Recipe, stage, lock: threading.Lock) -> None:
@@ -177,18 +193,17 @@ def run_row(run: AblationRun, task: str, recipe: Recipe, stage, lock: threading.
     rewritten (one writer at a time)."""
     import h5py
 
-    commands = row_commands(run, task, recipe)
-    run_dir, model = commands["export"][1], commands["export"][5]
+    commands, at = row_commands(run, task, recipe), row_paths(run, task, recipe)
     name = f"{task}-{recipe.name}"
-    if not os.path.isfile(model):
-        resume = ["--resume"] if os.path.isfile(os.path.join(run_dir, "checkpoint.pt")) else []
+    if not os.path.isfile(at.model):
+        resume = ["--resume"] if os.path.isfile(os.path.join(at.run_dir, "checkpoint.pt")) else []
         stage(f"{name}-train", [*commands["train"], "--no-progress", *resume])
         stage(f"{name}-export", commands["export"])
-    if not os.path.isfile(commands["check"][-1]):
+    if not os.path.isfile(at.check):
         stage(f"{name}-check", commands["check"])
-    if not os.path.isfile(commands["eval"][-1]):
+    if not os.path.isfile(at.eval):
         stage(f"{name}-eval", [*commands["eval"], "--no-progress"])
-    with h5py.File(commands["train"][2], "r") as f:
+    with h5py.File(at.data, "r") as f:
         schema = int(f.attrs["schema_version"])
     with lock:
         add_row(run.manifest, row_entry(run, task, recipe, schema))
