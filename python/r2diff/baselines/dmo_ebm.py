@@ -195,9 +195,9 @@ def train(opts: DmoEbmOptions):
 
     torch.manual_seed(opts.seed)
     ebm, dmo = EnergyModel(cfg), MotionOptimizer(cfg)
+    image_mean = data_io.clip_depth(split.images, cfg.depth_clip).to(torch.float64).mean(dim=0).to(torch.float32)
     for model in (ebm, dmo):
-        clipped = data_io.clip_depth(split.images, cfg.depth_clip)
-        model.body.image_mean.copy_(clipped.to(torch.float64).mean(dim=0).to(torch.float32))
+        model.body.image_mean.copy_(image_mean)
         model.body.grid_scale.copy_(torch.as_tensor(scale, dtype=torch.float32))
         model.body.grid_offset.copy_(torch.as_tensor(offset, dtype=torch.float32))
     optimizers = [torch.optim.Adam(m.parameters(), lr=opts.lr) for m in (ebm, dmo)]

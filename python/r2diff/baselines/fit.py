@@ -17,6 +17,7 @@ import torch
 from tqdm import tqdm
 
 from r2diff.model import data as data_io
+from r2diff.model.config import is_depth_clip
 from r2diff.model.train import append_csv, truncate_csv
 
 LOG_CSV = "train.csv"
@@ -94,7 +95,7 @@ def depth_clip_for(opts, motions) -> float:
     (E, T, 10)) when it is None, so that every method sees the same image."""
     if opts.depth_clip is None:
         return data_io.workspace_depth(motions)
-    if not (math.isfinite(opts.depth_clip) and opts.depth_clip >= 0):
+    if not is_depth_clip(opts.depth_clip):
         raise ValueError(f"--depth-clip must be a finite number of metres >= 0 (0: no clip), got {opts.depth_clip}")
     return float(opts.depth_clip)
 

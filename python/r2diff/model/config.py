@@ -25,6 +25,11 @@ HEAD_GROUPS = (("uv", 0, 2), ("z", 2, 3), ("rotation", 3, 9), ("grasp_state", 9,
 RGB_CHANNELS, RGBD_CHANNELS = 3, 4
 
 
+def is_depth_clip(value) -> bool:
+    """Whether `value` can be a depth clip: finite metres >= 0 (0: no clip)."""
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value) and value >= 0
+
+
 @dataclass(frozen=True)
 class ModelConfig:
     """Every number that shapes the denoiser. See docs/architecture.md for the op sequence."""
@@ -133,7 +138,7 @@ class ModelConfig:
         if self.noise_spectrum and len(self.noise_spectrum) != self.motion_basis:
             raise ValueError(f"config: noise_spectrum needs one scale per term of the motion basis ({self.motion_basis}), "
                              f"got {len(self.noise_spectrum)}")
-        if not (isinstance(self.depth_clip, (int, float)) and math.isfinite(self.depth_clip) and self.depth_clip >= 0):
+        if not is_depth_clip(self.depth_clip):
             raise ValueError(f"config: depth_clip must be a finite number of metres >= 0 (0: no clip), got {self.depth_clip!r}")
         if not all(isinstance(s, (int, float)) and math.isfinite(s) and 0 < s <= 1 for s in self.noise_spectrum):
             raise ValueError(f"config: noise_spectrum scales must lie in (0, 1], got {list(self.noise_spectrum)}")
