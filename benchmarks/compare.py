@@ -80,6 +80,7 @@ def compare(model_path: str, threads_list: list[int], iterations: int, predict_i
     import onnxruntime as ort
 
     from r2diff.model.predict import predict
+    from r2diff.model.retrieval import SteRetriever
 
     mf = load_model_file(model_path)
     cfg, model = mf.model.cfg, mf.model
@@ -132,8 +133,8 @@ def compare(model_path: str, threads_list: list[int], iterations: int, predict_i
 
             def torch_predict():
                 with torch.inference_mode():
-                    predict(model, image, scheduler, mode="ste", n=step, index_motions=mf.index_motions,
-                            index_feats=mf.index_features, sampler=sampler, ddim_steps=10, generator=generator)
+                    predict(model, image, scheduler, SteRetriever(model, mf.index_motions, mf.index_features), n=step,
+                            sampler=sampler, ddim_steps=10, generator=generator)
 
             add(threads, label, "pytorch eager", time_calls(torch_predict, predict_iterations, warmup=1))
             predictor = _engine.Predictor(model_path, threads=threads, start_step=step,

@@ -14,7 +14,7 @@ from r2diff.model import data as data_io
 from r2diff.model.config import ModelConfig
 from r2diff.model.export import make_selftest, write_model_file
 from r2diff.model.network import R2DiffNetwork
-from r2diff.model.predict import RetrievalRule, index_features, index_pooled_maps
+from r2diff.model.retrieval import RetrievalRule, index_features, index_pooled_maps
 from r2diff.schedule import Normaliser, linear_schedule
 
 # One encoder level of one ConvNeXt block, one transformer layer: every kind of tensor the loader checks, and

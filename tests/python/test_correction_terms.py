@@ -8,7 +8,8 @@ from scipy.fft import dct
 
 from r2diff.model.config import preset
 from r2diff.model.network import R2DiffNetwork
-from r2diff.model.predict import index_features, predict
+from r2diff.model.predict import predict
+from r2diff.model.retrieval import SteRetriever, index_features
 from r2diff.model.scheduler import Scheduler
 from r2diff.schedule import linear_schedule
 
@@ -46,8 +47,8 @@ def test_prediction_keeps_the_config_terms_from_a_retrieved_start_only():
     feats = index_features(kept, images, motions)
     scheduler = Scheduler(linear_schedule(20))
     for sampler in ("ddpm", "ddim"):
-        def run(model, mode="ste"):
-            return predict(model, images[:1], scheduler, mode=mode, n=10, index_motions=motions, index_feats=feats, k=2,
+        def run(model):
+            return predict(model, images[:1], scheduler, SteRetriever(model, motions, feats, k=2), n=10,
                            sampler=sampler, ddim_steps=3, generator=torch.Generator().manual_seed(1))
 
         a, b = run(kept), run(plain)
@@ -57,7 +58,7 @@ def test_prediction_keeps_the_config_terms_from_a_retrieved_start_only():
         np.testing.assert_allclose(change_kept[:, 3:], 0, atol=1e-5)
         assert np.abs(change_plain[:, 3:]).max() > 1e-2
     # From random noise there is no motion to correct: the same prediction as without the option.
-    rand = [predict(m, images[:1], scheduler, mode="rand", generator=torch.Generator().manual_seed(2)).motion for m in (kept, plain)]
+    rand = [predict(m, images[:1], scheduler, None, generator=torch.Generator().manual_seed(2)).motion for m in (kept, plain)]
     assert torch.equal(*rand)
 
 

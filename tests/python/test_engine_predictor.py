@@ -98,14 +98,12 @@ def test_float16_index_keeps_the_separated_top1(golden):
 @pytest.mark.parametrize("sampler", ["ddpm", "ddim"])
 def test_eval_refinement_of_both_engines_agrees(golden, sampler):
     """`r2diff eval`'s refine through the bindings and through PyTorch, same start, noise and sampler."""
-    from types import SimpleNamespace
-
-    from r2diff.evaluation.methods import open_diffusion_model
+    from r2diff.evaluation.methods import Query, open_diffusion_model
 
     layers = load_file(str(golden / "layers_f32.safetensors"))
-    query = SimpleNamespace(rgb=layers["input.rgb"], depth=layers["input.depth"])
     engines = {name: open_diffusion_model(str(golden / "model.safetensors"), name) for name in ("cpp", "torch")}
     start = torch.from_numpy(layers["e2e.index_motions"][0])
+    query = Query(layers["input.rgb"], layers["input.depth"], np.zeros(start.shape), seed=0)
     n = engines["cpp"].refine_step
     noise = torch.randn((n + 1, 1, *start.shape), generator=torch.Generator().manual_seed(5))
     motions = {}

@@ -120,7 +120,7 @@ def test_mse_mean_averages_the_k_nearest_feature_maps(setup):
         q = model.model.encode(data_io.preprocess_images(query.rgb[None], query.depth[None], model.model.cfg.image_size))
         mse = [float(((model.model.encode(train.images[i : i + 1]) - q) ** 2).mean()) for i in range(len(train.images))]
     nearest = [int(i) for i in np.argsort(mse, kind="stable")[:3]]
-    run.neighbours = 3
+    run = MethodRunner(run.models, data, neighbours=3)
     mean = run.run("mse-mean", query)
     assert mean.neighbours == nearest and mean.index == nearest[0] == run.run("mse", query).index
     index = model.index_motions.numpy().astype(np.float64)
@@ -133,8 +133,8 @@ def test_mse_mean_averages_the_k_nearest_feature_maps(setup):
     unchanged = MethodRunner(run.models, data, 0, seed=7, neighbours=3).run("mse-mean-refine", query)
     np.testing.assert_allclose(unchanged.normalised, mean.normalised, atol=1e-6)
     # k = 1 is MSE retrieval itself.
-    run.neighbours = 1
-    np.testing.assert_allclose(run.run("mse-mean", query).normalised, run.run("mse", query).normalised, atol=0)
+    single = MethodRunner(run.models, data, neighbours=1)
+    np.testing.assert_allclose(single.run("mse-mean", query).normalised, single.run("mse", query).normalised, atol=0)
 
 
 def test_cpp_and_torch_evaluations_agree_and_resume(setup, tmp_path):

@@ -13,7 +13,7 @@ from r2diff import cli
 from r2diff.model.data import read_split
 from r2diff.model.export import load_model_file, run_selftest
 from r2diff.model.golden import golden_model, write_golden
-from r2diff.model.predict import RetrievalRule, feature_maps, index_features
+from r2diff.model.retrieval import RetrievalRule, feature_maps, index_features
 from r2diff.model.synthetic import write_synthetic_dataset
 from r2diff.model.train import TrainOptions, train
 

@@ -8,7 +8,9 @@ from diffusers import DDIMScheduler, DDPMScheduler
 from r2diff.model.config import preset
 from r2diff.model.network import R2DiffNetwork
 from r2diff.model.motion_basis import dct_basis
-from r2diff.model.predict import cheat_distances, index_features, mse_distances, predict, refine, top_k
+from r2diff.model.predict import predict, refine
+from r2diff.model.retrieval import (CheatRetriever, MseRetriever, PooledMeanRetriever, Query, RetrievalRule, SteRetriever,
+                                    cheat_distances, feature_maps, index_features, index_pooled_maps, top_k)
 from r2diff.model.scheduler import Scheduler
 from r2diff.schedule import linear_schedule, tuned_schedule
 
@@ -73,7 +75,7 @@ def test_motion_basis_keeps_the_refinement_in_its_span():
     feats = index_features(model, images, motions)
     basis = torch.from_numpy(dct_basis(12, 12)).to(torch.float32)
     for sampler in ("ddpm", "ddim"):
-        pred = predict(model, images[:1], Scheduler(linear_schedule(20)), n=10, index_motions=motions, index_feats=feats,
+        pred = predict(model, images[:1], Scheduler(linear_schedule(20)), SteRetriever(model, motions, feats), n=10,
                        sampler=sampler, ddim_steps=3, generator=torch.Generator().manual_seed(1))
         coefficients = basis.T @ pred.motion[0]  # all 12 DCT-II coefficients per dimension
         assert coefficients[:4].abs().max() > 1e-2
@@ -94,26 +96,48 @@ def test_ste_retrieval_of_a_training_image_finds_itself():
     images, motions, feats = _index(model)
     scheduler = Scheduler(linear_schedule(10))
     for i in range(len(images)):
-        pred = predict(model, images[i : i + 1], scheduler, mode="ste", n=0, index_motions=motions, index_feats=feats, k=2)
+        pred = predict(model, images[i : i + 1], scheduler, SteRetriever(model, motions, feats, k=2), n=0)
         assert int(pred.indices[0]) == i
         assert float(pred.distances[i]) == pytest.approx(0.0, abs=1e-5)
         assert float(pred.distances[pred.indices[1]]) >= float(pred.distances[i])
-        # n = 0 means no refinement: the output is the retrieved motion itself.
+        # n = 0 means no refinement: the output is the retrieved motion itself, one per retrieved entry.
         torch.testing.assert_close(pred.motion[0], motions[i])
+        torch.testing.assert_close(pred.motion[1], motions[int(pred.indices[1])])
 
 
 def test_mse_and_cheat_retrieval():
     model = _model(3)
     images, motions, feats = _index(model)
     with torch.no_grad():
-        d = mse_distances(model, model.encode(images[2:3]), images)
-    assert int(top_k(d, 1)[0]) == 2 and float(d[2]) == pytest.approx(0.0, abs=1e-10)
-    truth = motions[4] + 0.01
-    assert int(top_k(cheat_distances(truth, motions), 1)[0]) == 4
+        query = Query(model.encode(images[2:3]), truth=motions[4] + 0.01)
+    mse = MseRetriever(motions, feature_maps(model, images)).retrieve(query)
+    assert mse.indices.tolist() == [2] and float(mse.distances[2]) == pytest.approx(0.0, abs=1e-10)
+    torch.testing.assert_close(mse.starts, motions[2:3])
+    assert mse.neighbours is None
+    assert CheatRetriever(motions).retrieve(query).indices.tolist() == [4]
+    with pytest.raises(ValueError, match="ground-truth"):
+        CheatRetriever(motions).retrieve(Query(query.feature_map))
     # Rotation counts with w_r, grasp not at all (w_g = 0): a grasp-only difference is invisible.
     shifted = motions[1].clone()
     shifted[:, 9] += 5.0
     assert float(cheat_distances(shifted, motions)[1]) == 0.0
+
+
+def test_averaging_retrievers_start_from_the_mean_of_their_nearest_entries():
+    model = _model(3)
+    images, motions, feats = _index(model)
+    with torch.no_grad():
+        query = Query(model.encode(images[1:2]))
+    mean = MseRetriever(motions, feature_maps(model, images), k=3, average=True).retrieve(query)
+    order = torch.sort(((feature_maps(model, images) - query.feature_map) ** 2).mean((1, 2, 3)), stable=True).indices[:3]
+    assert mean.neighbours == order.tolist() and mean.neighbours[0] == 1
+    torch.testing.assert_close(mean.starts, motions[order].mean(0, keepdim=True))
+    rule = RetrievalRule("feature-map-mean", neighbours=2, pool=4)
+    pooled = PooledMeanRetriever(motions, index_pooled_maps(model, images, 4), rule).retrieve(query)
+    assert len(pooled.neighbours) == 2 and pooled.neighbours[0] == 1 and pooled.starts.shape == (1, T, 10)
+    torch.testing.assert_close(pooled.starts[0], motions[pooled.indices].mean(0))
+    with pytest.raises(ValueError, match="1 <= k <= 5"):
+        SteRetriever(model, motions, feats, k=6)
 
 
 def test_top_k_order_and_ties():
@@ -128,24 +152,25 @@ def test_injected_noise_reproduces_and_is_checked():
     images, motions, feats = _index(model)
     coef = Scheduler(linear_schedule(30))
     noise = torch.randn(6, 1, T, 10)
-    a = predict(model, images[:1], coef, n=5, index_motions=motions, index_feats=feats, noise=noise).motion
-    b = predict(model, images[:1], coef, n=5, index_motions=motions, index_feats=feats, noise=noise.clone()).motion
-    c = predict(model, images[:1], coef, n=5, index_motions=motions, index_feats=feats,
+    ste = SteRetriever(model, motions, feats)
+    a = predict(model, images[:1], coef, ste, n=5, noise=noise).motion
+    b = predict(model, images[:1], coef, ste, n=5, noise=noise.clone()).motion
+    c = predict(model, images[:1], coef, ste, n=5,
                 generator=torch.Generator().manual_seed(9)).motion
     assert torch.equal(a, b) and not torch.equal(a, c)
     with pytest.raises(ValueError, match="injected noise must have shape"):
-        predict(model, images[:1], coef, n=5, index_motions=motions, index_feats=feats, noise=torch.zeros(5, 1, T, 10))
+        predict(model, images[:1], coef, ste, n=5, noise=torch.zeros(5, 1, T, 10))
 
 
 def test_rand_mode_starts_from_noise_at_N():
     model = _model(5)
     coef = Scheduler(linear_schedule(8))
     noise = torch.randn(9, 1, T, 10)
-    pred = predict(model, torch.rand(1, 4, 32, 32), coef, mode="rand", noise=noise)
+    pred = predict(model, torch.rand(1, 4, 32, 32), coef, None, noise=noise)
     assert pred.retrieved is None and pred.motion.shape == (1, T, 10)
     fmap = model.encode(torch.rand(1, 4, 32, 32))
     assert np.isfinite(pred.motion.numpy()).all()
-    with pytest.raises(ValueError, match="unknown prediction mode"):
-        predict(model, torch.rand(1, 4, 32, 32), coef, mode="vinn", index_motions=torch.zeros(1, T, 10))
+    with pytest.raises(ValueError, match="unknown sampler"):
+        predict(model, torch.rand(1, 4, 32, 32), coef, None, sampler="euler")
     with pytest.raises(ValueError, match="outside"):
         refine(model, fmap, noise[0], coef, 9, noise=noise[1:])

@@ -10,7 +10,8 @@ from r2diff.cli import build_parser
 from r2diff.model.config import preset
 from r2diff.model.motion_basis import bspline_basis, bspline_knots, bspline_values, dct_basis, motion_basis
 from r2diff.model.network import R2DiffNetwork
-from r2diff.model.predict import index_features, predict
+from r2diff.model.predict import predict
+from r2diff.model.retrieval import SteRetriever, index_features
 from r2diff.model.scheduler import Scheduler
 from r2diff.schedule import linear_schedule
 from r2diff.commands.train import model_overrides_from_args
@@ -97,7 +98,7 @@ def test_bspline_refinement_stays_in_the_span():
     feats = index_features(model, images, motions)
     splines = torch.from_numpy(bspline_values(12, 5))
     for sampler in ("ddpm", "ddim"):
-        pred = predict(model, images[:1], Scheduler(linear_schedule(20)), n=10, index_motions=motions, index_feats=feats,
+        pred = predict(model, images[:1], Scheduler(linear_schedule(20)), SteRetriever(model, motions, feats), n=10,
                        sampler=sampler, ddim_steps=3, generator=torch.Generator().manual_seed(1))
         refined = pred.motion[0].to(torch.float64)
         fit = splines @ torch.linalg.lstsq(splines, refined).solution

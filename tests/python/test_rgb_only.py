@@ -45,6 +45,7 @@ def test_the_engine_predicts_from_the_colour_image_alone_as_pytorch_does(rgb_mod
     # PyTorch's network on the same image: the same retrieval and feature map whether or not depth is passed.
     mf = load_model_file(model)
     from r2diff.model.data import preprocess_images
+    from r2diff.model.retrieval import Query
 
     with torch.no_grad():
         rgb_only = mf.model.encode(preprocess_images(rgb[None], None, 32))
@@ -52,7 +53,9 @@ def test_the_engine_predicts_from_the_colour_image_alone_as_pytorch_does(rgb_mod
         other_depth = mf.model.encode(preprocess_images(rgb[None], 3 * depth[None] + 1, 32))
     torch.testing.assert_close(rgbd, other_depth, rtol=0, atol=0)  # the depth channel is not read
     torch.testing.assert_close(rgb_only, rgbd, rtol=0, atol=1e-6)  # a sliced batch: other kernels, float rounding
-    assert int(mf.predict_by_rule(preprocess_images(rgb[None], None, 32), 0, torch.zeros(1, 1, 8, 10)).indices[0]) == int(alone["retrieved"][0])
+    with torch.no_grad():
+        retrieval = mf.retriever().retrieve(Query(rgb_only))
+    assert int(retrieval.indices[0]) == int(alone["retrieved"][0])
 
 
 def test_a_dataset_without_depth_trains_an_rgb_only_model(train_tiny_model, tmp_path, capsys):

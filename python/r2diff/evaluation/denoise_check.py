@@ -36,7 +36,8 @@ def check(model_path: str, data: str, episodes: int, start_steps: list[int] | No
     from r2diff.evaluation.harness import motion_errors
     from r2diff.model.data import read_split, read_validation
     from r2diff.model.export import load_model_file
-    from r2diff.model.predict import feature_maps, mean_start, noise_and_refine, ste_distances
+    from r2diff.model.predict import noise_and_refine
+    from r2diff.model.retrieval import Query, SteRetriever, feature_maps
 
     mf = load_model_file(model_path)
     model, scheduler = mf.model, mf.scheduler()
@@ -113,11 +114,11 @@ def check(model_path: str, data: str, episodes: int, start_steps: list[int] | No
         n = mf.refine_step if retrieval_step is None else retrieval_step
         if not 0 < n <= steps:
             raise ValueError(f"retrieval refine step {n} outside 1..N = {steps}")
-        best = torch.stack([ste_distances(model, maps[i : i + 1], mf.index_motions, mf.index_features).argmin()
-                            for i in range(count)])
-        ste_start = mf.index_motions[best]
-        retrieved = ste_start if mf.retrieval.name == "ste" else torch.cat(
-            [mean_start(mf.index_motions, mf.index_pooled, maps[i : i + 1], mf.retrieval)[0] for i in range(count)])
+        def starts(retriever) -> torch.Tensor:
+            return torch.cat([retriever.retrieve(Query(maps[i : i + 1])).starts for i in range(count)])
+
+        ste_start = starts(SteRetriever(model, mf.index_motions, mf.index_features))
+        retrieved = ste_start if mf.retrieval.name == "ste" else starts(mf.retriever())
         noise = torch.cat([torch.randn((1, *x0.shape), generator=gen), torch.randn((n, *x0.shape), generator=gen)])
         refined = noise_and_refine(model, maps, retrieved, scheduler, n, noise, sampler, ddim_steps, correction_terms=0)
         result["retrieval"] = {"rule": mf.retrieval.name, "neighbours": mf.retrieval.neighbours, "pool": mf.retrieval.pool,
@@ -140,7 +141,7 @@ def retrieval_rules(mf, model, data: str, maps, errors) -> list[dict]:
     import torch
 
     from r2diff.evaluation.methods import index_images
-    from r2diff.model.predict import feature_map_mse, feature_maps
+    from r2diff.model.retrieval import feature_map_mse, feature_maps
 
     motions = mf.index_motions
     train_maps = feature_maps(model, index_images(mf, data), batch=8)

@@ -18,8 +18,8 @@ import torch
 
 from r2diff.model import data as data_io
 from r2diff.model.export import load_model_file
-from r2diff.model.predict import (cheat_distances, feature_map_mse, feature_maps, mean_start, noise_and_refine,
-                                  ste_distances, top_k)
+from r2diff.model.predict import noise_and_refine
+from r2diff.model.retrieval import CheatRetriever, MseRetriever, Retrieval, Retriever, SteRetriever, feature_maps
 
 @dataclass(frozen=True)
 class Method:
@@ -34,7 +34,7 @@ class Method:
     file_step: bool = False  # refined from the model file's n even where `r2diff eval --start-step` sets another
 
 
-# The retrieval rules a start can name (MethodRunner.retrieve).
+# The retrieval rules a start can name (DiffusionModel.retriever).
 RETRIEVALS = ("rule", "ste", "mse", "mse-mean", "cheat")
 METHODS = {
     "replay": Method(None, "the demonstration's own motion (the executor's ceiling, not a prediction)"),
@@ -122,13 +122,15 @@ def index_images(model_file, data: str) -> torch.Tensor:
 
 
 class EncodedQuery:
-    """One query image as a DiffusionModel encoded it: the engine's EncodedImage (engine cpp) and the network's
-    PyTorch input, whose feature map is computed only when a step needs it."""
+    """One query image as a DiffusionModel encoded it, a RetrievalQuery: the engine's EncodedImage (engine cpp), the
+    network's PyTorch input, whose feature map is computed only when a step needs it, and the true motion in the
+    model's normalisation (for Cheat)."""
 
-    def __init__(self, network, engine_image, image: torch.Tensor):
-        self._network, self.engine_image, self._image = network, engine_image, image
+    def __init__(self, network, engine_image, image: torch.Tensor, truth: torch.Tensor):
+        self._network, self.engine_image, self._image, self.truth = network, engine_image, image, truth
         self._feature_map: torch.Tensor | None = None
 
+    @property
     def feature_map(self) -> torch.Tensor:
         if self._feature_map is None:
             with torch.no_grad():
@@ -161,43 +163,56 @@ class DiffusionModel:
         return self.file.refine_step
 
     def encode(self, query: Query) -> EncodedQuery:
-        return EncodedQuery(self.model, None, data_io.preprocess_image(query.rgb, query.depth, self.model.cfg.image_size))
+        return EncodedQuery(self.model, None, data_io.preprocess_image(query.rgb, query.depth, self.model.cfg.image_size),
+                            self._normalised_truth(query))
 
-    def retrieve_ste(self, query: EncodedQuery) -> int:
-        distances = ste_distances(self.model, query.feature_map(), self.index_motions, self.file.index_features)
-        return int(top_k(distances, 1)[0])
+    def _normalised_truth(self, query: Query) -> torch.Tensor:
+        return torch.from_numpy(self.normaliser.normalise(query.truth)).to(self.index_motions.dtype)
 
-    def retrieve_by_rule(self, query: EncodedQuery) -> tuple[int, list[int] | None]:
-        """The model file's start: (its nearest entry, the entries its mean averages, None under STE)."""
-        rule = self.file.retrieval
-        if rule.name == "ste":
-            return self.retrieve_ste(query), None
-        neighbours = [int(i) for i in self._feature_map_neighbours(query)]
-        return neighbours[0], neighbours
+    def ste_retriever(self) -> Retriever:
+        return SteRetriever(self.model, self.index_motions, self.file.index_features)
 
-    def _feature_map_neighbours(self, query: EncodedQuery):
-        """The feature-map-mean rule's k entries, nearest first."""
-        _, indices, _ = mean_start(self.index_motions, self.file.index_pooled, query.feature_map(), self.file.retrieval)
-        return indices
+    def rule_retriever(self) -> Retriever:
+        """The model file's own start: its nearest entry by STE, or the mean of its feature-map neighbours."""
+        return self.file.retriever()
 
-    def retrieve_mse(self, query: EncodedQuery, train_images: torch.Tensor, k: int = 1) -> list[int]:
-        """The k training episodes of the smallest feature-map MSE, nearest first; the training images' feature
-        maps are encoded once and kept for every query."""
-        if self._train_maps is None:
-            self._train_maps = feature_maps(self.model, train_images)
-        return [int(i) for i in top_k(feature_map_mse(self._train_maps, query.feature_map()), k)]
-
-    def retrieve_cheat(self, truth: np.ndarray) -> int:
-        truth_n = torch.from_numpy(self.normaliser.normalise(truth)).to(self.index_motions.dtype)
-        return int(top_k(cheat_distances(truth_n, self.index_motions), 1)[0])
+    def retriever(self, start: str, train_images, neighbours: int) -> Retriever:
+        """The retriever of one of RETRIEVALS over this model's index; train_images() gives the training images MSE
+        compares with (encoded once, for every query and both MSE rules); neighbours: the k of mse-mean."""
+        if start == "rule":
+            return self.rule_retriever()
+        if start == "ste":
+            return self.ste_retriever()
+        if start in ("mse", "mse-mean"):
+            if self._train_maps is None:
+                self._train_maps = feature_maps(self.model, train_images())
+            return MseRetriever(self.index_motions, self._train_maps, *((neighbours, True) if start == "mse-mean" else ()))
+        if start == "cheat":
+            return CheatRetriever(self.index_motions)
+        raise ValueError(f"unknown retrieval {start!r}; known: {', '.join(RETRIEVALS)}")
 
     def refine(self, query: EncodedQuery, start: torch.Tensor | None, n: int, noise: torch.Tensor, sampler: str = "ddpm",
                ddim_steps: int = 10) -> np.ndarray:
         """DDPM (or DDIM over ddim_steps) from `start` (T, 10) noised to n, or from pure noise at N when start
         is None; noise (n + 1, 1, T, 10)."""
         first = None if start is None else start[None]
-        return noise_and_refine(self.model, query.feature_map(), first, self.scheduler, n, noise, sampler,
+        return noise_and_refine(self.model, query.feature_map, first, self.scheduler, n, noise, sampler,
                                 ddim_steps)[0].numpy()
+
+
+class EngineRetriever(Retriever):
+    """A model file's own retrieval run by the C++ engine on the query's EncodedImage: its STE search or, with
+    by_feature_map, the mean of its pooled-feature-map neighbours. The engine reports the k nearest entries'
+    distances only."""
+
+    def __init__(self, predictor, motions: torch.Tensor, k: int = 1, by_feature_map: bool = False):
+        super().__init__(motions, k)
+        self.predictor, self.averages = predictor, by_feature_map
+        self._search = predictor.retrieve_by_feature_map if by_feature_map else predictor.retrieve
+
+    def retrieve(self, query: EncodedQuery) -> Retrieval:
+        indices, _ = self._search(query.engine_image, self.k)
+        return self.retrieval(torch.from_numpy(np.asarray(indices, dtype=np.int64)), None)
 
 
 class EngineDiffusionModel(DiffusionModel):
@@ -215,15 +230,17 @@ class EngineDiffusionModel(DiffusionModel):
 
     def encode(self, query: Query) -> EncodedQuery:
         return EncodedQuery(self.model, self.predictor.encode(query.rgb, query.depth),
-                            data_io.preprocess_image(query.rgb, query.depth, self.model.cfg.image_size))
+                            data_io.preprocess_image(query.rgb, query.depth, self.model.cfg.image_size),
+                            self._normalised_truth(query))
 
-    def retrieve_ste(self, query: EncodedQuery) -> int:
-        indices, _ = self.predictor.retrieve(query.engine_image, 1)
-        return int(indices[0])
+    def ste_retriever(self) -> Retriever:
+        return EngineRetriever(self.predictor, self.index_motions)
 
-    def _feature_map_neighbours(self, query: EncodedQuery):
-        indices, _ = self.predictor.retrieve_by_feature_map(query.engine_image, self.file.retrieval.neighbours)
-        return indices
+    def rule_retriever(self) -> Retriever:
+        rule = self.file.retrieval
+        if rule.name == "ste":
+            return self.ste_retriever()
+        return EngineRetriever(self.predictor, self.index_motions, rule.neighbours, by_feature_map=True)
 
     def refine(self, query: EncodedQuery, start: torch.Tensor | None, n: int, noise: torch.Tensor, sampler: str = "ddpm",
                ddim_steps: int = 10) -> np.ndarray:
@@ -253,6 +270,7 @@ class MethodRunner:
         self.sampler, self.ddim_steps = sampler, ddim_steps  # of every diffusion method (not the dp baseline)
         self._train_images_path = train_images_path
         self._train_images: torch.Tensor | None = None
+        self._retrievers: dict[str, Retriever] = {}
 
     def training_images(self, model: DiffusionModel) -> torch.Tensor:
         if self._train_images is None:
@@ -261,20 +279,12 @@ class MethodRunner:
             self._train_images = index_images(model.file, self._train_images_path)
         return self._train_images
 
-    def retrieve(self, rule: str, model: DiffusionModel, encoded: EncodedQuery, query: Query) -> tuple[int, list[int] | None]:
-        """A start by one of RETRIEVALS: (the retrieved entry, the entries a mean averages or None)."""
-        if rule == "rule":
-            return model.retrieve_by_rule(encoded)
-        if rule == "ste":
-            return model.retrieve_ste(encoded), None
-        if rule == "mse":
-            return model.retrieve_mse(encoded, self.training_images(model))[0], None
-        if rule == "mse-mean":
-            neighbours = model.retrieve_mse(encoded, self.training_images(model), self.neighbours)
-            return neighbours[0], neighbours
-        if rule == "cheat":
-            return model.retrieve_cheat(query.truth), None
-        raise ValueError(f"unknown retrieval {rule!r}; known: {', '.join(RETRIEVALS)}")
+    def retriever(self, name: str, model: DiffusionModel) -> Retriever:
+        """Method `name`'s retriever over its model's index, made on its first query and kept for the others."""
+        if name not in self._retrievers:
+            self._retrievers[name] = model.retriever(METHODS[name].start, lambda: self.training_images(model),
+                                                     self.neighbours)
+        return self._retrievers[name]
 
     def run(self, name: str, query: Query) -> MethodOutput:
         if name not in METHODS:
@@ -300,9 +310,8 @@ class MethodRunner:
         encoded = model.encode(query)
         index = neighbours = start = None
         if method.start != "noise":
-            index, neighbours = self.retrieve(method.start, model, encoded, query)
-            # The normalisation is affine per dimension, so the mean of normalised motions is that of raw ones.
-            start = model.index_motions[index] if neighbours is None else model.index_motions[neighbours].mean(0)
+            retrieval = self.retriever(name, model).retrieve(encoded)
+            index, neighbours, start = int(retrieval.indices[0]), retrieval.neighbours, retrieval.starts[0]
         t, d = model.index_motions.shape[1:]
         if not method.refines:
             normalised = start.numpy().astype(np.float64)

@@ -17,7 +17,8 @@ from r2diff.model import data as data_io
 from r2diff.model.config import RGBD_CHANNELS, ModelConfig
 from r2diff.model.network import R2DiffNetwork
 from r2diff.model.model_file import FORMAT_VERSION, permissions_as_open, read_metadata
-from r2diff.model.predict import RetrievalRule, index_features, index_pooled_maps, predict
+from r2diff.model.predict import predict
+from r2diff.model.retrieval import Retriever, RetrievalRule, index_features, index_pooled_maps, rule_retriever
 from r2diff.model.scheduler import Scheduler
 from r2diff.schedule import Normaliser, Schedule, ddpm_schedule
 
@@ -73,11 +74,9 @@ class ModelFile:
         engine's MotionTiming::mean_duration)."""
         return float(np.mean([self.duration(int(j)) for j in entries]))
 
-    def predict_by_rule(self, image: torch.Tensor, n: int, noise: torch.Tensor):
-        """One prediction from image (1, 4, S, S) by the file's own retrieval rule, with injected noise."""
-        return predict(self.model, image, self.scheduler(), mode=self.retrieval.name, n=n, index_motions=self.index_motions,
-                       index_feats=self.index_features, index_pooled=self.index_pooled, rule=self.retrieval, k=1,
-                       noise=noise)
+    def retriever(self) -> Retriever:
+        """The file's own retrieval rule over its index."""
+        return rule_retriever(self.retrieval, self.model, self.index_motions, self.index_features, self.index_pooled)
 
     def scheduler(self, dtype: torch.dtype = torch.float32) -> Scheduler:
         return Scheduler(self.schedule, self.model.cfg.prediction_type, dtype)
@@ -111,9 +110,8 @@ def make_selftest(model: R2DiffNetwork, schedule: Schedule, normaliser: Normalis
     image = data_io.preprocess_image(rgb, depth, model.cfg.image_size)
     t, d = model.cfg.motion_length, model.cfg.state_dim
     noise = torch.randn((refine_step + 1, 1, t, d), generator=torch.Generator().manual_seed(seed))
-    pred = predict(model, image, Scheduler(schedule, model.cfg.prediction_type), mode=rule.name, n=refine_step,
-                   index_motions=index_motions, index_feats=index_feats, index_pooled=index_pooled, rule=rule, k=1,
-                   noise=noise)
+    retriever = rule_retriever(rule, model, index_motions, index_feats, index_pooled)
+    pred = predict(model, image, Scheduler(schedule, model.cfg.prediction_type), retriever, n=refine_step, noise=noise)
     ranked = torch.sort(pred.distances, stable=True).indices[:top_k]
     expected = pred.motion[0]
     meta = {"mode": rule.name, "refine_step": refine_step, "retrieved_index": int(pred.indices[0]),
@@ -301,7 +299,7 @@ def run_selftest(mf: ModelFile) -> float:
     n = int(st["meta"]["refine_step"])
     depth = st.get("depth")
     image = data_io.preprocess_image(st["rgb"], depth, mf.model.cfg.image_size)
-    pred = mf.predict_by_rule(image, n, torch.from_numpy(st["noise"].copy())[:, None])
+    pred = predict(mf.model, image, mf.scheduler(), mf.retriever(), n=n, noise=torch.from_numpy(st["noise"].copy())[:, None])
     if int(pred.indices[0]) != int(st["meta"]["retrieved_index"]):
         raise ValueError(f"self-test: retrieved {int(pred.indices[0])}, the file expects {st['meta']['retrieved_index']}")
     if mf.retrieval.name == "feature-map-mean" and [int(i) for i in pred.indices] != st["meta"]["neighbours"]:

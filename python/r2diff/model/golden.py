@@ -30,7 +30,8 @@ from r2diff.model import data as data_io
 from r2diff.model.config import RGB_CHANNELS, ModelConfig
 from r2diff.model.network import R2DiffNetwork
 from r2diff.model.export import make_selftest, write_model_file
-from r2diff.model.predict import RetrievalRule, index_features, index_pooled_maps, predict
+from r2diff.model.predict import predict
+from r2diff.model.retrieval import RetrievalRule, SteRetriever, index_features, index_pooled_maps
 from r2diff.model.scheduler import Scheduler
 from r2diff.model.ste import grid_transform
 from r2diff.motion_state import STATE_DIM
@@ -144,8 +145,8 @@ def write_golden(directory: str, seed: int = 0) -> list[Path]:
         tensors.update(layers)
         feats = index_features(net, images[:-1], index_motions)
         noise = torch.randn((REFINE_STEP + 1, 1, GOLDEN_CONFIG.motion_length, STATE_DIM), generator=torch.Generator().manual_seed(seed + 2))
-        pred = predict(net, images[-1:], Scheduler(schedule, "epsilon", dtype), mode="ste", n=REFINE_STEP,
-                       index_motions=index_motions, index_feats=feats, noise=noise.to(dtype))
+        pred = predict(net, images[-1:], Scheduler(schedule, "epsilon", dtype), SteRetriever(net, index_motions, feats),
+                       n=REFINE_STEP, noise=noise.to(dtype))
         tensors.update({"e2e.index_motions": index_motions, "e2e.index_features": feats, "e2e.noise": noise[:, 0].to(dtype),
                         "e2e.distances": pred.distances, "e2e.retrieved": pred.indices, "e2e.output": pred.motion[0],
                         "e2e.betas": torch.from_numpy(schedule.betas)})
