@@ -70,6 +70,7 @@ MANIFEST = "docs/results/refinement/manifest.json"
 def test_a_run_records_the_rows_the_committed_manifest_holds():
     """row_entry writes what the shell script that made docs/results/refinement wrote: the recipe text, its label and
     the train and export commands of each of its rows (schema-1 and schema-2 data), derived rows (correct4) included."""
+    from r2diff.commands.argv import command_line
     from r2diff.evaluation.ablation import RECIPES, AblationRun, row_entry
 
     with open(MANIFEST) as f:
@@ -78,7 +79,7 @@ def test_a_run_records_the_rows_the_committed_manifest_holds():
     checked = 0
     for row in rows:
         name = row["short"].split(" ")[0]
-        entry = row_entry(run, row["task"], RECIPES[name], schema=2 if "(schema 2)" in row["short"] else 1)
+        entry = row_entry(run, row["task"], RECIPES[name], 2 if "(schema 2)" in row["short"] else 1, command_line)
         assert (entry["recipe"], entry["short"]) == (row["recipe"], row["short"])
         assert entry["train"].splitlines()[1:3] == row["train"].splitlines()[1:3]  # train, export
         assert (entry["check"], entry["eval"]) == (row["check"], row["eval"])
@@ -91,15 +92,17 @@ def test_a_run_trains_each_recipe_once_exports_derived_rows_after_it_and_resumes
     export them, the manifest and table written; a second run finds every output and runs nothing."""
     import h5py
 
-    from r2diff.evaluation import ablation, suite
+    from r2diff.commands.argv import command_line
+    from r2diff.evaluation import ablation
 
     calls = []
 
     class FakeStage:
-        def __init__(self, log_dir):
-            pass
+        def __init__(self, log_dir, command_line):
+            self.command_line = command_line
 
-        def __call__(self, name, args):
+        def __call__(self, name, command, *extra, **options):
+            args = self.command_line(command, *extra, **options)
             calls.append(name)
             out = args[args.index("--out") + 1]
             os.makedirs(os.path.dirname(out), exist_ok=True)
@@ -113,14 +116,14 @@ def test_a_run_trains_each_recipe_once_exports_derived_rows_after_it_and_resumes
                 with open(out, "w") as f:
                     json.dump(doc, f)
 
-    monkeypatch.setattr(suite, "Stage", FakeStage)
+    monkeypatch.setattr(ablation, "Stage", FakeStage)
     for task in ("a-v3", "b-v3"):
         with h5py.File(tmp_path / f"{task}.h5", "w") as f:
             f.attrs["schema_version"] = 2
     recipes = tuple(ablation.RECIPES[n] for n in ("correct4", "default", "conv5"))
     run = ablation.AblationRun(str(tmp_path / "results" / "manifest.json"), str(tmp_path / "results" / "README.md"), None,
                                ("a-v3", "b-v3"), recipes, data_dir=str(tmp_path), run_dir=str(tmp_path / "runs"), jobs=1)
-    ablation.run_ablation(run)
+    ablation.run_ablation(run, command_line)
     assert calls.index("a-v3-correct4-export") > calls.index("a-v3-default-check")  # after its base's row
     assert calls.count("a-v3-default-train") == 1  # correct4 only resumes the finished run (nothing to do)
     with open(run.manifest) as f:
@@ -129,7 +132,7 @@ def test_a_run_trains_each_recipe_once_exports_derived_rows_after_it_and_resumes
         (t, f"{n} (schema 2)") for t in ("a-v3", "b-v3") for n in ("default", "conv5", "correct4")]
     assert "| a-v3 |" in open(run.out).read() or "a-v3" in open(run.out).read()
     calls.clear()
-    ablation.run_ablation(run)
+    ablation.run_ablation(run, command_line)
     assert calls == []
 
 

@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from r2diff.commands.argv import command_line
 from r2diff.evaluation.harness import EvalSettings, evaluate
 from r2diff.evaluation.methods import DiffusionModel, MethodRunner, Query, open_diffusion_model
 from r2diff.model.export import export_run
@@ -306,13 +307,13 @@ def test_suite_runs_every_stage_writes_tables_and_resumes(setup, tmp_path):
     opts = SuiteOptions(tasks=["reach-v3"], out=str(tmp_path / "x"), data_dir="", results=str(tmp_path / "results"),
                         train_episodes=11, val_episodes=0, test_episodes=3, eval_episodes=2, iterations=2, batch_size=4,
                         sweep_n_tasks=("reach-v3",), sweep_schedule_tasks=("reach-v3",))
-    diffusion = task_parts(TaskRun("reach-v3", opts))[0][0]
+    diffusion = task_parts(TaskRun("reach-v3", opts, command_line))[0][0]
     assert restore_part(opts, "reach-v3", diffusion, str(tmp_path / "x"))
     restored = json.loads((tmp_path / "x" / "eval.json").read_text())["methods"]["r2diff-ret"]
     assert {k: v for k, v in restored.items() if k != "records"} == {k: v for k, v in result["methods"]["r2diff-ret"].items() if k != "records"}
     assert [r["episode"] for r in restored["records"]] == [r["episode"] for r in result["methods"]["r2diff-ret"]["records"]]
     opts.iterations = 3
-    assert not restore_part(opts, "reach-v3", task_parts(TaskRun("reach-v3", opts))[0][0], str(tmp_path / "x"))
+    assert not restore_part(opts, "reach-v3", task_parts(TaskRun("reach-v3", opts, command_line))[0][0], str(tmp_path / "x"))
 
 
 @pytest.mark.parametrize("losses, plateau", [((1.0, 0.9, 0.8, 0.7, 0.65), False), ((1.0, 0.8, 0.7, 0.699, 0.695), True),
@@ -521,24 +522,38 @@ def test_refinement_effect_describes_the_starts_refinement_gained():
 
 
 def test_suite_trains_the_chosen_preset_and_flags_and_records_them_in_the_parts_they_decide(tmp_path):
-    from r2diff.evaluation.suite import SuiteOptions, TaskRun, diffusion_options, task_parts, train_args
+    from r2diff.cli import build_parser
+    from r2diff.evaluation.suite import SuiteOptions, TaskRun, diffusion_options, task_parts
+
+    def stage_commands(opts: SuiteOptions, **train) -> list[list[str]]:
+        """The commands train_diffusion's stages run (recorded, not run), each parsed by its command's parser."""
+        run, calls = TaskRun("reach-v3", opts, command_line), []
+        run.dataset = lambda: "d.h5"
+        run.stage = lambda name, command, *extra, **options: calls.append(command_line(command, *extra, **options))
+        run.stage.command_line = command_line
+        run.train_diffusion("r2diff", "tuned", **train)
+        for args in calls:
+            build_parser(args[0]).parse_args(args)
+        return calls
 
     base = SuiteOptions(tasks=["reach-v3"], out=str(tmp_path), data_dir="", results=str(tmp_path))
-    args = train_args("d.h5", str(tmp_path / "run"), "tuned", base)
+    args, export = stage_commands(base)
     assert args[args.index("--preset") + 1] == "cpu" and args[args.index("--limit-episodes") + 1] == "400"
+    assert export[:2] == ["export", str(tmp_path / "reach-v3" / "r2diff")]
     recorded = diffusion_options(base)
     assert recorded["preset"] == "cpu" and recorded["train_flags"] == [] and recorded["retrieval"] == "feature-map-mean"
     mid = SuiteOptions(tasks=["reach-v3"], out=str(tmp_path), data_dir="", results=str(tmp_path), preset="mid",
                        train_flags=("--motion-conv", "5"))
-    args = train_args("d.h5", str(tmp_path / "run"), "tuned", mid, ["--rank", "5"], episodes=25)
-    assert args[args.index("--preset") + 1] == "mid" and args[-4:] == ["--motion-conv", "5", "--rank", "5"]
+    args, _ = stage_commands(mid, episodes=25, variant={"rank": 5})
+    # The user's flags after the suite's, then the variant's, which win over both.
+    assert args[args.index("--preset") + 1] == "mid" and args[-5:] == ["--motion-conv", "5", "--rank", "5", "--lower-beta0"]
     assert args[args.index("--limit-episodes") + 1] == "25"
     assert diffusion_options(mid) == {**recorded, "preset": "mid", "train_flags": ["--motion-conv", "5"]}
     # A baseline's part does not depend on the diffusion models' options; each phase holds its own parts.
     full = SuiteOptions(tasks=["reach-v3"], out=str(tmp_path), data_dir="", results=str(tmp_path), baseline_tasks=("reach-v3",),
                         baselines=("dp", "vinn"), baseline_iterations={"dp": 5, "vinn": 6}, demonstration_tasks=("reach-v3",),
                         demonstration_sizes=(25, 50), demonstration_baseline="vinn")
-    phases = task_parts(TaskRun("reach-v3", full))
+    phases = task_parts(TaskRun("reach-v3", full, command_line))
     assert [[p.name for p in phase] for phase in phases] == [["diffusion"], ["baseline-dp", "baseline-vinn"],
                                                              ["demonstrations-25", "demonstrations-50"]]
     assert phases[1][0].options == {"train_episodes": 400, "val_episodes": 100, "test_episodes": 100, "eval_episodes": 50,
@@ -567,7 +582,7 @@ def test_suite_chooses_the_start_step_on_validation_and_writes_it_into_the_model
                        progress=False, model_overrides=TINY, lower_beta0=True, val_episodes=3))
     export_run(run, data, model)
     opts = SuiteOptions(tasks=["reach-v3"], out=str(tmp_path), data_dir="", results="", val_episodes=3, choose_n=True)
-    chosen = choose_refine_step(Stage(str(tmp_path)), run, str(tmp_path), data, model, opts)
+    chosen = choose_refine_step(Stage(str(tmp_path), command_line), run, str(tmp_path), data, model, opts)
     record = json.loads((tmp_path / "choose-n.json").read_text())
     assert record["chosen"] == chosen and list(record["validation"]) == ["7", "15", "22", "30"]
     validation = {}
@@ -616,7 +631,7 @@ def test_suite_chooses_the_correction_terms_on_validation_writes_them_into_the_m
     export_run(run, data, model)
     opts = SuiteOptions(tasks=["reach-v3"], out=str(tmp_path), data_dir="", results=str(tmp_path / "results"),
                         val_episodes=3, choose_correction=True)
-    stage = Stage(str(task_dir))
+    stage = Stage(str(task_dir), command_line)
     chosen = choose_correction_terms(stage, run, str(task_dir), data, model, opts)
     record = json.loads((task_dir / "choose-correction.json").read_text())
     # The record is the rule applied to denoise-check's own sweep, recomputed here from the model file.

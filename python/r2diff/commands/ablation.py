@@ -7,6 +7,7 @@ import argparse
 import json
 
 from r2diff.commands import HelpFormatter, at_least, summary
+from r2diff.commands.argv import command_line
 from r2diff.errors import InputError
 from r2diff.evaluation import ablation
 from r2diff.evaluation.ablation import RECIPES, AblationRun, add_row, run_ablation, write
@@ -54,7 +55,7 @@ def ablation_run(args: argparse.Namespace) -> AblationRun:
 def run(args: argparse.Namespace) -> int:
     if args.run:
         try:
-            run_ablation(ablation_run(args))
+            run_ablation(ablation_run(args), command_line)
         except FileNotFoundError as err:
             raise InputError(str(err)) from None
         return 0

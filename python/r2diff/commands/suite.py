@@ -11,6 +11,7 @@ import sys
 from r2diff.commands import HelpFormatter, summary
 from r2diff.errors import InputError
 from r2diff.evaluation.protocol import CORRECTION_CANDIDATES, CORRECTION_RULE, SCHEDULE_VARIANTS
+from r2diff.commands.argv import command_line
 from r2diff.evaluation.suite import TASK_SETS, SuiteOptions, run_suite
 
 
@@ -177,5 +178,5 @@ def run(args: argparse.Namespace) -> int:
     opts = options_from_args(args)
     # The tables are those of the suite command itself, also when --report-only rewrites them.
     command = "r2diff " + " ".join(shlex.quote(a) for a in sys.argv[1:] if a != "--report-only")
-    run_suite(opts, command, args.report, args.report_only)
+    run_suite(opts, command, command_line, args.report, args.report_only)
     return 0

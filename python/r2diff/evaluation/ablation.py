@@ -19,6 +19,7 @@ from dataclasses import dataclass
 
 from r2diff.evaluation.harness import write_json_atomic
 from r2diff.evaluation.report import success_chart
+from r2diff.evaluation.suite import CommandLine, Stage, resumes
 
 SUCCESS_COLUMNS = [("r2diff-ret", "R2-Diff (ret)"), ("ste", "STE"), ("mse", "MSE"), ("cheat", "Cheat"),
                    ("cheat-refine", "Cheat + ref.")]
@@ -92,33 +93,33 @@ def write(manifest_path: str, out: str, chart: str | None) -> None:
 
 @dataclass(frozen=True)
 class Recipe:
-    """A row's recipe: the flags it adds to the cpu default's training; or, with `base`, another recipe's trained run
-    exported with `export_flags` (no training of its own)."""
+    """A row's recipe: the `r2diff train` options (by dest) it adds to the cpu default's training; or, with `base`,
+    another recipe's trained run exported with the `r2diff export` options `export` (no training of its own)."""
 
     name: str
-    train_flags: tuple[str, ...] = ()
+    train: tuple[tuple[str, object], ...] = ()
     base: str | None = None
-    export_flags: tuple[str, ...] = ()
+    export: tuple[tuple[str, object], ...] = ()
 
 
 # The refinement levers of docs/results/refinement, each alone on top of the cpu default, in the order they run.
 REFINEMENT_RECIPES = (
     Recipe("default"),  # the cpu default itself: the reference row of a new dataset
-    Recipe("conv5", ("--motion-conv", "5")),
-    Recipe("sample", ("--prediction-type", "sample")),
-    Recipe("seed1", ("--seed", "1")),  # the default from other weights, batch order and noise: the rows' noise floor
-    Recipe("spectrum", ("--noise-spectrum", "neighbours")),  # noise per DCT term as the neighbour differences spread
-    Recipe("spectrum30", ("--noise-spectrum", "neighbours", "--spectrum-floor", "0.3")),  # every term keeps >= 30 %
-    Recipe("basis12", ("--motion-basis", "12")),  # half the DCT terms: the fast ones, where roughness lives, are gone
-    Recipe("bspline24", ("--motion-basis-kind", "bspline")),  # 24 cubic B-splines for the 24 DCT terms: no ringing
-    Recipe("bspline12", ("--motion-basis", "12", "--motion-basis-kind", "bspline")),
-    Recipe("mid", ("--preset", "mid")),  # d 64 x 4 layers (the later --preset wins), 2x the cost per iteration
-    Recipe("v", ("--prediction-type", "v_prediction")),
-    Recipe("snr5", ("--snr-gamma", "5")),
-    Recipe("l2", ("--loss", "l2")),
+    Recipe("conv5", (("motion_conv_kernel", 5),)),
+    Recipe("sample", (("prediction_type", "sample"),)),
+    Recipe("seed1", (("seed", 1),)),  # the default from other weights, batch order and noise: the rows' noise floor
+    Recipe("spectrum", (("noise_spectrum", "neighbours"),)),  # noise per DCT term as the neighbour differences spread
+    Recipe("spectrum30", (("noise_spectrum", "neighbours"), ("spectrum_floor", 0.3))),  # every term keeps >= 30 %
+    Recipe("basis12", (("motion_basis", 12),)),  # half the DCT terms: the fast ones, where roughness lives, are gone
+    Recipe("bspline24", (("motion_basis_kind", "bspline"),)),  # 24 cubic B-splines for the 24 DCT terms: no ringing
+    Recipe("bspline12", (("motion_basis", 12), ("motion_basis_kind", "bspline"))),
+    Recipe("mid", (("preset", "mid"),)),  # d 64 x 4 layers (the later --preset wins), 2x the cost per iteration
+    Recipe("v", (("prediction_type", "v_prediction"),)),
+    Recipe("snr5", (("snr_gamma", 5.0),)),
+    Recipe("l2", (("loss", "l2"),)),
     # Keep the first K DCT terms of each refinement's correction to the retrieved motion.
-    Recipe("correct4", base="default", export_flags=("--correction-terms", "4")),
-    Recipe("correct6", base="default", export_flags=("--correction-terms", "6")),
+    Recipe("correct4", base="default", export=(("correction_terms", 4),)),
+    Recipe("correct6", base="default", export=(("correction_terms", 6),)),
 )
 RECIPES = {recipe.name: recipe for recipe in REFINEMENT_RECIPES}
 DEFAULT_RECIPE_TEXT = "basis 24 + centred (the cpu default)"
@@ -157,28 +158,35 @@ def row_paths(run: AblationRun, task: str, recipe: Recipe) -> RowPaths:
                     os.path.join(results, f"{task}-{recipe.name}-eval.json"))
 
 
-def row_commands(run: AblationRun, task: str, recipe: Recipe) -> dict[str, list[str]]:
-    """The four `r2diff` commands of one row, as the manifest records them (progress and resume flags aside)."""
+def recipe_flags(command_line: CommandLine, recipe: Recipe) -> tuple[list[str], list[str]]:
+    """The flags a recipe adds to `r2diff train` (its base's, for a derived row) and to `r2diff export`."""
     trained = RECIPES[recipe.base] if recipe.base else recipe
+    return command_line("train", **dict(trained.train))[1:], command_line("export", **dict(recipe.export))[1:]
+
+
+def row_commands(run: AblationRun, task: str, recipe: Recipe, command_line: CommandLine) -> dict[str, list[str]]:
+    """The four `r2diff` commands of one row, as the manifest records them (progress and resume flags aside); the
+    recipe's flags come last, so that they win over the default's (--preset)."""
     at = row_paths(run, task, recipe)
+    train_flags, export_flags = recipe_flags(command_line, recipe)
     return {
-        "train": ["train", "--data", at.data, "--preset", "cpu", "--schedule", "tuned", "--lower-beta0", "--lr", "1e-3",
-                  "--lr-schedule", "cosine", "--iterations", str(run.iterations), "--threads", "1", "--limit-episodes", "400",
-                  "--val-episodes", "100", "--checkpoint-every", "100", "--out", at.run_dir, *trained.train_flags],
-        "export": ["export", at.run_dir, "--data", at.data, "--out", at.model, *recipe.export_flags],
-        "check": ["denoise-check", "--model", at.model, "--data", at.data, "--episodes", str(run.episodes),
-                  "--out", at.check],
-        "eval": ["eval", "--model", at.model, "--data", at.data, "--methods", "r2diff-ret,ste,mse,cheat,cheat-refine",
-                 "--episodes", str(run.episodes), "--threads", "1", "--out", at.eval],
+        # lr as the committed rows write it.
+        "train": command_line("train", *train_flags, data=at.data, preset="cpu", schedule="tuned", lower_beta0=True,
+                              lr="1e-3", lr_schedule="cosine", iterations=run.iterations, threads=1, limit_episodes=400,
+                              val_episodes=100, checkpoint_every=100, out=at.run_dir),
+        "export": command_line("export", *export_flags, run_dir=at.run_dir, data=at.data, out=at.model),
+        "check": command_line("denoise-check", model=at.model, data=at.data, episodes=run.episodes, out=at.check),
+        "eval": command_line("eval", model=at.model, data=at.data, methods="r2diff-ret,ste,mse,cheat,cheat-refine",
+                             episodes=run.episodes, threads=1, out=at.eval),
     }
 
 
-def row_entry(run: AblationRun, task: str, recipe: Recipe, schema: int) -> dict:
+def row_entry(run: AblationRun, task: str, recipe: Recipe, schema: int, command_line: CommandLine) -> dict:
     """The manifest row of a finished (task, recipe); a row on data of another schema than 1 says so (it is read
     only against rows on the same data)."""
-    commands = row_commands(run, task, recipe)
-    trained = RECIPES[recipe.base] if recipe.base else recipe
-    flags = " ".join(trained.train_flags) + (f" exported with {' '.join(recipe.export_flags)}" if recipe.export_flags else "")
+    commands = row_commands(run, task, recipe, command_line)
+    train_flags, export_flags = recipe_flags(command_line, recipe)
+    flags = " ".join(train_flags) + (f" exported with {' '.join(export_flags)}" if export_flags else "")
     text, short = DEFAULT_RECIPE_TEXT + (f" {flags.lstrip()}" if flags else ""), recipe.name
     if schema != 1:
         text, short = f"schema-{schema} data: {text}", f"{recipe.name} (schema {schema})"
@@ -188,32 +196,35 @@ def row_entry(run: AblationRun, task: str, recipe: Recipe, schema: int) -> dict:
             "check": os.path.basename(at.check), "eval": os.path.basename(at.eval)}
 
 
-def run_row(run: AblationRun, task: str, recipe: Recipe, stage, lock: threading.Lock) -> None:
+def run_row(run: AblationRun, task: str, recipe: Recipe, stage: Stage, lock: threading.Lock) -> None:
     """One row's stages, each skipped when its output exists; then the row goes into the manifest and the table is
     rewritten (one writer at a time)."""
     import h5py
 
-    commands, at = row_commands(run, task, recipe), row_paths(run, task, recipe)
+    commands, at = row_commands(run, task, recipe, stage.command_line), row_paths(run, task, recipe)
     name = f"{task}-{recipe.name}"
+
+    def run_stage(step: str, **more) -> None:
+        """The row's command of `step` as recorded, then `more` options (progress, resume) by dest."""
+        stage(f"{name}-{step}", *commands[step], *stage.command_line(commands[step][0], **more)[1:])
+
     if not os.path.isfile(at.model):
-        resume = ["--resume"] if os.path.isfile(os.path.join(at.run_dir, "checkpoint.pt")) else []
-        stage(f"{name}-train", [*commands["train"], "--no-progress", *resume])
-        stage(f"{name}-export", commands["export"])
+        run_stage("train", no_progress=True, resume=resumes(at.run_dir))
+        run_stage("export")
     if not os.path.isfile(at.check):
-        stage(f"{name}-check", commands["check"])
+        run_stage("check")
     if not os.path.isfile(at.eval):
-        stage(f"{name}-eval", [*commands["eval"], "--no-progress"])
+        run_stage("eval", no_progress=True)
     with h5py.File(at.data, "r") as f:
         schema = int(f.attrs["schema_version"])
     with lock:
-        add_row(run.manifest, row_entry(run, task, recipe, schema))
+        add_row(run.manifest, row_entry(run, task, recipe, schema, stage.command_line))
         write(run.manifest, run.out, run.chart)
 
 
-def run_ablation(run: AblationRun) -> None:
-    """Every (task, recipe) row, JOBS at once: the trained recipes first, then the rows that export one of them."""
-    from r2diff.evaluation.suite import Stage
-
+def run_ablation(run: AblationRun, command_line: CommandLine) -> None:
+    """Every (task, recipe) row, JOBS at once: the trained recipes first, then the rows that export one of them;
+    `command_line` builds their commands."""
     missing = [task for task in run.tasks if not os.path.isfile(os.path.join(run.data_dir, f"{task}.h5"))]
     if missing:
         raise FileNotFoundError(f"no dataset {', '.join(os.path.join(run.data_dir, f'{t}.h5') for t in missing)} "
@@ -222,7 +233,7 @@ def run_ablation(run: AblationRun) -> None:
     os.makedirs(os.path.dirname(os.path.abspath(run.manifest)), exist_ok=True)
     if not os.path.isfile(run.manifest):
         write_json_atomic(run.manifest, NEW_MANIFEST)
-    stage, lock = Stage(run.run_dir), threading.Lock()
+    stage, lock = Stage(run.run_dir, command_line), threading.Lock()
     for phase in ([r for r in run.recipes if r.base is None], [r for r in run.recipes if r.base]):
         with ThreadPoolExecutor(max_workers=run.jobs) as pool:
             for future in [pool.submit(run_row, run, task, recipe, stage, lock) for task in run.tasks for recipe in phase]:

@@ -5,10 +5,10 @@ reports judge."""
 from r2diff.baselines import KINDS
 
 # The N / rank variants of --sweep-schedule-tasks: run name, train flags, table label.
-SCHEDULE_VARIANTS = (("N100", ["--diffusion-steps", "100"], "N = 100, rank 1"),
-                     ("N500", ["--diffusion-steps", "500"], "N = 500, rank 1"),
-                     ("rank5", ["--rank", "5"], "N = 1000, rank 5"),
-                     ("rank10", ["--rank", "10"], "N = 1000, rank 10"))
+SCHEDULE_VARIANTS = (("N100", {"diffusion_steps": 100}, "N = 100, rank 1"),
+                     ("N500", {"diffusion_steps": 500}, "N = 500, rank 1"),
+                     ("rank5", {"rank": 5}, "N = 1000, rank 5"),
+                     ("rank10", {"rank": 10}, "N = 1000, rank 10"))
 # K' of --choose-correction: the DCT terms of each refinement's correction that the model file keeps (0: the
 # whole correction, the paper's), and the roughness the ground-truth round trip may reach, as a multiple of the
 # demonstrations' own, for a K' to be eligible.

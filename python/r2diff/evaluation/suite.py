@@ -98,15 +98,23 @@ def r2diff_command() -> list[str]:
     return [sys.executable, "-m", "r2diff.cli"]
 
 
+# command_line(COMMAND, *extra, **options) -> ["COMMAND", flags...]: the argument list of an `r2diff` command
+# from its options by dest (r2diff.commands.argv, which `r2diff suite` and `r2diff ablation` hand in), so the
+# studies name options and never spell a flag.
+CommandLine = Callable[..., list[str]]
+
+
 class Stage:
     """Runs one command of the suite, logging to a file; fails loudly with the log's tail."""
 
     lock = threading.Lock()
 
-    def __init__(self, log_dir: str):
-        self.log_dir = log_dir
+    def __init__(self, log_dir: str, command_line: CommandLine):
+        self.log_dir, self.command_line = log_dir, command_line
 
-    def __call__(self, name: str, args: list[str]) -> None:
+    def __call__(self, name: str, command: str, /, *extra: str, **options) -> None:
+        """Stage `name`: `r2diff COMMAND` with `options` by dest, then the flags of `extra` as a user wrote them."""
+        args = self.command_line(command, *extra, **options)
         log = os.path.join(self.log_dir, f"{name}.log")
         with Stage.lock:
             print(f"[suite] {os.path.basename(self.log_dir)}: {name}: r2diff {' '.join(shlex.quote(a) for a in args)}", flush=True)
@@ -130,23 +138,25 @@ def dataset_ready(path: str, train: int, test: int) -> bool:
         return f["train/motion"].shape[0] >= train and f["test/motion"].shape[0] >= test
 
 
-def train_args(data: str, out: str, schedule: str, opts: SuiteOptions, extra: list[str] = (),
-               episodes: int | None = None) -> list[str]:
-    """`r2diff train` of one diffusion model of the suite, on the first `episodes` (default: train_episodes)."""
-    args = ["train", "--data", data, "--preset", opts.preset, "--schedule", schedule, "--lr", str(opts.lr), "--lr-schedule", opts.lr_schedule,
-            "--iterations", str(opts.iterations), "--batch-size", str(opts.batch_size),
-            "--limit-episodes", str(opts.train_episodes if episodes is None else episodes),
-            "--val-episodes", str(opts.val_episodes), "--threads", "1", "--checkpoint-every", "100", "--no-progress", "--out", out, *opts.train_flags, *extra]
-    return args + (["--resume"] if os.path.isfile(os.path.join(out, "checkpoint.pt")) else [])
+def resumes(run_dir: str) -> bool:
+    """Whether a training stage continues a run: its checkpoint exists."""
+    return os.path.isfile(os.path.join(run_dir, "checkpoint.pt"))
 
 
-def baseline_args(kind: str, data: str, out: str, opts: SuiteOptions, episodes: int) -> list[str]:
-    """`r2diff baseline KIND` of the suite: on the first `episodes`, the validation episodes after them held out
-    (their loss judges the plateau), at most opts.baseline_minutes of wall clock."""
-    args = ["baseline", kind, "--data", data, "--out", out, "--iterations", str(opts.baseline_iterations[kind]),
-            "--limit-episodes", str(episodes), "--val-episodes", str(opts.val_episodes), "--threads", "1", "--no-progress",
-            *(["--max-minutes", f"{opts.baseline_minutes:g}"] if opts.baseline_minutes else []), *opts.baseline_flags.get(kind, ())]
-    return args + (["--resume"] if os.path.isfile(os.path.join(out, "checkpoint.pt")) else [])
+def train_options(data: str, out: str, schedule: str, opts: SuiteOptions, episodes: int | None = None) -> dict:
+    """`r2diff train`'s options of one diffusion model of the suite, on the first `episodes` (default: train_episodes)."""
+    return dict(data=data, preset=opts.preset, schedule=schedule, lr=opts.lr, lr_schedule=opts.lr_schedule,
+                iterations=opts.iterations, batch_size=opts.batch_size,
+                limit_episodes=opts.train_episodes if episodes is None else episodes, val_episodes=opts.val_episodes,
+                threads=1, checkpoint_every=100, no_progress=True, out=out)
+
+
+def baseline_options(kind: str, data: str, out: str, opts: SuiteOptions, episodes: int) -> dict:
+    """`r2diff baseline KIND`'s options in the suite: on the first `episodes`, the validation episodes after them held
+    out (their loss judges the plateau), at most opts.baseline_minutes of wall clock."""
+    return dict(kind=kind, data=data, out=out, iterations=opts.baseline_iterations[kind], limit_episodes=episodes,
+                val_episodes=opts.val_episodes, threads=1, no_progress=True, max_minutes=opts.baseline_minutes or None,
+                resume=resumes(out))
 
 
 def is_stale(output: str, source: str) -> bool:
@@ -157,7 +167,7 @@ def is_stale(output: str, source: str) -> bool:
 def export_if_stale(stage: Stage, run_dir: str, data: str, model: str) -> None:
     if not is_stale(model, os.path.join(run_dir, "checkpoint.pt")):
         return
-    stage(f"export-{os.path.basename(run_dir)}", ["export", run_dir, "--data", data, "--out", model])
+    stage(f"export-{os.path.basename(run_dir)}", "export", run_dir=run_dir, data=data, out=model)
 
 
 def export_with(stage: Stage, name: str, run_dir: str, data: str, model: str, refine_step: int | None = None,
@@ -168,8 +178,7 @@ def export_with(stage: Stage, name: str, run_dir: str, data: str, model: str, re
     current = load_model_file(model)
     refine_step = current.refine_step if refine_step is None else refine_step
     correction_terms = current.model.cfg.correction_terms if correction_terms is None else correction_terms
-    stage(name, ["export", run_dir, "--data", data, "--out", model, "--refine-step", str(refine_step),
-                 "--correction-terms", str(correction_terms)])
+    stage(name, "export", run_dir=run_dir, data=data, out=model, refine_step=refine_step, correction_terms=correction_terms)
 
 
 def split_options(opts: SuiteOptions) -> dict:
@@ -235,8 +244,8 @@ def choose_refine_step(stage: Stage, run_dir: str, task_dir: str, data: str, mod
     validation = {}
     for n in start_step_candidates(steps):
         out = os.path.join(task_dir, f"validate-n-{n}.json")
-        stage(f"validate-n-{n}", ["eval", "--model", model, "--data", data, "--split", "validation", "--methods", "r2diff-ret",
-                                  "--start-step", str(n), "--episodes", str(opts.val_episodes), "--out", out, "--no-progress"])
+        stage(f"validate-n-{n}", "eval", model=model, data=data, split="validation", methods="r2diff-ret", start_step=n,
+              episodes=opts.val_episodes, out=out, no_progress=True)
         with open(out) as f:
             validation[n] = json.load(f)["methods"]["r2diff-ret"]
     chosen = choose_start_step(validation, steps)
@@ -278,9 +287,8 @@ def choose_correction_terms(stage: Stage, run_dir: str, task_dir: str, data: str
     candidates = [k for k in CORRECTION_CANDIDATES if k <= model_file.model.cfg.motion_length]
     sweep = os.path.join(task_dir, "choose-correction-sweep.json")
     if is_stale(sweep, os.path.join(run_dir, "checkpoint.pt")):
-        stage("choose-correction", ["denoise-check", "--model", model, "--data", data, "--split", "validation",
-                                    "--episodes", str(opts.val_episodes), "--correction-terms", ",".join(map(str, candidates)),
-                                    "--out", sweep])
+        stage("choose-correction", "denoise-check", model=model, data=data, split="validation", episodes=opts.val_episodes,
+              correction_terms=",".join(map(str, candidates)), out=sweep)
     with open(sweep) as f:
         check = json.load(f)
     chosen = choose_correction(check)
@@ -426,11 +434,11 @@ class TaskRun:
     """One task's parts and the stages they share: the dataset and the two diffusion models are made once,
     by whichever part needs them first (a part restored from its record needs neither)."""
 
-    def __init__(self, task: str, opts: SuiteOptions):
+    def __init__(self, task: str, opts: SuiteOptions, command_line: CommandLine):
         self.task, self.opts = task, opts
         self.dir = os.path.join(opts.out, task)
         os.makedirs(self.dir, exist_ok=True)
-        self.stage = Stage(self.dir)
+        self.stage = Stage(self.dir, command_line)
         self.data = os.path.join(opts.data_dir, f"{task}.h5")
         self._models: dict[str, str] | None = None
 
@@ -444,19 +452,20 @@ class TaskRun:
             if os.path.isfile(self.data):
                 raise RuntimeError(f"{self.data} holds fewer than {collected}/{opts.test_episodes} train/test episodes; "
                                    "collect it again or lower --train-episodes/--val-episodes/--test-episodes")
-            resume = ["--resume"] if os.path.exists(self.data + ".partial") else []
-            self.stage("collect", ["collect", "--task", self.task, "--out", self.data, "--train", str(collected),
-                                   "--test", str(opts.test_episodes), "--workers", str(opts.collect_workers), "--no-progress", *resume])
+            self.stage("collect", "collect", task=self.task, out=self.data, train=collected, test=opts.test_episodes,
+                       workers=opts.collect_workers, no_progress=True, resume=os.path.exists(self.data + ".partial"))
         return self.data
 
-    def train_diffusion(self, name: str, schedule: str, episodes: int | None = None, extra: list[str] = ()) -> str:
-        """Train (resumably) and export one diffusion model; returns its model file."""
+    def train_diffusion(self, name: str, schedule: str, episodes: int | None = None, variant: dict | None = None) -> str:
+        """Train (resumably) and export one diffusion model, with a schedule variant's options; returns its model file."""
         data = self.dataset()
         run_dir = self.path(name)
-        # Tasks whose demonstrations nearly repeat need a lower beta_0 to reach their tuned alpha_bar_N; train reports
-        # the lowering and the model file records it.
-        flags = [*extra, *(["--lower-beta0"] if schedule == "tuned" else [])]
-        self.stage(f"train-{name}", train_args(data, run_dir, schedule, self.opts, flags, episodes))
+        # The user's --train-flags come after the suite's options, then the variant's and the lowering of beta_0:
+        # tasks whose demonstrations nearly repeat need a lower one to reach their tuned alpha_bar_N (train reports
+        # the lowering and the model file records it).
+        tail = self.stage.command_line("train", **(variant or {}), lower_beta0=schedule == "tuned", resume=resumes(run_dir))
+        self.stage(f"train-{name}", "train", *self.opts.train_flags, *tail[1:],
+                   **train_options(data, run_dir, schedule, self.opts, episodes))
         model = self.path(f"{name}.safetensors")
         export_if_stale(self.stage, run_dir, data, model)
         return model
@@ -472,10 +481,12 @@ class TaskRun:
             self._models = models
         return self._models
 
-    def eval(self, name: str, out: str, models: list[str], methods: list[str], *flags: str, episodes: int | None = None) -> str:
-        count = self.opts.eval_episodes if episodes is None else episodes
-        self.stage(name, ["eval", *models, "--data", self.dataset(), "--methods", ",".join(methods),
-                          *(["--episodes", str(count)] if count else []), "--out", self.path(out), *flags, "--no-progress"])
+    def eval(self, name: str, out: str, models: dict[str, str], methods: list[str], **options) -> str:
+        """`r2diff eval` of `methods` with `models` (eval's options by dest: model, basic_model, a baseline's run_key)
+        on the suite's test starts (all of them when eval_episodes is 0), into the task's `out`."""
+        count = self.opts.eval_episodes
+        self.stage(name, "eval", **models, data=self.dataset(), methods=",".join(methods), episodes=count or None,
+                   out=self.path(out), **options, no_progress=True)
         return out
 
     # The parts -----------------------------------------------------------------------------------------
@@ -483,21 +494,20 @@ class TaskRun:
     def diffusion(self) -> list[str]:
         """R2-Diff, Basic diffusion and the retrievals on the test starts, DDIM, the MSE mean, denoise-check."""
         opts, models = self.opts, self.models()
-        both = ["--model", models["r2diff"], "--basic-model", models["basic"]]
-        files = [self.eval("eval", "eval.json", both, MAIN_METHODS, "--overlays", os.path.join(opts.results, "overlays"),
-                           "--overlay-count", str(opts.overlay_count))]
+        r2diff = {"model": models["r2diff"]}
+        files = [self.eval("eval", "eval.json", {**r2diff, "basic_model": models["basic"]}, MAIN_METHODS,
+                           overlays=os.path.join(opts.results, "overlays"), overlay_count=opts.overlay_count)]
         if opts.ddim_steps:
-            files.append(self.eval(f"eval-ddim-{opts.ddim_steps}", f"ddim-{opts.ddim_steps}.json", ["--model", models["r2diff"]],
-                                   ["r2diff-ret"], "--sampler", "ddim", "--ddim-steps", str(opts.ddim_steps)))
+            files.append(self.eval(f"eval-ddim-{opts.ddim_steps}", f"ddim-{opts.ddim_steps}.json", r2diff, ["r2diff-ret"],
+                                   sampler="ddim", ddim_steps=opts.ddim_steps))
         if opts.retrieval_mean:
             # A results file of its own: the main evaluation stays valid without it.
-            files.append(self.eval("eval-retrieval-mean", "retrieval-mean.json", ["--model", models["r2diff"]],
-                                   ["mse-mean", "mse-mean-refine"], "--neighbours", str(RETRIEVAL_MEAN_NEIGHBOURS)))
+            files.append(self.eval("eval-retrieval-mean", "retrieval-mean.json", r2diff, ["mse-mean", "mse-mean-refine"],
+                                   neighbours=RETRIEVAL_MEAN_NEIGHBOURS))
         check = self.path("denoise-check.json")
         if is_stale(check, models["r2diff"]):
             split = "validation" if opts.val_episodes else "test"
-            self.stage("denoise-check", ["denoise-check", "--model", models["r2diff"], "--data", self.data, "--split", split,
-                                         "--out", check])
+            self.stage("denoise-check", "denoise-check", model=models["r2diff"], data=self.data, split=split, out=check)
         files.append("denoise-check.json")
         with open(self.path("alpha-bar.json"), "w") as f:
             # alpha_bar_N of the dataset by neighbour rank and of each model file's schedule: the report needs both
@@ -519,28 +529,35 @@ class TaskRun:
         """One learned baseline trained on the same demonstrations and evaluated on the same test starts."""
         data = self.dataset()
         run_dir = self.path(kind)
-        self.stage(f"train-{kind}", baseline_args(kind, data, run_dir, self.opts, self.opts.train_episodes))
+        from r2diff.evaluation.methods import run_key
+
+        self.train_baseline(f"train-{kind}", kind, run_dir, self.opts.train_episodes)
         with open(self.path(f"training-{kind}.json"), "w") as f:
             json.dump({kind: training_summary(run_dir)}, f, indent=1)
-        return [self.eval(f"eval-{kind}", f"eval-{kind}.json", [f"--{kind}-run", run_dir], [kind]), f"training-{kind}.json"]
+        return [self.eval(f"eval-{kind}", f"eval-{kind}.json", {run_key(kind): run_dir}, [kind]), f"training-{kind}.json"]
+
+    def train_baseline(self, name: str, kind: str, run_dir: str, episodes: int) -> None:
+        """`r2diff baseline KIND` on the first `episodes`, with the user's --baseline-flags of KIND."""
+        self.stage(name, "baseline", *self.opts.baseline_flags.get(kind, ()),
+                   **baseline_options(kind, self.dataset(), run_dir, self.opts, episodes))
 
     def sweep_n(self) -> list[str]:
         model = self.models()["r2diff"]
         from r2diff.model.export import load_model_file
 
         steps = load_model_file(model).schedule.steps
-        return [self.eval(f"sweep-n-{n}", f"sweep-n-{n}.json", ["--model", model], ["r2diff-ret"], "--start-step", str(n))
+        return [self.eval(f"sweep-n-{n}", f"sweep-n-{n}.json", {"model": model}, ["r2diff-ret"], start_step=n)
                 for n in sorted({0, *start_step_candidates(steps)})]
 
     def sweep_schedule(self) -> list[str]:
         from r2diff.model.model_file import alpha_bar_N
 
         files, alpha = [], {}
-        for name, flags, _ in SCHEDULE_VARIANTS:
+        for name, variant, _ in SCHEDULE_VARIANTS:
             if name in self.opts.schedule_variants:
-                model = self.train_diffusion(f"r2diff-{name}", "tuned", extra=flags)
+                model = self.train_diffusion(f"r2diff-{name}", "tuned", variant=variant)
                 alpha[f"r2diff-{name}"] = alpha_bar_N(model)
-                files.append(self.eval(f"sweep-{name}", f"sweep-{name}.json", ["--model", model], ["r2diff-ret"]))
+                files.append(self.eval(f"sweep-{name}", f"sweep-{name}.json", {"model": model}, ["r2diff-ret"]))
         with open(self.path(SWEEP_ALPHA_BAR), "w") as f:  # the report's alpha_bar_N of each variant
             json.dump({"models": alpha}, f, indent=1)
         return files + [SWEEP_ALPHA_BAR]
@@ -550,14 +567,16 @@ class TaskRun:
         evaluated on the same test starts as the full runs."""
         r2diff = self.train_diffusion(f"r2diff-E{episodes}", "tuned", episodes)
         basic = self.train_diffusion(f"basic-E{episodes}", "linear", episodes)
-        files = [self.eval(f"eval-E{episodes}", f"demonstrations-{episodes}.json", ["--model", r2diff, "--basic-model", basic],
+        files = [self.eval(f"eval-E{episodes}", f"demonstrations-{episodes}.json", {"model": r2diff, "basic_model": basic},
                            ["r2diff-ret", "basic-rand"])]
         kind = self.opts.demonstration_baseline
         if kind:
+            from r2diff.evaluation.methods import run_key
+
             run_dir = self.path(f"{kind}-E{episodes}")
-            self.stage(f"train-{kind}-E{episodes}", baseline_args(kind, self.data, run_dir, self.opts, episodes))
+            self.train_baseline(f"train-{kind}-E{episodes}", kind, run_dir, episodes)
             files.append(self.eval(f"eval-{kind}-E{episodes}", f"demonstrations-{episodes}-{kind}.json",
-                                   [f"--{kind}-run", run_dir], [kind]))
+                                   {run_key(kind): run_dir}, [kind]))
         with open(self.path(f"training-E{episodes}.json"), "w") as f:
             json.dump({name: training_summary(self.path(f"{name}-E{episodes}")) for name in ("r2diff", "basic", *([kind] if kind else []))},
                       f, indent=1)
@@ -583,13 +602,14 @@ def run_parts(run: TaskRun, parts: list[Part], lock: threading.Lock, report_only
                     print(f"[suite] {run.task}: {part.name} done", flush=True)
 
 
-def run_suite(opts: SuiteOptions, command: str, report: str = "suite", report_only: bool = False) -> None:
+def run_suite(opts: SuiteOptions, command: str, command_line: CommandLine, report: str = "suite",
+              report_only: bool = False) -> None:
     """Every part of every task, phase by phase (resumed from the records), then the report; `command` is the suite
-    command the tables name."""
+    command the tables name, `command_line` builds its stages' commands."""
     os.makedirs(opts.out, exist_ok=True)
     with open(os.path.join(opts.out, "suite.json"), "w") as f:
         json.dump({"command": command, "options": opts.__dict__}, f, indent=1, default=list)
-    runs = {task: TaskRun(task, opts) for task in opts.tasks}
+    runs = {task: TaskRun(task, opts, command_line) for task in opts.tasks}
     locks = {task: threading.Lock() for task in opts.tasks}
     phases = [(task, parts) for phase in zip(*(task_parts(runs[t]) for t in opts.tasks)) for task, parts in zip(opts.tasks, phase)]
     failures = {}
