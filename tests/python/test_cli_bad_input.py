@@ -165,6 +165,10 @@ def test_outputs_that_cannot_be_written_and_unknown_names_are_refused(inputs, tm
     data, text = str(inputs / "synthetic.h5"), str(inputs / "text.h5")
     cases = [(["train", "--data", data, "--out", text], "is a file; it is the run directory"),
              (["baseline", "rt1", "--data", data, "--out", text], "is a file; it is the run directory"),
+             # Refused after reading the dataset, before the run directory is made.
+             (["train", "--data", data, "--out", "run", "--batch-size", "64"], "batch size 64 exceeds the 4 training episodes"),
+             (["train", "--data", data, "--out", "run", "--batch-size", "2", "--resume"], "--resume: no checkpoint"),
+             (["train", "--data", data, "--out", "run", "--batch-size", "2", "--val-episodes", "9"], "--val-episodes 9"),
              (["baseline", "vinn", "--data", data, "--out", "run", "--k", "100"], "k = 100 must be between 1 and the 4"),
              (["collect", "--task", "reach-v3", "--out", str(inputs / "folder")], "is a directory"),
              (["collect", "--task", "nosuch-v3", "--out", "x.h5"], "unknown Meta-World v3 task 'nosuch-v3'"),

@@ -254,8 +254,6 @@ class TrainResult:
 def train(opts: TrainOptions) -> TrainResult:
     rank, world = _dist_info()
     out = Path(opts.out)
-    if rank == 0:
-        out.mkdir(parents=True, exist_ok=True)
     if opts.batch_size % world:
         raise ValueError(f"batch size {opts.batch_size} is not divisible by the {world} processes")
     device = torch.device(f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}" if torch.cuda.is_available() else "cpu")
@@ -330,7 +328,8 @@ def train(opts: TrainOptions) -> TrainResult:
         net = torch.compile(net)  # the compiled module shares model's parameters: checkpoints and the EMA are unchanged
 
     writer = None
-    if rank == 0:
+    if rank == 0:  # made only now, so that a run refused above (bad data, batch, resume, schedule) leaves nothing behind
+        out.mkdir(parents=True, exist_ok=True)
         from torch.utils.tensorboard import SummaryWriter
 
         writer = SummaryWriter(str(out / "tensorboard"), purge_step=iteration + 1)
