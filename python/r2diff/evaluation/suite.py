@@ -527,10 +527,9 @@ class TaskRun:
 
     def baseline(self, kind: str) -> list[str]:
         """One learned baseline trained on the same demonstrations and evaluated on the same test starts."""
-        data = self.dataset()
-        run_dir = self.path(kind)
         from r2diff.evaluation.methods import run_key
 
+        run_dir = self.path(kind)
         self.train_baseline(f"train-{kind}", kind, run_dir, self.opts.train_episodes)
         with open(self.path(f"training-{kind}.json"), "w") as f:
             json.dump({kind: training_summary(run_dir)}, f, indent=1)
