@@ -15,7 +15,7 @@ import os
 import shlex
 import threading
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from r2diff.evaluation.harness import write_json_atomic
 from r2diff.evaluation.report import success_chart
@@ -97,29 +97,29 @@ class Recipe:
     another recipe's trained run exported with the `r2diff export` options `export` (no training of its own)."""
 
     name: str
-    train: tuple[tuple[str, object], ...] = ()
+    train: dict = field(default_factory=dict)
     base: str | None = None
-    export: tuple[tuple[str, object], ...] = ()
+    export: dict = field(default_factory=dict)
 
 
 # The refinement levers of docs/results/refinement, each alone on top of the cpu default, in the order they run.
 REFINEMENT_RECIPES = (
     Recipe("default"),  # the cpu default itself: the reference row of a new dataset
-    Recipe("conv5", (("motion_conv_kernel", 5),)),
-    Recipe("sample", (("prediction_type", "sample"),)),
-    Recipe("seed1", (("seed", 1),)),  # the default from other weights, batch order and noise: the rows' noise floor
-    Recipe("spectrum", (("noise_spectrum", "neighbours"),)),  # noise per DCT term as the neighbour differences spread
-    Recipe("spectrum30", (("noise_spectrum", "neighbours"), ("spectrum_floor", 0.3))),  # every term keeps >= 30 %
-    Recipe("basis12", (("motion_basis", 12),)),  # half the DCT terms: the fast ones, where roughness lives, are gone
-    Recipe("bspline24", (("motion_basis_kind", "bspline"),)),  # 24 cubic B-splines for the 24 DCT terms: no ringing
-    Recipe("bspline12", (("motion_basis", 12), ("motion_basis_kind", "bspline"))),
-    Recipe("mid", (("preset", "mid"),)),  # d 64 x 4 layers (the later --preset wins), 2x the cost per iteration
-    Recipe("v", (("prediction_type", "v_prediction"),)),
-    Recipe("snr5", (("snr_gamma", 5.0),)),
-    Recipe("l2", (("loss", "l2"),)),
+    Recipe("conv5", {"motion_conv_kernel": 5}),
+    Recipe("sample", {"prediction_type": "sample"}),
+    Recipe("seed1", {"seed": 1}),  # the default from other weights, batch order and noise: the rows' noise floor
+    Recipe("spectrum", {"noise_spectrum": "neighbours"}),  # noise per DCT term as the neighbour differences spread
+    Recipe("spectrum30", {"noise_spectrum": "neighbours", "spectrum_floor": 0.3}),  # every term keeps >= 30 %
+    Recipe("basis12", {"motion_basis": 12}),  # half the DCT terms: the fast ones, where roughness lives, are gone
+    Recipe("bspline24", {"motion_basis_kind": "bspline"}),  # 24 cubic B-splines for the 24 DCT terms: no ringing
+    Recipe("bspline12", {"motion_basis": 12, "motion_basis_kind": "bspline"}),
+    Recipe("mid", {"preset": "mid"}),  # d 64 x 4 layers (the later --preset wins), 2x the cost per iteration
+    Recipe("v", {"prediction_type": "v_prediction"}),
+    Recipe("snr5", {"snr_gamma": 5.0}),
+    Recipe("l2", {"loss": "l2"}),
     # Keep the first K DCT terms of each refinement's correction to the retrieved motion.
-    Recipe("correct4", base="default", export=(("correction_terms", 4),)),
-    Recipe("correct6", base="default", export=(("correction_terms", 6),)),
+    Recipe("correct4", base="default", export={"correction_terms": 4}),
+    Recipe("correct6", base="default", export={"correction_terms": 6}),
 )
 RECIPES = {recipe.name: recipe for recipe in REFINEMENT_RECIPES}
 DEFAULT_RECIPE_TEXT = "basis 24 + centred (the cpu default)"
@@ -161,7 +161,7 @@ def row_paths(run: AblationRun, task: str, recipe: Recipe) -> RowPaths:
 def recipe_flags(command_line: CommandLine, recipe: Recipe) -> tuple[list[str], list[str]]:
     """The flags a recipe adds to `r2diff train` (its base's, for a derived row) and to `r2diff export`."""
     trained = RECIPES[recipe.base] if recipe.base else recipe
-    return command_line("train", **dict(trained.train))[1:], command_line("export", **dict(recipe.export))[1:]
+    return command_line("train", **trained.train)[1:], command_line("export", **recipe.export)[1:]
 
 
 def row_commands(run: AblationRun, task: str, recipe: Recipe, command_line: CommandLine) -> dict[str, list[str]]:
