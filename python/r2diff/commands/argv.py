@@ -17,12 +17,13 @@ def _actions(path: tuple[str, ...]) -> dict[str, argparse.Action]:
 
     parser: argparse.ArgumentParser = build_parser(path[0])
     for choice in path:
-        parser = _subcommands(parser).choices[choice]
+        parser = _subcommands(parser._actions).choices[choice]
     return {action.dest: action for action in parser._actions if not isinstance(action, argparse._HelpAction)}
 
 
-def _subcommands(parser: argparse.ArgumentParser) -> argparse._SubParsersAction:
-    return next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+def _subcommands(actions) -> argparse._SubParsersAction | None:
+    """The subcommand level among a parser's actions (None: it has none)."""
+    return next((a for a in actions if isinstance(a, argparse._SubParsersAction)), None)
 
 
 def _text(value) -> str:
@@ -43,15 +44,11 @@ def command_line(command: str, /, *extra: str, **options) -> list[str]:
     False; a --x/--no-x option is written either way; a subcommand (`baseline`'s KIND) is named by its dest too.
     A dest the command does not have, or a value its action cannot take, is a ValueError naming both."""
     path, args = (command,), [command]
-    actions = _actions(path)
-    sub = next((a for a in actions.values() if isinstance(a, argparse._SubParsersAction)), None)
-    while sub is not None:
+    while (sub := _subcommands((actions := _actions(path)).values())) is not None:
         if options.get(sub.dest) not in sub.choices:
             raise ValueError(f"r2diff {' '.join(path)} needs {sub.dest}, one of {', '.join(sub.choices)}")
         choice = options.pop(sub.dest)
         path, args = path + (choice,), args + [choice]
-        actions = _actions(path)
-        sub = next((a for a in actions.values() if isinstance(a, argparse._SubParsersAction)), None)
     for dest, value in options.items():
         if dest not in actions:
             raise ValueError(f"r2diff {' '.join(path)} has no option {dest!r}")

@@ -122,6 +122,12 @@ REFINEMENT_RECIPES = (
     Recipe("correct6", base="default", export={"correction_terms": 6}),
 )
 RECIPES = {recipe.name: recipe for recipe in REFINEMENT_RECIPES}
+
+
+def trained_recipe(recipe: Recipe) -> Recipe:
+    """The recipe whose run a row exports: its own, or its base's for a derived row."""
+    return RECIPES[recipe.base] if recipe.base else recipe
+
 DEFAULT_RECIPE_TEXT = "basis 24 + centred (the cpu default)"
 NEW_MANIFEST = {"title": "Refinement levers on top of the cpu default", "rows": []}
 
@@ -150,9 +156,9 @@ class RowPaths:
 
 
 def row_paths(run: AblationRun, task: str, recipe: Recipe) -> RowPaths:
-    trained = RECIPES[recipe.base] if recipe.base else recipe
     results = os.path.dirname(run.manifest)
-    return RowPaths(os.path.join(run.data_dir, f"{task}.h5"), os.path.join(run.run_dir, f"{task}-{trained.name}"),
+    return RowPaths(os.path.join(run.data_dir, f"{task}.h5"),
+                    os.path.join(run.run_dir, f"{task}-{trained_recipe(recipe).name}"),
                     os.path.join(run.run_dir, "models", f"{task}-{recipe.name}.safetensors"),
                     os.path.join(results, f"{task}-{recipe.name}-check.json"),
                     os.path.join(results, f"{task}-{recipe.name}-eval.json"))
@@ -160,8 +166,7 @@ def row_paths(run: AblationRun, task: str, recipe: Recipe) -> RowPaths:
 
 def recipe_flags(command_line: CommandLine, recipe: Recipe) -> tuple[list[str], list[str]]:
     """The flags a recipe adds to `r2diff train` (its base's, for a derived row) and to `r2diff export`."""
-    trained = RECIPES[recipe.base] if recipe.base else recipe
-    return command_line("train", **trained.train)[1:], command_line("export", **recipe.export)[1:]
+    return command_line("train", **trained_recipe(recipe).train)[1:], command_line("export", **recipe.export)[1:]
 
 
 def row_commands(run: AblationRun, task: str, recipe: Recipe, command_line: CommandLine) -> dict[str, list[str]]:

@@ -186,7 +186,9 @@ class DiffusionModel:
         if start in ("mse", "mse-mean"):
             if self._train_maps is None:
                 self._train_maps = feature_maps(self.model, train_images())
-            return MseRetriever(self.index_motions, self._train_maps, *((neighbours, True) if start == "mse-mean" else ()))
+            if start == "mse-mean":
+                return MseRetriever(self.index_motions, self._train_maps, neighbours, average=True)
+            return MseRetriever(self.index_motions, self._train_maps)
         if start == "cheat":
             return CheatRetriever(self.index_motions)
         raise ValueError(f"unknown retrieval {start!r}; known: {', '.join(RETRIEVALS)}")

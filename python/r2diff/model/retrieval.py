@@ -145,7 +145,7 @@ class Retriever(ABC):
 
     def __init__(self, motions: torch.Tensor, k: int = 1):
         if not 1 <= k <= len(motions):
-            raise ValueError(f"a retriever keeps 1 <= k <= {len(motions)} (the index's entries) entries, got {k}")
+            raise ValueError(f"a retriever keeps 1 <= k <= {len(motions)} of the index's entries, got {k}")
         self.motions, self.k = motions, k
 
     @abstractmethod
