@@ -373,6 +373,28 @@ def test_denoise_check_refines_ground_truth_and_names_bad_input(setup, tmp_path)
         for key in ("position_error", "roughness"):
             assert rules[("mse-mean", k)][f"{key}_m"] == pytest.approx(np.mean([e[key] for e in errs]), rel=1e-5)
     assert "mse-mean k =  3" in result.stdout
+    # The pixels rule, recomputed in numpy: 2 x 2 blocks of the 32-pixel images averaged to 16 x 16 cells, depth
+    # clipped as the network clips it, each cell standardised over the training images, Euclidean nearest.
+    from r2diff.model import data as data_io
+    from r2diff.model.export import load_model_file
+
+    model_file = load_model_file(models["model"])
+    size, clip = model_file.model.cfg.image_size, model_file.model.cfg.depth_clip
+
+    def cells(split) -> np.ndarray:
+        x = split.images.numpy().astype(np.float64)
+        x[:, 3] = np.minimum(x[:, 3], clip) if clip else x[:, 3]
+        return x.reshape(len(x), 4, 16, size // 16, 16, size // 16).mean(axis=(3, 5)).reshape(len(x), -1)
+
+    train = cells(data_io.read_split(data, "train", size, len(model_file.index_motions)))
+    test_split = data_io.read_split(data, "test", size)
+    mean, std = train.mean(0), np.maximum(train.std(0, ddof=1), 1e-3)
+    nearest = np.linalg.norm(((cells(test_split) - mean) / std)[:, None] - ((train - mean) / std)[None], axis=-1).argsort(1, kind="stable")
+    index = model_file.normaliser.denormalise(model_file.index_motions.numpy().astype(np.float64))
+    for k in (1, 3):
+        errs = [motion_errors(index[order[:k]].mean(0), truth, camera) for order, truth in zip(nearest, test_split.motions)]
+        assert rules[("pixels-mean", k)]["position_error_m"] == pytest.approx(np.mean([e["position_error"] for e in errs]), rel=1e-4)
+    assert "pixels-mean k =  5" in result.stdout
     bad = subprocess.run(R2DIFF + ["denoise-check", "--model", models["model"], "--data", data, "--split", "test", "--start-steps", "31"],
                          capture_output=True, text=True)
     assert bad.returncode != 0 and "outside 1..N = 30" in bad.stderr

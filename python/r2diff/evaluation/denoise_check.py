@@ -127,28 +127,52 @@ def check(model_path: str, data: str, episodes: int, start_steps: list[int] | No
         for row in result["correction_sweep"]:
             row["refined"] = errors(model.keep_correction(retrieved, refined, row["terms"]))
         result["retrieval_rules"] = [{"rule": "ste", "neighbours": 1, **errors(ste_start)},
-                                     *retrieval_rules(mf, model, data, maps, errors)]
+                                     *retrieval_rules(mf, model, data, maps, motions.images, errors)]
     return result
 
 
-# k of the mean of the k feature-map-MSE-nearest training motions (k = 1: the paper's MSE retrieval).
+# k of the mean of the k nearest training motions (k = 1: the paper's MSE retrieval, for the feature maps).
 RETRIEVAL_NEIGHBOURS = (1, 3, 5, 10)
+# Cells per side of the pixels rule's average-pooled image: coarse enough to forgive a few pixels of shift.
+PIXEL_CELLS = 16
+# The least standard deviation a cell is standardised by: a cell that varies less over the training images (the
+# background) is as good as constant, and dividing by its spread would weigh float rounding like a moved object.
+PIXEL_STD_FLOOR = 1e-3
 
 
-def retrieval_rules(mf, model, data: str, maps, errors) -> list[dict]:
-    """The starts a refinement could be given instead of the STE-retrieved motion, against the demonstration:
-    the mean of the k training motions whose images' feature maps are nearest in mean squared difference."""
+def pixel_codes(model, images):
+    """(B, C * PIXEL_CELLS^2): the channels the network reads (depth clipped as it clips them), average-pooled."""
+    import torch.nn.functional as F
+
+    from r2diff.model.data import clip_depth
+
+    pooled = F.adaptive_avg_pool2d(clip_depth(images, model.cfg.depth_clip)[:, : model.cfg.in_channels], PIXEL_CELLS)
+    return pooled.flatten(1)
+
+
+def retrieval_rules(mf, model, data: str, maps, images, errors) -> list[dict]:
+    """The starts a refinement could be given instead of the STE-retrieved motion, against the demonstration: the
+    mean of the k training motions whose images' feature maps are nearest in mean squared difference (mse-mean),
+    and, as the reference that learns nothing, those whose pooled pixels are nearest after each pixel is
+    standardised over the training images (pixels-mean): a learned encoder should retrieve better than that."""
     import torch
 
     from r2diff.evaluation.methods import index_images
     from r2diff.model.retrieval import feature_map_mse, feature_maps
 
     motions = mf.index_motions
-    train_maps = feature_maps(model, index_images(mf, data), batch=8)
-    distances = torch.stack([feature_map_mse(train_maps, maps[i : i + 1]) for i in range(len(maps))])
-    order = torch.sort(distances, dim=1, stable=True).indices
-    return [{"rule": "mse-mean", "neighbours": k, **errors(motions[order[:, :k]].mean(1))}
-            for k in RETRIEVAL_NEIGHBOURS if k <= len(motions)]
+    train_images = index_images(mf, data)
+    train_maps = feature_maps(model, train_images, batch=8)
+    train_pixels, query_pixels = pixel_codes(model, train_images), pixel_codes(model, images)
+    mean, std = train_pixels.mean(0), train_pixels.std(0).clamp_min(PIXEL_STD_FLOOR)
+    rules = {"mse-mean": torch.stack([feature_map_mse(train_maps, maps[i : i + 1]) for i in range(len(maps))]),
+             "pixels-mean": torch.cdist((query_pixels - mean) / std, (train_pixels - mean) / std)}
+    rows = []
+    for rule, distances in rules.items():
+        order = torch.sort(distances, dim=1, stable=True).indices
+        rows += [{"rule": rule, "neighbours": k, **errors(motions[order[:, :k]].mean(1))}
+                 for k in RETRIEVAL_NEIGHBOURS if k <= len(motions)]
+    return rows
 
 
 def basis_name(r: dict) -> str:
@@ -183,9 +207,9 @@ def format_result(r: dict) -> str:
     lines.append(f"  refined by {how} from n = {ret['start_step']}:{' ' * (8 - len(how))}{mm(ret['refined'])}")
     if r.get("retrieval_rules"):
         lines.append("retrieved starts against the demonstration (mse-mean k: the mean of the k training motions of the "
-                     "nearest feature maps):")
+                     "nearest feature maps; pixels-mean k: of the nearest standardised pooled pixels):")
         for rule in r["retrieval_rules"]:
-            lines.append(f"  {rule['rule']:>8} k = {rule['neighbours']:>2}: {mm(rule)}")
+            lines.append(f"  {rule['rule']:>11} k = {rule['neighbours']:>2}: {mm(rule)}")
     if r.get("correction_sweep"):
         lines.append("keeping the first K DCT terms of each refinement's correction to its start (the same refinements):")
         for row in r["correction_sweep"]:
