@@ -21,6 +21,7 @@ from r2diff.model.train import TrainOptions, train
 
 TINY = {"image_size": 32, "dims": [8, 16, 32, 64], "feature_dim": 16, "num_layers": 1, "num_heads": 2, "ff_dim": 32}
 DIFFUSION_METHODS = ["r2diff-ret", "r2diff-start", "r2diff-rand", "basic-rand", "basic-ret", "ste", "mse", "mse-mean", "mse-mean-refine",
+                     "pixels-mean", "pixels-mean-refine",
                      "cheat", "cheat-refine"]
 R2DIFF = [sys.executable, "-m", "r2diff.cli"]
 
@@ -394,6 +395,9 @@ def test_denoise_check_refines_ground_truth_and_names_bad_input(setup, tmp_path)
     for k in (1, 3):
         errs = [motion_errors(index[order[:k]].mean(0), truth, camera) for order, truth in zip(nearest, test_split.motions)]
         assert rules[("pixels-mean", k)]["position_error_m"] == pytest.approx(np.mean([e["position_error"] for e in errs]), rel=1e-4)
+        # eval's pixels-mean method retrieves the same starts
+        run = MethodRunner({"model": DiffusionModel(models["model"])}, data, neighbours=k)
+        assert [run.run("pixels-mean", q).neighbours for q in queries(data)] == [order[:k].tolist() for order in nearest]
     assert "pixels-mean k =  5" in result.stdout
     bad = subprocess.run(R2DIFF + ["denoise-check", "--model", models["model"], "--data", data, "--split", "test", "--start-steps", "31"],
                          capture_output=True, text=True)

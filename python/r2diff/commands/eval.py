@@ -48,7 +48,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--ddim-steps", type=int, default=10,
                    help="DDIM steps S (capped at the start step n of a refining method)")
     p.add_argument("--neighbours", type=int, default=5,
-                   help="k of mse-mean and mse-mean-refine: the retrieved training motions their start averages")
+                   help="k of mse-mean, pixels-mean and their -refine methods: the retrieved training motions their start "
+                        "averages")
     add_threads(p)
     p.add_argument("--overlays", default=None, help="directory for overlay PNGs of the first test episodes")
     p.add_argument("--overlay-count", type=int, default=3, help="test episodes with an overlay PNG")
@@ -121,8 +122,8 @@ def run(args: argparse.Namespace) -> int:
                             sampler=args.sampler, ddim_steps=args.ddim_steps, neighbours=args.neighbours,
                             models={k: os.path.abspath(v) for k, v in paths.items() if k in needed})
     runner = MethodRunner(models, args.data, args.start_step, args.seed, args.sampler, args.ddim_steps, args.neighbours)
-    if any(METHODS[m].start in ("mse", "mse-mean") for m in methods):
-        try:  # the training images MSE retrieval compares with: named before any episode runs
+    if any(METHODS[m].start in ("mse", "mse-mean", "pixels-mean") for m in methods):
+        try:  # the training images MSE and pixels-mean retrieval compare with: named before any episode runs
             runner.training_images(models["model"])
         except ValueError as err:
             raise InputError(f"{err}") from None

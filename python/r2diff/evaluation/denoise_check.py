@@ -133,21 +133,6 @@ def check(model_path: str, data: str, episodes: int, start_steps: list[int] | No
 
 # k of the mean of the k nearest training motions (k = 1: the paper's MSE retrieval, for the feature maps).
 RETRIEVAL_NEIGHBOURS = (1, 3, 5, 10)
-# Cells per side of the pixels rule's average-pooled image: coarse enough to forgive a few pixels of shift.
-PIXEL_CELLS = 16
-# The least standard deviation a cell is standardised by: a cell that varies less over the training images (the
-# background) is as good as constant, and dividing by its spread would weigh float rounding like a moved object.
-PIXEL_STD_FLOOR = 1e-3
-
-
-def pixel_codes(model, images):
-    """(B, C * PIXEL_CELLS^2): the channels the network reads (depth clipped as it clips them), average-pooled."""
-    import torch.nn.functional as F
-
-    from r2diff.model.data import clip_depth
-
-    pooled = F.adaptive_avg_pool2d(clip_depth(images, model.cfg.depth_clip)[:, : model.cfg.in_channels], PIXEL_CELLS)
-    return pooled.flatten(1)
 
 
 def retrieval_rules(mf, model, data: str, maps, images, errors) -> list[dict]:
@@ -158,15 +143,14 @@ def retrieval_rules(mf, model, data: str, maps, images, errors) -> list[dict]:
     import torch
 
     from r2diff.evaluation.methods import index_images
-    from r2diff.model.retrieval import feature_map_mse, feature_maps
+    from r2diff.model.retrieval import MseRetriever, PixelsMeanRetriever, Query, feature_maps
 
     motions = mf.index_motions
     train_images = index_images(mf, data)
-    train_maps = feature_maps(model, train_images, batch=8)
-    train_pixels, query_pixels = pixel_codes(model, train_images), pixel_codes(model, images)
-    mean, std = train_pixels.mean(0), train_pixels.std(0).clamp_min(PIXEL_STD_FLOOR)
-    rules = {"mse-mean": torch.stack([feature_map_mse(train_maps, maps[i : i + 1]) for i in range(len(maps))]),
-             "pixels-mean": torch.cdist((query_pixels - mean) / std, (train_pixels - mean) / std)}
+    retrievers = {"mse-mean": MseRetriever(motions, feature_maps(model, train_images, batch=8)),
+                  "pixels-mean": PixelsMeanRetriever(model, motions, train_images)}
+    queries = [Query(maps[i : i + 1], image=images[i : i + 1]) for i in range(len(maps))]
+    rules = {rule: torch.stack([r.distances(q) for q in queries]) for rule, r in retrievers.items()}
     rows = []
     for rule, distances in rules.items():
         order = torch.sort(distances, dim=1, stable=True).indices

@@ -19,7 +19,8 @@ import torch
 from r2diff.model import data as data_io
 from r2diff.model.export import load_model_file
 from r2diff.model.predict import noise_and_refine
-from r2diff.model.retrieval import CheatRetriever, MseRetriever, Retrieval, Retriever, SteRetriever, feature_maps
+from r2diff.model.retrieval import (CheatRetriever, MseRetriever, PixelsMeanRetriever, Retrieval, Retriever, SteRetriever,
+                                    feature_maps)
 
 @dataclass(frozen=True)
 class Method:
@@ -35,7 +36,7 @@ class Method:
 
 
 # The retrieval rules a start can name (DiffusionModel.retriever).
-RETRIEVALS = ("rule", "ste", "mse", "mse-mean", "cheat")
+RETRIEVALS = ("rule", "ste", "mse", "mse-mean", "pixels-mean", "cheat")
 METHODS = {
     "replay": Method(None, "the demonstration's own motion (the executor's ceiling, not a prediction)"),
     "r2diff-ret": Method("model", "R2-Diff: the model file's start (its retrieval rule: the mean of the nearest pooled "
@@ -52,6 +53,11 @@ METHODS = {
     "mse-mean": Method("model", "retrieval only: the mean of the k training motions of the smallest feature-map MSE "
                                 "(k: eval --neighbours)", "mse-mean"),
     "mse-mean-refine": Method("model", "the mse-mean motion, then R2-Diff's refinement from n", "mse-mean", refines=True),
+    "pixels-mean": Method("model", "retrieval only, no learning: the mean of the k training motions whose images' "
+                                   "16 x 16-pooled pixels, standardised per cell, are nearest (k: eval --neighbours)",
+                          "pixels-mean"),
+    "pixels-mean-refine": Method("model", "the pixels-mean motion, then R2-Diff's refinement from n", "pixels-mean",
+                                 refines=True),
     "cheat": Method("model", "retrieval only: the training motion nearest the ground truth (oracle)", "cheat"),
     "cheat-refine": Method("model", "Cheat retrieval, then R2-Diff's refinement from n", "cheat", refines=True),
     "dp": Method("dp_run", "Diffusion-Policy-style: ResNet-18 (GroupNorm) global condition, 1-D U-Net, cosine schedule"),
@@ -116,9 +122,9 @@ def index_images(model_file, data: str) -> torch.Tensor:
     for candidate in dict.fromkeys(c for c in (data, recorded) if c):
         if os.path.isfile(candidate) and is_training_dataset(model_file, candidate):
             return data_io.read_split(candidate, "train", model_file.model.cfg.image_size, len(model_file.index_motions)).images
-    raise ValueError(f"MSE retrieval compares the query with the images the model trained on, which the model file does "
-                     f"not hold: {data} is not the model's training dataset and its own ({recorded or 'not recorded'}) "
-                     "is not here")
+    raise ValueError(f"MSE and pixels-mean retrieval compare the query with the images the model trained on, which the "
+                     f"model file does not hold: {data} is not the model's training dataset and its own "
+                     f"({recorded or 'not recorded'}) is not here")
 
 
 class EncodedQuery:
@@ -127,14 +133,14 @@ class EncodedQuery:
     model's normalisation (for Cheat)."""
 
     def __init__(self, network, engine_image, image: torch.Tensor, truth: torch.Tensor):
-        self._network, self.engine_image, self._image, self.truth = network, engine_image, image, truth
+        self._network, self.engine_image, self.image, self.truth = network, engine_image, image, truth
         self._feature_map: torch.Tensor | None = None
 
     @property
     def feature_map(self) -> torch.Tensor:
         if self._feature_map is None:
             with torch.no_grad():
-                self._feature_map = self._network.encode(self._image)
+                self._feature_map = self._network.encode(self.image)
         return self._feature_map
 
 
@@ -189,6 +195,8 @@ class DiffusionModel:
             if start == "mse-mean":
                 return MseRetriever(self.index_motions, self._train_maps, neighbours, average=True)
             return MseRetriever(self.index_motions, self._train_maps)
+        if start == "pixels-mean":
+            return PixelsMeanRetriever(self.model, self.index_motions, train_images(), neighbours)
         if start == "cheat":
             return CheatRetriever(self.index_motions)
         raise ValueError(f"unknown retrieval {start!r}; known: {', '.join(RETRIEVALS)}")
@@ -267,7 +275,7 @@ class MethodRunner:
                  sampler: str = "ddpm", ddim_steps: int = 10, neighbours: int = 5):
         self.models = models  # "model" / "basic_model": DiffusionModel, run_key(kind): a learned baseline's policy
         self.start_step = start_step
-        self.neighbours = neighbours  # k of the mse-mean methods
+        self.neighbours = neighbours  # k of the mse-mean and pixels-mean methods
         self.seed = seed
         self.sampler, self.ddim_steps = sampler, ddim_steps  # of every diffusion method (not the dp baseline)
         self._train_images_path = train_images_path

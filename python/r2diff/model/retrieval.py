@@ -3,7 +3,8 @@
 The index is the J training motions a model file holds (normalised) with what each rule compares a query with:
 STE features along each motion (the paper's rule, the one the engine runs by default), pooled feature maps (the
 feature-map-mean rule), the training images' whole feature maps (the paper's MSE baseline, which the file does not
-hold) or the true motion itself (Cheat, an oracle for evaluation). Every rule ranks the entries by a distance, ties
+hold), the training images' pooled pixels (pixels-mean, the reference that learns nothing) or the true motion
+itself (Cheat, an oracle for evaluation). Every rule ranks the entries by a distance, ties
 to the lower entry; a rule that averages starts from the mean of its k nearest entries' motions, the others from
 each of them.
 """
@@ -17,8 +18,15 @@ from typing import Protocol
 import torch
 import torch.nn.functional as F
 
+from r2diff.model.data import clip_depth
 from r2diff.model.network import R2DiffNetwork
 from r2diff.schedule import dimension_weights
+
+# Cells per side of the pixels-mean rule's average-pooled image: coarse enough to forgive a few pixels of shift.
+PIXEL_CELLS = 16
+# The least standard deviation a cell is standardised by: a cell that varies less over the training images (the
+# background) is as good as constant, and dividing by its spread would weigh float rounding like a moved object.
+PIXEL_STD_FLOOR = 1e-3
 
 
 @torch.no_grad()
@@ -51,6 +59,13 @@ def feature_maps(model: R2DiffNetwork, images: torch.Tensor, batch: int = 32) ->
 def index_features(model: R2DiffNetwork, images: torch.Tensor, motions: torch.Tensor, batch: int = 32) -> torch.Tensor:
     """STE features (J, T, C) of each training image along its own motion."""
     return torch.cat([model.ste(model.encode(images[i : i + batch]), motions[i : i + batch]) for i in range(0, len(images), batch)])
+
+
+def pixel_codes(model: R2DiffNetwork, images: torch.Tensor) -> torch.Tensor:
+    """(B, C * PIXEL_CELLS^2): the channels the network reads of (B, 4, S, S) images (depth clipped as it clips
+    them), average-pooled to PIXEL_CELLS x PIXEL_CELLS cells."""
+    channels = clip_depth(images, model.cfg.depth_clip)[:, : model.cfg.in_channels]
+    return F.adaptive_avg_pool2d(channels, PIXEL_CELLS).flatten(1)
 
 
 def feature_map_mse(maps: torch.Tensor, feature_map: torch.Tensor) -> torch.Tensor:
@@ -112,6 +127,7 @@ class RetrievalQuery(Protocol):
 
     feature_map: torch.Tensor  # (1, C, S, S), the encoder's output for the query image
     truth: torch.Tensor | None  # (T, 10) its true motion, normalised; only Cheat, an oracle, reads it
+    image: torch.Tensor | None  # (1, 4, S, S), the network's input; only pixels-mean reads it
 
 
 @dataclass(frozen=True)
@@ -120,6 +136,7 @@ class Query:
 
     feature_map: torch.Tensor
     truth: torch.Tensor | None = None
+    image: torch.Tensor | None = None
 
 
 @dataclass(frozen=True)
@@ -208,6 +225,29 @@ class MseRetriever(DistanceRetriever):
 
     def distances(self, query: RetrievalQuery) -> torch.Tensor:
         return feature_map_mse(self.train_maps, query.feature_map)
+
+
+class PixelsMeanRetriever(DistanceRetriever):
+    """The reference that learns nothing: the mean motion of the k entries whose training images' pooled pixels
+    (pixel_codes), each cell standardised over the training images, are nearest the query's in Euclidean distance.
+    A learned encoder whose retrieval is no closer to the demonstrations reads the image no better than its pixels."""
+
+    averages = True
+
+    def __init__(self, model: R2DiffNetwork, motions: torch.Tensor, train_images: torch.Tensor, k: int = 1):
+        super().__init__(motions, k)
+        if len(train_images) != len(motions):
+            raise ValueError(f"pixels-mean: {len(train_images)} training images for an index of {len(motions)} motions")
+        self.model = model
+        codes = pixel_codes(model, train_images)
+        self.mean, self.std = codes.mean(0), codes.std(0).clamp_min(PIXEL_STD_FLOOR)
+        self.codes = (codes - self.mean) / self.std
+
+    def distances(self, query: RetrievalQuery) -> torch.Tensor:
+        if query.image is None:
+            raise ValueError("pixels-mean retrieval needs the query image")
+        code = (pixel_codes(self.model, query.image) - self.mean) / self.std
+        return torch.linalg.vector_norm(self.codes - code, dim=1)
 
 
 class CheatRetriever(DistanceRetriever):
