@@ -138,7 +138,7 @@ RETRIEVAL_NEIGHBOURS = (1, 3, 5, 10)
 def retrieval_rules(mf, model, data: str, maps, images, errors) -> list[dict]:
     """The starts a refinement could be given instead of the STE-retrieved motion, against the demonstration: the
     mean of the k training motions whose images' feature maps are nearest in mean squared difference (mse-mean),
-    and, as the reference that learns nothing, those whose pooled pixels are nearest after each pixel is
+    and, as the reference that learns nothing, those whose pooled pixels are nearest after each cell is
     standardised over the training images (pixels-mean): a learned encoder should retrieve better than that."""
     import torch
 
