@@ -390,7 +390,8 @@ def test_denoise_check_refines_ground_truth_and_names_bad_input(setup, tmp_path)
     train = cells(data_io.read_split(data, "train", size, len(model_file.index_motions)))
     test_split = data_io.read_split(data, "test", size)
     mean, std = train.mean(0), np.maximum(train.std(0, ddof=1), 1e-3)
-    nearest = np.linalg.norm(((cells(test_split) - mean) / std)[:, None] - ((train - mean) / std)[None], axis=-1).argsort(1, kind="stable")
+    standardised_test, standardised_train = (cells(test_split) - mean) / std, (train - mean) / std
+    nearest = np.linalg.norm(standardised_test[:, None] - standardised_train[None], axis=-1).argsort(1, kind="stable")
     index = model_file.normaliser.denormalise(model_file.index_motions.numpy().astype(np.float64))
     for k in (1, 3):
         errs = [motion_errors(index[order[:k]].mean(0), truth, camera) for order, truth in zip(nearest, test_split.motions)]

@@ -10,7 +10,7 @@ import sys
 from r2diff.commands import HelpFormatter, add_threads, summary
 from r2diff.baselines import KINDS
 from r2diff.errors import InputError, check_output_path, engine_message
-from r2diff.evaluation.methods import METHODS, run_key
+from r2diff.evaluation.methods import METHODS, TRAINING_IMAGE_RETRIEVALS, run_key
 
 DEFAULT_METHODS = "replay,r2diff-ret,r2diff-rand,ste,mse,cheat,cheat-refine"
 
@@ -122,7 +122,7 @@ def run(args: argparse.Namespace) -> int:
                             sampler=args.sampler, ddim_steps=args.ddim_steps, neighbours=args.neighbours,
                             models={k: os.path.abspath(v) for k, v in paths.items() if k in needed})
     runner = MethodRunner(models, args.data, args.start_step, args.seed, args.sampler, args.ddim_steps, args.neighbours)
-    if any(METHODS[m].start in ("mse", "mse-mean", "pixels-mean") for m in methods):
+    if any(METHODS[m].start in TRAINING_IMAGE_RETRIEVALS for m in methods):
         try:  # the training images MSE and pixels-mean retrieval compare with: named before any episode runs
             runner.training_images(models["model"])
         except ValueError as err:

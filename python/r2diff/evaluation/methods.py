@@ -37,6 +37,8 @@ class Method:
 
 # The retrieval rules a start can name (DiffusionModel.retriever).
 RETRIEVALS = ("rule", "ste", "mse", "mse-mean", "pixels-mean", "cheat")
+# Those that compare the query with the training images, which a model file does not hold (index_images).
+TRAINING_IMAGE_RETRIEVALS = ("mse", "mse-mean", "pixels-mean")
 METHODS = {
     "replay": Method(None, "the demonstration's own motion (the executor's ceiling, not a prediction)"),
     "r2diff-ret": Method("model", "R2-Diff: the model file's start (its retrieval rule: the mean of the nearest pooled "
