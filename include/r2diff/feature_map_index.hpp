@@ -11,7 +11,6 @@
 
 #include "r2diff/nearest.hpp"
 #include "r2diff/ops/parameters.hpp"
-#include "r2diff/thread_pool.hpp"
 
 namespace r2diff {
 
@@ -63,12 +62,7 @@ class FeatureMapIndex {
   // every entry's distance. Each distance is the same instructions wherever it runs, so the result is
   // bit-identical for any thread count.
   void search(const T* pooled_query, Index k, Index* indices, T* distances, T* all) const noexcept {
-    const Index n = map_values();
-    const ConstVectorMap<T> query(pooled_query, n);
-    parallel_for(count, n, [&](Index first, Index last) {
-      for (Index j = first; j < last; ++j)
-        all[j] = (ConstVectorMap<T>(maps_.data() + j * n, n) - query).squaredNorm() / T(n);
-    });
+    mean_squared_differences(maps_.data(), count, map_values(), pooled_query, all);
     select_nearest(all, count, k, indices, distances);
   }
 

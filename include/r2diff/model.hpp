@@ -15,6 +15,7 @@
 #include "r2diff/encoded_image.hpp"
 #include "r2diff/feature_map_index.hpp"
 #include "r2diff/image_encoder.hpp"
+#include "r2diff/pixel_index.hpp"
 #include "r2diff/preprocess.hpp"
 #include "r2diff/motion_basis.hpp"
 #include "r2diff/motion_timing.hpp"
@@ -32,7 +33,18 @@ inline constexpr int kModelFormatVersion = 1;
 enum class RetrievalRule {
   kSte,             // "ste" (the paper's; files without a rule): the nearest entry by STE distance
   kFeatureMapMean,  // "feature-map-mean": the mean motion of the k entries of nearest pooled feature maps
+  kPixelsMean,      // "pixels-mean": the mean motion of the k entries of nearest standardised pooled pixels
 };
+
+// The rule's name in the file (retrieval.rule).
+inline const char* rule_name(RetrievalRule rule) {
+  switch (rule) {
+    case RetrievalRule::kFeatureMapMean: return "feature-map-mean";
+    case RetrievalRule::kPixelsMean: return "pixels-mean";
+    case RetrievalRule::kSte: break;
+  }
+  return "ste";
+}
 
 enum class Start {
   kRetrieved,  // R2-Diff: refine the retrieved motions from step n
@@ -124,7 +136,7 @@ class Model {
     image_.resize(static_cast<std::size_t>(S * S * config_.in_channels));
     retrieval_ = index_.workspace(std::max(options.threads, 1));
     pooled_query_.resize(static_cast<std::size_t>(feature_maps_.map_values()));
-    map_distances_.resize(static_cast<std::size_t>(feature_maps_.count));
+    neighbour_distances_.resize(static_cast<std::size_t>(averages() ? index_.count : 0));
     work_.output.resize(static_cast<std::size_t>(denoiser_.max_batch() * states));
     work_.noise.resize(static_cast<std::size_t>(denoiser_.max_batch() * states));
     work_.taus.resize(static_cast<std::size_t>(schedule_.steps() + 1));
@@ -141,9 +153,13 @@ class Model {
   const Camera& camera() const { return camera_; }
   const RetrievalIndex<T>& index() const { return index_; }
   RetrievalRule retrieval_rule() const { return rule_; }
-  // Entries a feature-map-mean start averages (1 under the STE rule).
+  // Whether the rule starts from the mean of its neighbours (feature-map-mean, pixels-mean) rather than from each
+  // of its k nearest entries (STE).
+  bool averages() const { return rule_ != RetrievalRule::kSte; }
+  // Entries a mean rule's start averages (1 under the STE rule).
   Index neighbours() const { return neighbours_; }
-  const FeatureMapIndex<T>& feature_maps() const { return feature_maps_; }  // empty (count 0) under STE
+  const FeatureMapIndex<T>& feature_maps() const { return feature_maps_; }  // empty (count 0) unless feature-map-mean
+  const PixelIndex<T>& pixels() const { return pixels_; }  // empty (count 0) unless pixels-mean
   const MotionTiming& timing() const { return timing_; }
   const Preprocessor<T>& preprocessor() const { return preprocessor_; }
   int refine_step() const { return refine_step_; }
@@ -168,16 +184,24 @@ class Model {
 
   // The caller's storage of one encoded image (allocates: make it once, outside the control loop). Every
   // stage below that takes an EncodedImage expects one of these, written by encode().
-  EncodedImage<T> make_encoded_image() const { return EncodedImage<T>(config_.image_size, config_.feature_dim); }
+  EncodedImage<T> make_encoded_image() const {
+    return EncodedImage<T>(config_.image_size, config_.feature_dim, pixels_.code_values());
+  }
+  // Whether `image` has the shape of this model's encoded images (make_encoded_image).
+  bool fits(const EncodedImage<T>& image) const noexcept {
+    return image.fits(config_.image_size, config_.feature_dim, pixels_.code_values());
+  }
 
-  // Step 1: validate and preprocess the stored RGB-D image, run the encoder into `out`. An RGB-only model reads
-  // no depth (it may be null). An `out` not made by this model is kInvalidArgument.
+  // Step 1: validate and preprocess the stored RGB-D image, run the encoder into `out` (and, under the
+  // pixels-mean rule, code its pixels). An RGB-only model reads no depth (it may be null). An `out` not made by
+  // this model is kInvalidArgument.
   Status encode(const std::uint8_t* rgb, const float* depth, Index height, Index width, EncodedImage<T>& out,
                 DepthRange range = {}) noexcept {
-    if (!out.fits(config_.image_size, config_.feature_dim)) return Status::kInvalidArgument;
+    if (!fits(out)) return Status::kInvalidArgument;
     const Status status = preprocessor_.validate(rgb, depth, height, width, range);
     if (status != Status::kOk) return status;
     preprocessor_(rgb, depth, image_.data());
+    if (rule_ == RetrievalRule::kPixelsMean) pixels_.encode(image_.data(), out.pixel_code());
     encoder_.network_input(image_.data());
     encoder_(image_.data(), out.data());
     return Status::kOk;
@@ -188,14 +212,15 @@ class Model {
     index_.search(denoiser_.ste(), image.data(), k, indices, distances, retrieval_);
   }
 
-  // Step 2 of the feature-map-mean rule: the k entries whose pooled feature maps lie nearest the encoded
-  // image's (mean squared difference), best first; every entry's distance (J values) into `every_distance`
-  // when it is not null. Precondition: retrieval_rule() is kFeatureMapMean, 1 <= k <= J.
-  void retrieve_by_feature_map(const EncodedImage<T>& image, Index k, Index* indices, T* distances,
-                               T* every_distance = nullptr) noexcept {
+  // Step 2 of a mean rule: the k entries whose pooled feature maps (feature-map-mean) or standardised pixel
+  // codes (pixels-mean) lie nearest the encoded image's (mean squared difference), best first; every entry's
+  // distance (J values) into `every_distance` when it is not null. Precondition: averages(), 1 <= k <= J.
+  void retrieve_neighbours(const EncodedImage<T>& image, Index k, Index* indices, T* distances,
+                           T* every_distance = nullptr) noexcept {
+    T* all = every_distance ? every_distance : neighbour_distances_.data();
+    if (rule_ == RetrievalRule::kPixelsMean) return pixels_.search(image.pixel_code(), k, indices, distances, all);
     feature_maps_.pool_map(image.data(), pooled_query_.data());
-    feature_maps_.search(pooled_query_.data(), k, indices, distances,
-                         every_distance ? every_distance : map_distances_.data());
+    feature_maps_.search(pooled_query_.data(), k, indices, distances, all);
   }
 
   // The mean of k index motions (T x 10, normalised): the normalisation is affine per dimension, so it is the
@@ -289,7 +314,8 @@ class Model {
         {"normaliser", {"min", "max"}, {}},
         {"camera", {"intrinsics", "extrinsics"}, {"name", "stored_image_size"}},
         {"preprocess", {"stored_image_size"}, {"network_image_size", "box_factor", "rgb_scale", "depth"}},
-        {"retrieval", {"count", "motions", "features"}, {"distance", "rule", "neighbours", "pool", "pooled_maps"}},
+        {"retrieval", {"count", "motions", "features"},
+         {"distance", "rule", "neighbours", "pool", "pooled_maps", "pixel_codes", "pixel_mean", "pixel_std"}},
         {"selftest", {"refine_step", "retrieved_index", "tolerance"}, {"mode", "top_k", "neighbours"}},
         {"motion", {"point"}, {"durations"}},
     };
@@ -329,21 +355,27 @@ class Model {
     return std::vector<double>(betas.begin(), betas.end());
   }
 
-  // retrieval.rule and, for feature-map-mean, its neighbours, pool and pooled maps.
+  // retrieval.rule and, for a mean rule, its neighbours, pool and index tensors.
   void read_retrieval_rule() {
     const std::string& where = file_.path();
     const std::string rule = metadata_string(meta_, where, "retrieval", "rule", "ste");
     if (rule == "ste") return;
-    if (rule != "feature-map-mean")
-      throw Error(where + ": retrieval.rule '" + rule + "' is not known (this engine reads 'ste' and 'feature-map-mean')");
-    rule_ = RetrievalRule::kFeatureMapMean;
+    if (rule != "feature-map-mean" && rule != "pixels-mean")
+      throw Error(where + ": retrieval.rule '" + rule +
+                  "' is not known (this engine reads 'ste', 'feature-map-mean' and 'pixels-mean')");
+    rule_ = rule == "pixels-mean" ? RetrievalRule::kPixelsMean : RetrievalRule::kFeatureMapMean;
     neighbours_ = metadata_field(meta_, where, "retrieval", "neighbours", Index{0});
     if (neighbours_ < 1 || neighbours_ > index_.count)
       throw Error(where + ": retrieval.neighbours " + std::to_string(neighbours_) + " outside 1..J = " +
                   std::to_string(index_.count));
-    feature_maps_ = FeatureMapIndex<T>::load(file_, metadata_string(meta_, where, "retrieval", "pooled_maps", "retrieval.pooled_maps"),
-                                             index_.count, config_.image_size, config_.feature_dim,
-                                             metadata_field(meta_, where, "retrieval", "pool", Index{0}));
+    const Index pool = metadata_field(meta_, where, "retrieval", "pool", Index{0});
+    auto tensor = [&](const char* key) { return metadata_string(meta_, where, "retrieval", key, (std::string("retrieval.") + key).c_str()); };
+    if (rule_ == RetrievalRule::kFeatureMapMean)
+      feature_maps_ = FeatureMapIndex<T>::load(file_, tensor("pooled_maps"), index_.count, config_.image_size,
+                                               config_.feature_dim, pool);
+    else
+      pixels_ = PixelIndex<T>::load(file_, tensor("pixel_codes"), tensor("pixel_mean"), tensor("pixel_std"), index_.count,
+                                    config_.image_size, config_.in_channels, pool, config_.depth_clip);
   }
 
   // A weight the engine does not consume means the file and the engine disagree about the architecture.
@@ -365,6 +397,7 @@ class Model {
   RetrievalRule rule_ = RetrievalRule::kSte;
   Index neighbours_ = 1;
   FeatureMapIndex<T> feature_maps_;
+  PixelIndex<T> pixels_;
   MotionTiming timing_;
   Preprocessor<T> preprocessor_;
   Camera camera_;
@@ -372,7 +405,8 @@ class Model {
   int refine_step_ = 0;
   Buffer<T> image_;  // the preprocessed network input of encode()
   RetrievalWorkspace<T> retrieval_;
-  Buffer<T> pooled_query_, map_distances_;  // the feature-map-mean rule's scratch: P x P x C and J
+  Buffer<T> pooled_query_;  // the feature-map-mean rule's scratch: P x P x C
+  Buffer<T> neighbour_distances_;  // a mean rule's scratch: J
   RefinementWorkspace<T> work_;
   Buffer<T> start_;  // max_batch x T x 10: the retrieved starts, when the correction is kept to K' terms
 };

@@ -1,9 +1,11 @@
-// The k smallest of a list of distances, best first: the serial selection both retrieval indexes end with.
+// The k smallest of a list of distances, best first: the serial selection every retrieval index ends with, and
+// the distance both mean rules rank their codes by.
 #pragma once
 
 #include <limits>
 
 #include "r2diff/tensor.hpp"
+#include "r2diff/thread_pool.hpp"
 
 namespace r2diff {
 
@@ -27,6 +29,17 @@ void select_nearest(const T* values, Index count, Index k, Index* indices, T* di
     distances[slot] = d;
     indices[slot] = j;
   }
+}
+
+// all[j] = the mean squared difference between query and codes[j], for the `count` codes of `values` values each
+// (count x values, row-major), on the current thread pool. Each distance is the same instructions wherever it
+// runs, so the result is bit-identical for any thread count. Allocates nothing.
+template <typename T>
+void mean_squared_differences(const T* codes, Index count, Index values, const T* query, T* all) noexcept {
+  const ConstVectorMap<T> q(query, values);
+  parallel_for(count, values, [&](Index first, Index last) {
+    for (Index j = first; j < last; ++j) all[j] = (ConstVectorMap<T>(codes + j * values, values) - q).squaredNorm() / T(values);
+  });
 }
 
 }  // namespace r2diff

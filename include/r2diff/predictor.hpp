@@ -24,7 +24,7 @@ struct PredictorOptions {
   int start_step = -1;         // n; -1 takes the model file's refine_step (N / 2)
   Sampler sampler = Sampler::kDdpm;
   int ddim_steps = 10;         // S, for Sampler::kDdim
-  Index top_k = 1;             // retrieved candidates refined together as one batch (1 under feature-map-mean)
+  Index top_k = 1;             // retrieved candidates refined together as one batch (1 under a mean rule)
   Start start = Start::kRetrieved;
   DepthRange depth_range;      // accepted depth values, metres
   bool run_self_test = true;   // run the model file's self-test at load
@@ -41,10 +41,10 @@ struct Prediction {
   Status status = Status::kOk;
   Index candidates = 0;  // k
   Index states = 0;      // T
-  // k index entries, best first (-1 in random mode); under the feature-map-mean rule the nearest neighbour.
+  // k index entries, best first (-1 in random mode); under a mean rule the nearest neighbour.
   std::vector<Index> retrieved;
-  std::vector<T> distances;        // their distances: STE, or pooled feature-map mean squared difference
-  std::vector<Index> neighbours;   // feature-map-mean: the entries whose mean motion is the start, best first
+  std::vector<T> distances;        // their distances: STE, or a mean rule's mean squared difference of codes
+  std::vector<Index> neighbours;   // a mean rule: the entries whose mean motion is the start, best first
   std::vector<T> neighbour_distances;
   std::vector<T> start;            // k x T x 10, the normalised motions refinement started from
   std::vector<T> normalised;       // k x T x 10, refined, normalised
@@ -52,7 +52,7 @@ struct Prediction {
   std::vector<double> position;    // k x T x 3, world frame (metres)
   std::vector<double> quaternion;  // k x T x 4, world frame (w, x, y, z)
   std::vector<double> grasp;       // k x T, 1 = open
-  // k: controller steps each motion spans, its retrieved entry's demonstration length (feature-map-mean: the
+  // k: controller steps each motion spans, its retrieved entry's demonstration length (a mean rule: the
   // mean of its neighbours' lengths; random start: the index's median); what a controller paces the motion by when model().timing().point() is kMocap.
   std::vector<double> duration;
   Timing timing;
@@ -77,11 +77,11 @@ class Predictor {
     if (options_.top_k > model_.index().count)
       throw Error("predictor: top_k " + std::to_string(options_.top_k) + " exceeds the index size " +
                   std::to_string(model_.index().count));
-    const bool mean_start = options_.start == Start::kRetrieved && model_.retrieval_rule() == RetrievalRule::kFeatureMapMean;
+    const bool mean_start = options_.start == Start::kRetrieved && model_.averages();
     if (mean_start && options_.top_k != 1)
       throw Error("predictor: " + model_path + " starts from the mean of its " + std::to_string(model_.neighbours()) +
-                  " feature-map neighbours (retrieval.rule feature-map-mean): one start, so top_k must be 1, got " +
-                  std::to_string(options_.top_k));
+                  " neighbours (retrieval.rule " + rule_name(model_.retrieval_rule()) +
+                  "): one start, so top_k must be 1, got " + std::to_string(options_.top_k));
     const Index k = options_.top_k, T_ = model_.config().motion_length, D = model_.config().state_dim;
     out_.candidates = k;
     out_.states = T_;
@@ -126,7 +126,7 @@ class Predictor {
     const Index k = options_.top_k, count = out_.states * model_.config().state_dim;
     if (!out_.neighbours.empty()) {
       const Index m = model_.neighbours();
-      model_.retrieve_by_feature_map(image_, m, out_.neighbours.data(), out_.neighbour_distances.data());
+      model_.retrieve_neighbours(image_, m, out_.neighbours.data(), out_.neighbour_distances.data());
       model_.mean_motion(out_.neighbours.data(), m, out_.start.data());
       out_.retrieved[0] = out_.neighbours[0];
       out_.distances[0] = out_.neighbour_distances[0];

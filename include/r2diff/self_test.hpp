@@ -14,7 +14,7 @@
 namespace r2diff {
 
 struct SelfTestResult {
-  bool retrieved_match = false;  // the recorded entries (STE: the nearest; feature-map-mean: the k neighbours)
+  bool retrieved_match = false;  // the recorded entries (STE: the nearest; a mean rule: the k neighbours)
   double max_abs_error = 0;      // against selftest.expected, normalised units
   double tolerance = 0;
 };
@@ -41,9 +41,9 @@ Index nearest(Model<T>& model, const EncodedImage<T>& image, bool& match) {
   return std::max<Index>(best, 0);
 }
 
-// The feature-map-mean rule's: the k nearest entries against selftest.neighbours, the recorded k entries. A
-// recorded entry the engine ranks just outside the k (its distance within a relative 1e-5 of the k-th: float32
-// pooling sums in another order than PyTorch's) still matches, and the recorded entries are averaged.
+// A mean rule's: the k nearest entries against selftest.neighbours, the recorded k entries. A recorded entry the
+// engine ranks just outside the k (its distance within a relative 1e-5 of the k-th: float32 pooling sums in
+// another order than PyTorch's) still matches, and the recorded entries are averaged.
 template <typename T>
 std::vector<Index> neighbours(Model<T>& model, const EncodedImage<T>& image, bool& match) {
   const auto& section = model.metadata("selftest");
@@ -59,7 +59,7 @@ std::vector<Index> neighbours(Model<T>& model, const EncodedImage<T>& image, boo
   }
   std::vector<Index> found(static_cast<std::size_t>(k));
   std::vector<T> distances(static_cast<std::size_t>(k)), every(static_cast<std::size_t>(count));
-  model.retrieve_by_feature_map(image, k, found.data(), distances.data(), every.data());
+  model.retrieve_neighbours(image, k, found.data(), distances.data(), every.data());
   const double kth = double(distances.back());
   match = true;
   for (Index entry : expected)
@@ -90,9 +90,10 @@ SelfTestResult self_test(Model<T>& model) {
   if (model.encode(rgb.data(), reads_depth ? depth.data() : nullptr, S, S, image, DepthRange{-1e30, 1e30}) != Status::kOk)
     throw Error(path + ": selftest image is not usable");
   const std::string mode = metadata_string(model.raw_metadata(), path, "selftest", "mode", "ste");
-  const bool by_mean = model.retrieval_rule() == RetrievalRule::kFeatureMapMean;
-  if ((mode == "feature-map-mean") != by_mean)
-    throw Error(path + ": the self-test retrieves by '" + mode + "', the file's retrieval.rule differs");
+  const bool by_mean = model.averages();
+  if (mode != rule_name(model.retrieval_rule()))
+    throw Error(path + ": the self-test retrieves by '" + mode + "', the file's retrieval.rule by '" +
+                rule_name(model.retrieval_rule()) + "'");
   std::vector<T> x(static_cast<std::size_t>(states));
   if (by_mean) {
     const std::vector<Index> entries = self_test_detail::neighbours(model, image, result.retrieved_match);

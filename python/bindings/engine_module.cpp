@@ -212,10 +212,11 @@ py::dict predict(Predictor& predictor, const py::handle& rgb_in, const py::handl
   return result;
 }
 
-// An EncodedImage another model's encode() wrote is a ValueError: its feature map has another shape.
+// An EncodedImage another model's encode() wrote is a ValueError: its feature map (or pixel code) has another
+// shape.
 const EncodedImage& own_image(const Predictor& p, const EncodedImage& image) {
   const auto& config = p.model().config();
-  if (!image.fits(config.image_size, config.feature_dim))
+  if (!p.model().fits(image))
     throw py::value_error("image: an encoded image of " + std::to_string(image.side()) + " x " + std::to_string(image.side()) +
                           " x " + std::to_string(image.channels()) + ", this model's are " + std::to_string(config.image_size) +
                           " x " + std::to_string(config.image_size) + " x " + std::to_string(config.feature_dim) +
@@ -223,8 +224,8 @@ const EncodedImage& own_image(const Predictor& p, const EncodedImage& image) {
   return image;
 }
 
-// The k index entries nearest the encoded image by the model's STE search, or by pooled feature maps.
-py::tuple nearest(Predictor& p, const EncodedImage& image, r2diff::Index k, bool by_feature_map) {
+// The k index entries nearest the encoded image by the model's STE search, or by its mean rule's codes.
+py::tuple nearest(Predictor& p, const EncodedImage& image, r2diff::Index k, bool by_mean_rule) {
   if (k < 1 || k > p.model().index().count) throw py::value_error("k outside 1..J");
   own_image(p, image);
   std::vector<r2diff::Index> indices(static_cast<std::size_t>(k));
@@ -232,8 +233,8 @@ py::tuple nearest(Predictor& p, const EncodedImage& image, r2diff::Index k, bool
   {
     py::gil_scoped_release release;
     r2diff::ThreadPool::Scope scope(&p.pool());
-    if (by_feature_map)
-      p.model().retrieve_by_feature_map(image, k, indices.data(), distances.data());
+    if (by_mean_rule)
+      p.model().retrieve_neighbours(image, k, indices.data(), distances.data());
     else
       p.model().retrieve(image, k, indices.data(), distances.data());
   }
@@ -400,13 +401,15 @@ void bind(py::module_& m) {
           [](Predictor& p, const EncodedImage& image, r2diff::Index k) { return nearest(p, image, k, false); },
           "image"_a, "k"_a, "the k nearest index entries of an encoded image and their STE distances")
       .def(
-          "retrieve_by_feature_map",
+          "retrieve_neighbours",
           [](Predictor& p, const EncodedImage& image, r2diff::Index k) {
-            if (p.model().retrieval_rule() != r2diff::RetrievalRule::kFeatureMapMean)
-              throw py::value_error("the model file holds no pooled feature maps (retrieval.rule is ste)");
+            if (!p.model().averages())
+              throw py::value_error("the model file's retrieval.rule is ste: it holds no codes a mean rule compares");
             return nearest(p, image, k, true);
           },
-          "image"_a, "k"_a, "the k index entries of nearest pooled feature maps and their mean squared differences")
+          "image"_a, "k"_a,
+          "the k index entries nearest by the file's mean rule (pooled feature maps or standardised pixels) and their "
+          "mean squared differences")
       .def("refine", &refine, "image"_a, "start"_a, "noise"_a, "n"_a, "sampler"_a = r2diff::Sampler::kDdpm,
            "ddim_steps"_a = 10,
            "refinement with injected noise (DDPM, or DDIM over ddim_steps) conditioned on an encoded image; start None = "
@@ -424,9 +427,7 @@ void bind(py::module_& m) {
           "x"_a, "normalised states (T, 10) -> pixels, metres, r6d, grasp (the dataset's units)")
       .def_property_readonly("start_step", &Predictor::start_step)
       .def_property_readonly("retrieval_rule",
-                             [](const Predictor& p) {
-                               return p.model().retrieval_rule() == r2diff::RetrievalRule::kSte ? "ste" : "feature-map-mean";
-                             })
+                             [](const Predictor& p) { return r2diff::rule_name(p.model().retrieval_rule()); })
       .def_property_readonly("neighbours", [](const Predictor& p) { return p.model().neighbours(); })
       .def_property_readonly("steps", [](const Predictor& p) { return p.model().schedule().steps(); })
       .def_property_readonly("stored_image_size", [](const Predictor& p) { return p.model().preprocessor().stored_size; })

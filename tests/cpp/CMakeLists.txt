@@ -40,7 +40,8 @@ find_program(R2DIFF_PYTHON NAMES python3 python REQUIRED)
 add_test(NAME golden_ops COMMAND ${R2DIFF_PYTHON} ${PROJECT_SOURCE_DIR}/tests/golden/make_op_goldens.py ${R2DIFF_GOLDEN_DIR})
 add_test(NAME golden_model COMMAND ${R2DIFF_PYTHON} -m r2diff.cli export --golden ${R2DIFF_GOLDEN_DIR})
 add_test(NAME golden_malformed COMMAND ${R2DIFF_PYTHON} ${PROJECT_SOURCE_DIR}/tests/golden/make_malformed_models.py
-         ${R2DIFF_GOLDEN_DIR}/model.safetensors ${R2DIFF_GOLDEN_DIR}/malformed ${R2DIFF_GOLDEN_DIR}/model_mean.safetensors)
+         ${R2DIFF_GOLDEN_DIR}/model.safetensors ${R2DIFF_GOLDEN_DIR}/malformed ${R2DIFF_GOLDEN_DIR}/model_mean.safetensors
+         ${R2DIFF_GOLDEN_DIR}/model_pixels.safetensors)
 set_tests_properties(golden_malformed PROPERTIES DEPENDS golden_model)
 set_tests_properties(golden_ops golden_model golden_malformed PROPERTIES FIXTURES_SETUP golden TIMEOUT 300)
 

@@ -55,6 +55,11 @@ INSTANTIATE_TEST_SUITE_P(
                       Case{"pool_not_dividing", "retrieval.pool 5 does not divide the feature map size 32"},
                       Case{"missing_pooled_maps", "missing tensor 'retrieval.maps'"},
                       Case{"missing_selftest_neighbours", "selftest.neighbours must list the 3 entries"},
+                      Case{"zero_pixel_std", "tensor 'retrieval.pixel_std' holds 0.000000 at element 5, a standard deviation must be positive"},
+                      Case{"nan_pixel_code", "tensor 'retrieval.pixel_codes' holds a non-finite value at element 7"},
+                      Case{"missing_pixel_mean", "missing tensor 'retrieval.mean'"},
+                      Case{"pixel_pool_of_other_cells", "tensor 'retrieval.pixel_codes' has shape [8, 16, 16, 4], expected [8, 8, 8, 4]"},
+                      Case{"selftest_of_other_rule", "the self-test retrieves by 'feature-map-mean', the file's retrieval.rule by 'pixels-mean'"},
                       Case{"failed_selftest", "self-test failed"}),
     [](const ::testing::TestParamInfo<Case>& param_info) { return std::string(param_info.param.file); });
 

@@ -35,6 +35,9 @@ std::string rgb_model_path() { return std::string(R2DIFF_GOLDEN_DIR) + "/model_r
 // model.safetensors' weights under the feature-map-mean retrieval rule: the mean of 3 entries' motions, by
 // feature maps pooled over 4 x 4 windows.
 std::string mean_model_path() { return std::string(R2DIFF_GOLDEN_DIR) + "/model_mean.safetensors"; }
+// model_depth_clip.safetensors' network (centred images, depth clipped at 1.25 m) under the pixels-mean rule: the
+// mean of 3 entries' motions, by pixels pooled over 2 x 2 windows and standardised per cell.
+std::string pixels_model_path() { return std::string(R2DIFF_GOLDEN_DIR) + "/model_pixels.safetensors"; }
 
 PredictorOptions options(int threads, std::uint64_t seed, Sampler sampler = Sampler::kDdpm, Index top_k = 1) {
   PredictorOptions o;
@@ -64,10 +67,11 @@ TEST(Predictor, AllocationCounterSeesAllocations) {
 TEST(Predictor, PredictAllocatesNothingAfterTheFirstCall) {
   for (const auto& path : {model_path(), basis_model_path(), sample_model_path(), v_model_path(), centred_model_path(),
                            depth_clip_model_path(), conv_model_path(), spectrum_model_path(), bspline_model_path(),
-                           correction_model_path(), mean_model_path(), rgb_model_path()}) {
+                           correction_model_path(), mean_model_path(), pixels_model_path(), rgb_model_path()}) {
   for (const int threads : {1, 2}) {
     for (const Sampler sampler : {Sampler::kDdpm, Sampler::kDdim}) {
-      Predictor<float> predictor(path, options(threads, 7, sampler, path == mean_model_path() ? 1 : 3));
+      const bool averages = path == mean_model_path() || path == pixels_model_path();
+      Predictor<float> predictor(path, options(threads, 7, sampler, averages ? 1 : 3));
       const auto& in = testing::golden_scene();
       predictor.predict(in.rgb.data(), in.depth.data(), in.size, in.size);  // warm-up
       allocations = 0;
@@ -338,6 +342,72 @@ TEST(Predictor, FeatureMapMeanStartsFromTheMeanOfTheNearestPooledMaps) {
   Predictor<float> ste(model_path(), options(1, 5));
   EXPECT_EQ(ste.model().retrieval_rule(), RetrievalRule::kSte);
   EXPECT_TRUE(ste.predict(in.rgb.data(), in.depth.data(), in.size, in.size).neighbours.empty());
+}
+
+// The pixels-mean start, against a reference built here from the raw scene: RGB / 255 and depth averaged over the
+// stored 2 x 2 blocks, depth clipped at the config's 1.25 m (before the centring the network applies), averaged
+// over 2 x 2 cells, each cell standardised by the file's mean and standard deviation; the stored codes' mean
+// squared differences rank the neighbours, which must be those PyTorch recorded at export (selftest.neighbours).
+TEST(Predictor, PixelsMeanStartsFromTheMeanOfTheNearestStandardisedPixels) {
+  PredictorOptions o = options(2, 5);
+  o.start_step = 0;
+  Predictor<float> predictor(pixels_model_path(), o);
+  Model<float>& model = predictor.model();
+  ASSERT_EQ(model.retrieval_rule(), RetrievalRule::kPixelsMean);
+  ASSERT_TRUE(model.averages());
+  ASSERT_EQ(model.neighbours(), 3);
+  ASSERT_GT(model.config().depth_clip, 0.0);
+  ASSERT_TRUE(model.config().center_image);
+  const auto& in = testing::golden_scene();
+  const auto& out = predictor.predict(in.rgb.data(), in.depth.data(), in.size, in.size);
+  ASSERT_EQ(out.status, Status::kOk);
+
+  const SafetensorsFile file(pixels_model_path());
+  const Index J = model.index().count, S = model.config().image_size, f = in.size / S, pool = 2, P = S / pool, C = 4,
+              n = P * P * C, count = model.config().motion_length * 10;
+  const auto codes = file.read<double>("retrieval.pixel_codes", {J, P, P, C});
+  const auto mean = file.read<double>("retrieval.pixel_mean", {P, P, C});
+  const auto std_dev = file.read<double>("retrieval.pixel_std", {P, P, C});
+  std::vector<double> query(static_cast<std::size_t>(n), 0.0);
+  for (Index y = 0; y < S; ++y)
+    for (Index x = 0; x < S; ++x) {
+      double pixel[4] = {0, 0, 0, 0};
+      for (Index dy = 0; dy < f; ++dy)
+        for (Index dx = 0; dx < f; ++dx) {
+          const Index p = (y * f + dy) * in.size + x * f + dx;
+          for (Index c = 0; c < 3; ++c) pixel[c] += in.rgb[static_cast<std::size_t>(p * 3 + c)] / 255.0 / double(f * f);
+          pixel[3] += in.depth[static_cast<std::size_t>(p)] / double(f * f);
+        }
+      pixel[3] = std::min(pixel[3], model.config().depth_clip);
+      for (Index c = 0; c < C; ++c) query[static_cast<std::size_t>(((y / pool) * P + x / pool) * C + c)] += pixel[c] / double(pool * pool);
+    }
+  for (Index i = 0; i < n; ++i) query[static_cast<std::size_t>(i)] = (query[static_cast<std::size_t>(i)] - mean[i]) / std_dev[i];
+  std::vector<std::pair<double, Index>> ranked;
+  for (Index j = 0; j < J; ++j) {
+    double sum = 0;
+    for (Index i = 0; i < n; ++i) sum += std::pow(codes[static_cast<std::size_t>(j * n + i)] - query[static_cast<std::size_t>(i)], 2);
+    ranked.emplace_back(sum / double(n), j);
+  }
+  std::sort(ranked.begin(), ranked.end());
+  const auto meta = nlohmann::json::parse(file.metadata_value("selftest"));
+  ASSERT_EQ(out.neighbours.size(), 3u);
+  for (std::size_t c = 0; c < 3; ++c) {
+    EXPECT_EQ(out.neighbours[c], ranked[c].second);
+    EXPECT_NEAR(out.neighbour_distances[c], ranked[c].first, 1e-5 * ranked[c].first);
+    EXPECT_EQ(out.neighbours[c], meta["neighbours"][c].get<Index>());
+  }
+  for (Index i = 0; i < count; ++i)
+    EXPECT_NEAR(out.start[i], (model.index().motion(out.neighbours[0])[i] + model.index().motion(out.neighbours[1])[i] +
+                               model.index().motion(out.neighbours[2])[i]) / 3,
+                1e-6);
+  EXPECT_EQ(out.normalised, out.start);
+  o.top_k = 2;
+  EXPECT_THROW(Predictor<float>(pixels_model_path(), o), Error);
+  // An image encoded by a model without the pixel rule has no code: this model refuses it.
+  Predictor<float> ste(model_path(), options(1, 5));
+  EncodedImage<float> other = ste.model().make_encoded_image();
+  EXPECT_FALSE(model.fits(other));
+  EXPECT_EQ(model.encode(in.rgb.data(), in.depth.data(), in.size, in.size, other), Status::kInvalidArgument);
 }
 
 TEST(Predictor, RandomStartAndDdimRun) {

@@ -16,10 +16,12 @@ set(R2DIFF_FUZZ_SECONDS 60 CACHE STRING "Length of the fuzz test in the test com
 set(R2DIFF_FUZZ_WORK "${PROJECT_BINARY_DIR}/fuzz" CACHE PATH "Seeds, corpus and findings of the fuzz test")
 add_test(NAME fuzz_seeds
          COMMAND ${CMAKE_COMMAND} -E env PYTHONPATH=${PROJECT_SOURCE_DIR}/python
-                 ${R2DIFF_PYTHON} ${CMAKE_CURRENT_SOURCE_DIR}/make_seed_model.py ${R2DIFF_FUZZ_WORK}/seeds/model.safetensors)
+                 ${R2DIFF_PYTHON} ${CMAKE_CURRENT_SOURCE_DIR}/make_seed_model.py ${R2DIFF_FUZZ_WORK}/seeds/model.safetensors
+                 ${R2DIFF_FUZZ_WORK}/seeds/model_pixels.safetensors)
 add_test(NAME fuzz_seeds_malformed
          COMMAND ${R2DIFF_PYTHON} ${PROJECT_SOURCE_DIR}/tests/golden/make_malformed_models.py
-                 ${R2DIFF_FUZZ_WORK}/seeds/model.safetensors ${R2DIFF_FUZZ_WORK}/seeds)
+                 ${R2DIFF_FUZZ_WORK}/seeds/model.safetensors ${R2DIFF_FUZZ_WORK}/seeds
+                 ${R2DIFF_FUZZ_WORK}/seeds/model.safetensors ${R2DIFF_FUZZ_WORK}/seeds/model_pixels.safetensors)
 set_tests_properties(fuzz_seeds_malformed PROPERTIES DEPENDS fuzz_seeds)
 set_tests_properties(fuzz_seeds fuzz_seeds_malformed PROPERTIES FIXTURES_SETUP fuzz_seeds TIMEOUT 120)
 add_test(NAME fuzz_model_file_short

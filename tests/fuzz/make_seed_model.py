@@ -1,7 +1,8 @@
 """The fuzzer's seed: the smallest complete model file (docs/model-format.md), a few kilobytes, so that each
 mutated input is cheap to load and the fuzzer spends its executions on the loader's logic.
 
-Usage: python make_seed_model.py OUT.safetensors
+Usage: python make_seed_model.py OUT.safetensors [PIXELS_OUT.safetensors]
+With PIXELS_OUT, also the same model under the pixels-mean rule, so its fields and codes are fuzzed as well.
 """
 
 import sys
@@ -14,7 +15,7 @@ from r2diff.model import data as data_io
 from r2diff.model.config import ModelConfig
 from r2diff.model.export import make_selftest, write_model_file
 from r2diff.model.network import R2DiffNetwork
-from r2diff.model.retrieval import RetrievalRule, index_features, index_pooled_maps
+from r2diff.model.retrieval import PixelIndex, RetrievalRule, index_features, index_pooled_maps
 from r2diff.schedule import Normaliser, linear_schedule
 
 # One encoder level of one ConvNeXt block, one transformer layer: every kind of tensor the loader checks, and
@@ -44,6 +45,13 @@ def main() -> None:
               "stored_image_size": 8}
     write_model_file(sys.argv[1], model, schedule, {"kind": "linear", "refine_step": 1}, normaliser, camera, index_motions,
                      feats, selftest, {"fuzz_seed": 0}, rule=rule, index_pooled=pooled)
+    if len(sys.argv) > 2:
+        rule = RetrievalRule("pixels-mean", neighbours=1, pool=2)
+        pixels = PixelIndex.of_images(model, images, rule.pool)
+        selftest = make_selftest(model, schedule, normaliser, rgb[1], depth[1], index_motions, feats, refine_step=1,
+                                 seed=0, top_k=1, rule=rule, index_pixels=pixels)
+        write_model_file(sys.argv[2], model, schedule, {"kind": "linear", "refine_step": 1}, normaliser, camera,
+                         index_motions, feats, selftest, {"fuzz_seed": 0}, rule=rule, index_pixels=pixels)
 
 
 if __name__ == "__main__":

@@ -1,8 +1,10 @@
 """Writes one broken variant of a valid model file per failure the loader must name.
 
-Usage: python tests/golden/make_malformed_models.py MODEL.safetensors OUT_DIR [MEAN_MODEL.safetensors]
+Usage: python tests/golden/make_malformed_models.py MODEL.safetensors OUT_DIR [MEAN_MODEL.safetensors
+       [PIXELS_MODEL.safetensors]]
 Each OUT_DIR/<case>.safetensors differs from the valid file in exactly one way (see CASES); the MEAN_CASES
-change MEAN_MODEL instead, a file under the feature-map-mean retrieval rule (default: MODEL itself).
+change MEAN_MODEL instead, a file under the feature-map-mean retrieval rule, and the PIXELS_CASES PIXELS_MODEL,
+one under the pixels-mean rule (without it, those cases are not written).
 """
 
 from __future__ import annotations
@@ -183,6 +185,34 @@ def missing_selftest_neighbours(raw, header, data):
     return join(header, data)
 
 
+def with_value(header: dict, data: bytes, name: str, index: int, value: float) -> bytes:
+    """The file with element `index` of float32 tensor `name` set to `value`."""
+    begin, end = header[name]["data_offsets"]
+    values = np.frombuffer(data[begin:end], dtype="<f4").copy()
+    values[index] = value
+    return join(header, data[:begin] + values.tobytes() + data[end:])
+
+
+def zero_pixel_std(raw, header, data):
+    return with_value(header, data, "retrieval.pixel_std", 5, 0.0)  # a query's cell would divide by zero
+
+
+def nan_pixel_code(raw, header, data):
+    return with_value(header, data, "retrieval.pixel_codes", 7, np.nan)  # that entry's distance could never rank
+
+
+def missing_pixel_mean(raw, header, data):
+    return with_metadata(header, data, "retrieval", pixel_mean="retrieval.mean")
+
+
+def pixel_pool_of_other_cells(raw, header, data):
+    return with_metadata(header, data, "retrieval", pool=4)  # 8 x 8 cells against the stored 16 x 16
+
+
+def selftest_of_other_rule(raw, header, data):
+    return with_metadata(header, data, "selftest", mode="feature-map-mean")
+
+
 def failed_selftest(raw, header, data):
     begin, end = header["selftest.expected"]["data_offsets"]
     expected = np.frombuffer(data[begin:end], dtype="<f4") + np.float32(0.05)
@@ -196,18 +226,22 @@ CASES = [truncated, header_past_end, header_over_cap, invalid_json, overlapping_
          unknown_motion_point, unknown_motion_field, motion_without_point, unknown_retrieval_field,
          unknown_retrieval_rule, failed_selftest]
 MEAN_CASES = [too_many_neighbours, pool_not_dividing, missing_pooled_maps, missing_selftest_neighbours]
+PIXELS_CASES = [zero_pixel_std, nan_pixel_code, missing_pixel_mean, pixel_pool_of_other_cells, selftest_of_other_rule]
 
 
 def main() -> None:
     source, out_dir = Path(sys.argv[1]), Path(sys.argv[2])
     mean_source = Path(sys.argv[3]) if len(sys.argv) > 3 else source
+    sources = [(CASES, source), (MEAN_CASES, mean_source)]
+    if len(sys.argv) > 4:
+        sources.append((PIXELS_CASES, Path(sys.argv[4])))
     out_dir.mkdir(parents=True, exist_ok=True)
-    for cases, path in ((CASES, source), (MEAN_CASES, mean_source)):
+    for cases, path in sources:
         raw = path.read_bytes()
         for case in cases:
             header, data = split(raw)
             (out_dir / f"{case.__name__}.safetensors").write_bytes(case(raw, header, data))
-    print(f"wrote {len(CASES) + len(MEAN_CASES)} malformed model files to {out_dir}")
+    print(f"wrote {sum(len(cases) for cases, _ in sources)} malformed model files to {out_dir}")
 
 
 if __name__ == "__main__":

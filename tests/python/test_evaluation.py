@@ -42,6 +42,7 @@ def setup(tmp_path_factory):
         models[name] = str(root / f"{name}.safetensors")
         export_run(run, data, models[name])
     export_run(str(root / "model"), data, str(root / "model-ste.safetensors"), retrieval="ste")
+    export_run(str(root / "model"), data, str(root / "model-pixels.safetensors"), retrieval="pixels-mean")
     return root, data, models
 
 
@@ -103,6 +104,22 @@ def test_a_file_under_the_ste_rule_refines_its_ste_retrieval(setup):
         np.testing.assert_array_equal(start.normalised, ste.normalised)
         a, b = cpp.run("r2diff-ret", query), torch_.run("r2diff-ret", query)
         assert a.index == b.index == ste.index
+        np.testing.assert_allclose(a.normalised, b.normalised, atol=1e-4, rtol=0)
+
+
+def test_a_file_under_the_pixels_rule_starts_where_evals_pixels_method_starts(setup):
+    """The file's pixels-mean rule (its stored codes, the engine's search) picks the neighbours that eval's
+    pixels-mean method computes from the training images, and both engines refine that start alike."""
+    root, data, models = setup
+    pixel_models = {"model": str(root / "model-pixels.safetensors")}
+    cpp, torch_ = runner(pixel_models, "cpp", data), runner(pixel_models, "torch", data)
+    by_method = MethodRunner({"model": DiffusionModel(models["model"])}, data, neighbours=5)
+    for query in queries(data):
+        start, reference = cpp.run("r2diff-start", query), by_method.run("pixels-mean", query)
+        assert len(start.neighbours) == 5 and start.neighbours == reference.neighbours
+        np.testing.assert_allclose(start.normalised, reference.normalised, atol=1e-6)
+        a, b = cpp.run("r2diff-ret", query), torch_.run("r2diff-ret", query)
+        assert a.neighbours == b.neighbours == start.neighbours
         np.testing.assert_allclose(a.normalised, b.normalised, atol=1e-4, rtol=0)
 
 

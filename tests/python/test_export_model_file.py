@@ -174,6 +174,51 @@ def test_default_start_is_the_mean_of_the_nearest_pooled_feature_maps(exported):
         assert out["duration"][0] == pytest.approx(mf.mean_duration(nearest), rel=1e-12)
 
 
+def test_pixels_mean_rule_is_written_and_run_by_the_engine(exported, tmp_path):
+    """--retrieval pixels-mean against numpy: the training images' network pixels (depth clipped as the network
+    clips it) averaged over 2 x 2 blocks to 16 x 16 cells, each cell standardised by its mean and (floored)
+    standard deviation over the training images; the engine's neighbours of every test image are the numpy
+    ranking's, its start their mean, and the PyTorch file rule retrieves the same."""
+    from r2diff import _engine
+    from r2diff.model.retrieval import PIXEL_STD_FLOOR, Query
+
+    data, path = exported
+    run = os.path.join(os.path.dirname(path), "run")
+    out = str(tmp_path / "pixels.safetensors")
+    assert cli.main(["export", run, "--data", data, "--out", out, "--retrieval", "pixels-mean", "--neighbours", "3"]) == 0
+    mf = load_model_file(out)
+    assert mf.retrieval == RetrievalRule("pixels-mean", 3, 2) and mf.index_pooled is None
+    clip = mf.model.cfg.depth_clip
+
+    def cells(images: torch.Tensor) -> np.ndarray:
+        x = images.numpy().astype(np.float64)
+        if clip:
+            x[:, 3] = np.minimum(x[:, 3], clip)
+        return x.reshape(len(x), 4, 16, 2, 16, 2).mean(axis=(3, 5)).transpose(0, 2, 3, 1)  # channels-last
+
+    train = cells(read_split(data, "train", 32).images)
+    mean, std = train.mean(0), np.maximum(train.std(0, ddof=1), PIXEL_STD_FLOOR)
+    np.testing.assert_allclose(mf.index_pixels.mean.numpy(), mean, atol=1e-6)
+    np.testing.assert_allclose(mf.index_pixels.std.numpy(), std, rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(mf.index_pixels.codes.numpy(), (train - mean) / std, rtol=1e-4, atol=1e-4)
+    predictor = _engine.Predictor(out, start_step=0)  # loading runs the pixels rule's self-test
+    assert (predictor.retrieval_rule, predictor.neighbours) == ("pixels-mean", 3)
+    test = read_split(data, "test", 32)
+    queries = (cells(test.images) - mean) / std
+    with h5py_file(data) as f:
+        rgbs, depths = f["test/rgb"][:], f["test/depth"][:]
+    retriever = mf.retriever()
+    for i in range(len(rgbs)):
+        distances = ((((train - mean) / std) - queries[i]) ** 2).mean(axis=(1, 2, 3))
+        nearest = np.argsort(distances, kind="stable")[:3]
+        got = predictor.predict(rgbs[i], depths[i])
+        np.testing.assert_array_equal(got["neighbours"], nearest)
+        np.testing.assert_allclose(got["neighbour_distances"], distances[nearest], rtol=1e-4)
+        np.testing.assert_allclose(got["start"][0], mf.index_motions[nearest].mean(0).numpy(), atol=1e-6)
+        torch_rule = retriever.retrieve(Query(feature_maps(mf.model, test.images[i : i + 1]), image=test.images[i : i + 1]))
+        assert torch_rule.neighbours == nearest.tolist()
+
+
 def h5py_file(path):
     import h5py
 
@@ -197,9 +242,9 @@ def test_export_keeps_the_papers_ste_rule_on_request(exported, tmp_path, capsys)
     # A rule the file cannot hold is refused with its reason, and nothing is written.
     bad = str(tmp_path / "bad.safetensors")
     assert cli.main(["export", run, "--data", data, "--out", bad, "--retrieval", "ste", "--neighbours", "3"]) == 2
-    assert "--neighbours and --pool belong to --retrieval feature-map-mean" in capsys.readouterr().err
+    assert "--neighbours and --pool belong to --retrieval feature-map-mean and pixels-mean" in capsys.readouterr().err
     assert cli.main(["export", run, "--data", data, "--out", bad, "--pool", "5"]) == 2
-    assert "pool 5 does not divide the feature map size 32" in capsys.readouterr().err
+    assert "pool 5 does not divide the network image size 32" in capsys.readouterr().err
     assert cli.main(["export", run, "--data", data, "--out", bad, "--neighbours", "11"]) == 2
     assert "11 neighbours from an index of 10 motions" in capsys.readouterr().err
     assert not os.path.exists(bad)

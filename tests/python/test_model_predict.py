@@ -9,7 +9,7 @@ from r2diff.model.config import preset
 from r2diff.model.network import R2DiffNetwork
 from r2diff.model.motion_basis import dct_basis
 from r2diff.model.predict import predict, refine
-from r2diff.model.retrieval import (CheatRetriever, MseRetriever, PixelsMeanRetriever, PooledMeanRetriever, Query, RetrievalRule,
+from r2diff.model.retrieval import (CheatRetriever, MseRetriever, PixelIndex, PixelsMeanRetriever, PooledMeanRetriever, Query, RetrievalRule,
                                     SteRetriever, cheat_distances, feature_maps, index_features, index_pooled_maps, top_k)
 from r2diff.model.scheduler import Scheduler
 from r2diff.schedule import linear_schedule, tuned_schedule
@@ -139,14 +139,14 @@ def test_averaging_retrievers_start_from_the_mean_of_their_nearest_entries():
     with pytest.raises(ValueError, match="1 <= k <= 5"):
         SteRetriever(model, motions, feats, k=6)
     # pixels-mean: a training image retrieves itself first (its distance is 0), and the start is its k entries' mean
-    pixels = PixelsMeanRetriever(model, motions, images, k=2)
+    pixels = PixelsMeanRetriever(model, motions, PixelIndex.of_images(model, images), k=2)
     own = pixels.retrieve(Query(query.feature_map, image=images[1:2]))
     assert own.neighbours[0] == 1 and own.distances[1] == 0 and bool((own.distances > 0).sum() == len(motions) - 1)
     torch.testing.assert_close(own.starts[0], motions[own.indices].mean(0))
     with pytest.raises(ValueError, match="needs the query image"):
         pixels.retrieve(query)
-    with pytest.raises(ValueError, match="4 training images for an index of 5"):
-        PixelsMeanRetriever(model, motions, images[:4])
+    with pytest.raises(ValueError, match="4 pixel codes for an index of 5"):
+        PixelsMeanRetriever(model, motions, PixelIndex.of_images(model, images[:4]))
 
 
 def test_top_k_order_and_ties():

@@ -14,7 +14,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help=summary("export"),
         description="With RUN_DIR: write MODEL.safetensors from RUN_DIR/checkpoint.pt (EMA weights) and DATASET "
         "(retrieval index of the training motions, their STE features and, for the feature-map-mean rule, their "
-        "pooled feature maps; camera; self-test from a test image), "
+        "pooled feature maps or, for pixels-mean, their standardised pooled pixels; camera; self-test from a test "
+        "image), "
         "then reload it and re-run its self-test. With --golden DIR: write DIR/model.safetensors, "
         "DIR/layers_f32.safetensors and DIR/layers_f64.safetensors from a small random model regenerated from --seed.",
         formatter_class=HelpFormatter,
@@ -32,16 +33,20 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="keep only the first K DCT terms of a refinement's correction to the retrieved motion, "
                    "e.g. chosen by r2diff denoise-check --correction-terms on validation; 0 keeps the whole "
                    "refined motion (the paper's; default: the run's config, 0 unless set)")
-    p.add_argument("--retrieval", choices=["feature-map-mean", "ste"], default="feature-map-mean",
+    p.add_argument("--retrieval", choices=["feature-map-mean", "pixels-mean", "ste"], default="feature-map-mean",
                    help="how a prediction picks the motion it refines: the mean of the --neighbours training motions "
-                   "whose feature maps, average-pooled over --pool x --pool windows, lie nearest the query's, or "
-                   "ste, the paper's single nearest motion by STE distance")
+                   "whose feature maps, average-pooled over --pool x --pool windows, lie nearest the query's; "
+                   "pixels-mean, the same over the network image's pixels (depth clipped as the network clips it), "
+                   "each pooled cell standardised over the training images, which learns nothing and wins where the "
+                   "encoder's retrieval misses (docs/results/hard16); or ste, the paper's single nearest motion by "
+                   "STE distance")
     p.add_argument("--neighbours", type=int, default=None, metavar="K",
-                   help="motions the feature-map-mean start averages (default 5, chosen on validation: "
-                   "docs/results/retrieval-mean)")
+                   help="motions the feature-map-mean or pixels-mean start averages (default 5, chosen on "
+                   "validation: docs/results/retrieval-mean)")
     p.add_argument("--pool", type=int, default=None, metavar="P",
-                   help="side of the feature-map-mean rule's pooling window; it must divide the network image size "
-                   "(default: the window that leaves 8 x 8 cells, 8 for the cpu preset's 64 px)")
+                   help="side of the mean rules' pooling window; it must divide the network image size (default: "
+                   "the window that leaves 8 x 8 feature-map cells or 16 x 16 pixel cells, 8 or 4 for the cpu "
+                   "preset's 64 px)")
     p.add_argument("--selftest-steps", type=int, default=3, help="refinement steps n of the self-test (kept small: it runs at every load)")
     p.set_defaults(func=run)
 
@@ -62,7 +67,7 @@ def run(args: argparse.Namespace) -> int:
     from r2diff.model.export import export_run, run_selftest
 
     if args.retrieval == "ste" and (args.neighbours is not None or args.pool is not None):
-        raise InputError("--neighbours and --pool belong to --retrieval feature-map-mean")
+        raise InputError("--neighbours and --pool belong to --retrieval feature-map-mean and pixels-mean")
     try:
         mf = export_run(args.run_dir, args.data, args.out, args.selftest_episode, args.selftest_steps, args.seed,
                         refine_step=args.refine_step, correction_terms=args.correction_terms, retrieval=args.retrieval,
@@ -83,4 +88,5 @@ def run(args: argparse.Namespace) -> int:
 def describe_rule(rule) -> str:
     if rule.name == "ste":
         return "the nearest training motion by STE distance"
-    return f"the mean of the {rule.neighbours} training motions of nearest {rule.pool} x {rule.pool}-pooled feature maps"
+    what = "feature maps" if rule.name == "feature-map-mean" else "standardised pixels"
+    return f"the mean of the {rule.neighbours} training motions of nearest {rule.pool} x {rule.pool}-pooled {what}"

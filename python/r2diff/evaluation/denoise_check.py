@@ -143,12 +143,12 @@ def retrieval_rules(mf, model, data: str, maps, images, errors) -> list[dict]:
     import torch
 
     from r2diff.evaluation.methods import index_images
-    from r2diff.model.retrieval import MseRetriever, PixelsMeanRetriever, Query, feature_maps
+    from r2diff.model.retrieval import MseRetriever, PixelIndex, PixelsMeanRetriever, Query, feature_maps
 
     motions = mf.index_motions
     train_images = index_images(mf, data)
     retrievers = {"mse-mean": MseRetriever(motions, feature_maps(model, train_images, batch=8)),
-                  "pixels-mean": PixelsMeanRetriever(model, motions, train_images)}
+                  "pixels-mean": PixelsMeanRetriever(model, motions, PixelIndex.of_images(model, train_images))}
     queries = [Query(maps[i : i + 1], image=images[i : i + 1]) for i in range(len(maps))]
     rules = {rule: torch.stack([r.distances(q) for q in queries]) for rule, r in retrievers.items()}
     rows = []

@@ -19,8 +19,8 @@ import torch
 from r2diff.model import data as data_io
 from r2diff.model.export import load_model_file
 from r2diff.model.predict import noise_and_refine
-from r2diff.model.retrieval import (CheatRetriever, MseRetriever, PixelsMeanRetriever, Retrieval, Retriever, SteRetriever,
-                                    feature_maps)
+from r2diff.model.retrieval import (CheatRetriever, MseRetriever, PixelIndex, PixelsMeanRetriever, Retrieval, Retriever,
+                                    SteRetriever, feature_maps)
 
 @dataclass(frozen=True)
 class Method:
@@ -160,7 +160,7 @@ class DiffusionModel:
         self.scheduler = self.file.scheduler()
         self.normaliser = self.file.normaliser
         self.index_motions = self.file.index_motions
-        self._train_maps = None
+        self._train_maps = self._train_pixels = None
 
     @property
     def steps(self) -> int:
@@ -181,7 +181,7 @@ class DiffusionModel:
         return SteRetriever(self.model, self.index_motions, self.file.index_features)
 
     def rule_retriever(self) -> Retriever:
-        """The model file's own start: its nearest entry by STE, or the mean of its feature-map neighbours."""
+        """The model file's own start: its nearest entry by STE, or the mean of its rule's neighbours."""
         return self.file.retriever()
 
     def retriever(self, start: str, train_images, neighbours: int) -> Retriever:
@@ -198,7 +198,9 @@ class DiffusionModel:
                 return MseRetriever(self.index_motions, self._train_maps, neighbours, average=True)
             return MseRetriever(self.index_motions, self._train_maps)
         if start == "pixels-mean":
-            return PixelsMeanRetriever(self.model, self.index_motions, train_images(), neighbours)
+            if self._train_pixels is None:
+                self._train_pixels = PixelIndex.of_images(self.model, train_images())
+            return PixelsMeanRetriever(self.model, self.index_motions, self._train_pixels, neighbours)
         if start == "cheat":
             return CheatRetriever(self.index_motions)
         raise ValueError(f"unknown retrieval {start!r}; known: {', '.join(RETRIEVALS)}")
@@ -214,13 +216,13 @@ class DiffusionModel:
 
 class EngineRetriever(Retriever):
     """A model file's own retrieval run by the C++ engine on the query's EncodedImage: its STE search or, with
-    by_feature_map, the mean of its pooled-feature-map neighbours. The engine reports the k nearest entries'
-    distances only."""
+    averages, the mean of its rule's neighbours (pooled feature maps or pixels). The engine reports the k nearest
+    entries' distances only."""
 
-    def __init__(self, predictor, motions: torch.Tensor, k: int = 1, by_feature_map: bool = False):
+    def __init__(self, predictor, motions: torch.Tensor, k: int = 1, averages: bool = False):
         super().__init__(motions, k)
-        self.predictor, self.averages = predictor, by_feature_map
-        self._search = predictor.retrieve_by_feature_map if by_feature_map else predictor.retrieve
+        self.predictor, self.averages = predictor, averages
+        self._search = predictor.retrieve_neighbours if averages else predictor.retrieve
 
     def retrieve(self, query: EncodedQuery) -> Retrieval:
         indices, _ = self._search(query.engine_image, self.k)
@@ -228,7 +230,7 @@ class EngineRetriever(Retriever):
 
 
 class EngineDiffusionModel(DiffusionModel):
-    """The model file's encoder, STE and feature-map retrieval and refinement in the C++ engine (engine "cpp"), with
+    """The model file's encoder, its own retrieval and refinement in the C++ engine (engine "cpp"), with
     the injected noise of the PyTorch reference, so both give the same motions."""
 
     engine = "cpp"
@@ -252,7 +254,7 @@ class EngineDiffusionModel(DiffusionModel):
         rule = self.file.retrieval
         if rule.name == "ste":
             return self.ste_retriever()
-        return EngineRetriever(self.predictor, self.index_motions, rule.neighbours, by_feature_map=True)
+        return EngineRetriever(self.predictor, self.index_motions, rule.neighbours, averages=True)
 
     def refine(self, query: EncodedQuery, start: torch.Tensor | None, n: int, noise: torch.Tensor, sampler: str = "ddpm",
                ddim_steps: int = 10) -> np.ndarray:

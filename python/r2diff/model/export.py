@@ -13,18 +13,21 @@ from safetensors.numpy import save_file
 
 from r2diff import __version__
 from r2diff.data import storage
+from r2diff.errors import InputError
 from r2diff.model import data as data_io
 from r2diff.model.config import RGBD_CHANNELS, ModelConfig
 from r2diff.model.network import R2DiffNetwork
 from r2diff.model.model_file import FORMAT_VERSION, permissions_as_open, read_metadata
 from r2diff.model.predict import predict
-from r2diff.model.retrieval import Retriever, RetrievalRule, index_features, index_pooled_maps, rule_retriever
+from r2diff.model.retrieval import (PixelIndex, Retriever, RetrievalRule, index_features, index_pooled_maps, pixel_pool,
+                                    rule_retriever)
 from r2diff.model.scheduler import Scheduler
 from r2diff.schedule import Normaliser, Schedule, ddpm_schedule
 
 SELFTEST_TOLERANCE = 1e-4
 # The start `r2diff export` gives a model: the mean of the 5 training motions whose feature maps, pooled to 8 x 8
-# cells, lie nearest the query's (chosen on validation: docs/results/retrieval-mean); "ste" is the paper's.
+# cells, lie nearest the query's (chosen on validation: docs/results/retrieval-mean); "ste" is the paper's;
+# "pixels-mean" averages the 5 whose standardised pooled pixels lie nearest (docs/results/hard16).
 DEFAULT_RETRIEVAL = "feature-map-mean"
 DEFAULT_NEIGHBOURS = 5
 DEFAULT_POOLED_CELLS = 8
@@ -33,16 +36,19 @@ DEFAULT_POOLED_CELLS = 8
 def retrieval_rule(name: str, image_size: int, count: int, neighbours: int | None = None,
                    pool: int | None = None) -> RetrievalRule:
     """The rule `name` for a network of `image_size` px and an index of `count` motions, its unset options at the
-    defaults (neighbours: 5, or all of a smaller index; pool: the window that leaves 8 x 8 cells, so the index
-    stays J x 8 x 8 x C at any image size)."""
+    defaults (neighbours: 5, or all of a smaller index; pool: the window that leaves 8 x 8 feature-map cells, so
+    the index stays J x 8 x 8 x C at any image size, or 16 x 16 pixel cells)."""
     if name == "ste":
         if neighbours is not None or pool is not None:
-            raise ValueError("neighbours and pool belong to the feature-map-mean rule")
+            raise ValueError("neighbours and pool belong to the feature-map-mean and pixels-mean rules")
         return RetrievalRule()
     if neighbours is not None and neighbours > count:
         raise ValueError(f"{neighbours} neighbours from an index of {count} motions")
+    if pool is not None and image_size % pool:
+        raise ValueError(f"pool {pool} does not divide the network image size {image_size}")
+    default_pool = pixel_pool(image_size) if name == "pixels-mean" else max(1, image_size // DEFAULT_POOLED_CELLS)
     return RetrievalRule(name, min(DEFAULT_NEIGHBOURS, count) if neighbours is None else neighbours,
-                         max(1, image_size // DEFAULT_POOLED_CELLS) if pool is None else pool)
+                         default_pool if pool is None else pool)
 
 
 @dataclass
@@ -62,6 +68,7 @@ class ModelFile:
     index_durations: np.ndarray | None = None  # (J,) demonstration lengths of the index motions, env steps
     retrieval: RetrievalRule = RetrievalRule()  # files without a rule retrieve by STE
     index_pooled: torch.Tensor | None = None  # (J, P, P, C) pooled feature maps of the feature-map-mean rule
+    index_pixels: PixelIndex | None = None  # the pixels-mean rule's standardised pixel codes
 
     def duration(self, entry: int | None) -> float:
         """Env steps a motion started from index entry `entry` spans (None: a random start)."""
@@ -76,7 +83,8 @@ class ModelFile:
 
     def retriever(self) -> Retriever:
         """The file's own retrieval rule over its index."""
-        return rule_retriever(self.retrieval, self.model, self.index_motions, self.index_features, self.index_pooled)
+        return rule_retriever(self.retrieval, self.model, self.index_motions, self.index_features, self.index_pooled,
+                              self.index_pixels)
 
     def scheduler(self, dtype: torch.dtype = torch.float32) -> Scheduler:
         return Scheduler(self.schedule, self.model.cfg.prediction_type, dtype)
@@ -104,19 +112,20 @@ def fallback_duration(lengths: np.ndarray) -> float:
 
 def make_selftest(model: R2DiffNetwork, schedule: Schedule, normaliser: Normaliser, rgb: np.ndarray, depth: np.ndarray | None,
                   index_motions: torch.Tensor, index_feats: torch.Tensor, refine_step: int, seed: int, top_k: int = 3,
-                  rule: RetrievalRule = RetrievalRule(), index_pooled: torch.Tensor | None = None) -> dict:
+                  rule: RetrievalRule = RetrievalRule(), index_pooled: torch.Tensor | None = None,
+                  index_pixels: PixelIndex | None = None) -> dict:
     """Retrieval by `rule` and DDPM refinement of one stored image with recorded noise (docs/model-format.md); an
     RGB-only model's self-test has no depth."""
     image = data_io.preprocess_image(rgb, depth, model.cfg.image_size)
     t, d = model.cfg.motion_length, model.cfg.state_dim
     noise = torch.randn((refine_step + 1, 1, t, d), generator=torch.Generator().manual_seed(seed))
-    retriever = rule_retriever(rule, model, index_motions, index_feats, index_pooled)
+    retriever = rule_retriever(rule, model, index_motions, index_feats, index_pooled, index_pixels)
     pred = predict(model, image, Scheduler(schedule, model.cfg.prediction_type), retriever, n=refine_step, noise=noise)
     ranked = torch.sort(pred.distances, stable=True).indices[:top_k]
     expected = pred.motion[0]
     meta = {"mode": rule.name, "refine_step": refine_step, "retrieved_index": int(pred.indices[0]),
             "top_k": [int(i) for i in ranked], "tolerance": SELFTEST_TOLERANCE}
-    if rule.name == "feature-map-mean":
+    if rule.averages:
         meta["neighbours"] = [int(i) for i in pred.indices]
     return {
         "rgb": np.ascontiguousarray(rgb, dtype=np.uint8),
@@ -132,10 +141,11 @@ def make_selftest(model: R2DiffNetwork, schedule: Schedule, normaliser: Normalis
 def write_model_file(path: str, model: R2DiffNetwork, schedule: Schedule, schedule_info: dict, normaliser: Normaliser,
                      camera: dict, index_motions: torch.Tensor, index_feats: torch.Tensor, selftest: dict,
                      training: dict, motion_point: str = "hand", index_durations: np.ndarray | None = None,
-                     rule: RetrievalRule = RetrievalRule(), index_pooled: torch.Tensor | None = None) -> None:
+                     rule: RetrievalRule = RetrievalRule(), index_pooled: torch.Tensor | None = None,
+                     index_pixels: PixelIndex | None = None) -> None:
     """`motion_point` and `index_durations` (the index motions' demonstration lengths) make the `motion`
     section; a file without lengths is executed at one waypoint a step. `rule` is the retrieval the file's
-    prediction starts from; feature-map-mean needs `index_pooled` (J, P, P, C)."""
+    prediction starts from; feature-map-mean needs `index_pooled` (J, P, P, C), pixels-mean `index_pixels`."""
     cfg = model.cfg
     stored = int(camera["stored_image_size"])
     tensors = {f"denoiser.{k}": v.detach().to(torch.float32).contiguous().numpy() for k, v in model.state_dict().items()}
@@ -154,6 +164,16 @@ def write_model_file(path: str, model: R2DiffNetwork, schedule: Schedule, schedu
             raise ValueError(f"the feature-map-mean rule needs pooled maps ({index_motions.shape[0]}, {cells}, {cells}, "
                              f"{cfg.feature_dim}), got {None if index_pooled is None else tuple(index_pooled.shape)}")
         tensors["retrieval.pooled_maps"] = index_pooled.to(torch.float32).contiguous().numpy()
+    if rule.name == "pixels-mean":
+        cells = cfg.image_size // rule.pool
+        shape = (cells, cells, cfg.in_channels)
+        if index_pixels is None or index_pixels.pool != rule.pool or tuple(index_pixels.codes.shape) != (index_motions.shape[0], *shape):
+            raise ValueError(f"the pixels-mean rule needs pixel codes ({index_motions.shape[0]}, {cells}, {cells}, "
+                             f"{cfg.in_channels}) pooled over {rule.pool}, got "
+                             f"{None if index_pixels is None else (tuple(index_pixels.codes.shape), index_pixels.pool)}")
+        tensors.update({"retrieval.pixel_codes": index_pixels.codes.to(torch.float32).contiguous().numpy(),
+                        "retrieval.pixel_mean": index_pixels.mean.to(torch.float32).contiguous().numpy(),
+                        "retrieval.pixel_std": index_pixels.std.to(torch.float32).contiguous().numpy()})
     if selftest["meta"].get("mode", "ste") != rule.name:
         raise ValueError(f"the self-test retrieves by {selftest['meta'].get('mode')!r}, the file by {rule.name!r}")
     if ("depth" in selftest) != (cfg.in_channels == RGBD_CHANNELS):
@@ -234,13 +254,14 @@ def export_run(run_dir: str, data: str, out: str, selftest_episode: int = 0, sel
     index_motions = torch.from_numpy(normaliser.normalise(train.motions)).to(torch.float32)
     feats = index_features(model, train.images, index_motions, batch)
     pooled = index_pooled_maps(model, train.images, retrieval.pool, batch) if retrieval.name == "feature-map-mean" else None
+    pixels = PixelIndex.of_images(model, train.images, retrieval.pool) if retrieval.name == "pixels-mean" else None
     with __import__("h5py").File(data, "r") as f:
         if selftest_episode >= f["test/rgb"].shape[0]:
             raise ValueError(f"--selftest-episode {selftest_episode}: the test split has {f['test/rgb'].shape[0]} episodes")
         rgb = f["test/rgb"][selftest_episode]
         depth = f["test/depth"][selftest_episode] if cfg.in_channels == RGBD_CHANNELS else None
     selftest = make_selftest(model, schedule, normaliser, rgb, depth, index_motions, feats, selftest_steps, seed,
-                             rule=retrieval, index_pooled=pooled)
+                             rule=retrieval, index_pooled=pooled, index_pixels=pixels)
     camera = {"name": info.camera_name, "intrinsics": info.intrinsics, "extrinsics": info.extrinsics,
               "stored_image_size": info.stored_image_size}
     training = {"task": info.task, "dataset": info.path, "iteration": ckpt["iteration"], "seed": opts.get("seed"),
@@ -259,7 +280,7 @@ def export_run(run_dir: str, data: str, out: str, selftest_episode: int = 0, sel
             raise ValueError(f"refine step {refine_step} outside 0..N = {schedule.steps}")
         schedule_info["refine_step"] = refine_step
     write_model_file(out, model, schedule, schedule_info, normaliser, camera, index_motions, feats, selftest, training,
-                     point, durations, retrieval, pooled)
+                     point, durations, retrieval, pooled, pixels)
     return load_model_file(out)
 
 
@@ -275,7 +296,14 @@ def load_model_file(path: str) -> ModelFile:
     model.eval()
     retrieval = meta["retrieval"]
     rule = RetrievalRule(retrieval.get("rule", "ste"), int(retrieval.get("neighbours", 1)), int(retrieval.get("pool", 1)))
-    pooled = tensors.get(retrieval.get("pooled_maps", "retrieval.pooled_maps")) if rule.name != "ste" else None
+    pooled = tensors.get(retrieval.get("pooled_maps", "retrieval.pooled_maps")) if rule.name == "feature-map-mean" else None
+    pixels = None
+    if rule.name == "pixels-mean":
+        names = [retrieval.get(key, f"retrieval.{key}") for key in ("pixel_codes", "pixel_mean", "pixel_std")]
+        missing = [name for name in names if name not in tensors]
+        if missing:
+            raise InputError(f"{path}: missing tensor '{missing[0]}' of the pixels-mean rule")
+        pixels = PixelIndex(*(torch.from_numpy(tensors[name].copy()) for name in names), rule.pool)
     return ModelFile(
         model=model,
         schedule=schedule,
@@ -290,6 +318,7 @@ def load_model_file(path: str) -> ModelFile:
         index_durations=tensors.get(meta.get("motion", {}).get("durations", "")),
         retrieval=rule,
         index_pooled=None if pooled is None else torch.from_numpy(pooled.copy()),
+        index_pixels=pixels,
     )
 
 
@@ -302,7 +331,7 @@ def run_selftest(mf: ModelFile) -> float:
     pred = predict(mf.model, image, mf.scheduler(), mf.retriever(), n=n, noise=torch.from_numpy(st["noise"].copy())[:, None])
     if int(pred.indices[0]) != int(st["meta"]["retrieved_index"]):
         raise ValueError(f"self-test: retrieved {int(pred.indices[0])}, the file expects {st['meta']['retrieved_index']}")
-    if mf.retrieval.name == "feature-map-mean" and [int(i) for i in pred.indices] != st["meta"]["neighbours"]:
+    if mf.retrieval.averages and [int(i) for i in pred.indices] != st["meta"]["neighbours"]:
         raise ValueError(f"self-test: averaged {[int(i) for i in pred.indices]}, the file expects {st['meta']['neighbours']}")
     err = float(np.abs(pred.motion[0].numpy() - st["expected"]).max())
     if not err <= float(st["meta"]["tolerance"]):  # NaN fails too

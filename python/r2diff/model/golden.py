@@ -11,6 +11,8 @@
                                each with its own self-test
   DIR/model_mean.safetensors   model.safetensors' weights and motion section under the feature-map-mean
                                retrieval rule (GOLDEN_MEAN_RULE)
+  DIR/model_pixels.safetensors model_depth_clip.safetensors' network (centred images, depth clipped) and
+                               model.safetensors' motion section under the pixels-mean rule (GOLDEN_PIXELS_RULE)
 Tensor names: `input.*`, `layer.<module path>` (PyTorch layouts: feature maps NCHW, tokens (B, L, d)),
 `ste`, `tokens` (the transformer's input), `eps`, and `e2e.*` (retrieval and DDPM refinement). The
 `order` metadata lists the layer tensors in execution order.
@@ -31,7 +33,7 @@ from r2diff.model.config import RGB_CHANNELS, ModelConfig
 from r2diff.model.network import R2DiffNetwork
 from r2diff.model.export import make_selftest, write_model_file
 from r2diff.model.predict import predict
-from r2diff.model.retrieval import RetrievalRule, SteRetriever, index_features, index_pooled_maps
+from r2diff.model.retrieval import PixelIndex, RetrievalRule, SteRetriever, index_features, index_pooled_maps
 from r2diff.model.scheduler import Scheduler
 from r2diff.model.ste import grid_transform
 from r2diff.motion_state import STATE_DIM
@@ -49,6 +51,10 @@ GOLDEN_DURATIONS = np.array([61.0, 99.0, 45.0, 130.0, 77.0, 88.0, 52.0, 140.0])
 REFINE_STEP = 4
 # model_mean.safetensors: the mean of 3 of the 8 index motions, by feature maps pooled to 8 x 8 cells.
 GOLDEN_MEAN_RULE = RetrievalRule("feature-map-mean", neighbours=3, pool=4)
+# model_pixels.safetensors: the mean of 3, by pixels pooled to 16 x 16 cells, on the network that centres its
+# images and clips their depth: the pixel codes must read the clipped, uncentred pixels.
+GOLDEN_PIXELS_RULE = RetrievalRule("pixels-mean", neighbours=3, pool=2)
+PIXELS_NETWORK = "model_depth_clip"
 DIFFUSION_STEPS = 50
 # Model files of the same weights under other options: name -> config change. Only the motion convolution
 # adds weights (seeded, see write_golden).
@@ -192,4 +198,13 @@ def write_golden(directory: str, seed: int = 0) -> list[Path]:
                 write_model_file(str(path), variant, schedule, schedule_info, normaliser, camera, index_motions, feats,
                                  selftest, {"golden_seed": seed})
                 written.append(path)
+                if name == PIXELS_NETWORK:
+                    pixels = PixelIndex.of_images(variant, images[:-1], GOLDEN_PIXELS_RULE.pool)
+                    selftest = make_selftest(variant, schedule, normaliser, rgb[-1], depth[-1], index_motions, feats,
+                                             REFINE_STEP, seed + 2, rule=GOLDEN_PIXELS_RULE, index_pixels=pixels)
+                    path = out_dir / "model_pixels.safetensors"
+                    write_model_file(str(path), variant, schedule, schedule_info, normaliser, camera, index_motions,
+                                     feats, selftest, {"golden_seed": seed}, "mocap", GOLDEN_DURATIONS,
+                                     GOLDEN_PIXELS_RULE, index_pixels=pixels)
+                    written.append(path)
     return written

@@ -19,7 +19,8 @@ SECTION_FIELDS = {
     "normaliser": (("min", "max"), ()),
     "camera": (("intrinsics", "extrinsics"), ("name", "stored_image_size")),
     "preprocess": (("stored_image_size",), ("network_image_size", "box_factor", "rgb_scale", "depth")),
-    "retrieval": (("count", "motions", "features"), ("distance", "rule", "neighbours", "pool", "pooled_maps")),
+    "retrieval": (("count", "motions", "features"),
+                  ("distance", "rule", "neighbours", "pool", "pooled_maps", "pixel_codes", "pixel_mean", "pixel_std")),
     "selftest": (("refine_step", "retrieved_index", "tolerance"), ("mode", "top_k", "neighbours")),
     "motion": (("point",), ("durations",)),
 }

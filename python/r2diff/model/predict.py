@@ -86,7 +86,7 @@ def predict(model: R2DiffNetwork, image: torch.Tensor, scheduler: Scheduler, ret
         n = scheduler.steps
     else:
         n = scheduler.steps // 2 if n is None else n
-        retrieval = retriever.retrieve(Query(feature_map, truth))
+        retrieval = retriever.retrieve(Query(feature_map, truth, image))
         start = retrieval.starts
     count = 1 if start is None else start.shape[0]
     draws = n if sampler == "ddpm" else ddim_steps

@@ -3,8 +3,8 @@
 The index is the J training motions a model file holds (normalised) with what each rule compares a query with:
 STE features along each motion (the paper's rule, the one the engine runs by default), pooled feature maps (the
 feature-map-mean rule), the training images' whole feature maps (the paper's MSE baseline, which the file does not
-hold), the training images' pooled pixels (pixels-mean, the reference that learns nothing) or the true motion
-itself (Cheat, an oracle for evaluation). Every rule ranks the entries by a distance, ties
+hold), the training images' pooled, standardised pixels (pixels-mean, the reference that learns nothing) or the
+true motion itself (Cheat, an oracle for evaluation). Every rule ranks the entries by a distance, ties
 to the lower entry; a rule that averages starts from the mean of its k nearest entries' motions, the others from
 each of them.
 """
@@ -61,15 +61,46 @@ def index_features(model: R2DiffNetwork, images: torch.Tensor, motions: torch.Te
     return torch.cat([model.ste(model.encode(images[i : i + batch]), motions[i : i + batch]) for i in range(0, len(images), batch)])
 
 
-def pixel_codes(model: R2DiffNetwork, images: torch.Tensor) -> torch.Tensor:
-    """(B, C * PIXEL_CELLS^2): the channels the network reads of (B, 4, S, S) images (depth clipped as it clips
-    them), average-pooled to PIXEL_CELLS x PIXEL_CELLS cells."""
+def pixel_pool(image_size: int) -> int:
+    """The window side that pools a network image of `image_size` px to PIXEL_CELLS cells a side (fewer when the
+    side is not a multiple)."""
+    return max(1, image_size // PIXEL_CELLS)
+
+
+def pixel_codes(model: R2DiffNetwork, images: torch.Tensor, pool: int) -> torch.Tensor:
+    """(B, P, P, C): the channels the network reads of (B, 4, S, S) images (depth clipped as it clips them),
+    averaged over pool x pool windows, channels-last as the engine stores them."""
     channels = clip_depth(images, model.cfg.depth_clip)[:, : model.cfg.in_channels]
-    return F.adaptive_avg_pool2d(channels, PIXEL_CELLS).flatten(1)
+    return pooled_maps(channels, pool)
+
+
+@dataclass(frozen=True)
+class PixelIndex:
+    """The pixels-mean rule's index: every training image's pixel codes, each cell standardised by its mean and
+    standard deviation over the training images (which the model file stores, so a query is standardised alike)."""
+
+    codes: torch.Tensor  # (J, P, P, C), standardised
+    mean: torch.Tensor  # (P, P, C)
+    std: torch.Tensor  # (P, P, C), at least PIXEL_STD_FLOOR
+    pool: int
+
+    @classmethod
+    @torch.no_grad()
+    def of_images(cls, model: R2DiffNetwork, images: torch.Tensor, pool: int | None = None) -> PixelIndex:
+        pool = pixel_pool(model.cfg.image_size) if pool is None else pool
+        codes = pixel_codes(model, images, pool)
+        # One image has no spread: every cell then takes the floor.
+        mean, std = codes.mean(0), codes.std(0, correction=1 if len(codes) > 1 else 0).clamp_min(PIXEL_STD_FLOOR)
+        return cls((codes - mean) / std, mean, std, pool)
+
+    def code(self, model: R2DiffNetwork, images: torch.Tensor) -> torch.Tensor:
+        """The standardised codes (B, P, P, C) of query images (B, 4, S, S)."""
+        return (pixel_codes(model, images, self.pool) - self.mean) / self.std
 
 
 def feature_map_mse(maps: torch.Tensor, feature_map: torch.Tensor) -> torch.Tensor:
-    """Mean squared difference of the query's whole feature map F to each of `maps` (B, C, S, S): the paper's MSE."""
+    """Mean squared difference of a query's map to each of `maps` (B, ...), over all but the first dimension: the
+    paper's MSE on whole feature maps (B, C, S, S), the mean rules' distance on pooled cells."""
     return ((maps - feature_map) ** 2).mean(dim=(1, 2, 3))
 
 
@@ -93,15 +124,17 @@ def index_pooled_maps(model: R2DiffNetwork, images: torch.Tensor, pool: int, bat
     return torch.cat([pooled_maps(model.encode(images[i : i + batch]), pool) for i in range(0, len(images), batch)])
 
 
-RETRIEVAL_RULES = ("ste", "feature-map-mean")
+RETRIEVAL_RULES = ("ste", "feature-map-mean", "pixels-mean")
+# The rules that start from the mean of their k nearest entries (the others refine each of them).
+MEAN_RULES = ("feature-map-mean", "pixels-mean")
 
 
 @dataclass(frozen=True)
 class RetrievalRule:
     """How a model file picks the motion it refines (docs/model-format.md, "retrieval"): "ste", the paper's
-    nearest entry by STE distance, or "feature-map-mean", the mean motion of the `neighbours` entries whose
-    feature maps, average-pooled over pool x pool windows, have the least mean squared difference to the
-    query's."""
+    nearest entry by STE distance; "feature-map-mean", the mean motion of the `neighbours` entries whose feature
+    maps, average-pooled over pool x pool windows, have the least mean squared difference to the query's; or
+    "pixels-mean", the same over the network image's pixels pooled and standardised (PixelIndex)."""
 
     name: str = "ste"
     neighbours: int = 1
@@ -109,17 +142,25 @@ class RetrievalRule:
 
     def __post_init__(self):
         if self.name not in RETRIEVAL_RULES:
-            raise ValueError(f"unknown retrieval rule {self.name!r}; use {' or '.join(RETRIEVAL_RULES)}")
+            raise ValueError(f"unknown retrieval rule {self.name!r}; use {', '.join(RETRIEVAL_RULES)}")
         if self.neighbours < 1 or self.pool < 1:
             raise ValueError(f"retrieval needs neighbours >= 1 and pool >= 1, got {self.neighbours} and {self.pool}")
         if self.name == "ste" and (self.neighbours, self.pool) != (1, 1):
             raise ValueError("the STE rule refines one retrieved motion: neighbours and pool are 1")
 
+    @property
+    def averages(self) -> bool:
+        return self.name in MEAN_RULES
+
     def metadata(self) -> dict:
         """The model file's retrieval fields of this rule."""
         if self.name == "ste":
             return {"rule": "ste"}
-        return {"rule": self.name, "neighbours": self.neighbours, "pool": self.pool, "pooled_maps": "retrieval.pooled_maps"}
+        fields = {"rule": self.name, "neighbours": self.neighbours, "pool": self.pool}
+        if self.name == "feature-map-mean":
+            return {**fields, "pooled_maps": "retrieval.pooled_maps"}
+        return {**fields, "pixel_codes": "retrieval.pixel_codes", "pixel_mean": "retrieval.pixel_mean",
+                "pixel_std": "retrieval.pixel_std"}
 
 
 class RetrievalQuery(Protocol):
@@ -228,26 +269,22 @@ class MseRetriever(DistanceRetriever):
 
 
 class PixelsMeanRetriever(DistanceRetriever):
-    """The reference that learns nothing: the mean motion of the k entries whose training images' pooled pixels
-    (pixel_codes), each cell standardised over the training images, are nearest the query's in Euclidean distance.
-    A learned encoder whose retrieval is no closer to the demonstrations reads the image no better than its pixels."""
+    """The pixels-mean rule, the reference that learns nothing: the mean motion of the k entries whose standardised
+    pixel codes (PixelIndex) have the least mean squared difference to the query's. A learned encoder whose
+    retrieval is no closer to the demonstrations reads the image no better than its pixels."""
 
     averages = True
 
-    def __init__(self, model: R2DiffNetwork, motions: torch.Tensor, train_images: torch.Tensor, k: int = 1):
+    def __init__(self, model: R2DiffNetwork, motions: torch.Tensor, pixels: PixelIndex, k: int = 1):
         super().__init__(motions, k)
-        if len(train_images) != len(motions):
-            raise ValueError(f"pixels-mean: {len(train_images)} training images for an index of {len(motions)} motions")
-        self.model = model
-        codes = pixel_codes(model, train_images)
-        self.mean, self.std = codes.mean(0), codes.std(0).clamp_min(PIXEL_STD_FLOOR)
-        self.codes = (codes - self.mean) / self.std
+        if len(pixels.codes) != len(motions):
+            raise ValueError(f"pixels-mean: {len(pixels.codes)} pixel codes for an index of {len(motions)} motions")
+        self.model, self.pixels = model, pixels
 
     def distances(self, query: RetrievalQuery) -> torch.Tensor:
         if query.image is None:
             raise ValueError("pixels-mean retrieval needs the query image")
-        code = (pixel_codes(self.model, query.image) - self.mean) / self.std
-        return torch.linalg.vector_norm(self.codes - code, dim=1)
+        return feature_map_mse(self.pixels.codes, self.pixels.code(self.model, query.image))
 
 
 class CheatRetriever(DistanceRetriever):
@@ -261,10 +298,14 @@ class CheatRetriever(DistanceRetriever):
 
 
 def rule_retriever(rule: RetrievalRule, model: R2DiffNetwork, motions: torch.Tensor, features: torch.Tensor,
-                   pooled_index: torch.Tensor | None = None) -> Retriever:
+                   pooled_index: torch.Tensor | None = None, pixels: PixelIndex | None = None) -> Retriever:
     """The retriever of a model file's rule over its index."""
     if rule.name == "ste":
         return SteRetriever(model, motions, features)
+    if rule.name == "pixels-mean":
+        if pixels is None:
+            raise ValueError("the pixels-mean rule needs the index's pixel codes")
+        return PixelsMeanRetriever(model, motions, pixels, rule.neighbours)
     if pooled_index is None:
         raise ValueError("the feature-map-mean rule needs the pooled index maps")
     return PooledMeanRetriever(motions, pooled_index, rule)
