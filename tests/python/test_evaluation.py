@@ -703,6 +703,63 @@ def test_suite_chooses_the_correction_terms_on_validation_writes_them_into_the_m
     assert summary["final_step_averages"]["r2diff-ret"] == 0.25
 
 
+def test_choose_retrieval_takes_the_most_validation_successes_and_ties_to_the_learned_rule():
+    from r2diff.evaluation.suite import choose_retrieval
+
+    wins = lambda learned, pixels: {"feature-map-mean": {"successes": learned}, "pixels-mean": {"successes": pixels}}
+    assert choose_retrieval(wins(62, 99)) == "pixels-mean"
+    assert choose_retrieval(wins(93, 90)) == "feature-map-mean"
+    assert choose_retrieval(wins(75, 75)) == "feature-map-mean"  # a tie: the learned rule, the export default
+
+
+def test_suite_chooses_the_retrieval_rule_on_validation_keeps_the_earlier_choices_and_reports_it(setup, tmp_path):
+    from r2diff.evaluation.comparison import write_comparison_report
+    from r2diff.evaluation.suite import Stage, SuiteOptions, choose_retrieval, choose_retrieval_rule, export_with
+    from r2diff.model.export import load_model_file
+
+    _, data, _ = setup
+    task_dir = tmp_path / "reach-v3"
+    task_dir.mkdir()
+    run, model = str(task_dir / "r2diff"), str(task_dir / "r2diff.safetensors")
+    train(TrainOptions(data=data, out=run, iterations=2, batch_size=4, checkpoint_every=2, diffusion_steps=30,
+                       progress=False, model_overrides=TINY, lower_beta0=True, val_episodes=3))
+    export_run(run, data, model)
+    stage = Stage(str(task_dir), command_line)
+    export_with(stage, "export-choices", run, data, model, refine_step=7, correction_terms=2)  # as K' and n chose
+    opts = SuiteOptions(tasks=["reach-v3"], out=str(tmp_path), data_dir="", results=str(tmp_path / "results"),
+                        val_episodes=3, choose_retrieval=True)
+    chosen = choose_retrieval_rule(stage, run, str(task_dir), data, model, opts)
+    record = json.loads((task_dir / "choose-retrieval.json").read_text())
+    validation = {}
+    for rule in ("feature-map-mean", "pixels-mean"):
+        candidate = load_model_file(str(task_dir / f"retrieval-{rule}.safetensors"))
+        assert candidate.retrieval.name == rule and (candidate.refine_step, candidate.model.cfg.correction_terms) == (7, 2)
+        ev = json.loads((task_dir / f"validate-retrieval-{rule}.json").read_text())
+        assert ev["settings"]["split"] == "validation" and ev["methods"]["r2diff-ret"]["episodes"] == 3
+        validation[rule] = ev["methods"]["r2diff-ret"]
+        assert record["validation"][rule]["successes"] == validation[rule]["successes"]
+    assert chosen == record["chosen"] == choose_retrieval(validation)
+    written = load_model_file(model)
+    assert written.retrieval.name == chosen and (written.refine_step, written.model.cfg.correction_terms) == (7, 2)
+    # Resumed, nothing is exported or evaluated again.
+    stamps = {p.name: p.stat().st_mtime for p in task_dir.iterdir() if p.name.startswith(("retrieval-", "validate-"))}
+    assert choose_retrieval_rule(stage, run, str(task_dir), data, model, opts) == chosen
+    assert stamps == {p.name: p.stat().st_mtime for p in task_dir.iterdir() if p.name.startswith(("retrieval-", "validate-"))}
+    # A later re-export keeps the chosen rule; the comparison report lists the choice.
+    export_with(stage, "export-n", run, data, model, refine_step=15)
+    assert load_model_file(model).retrieval.name == chosen
+    rates = {"episodes": 4, "successes": 2, "success_rate": 0.5, "latency_ms_median": 1.0}
+    (task_dir / "eval.json").write_text(json.dumps({"methods": {"r2diff-ret": rates}}))
+    summary = write_comparison_report(opts, "r2diff suite")
+    assert summary["choices"]["reach-v3"]["retrieval"] == chosen
+    table = (tmp_path / "results" / "README.md").read_text()
+    assert "## Choices made on validation" in table
+    section = table.split("## Choices made on validation")[1]
+    row = next(line for line in section.splitlines() if line.startswith("| reach |"))
+    cells = [f"{100 * record['validation'][rule]['success_rate']:.0f}" for rule in ("feature-map-mean", "pixels-mean")]
+    assert row == f"| reach | 2 | 7 | {cells[0]} | {cells[1]} | {chosen} |"
+
+
 def test_comparison_report_averages_with_standard_errors_and_judges_the_targets(tmp_path):
     from r2diff.evaluation.comparison import write_comparison_report
     from r2diff.evaluation.suite import SuiteOptions

@@ -10,7 +10,8 @@ import sys
 
 from r2diff.commands import HelpFormatter, summary
 from r2diff.errors import InputError
-from r2diff.evaluation.protocol import CORRECTION_CANDIDATES, CORRECTION_RULE, SCHEDULE_VARIANTS
+from r2diff.evaluation.protocol import (CORRECTION_CANDIDATES, CORRECTION_RULE, RETRIEVAL_CANDIDATES, RETRIEVAL_RULE,
+                                        SCHEDULE_VARIANTS)
 from r2diff.commands.argv import command_line
 from r2diff.evaluation.suite import TASK_SETS, SuiteOptions, run_suite
 
@@ -71,6 +72,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    f"(r2diff denoise-check --correction-terms {','.join(map(str, CORRECTION_CANDIDATES))}; the "
                    f"{CORRECTION_RULE}) and write it into the model file (r2diff export --correction-terms); with "
                    "--choose-n, n is chosen after it (default: the whole correction, the paper's)")
+    p.add_argument("--choose-retrieval", action="store_true",
+                   help="choose R2-Diff's retrieval rule per task on the validation episodes among "
+                   f"{', '.join(RETRIEVAL_CANDIDATES)} (R2-Diff (ret) from a model file under each, with the n and K' "
+                   f"chosen before it; {RETRIEVAL_RULE}) and write it into the model file (r2diff export --retrieval), "
+                   "which every evaluation then starts from (default: feature-map-mean, the export default)")
     p.add_argument("--sweep-schedule-tasks", default="", help="tasks that train and evaluate the --schedule-variants")
     p.add_argument("--schedule-variants", default=",".join(d.schedule_variants),
                    help="R2-Diff variants of --sweep-schedule-tasks: " + "; ".join(f"{n}: {label}" for n, _, label in SCHEDULE_VARIANTS))
@@ -156,6 +162,7 @@ def options_from_args(args: argparse.Namespace) -> SuiteOptions:
                         baseline_flags={kind: tuple(shlex.split(getattr(args, f"{kind.replace('-', '_')}_flags")))
                                         for kind in KINDS if getattr(args, f"{kind.replace('-', '_')}_flags")},
                         sweep_n_tasks=split(args.sweep_n_tasks), choose_n=args.choose_n, choose_correction=args.choose_correction,
+                        choose_retrieval=args.choose_retrieval,
                         sweep_schedule_tasks=split(args.sweep_schedule_tasks), schedule_variants=variants,
                         demonstration_tasks=split(args.demonstration_tasks), demonstration_sizes=sizes,
                         demonstration_baseline=args.demonstration_baseline, ddim_steps=args.ddim_steps,
@@ -168,7 +175,8 @@ def options_from_args(args: argparse.Namespace) -> SuiteOptions:
         outside = [t for t in named if t not in tasks]
         if outside:
             raise InputError(f"{flag} names {', '.join(outside)}, not among the suite's tasks")
-    for flag, on in (("--choose-n", opts.choose_n), ("--choose-correction", opts.choose_correction)):
+    for flag, on in (("--choose-n", opts.choose_n), ("--choose-correction", opts.choose_correction),
+                     ("--choose-retrieval", opts.choose_retrieval)):
         if on and not opts.val_episodes:
             raise InputError(f"{flag} chooses on the validation episodes: it needs --val-episodes > 0")
     return opts

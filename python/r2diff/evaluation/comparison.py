@@ -74,6 +74,37 @@ def training_results(opts, task: str) -> dict:
     return out
 
 
+def choices(opts, task: str) -> dict:
+    """What the suite chose for one task's R2-Diff file on validation: K', n and the retrieval rule, each with what
+    it was chosen from (absent where the suite did not choose it)."""
+    folder = os.path.join(opts.out, task)
+    out = {}
+    if correction := _load(os.path.join(folder, "choose-correction.json")):
+        out["correction_terms"] = correction["chosen"]
+    if n := _load(os.path.join(folder, "choose-n.json")):
+        out["start_step"] = n["chosen"]
+    if retrieval := _load(os.path.join(folder, "choose-retrieval.json")):  # it records the file's K' and n as well
+        out.setdefault("correction_terms", retrieval["correction_terms"])
+        out.setdefault("start_step", retrieval["start_step"])
+        out["retrieval"] = retrieval["chosen"]
+        out["retrieval_validation"] = {rule: _counts(r) for rule, r in retrieval["validation"].items()}
+    return out
+
+
+def _choice_rows(chosen: dict, order: list[str]) -> list[str]:
+    rules = sorted({rule for c in chosen.values() for rule in c.get("retrieval_validation", {})})
+    lines = ["| task | K' | n | " + " | ".join(f"{rule} (validation)" for rule in rules) + " | retrieval |",
+             "|" + "---|" * (4 + len(rules))]
+    for task in order:
+        if not (c := chosen.get(task)):
+            continue
+        cells = [_cell(c.get("retrieval_validation", {}).get(rule)) for rule in rules]
+        k = c.get("correction_terms")
+        lines.append(f"| {task.replace('-v3', '')} | {'–' if k is None else 'whole' if k == 0 else k} | "
+                     f"{c.get('start_step', 'N/2')} | " + " | ".join(cells) + f" | {c.get('retrieval', 'feature-map-mean')} |")
+    return lines
+
+
 def demonstration_results(opts) -> dict:
     """task -> method -> E -> counts, the full runs' E = train_episodes included."""
     out = {}
@@ -222,7 +253,8 @@ def write_comparison_report(opts, command: str) -> dict:
     goals = targets(averages, demonstration_averages, size)
     summary = {"command": command, "tasks": tasks, "averages": averages, "averaged_over": finished,
                "paper_average": PAPER_AVERAGE, "training": training, "baseline_cap_minutes": opts.baseline_minutes,
-               "demonstrations": demonstrations, "targets": goals}
+               "demonstrations": demonstrations, "targets": goals,
+               "choices": (chosen := {t: c for t in order if (c := choices(opts, t))})}
 
     lines = [f"# The paper's comparison on {len(opts.tasks)} Meta-World tasks", "", "Produced by:", "", "```bash", command, "```", ""]
     pending = [t for t in opts.tasks if t not in finished]
@@ -256,6 +288,13 @@ def write_comparison_report(opts, command: str) -> dict:
               f"over the last 20 % of the run). Common cap: {f'{opts.baseline_minutes:g} minutes' if opts.baseline_minutes else 'none'} "
               "per baseline; R2-Diff and Basic diffusion train their fixed recipe of "
               f"{opts.iterations} iterations.", "", *_budget_rows(training, order, opts.baseline_minutes), ""]
+    if chosen:
+        lines += ["## Choices made on validation", "",
+                  "Per task, what the suite wrote into R2-Diff's model file from its validation episodes (never the test "
+                  "starts): the kept correction terms K' (`--choose-correction`), the start step n (`--choose-n`; N/2 "
+                  "otherwise) and the retrieval rule (`--choose-retrieval`: R2-Diff (ret) success under each candidate "
+                  "rule, the most successes chosen, ties to the learned feature-map-mean). Every R2-Diff figure above "
+                  "refines that file's start.", "", *_choice_rows(chosen, order), ""]
     if demonstrations:
         lines += ["## How many demonstrations it takes", "",
                   "The same test starts, each method trained on the first E demonstrations; success %:", "",

@@ -17,6 +17,10 @@ ROUGHNESS_LIMIT = 2.0
 CORRECTION_RULE = (f"least retrieved-start distance after refinement among the K' whose every ground-truth round trip "
                    f"is at most {ROUGHNESS_LIMIT:g}x as rough as the demonstrations; ties to the smaller K'; when none is, "
                    "the smoothest")
+# The model file retrieval rules of --choose-retrieval, the learned one (the export default) first: the R2-Diff (ret)
+# of each on the validation episodes, the most successes chosen, ties to the earlier.
+RETRIEVAL_CANDIDATES = ("feature-map-mean", "pixels-mean")
+RETRIEVAL_RULE = "most R2-Diff (ret) successes on the validation episodes; ties to the learned feature-map-mean"
 # k of the mse-mean start (the mean of the k feature-map-MSE-nearest training motions), chosen on validation by
 # denoise-check's retrieval rules (docs/results/retrieval-mean).
 RETRIEVAL_MEAN_NEIGHBOURS = 5

@@ -31,7 +31,8 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 from r2diff.evaluation.protocol import (CORRECTION_CANDIDATES, CORRECTION_RULE, MAIN_METHODS, PLATEAU_DROP, PLATEAU_SHARE,
-                                        RETRIEVAL_MEAN_NEIGHBOURS, ROUGHNESS_LIMIT, SCHEDULE_VARIANTS, SWEEP_ALPHA_BAR)
+                                        RETRIEVAL_CANDIDATES, RETRIEVAL_MEAN_NEIGHBOURS, RETRIEVAL_RULE, ROUGHNESS_LIMIT,
+                                        SCHEDULE_VARIANTS, SWEEP_ALPHA_BAR)
 
 # Named task sets, so one command reproduces a whole comparison. easy8: the eight tasks of the first
 # evaluations, five of which every reasonable method solves; hard16: sixteen tasks of Meta-World's medium, hard
@@ -76,6 +77,9 @@ class SuiteOptions:
     # The kept correction terms K' chosen per task on the validation episodes (denoise-check's sweep), written
     # into its model file.
     choose_correction: bool = False
+    # The model file's retrieval rule chosen per task among RETRIEVAL_CANDIDATES on the validation episodes, after
+    # K' and n.
+    choose_retrieval: bool = False
     sweep_schedule_tasks: tuple[str, ...] = ()
     schedule_variants: tuple[str, ...] = tuple(name for name, _, _ in SCHEDULE_VARIANTS)
     # Tasks whose R2-Diff (ret), Basic diffusion (rand) and demonstration_baseline are trained again on the first
@@ -171,14 +175,22 @@ def export_if_stale(stage: Stage, run_dir: str, data: str, model: str) -> None:
 
 
 def export_with(stage: Stage, name: str, run_dir: str, data: str, model: str, refine_step: int | None = None,
-                correction_terms: int | None = None) -> None:
-    """Re-export a run with the choices made on validation so far: those not given are the model file's."""
+                correction_terms: int | None = None, retrieval: str | None = None, out: str | None = None) -> None:
+    """Re-export a run with the choices made on validation so far (into `out`, default the model file itself):
+    those not given are the model file's, its retrieval rule's neighbours and pool with the rule kept."""
     from r2diff.model.export import load_model_file
 
     current = load_model_file(model)
     refine_step = current.refine_step if refine_step is None else refine_step
     correction_terms = current.model.cfg.correction_terms if correction_terms is None else correction_terms
-    stage(name, "export", run_dir=run_dir, data=data, out=model, refine_step=refine_step, correction_terms=correction_terms)
+    rule = {"retrieval": retrieval}
+    if retrieval is None:
+        kept = current.retrieval
+        rule = {"retrieval": kept.name}
+        if kept.averages:
+            rule.update(neighbours=kept.neighbours, pool=kept.pool)
+    stage(name, "export", run_dir=run_dir, data=data, out=out or model, refine_step=refine_step,
+          correction_terms=correction_terms, **rule)
 
 
 def split_options(opts: SuiteOptions) -> dict:
@@ -196,7 +208,9 @@ def diffusion_options(opts: SuiteOptions) -> dict:
             "ddim_steps": opts.ddim_steps, "retrieval_mean": opts.retrieval_mean,
             # The start R2-Diff (ret) refines.
             "retrieval": DEFAULT_RETRIEVAL, "choose_n": opts.choose_n,
-            "choose_correction": list(CORRECTION_CANDIDATES) if opts.choose_correction else None}
+            "choose_correction": list(CORRECTION_CANDIDATES) if opts.choose_correction else None,
+            # Only where chosen: the records of runs without the choice keep their options.
+            **({"choose_retrieval": list(RETRIEVAL_CANDIDATES)} if opts.choose_retrieval else {})}
 
 
 def task_parts(run: "TaskRun") -> list[list[Part]]:
@@ -304,6 +318,46 @@ def choose_correction_terms(stage: Stage, run_dir: str, task_dir: str, data: str
                                       for r in check["correction_sweep"]}})
     if model_file.model.cfg.correction_terms != chosen:
         export_with(stage, "export-r2diff-chosen-correction", run_dir, data, model, correction_terms=chosen)
+    return chosen
+
+
+def choose_retrieval(validation: dict[str, dict]) -> str:
+    """The rule of RETRIEVAL_RULE among the evaluated candidates (in RETRIEVAL_CANDIDATES' order)."""
+    order = [rule for rule in RETRIEVAL_CANDIDATES if rule in validation]
+    return max(order, key=lambda rule: (validation[rule]["successes"], -order.index(rule)))
+
+
+def choose_retrieval_rule(stage: Stage, run_dir: str, task_dir: str, data: str, model: str, opts: SuiteOptions) -> str:
+    """R2-Diff (ret) on the validation episodes from a model file under each of RETRIEVAL_CANDIDATES (each with the
+    model file's n and K'); the chosen rule goes into the model file."""
+    from r2diff.evaluation.harness import write_json_atomic
+    from r2diff.model.export import load_model_file
+
+    current = load_model_file(model)
+    choices = (current.refine_step, current.model.cfg.correction_terms)
+    validation = {}
+    for rule in RETRIEVAL_CANDIDATES:
+        candidate = os.path.join(task_dir, f"retrieval-{rule}.safetensors")
+        stale = is_stale(candidate, os.path.join(run_dir, "checkpoint.pt"))
+        if not stale:
+            made = load_model_file(candidate)
+            stale = (made.refine_step, made.model.cfg.correction_terms) != choices or made.retrieval.name != rule
+        if stale:
+            export_with(stage, f"export-retrieval-{rule}", run_dir, data, model, *choices, retrieval=rule, out=candidate)
+        out = os.path.join(task_dir, f"validate-retrieval-{rule}.json")
+        if is_stale(out, candidate):
+            stage(f"validate-retrieval-{rule}", "eval", model=candidate, data=data, split="validation",
+                  methods="r2diff-ret", episodes=opts.val_episodes, out=out, no_progress=True)
+        with open(out) as f:
+            validation[rule] = json.load(f)["methods"]["r2diff-ret"]
+    chosen = choose_retrieval(validation)
+    write_json_atomic(os.path.join(task_dir, "choose-retrieval.json"),
+                      {"chosen": chosen, "validation_episodes": opts.val_episodes, "rule": RETRIEVAL_RULE,
+                       "start_step": choices[0], "correction_terms": choices[1],
+                       "validation": {r: {k: v[k] for k in ("episodes", "successes", "success_rate", "mean_final_distance")}
+                                      for r, v in validation.items()}})
+    if current.retrieval.name != chosen:
+        export_with(stage, "export-r2diff-chosen-retrieval", run_dir, data, model, *choices, retrieval=chosen)
     return chosen
 
 
@@ -478,6 +532,8 @@ class TaskRun:
                 choose_correction_terms(self.stage, self.path("r2diff"), self.dir, self.data, models["r2diff"], self.opts)
             if self.opts.choose_n:
                 choose_refine_step(self.stage, self.path("r2diff"), self.dir, self.data, models["r2diff"], self.opts)
+            if self.opts.choose_retrieval:
+                choose_retrieval_rule(self.stage, self.path("r2diff"), self.dir, self.data, models["r2diff"], self.opts)
             self._models = models
         return self._models
 
@@ -520,9 +576,9 @@ class TaskRun:
         with open(self.path("training.json"), "w") as f:
             json.dump({name: training_summary(self.path(name)) for name in models}, f, indent=1)
         files += ["alpha-bar.json", "training.json"]
-        files += [n for n in ("choose-correction.json", "choose-correction-sweep.json", "choose-n.json")
+        files += [n for n in ("choose-correction.json", "choose-correction-sweep.json", "choose-n.json", "choose-retrieval.json")
                   if os.path.isfile(self.path(n))]
-        files += sorted(n for n in os.listdir(self.dir) if n.startswith("validate-n-") and n.endswith(".json"))
+        files += sorted(n for n in os.listdir(self.dir) if n.startswith(("validate-n-", "validate-retrieval-")) and n.endswith(".json"))
         return files
 
     def baseline(self, kind: str) -> list[str]:
