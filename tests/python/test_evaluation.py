@@ -760,6 +760,26 @@ def test_suite_chooses_the_retrieval_rule_on_validation_keeps_the_earlier_choice
     assert row == f"| reach | 2 | 7 | {cells[0]} | {cells[1]} | {chosen} |"
 
 
+def test_suite_evaluates_a_model_file_exported_again_since_its_results_anew(tmp_path, monkeypatch):
+    """eval resumes by settings, which name the model file but not its contents: the suite drops results older than
+    the model file they were made with, and keeps those that are newer."""
+    from r2diff.evaluation.suite import SuiteOptions, TaskRun
+
+    run = TaskRun("reach-v3", SuiteOptions(tasks=["reach-v3"], out=str(tmp_path), data_dir=str(tmp_path), results=""),
+                  command_line)
+    seen = []
+    run.stage = lambda name, command, **options: seen.append(os.path.exists(options["out"]))
+    monkeypatch.setattr(run, "dataset", lambda: "data.h5")
+    model, results = tmp_path / "r2diff.safetensors", tmp_path / "reach-v3" / "eval.json"
+    results.write_text("{}")
+    model.write_bytes(b"model")
+    os.utime(results, (1000, 1000))  # written before the model file
+    run.eval("eval", "eval.json", {"model": str(model)}, ["r2diff-ret"])
+    results.write_text("{}")  # written after it
+    run.eval("eval", "eval.json", {"model": str(model)}, ["r2diff-ret"])
+    assert seen == [False, True]
+
+
 def test_comparison_report_averages_with_standard_errors_and_judges_the_targets(tmp_path):
     from r2diff.evaluation.comparison import write_comparison_report
     from r2diff.evaluation.suite import SuiteOptions

@@ -540,9 +540,13 @@ class TaskRun:
     def eval(self, name: str, out: str, models: dict[str, str], methods: list[str], **options) -> str:
         """`r2diff eval` of `methods` with `models` (eval's options by dest: model, basic_model, a baseline's run_key)
         on the suite's test starts (all of them when eval_episodes is 0), into the task's `out`."""
-        count = self.opts.eval_episodes
+        count, path = self.opts.eval_episodes, self.path(out)
+        # eval resumes a results file of the same settings, which name the model files but not their contents: the
+        # results of a model file exported again since (a choice on validation changed it) are evaluated anew.
+        if os.path.isfile(path) and any(os.path.isfile(m) and is_stale(path, m) for m in models.values()):
+            os.remove(path)
         self.stage(name, "eval", **models, data=self.dataset(), methods=",".join(methods), episodes=count or None,
-                   out=self.path(out), **options, no_progress=True)
+                   out=path, **options, no_progress=True)
         return out
 
     # The parts -----------------------------------------------------------------------------------------
