@@ -151,6 +151,33 @@ void BM_FeatureMapRetrieval(benchmark::State& state) {
 BENCHMARK(BM_FeatureMapRetrieval)->ArgNames({"J", "threads"})
     ->ArgsProduct({{100, 1000, 10000, 100000}, {1}})->Args({1000, 2})->Args({100000, 2})->Unit(benchmark::kMillisecond);
 
+// The pixels-mean rule's retrieval over a synthetic index of J codes (16 x 16 cells of the 4 input channels): coding
+// the model's preprocessed image and searching for the 5 nearest, on 1 or 2 threads.
+void BM_PixelsRetrieval(benchmark::State& state) {
+  const auto& c = model(1).config();
+  const r2diff::Index J = state.range(0), C = c.in_channels, P = 16, window = c.image_size / P;
+  const int threads = static_cast<int>(state.range(1));
+  std::mt19937 gen(4);
+  const auto codes = uniform_values(J * P * P * C, gen), mean = uniform_values(P * P * C, gen);
+  std::vector<float> std_dev(static_cast<std::size_t>(P * P * C), 0.5f);
+  const auto index = r2diff::PixelIndex<float>::from_arrays(codes.data(), mean.data(), std_dev.data(), J, P, C, window, 1.25);
+  const auto image = uniform_values(c.image_size * c.image_size * C, gen);
+  std::vector<float> code(static_cast<std::size_t>(P * P * C)), all(static_cast<std::size_t>(J));
+  r2diff::ThreadPool pool(threads);
+  r2diff::ThreadPool::Scope scope(&pool);
+  r2diff::Index best[5];
+  float distance[5];
+  for (auto _ : state) {
+    index.encode(image.data(), code.data());
+    index.search(code.data(), 5, best, distance, all.data());
+    benchmark::DoNotOptimize(best);
+  }
+  state.counters["ns/entry"] =
+      benchmark::Counter(double(J) * 1e-9, benchmark::Counter::kIsIterationInvariantRate | benchmark::Counter::kInvert);
+}
+BENCHMARK(BM_PixelsRetrieval)->ArgNames({"J", "threads"})
+    ->ArgsProduct({{100, 1000, 10000, 100000}, {1}})->Args({1000, 2})->Args({100000, 2})->Unit(benchmark::kMillisecond);
+
 void BM_PredictDdim10(benchmark::State& state) {
   r2diff::PredictorOptions o;
   o.threads = static_cast<int>(state.range(0));

@@ -53,6 +53,17 @@ class PixelIndex {
     return index;
   }
 
+  // An index over copies of caller-owned arrays (J x P x P x C codes, P x P x C mean and std): benchmarks, tests.
+  static PixelIndex from_arrays(const T* codes, const T* mean, const T* std, Index count, Index cells, Index channels,
+                                Index pool, double depth_clip = 0) {
+    PixelIndex index(count, cells, channels, pool, depth_clip);
+    const Index n = index.code_values();
+    index.codes_.assign(codes, codes + count * n);
+    index.mean_.assign(mean, mean + n);
+    index.std_.assign(std, std + n);
+    return index;
+  }
+
   Index code_values() const { return cells * cells * channels; }  // of one code
 
   // image: the preprocessed network input (S x S x C, RGB in [0, 1], depth in metres, not centred) -> code: its

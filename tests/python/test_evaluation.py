@@ -121,6 +121,14 @@ def test_a_file_under_the_pixels_rule_starts_where_evals_pixels_method_starts(se
         a, b = cpp.run("r2diff-ret", query), torch_.run("r2diff-ret", query)
         assert a.neighbours == b.neighbours == start.neighbours
         np.testing.assert_allclose(a.normalised, b.normalised, atol=1e-4, rtol=0)
+    # denoise-check's start of the file (its rule, from the stored codes) is that of its own pixels-mean row (from
+    # the training images).
+    from r2diff.evaluation.denoise_check import check
+
+    result = check(pixel_models["model"], data, 3, None, 0, "test")
+    row = next(r for r in result["retrieval_rules"] if (r["rule"], r["neighbours"]) == ("pixels-mean", 5))
+    assert result["retrieval"]["rule"] == "pixels-mean"
+    assert result["retrieval"]["retrieved"]["position_error_m"] == pytest.approx(row["position_error_m"], rel=1e-6)
 
 
 def test_mse_mean_averages_the_k_nearest_feature_maps(setup):

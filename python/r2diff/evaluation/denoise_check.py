@@ -115,7 +115,8 @@ def check(model_path: str, data: str, episodes: int, start_steps: list[int] | No
         if not 0 < n <= steps:
             raise ValueError(f"retrieval refine step {n} outside 1..N = {steps}")
         def starts(retriever) -> torch.Tensor:
-            return torch.cat([retriever.retrieve(Query(maps[i : i + 1])).starts for i in range(count)])
+            return torch.cat([retriever.retrieve(Query(maps[i : i + 1], image=motions.images[i : i + 1])).starts
+                              for i in range(count)])
 
         ste_start = starts(SteRetriever(model, mf.index_motions, mf.index_features))
         retrieved = ste_start if mf.retrieval.name == "ste" else starts(mf.retriever())
@@ -186,7 +187,7 @@ def format_result(r: dict) -> str:
         lines.append(f"  n = {trip['start_step']:>5}: {mm(trip)}")
     ret = r["retrieval"]
     start = ("STE-retrieved motion" if ret.get("rule", "ste") == "ste"
-             else f"feature-map-mean start (k = {ret['neighbours']}, pool {ret['pool']})")
+             else f"{ret['rule']} start (k = {ret['neighbours']}, pool {ret['pool']})")
     lines.append(f"{start} against the demonstration: {mm(ret['retrieved'])}")
     lines.append(f"  refined by {how} from n = {ret['start_step']}:{' ' * (8 - len(how))}{mm(ret['refined'])}")
     if r.get("retrieval_rules"):
