@@ -281,6 +281,28 @@ TEST(Predictor, ReportsTheDurationOfTheRetrievedEntry) {
             double(old.model().config().motion_length - 1));
 }
 
+// A mean rule's 3 neighbours against a reference: the stored codes (J x n, read independently) ranked by their mean
+// squared difference to the query code computed by the test; they must be those PyTorch recorded at export
+// (selftest.neighbours; the golden scene is the self-test image), with the reference's distances.
+void expect_the_nearest_by_mean_squared_difference(const Prediction<float>& out, const SafetensorsFile& file,
+                                                   const Buffer<double>& codes, const std::vector<double>& query) {
+  const std::size_t n = query.size(), J = codes.size() / n;
+  std::vector<std::pair<double, Index>> ranked;
+  for (std::size_t j = 0; j < J; ++j) {
+    double sum = 0;
+    for (std::size_t i = 0; i < n; ++i) sum += std::pow(codes[j * n + i] - query[i], 2);
+    ranked.emplace_back(sum / double(n), static_cast<Index>(j));
+  }
+  std::sort(ranked.begin(), ranked.end());
+  const auto meta = nlohmann::json::parse(file.metadata_value("selftest"));
+  ASSERT_EQ(out.neighbours.size(), 3u);
+  for (std::size_t c = 0; c < 3; ++c) {
+    EXPECT_EQ(out.neighbours[c], ranked[c].second);
+    EXPECT_NEAR(out.neighbour_distances[c], ranked[c].first, 1e-5 * ranked[c].first);
+    EXPECT_EQ(out.neighbours[c], meta["neighbours"][c].get<Index>());
+  }
+}
+
 // The feature-map-mean start, against the file's own data read independently: each stored pooled map's mean
 // squared difference to the encoded map pooled here by a plain loop ranks the neighbours; the start is their
 // mean motion, the duration their mean length, and the neighbours are those PyTorch recorded at export
@@ -309,20 +331,7 @@ TEST(Predictor, FeatureMapMeanStartsFromTheMeanOfTheNearestPooledMaps) {
       for (Index c = 0; c < C; ++c)
         query[static_cast<std::size_t>(((y / pool) * P + x / pool) * C + c)] +=
             image.data()[(y * S + x) * C + c] / double(pool * pool);
-  std::vector<std::pair<double, Index>> ranked;
-  for (Index j = 0; j < J; ++j) {
-    double sum = 0;
-    for (Index i = 0; i < P * P * C; ++i) sum += std::pow(maps[static_cast<std::size_t>(j * P * P * C + i)] - query[static_cast<std::size_t>(i)], 2);
-    ranked.emplace_back(sum / double(P * P * C), j);
-  }
-  std::sort(ranked.begin(), ranked.end());
-  const auto meta = nlohmann::json::parse(file.metadata_value("selftest"));
-  ASSERT_EQ(out.neighbours.size(), 3u);
-  for (std::size_t c = 0; c < 3; ++c) {
-    EXPECT_EQ(out.neighbours[c], ranked[c].second);
-    EXPECT_NEAR(out.neighbour_distances[c], ranked[c].first, 1e-5 * ranked[c].first);
-    EXPECT_EQ(out.neighbours[c], meta["neighbours"][c].get<Index>());
-  }
+  expect_the_nearest_by_mean_squared_difference(out, file, maps, query);
   EXPECT_EQ(out.retrieved[0], out.neighbours[0]);
   const auto durations = file.read<double>("retrieval.durations", {J});
   double duration = 0;
@@ -382,20 +391,7 @@ TEST(Predictor, PixelsMeanStartsFromTheMeanOfTheNearestStandardisedPixels) {
       for (Index c = 0; c < C; ++c) query[static_cast<std::size_t>(((y / pool) * P + x / pool) * C + c)] += pixel[c] / double(pool * pool);
     }
   for (Index i = 0; i < n; ++i) query[static_cast<std::size_t>(i)] = (query[static_cast<std::size_t>(i)] - mean[i]) / std_dev[i];
-  std::vector<std::pair<double, Index>> ranked;
-  for (Index j = 0; j < J; ++j) {
-    double sum = 0;
-    for (Index i = 0; i < n; ++i) sum += std::pow(codes[static_cast<std::size_t>(j * n + i)] - query[static_cast<std::size_t>(i)], 2);
-    ranked.emplace_back(sum / double(n), j);
-  }
-  std::sort(ranked.begin(), ranked.end());
-  const auto meta = nlohmann::json::parse(file.metadata_value("selftest"));
-  ASSERT_EQ(out.neighbours.size(), 3u);
-  for (std::size_t c = 0; c < 3; ++c) {
-    EXPECT_EQ(out.neighbours[c], ranked[c].second);
-    EXPECT_NEAR(out.neighbour_distances[c], ranked[c].first, 1e-5 * ranked[c].first);
-    EXPECT_EQ(out.neighbours[c], meta["neighbours"][c].get<Index>());
-  }
+  expect_the_nearest_by_mean_squared_difference(out, file, codes, query);
   for (Index i = 0; i < count; ++i)
     EXPECT_NEAR(out.start[i], (model.index().motion(out.neighbours[0])[i] + model.index().motion(out.neighbours[1])[i] +
                                model.index().motion(out.neighbours[2])[i]) / 3,

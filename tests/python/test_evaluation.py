@@ -613,6 +613,18 @@ def test_suite_trains_the_chosen_preset_and_flags_and_records_them_in_the_parts_
     assert phases[2][1].options["episodes"] == 50 and phases[2][1].options["baseline_iterations"] == 6
 
 
+def validated_run(root, data: str, task_dir: str = "reach-v3"):
+    """A 2-iteration R2-Diff run holding out 3 validation episodes, and its model file, in ROOT/task_dir: what the
+    suite's choices on validation start from."""
+    folder = root / task_dir
+    folder.mkdir(exist_ok=True)
+    run, model = str(folder / "r2diff"), str(folder / "r2diff.safetensors")
+    train(TrainOptions(data=data, out=run, iterations=2, batch_size=4, checkpoint_every=2, diffusion_steps=30,
+                       progress=False, model_overrides=TINY, lower_beta0=True, val_episodes=3))
+    export_run(run, data, model)
+    return folder, run, model
+
+
 def test_choose_start_step_takes_the_most_validation_successes_and_breaks_ties_towards_half():
     from r2diff.evaluation.suite import choose_start_step, start_step_candidates
 
@@ -629,10 +641,7 @@ def test_suite_chooses_the_start_step_on_validation_and_writes_it_into_the_model
     from r2diff.model.export import load_model_file
 
     _, data, _ = setup
-    run, model = str(tmp_path / "r2diff"), str(tmp_path / "r2diff.safetensors")
-    train(TrainOptions(data=data, out=run, iterations=2, batch_size=4, checkpoint_every=2, diffusion_steps=30,
-                       progress=False, model_overrides=TINY, lower_beta0=True, val_episodes=3))
-    export_run(run, data, model)
+    _, run, model = validated_run(tmp_path, data, task_dir="")
     opts = SuiteOptions(tasks=["reach-v3"], out=str(tmp_path), data_dir="", results="", val_episodes=3, choose_n=True)
     chosen = choose_refine_step(Stage(str(tmp_path), command_line), run, str(tmp_path), data, model, opts)
     record = json.loads((tmp_path / "choose-n.json").read_text())
@@ -675,12 +684,7 @@ def test_suite_chooses_the_correction_terms_on_validation_writes_them_into_the_m
     from r2diff.model.export import load_model_file
 
     _, data, _ = setup
-    task_dir = tmp_path / "reach-v3"
-    task_dir.mkdir()
-    run, model = str(task_dir / "r2diff"), str(task_dir / "r2diff.safetensors")
-    train(TrainOptions(data=data, out=run, iterations=2, batch_size=4, checkpoint_every=2, diffusion_steps=30,
-                       progress=False, model_overrides=TINY, lower_beta0=True, val_episodes=3))
-    export_run(run, data, model)
+    task_dir, run, model = validated_run(tmp_path, data)
     opts = SuiteOptions(tasks=["reach-v3"], out=str(tmp_path), data_dir="", results=str(tmp_path / "results"),
                         val_episodes=3, choose_correction=True)
     stage = Stage(str(task_dir), command_line)
@@ -726,12 +730,7 @@ def test_suite_chooses_the_retrieval_rule_on_validation_keeps_the_earlier_choice
     from r2diff.model.export import load_model_file
 
     _, data, _ = setup
-    task_dir = tmp_path / "reach-v3"
-    task_dir.mkdir()
-    run, model = str(task_dir / "r2diff"), str(task_dir / "r2diff.safetensors")
-    train(TrainOptions(data=data, out=run, iterations=2, batch_size=4, checkpoint_every=2, diffusion_steps=30,
-                       progress=False, model_overrides=TINY, lower_beta0=True, val_episodes=3))
-    export_run(run, data, model)
+    task_dir, run, model = validated_run(tmp_path, data)
     stage = Stage(str(task_dir), command_line)
     export_with(stage, "export-choices", run, data, model, refine_step=7, correction_terms=2)  # as K' and n chose
     opts = SuiteOptions(tasks=["reach-v3"], out=str(tmp_path), data_dir="", results=str(tmp_path / "results"),
