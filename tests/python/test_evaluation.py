@@ -787,6 +787,29 @@ def test_suite_evaluates_a_model_file_exported_again_since_its_results_anew(tmp_
     assert seen == [False, True]
 
 
+def test_a_restored_record_replaces_a_different_file_and_leaves_the_runs_own_copy(tmp_path):
+    """restore_part: a file that differs from the record (an earlier run's) is replaced by the record's; the run's
+    own full-precision file, which the record holds rounded, is left as it is."""
+    from r2diff.evaluation.suite import Part, SuiteOptions, compact_results, restore_part, write_part_record
+
+    opts = SuiteOptions(tasks=["reach-v3"], out=str(tmp_path / "runs"), data_dir="", results=str(tmp_path / "results"))
+    task_dir = tmp_path / "runs" / "reach-v3"
+    task_dir.mkdir(parents=True)
+    precise = {"methods": {"r2diff-ret": {"successes": 9, "records": [{"success": True, "position_error": 0.0123456789}]}}}
+    (task_dir / "eval.json").write_text(json.dumps(precise))
+    part = Part("diffusion", {"iterations": 3}, lambda: ["eval.json"])
+    write_part_record(opts, "reach-v3", part, str(task_dir), ["eval.json"])
+    stamp = (task_dir / "eval.json").stat().st_mtime_ns
+    assert restore_part(opts, "reach-v3", part, str(task_dir))
+    assert json.loads((task_dir / "eval.json").read_text()) == precise and (task_dir / "eval.json").stat().st_mtime_ns == stamp
+    earlier = {"methods": {"r2diff-ret": {"successes": 4, "records": [{"success": False, "position_error": 0.2}]}}}
+    (task_dir / "eval.json").write_text(json.dumps(earlier))
+    assert restore_part(opts, "reach-v3", part, str(task_dir))
+    restored = json.loads((task_dir / "eval.json").read_text())
+    assert restored["methods"]["r2diff-ret"]["successes"] == 9 and compact_results(restored) == compact_results(precise)
+    assert not restore_part(opts, "reach-v3", Part("diffusion", {"iterations": 4}, lambda: []), str(task_dir))
+
+
 def test_comparison_report_averages_with_standard_errors_and_judges_the_targets(tmp_path):
     from r2diff.evaluation.comparison import write_comparison_report
     from r2diff.evaluation.suite import SuiteOptions

@@ -451,7 +451,8 @@ def record_path(opts: SuiteOptions, task: str, part: str) -> str:
 
 
 def restore_part(opts: SuiteOptions, task: str, part: Part, task_dir: str) -> bool:
-    """Write a finished part's recorded files into the task directory; False when no record of the same
+    """Write a finished part's recorded files into the task directory (where a file there differs, the record
+    wins: it may come from a later run of the part, e.g. on another machine); False when no record of the same
     options exists."""
     try:
         with open(record_path(opts, task, part.name)) as f:
@@ -464,9 +465,19 @@ def restore_part(opts: SuiteOptions, task: str, part: Part, task_dir: str) -> bo
 
     for name, doc in record["files"].items():
         path = os.path.join(task_dir, name)
-        if not os.path.isfile(path):
+        # Compared as recorded (records round the per-episode values), so the run's own full-precision files stay.
+        if not os.path.isfile(path) or _recorded_form(path) != doc:
             write_json_atomic(path, expand_results(doc))
     return True
+
+
+def _recorded_form(path: str):
+    """The file as a record holds it; None for a file cut short by a kill (the record replaces it)."""
+    try:
+        with open(path) as f:
+            return json.loads(json.dumps(compact_results(json.load(f))))
+    except ValueError:
+        return None
 
 
 def write_part_record(opts: SuiteOptions, task: str, part: Part, task_dir: str, files: list[str]) -> None:
