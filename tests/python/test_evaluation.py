@@ -6,6 +6,7 @@ The C++ engine and the PyTorch reference get the same injected noise, so they mu
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -14,7 +15,7 @@ import numpy as np
 import pytest
 
 from r2diff.commands.argv import command_line
-from r2diff.evaluation.harness import EvalSettings, evaluate
+from r2diff.evaluation.harness import EvalSettings, evaluate, model_digests
 from r2diff.evaluation.methods import DiffusionModel, MethodRunner, Query, open_diffusion_model
 from r2diff.model.export import export_run
 from r2diff.model.train import TrainOptions, train
@@ -215,6 +216,20 @@ def test_cpp_and_torch_evaluations_agree_and_resume(setup, tmp_path):
     with pytest.raises(ValueError, match="other settings"):
         evaluate(EvalSettings(data=data, methods=methods, engine="cpp", seed=8, models=models),
                  runner(models, "cpp", data), out, progress=False)
+    # The settings name the model files; the digests say they are the same files: one exported again since (here
+    # another file copied over it) is refused, and nothing is written.
+    assert extended["model_digests"] == model_digests(models) and set(extended["model_digests"]) == {"model", "basic_model"}
+    moved = {**models, "model": str(tmp_path / "model.safetensors")}
+    shutil.copyfile(models["model"], moved["model"])
+    again = str(tmp_path / "again.json")
+    evaluate(EvalSettings(data=data, methods=["ste"], engine="cpp", episodes=1, models=moved), runner(moved, "cpp", data),
+             again, progress=False)
+    shutil.copyfile(models["basic_model"], moved["model"])
+    before = Path(again).read_text()
+    with pytest.raises(ValueError, match="holds results of another model than the file now at"):
+        evaluate(EvalSettings(data=data, methods=["ste"], engine="cpp", episodes=2, models=moved), runner(moved, "cpp", data),
+                 again, progress=False)
+    assert Path(again).read_text() == before
 
 
 def test_eval_command_names_bad_input(setup, tmp_path):

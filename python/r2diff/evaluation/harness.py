@@ -110,6 +110,23 @@ def load_results(path: str, settings: EvalSettings) -> dict:
     return results
 
 
+def model_digests(models: dict) -> dict:
+    """The SHA-256 of each model a results file was made with (a model file, or a baseline run's checkpoint.pt):
+    the settings name the paths, these say whether the files there are still the same."""
+    import hashlib
+
+    digests = {}
+    for key, path in sorted(models.items()):
+        path = os.path.join(path, "checkpoint.pt") if os.path.isdir(path) else path
+        if os.path.isfile(path):
+            digest = hashlib.sha256()
+            with open(path, "rb") as f:
+                for chunk in iter(lambda: f.read(1 << 20), b""):
+                    digest.update(chunk)
+            digests[key] = digest.hexdigest()
+    return digests
+
+
 def evaluate(settings: EvalSettings, runner: MethodRunner, out: str, overlay_dir: str | None = None,
              overlay_count: int = 0, progress: bool = True, command: str = "") -> dict:
     """Run every method on every test start; returns (and writes to `out`) the results document."""
@@ -136,6 +153,13 @@ def evaluate(settings: EvalSettings, runner: MethodRunner, out: str, overlay_dir
         "version": RESULTS_VERSION, "task": info.task, "command": command, "settings": asdict(settings),
         "methods": {m: {"description": METHODS[m].description, "records": []} for m in settings.methods},
     }
+    digests = model_digests(settings.models)
+    changed = [key for key, digest in results.get("model_digests", {}).items() if digests.get(key) != digest]
+    if changed:  # results written before digests were recorded have none, and resume as before
+        raise ValueError(f"{out} holds results of another {', '.join(changed)} than the file now at "
+                         f"{', '.join(settings.models[k] for k in changed)} (exported again since?); use another --out or "
+                         "delete it")
+    results["model_digests"] = digests
     # The start each model file's prediction refines (its retrieval rule): R2-Diff (ret) means that start.
     results["retrieval"] = {key: model.file.retrieval.metadata() for key, model in runner.models.items()
                             if isinstance(model, DiffusionModel)}
