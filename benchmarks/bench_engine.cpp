@@ -160,7 +160,7 @@ void BM_PixelsRetrieval(benchmark::State& state) {
   std::mt19937 gen(4);
   const auto codes = uniform_values(J * P * P * C, gen), mean = uniform_values(P * P * C, gen);
   std::vector<float> std_dev(static_cast<std::size_t>(P * P * C), 0.5f);
-  const auto index = r2diff::PixelIndex<float>::from_arrays(codes.data(), mean.data(), std_dev.data(), J, P, C, window, 1.25);
+  const auto index = r2diff::PixelIndex<float>::from_arrays(codes.data(), mean.data(), std_dev.data(), J, P, C, window);
   const auto image = uniform_values(c.image_size * c.image_size * C, gen);
   std::vector<float> code(static_cast<std::size_t>(P * P * C)), all(static_cast<std::size_t>(J));
   r2diff::ThreadPool pool(threads);

@@ -10,6 +10,7 @@
 #include <vector>
 
 #include "r2diff/nearest.hpp"
+#include "r2diff/ops/avg_pool2d.hpp"
 #include "r2diff/ops/parameters.hpp"
 
 namespace r2diff {
@@ -46,16 +47,7 @@ class FeatureMapIndex {
 
   // feature_map: (P pool) x (P pool) x C -> pooled: P x P x C, each cell the mean of its window.
   void pool_map(const T* feature_map, T* pooled) const noexcept {
-    const Index side = cells * pool, C = channels;
-    const T scale = T(1) / T(pool * pool);
-    for (Index i = 0; i < map_values(); ++i) pooled[i] = T(0);
-    for (Index y = 0; y < side; ++y)
-      for (Index x = 0; x < side; ++x) {
-        const T* in = feature_map + (y * side + x) * C;
-        T* out = pooled + ((y / pool) * cells + x / pool) * C;
-        for (Index c = 0; c < C; ++c) out[c] += in[c];
-      }
-    for (Index i = 0; i < map_values(); ++i) pooled[i] *= scale;
+    ops::avg_pool2d(feature_map, cells * pool, channels, pool, pooled);
   }
 
   // The k entries nearest the pooled query, best first, ties to the lower index; `all` (J values) receives

@@ -82,13 +82,17 @@ class ImageEncoder {
     scratch_.resize(static_cast<std::size_t>(scratch));
   }
 
-  // The network's input from a preprocessed image (S x S x in_channels), in place: depth clipped at the config's
-  // depth_clip when it sets one, then minus the training images' mean when the config centres images.
-  void network_input(T* image) const noexcept {
+  // The network's input is made from a preprocessed image (S x S x in_channels) in place, in two steps, clip_depth
+  // then centre, so what reads the image between them (the pixels-mean rule's code) sees the depth the network sees.
+  // Step 1: depth clipped at the config's depth_clip when it sets one.
+  void clip_depth(T* image) const noexcept {
     const Index C = config_.in_channels, pixels = config_.image_size * config_.image_size;
     if (config_.depth_clip > 0 && C == kRgbdChannels)
       for (Index p = 0; p < pixels; ++p)
         image[p * C + kRgbChannels] = std::min(image[p * C + kRgbChannels], T(config_.depth_clip));
+  }
+  // Step 2: minus the training images' mean when the config centres images.
+  void centre(T* image) const noexcept {
     for (std::size_t i = 0; i < image_mean_.size(); ++i) image[i] -= image_mean_[i];
   }
 

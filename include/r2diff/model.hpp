@@ -201,8 +201,9 @@ class Model {
     const Status status = preprocessor_.validate(rgb, depth, height, width, range);
     if (status != Status::kOk) return status;
     preprocessor_(rgb, depth, image_.data());
+    encoder_.clip_depth(image_.data());
     if (rule_ == RetrievalRule::kPixelsMean) pixels_.encode(image_.data(), out.pixel_code());
-    encoder_.network_input(image_.data());
+    encoder_.centre(image_.data());
     encoder_(image_.data(), out.data());
     return Status::kOk;
   }
@@ -375,7 +376,7 @@ class Model {
                                                config_.feature_dim, pool);
     else
       pixels_ = PixelIndex<T>::load(file_, tensor("pixel_codes"), tensor("pixel_mean"), tensor("pixel_std"), index_.count,
-                                    config_.image_size, config_.in_channels, pool, config_.depth_clip);
+                                    config_.image_size, config_.in_channels, pool);
   }
 
   // A weight the engine does not consume means the file and the engine disagree about the architecture.

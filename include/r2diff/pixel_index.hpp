@@ -6,13 +6,12 @@
 // even where a learned encoder does not (docs/results/hard16).
 #pragma once
 
-#include <algorithm>
 #include <cmath>
 #include <string>
 
 #include "r2diff/nearest.hpp"
+#include "r2diff/ops/avg_pool2d.hpp"
 #include "r2diff/ops/parameters.hpp"
-#include "r2diff/preprocess.hpp"
 
 namespace r2diff {
 
@@ -23,18 +22,16 @@ class PixelIndex {
   Index cells = 0;     // P: a code is P x P x channels
   Index channels = 0;  // C: the network's input channels (RGB-D or RGB)
   Index pool = 0;      // window side: P = S / pool
-  double depth_clip = 0;  // metres; 0 keeps the depth as it is
 
   PixelIndex() = default;
 
   // `codes`: J x P x P x C standardised codes; `mean`, `std`: P x P x C, each std positive.
   static PixelIndex load(const SafetensorsFile& file, const std::string& codes, const std::string& mean,
-                         const std::string& std, Index count, Index image_size, Index channels, Index pool,
-                         double depth_clip) {
+                         const std::string& std, Index count, Index image_size, Index channels, Index pool) {
     if (pool < 1 || image_size % pool != 0)
       throw Error(file.path() + ": retrieval.pool " + std::to_string(pool) + " does not divide the network image size " +
                   std::to_string(image_size));
-    PixelIndex index(count, image_size / pool, channels, pool, depth_clip);
+    PixelIndex index(count, image_size / pool, channels, pool);
     const Index P = index.cells;
     index.codes_ = ops::load_parameter<T>(file, codes, {count, P, P, channels});
     index.mean_ = ops::load_parameter<T>(file, mean, {P, P, channels});
@@ -55,8 +52,8 @@ class PixelIndex {
 
   // An index over copies of caller-owned arrays (J x P x P x C codes, P x P x C mean and std): benchmarks, tests.
   static PixelIndex from_arrays(const T* codes, const T* mean, const T* std, Index count, Index cells, Index channels,
-                                Index pool, double depth_clip = 0) {
-    PixelIndex index(count, cells, channels, pool, depth_clip);
+                                Index pool) {
+    PixelIndex index(count, cells, channels, pool);
     const Index n = index.code_values();
     index.codes_.assign(codes, codes + count * n);
     index.mean_.assign(mean, mean + n);
@@ -66,20 +63,12 @@ class PixelIndex {
 
   Index code_values() const { return cells * cells * channels; }  // of one code
 
-  // image: the preprocessed network input (S x S x C, RGB in [0, 1], depth in metres, not centred) -> code: its
-  // standardised P x P x C cells. No allocation.
+  // image: the network input before centring (S x S x C, RGB in [0, 1], depth in metres, clipped by
+  // ImageEncoder::clip_depth) -> code: its standardised P x P x C cells. No allocation.
   void encode(const T* image, T* code) const noexcept {
-    const Index side = cells * pool, C = channels, n = code_values();
-    const bool clip = depth_clip > 0 && C == kRgbdChannels;
-    for (Index i = 0; i < n; ++i) code[i] = T(0);
-    for (Index y = 0; y < side; ++y)
-      for (Index x = 0; x < side; ++x) {
-        const T* in = image + (y * side + x) * C;
-        T* out = code + ((y / pool) * cells + x / pool) * C;
-        for (Index c = 0; c < C; ++c) out[c] += clip && c == kRgbChannels ? std::min(in[c], T(depth_clip)) : in[c];
-      }
-    const T scale = T(1) / T(pool * pool);
-    for (Index i = 0; i < n; ++i) code[i] = (code[i] * scale - mean_[static_cast<std::size_t>(i)]) / std_[static_cast<std::size_t>(i)];
+    ops::avg_pool2d(image, cells * pool, channels, pool, code);
+    for (Index i = 0; i < code_values(); ++i)
+      code[i] = (code[i] - mean_[static_cast<std::size_t>(i)]) / std_[static_cast<std::size_t>(i)];
   }
 
   // The k entries nearest the code, best first, ties to the lower index; `all` (J values) receives every entry's
@@ -90,8 +79,8 @@ class PixelIndex {
   }
 
  private:
-  PixelIndex(Index count_, Index cells_, Index channels_, Index pool_, double depth_clip_)
-      : count(count_), cells(cells_), channels(channels_), pool(pool_), depth_clip(depth_clip_) {}
+  PixelIndex(Index count_, Index cells_, Index channels_, Index pool_)
+      : count(count_), cells(cells_), channels(channels_), pool(pool_) {}
 
   Buffer<T> codes_;  // J x P x P x C
   Buffer<T> mean_, std_;  // P x P x C

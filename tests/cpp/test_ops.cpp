@@ -12,6 +12,7 @@
 #include "golden.hpp"
 #include "r2diff/ops/activation.hpp"
 #include "r2diff/ops/attention.hpp"
+#include "r2diff/ops/avg_pool2d.hpp"
 #include "r2diff/ops/conv1d.hpp"
 #include "r2diff/ops/conv2d.hpp"
 #include "r2diff/ops/conv_transpose2d.hpp"
@@ -224,6 +225,18 @@ TYPED_TEST(OpsParity, GridSample) {
     std::vector<T> y(static_cast<std::size_t>(points * c));
     for (Index i = 0; i < points; ++i)
       ops::grid_sample_point(map.data(), h, w, c, grid[2 * i], grid[2 * i + 1], padding, y.data() + i * c);
+    expect_close(name, y, this->expected(name));
+  }
+}
+
+TYPED_TEST(OpsParity, AvgPool2d) {
+  using T = TypeParam;
+  for (const std::string name : {"avg_pool2d_w4", "avg_pool2d_w1"}) {
+    const auto p = case_params(ops_file(), name);
+    const Index channels = p["channels"], side = p["side"], window = p["window"], cells = side / window;
+    const auto x = this->input(name + ".x");
+    std::vector<T> y(static_cast<std::size_t>(cells * cells * channels));
+    ops::avg_pool2d(x.data(), side, channels, window, y.data());
     expect_close(name, y, this->expected(name));
   }
 }

@@ -143,6 +143,11 @@ def scheduler_cases() -> None:
              expected=Scheduler(schedule, "epsilon", torch.float64).add_noise(x0, z, 23))
 
 
+def avg_pool2d_case(name: str, channels: int, side: int, window: int) -> None:
+    x = torch.randn(1, channels, side, side)
+    add_case(name, {"channels": channels, "side": side, "window": window}, x=hwc(x), expected=hwc(F.avg_pool2d(x, window)))
+
+
 def main() -> None:
     out_dir = Path(sys.argv[1] if len(sys.argv) > 1 else "build/golden")
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -164,6 +169,8 @@ def main() -> None:
     encoder_layer_case("encoder_pre_norm", True, "relu")
     grid_sample_case("grid_sample_zeros", "zeros")
     grid_sample_case("grid_sample_border", "border")
+    avg_pool2d_case("avg_pool2d_w4", 5, 12, 4)
+    avg_pool2d_case("avg_pool2d_w1", 3, 4, 1)  # a window of one pixel: the map itself
     scheduler_cases()
     save_file(tensors, str(out_dir / "ops.safetensors"), metadata=metadata)
     print(f"wrote {len(metadata)} op cases to {out_dir / 'ops.safetensors'}")
