@@ -283,9 +283,11 @@ TEST(Predictor, ReportsTheDurationOfTheRetrievedEntry) {
 
 // A mean rule's 3 neighbours against a reference: the stored codes (J x n, read independently) ranked by their mean
 // squared difference to the query code computed by the test; they must be those PyTorch recorded at export
-// (selftest.neighbours; the golden scene is the self-test image), with the reference's distances.
-void expect_the_nearest_by_mean_squared_difference(const Prediction<float>& out, const SafetensorsFile& file,
-                                                   const Buffer<double>& codes, const std::vector<double>& query) {
+// (selftest.neighbours; the golden scene is the self-test image), with the reference's distances, and the start
+// the mean of their motions.
+void expect_the_nearest_by_mean_squared_difference(const Model<float>& model, const Prediction<float>& out,
+                                                   const SafetensorsFile& file, const Buffer<double>& codes,
+                                                   const std::vector<double>& query) {
   const std::size_t n = query.size(), J = codes.size() / n;
   std::vector<std::pair<double, Index>> ranked;
   for (std::size_t j = 0; j < J; ++j) {
@@ -301,6 +303,11 @@ void expect_the_nearest_by_mean_squared_difference(const Prediction<float>& out,
     EXPECT_NEAR(out.neighbour_distances[c], ranked[c].first, 1e-5 * ranked[c].first);
     EXPECT_EQ(out.neighbours[c], meta["neighbours"][c].get<Index>());
   }
+  EXPECT_EQ(out.retrieved[0], out.neighbours[0]);
+  for (Index i = 0; i < model.config().motion_length * 10; ++i)
+    EXPECT_NEAR(out.start[i], (model.index().motion(out.neighbours[0])[i] + model.index().motion(out.neighbours[1])[i] +
+                               model.index().motion(out.neighbours[2])[i]) / 3,
+                1e-6);
 }
 
 // The feature-map-mean start, against the file's own data read independently: each stored pooled map's mean
@@ -323,7 +330,7 @@ TEST(Predictor, FeatureMapMeanStartsFromTheMeanOfTheNearestPooledMaps) {
 
   const SafetensorsFile file(mean_model_path());
   const Index J = model.index().count, S = model.config().image_size, C = model.config().feature_dim, pool = 4,
-              P = S / pool, count = model.config().motion_length * 10;
+              P = S / pool;
   const auto maps = file.read<double>("retrieval.pooled_maps", {J, P, P, C});
   std::vector<double> query(static_cast<std::size_t>(P * P * C), 0.0);
   for (Index y = 0; y < S; ++y)
@@ -331,17 +338,10 @@ TEST(Predictor, FeatureMapMeanStartsFromTheMeanOfTheNearestPooledMaps) {
       for (Index c = 0; c < C; ++c)
         query[static_cast<std::size_t>(((y / pool) * P + x / pool) * C + c)] +=
             image.data()[(y * S + x) * C + c] / double(pool * pool);
-  expect_the_nearest_by_mean_squared_difference(out, file, maps, query);
-  EXPECT_EQ(out.retrieved[0], out.neighbours[0]);
+  expect_the_nearest_by_mean_squared_difference(model, out, file, maps, query);
   const auto durations = file.read<double>("retrieval.durations", {J});
   double duration = 0;
-  for (Index c = 0; c < 3; ++c) {
-    duration += durations[out.neighbours[c]] / 3;
-    for (Index i = 0; i < count; ++i)
-      EXPECT_NEAR(out.start[i], (model.index().motion(out.neighbours[0])[i] + model.index().motion(out.neighbours[1])[i] +
-                                 model.index().motion(out.neighbours[2])[i]) / 3,
-                  1e-6);
-  }
+  for (Index c = 0; c < 3; ++c) duration += durations[out.neighbours[c]] / 3;
   EXPECT_NEAR(out.duration[0], duration, 1e-12);
   EXPECT_EQ(out.normalised, out.start);  // n = 0 executes the start
 
@@ -373,7 +373,7 @@ TEST(Predictor, PixelsMeanStartsFromTheMeanOfTheNearestStandardisedPixels) {
 
   const SafetensorsFile file(pixels_model_path());
   const Index J = model.index().count, S = model.config().image_size, f = in.size / S, pool = 2, P = S / pool, C = 4,
-              n = P * P * C, count = model.config().motion_length * 10;
+              n = P * P * C;
   const auto codes = file.read<double>("retrieval.pixel_codes", {J, P, P, C});
   const auto mean = file.read<double>("retrieval.pixel_mean", {P, P, C});
   const auto std_dev = file.read<double>("retrieval.pixel_std", {P, P, C});
@@ -391,11 +391,7 @@ TEST(Predictor, PixelsMeanStartsFromTheMeanOfTheNearestStandardisedPixels) {
       for (Index c = 0; c < C; ++c) query[static_cast<std::size_t>(((y / pool) * P + x / pool) * C + c)] += pixel[c] / double(pool * pool);
     }
   for (Index i = 0; i < n; ++i) query[static_cast<std::size_t>(i)] = (query[static_cast<std::size_t>(i)] - mean[i]) / std_dev[i];
-  expect_the_nearest_by_mean_squared_difference(out, file, codes, query);
-  for (Index i = 0; i < count; ++i)
-    EXPECT_NEAR(out.start[i], (model.index().motion(out.neighbours[0])[i] + model.index().motion(out.neighbours[1])[i] +
-                               model.index().motion(out.neighbours[2])[i]) / 3,
-                1e-6);
+  expect_the_nearest_by_mean_squared_difference(model, out, file, codes, query);
   EXPECT_EQ(out.normalised, out.start);
   o.top_k = 2;
   EXPECT_THROW(Predictor<float>(pixels_model_path(), o), Error);
