@@ -405,7 +405,9 @@ def test_denoise_check_refines_ground_truth_and_names_bad_input(setup, tmp_path)
     assert sorted(k for rule, k in rules if rule == "mse-mean") == [1, 3, 5, 10]
     camera = storage.read_camera(data)
     run = MethodRunner({"model": DiffusionModel(models["model"])}, data)
-    for method, figures in (("r2diff-start", r["retrieval"]["retrieved"]), ("ste", rules[("ste", 1)])):
+    assert "Cheat start (the training motion nearest the demonstration)" in result.stdout
+    assert r["cheat"]["start_step"] == 15 and np.isfinite(r["cheat"]["refined"]["position_error_m"])
+    for method, figures in (("r2diff-start", r["retrieval"]["retrieved"]), ("ste", rules[("ste", 1)]), ("cheat", r["cheat"]["retrieved"])):
         errs = [motion_errors(run.run(method, q).motion, q.truth, camera) for q in queries(data)]
         assert figures["position_error_m"] == pytest.approx(np.mean([e["position_error"] for e in errs]), rel=1e-5)
     for k in (1, 3):

@@ -12,7 +12,9 @@ split), each from the PyTorch reference with seeded noise:
   denoiser ignores the image and refinement cannot move a motion toward its scene's demonstration;
 - R2-Diff as deployed: the start of the model file's retrieval rule (STE's nearest motion or the mean of the
   feature-map neighbours') and its distance to the demonstration before and after refinement from the model
-  file's n. Refinement pays for itself only where "after" is the smaller.
+  file's n. Refinement pays for itself only where "after" is the smaller;
+- the same for Cheat's start (the training motion nearest the demonstration, eval's `cheat`), refined from the
+  same n with the same noise: how far refinement moves an oracle start, where Cheat + refinement's gain comes from.
 """
 
 from __future__ import annotations
@@ -37,7 +39,7 @@ def check(model_path: str, data: str, episodes: int, start_steps: list[int] | No
     from r2diff.model.data import read_split, read_validation
     from r2diff.model.export import load_model_file
     from r2diff.model.predict import noise_and_refine
-    from r2diff.model.retrieval import Query, SteRetriever, feature_maps
+    from r2diff.model.retrieval import CheatRetriever, Query, SteRetriever, feature_maps
 
     mf = load_model_file(model_path)
     model, scheduler = mf.model, mf.scheduler()
@@ -115,7 +117,7 @@ def check(model_path: str, data: str, episodes: int, start_steps: list[int] | No
         if not 0 < n <= steps:
             raise ValueError(f"retrieval refine step {n} outside 1..N = {steps}")
         def starts(retriever) -> torch.Tensor:
-            return torch.cat([retriever.retrieve(Query(maps[i : i + 1], image=motions.images[i : i + 1])).starts
+            return torch.cat([retriever.retrieve(Query(maps[i : i + 1], truth=truth[i], image=motions.images[i : i + 1])).starts
                               for i in range(count)])
 
         ste_start = starts(SteRetriever(model, mf.index_motions, mf.index_features))
@@ -127,6 +129,9 @@ def check(model_path: str, data: str, episodes: int, start_steps: list[int] | No
                                "refined": errors(model.keep_correction(retrieved, refined))}
         for row in result["correction_sweep"]:
             row["refined"] = errors(model.keep_correction(retrieved, refined, row["terms"]))
+        cheat = starts(CheatRetriever(mf.index_motions))
+        refined = noise_and_refine(model, maps, cheat, scheduler, n, noise, sampler, ddim_steps, correction_terms=0)
+        result["cheat"] = {"start_step": n, "retrieved": errors(cheat), "refined": errors(model.keep_correction(cheat, refined))}
         result["retrieval_rules"] = [{"rule": "ste", "neighbours": 1, **errors(ste_start)},
                                      *retrieval_rules(mf, model, data, maps, motions.images, errors)]
     return result
@@ -190,6 +195,9 @@ def format_result(r: dict) -> str:
              else f"{ret['rule']} start (k = {ret['neighbours']}, pool {ret['pool']})")
     lines.append(f"{start} against the demonstration: {mm(ret['retrieved'])}")
     lines.append(f"  refined by {how} from n = {ret['start_step']}:{' ' * (8 - len(how))}{mm(ret['refined'])}")
+    if "cheat" in r:  # results written before the Cheat row have none
+        lines.append(f"Cheat start (the training motion nearest the demonstration): {mm(r['cheat']['retrieved'])}")
+        lines.append(f"  refined by {how} from n = {r['cheat']['start_step']}:{' ' * (8 - len(how))}{mm(r['cheat']['refined'])}")
     if r.get("retrieval_rules"):
         lines.append("retrieved starts against the demonstration (mse-mean k: the mean of the k training motions of the "
                      "nearest feature maps; pixels-mean k: of the nearest standardised pooled pixels):")
