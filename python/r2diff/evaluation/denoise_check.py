@@ -1,6 +1,6 @@
 """How well a model file's denoiser removes noise, without the simulator (`r2diff denoise-check`).
 
-Three measurements on a split's motions (by default the validation episodes the run held out of its train
+Measurements on a split's motions (by default the validation episodes the run held out of its train
 split), each from the PyTorch reference with seeded noise:
 - the noise-prediction error per band of steps n (mean |eps_theta - eps|, and the error of the clean motion
   it implies, x0_hat = (m_n - sqrt(1 - alpha_bar_n) eps_theta) / sqrt(alpha_bar_n), in normalised units);
