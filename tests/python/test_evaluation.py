@@ -827,6 +827,32 @@ def test_a_restored_record_replaces_a_different_file_and_leaves_the_runs_own_cop
     assert not restore_part(opts, "reach-v3", Part("diffusion", {"iterations": 4}, lambda: []), str(task_dir))
 
 
+def test_a_record_calls_its_code_dirty_for_changed_code_and_not_for_its_own_results(tmp_path):
+    """code_version: a suite writing its records into a tracked results directory leaves the code clean; a tracked
+    file changed elsewhere makes it dirty, and so does a results directory outside the checkout."""
+    from r2diff.evaluation.suite import code_version
+
+    def git(*args):
+        subprocess.run(["git", "-C", str(tmp_path), *args], check=True, capture_output=True)
+
+    (tmp_path / "python").mkdir()
+    (tmp_path / "results" / "runs").mkdir(parents=True)
+    (tmp_path / "python" / "code.py").write_text("x = 1\n")
+    (tmp_path / "results" / "runs" / "record.json").write_text("{}\n")
+    git("init", "-q")
+    git("add", ".")
+    git("-c", "user.name=t", "-c", "user.email=t@t", "commit", "-qm", "start")
+    head = subprocess.run(["git", "-C", str(tmp_path), "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
+    inside = str(tmp_path / "python")
+    assert code_version(str(tmp_path / "results"), inside) == {"commit": head, "dirty": False}
+    (tmp_path / "results" / "runs" / "record.json").write_text('{"finished": 1}\n')
+    assert code_version(str(tmp_path / "results"), inside)["dirty"] is False
+    assert code_version(None, inside)["dirty"] is True
+    assert code_version(str(tmp_path.parent / "elsewhere"), inside)["dirty"] is True
+    (tmp_path / "python" / "code.py").write_text("x = 2\n")
+    assert code_version(str(tmp_path / "results"), inside)["dirty"] is True
+
+
 def test_comparison_report_averages_with_standard_errors_and_judges_the_targets(tmp_path):
     from r2diff.evaluation.comparison import write_comparison_report
     from r2diff.evaluation.suite import SuiteOptions

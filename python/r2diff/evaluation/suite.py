@@ -366,9 +366,11 @@ def choose_retrieval_rule(stage: Stage, run_dir: str, task_dir: str, data: str, 
 # --------------------------------------------------------------------------------------------------
 
 
-def code_version() -> dict:
-    """The commit of the r2diff checkout that runs, and whether tracked files differ from it."""
-    here = os.path.dirname(os.path.abspath(__file__))
+def code_version(results: str | None = None, checkout: str | None = None) -> dict:
+    """The commit of the r2diff checkout that runs (default: this package's), and whether tracked files other than
+    those under `results` differ from it: a suite writes its records into a results directory that may be tracked,
+    and those changes say nothing about the code."""
+    here = checkout or os.path.dirname(os.path.abspath(__file__))
 
     def git(*args: str) -> str:
         try:
@@ -376,7 +378,14 @@ def code_version() -> dict:
         except (OSError, subprocess.SubprocessError):
             return ""
 
-    return {"commit": git("rev-parse", "HEAD") or None, "dirty": bool(git("status", "--porcelain", "--untracked-files=no"))}
+    outside_results = []
+    top = git("rev-parse", "--show-toplevel")
+    if results and top:
+        relative = os.path.relpath(os.path.realpath(results), os.path.realpath(top))
+        if relative != "." and not relative.startswith(os.pardir):
+            outside_results = ["--", ":(top)", f":(top,exclude){relative}"]
+    return {"commit": git("rev-parse", "HEAD") or None,
+            "dirty": bool(git("status", "--porcelain", "--untracked-files=no", *outside_results))}
 
 
 def _round(value, digits: int = 5):
@@ -487,7 +496,7 @@ def write_part_record(opts: SuiteOptions, task: str, part: Part, task_dir: str, 
             docs[name] = compact_results(json.load(f))
     path = record_path(opts, task, part.name)
     os.makedirs(os.path.dirname(path), exist_ok=True)
-    record = {"task": task, "part": part.name, "options": part.options, **code_version(),
+    record = {"task": task, "part": part.name, "options": part.options, **code_version(opts.results),
               "finished": time.strftime("%Y-%m-%dT%H:%M:%S"), "files": docs}
     with open(f"{path}.tmp", "w") as f:  # one line of compact JSON: records are written once, read by machines
         json.dump(record, f, separators=(",", ":"))
