@@ -123,15 +123,18 @@ def check(model_path: str, data: str, episodes: int, start_steps: list[int] | No
         ste_start = starts(SteRetriever(model, mf.index_motions, mf.index_features))
         retrieved = ste_start if mf.retrieval.name == "ste" else starts(mf.retriever())
         noise = torch.cat([torch.randn((1, *x0.shape), generator=gen), torch.randn((n, *x0.shape), generator=gen)])
-        refined = noise_and_refine(model, maps, retrieved, scheduler, n, noise, sampler, ddim_steps, correction_terms=0)
+
+        def refine_from(start: torch.Tensor) -> tuple[torch.Tensor, dict]:
+            """`start` refined from n with the same noise, and both against the demonstration."""
+            refined = noise_and_refine(model, maps, start, scheduler, n, noise, sampler, ddim_steps, correction_terms=0)
+            return refined, {"start_step": n, "retrieved": errors(start), "refined": errors(model.keep_correction(start, refined))}
+
+        refined, figures = refine_from(retrieved)
         result["retrieval"] = {"rule": mf.retrieval.name, "neighbours": mf.retrieval.neighbours, "pool": mf.retrieval.pool,
-                               "start_step": n, "retrieved": errors(retrieved),
-                               "refined": errors(model.keep_correction(retrieved, refined))}
+                               **figures}
         for row in result["correction_sweep"]:
             row["refined"] = errors(model.keep_correction(retrieved, refined, row["terms"]))
-        cheat = starts(CheatRetriever(mf.index_motions))
-        refined = noise_and_refine(model, maps, cheat, scheduler, n, noise, sampler, ddim_steps, correction_terms=0)
-        result["cheat"] = {"start_step": n, "retrieved": errors(cheat), "refined": errors(model.keep_correction(cheat, refined))}
+        _, result["cheat"] = refine_from(starts(CheatRetriever(mf.index_motions)))
         result["retrieval_rules"] = [{"rule": "ste", "neighbours": 1, **errors(ste_start)},
                                      *retrieval_rules(mf, model, data, maps, motions.images, errors)]
     return result
@@ -193,11 +196,14 @@ def format_result(r: dict) -> str:
     ret = r["retrieval"]
     start = ("STE-retrieved motion" if ret.get("rule", "ste") == "ste"
              else f"{ret['rule']} start (k = {ret['neighbours']}, pool {ret['pool']})")
-    lines.append(f"{start} against the demonstration: {mm(ret['retrieved'])}")
-    lines.append(f"  refined by {how} from n = {ret['start_step']}:{' ' * (8 - len(how))}{mm(ret['refined'])}")
+
+    def before_and_after(label: str, row: dict) -> None:
+        lines.append(f"{label}: {mm(row['retrieved'])}")
+        lines.append(f"  refined by {how} from n = {row['start_step']}:{' ' * (8 - len(how))}{mm(row['refined'])}")
+
+    before_and_after(f"{start} against the demonstration", ret)
     if "cheat" in r:  # results written before the Cheat row have none
-        lines.append(f"Cheat start (the training motion nearest the demonstration): {mm(r['cheat']['retrieved'])}")
-        lines.append(f"  refined by {how} from n = {r['cheat']['start_step']}:{' ' * (8 - len(how))}{mm(r['cheat']['refined'])}")
+        before_and_after("Cheat start (the training motion nearest the demonstration)", r["cheat"])
     if r.get("retrieval_rules"):
         lines.append("retrieved starts against the demonstration (mse-mean k: the mean of the k training motions of the "
                      "nearest feature maps; pixels-mean k: of the nearest standardised pooled pixels):")
