@@ -735,10 +735,16 @@ def test_suite_chooses_the_correction_terms_on_validation_writes_them_into_the_m
 def test_choose_retrieval_takes_the_most_validation_successes_and_ties_to_the_learned_rule():
     from r2diff.evaluation.suite import choose_retrieval
 
-    wins = lambda learned, pixels: {"feature-map-mean": {"successes": learned}, "pixels-mean": {"successes": pixels}}
-    assert choose_retrieval(wins(62, 99)) == "pixels-mean"
-    assert choose_retrieval(wins(93, 90)) == "feature-map-mean"
-    assert choose_retrieval(wins(75, 75)) == "feature-map-mean"  # a tie: the learned rule, the export default
+    def wins(learned, ste, pixels):
+        return {"feature-map-mean": {"successes": learned}, "ste": {"successes": ste}, "pixels-mean": {"successes": pixels}}
+
+    assert choose_retrieval(wins(62, 60, 99)) == "pixels-mean"
+    assert choose_retrieval(wins(61, 94, 57)) == "ste"
+    assert choose_retrieval(wins(93, 80, 90)) == "feature-map-mean"
+    assert choose_retrieval(wins(75, 75, 75)) == "feature-map-mean"  # a tie: the learned rule, the export default
+    assert choose_retrieval(wins(70, 75, 75)) == "ste"  # then the paper's rule
+    # Records written before STE was a candidate hold two rules; the choice among them is unchanged.
+    assert choose_retrieval({"feature-map-mean": {"successes": 62}, "pixels-mean": {"successes": 99}}) == "pixels-mean"
 
 
 def test_suite_chooses_the_retrieval_rule_on_validation_keeps_the_earlier_choices_and_reports_it(setup, tmp_path):
@@ -755,7 +761,7 @@ def test_suite_chooses_the_retrieval_rule_on_validation_keeps_the_earlier_choice
     chosen = choose_retrieval_rule(stage, run, str(task_dir), data, model, opts)
     record = json.loads((task_dir / "choose-retrieval.json").read_text())
     validation = {}
-    for rule in ("feature-map-mean", "pixels-mean"):
+    for rule in ("feature-map-mean", "ste", "pixels-mean"):
         candidate = load_model_file(str(task_dir / f"retrieval-{rule}.safetensors"))
         assert candidate.retrieval.name == rule and (candidate.refine_step, candidate.model.cfg.correction_terms) == (7, 2)
         ev = json.loads((task_dir / f"validate-retrieval-{rule}.json").read_text())
@@ -780,8 +786,8 @@ def test_suite_chooses_the_retrieval_rule_on_validation_keeps_the_earlier_choice
     assert "## Choices made on validation" in table
     section = table.split("## Choices made on validation")[1]
     row = next(line for line in section.splitlines() if line.startswith("| reach |"))
-    cells = [f"{100 * record['validation'][rule]['success_rate']:.0f}" for rule in ("feature-map-mean", "pixels-mean")]
-    assert row == f"| reach | 2 | 7 | {cells[0]} | {cells[1]} | {chosen} |"
+    cells = [f"{100 * record['validation'][rule]['success_rate']:.0f}" for rule in ("feature-map-mean", "pixels-mean", "ste")]
+    assert row == f"| reach | 2 | 7 | {' | '.join(cells)} | {chosen} |"
 
 
 def test_suite_evaluates_a_model_file_exported_again_since_its_results_anew(tmp_path, monkeypatch):

@@ -11,7 +11,8 @@ import os
 
 import numpy as np
 
-from r2diff.evaluation.protocol import COMPARISON_TARGETS, DEMONSTRATION_TARGET, target_met, target_name
+from r2diff.evaluation.protocol import (COMPARISON_TARGETS, DEMONSTRATION_TARGET, RETRIEVAL_RULE, target_met,
+                                        target_name)
 
 # The paper's averages over its sixteen RLBench tasks (Tables 1-4 of seed/r2-diff-paper.tex).
 PAPER_AVERAGE = {"rt1": 20.5, "vinn": 18.7, "dmo-ebm": 56.6, "dp": 46.0, "r2diff-ret": 62.9, "basic-rand": 54.4,
@@ -293,8 +294,7 @@ def write_comparison_report(opts, command: str) -> dict:
                   "Per task, what the suite wrote into R2-Diff's model file from its validation episodes (never the test "
                   "starts): the kept correction terms K' (`--choose-correction`), the start step n (`--choose-n`; N/2 "
                   "otherwise) and the retrieval rule (`--choose-retrieval`: R2-Diff (ret) success under each candidate "
-                  "rule, the most successes chosen, ties to the learned feature-map-mean). Every R2-Diff figure above "
-                  "refines that file's start.", "", *_choice_rows(chosen, order), ""]
+                  f"rule, the {RETRIEVAL_RULE}). Every R2-Diff figure above refines that file's start.", "", *_choice_rows(chosen, order), ""]
     if demonstrations:
         lines += ["## How many demonstrations it takes", "",
                   "The same test starts, each method trained on the first E demonstrations; success %:", "",

@@ -17,10 +17,14 @@ ROUGHNESS_LIMIT = 2.0
 CORRECTION_RULE = (f"least retrieved-start distance after refinement among the K' whose every ground-truth round trip "
                    f"is at most {ROUGHNESS_LIMIT:g}x as rough as the demonstrations; ties to the smaller K'; when none is, "
                    "the smoothest")
-# The model file retrieval rules of --choose-retrieval, the learned one (the export default) first: the R2-Diff (ret)
-# of each on the validation episodes, the most successes chosen, ties to the earlier.
-RETRIEVAL_CANDIDATES = ("feature-map-mean", "pixels-mean")
-RETRIEVAL_RULE = "most R2-Diff (ret) successes on the validation episodes; ties to the learned feature-map-mean"
+# The model file retrieval rules of --choose-retrieval: the learned feature-map mean (the export default), the paper's
+# STE retrieval and the pixels mean that learns nothing. The R2-Diff (ret) of each on the validation episodes, the most
+# successes chosen, ties to the earlier. STE is a candidate because no mean rule stands in for it on every task: on
+# hard16's disassemble-v3 its refinement succeeds 94 times in 100 where the means' do 61 and 57
+# (docs/results/hard16/ste-start/README.md).
+RETRIEVAL_CANDIDATES = ("feature-map-mean", "ste", "pixels-mean")
+RETRIEVAL_RULE = ("most R2-Diff (ret) successes on the validation episodes; ties to the earlier of feature-map-mean, "
+                  "ste, pixels-mean")
 # k of the mse-mean start (the mean of the k feature-map-MSE-nearest training motions), chosen on validation by
 # denoise-check's retrieval rules (docs/results/retrieval-mean).
 RETRIEVAL_MEAN_NEIGHBOURS = 5
