@@ -355,6 +355,14 @@ def test_suite_runs_every_stage_writes_tables_and_resumes(setup, tmp_path):
     assert [r["episode"] for r in restored["records"]] == [r["episode"] for r in result["methods"]["r2diff-ret"]["records"]]
     opts.iterations = 3
     assert not restore_part(opts, "reach-v3", task_parts(TaskRun("reach-v3", opts, command_line))[0][0], str(tmp_path / "x"))
+    # --report-only of other options reports no row of the run directory's results, which no record of them holds.
+    i = command.index("--iterations")
+    other = command[:i + 1] + ["3"] + command[i + 2:] + ["--report-only"]
+    report_other = subprocess.run(other, capture_output=True, text=True, env=env, timeout=300)
+    assert report_other.returncode == 0, report_other.stderr[-3000:]
+    assert "diffusion finished earlier" not in report_other.stdout
+    assert "r2diff-ret" not in json.loads((tmp_path / "results" / "results.json").read_text())["tasks"].get("reach-v3", {})
+    assert (tmp_path / "work" / "reach-v3" / "eval.json").is_file()  # the run directory is left as it was
 
 
 @pytest.mark.parametrize("losses, plateau", [((1.0, 0.9, 0.8, 0.7, 0.65), False), ((1.0, 0.8, 0.7, 0.699, 0.695), True),

@@ -684,7 +684,20 @@ def run_parts(run: TaskRun, parts: list[Part], lock: threading.Lock, report_only
 def run_suite(opts: SuiteOptions, command: str, command_line: CommandLine, report: str = "suite",
               report_only: bool = False) -> None:
     """Every part of every task, phase by phase (resumed from the records), then the report; `command` is the suite
-    command the tables name, `command_line` builds its stages' commands."""
+    command the tables name, `command_line` builds its stages' commands. With report_only, the tables come from the
+    records of these options alone, restored into an empty directory: files in the run directory that no such record
+    holds (a part run under other options, or not finished) stay out of them."""
+    if report_only:
+        import dataclasses
+        import tempfile
+
+        with tempfile.TemporaryDirectory(prefix="r2diff-report-") as view:
+            _run_suite(dataclasses.replace(opts, out=view), command, command_line, report, report_only=True)
+    else:
+        _run_suite(opts, command, command_line, report, report_only=False)
+
+
+def _run_suite(opts: SuiteOptions, command: str, command_line: CommandLine, report: str, report_only: bool) -> None:
     os.makedirs(opts.out, exist_ok=True)
     with open(os.path.join(opts.out, "suite.json"), "w") as f:
         json.dump({"command": command, "options": opts.__dict__}, f, indent=1, default=list)
