@@ -258,6 +258,7 @@ def test_suite_runs_every_stage_writes_tables_and_resumes(setup, tmp_path):
                         "--eval-episodes", "2", "--iterations", "2", "--batch-size", "4", "--jobs", "1",
                         "--sweep-n-tasks", "reach-v3", "--sweep-schedule-tasks", "reach-v3", "--schedule-variants", "N100,rank5",
                         "--baseline-tasks", "reach-v3", "--baselines", "vinn", "--vinn-iterations", "2", "--vinn-flags", "--batch-size 4",
+                        "--demonstration-tasks", "reach-v3", "--demonstration-sizes", "5", "--demonstration-baseline", "vinn",
                         "--ship", "reach-v3", "--ship-dir", str(tmp_path / "ship")]
     env = dict(os.environ, MUJOCO_GL="egl")
     first = subprocess.run(command, capture_output=True, text=True, env=env, timeout=900)
@@ -316,7 +317,8 @@ def test_suite_runs_every_stage_writes_tables_and_resumes(setup, tmp_path):
     # Another machine that has only the results directory (no datasets, no work directory) takes the
     # finished task from its record and writes the same tables.
     records = tmp_path / "results" / "runs" / "reach-v3"
-    assert sorted(p.name for p in records.iterdir()) == ["baseline-vinn.json", "diffusion.json", "sweep-n.json", "sweep-schedule.json"]
+    assert sorted(p.name for p in records.iterdir()) == ["baseline-vinn.json", "demonstrations-5.json", "diffusion.json", "sweep-n.json",
+                                                         "sweep-schedule.json"]
     baseline = json.loads((records / "baseline-vinn.json").read_text())
     assert set(baseline["files"]) == {"eval-vinn.json", "training-vinn.json"}
     assert baseline["files"]["training-vinn.json"]["vinn"]["iterations"] == 2
@@ -336,12 +338,30 @@ def test_suite_runs_every_stage_writes_tables_and_resumes(setup, tmp_path):
     elsewhere = [str(tmp_path / "other") if a in (str(tmp_path / "work"), str(data_dir)) else a for a in command]
     third = subprocess.run(elsewhere, capture_output=True, text=True, env=env, timeout=900)
     assert third.returncode == 0, third.stderr[-3000:]
-    assert all(f"{part} finished earlier" in third.stdout for part in ("diffusion", "baseline-vinn", "sweep-n", "sweep-schedule"))
+    assert all(f"{part} finished earlier" in third.stdout
+               for part in ("diffusion", "baseline-vinn", "sweep-n", "sweep-schedule", "demonstrations-5"))
     assert "train" not in third.stdout and not (tmp_path / "other" / "reach-v3.h5").exists()
     def without_command(text):
         return [line for line in text.splitlines() if not line.startswith("r2diff suite")]
 
     assert without_command((tmp_path / "results" / "README.md").read_text()) == without_command(table)
+    # The demonstration sweep: R2-Diff (ret), Basic diffusion (rand) and VINN trained on the first 5 demonstrations,
+    # on the same test starts, beside the full runs' 11; the comparison report tabulates it and the paper's sweeps.
+    e5 = json.loads((tmp_path / "work" / "reach-v3" / "demonstrations-5.json").read_text())
+    assert set(e5["methods"]) == {"r2diff-ret", "basic-rand"} and e5["methods"]["r2diff-ret"]["episodes"] == 2
+    assert load_model_file(str(tmp_path / "work" / "reach-v3" / "r2diff-E5.safetensors")).index_durations.shape[0] == 5
+    comparison = subprocess.run(elsewhere + ["--report-only", "--report", "comparison"], capture_output=True, text=True, env=env,
+                                timeout=300)
+    assert comparison.returncode == 0, comparison.stderr[-3000:]
+    summary = json.loads((tmp_path / "results" / "results.json").read_text())
+    sweep = summary["demonstrations"]["reach-v3"]
+    assert sweep["r2diff-ret"]["5"]["successes"] == e5["methods"]["r2diff-ret"]["successes"]
+    assert sweep["r2diff-ret"]["11"]["successes"] == result["methods"]["r2diff-ret"]["successes"] and "5" in sweep["vinn"]
+    assert list(summary["sweeps"]["reach-v3 n"]) == ["0", "250", "500", "750", "1000"]
+    assert list(summary["sweeps"]["reach-v3 schedule"]) == ["N = 1000, rank 1 (main)", "N = 100, rank 1", "N = 1000, rank 5"]
+    table = (tmp_path / "results" / "README.md").read_text()
+    assert "## Start step n of R2-Diff (ret)" in table and "## Diffusion steps N and neighbour rank k, reach-v3" in table
+    assert "| task | method | E = 5 | E = 11 |" in table and (tmp_path / "results" / "demonstrations.png").stat().st_size > 0
     # A record made under other options is not reused.
     from r2diff.evaluation.suite import SuiteOptions, TaskRun, restore_part, task_parts
 
@@ -865,6 +885,57 @@ def test_a_record_calls_its_code_dirty_for_changed_code_and_not_for_its_own_resu
     assert code_version(str(tmp_path.parent / "elsewhere"), inside)["dirty"] is True
     (tmp_path / "python" / "code.py").write_text("x = 2\n")
     assert code_version(str(tmp_path / "results"), inside)["dirty"] is True
+
+
+def test_a_sweep_model_gets_the_main_models_choices_on_validation_in_a_folder_of_its_own(setup, tmp_path):
+    """A model of the demonstration sweep (trained on the first E demonstrations) is chosen for by the same rules as
+    the main model, on the same validation episodes; its files travel in its part's record and reach the report."""
+    import shutil
+
+    from r2diff.evaluation.comparison import sweep_choices, write_comparison_report
+    from r2diff.evaluation.suite import SuiteOptions, TaskRun, restore_part, task_parts, write_part_record
+    from r2diff.model.export import load_model_file
+
+    _, data, _ = setup
+    (tmp_path / "work").mkdir()
+    task_dir, run, model = validated_run(tmp_path / "work", data)
+    shutil.move(run, task_dir / "r2diff-E5")
+    model = str(task_dir / "r2diff-E5.safetensors")
+    shutil.move(str(task_dir / "r2diff.safetensors"), model)
+    opts = SuiteOptions(tasks=["reach-v3"], out=str(tmp_path / "work"), data_dir="", results=str(tmp_path / "results"),
+                        val_episodes=3, choose_correction=True, choose_retrieval=True, demonstration_tasks=("reach-v3",),
+                        demonstration_sizes=(5,))
+    task = TaskRun("reach-v3", opts, command_line)
+    task.data = data
+    files = task.choose_on_validation("r2diff-E5", model)
+    folder = task_dir / "r2diff-E5-choices"
+    assert files[:3] == ["r2diff-E5-choices/choose-correction.json", "r2diff-E5-choices/choose-correction-sweep.json",
+                         "r2diff-E5-choices/choose-retrieval.json"]
+    assert sorted(files[3:]) == [f"r2diff-E5-choices/validate-retrieval-{r}.json" for r in ("feature-map-mean", "pixels-mean", "ste")]
+    assert not any(p.name.startswith(("choose-", "validate-")) for p in task_dir.iterdir())  # the main model's are its own
+    correction = json.loads((folder / "choose-correction.json").read_text())
+    retrieval = json.loads((folder / "choose-retrieval.json").read_text())
+    written = load_model_file(model)
+    assert written.model.cfg.correction_terms == correction["chosen"] == retrieval["correction_terms"]
+    assert written.retrieval.name == retrieval["chosen"]
+    assert json.loads((folder / "validate-retrieval-ste.json").read_text())["settings"]["split"] == "validation"
+    # The part's record carries them; restored on a machine without the work directory, the folder comes back.
+    part = next(p for p in task_parts(task)[2] if p.name == "demonstrations-5")
+    assert part.options["choices_per_model"] is True
+    write_part_record(opts, "reach-v3", part, str(task_dir), files)
+    elsewhere = tmp_path / "elsewhere" / "reach-v3"
+    elsewhere.mkdir(parents=True)
+    assert restore_part(opts, "reach-v3", part, str(elsewhere))
+    assert json.loads((elsewhere / "r2diff-E5-choices" / "choose-retrieval.json").read_text()) == retrieval
+    chosen = sweep_choices(opts)["reach-v3"]["E = 5"]
+    assert chosen["retrieval"] == retrieval["chosen"] and chosen["correction_terms"] == correction["chosen"]
+    (task_dir / "eval.json").write_text(json.dumps({"methods": {"r2diff-ret": {"episodes": 4, "successes": 2, "success_rate": 0.5,
+                                                                               "latency_ms_median": 1.0}}}))
+    summary = write_comparison_report(opts, "r2diff suite")
+    assert summary["sweep_choices"]["reach-v3"]["E = 5"]["retrieval"] == retrieval["chosen"]
+    table = (tmp_path / "results" / "README.md").read_text()
+    k = correction["chosen"]
+    assert f"| reach | E = 5 | {'whole' if k == 0 else k} | {retrieval['start_step']} |" in table.split("## Choices made on validation, the sweeps' models")[1]
 
 
 def test_comparison_report_averages_with_standard_errors_and_judges_the_targets(tmp_path):

@@ -11,8 +11,8 @@ import os
 
 import numpy as np
 
-from r2diff.evaluation.protocol import (COMPARISON_TARGETS, DEMONSTRATION_TARGET, RETRIEVAL_RULE, target_met,
-                                        target_name)
+from r2diff.evaluation.protocol import (COMPARISON_TARGETS, DEMONSTRATION_TARGET, RETRIEVAL_RULE, SCHEDULE_VARIANTS,
+                                        choices_folder, target_met, target_name)
 
 # The paper's averages over its sixteen RLBench tasks (Tables 1-4 of seed/r2-diff-paper.tex).
 PAPER_AVERAGE = {"rt1": 20.5, "vinn": 18.7, "dmo-ebm": 56.6, "dp": 46.0, "r2diff-ret": 62.9, "basic-rand": 54.4,
@@ -75,10 +75,10 @@ def training_results(opts, task: str) -> dict:
     return out
 
 
-def choices(opts, task: str) -> dict:
-    """What the suite chose for one task's R2-Diff file on validation: K', n and the retrieval rule, each with what
-    it was chosen from (absent where the suite did not choose it)."""
-    folder = os.path.join(opts.out, task)
+def choices(opts, task: str, model: str = "r2diff") -> dict:
+    """What the suite chose for one of a task's R2-Diff files on validation (the main one, or a sweep's `model`):
+    K', n and the retrieval rule, each with what it was chosen from (absent where the suite did not choose it)."""
+    folder = os.path.join(opts.out, task, choices_folder(model))
     out = {}
     if correction := _load(os.path.join(folder, "choose-correction.json")):
         out["correction_terms"] = correction["chosen"]
@@ -92,18 +92,50 @@ def choices(opts, task: str) -> dict:
     return out
 
 
-def _choice_rows(chosen: dict, order: list[str]) -> list[str]:
-    rules = sorted({rule for c in chosen.values() for rule in c.get("retrieval_validation", {})})
-    lines = ["| task | K' | n | " + " | ".join(f"{rule} (validation)" for rule in rules) + " | retrieval |",
-             "|" + "---|" * (4 + len(rules))]
-    for task in order:
-        if not (c := chosen.get(task)):
-            continue
+def sweep_choices(opts) -> dict:
+    """task -> sweep model label -> choices(): those of the schedule variants' and the demonstration sweep's R2-Diff
+    files, made on validation by the main file's rules."""
+    out = {}
+    for task in opts.tasks:
+        models = [(f"r2diff-{name}", label) for name, _, label in SCHEDULE_VARIANTS
+                  if task in opts.sweep_schedule_tasks and name in opts.schedule_variants]
+        models += [(f"r2diff-E{e}", f"E = {e}") for e in opts.demonstration_sizes if task in opts.demonstration_tasks]
+        if found := {label: c for model, label in models if (c := choices(opts, task, model))}:
+            out[task] = found
+    return out
+
+
+def _choice_rows(chosen: dict, order: list[str], models: bool = False) -> list[str]:
+    """The choices table: one row per task of `order` (with `models`, chosen[task] holds one row per sweep model)."""
+    rows = [(task, label, c) for task in order if task in chosen
+            for label, c in (chosen[task].items() if models else [(None, chosen[task])])]
+    rules = sorted({rule for _, _, c in rows for rule in c.get("retrieval_validation", {})})
+    lines = ["| task | " + ("model | " if models else "") + "K' | n | " + " | ".join(f"{rule} (validation)" for rule in rules)
+             + " | retrieval |", "|" + "---|" * (4 + models + len(rules))]
+    for task, label, c in rows:
         cells = [_cell(c.get("retrieval_validation", {}).get(rule)) for rule in rules]
         k = c.get("correction_terms")
-        lines.append(f"| {task.replace('-v3', '')} | {'–' if k is None else 'whole' if k == 0 else k} | "
-                     f"{c.get('start_step', 'N/2')} | " + " | ".join(cells) + f" | {c.get('retrieval', 'feature-map-mean')} |")
+        lines.append(f"| {task.replace('-v3', '')} | " + (f"{label} | " if models else "")
+                     + f"{'–' if k is None else 'whole' if k == 0 else k} | {c.get('start_step', 'N/2')} | "
+                     + " | ".join(cells) + f" | {c.get('retrieval', 'feature-map-mean')} |")
     return lines
+
+
+def sweep_sections(opts, summary: dict) -> list[str]:
+    """The paper's sweeps on their tasks (R2-Diff (ret) on the test starts): the start step n and the schedule
+    variants, as the suite report writes them, with the variants' own choices on validation."""
+    from r2diff.evaluation.report import Report, n_sweep_section, schedule_sweep_section, finished_evaluations
+
+    report = Report(opts, finished_evaluations(opts)[0], [], {"sweeps": {}}, {})
+    lines = n_sweep_section(report) + schedule_sweep_section(report)
+    summary["sweeps"] = report.summary["sweeps"]
+    if chosen := sweep_choices(opts):
+        summary["sweep_choices"] = chosen
+        lines += ["", "## Choices made on validation, the sweeps' models", "",
+                  "Each R2-Diff file of a sweep (a schedule variant, a model of the demonstration sweep) has K', n and "
+                  "the retrieval rule chosen on the same validation episodes by the main file's rules, so a sweep varies "
+                  "only what it names.", "", *_choice_rows(chosen, [t for t in opts.tasks if t in chosen], models=True)]
+    return lines + ([""] if lines else [])
 
 
 def demonstration_results(opts) -> dict:
@@ -295,9 +327,12 @@ def write_comparison_report(opts, command: str) -> dict:
                   "starts): the kept correction terms K' (`--choose-correction`), the start step n (`--choose-n`; N/2 "
                   "otherwise) and the retrieval rule (`--choose-retrieval`: R2-Diff (ret) success under each candidate "
                   f"rule, the {RETRIEVAL_RULE}). Every R2-Diff figure above refines that file's start.", "", *_choice_rows(chosen, order), ""]
+    lines += sweep_sections(opts, summary)
     if demonstrations:
         lines += ["## How many demonstrations it takes", "",
-                  "The same test starts, each method trained on the first E demonstrations; success %:", "",
+                  "The same test starts, each method trained on the first E demonstrations"
+                  + ("; R2-Diff's choices on validation for each E are in the table above" if summary.get("sweep_choices") else "")
+                  + "; success %:", "",
                   "| task | method | " + " | ".join(f"E = {e}" for e in (*opts.demonstration_sizes, opts.train_episodes)) + " |",
                   "|" + "---|" * (2 + len(opts.demonstration_sizes) + 1)]
         for task, rows in demonstrations.items():

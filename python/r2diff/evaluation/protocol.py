@@ -31,6 +31,14 @@ RETRIEVAL_MEAN_NEIGHBOURS = 5
 MAIN_METHODS = ["replay", "r2diff-ret", "r2diff-start", "r2diff-rand", "basic-rand", "basic-ret", "ste", "mse", "cheat",
                 "cheat-refine"]
 SWEEP_ALPHA_BAR = "sweep-schedule-alpha-bar.json"
+
+
+def choices_folder(model: str) -> str:
+    """Where, in a task's directory, the choices on validation of its R2-Diff run `model` lie: the main run's
+    ("r2diff") in the directory itself, a sweep model's (e.g. "r2diff-E25", "r2diff-rank5") in a folder of its own."""
+    return "" if model == "r2diff" else f"{model}-choices"
+
+
 # A run is at its plateau when its validation loss fell by less than PLATEAU_DROP over its last PLATEAU_SHARE.
 PLATEAU_DROP, PLATEAU_SHARE = 0.01, 0.2
 

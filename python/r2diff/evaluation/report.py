@@ -381,7 +381,7 @@ def _denoise_check(r: Report) -> list[str]:
     return lines
 
 
-def _n_sweeps(r: Report) -> list[str]:
+def n_sweep_section(r: Report) -> list[str]:
     rows = []
     for task in r.opts.sweep_n_tasks:
         directory = os.path.join(r.opts.out, task)
@@ -452,7 +452,7 @@ def _sampler(r: Report) -> list[str]:
                       f"{_pct(x['success_rate'])} / {x['latency_ms_median']:.0f}"] for task, x in ddim.items()])
 
 
-def _schedule_sweeps(r: Report) -> list[str]:
+def schedule_sweep_section(r: Report) -> list[str]:
     lines = []
     for task in r.opts.sweep_schedule_tasks:
         rows = []
@@ -494,8 +494,8 @@ def _chart(r: Report) -> list[str]:
 
 # The report's sections in order; each returns its markdown lines and adds its figures to the summary.
 SECTIONS = (_introduction, _success, _baseline_subsets, _distance_and_latency, _position_and_roughness, _targets,
-            _refinement_effect, _denoise_check, _n_sweeps, _chosen_n, _chosen_correction_terms, _sampler,
-            _schedule_sweeps, _alpha_bars, _chart)
+            _refinement_effect, _denoise_check, n_sweep_section, _chosen_n, _chosen_correction_terms, _sampler,
+            schedule_sweep_section, _alpha_bars, _chart)
 
 
 def success_table(evals: dict, present: list[str], key: str) -> tuple[list[str], dict]:

@@ -32,7 +32,7 @@ from dataclasses import dataclass, field
 
 from r2diff.evaluation.protocol import (CORRECTION_CANDIDATES, CORRECTION_RULE, MAIN_METHODS, PLATEAU_DROP, PLATEAU_SHARE,
                                         RETRIEVAL_CANDIDATES, RETRIEVAL_MEAN_NEIGHBOURS, RETRIEVAL_RULE, ROUGHNESS_LIMIT,
-                                        SCHEDULE_VARIANTS, SWEEP_ALPHA_BAR)
+                                        SCHEDULE_VARIANTS, SWEEP_ALPHA_BAR, choices_folder)
 
 # Named task sets, so one command reproduces a whole comparison. easy8: the eight tasks of the first
 # evaluations, five of which every reasonable method solves; hard16: sixteen tasks of Meta-World's medium, hard
@@ -113,15 +113,16 @@ class Stage:
 
     lock = threading.Lock()
 
-    def __init__(self, log_dir: str, command_line: CommandLine):
+    def __init__(self, log_dir: str, command_line: CommandLine, label: str | None = None):
         self.log_dir, self.command_line = log_dir, command_line
+        self.label = label or os.path.basename(log_dir)  # the task, in the progress lines
 
     def __call__(self, name: str, command: str, /, *extra: str, **options) -> None:
         """Stage `name`: `r2diff COMMAND` with `options` by dest, then the flags of `extra` as a user wrote them."""
         args = self.command_line(command, *extra, **options)
         log = os.path.join(self.log_dir, f"{name}.log")
         with Stage.lock:
-            print(f"[suite] {os.path.basename(self.log_dir)}: {name}: r2diff {' '.join(shlex.quote(a) for a in args)}", flush=True)
+            print(f"[suite] {self.label}: {name}: r2diff {' '.join(shlex.quote(a) for a in args)}", flush=True)
         with open(log, "a") as f:
             f.write(f"$ r2diff {' '.join(shlex.quote(a) for a in args)}\n")
             f.flush()
@@ -218,6 +219,8 @@ def task_parts(run: "TaskRun") -> list[list[Part]]:
     the learned baselines, then the sweeps."""
     opts, task = run.opts, run.task
     diffusion = diffusion_options(opts)
+    # The sweeps' R2-Diff models get the main model's choices on validation, each its own (choose_on_validation).
+    chosen = {"choices_per_model": True} if opts.choose_correction or opts.choose_n or opts.choose_retrieval else {}
     baselines = [Part(f"baseline-{kind}", {**split_options(opts), "iterations": opts.baseline_iterations[kind],
                                            "cap_minutes": opts.baseline_minutes, "flags": list(opts.baseline_flags.get(kind, ()))},
                       lambda kind=kind: run.baseline(kind))
@@ -226,10 +229,10 @@ def task_parts(run: "TaskRun") -> list[list[Part]]:
     if task in opts.sweep_n_tasks:
         sweeps.append(Part("sweep-n", diffusion, run.sweep_n))
     if task in opts.sweep_schedule_tasks:
-        sweeps.append(Part("sweep-schedule", {**diffusion, "variants": list(opts.schedule_variants)}, run.sweep_schedule))
+        sweeps.append(Part("sweep-schedule", {**diffusion, **chosen, "variants": list(opts.schedule_variants)}, run.sweep_schedule))
     if task in opts.demonstration_tasks:
         kind = opts.demonstration_baseline
-        sweeps += [Part(f"demonstrations-{e}", {**diffusion, "episodes": e, "baseline": kind,
+        sweeps += [Part(f"demonstrations-{e}", {**diffusion, **chosen, "episodes": e, "baseline": kind,
                                                 "baseline_iterations": opts.baseline_iterations.get(kind),
                                                 "baseline_flags": list(opts.baseline_flags.get(kind, ())),
                                                 "cap_minutes": opts.baseline_minutes},
@@ -474,6 +477,7 @@ def restore_part(opts: SuiteOptions, task: str, part: Part, task_dir: str) -> bo
 
     for name, doc in record["files"].items():
         path = os.path.join(task_dir, name)
+        os.makedirs(os.path.dirname(path), exist_ok=True)  # a sweep model's choices lie in a folder of their own
         # Compared as recorded (records round the per-episode values), so the run's own full-precision files stay.
         if not os.path.isfile(path) or _recorded_form(path) != doc:
             write_json_atomic(path, expand_results(doc))
@@ -515,6 +519,7 @@ class TaskRun:
         self.stage = Stage(self.dir, command_line)
         self.data = os.path.join(opts.data_dir, f"{task}.h5")
         self._models: dict[str, str] | None = None
+        self._choices: list[str] = []
 
     def path(self, name: str) -> str:
         return os.path.join(self.dir, name)
@@ -548,14 +553,30 @@ class TaskRun:
         """R2-Diff and Basic diffusion, with the choices made on validation written into R2-Diff's file."""
         if self._models is None:
             models = {"r2diff": self.train_diffusion("r2diff", "tuned"), "basic": self.train_diffusion("basic", "linear")}
-            if self.opts.choose_correction:
-                choose_correction_terms(self.stage, self.path("r2diff"), self.dir, self.data, models["r2diff"], self.opts)
-            if self.opts.choose_n:
-                choose_refine_step(self.stage, self.path("r2diff"), self.dir, self.data, models["r2diff"], self.opts)
-            if self.opts.choose_retrieval:
-                choose_retrieval_rule(self.stage, self.path("r2diff"), self.dir, self.data, models["r2diff"], self.opts)
+            self._choices = self.choose_on_validation("r2diff", models["r2diff"])
             self._models = models
         return self._models
+
+    def choose_on_validation(self, name: str, model: str) -> list[str]:
+        """The suite's choices on the validation episodes (K', then n, then the retrieval rule) for the R2-Diff run
+        `name`, written into its model file `model`; returns the files they leave, relative to the task directory.
+        The main run's lie in the task directory, a sweep model's in a folder of its own: each R2-Diff model of a
+        sweep is chosen for by the same rules as the main one, so a sweep varies only what it names."""
+        own = choices_folder(name)
+        folder = self.path(own) if own else self.dir
+        os.makedirs(folder, exist_ok=True)
+        stage = Stage(folder, self.stage.command_line, label=self.task) if own else self.stage
+        run_dir, opts = self.path(name), self.opts
+        if opts.choose_correction:
+            choose_correction_terms(stage, run_dir, folder, self.data, model, opts)
+        if opts.choose_n:
+            choose_refine_step(stage, run_dir, folder, self.data, model, opts)
+        if opts.choose_retrieval:
+            choose_retrieval_rule(stage, run_dir, folder, self.data, model, opts)
+        made = [n for n in ("choose-correction.json", "choose-correction-sweep.json", "choose-n.json", "choose-retrieval.json")
+                if os.path.isfile(os.path.join(folder, n))]
+        made += sorted(n for n in os.listdir(folder) if n.startswith(("validate-n-", "validate-retrieval-")) and n.endswith(".json"))
+        return [os.path.relpath(os.path.join(folder, n), self.dir) for n in made]
 
     def eval(self, name: str, out: str, models: dict[str, str], methods: list[str], **options) -> str:
         """`r2diff eval` of `methods` with `models` (eval's options by dest: model, basic_model, a baseline's run_key)
@@ -599,11 +620,7 @@ class TaskRun:
                        "models": {name: alpha_bar_N(path) for name, path in models.items()}}, f, indent=1)
         with open(self.path("training.json"), "w") as f:
             json.dump({name: training_summary(self.path(name)) for name in models}, f, indent=1)
-        files += ["alpha-bar.json", "training.json"]
-        files += [n for n in ("choose-correction.json", "choose-correction-sweep.json", "choose-n.json", "choose-retrieval.json")
-                  if os.path.isfile(self.path(n))]
-        files += sorted(n for n in os.listdir(self.dir) if n.startswith(("validate-n-", "validate-retrieval-")) and n.endswith(".json"))
-        return files
+        return files + ["alpha-bar.json", "training.json", *self._choices]
 
     def baseline(self, kind: str) -> list[str]:
         """One learned baseline trained on the same demonstrations and evaluated on the same test starts."""
@@ -635,6 +652,7 @@ class TaskRun:
         for name, variant, _ in SCHEDULE_VARIANTS:
             if name in self.opts.schedule_variants:
                 model = self.train_diffusion(f"r2diff-{name}", "tuned", variant=variant)
+                files += self.choose_on_validation(f"r2diff-{name}", model)
                 alpha[f"r2diff-{name}"] = alpha_bar_N(model)
                 files.append(self.eval(f"sweep-{name}", f"sweep-{name}.json", {"model": model}, ["r2diff-ret"]))
         with open(self.path(SWEEP_ALPHA_BAR), "w") as f:  # the report's alpha_bar_N of each variant
@@ -645,8 +663,9 @@ class TaskRun:
         """R2-Diff (ret), Basic diffusion (rand) and the chosen baseline trained on the first E demonstrations,
         evaluated on the same test starts as the full runs."""
         r2diff = self.train_diffusion(f"r2diff-E{episodes}", "tuned", episodes)
+        choices = self.choose_on_validation(f"r2diff-E{episodes}", r2diff)
         basic = self.train_diffusion(f"basic-E{episodes}", "linear", episodes)
-        files = [self.eval(f"eval-E{episodes}", f"demonstrations-{episodes}.json", {"model": r2diff, "basic_model": basic},
+        files = choices + [self.eval(f"eval-E{episodes}", f"demonstrations-{episodes}.json", {"model": r2diff, "basic_model": basic},
                            ["r2diff-ret", "basic-rand"])]
         kind = self.opts.demonstration_baseline
         if kind:
