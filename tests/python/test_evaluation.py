@@ -21,7 +21,7 @@ from r2diff.model.export import export_run
 from r2diff.model.train import TrainOptions, train
 
 TINY = {"image_size": 32, "dims": [8, 16, 32, 64], "feature_dim": 16, "num_layers": 1, "num_heads": 2, "ff_dim": 32}
-DIFFUSION_METHODS = ["r2diff-ret", "r2diff-start", "r2diff-rand", "basic-rand", "basic-ret", "ste", "mse", "mse-mean", "mse-mean-refine",
+DIFFUSION_METHODS = ["r2diff-ret", "r2diff-start", "r2diff-rand", "basic-rand", "basic-ret", "basic-same-start", "ste", "mse", "mse-mean", "mse-mean-refine",
                      "pixels-mean", "pixels-mean-refine",
                      "cheat", "cheat-refine"]
 R2DIFF = [sys.executable, "-m", "r2diff.cli"]
@@ -93,6 +93,37 @@ def test_methods_differ_where_they_should(setup):
     assert unchanged.neighbours == start.neighbours
     np.testing.assert_allclose(unchanged.normalised, index[unchanged.neighbours].mean(0), atol=1e-6)
     np.testing.assert_allclose(start.normalised, unchanged.normalised, atol=1e-6)
+
+
+def test_basic_same_start_refines_r2diffs_start_with_basic_diffusion(setup):
+    """The paper's Basic diffusion (ret): R2-Diff's file's start (here under the STE rule, which Basic diffusion's own
+    file does not use), refined by Basic diffusion's denoiser and schedule from its own file's n."""
+    import torch
+
+    from r2diff.evaluation.methods import noise_seed
+
+    root, data, models = setup
+    pair = {"model": str(root / "model-ste.safetensors"), "basic_model": models["basic_model"]}
+    for engine in ("cpp", "torch"):
+        run = runner(pair, engine, data)
+        basic = run.models["basic_model"]
+        for query in queries(data):
+            same, start, own = run.run("basic-same-start", query), run.run("r2diff-start", query), run.run("basic-ret", query)
+            assert same.index == start.index and same.neighbours is None and own.neighbours is not None
+            np.testing.assert_allclose(same.retrieved, start.motion, atol=1e-5)
+            assert same.duration == run.models["model"].file.duration(start.index)
+            generator = torch.Generator().manual_seed(noise_seed(7, query.seed, "basic-same-start"))
+            n, (t, d) = basic.refine_step, basic.index_motions.shape[1:]
+            noise = torch.randn((n + 1, 1, t, d), generator=generator)
+            first = torch.from_numpy(basic.normaliser.normalise(start.motion)).to(basic.index_motions.dtype)
+            expected = basic.refine(basic.encode(query), first, n, noise)
+            np.testing.assert_allclose(same.normalised, expected, atol=1e-5, rtol=0)
+    # Without R2-Diff's file, eval names what it lacks.
+    result = subprocess.run(R2DIFF + ["eval", "--basic-model", models["basic_model"], "--data", data, "--methods",
+                                      "basic-same-start", "--out", str(root / "x.json"), "--no-progress"],
+                            capture_output=True, text=True, env=dict(os.environ, MUJOCO_GL="egl"), timeout=300)
+    assert result.returncode == 2 and "methods basic-same-start need --model" in result.stderr, result.stderr[-2000:]
+    assert "Traceback" not in result.stderr and not (root / "x.json").exists()
 
 
 def test_a_file_under_the_ste_rule_refines_its_ste_retrieval(setup):
@@ -259,7 +290,7 @@ def test_suite_runs_every_stage_writes_tables_and_resumes(setup, tmp_path):
                         "--sweep-n-tasks", "reach-v3", "--sweep-schedule-tasks", "reach-v3", "--schedule-variants", "N100,rank5",
                         "--baseline-tasks", "reach-v3", "--baselines", "vinn", "--vinn-iterations", "2", "--vinn-flags", "--batch-size 4",
                         "--demonstration-tasks", "reach-v3", "--demonstration-sizes", "5", "--demonstration-baseline", "vinn",
-                        "--ship", "reach-v3", "--ship-dir", str(tmp_path / "ship")]
+                        "--basic-same-start", "--ship", "reach-v3", "--ship-dir", str(tmp_path / "ship")]
     env = dict(os.environ, MUJOCO_GL="egl")
     first = subprocess.run(command, capture_output=True, text=True, env=env, timeout=900)
     assert first.returncode == 0, first.stderr[-3000:]
@@ -314,6 +345,10 @@ def test_suite_runs_every_stage_writes_tables_and_resumes(setup, tmp_path):
     rate = 100 * means["methods"]["mse-mean-refine"]["success_rate"]
     assert f"| R2-Diff refining the MSE mean of 5 | {rate:.0f} | {rate:.0f} |" in table
     assert summary["tasks"]["reach-v3"]["mse-mean"]["success_rate"] == means["methods"]["mse-mean"]["success_rate"]
+    # Basic diffusion refining R2-Diff's start: its own results file, its row in the tables.
+    same = json.loads((tmp_path / "work" / "reach-v3" / "basic-same-start.json").read_text())["methods"]["basic-same-start"]
+    assert summary["tasks"]["reach-v3"]["basic-same-start"]["success_rate"] == same["success_rate"]
+    assert f"| Basic diffusion (ret), R2-Diff's start | {100 * same['success_rate']:.0f} |" in table
     # Another machine that has only the results directory (no datasets, no work directory) takes the
     # finished task from its record and writes the same tables.
     records = tmp_path / "results" / "runs" / "reach-v3"
@@ -324,7 +359,7 @@ def test_suite_runs_every_stage_writes_tables_and_resumes(setup, tmp_path):
     assert baseline["files"]["training-vinn.json"]["vinn"]["iterations"] == 2
     assert summary["tasks"]["reach-v3"]["vinn"]["episodes"] == 2  # the baseline's rows join the tables
     record = json.loads((records / "diffusion.json").read_text())
-    assert {"eval.json", "retrieval-mean.json", "ddim-10.json", "denoise-check.json", "training.json"} <= set(record["files"])
+    assert {"eval.json", "retrieval-mean.json", "basic-same-start.json", "ddim-10.json", "denoise-check.json", "training.json"} <= set(record["files"])
     assert len(record["commit"]) == 40 and record["options"]["iterations"] == 2
     # Per-episode records as compact columns, which give the records back.
     from r2diff.evaluation.suite import expand_results
@@ -367,7 +402,7 @@ def test_suite_runs_every_stage_writes_tables_and_resumes(setup, tmp_path):
 
     opts = SuiteOptions(tasks=["reach-v3"], out=str(tmp_path / "x"), data_dir="", results=str(tmp_path / "results"),
                         train_episodes=11, val_episodes=0, test_episodes=3, eval_episodes=2, iterations=2, batch_size=4,
-                        sweep_n_tasks=("reach-v3",), sweep_schedule_tasks=("reach-v3",))
+                        sweep_n_tasks=("reach-v3",), sweep_schedule_tasks=("reach-v3",), basic_same_start=True)
     diffusion = task_parts(TaskRun("reach-v3", opts, command_line))[0][0]
     assert restore_part(opts, "reach-v3", diffusion, str(tmp_path / "x"))
     restored = json.loads((tmp_path / "x" / "eval.json").read_text())["methods"]["r2diff-ret"]
@@ -954,6 +989,8 @@ def test_comparison_report_averages_with_standard_errors_and_judges_the_targets(
         (tmp_path / "work" / task).mkdir(parents=True)
         (tmp_path / "work" / task / "eval.json").write_text(json.dumps(result(successes)))
     (tmp_path / "work" / "a-v3" / "eval-rt1.json").write_text(json.dumps(result({"rt1": 20})))
+    for task, same in (("a-v3", 80), ("b-v3", 40)):  # Basic diffusion refining R2-Diff's start: a results file of its own
+        (tmp_path / "work" / task / "basic-same-start.json").write_text(json.dumps(result({"basic-same-start": same})))
     (tmp_path / "work" / "a-v3" / "training.json").write_text(json.dumps(
         {"r2diff": {"iterations": 3600, "minutes": 44.5, "plateau": True}}))
     (tmp_path / "work" / "a-v3" / "training-rt1.json").write_text(json.dumps(
@@ -974,6 +1011,8 @@ def test_comparison_report_averages_with_standard_errors_and_judges_the_targets(
     assert met["R2-Diff (ret) >= RT1 + 6"] is None  # not measured on every task
     readme = (tmp_path / "res" / "README.md").read_text()
     assert "| R2-Diff (ret) | 70.0 ± 2.9 | 62.9 | 90 | 50 |" in readme
+    assert "| Basic diffusion (ret), R2-Diff's start | 60.0 ± 3.2 | 52.2 | 80 | 40 |" in readme
+    assert "Basic diffusion (ret) two ways" not in readme  # the note explains two rows; only one is measured
     assert "**Partial: 2 of 3 tasks finished**" in readme
     # The cap binds the baselines only: R2-Diff's fixed recipe near the cap's length is not marked stopped by it.
     assert "| 3600 it, 44 min, plateau | – | 900 it, 45 min, not at plateau, stopped by the cap |" in readme

@@ -70,10 +70,10 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"unknown method(s) {', '.join(unknown) or '(none given)'}; known: {', '.join(METHODS)}")
     paths = {"model": args.model, "basic_model": args.basic_model,
              **{run_key(kind): getattr(args, run_key(kind)) for kind in KINDS}}
-    needed = {METHODS[m].needs for m in methods} - {None}
+    needed = {key for m in methods for key in METHODS[m].model_keys}
     for key in sorted(needed):
         if not paths[key]:
-            raise InputError(f"methods {', '.join(m for m in methods if METHODS[m].needs == key)} need --{key.replace('_', '-')}")
+            raise InputError(f"methods {', '.join(m for m in methods if key in METHODS[m].model_keys)} need --{key.replace('_', '-')}")
         if not os.path.exists(paths[key]):
             raise InputError(f"--{key.replace('_', '-')} {paths[key]} does not exist")
     if args.ddim_steps < 1:
@@ -99,6 +99,12 @@ def run(args: argparse.Namespace) -> int:
             models[key] = baselines.load(paths[key])
     if args.start_step is not None and "model" in models and not 0 <= args.start_step <= models["model"].steps:
         raise InputError(f"--start-step {args.start_step} outside 0..N = {models['model'].steps} of {args.model}")
+    for m in methods:
+        refiner, source = METHODS[m].needs, METHODS[m].start_model
+        if source and tuple(models[refiner].index_motions.shape[1:]) != tuple(models[source].index_motions.shape[1:]):
+            raise InputError(f"method {m} refines the start of --{source.replace('_', '-')} with --{refiner.replace('_', '-')}, "
+                             f"but their motions differ: {tuple(models[source].index_motions.shape[1:])} against "
+                             f"{tuple(models[refiner].index_motions.shape[1:])} (waypoints, dimensions)")
     first_episode = 0
     if args.split == "validation":
         trained = models.get("model") or models.get("basic_model")

@@ -89,6 +89,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="also evaluate R2-Diff (ret) with DDIM over this many steps (success and latency; 0: not)")
     p.add_argument("--no-retrieval-mean", action="store_true",
                    help="do not evaluate the MSE-mean start (mse-mean) and its refinement (mse-mean-refine)")
+    p.add_argument("--basic-same-start", action="store_true",
+                   help="also evaluate Basic diffusion refining R2-Diff's own start (basic-same-start, in a results file "
+                   "of its own): the paper's Basic diffusion (ret), which differs from R2-Diff (ret) in the schedule alone; "
+                   "basic-ret refines the start of Basic diffusion's own model file")
     p.add_argument("--overlay-count", type=int, default=d.overlay_count, help="test episodes per task drawn into RESULTS/overlays")
     p.add_argument("--jobs", type=int, default=d.jobs, help="tasks processed in parallel (one process each)")
     p.add_argument("--collect-workers", type=int, default=d.collect_workers, help="simulator workers of each collection")
@@ -166,7 +170,7 @@ def options_from_args(args: argparse.Namespace) -> SuiteOptions:
                         sweep_schedule_tasks=split(args.sweep_schedule_tasks), schedule_variants=variants,
                         demonstration_tasks=split(args.demonstration_tasks), demonstration_sizes=sizes,
                         demonstration_baseline=args.demonstration_baseline, ddim_steps=args.ddim_steps,
-                        retrieval_mean=not args.no_retrieval_mean, overlay_count=args.overlay_count, jobs=args.jobs,
+                        retrieval_mean=not args.no_retrieval_mean, basic_same_start=args.basic_same_start, overlay_count=args.overlay_count, jobs=args.jobs,
                         collect_workers=args.collect_workers, ship=split(args.ship), ship_dir=args.ship_dir,
                         preset=args.preset, train_flags=tuple(shlex.split(args.train_flags)))
     for flag, named in (("--baseline-tasks", opts.baseline_tasks), ("--sweep-n-tasks", opts.sweep_n_tasks),

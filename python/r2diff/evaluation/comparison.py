@@ -16,10 +16,11 @@ from r2diff.evaluation.protocol import (COMPARISON_TARGETS, DEMONSTRATION_TARGET
 
 # The paper's averages over its sixteen RLBench tasks (Tables 1-4 of seed/r2-diff-paper.tex).
 PAPER_AVERAGE = {"rt1": 20.5, "vinn": 18.7, "dmo-ebm": 56.6, "dp": 46.0, "r2diff-ret": 62.9, "basic-rand": 54.4,
-                 "basic-ret": 52.2, "r2diff-rand": 21.6, "cheat": 60.6, "ste": 58.5, "mse": 58.2, "cheat-refine": 70.4}
+                 "basic-ret": 52.2, "basic-same-start": 52.2, "r2diff-rand": 21.6, "cheat": 60.6, "ste": 58.5, "mse": 58.2, "cheat-refine": 70.4}
 LABELS = {
     "rt1": "RT1", "vinn": "VINN", "dmo-ebm": "DMO-EBM", "dp": "Diffusion-Policy-style", "r2diff-ret": "R2-Diff (ret)",
-    "basic-rand": "Basic diffusion (rand)", "basic-ret": "Basic diffusion (ret)", "r2diff-rand": "R2-Diff (rand)",
+    "basic-rand": "Basic diffusion (rand)", "basic-ret": "Basic diffusion (ret), its own start",
+    "basic-same-start": "Basic diffusion (ret), R2-Diff's start", "r2diff-rand": "R2-Diff (rand)",
     "r2diff-start": "R2-Diff's start (unrefined)", "ste": "Retrieval only (STE)", "mse": "Retrieval only (MSE)",
     "cheat": "Cheat retrieval", "cheat-refine": "Cheat + R2-Diff refinement", "replay": "Ground-truth replay (ceiling)",
     "r2diff-ret-ddim": "R2-Diff (ret), DDIM",
@@ -28,10 +29,15 @@ LABELS = {
 TABLES = (
     ("Table 1: the five methods", "table1", ("rt1", "vinn", "dmo-ebm", "dp", "r2diff-ret")),
     ("Table 2: diffusion from noise and from a retrieved motion, the same denoiser architecture", "table2",
-     ("basic-rand", "basic-ret", "r2diff-rand", "r2diff-ret")),
+     ("basic-rand", "basic-ret", "basic-same-start", "r2diff-rand", "r2diff-ret")),
     ("Retrieval executed as retrieved, and refinement of the oracle's retrieval", "retrieval",
      ("cheat", "ste", "mse", "r2diff-start", "cheat-refine")),
 )
+# What a reader needs to read a table, where it holds the methods named beside the note.
+TABLE_NOTES = {"table2": "Basic diffusion (ret) two ways: refining R2-Diff's start (the same retrieved motion, so it "
+                         "differs from R2-Diff (ret) in the schedule alone) and refining its own model file's start; the "
+                         "paper's average is beside both."}
+TABLE_NOTE_NEEDS = {"table2": ("basic-ret", "basic-same-start")}
 DIFFUSION_MODELS = ("r2diff", "basic")  # trained by their fixed recipe; the wall-clock cap binds the rest
 LEARNED = (*DIFFUSION_MODELS, "rt1", "vinn", "dmo-ebm", "dp")  # the trained models of a task
 BASELINES = ("rt1", "vinn", "dmo-ebm", "dp")
@@ -59,10 +65,10 @@ def task_results(opts, task: str) -> dict:
     if opts.ddim_steps and (ddim := _load(os.path.join(folder, f"ddim-{opts.ddim_steps}.json"))):
         r = ddim["methods"]["r2diff-ret"]
         out["r2diff-ret-ddim"] = {**_counts(r), "latency_ms_median": r["latency_ms_median"], "steps": opts.ddim_steps}
-    for kind in BASELINES:
-        if result := _load(os.path.join(folder, f"eval-{kind}.json")):
-            r = result["methods"][kind]
-            out[kind] = {**_counts(r), "latency_ms_median": r["latency_ms_median"]}
+    for name, method in (*((f"eval-{kind}.json", kind) for kind in BASELINES), ("basic-same-start.json", "basic-same-start")):
+        if result := _load(os.path.join(folder, name)):
+            r = result["methods"][method]
+            out[method] = {**_counts(r), "latency_ms_median": r["latency_ms_median"]}
     return out
 
 
@@ -279,7 +285,8 @@ def write_comparison_report(opts, command: str) -> dict:
     methods = sorted({m for r in tasks.values() for m in r})
     averages = {m: a for m in methods if (a := average(tasks, m, finished))}
     demonstrations = demonstration_results(opts)
-    size = 50 if 50 in opts.demonstration_sizes else (opts.demonstration_sizes[0] if opts.demonstration_sizes else 0)
+    # The target is the paper's question at 50 demonstrations; a sweep without that size is judged at its first.
+    size = 50 if 50 in opts.demonstration_sizes or not opts.demonstration_sizes else opts.demonstration_sizes[0]
     at = {t: {m: r[str(size)] for m, r in rows.items() if str(size) in r} for t, rows in demonstrations.items()}
     sweep_tasks = [t for t in at if all(m in at[t] for m in DEMONSTRATION_METHODS)]
     demonstration_averages = {m: a for m in DEMONSTRATION_METHODS if (a := average(at, m, sweep_tasks))}
@@ -303,7 +310,9 @@ def write_comparison_report(opts, command: str) -> dict:
         present = tuple(m for m in rows if m in methods)
         if not present:
             continue
-        lines += [f"## {title}", "", *_table(tasks, order, present, averages), f"![{title}]({stem}.png)", ""]
+        note = TABLE_NOTES.get(stem)
+        lines += [f"## {title}", "", *([note, ""] if note and all(m in present for m in TABLE_NOTE_NEEDS[stem]) else []),
+                  *_table(tasks, order, present, averages), f"![{title}]({stem}.png)", ""]
         chart = {t: {"methods": {m: tasks[t][m] for m in (*present, "replay") if m in tasks[t]}} for t in order}
         success_chart(chart, [(m, LABELS[m]) for m in (*present, "replay")], os.path.join(opts.results, f"{stem}.png"),
                       title.split(":")[0] + f" ({len(order)} Meta-World tasks)")

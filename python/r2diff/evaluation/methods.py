@@ -33,6 +33,13 @@ class Method:
     start: str | None = None
     refines: bool = False  # whether the start is refined (from n; a noise start from N)
     file_step: bool = False  # refined from the model file's n even where `r2diff eval --start-step` sets another
+    # The models key whose file's retrieval gives the start, where it is not `needs`' own (None: needs).
+    start_model: str | None = None
+
+    @property
+    def model_keys(self) -> tuple[str, ...]:
+        """Every models key the method runs on."""
+        return tuple(k for k in dict.fromkeys((self.needs, self.start_model)) if k)
 
 
 # The retrieval rules a start can name (DiffusionModel.retriever).
@@ -50,6 +57,10 @@ METHODS = {
                          refines=True),
     "basic-ret": Method("basic_model", "Basic diffusion refining its own model file's start from n = N/2", "rule",
                         refines=True, file_step=True),
+    # The paper's Basic diffusion (ret): the same start as R2-Diff (ret), so the two differ in the schedule alone.
+    "basic-same-start": Method("basic_model", "Basic diffusion refining R2-Diff's start (the --model file's retrieval "
+                                              "rule) from its own file's n = N/2", "rule", refines=True, file_step=True,
+                               start_model="model"),
     "ste": Method("model", "retrieval only: the training motion of the smallest STE distance", "ste"),
     "mse": Method("model", "retrieval only: the training image of the smallest feature-map MSE", "mse"),
     "mse-mean": Method("model", "retrieval only: the mean of the k training motions of the smallest feature-map MSE "
@@ -307,8 +318,9 @@ class MethodRunner:
         if method.needs is None:  # replay
             normalised = np.full_like(query.truth, np.nan)  # in no model's normalisation
             return MethodOutput(query.truth, normalised, None, None, 0.0)  # over the demonstration's own length
-        if self.models.get(method.needs) is None:
-            raise ValueError(f"method {name} needs --{method.needs.replace('_', '-')}")
+        for key in method.model_keys:
+            if self.models.get(key) is None:
+                raise ValueError(f"method {name} needs --{key.replace('_', '-')}")
         generator = torch.Generator().manual_seed(noise_seed(self.seed, query.seed, name))
         start_time = time.perf_counter()
         if method.start is None:  # a learned baseline's own prediction
@@ -321,11 +333,15 @@ class MethodRunner:
             return MethodOutput(policy.normaliser.denormalise(normalised), normalised, None,
                                 neighbours[0] if neighbours else None, latency, neighbours, prediction.duration)
         model: DiffusionModel = self.models[method.needs]
+        source: DiffusionModel = self.models[method.start_model] if method.start_model else model  # whose start
         encoded = model.encode(query)
         index = neighbours = start = None
         if method.start != "noise":
-            retrieval = self.retriever(name, model).retrieve(encoded)
+            retrieval = self.retriever(name, source).retrieve(encoded if source is model else source.encode(query))
             index, neighbours, start = int(retrieval.indices[0]), retrieval.neighbours, retrieval.starts[0]
+            if source is not model:  # into the refining model's normalisation
+                raw = source.normaliser.denormalise(start.numpy().astype(np.float64))
+                start = torch.from_numpy(model.normaliser.normalise(raw)).to(start.dtype)
         t, d = model.index_motions.shape[1:]
         if not method.refines:
             normalised = start.numpy().astype(np.float64)
@@ -338,6 +354,6 @@ class MethodRunner:
             normalised = model.refine(encoded, start, n, noise, self.sampler, min(self.ddim_steps, max(n, 1))).astype(np.float64)
         latency = (time.perf_counter() - start_time) * 1e3
         retrieved = None if start is None else model.normaliser.denormalise(start.numpy())
-        duration = model.file.mean_duration(neighbours) if neighbours is not None else model.file.duration(index)
+        duration = source.file.mean_duration(neighbours) if neighbours is not None else source.file.duration(index)
         return MethodOutput(model.normaliser.denormalise(normalised), normalised, retrieved, index, latency, neighbours,
                             duration)

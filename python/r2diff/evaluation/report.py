@@ -19,7 +19,8 @@ from r2diff.model import model_file
 
 # Rows of the main table, in the paper's order: baselines first, R2-Diff last; replay is the ceiling.
 TABLE_ROWS = [
-    ("basic-rand", "Basic diffusion (rand)"), ("basic-ret", "Basic diffusion (ret)"), ("rt1", "RT1"),
+    ("basic-rand", "Basic diffusion (rand)"), ("basic-ret", "Basic diffusion (ret)"),
+    ("basic-same-start", "Basic diffusion (ret), R2-Diff's start"), ("rt1", "RT1"),
     ("dp", "Diffusion-Policy-style"), ("vinn", "VINN"), ("dmo-ebm", "DMO-EBM"), ("mse", "Retrieval only (MSE)"),
     ("mse-mean", f"Retrieval only (MSE, mean of {RETRIEVAL_MEAN_NEIGHBOURS})"), ("ste", "Retrieval only (STE)"),
     ("r2diff-start", "Retrieval only (R2-Diff's start)"),
@@ -31,7 +32,8 @@ TABLE_ROWS = [
 # Results files a task's evaluation is completed by (their own, so adding one leaves eval.json valid), and the
 # key of results.json that names each one's command.
 EXTRA_RESULTS = (*((f"eval-{kind}.json", f"{kind.replace('-', '_')}_eval_command") for kind in KINDS),
-                 ("retrieval-mean.json", "retrieval_mean_eval_command"))
+                 ("retrieval-mean.json", "retrieval_mean_eval_command"),
+                 ("basic-same-start.json", "basic_same_start_eval_command"))
 
 
 def _load(path: str) -> dict | None:

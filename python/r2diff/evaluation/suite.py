@@ -89,6 +89,7 @@ class SuiteOptions:
     demonstration_baseline: str | None = None
     ddim_steps: int = 10  # R2-Diff (ret) is also evaluated with DDIM over this many steps (0: not)
     retrieval_mean: bool = True  # also evaluate the MSE-mean start and its refinement
+    basic_same_start: bool = False  # also evaluate Basic diffusion refining R2-Diff's start (basic-same-start)
     overlay_count: int = 3  # test episodes per task drawn into RESULTS/overlays
     jobs: int = 2
     ship: tuple[str, ...] = ()
@@ -211,7 +212,8 @@ def diffusion_options(opts: SuiteOptions) -> dict:
             "retrieval": DEFAULT_RETRIEVAL, "choose_n": opts.choose_n,
             "choose_correction": list(CORRECTION_CANDIDATES) if opts.choose_correction else None,
             # Only where chosen: the records of runs without the choice keep their options.
-            **({"choose_retrieval": list(RETRIEVAL_CANDIDATES)} if opts.choose_retrieval else {})}
+            **({"choose_retrieval": list(RETRIEVAL_CANDIDATES)} if opts.choose_retrieval else {}),
+            **({"basic_same_start": True} if opts.basic_same_start else {})}
 
 
 def task_parts(run: "TaskRun") -> list[list[Part]]:
@@ -605,6 +607,9 @@ class TaskRun:
             # A results file of its own: the main evaluation stays valid without it.
             files.append(self.eval("eval-retrieval-mean", "retrieval-mean.json", r2diff, ["mse-mean", "mse-mean-refine"],
                                    neighbours=RETRIEVAL_MEAN_NEIGHBOURS))
+        if opts.basic_same_start:
+            files.append(self.eval("eval-basic-same-start", "basic-same-start.json", {**r2diff, "basic_model": models["basic"]},
+                                   ["basic-same-start"]))
         check = self.path("denoise-check.json")
         if is_stale(check, models["r2diff"]):
             split = "validation" if opts.val_episodes else "test"
