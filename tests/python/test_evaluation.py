@@ -352,14 +352,14 @@ def test_suite_runs_every_stage_writes_tables_and_resumes(setup, tmp_path):
     # Another machine that has only the results directory (no datasets, no work directory) takes the
     # finished task from its record and writes the same tables.
     records = tmp_path / "results" / "runs" / "reach-v3"
-    assert sorted(p.name for p in records.iterdir()) == ["baseline-vinn.json", "demonstrations-5.json", "diffusion.json", "sweep-n.json",
-                                                         "sweep-schedule.json"]
+    assert sorted(p.name for p in records.iterdir()) == ["baseline-vinn.json", "basic-same-start.json", "demonstrations-5.json",
+                                                         "diffusion.json", "sweep-n.json", "sweep-schedule.json"]
     baseline = json.loads((records / "baseline-vinn.json").read_text())
     assert set(baseline["files"]) == {"eval-vinn.json", "training-vinn.json"}
     assert baseline["files"]["training-vinn.json"]["vinn"]["iterations"] == 2
     assert summary["tasks"]["reach-v3"]["vinn"]["episodes"] == 2  # the baseline's rows join the tables
     record = json.loads((records / "diffusion.json").read_text())
-    assert {"eval.json", "retrieval-mean.json", "basic-same-start.json", "ddim-10.json", "denoise-check.json", "training.json"} <= set(record["files"])
+    assert {"eval.json", "retrieval-mean.json", "ddim-10.json", "denoise-check.json", "training.json"} <= set(record["files"])
     assert len(record["commit"]) == 40 and record["options"]["iterations"] == 2
     # Per-episode records as compact columns, which give the records back.
     from r2diff.evaluation.suite import expand_results
@@ -374,7 +374,7 @@ def test_suite_runs_every_stage_writes_tables_and_resumes(setup, tmp_path):
     third = subprocess.run(elsewhere, capture_output=True, text=True, env=env, timeout=900)
     assert third.returncode == 0, third.stderr[-3000:]
     assert all(f"{part} finished earlier" in third.stdout
-               for part in ("diffusion", "baseline-vinn", "sweep-n", "sweep-schedule", "demonstrations-5"))
+               for part in ("diffusion", "basic-same-start", "baseline-vinn", "sweep-n", "sweep-schedule", "demonstrations-5"))
     assert "train" not in third.stdout and not (tmp_path / "other" / "reach-v3.h5").exists()
     def without_command(text):
         return [line for line in text.splitlines() if not line.startswith("r2diff suite")]
@@ -402,7 +402,7 @@ def test_suite_runs_every_stage_writes_tables_and_resumes(setup, tmp_path):
 
     opts = SuiteOptions(tasks=["reach-v3"], out=str(tmp_path / "x"), data_dir="", results=str(tmp_path / "results"),
                         train_episodes=11, val_episodes=0, test_episodes=3, eval_episodes=2, iterations=2, batch_size=4,
-                        sweep_n_tasks=("reach-v3",), sweep_schedule_tasks=("reach-v3",), basic_same_start=True)
+                        sweep_n_tasks=("reach-v3",), sweep_schedule_tasks=("reach-v3",))
     diffusion = task_parts(TaskRun("reach-v3", opts, command_line))[0][0]
     assert restore_part(opts, "reach-v3", diffusion, str(tmp_path / "x"))
     restored = json.loads((tmp_path / "x" / "eval.json").read_text())["methods"]["r2diff-ret"]
@@ -688,6 +688,11 @@ def test_suite_trains_the_chosen_preset_and_flags_and_records_them_in_the_parts_
     phases = task_parts(TaskRun("reach-v3", full, command_line))
     assert [[p.name for p in phase] for phase in phases] == [["diffusion"], ["baseline-dp", "baseline-vinn"],
                                                              ["demonstrations-25", "demonstrations-50"]]
+    # Basic diffusion from R2-Diff's start: a phase of its own after the diffusion rows, whose record it leaves as it was.
+    same = task_parts(TaskRun("reach-v3", SuiteOptions(tasks=["reach-v3"], out=str(tmp_path), data_dir="", results=str(tmp_path),
+                                                       basic_same_start=True), command_line))
+    assert [[p.name for p in phase] for phase in same] == [["diffusion"], ["basic-same-start"], [], []]
+    assert same[0][0].options == same[1][0].options == recorded
     assert phases[1][0].options == {"train_episodes": 400, "val_episodes": 100, "test_episodes": 100, "eval_episodes": 50,
                                     "iterations": 5, "cap_minutes": None, "flags": []}
     assert phases[2][1].options["episodes"] == 50 and phases[2][1].options["baseline_iterations"] == 6

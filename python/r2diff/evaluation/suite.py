@@ -212,13 +212,13 @@ def diffusion_options(opts: SuiteOptions) -> dict:
             "retrieval": DEFAULT_RETRIEVAL, "choose_n": opts.choose_n,
             "choose_correction": list(CORRECTION_CANDIDATES) if opts.choose_correction else None,
             # Only where chosen: the records of runs without the choice keep their options.
-            **({"choose_retrieval": list(RETRIEVAL_CANDIDATES)} if opts.choose_retrieval else {}),
-            **({"basic_same_start": True} if opts.basic_same_start else {})}
+            **({"choose_retrieval": list(RETRIEVAL_CANDIDATES)} if opts.choose_retrieval else {})}
 
 
 def task_parts(run: "TaskRun") -> list[list[Part]]:
     """A task's parts by phase: the diffusion rows first (a partial run already answers the diffusion table), then
-    the learned baselines, then the sweeps."""
+    Basic diffusion from R2-Diff's start where asked (a part of its own, so adding it keeps the diffusion records),
+    then the learned baselines, then the sweeps."""
     opts, task = run.opts, run.task
     diffusion = diffusion_options(opts)
     # The sweeps' R2-Diff models get the main model's choices on validation, each its own (choose_on_validation).
@@ -240,7 +240,8 @@ def task_parts(run: "TaskRun") -> list[list[Part]]:
                                                 "cap_minutes": opts.baseline_minutes},
                         lambda e=e: run.demonstrations(e))
                    for e in opts.demonstration_sizes]
-    return [[Part("diffusion", diffusion, run.diffusion)], baselines, sweeps]
+    same_start = [[Part("basic-same-start", diffusion, run.basic_same_start)]] if opts.basic_same_start else []
+    return [[Part("diffusion", diffusion, run.diffusion)], *same_start, baselines, sweeps]
 
 
 def start_step_candidates(steps: int) -> list[int]:
@@ -607,9 +608,6 @@ class TaskRun:
             # A results file of its own: the main evaluation stays valid without it.
             files.append(self.eval("eval-retrieval-mean", "retrieval-mean.json", r2diff, ["mse-mean", "mse-mean-refine"],
                                    neighbours=RETRIEVAL_MEAN_NEIGHBOURS))
-        if opts.basic_same_start:
-            files.append(self.eval("eval-basic-same-start", "basic-same-start.json", {**r2diff, "basic_model": models["basic"]},
-                                   ["basic-same-start"]))
         check = self.path("denoise-check.json")
         if is_stale(check, models["r2diff"]):
             split = "validation" if opts.val_episodes else "test"
@@ -626,6 +624,12 @@ class TaskRun:
         with open(self.path("training.json"), "w") as f:
             json.dump({name: training_summary(self.path(name)) for name in models}, f, indent=1)
         return files + ["alpha-bar.json", "training.json", *self._choices]
+
+    def basic_same_start(self) -> list[str]:
+        """Basic diffusion refining R2-Diff's start on the test starts: the paper's Basic diffusion (ret)."""
+        models = self.models()
+        return [self.eval("eval-basic-same-start", "basic-same-start.json",
+                          {"model": models["r2diff"], "basic_model": models["basic"]}, ["basic-same-start"])]
 
     def baseline(self, kind: str) -> list[str]:
         """One learned baseline trained on the same demonstrations and evaluated on the same test starts."""
