@@ -170,7 +170,8 @@ def options_from_args(args: argparse.Namespace) -> SuiteOptions:
                         sweep_schedule_tasks=split(args.sweep_schedule_tasks), schedule_variants=variants,
                         demonstration_tasks=split(args.demonstration_tasks), demonstration_sizes=sizes,
                         demonstration_baseline=args.demonstration_baseline, ddim_steps=args.ddim_steps,
-                        retrieval_mean=not args.no_retrieval_mean, basic_same_start=args.basic_same_start, overlay_count=args.overlay_count, jobs=args.jobs,
+                        retrieval_mean=not args.no_retrieval_mean, basic_same_start=args.basic_same_start,
+                        overlay_count=args.overlay_count, jobs=args.jobs,
                         collect_workers=args.collect_workers, ship=split(args.ship), ship_dir=args.ship_dir,
                         preset=args.preset, train_flags=tuple(shlex.split(args.train_flags)))
     for flag, named in (("--baseline-tasks", opts.baseline_tasks), ("--sweep-n-tasks", opts.sweep_n_tasks),

@@ -16,7 +16,8 @@ from r2diff.evaluation.protocol import (COMPARISON_TARGETS, DEMONSTRATION_TARGET
 
 # The paper's averages over its sixteen RLBench tasks (Tables 1-4 of seed/r2-diff-paper.tex).
 PAPER_AVERAGE = {"rt1": 20.5, "vinn": 18.7, "dmo-ebm": 56.6, "dp": 46.0, "r2diff-ret": 62.9, "basic-rand": 54.4,
-                 "basic-ret": 52.2, "basic-same-start": 52.2, "r2diff-rand": 21.6, "cheat": 60.6, "ste": 58.5, "mse": 58.2, "cheat-refine": 70.4}
+                 "basic-ret": 52.2, "basic-same-start": 52.2, "r2diff-rand": 21.6, "cheat": 60.6, "ste": 58.5, "mse": 58.2,
+                 "cheat-refine": 70.4}
 LABELS = {
     "rt1": "RT1", "vinn": "VINN", "dmo-ebm": "DMO-EBM", "dp": "Diffusion-Policy-style", "r2diff-ret": "R2-Diff (ret)",
     "basic-rand": "Basic diffusion (rand)", "basic-ret": "Basic diffusion (ret), its own start",
