@@ -854,7 +854,8 @@ def test_suite_chooses_the_retrieval_rule_on_validation_keeps_the_earlier_choice
     assert "## Choices made on validation" in table
     section = table.split("## Choices made on validation")[1]
     row = next(line for line in section.splitlines() if line.startswith("| reach |"))
-    cells = [f"{100 * record['validation'][rule]['success_rate']:.0f}" for rule in ("feature-map-mean", "pixels-mean", "ste")]
+    cells = [f"{100 * record['validation'][rule]['success_rate']:.0f}" for rule in ("feature-map-mean", "ste", "pixels-mean")]
+    assert "| task | K' | n | feature-map-mean (validation) | ste (validation) | pixels-mean (validation) | retrieval |" in section
     assert row == f"| reach | 2 | 7 | {' | '.join(cells)} | {chosen} |"
 
 

@@ -11,8 +11,8 @@ import os
 
 import numpy as np
 
-from r2diff.evaluation.protocol import (COMPARISON_TARGETS, DEMONSTRATION_TARGET, RETRIEVAL_RULE, SCHEDULE_VARIANTS,
-                                        choices_folder, target_met, target_name)
+from r2diff.evaluation.protocol import (COMPARISON_TARGETS, DEMONSTRATION_TARGET, RETRIEVAL_CANDIDATES, RETRIEVAL_RULE,
+                                        SCHEDULE_VARIANTS, choices_folder, target_met, target_name)
 
 # The paper's averages over its sixteen RLBench tasks (Tables 1-4 of seed/r2-diff-paper.tex).
 PAPER_AVERAGE = {"rt1": 20.5, "vinn": 18.7, "dmo-ebm": 56.6, "dp": 46.0, "r2diff-ret": 62.9, "basic-rand": 54.4,
@@ -116,7 +116,9 @@ def _choice_rows(chosen: dict, order: list[str], models: bool = False) -> list[s
     """The choices table: one row per task of `order` (with `models`, chosen[task] holds one row per sweep model)."""
     rows = [(task, label, c) for task in order if task in chosen
             for label, c in (chosen[task].items() if models else [(None, chosen[task])])]
-    rules = sorted({rule for _, _, c in rows for rule in c.get("retrieval_validation", {})})
+    found = {rule for _, _, c in rows for rule in c.get("retrieval_validation", {})}
+    # The candidates' order (that of the choice's ties), then any rule an older record holds.
+    rules = [r for r in RETRIEVAL_CANDIDATES if r in found] + sorted(found - set(RETRIEVAL_CANDIDATES))
     lines = ["| task | " + ("model | " if models else "") + "K' | n | " + " | ".join(f"{rule} (validation)" for rule in rules)
              + " | retrieval |", "|" + "---|" * (4 + models + len(rules))]
     for task, label, c in rows:
