@@ -930,7 +930,7 @@ def test_a_record_calls_its_code_dirty_for_changed_code_and_not_for_its_own_resu
 
 def test_a_sweep_model_gets_the_main_models_choices_on_validation_in_a_folder_of_its_own(setup, tmp_path):
     """A model of the demonstration sweep (trained on the first E demonstrations) is chosen for by the same rules as
-    the main model, on the same validation episodes; its files travel in its part's record and reach the report."""
+    the main model, on the validation episodes after its own; its files travel in its part's record and reach the report."""
     import shutil
 
     from r2diff.evaluation.comparison import sweep_choices, write_comparison_report
@@ -959,7 +959,8 @@ def test_a_sweep_model_gets_the_main_models_choices_on_validation_in_a_folder_of
     written = load_model_file(model)
     assert written.model.cfg.correction_terms == correction["chosen"] == retrieval["correction_terms"]
     assert written.retrieval.name == retrieval["chosen"]
-    assert json.loads((folder / "validate-retrieval-ste.json").read_text())["settings"]["split"] == "validation"
+    settings = json.loads((folder / "validate-retrieval-ste.json").read_text())["settings"]
+    assert settings["split"] == "validation" and settings["first_episode"] == written.validation_offset(model) == 8
     # The part's record carries them; restored on a machine without the work directory, the folder comes back.
     part = next(p for p in task_parts(task)[2] if p.name == "demonstrations-5")
     assert part.options["choices_per_model"] is True

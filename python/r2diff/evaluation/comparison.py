@@ -142,8 +142,9 @@ def sweep_sections(opts, summary: dict) -> list[str]:
         summary["sweep_choices"] = chosen
         lines += ["", "## Choices made on validation, the sweeps' models", "",
                   "Each R2-Diff file of a sweep (a schedule variant, a model of the demonstration sweep) has K', n and "
-                  "the retrieval rule chosen on the same validation episodes by the main file's rules, so a sweep varies "
-                  "only what it names.", "", *_choice_rows(chosen, [t for t in opts.tasks if t in chosen], models=True)]
+                  "the retrieval rule chosen by the main file's rules, on the validation episodes after its own training "
+                  "demonstrations (for a model trained on the first E, the episodes from E on), so a sweep varies only "
+                  "what it names.", "", *_choice_rows(chosen, [t for t in opts.tasks if t in chosen], models=True)]
     return lines + ([""] if lines else [])
 
 
