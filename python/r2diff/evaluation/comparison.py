@@ -34,11 +34,11 @@ TABLES = (
     ("Retrieval executed as retrieved, and refinement of the oracle's retrieval", "retrieval",
      ("cheat", "ste", "mse", "r2diff-start", "cheat-refine")),
 )
-# What a reader needs to read a table, where it holds the methods named beside the note.
-TABLE_NOTES = {"table2": "Basic diffusion (ret) two ways: refining R2-Diff's start (the same retrieved motion, so it "
-                         "differs from R2-Diff (ret) in the schedule alone) and refining its own model file's start; the "
-                         "paper's average is beside both."}
-TABLE_NOTE_NEEDS = {"table2": ("basic-ret", "basic-same-start")}
+# What a reader needs to read a table: (the methods it must hold for the note to apply, the note).
+TABLE_NOTES = {"table2": (("basic-ret", "basic-same-start"),
+                          "Basic diffusion (ret) two ways: refining R2-Diff's start (the same retrieved motion, so it "
+                          "differs from R2-Diff (ret) in the schedule alone) and refining its own model file's start; the "
+                          "paper's average is beside both.")}
 DIFFUSION_MODELS = ("r2diff", "basic")  # trained by their fixed recipe; the wall-clock cap binds the rest
 LEARNED = (*DIFFUSION_MODELS, "rt1", "vinn", "dmo-ebm", "dp")  # the trained models of a task
 BASELINES = ("rt1", "vinn", "dmo-ebm", "dp")
@@ -66,10 +66,12 @@ def task_results(opts, task: str) -> dict:
     if opts.ddim_steps and (ddim := _load(os.path.join(folder, f"ddim-{opts.ddim_steps}.json"))):
         r = ddim["methods"]["r2diff-ret"]
         out["r2diff-ret-ddim"] = {**_counts(r), "latency_ms_median": r["latency_ms_median"], "steps": opts.ddim_steps}
-    for name, method in (*((f"eval-{kind}.json", kind) for kind in BASELINES), ("basic-same-start.json", "basic-same-start")):
+    from r2diff.evaluation.report import EXTRA_RESULTS
+
+    for name, _ in EXTRA_RESULTS:  # the baselines' results, the MSE mean's, Basic diffusion from R2-Diff's start
         if result := _load(os.path.join(folder, name)):
-            r = result["methods"][method]
-            out[method] = {**_counts(r), "latency_ms_median": r["latency_ms_median"]}
+            for method, r in result["methods"].items():
+                out[method] = {**_counts(r), "latency_ms_median": r["latency_ms_median"]}
     return out
 
 
@@ -314,8 +316,8 @@ def write_comparison_report(opts, command: str) -> dict:
         present = tuple(m for m in rows if m in methods)
         if not present:
             continue
-        note = TABLE_NOTES.get(stem)
-        lines += [f"## {title}", "", *([note, ""] if note and all(m in present for m in TABLE_NOTE_NEEDS[stem]) else []),
+        needs, note = TABLE_NOTES.get(stem, ((), None))
+        lines += [f"## {title}", "", *([note, ""] if note and all(m in present for m in needs) else []),
                   *_table(tasks, order, present, averages), f"![{title}]({stem}.png)", ""]
         chart = {t: {"methods": {m: tasks[t][m] for m in (*present, "replay") if m in tasks[t]}} for t in order}
         success_chart(chart, [(m, LABELS[m]) for m in (*present, "replay")], os.path.join(opts.results, f"{stem}.png"),
