@@ -18,9 +18,8 @@ from tqdm import tqdm
 
 from r2diff.model import data as data_io
 from r2diff.model.config import is_depth_clip
-from r2diff.model.train import append_csv, truncate_csv
+from r2diff.model.train_log import LOG_CSV, append_csv, deadline_after, logged_seconds, truncate_csv
 
-LOG_CSV = "train.csv"
 CSV_FIELDS = ["iteration", "loss", "val_loss", "s_per_it", "elapsed_s"]
 
 
@@ -36,13 +35,13 @@ class FitResult:
 def fit(opts, out: Path, iteration: int, step: Callable[[], float], checkpoint: Callable[[int], None],
         validate: Callable[[], float] | None, desc: str) -> FitResult:
     """Run `step` (one optimisation step, returning its loss) from `iteration` to opts.iterations, or until
-    opts.max_minutes, logging every step and checkpointing every opts.checkpoint_every steps and at the end.
+    opts.max_minutes of the whole run (a resumed run's earlier segments included), logging every step and checkpointing every opts.checkpoint_every steps and at the end.
 
     A non-finite loss stops the run with a FloatingPointError before anything of that step is saved.
     """
-    truncate_csv(out / LOG_CSV, iteration, CSV_FIELDS)  # rows past the checkpoint (all, when fresh)
+    kept = truncate_csv(out / LOG_CSV, iteration, CSV_FIELDS)  # drops rows past the checkpoint (all, when fresh)
     start = time.perf_counter()
-    deadline = start + 60 * opts.max_minutes if opts.max_minutes else None
+    deadline = deadline_after(start, opts.max_minutes, logged_seconds(kept))
     rows: list[dict] = []
     last_loss = val_loss = float("nan")
     steps_run = 0

@@ -10,6 +10,7 @@ once and `r2diff CMD` imports the modules of CMD alone.
 from __future__ import annotations
 
 import argparse
+import math
 
 # In the order of the data flow: data -> train -> export -> engine -> evaluation.
 COMMANDS = {
@@ -73,6 +74,17 @@ def at_least(lowest: int):
 
     parse.__name__ = f"integer >= {lowest}"
     return parse
+
+
+def positive_number(text: str) -> float:
+    """An argparse type: a finite number above zero (NaN, inf, 0 and below are refused)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"must be a finite number above 0, got {text}")
+    return value
 
 
 def add_threads(parser: argparse.ArgumentParser) -> None:

@@ -8,7 +8,7 @@ import math
 from dataclasses import fields
 from pathlib import Path
 
-from r2diff.commands import HelpFormatter, add_threads, summary
+from r2diff.commands import HelpFormatter, add_threads, positive_number, summary
 from r2diff.errors import InputError
 
 
@@ -22,7 +22,9 @@ def add_common_arguments(parser: argparse.ArgumentParser, defaults) -> None:
     parser.add_argument("--seed", type=int, default=defaults.seed, help="seed of initial weights, batch order and random draws")
     parser.add_argument("--image-size", type=int, default=defaults.image_size, help="network image side (divides the stored one)")
     parser.add_argument("--checkpoint-every", type=int, default=defaults.checkpoint_every, help="iterations between checkpoints")
-    parser.add_argument("--max-minutes", type=float, default=None, help="stop (with a checkpoint) after this many minutes")
+    parser.add_argument("--max-minutes", type=positive_number, default=None,
+                        help="stop (with a checkpoint) once the run has trained this many minutes of wall clock, the "
+                        "earlier segments of a resumed run included")
     parser.add_argument("--limit-episodes", type=int, default=None, help="use only the first E training episodes")
     parser.add_argument("--val-episodes", type=int, default=0,
                         help="train episodes after the first E held out: their loss is logged at every checkpoint (train.csv)")

@@ -8,7 +8,7 @@ import math
 import os
 from dataclasses import fields
 
-from r2diff.commands import HelpFormatter, add_threads, summary
+from r2diff.commands import HelpFormatter, add_threads, positive_number, summary
 from r2diff.data.storage import open_dataset
 from r2diff.errors import InputError, check_run_dir
 
@@ -35,7 +35,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--schedule", default=d.schedule, choices=["tuned", "linear", "cosine"],
                    help="DDPM schedule: R2-Diff's tuned one, or linear 1e-4..0.02 / squaredcos_cap_v2 for the baselines")
     p.add_argument("--iterations", type=int, default=d.iterations, help="total optimiser steps (the authors' MAX_ITER)")
-    p.add_argument("--max-minutes", type=float, default=d.max_minutes, help="stop (with a checkpoint) after this many minutes")
+    p.add_argument("--max-minutes", type=positive_number, default=d.max_minutes,
+                   help="stop (with a checkpoint) once the run has trained this many minutes of wall clock, the earlier "
+                   "segments of a resumed run included")
     p.add_argument("--batch-size", type=int, default=d.batch_size, help="global batch size (split over processes)")
     p.add_argument("--lr", type=float, default=d.lr, help="Adam learning rate")
     p.add_argument("--lr-schedule", default=d.lr_schedule, choices=["step", "cosine"],
@@ -144,7 +146,8 @@ def run(args: argparse.Namespace) -> int:
     import torch
     import torch.distributed as dist
 
-    from r2diff.model.train import LOG_CSV, plot_losses, train
+    from r2diff.model.train import plot_losses, train
+    from r2diff.model.train_log import LOG_CSV
 
     if args.threads:
         torch.set_num_threads(args.threads)

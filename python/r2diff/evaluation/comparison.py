@@ -335,7 +335,8 @@ def write_comparison_report(opts, command: str) -> dict:
               f"Iterations, minutes of one core and whether the validation loss reached its plateau (it fell by less than 1 % "
               f"over the last 20 % of the run). Common cap: {f'{opts.baseline_minutes:g} minutes' if opts.baseline_minutes else 'none'} "
               "per baseline; R2-Diff and Basic diffusion train their fixed recipe of "
-              f"{opts.iterations} iterations.", "", *_budget_rows(training, order, opts.baseline_minutes), ""]
+              f"{opts.iterations} iterations. Minutes are wall clock, summed over the segments of a resumed run, pauses "
+              "of the run included.", "", *_budget_rows(training, order, opts.baseline_minutes), ""]
     if chosen:
         lines += ["## Choices made on validation", "",
                   "Per task, what the suite wrote into R2-Diff's model file from its validation episodes (never the test "

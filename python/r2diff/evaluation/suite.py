@@ -33,6 +33,7 @@ from dataclasses import dataclass, field
 from r2diff.evaluation.protocol import (CORRECTION_CANDIDATES, CORRECTION_RULE, MAIN_METHODS, PLATEAU_DROP, PLATEAU_SHARE,
                                         RETRIEVAL_CANDIDATES, RETRIEVAL_MEAN_NEIGHBOURS, RETRIEVAL_RULE, ROUGHNESS_LIMIT,
                                         SCHEDULE_VARIANTS, SWEEP_ALPHA_BAR, choices_folder)
+from r2diff.model.train_log import LOG_CSV, logged_seconds
 
 # Named task sets, so one command reproduces a whole comparison. easy8: the eight tasks of the first
 # evaluations, five of which every reasonable method solves; hard16: sixteen tasks of Meta-World's medium, hard
@@ -427,7 +428,7 @@ def expand_results(doc: dict) -> dict:
 def training_summary(run_dir: str) -> dict:
     """Iterations, wall time and whether the run reached its plateau: the validation loss (logged at every
     checkpoint) fell by less than PLATEAU_DROP over the last PLATEAU_SHARE of the run."""
-    path = os.path.join(run_dir, "train.csv")
+    path = os.path.join(run_dir, LOG_CSV)
     if not os.path.isfile(path):
         return {}
     with open(path, newline="") as f:
@@ -435,10 +436,7 @@ def training_summary(run_dir: str) -> dict:
     if not rows:
         return {}
     last = rows[-1]
-    # elapsed_s restarts with each process of a resumed run: the wall time is the sum over its segments.
-    elapsed = [float(r["elapsed_s"]) for r in rows if r.get("elapsed_s")]
-    wall = sum(a for a, b in zip(elapsed, elapsed[1:] + [0.0]) if b < a)
-    out = {"iterations": int(last["iteration"]), "minutes": round(wall / 60, 2)}
+    out = {"iterations": int(last["iteration"]), "minutes": round(logged_seconds(rows) / 60, 2)}
     val = [(int(r["iteration"]), float(r["val_loss"])) for r in rows if r.get("val_loss")]
     out["plateau"] = None  # unknown: fewer than two validation losses
     if len(val) >= 2:

@@ -26,11 +26,11 @@ from r2diff.model.config import HEAD_GROUPS, RGB_CHANNELS, ModelConfig, preset
 from r2diff.model.motion_basis import SPECTRUM_FLOOR, neighbour_spectrum
 from r2diff.model.network import R2DiffNetwork
 from r2diff.model.scheduler import Scheduler
+from r2diff.model.train_log import LOG_CSV, append_csv, deadline_after, logged_seconds, truncate_csv
 from r2diff.model.ste import grid_transform
 from r2diff import schedule as sched
 
 CHECKPOINT = "checkpoint.pt"
-LOG_CSV = "train.csv"
 CSV_FIELDS = ["iteration", "loss", "val_loss", "lr", "samples_per_s", "elapsed_s"]
 
 
@@ -220,27 +220,6 @@ def _dist_info() -> tuple[int, int]:
     return 0, 1
 
 
-def append_csv(path: Path, rows: list[dict], fields: list[str] = CSV_FIELDS) -> None:
-    new = not path.exists()
-    with path.open("a", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=fields)
-        if new:
-            writer.writeheader()
-        writer.writerows(rows)
-
-
-def truncate_csv(path: Path, iteration: int, fields: list[str] = CSV_FIELDS) -> None:
-    """Drop rows logged after the checkpoint a resumed run restarts from (all of them for a fresh run)."""
-    if not path.exists():
-        return
-    with path.open(newline="") as f:
-        rows = [r for r in csv.DictReader(f) if int(r["iteration"]) <= iteration]
-    with path.open("w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=fields)
-        writer.writeheader()
-        writer.writerows(rows)
-
-
 @dataclass
 class TrainResult:
     model: R2DiffNetwork
@@ -299,6 +278,7 @@ def train(opts: TrainOptions) -> TrainResult:
     noise_gen = torch.Generator().manual_seed(opts.seed * 1009 + 1 + rank)
     torch.manual_seed(opts.seed * 1009 + 7 + rank)  # drop-path draws
     iteration = 0
+    earlier_s = 0.0  # logged seconds of a resumed run's earlier segments
 
     ckpt_path = out / CHECKPOINT
     if opts.resume:
@@ -318,8 +298,8 @@ def train(opts: TrainOptions) -> TrainResult:
         noise_gen.set_state(ckpt["noise_gen"][rank])
         torch.set_rng_state(ckpt["torch_rng"][rank])
         iteration = ckpt["iteration"]
-        if rank == 0:
-            truncate_csv(out / LOG_CSV, iteration)
+        if rank == 0:  # the cap is rank 0's: the ranks stop together when any one's deadline passes
+            earlier_s = logged_seconds(truncate_csv(out / LOG_CSV, iteration, CSV_FIELDS))
 
     net = model
     if world > 1:
@@ -370,7 +350,7 @@ def train(opts: TrainOptions) -> TrainResult:
 
     per_rank = opts.batch_size // world
     start_time = time.perf_counter()
-    deadline = start_time + 60 * opts.max_minutes if opts.max_minutes else None
+    deadline = deadline_after(start_time, opts.max_minutes, earlier_s)
     rows: list[dict] = []
     window_t, window_n = time.perf_counter(), 0
     samples_per_s = float("nan")
@@ -421,7 +401,7 @@ def train(opts: TrainOptions) -> TrainResult:
             bar.set_postfix(loss=f"{last_loss:.4f}", samples_s=f"{samples_per_s:.1f}")
         if is_ckpt:
             if rank == 0:
-                append_csv(out / LOG_CSV, rows)
+                append_csv(out / LOG_CSV, rows, CSV_FIELDS)
                 rows = []
             checkpoint(iteration)
         if stop:
