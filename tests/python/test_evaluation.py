@@ -126,6 +126,25 @@ def test_basic_same_start_refines_r2diffs_start_with_basic_diffusion(setup):
     assert "Traceback" not in result.stderr and not (root / "x.json").exists()
 
 
+def test_basic_same_start_refuses_models_whose_motions_differ(setup, tmp_path):
+    """R2-Diff's start cannot be refined by a Basic diffusion file of another motion shape: eval names both shapes
+    before any episode runs, and writes nothing."""
+    from r2diff.model.synthetic import write_synthetic_dataset
+
+    root, data, models = setup
+    other = write_synthetic_dataset(str(tmp_path / "syn.h5"), train=8, test=2, motion_length=16)
+    train(TrainOptions(data=other, out=str(tmp_path / "basic16"), schedule="linear", iterations=2, batch_size=4,
+                       checkpoint_every=2, diffusion_steps=30, progress=False, model_overrides=TINY))
+    export_run(str(tmp_path / "basic16"), other, str(tmp_path / "basic16.safetensors"))
+    out = tmp_path / "x.json"
+    result = subprocess.run(R2DIFF + ["eval", "--model", models["model"], "--basic-model", str(tmp_path / "basic16.safetensors"),
+                                      "--data", data, "--methods", "basic-same-start", "--out", str(out), "--no-progress"],
+                            capture_output=True, text=True, env=dict(os.environ, MUJOCO_GL="egl"), timeout=300)
+    assert result.returncode == 2, result.stderr[-2000:]
+    assert "refines the start of --model with --basic-model, but their motions differ" in result.stderr
+    assert "(100, 10) against (16, 10)" in result.stderr and "Traceback" not in result.stderr and not out.exists()
+
+
 def test_a_file_under_the_ste_rule_refines_its_ste_retrieval(setup):
     root, data, models = setup
     ste_models = {"model": str(root / "model-ste.safetensors")}
