@@ -18,9 +18,9 @@ from tqdm import tqdm
 
 from r2diff.model import data as data_io
 from r2diff.model.config import is_depth_clip
-from r2diff.model.train_log import LOG_CSV, append_csv, deadline_after, logged_seconds, truncate_csv
+from r2diff.model.train_log import LOG_CSV, CpuBudget, append_csv, truncate_csv
 
-CSV_FIELDS = ["iteration", "loss", "val_loss", "s_per_it", "elapsed_s"]
+CSV_FIELDS = ["iteration", "loss", "val_loss", "s_per_it", "elapsed_s", "cpu_s"]
 
 
 @dataclass
@@ -35,13 +35,14 @@ class FitResult:
 def fit(opts, out: Path, iteration: int, step: Callable[[], float], checkpoint: Callable[[int], None],
         validate: Callable[[], float] | None, desc: str) -> FitResult:
     """Run `step` (one optimisation step, returning its loss) from `iteration` to opts.iterations, or until
-    opts.max_minutes of the whole run (a resumed run's earlier segments included), logging every step and checkpointing every opts.checkpoint_every steps and at the end.
+    opts.max_minutes of one core for the whole run (CpuBudget: a resumed run's earlier segments included),
+    logging every step and checkpointing every opts.checkpoint_every steps and at the end.
 
     A non-finite loss stops the run with a FloatingPointError before anything of that step is saved.
     """
     kept = truncate_csv(out / LOG_CSV, iteration, CSV_FIELDS)  # drops rows past the checkpoint (all, when fresh)
     start = time.perf_counter()
-    deadline = deadline_after(start, opts.max_minutes, logged_seconds(kept))
+    budget = CpuBudget(opts.max_minutes, kept)
     rows: list[dict] = []
     last_loss = val_loss = float("nan")
     steps_run = 0
@@ -56,10 +57,10 @@ def fit(opts, out: Path, iteration: int, step: Callable[[], float], checkpoint: 
         last_loss = loss
         now = time.perf_counter()
         row = {"iteration": iteration, "loss": f"{loss:.6g}", "val_loss": "", "s_per_it": f"{now - t0:.3f}",
-               "elapsed_s": f"{now - start:.1f}"}
+               "elapsed_s": f"{now - start:.1f}", "cpu_s": f"{budget.used_s():.1f}"}
         bar.update(1)
         bar.set_postfix(loss=f"{loss:.4f}")
-        stop = deadline is not None and now > deadline
+        stop = budget.spent()
         if iteration % opts.checkpoint_every == 0 or iteration == opts.iterations or stop:
             if validate is not None:
                 val_loss = validate()

@@ -23,8 +23,9 @@ def add_common_arguments(parser: argparse.ArgumentParser, defaults) -> None:
     parser.add_argument("--image-size", type=int, default=defaults.image_size, help="network image side (divides the stored one)")
     parser.add_argument("--checkpoint-every", type=int, default=defaults.checkpoint_every, help="iterations between checkpoints")
     parser.add_argument("--max-minutes", type=positive_number, default=None,
-                        help="stop (with a checkpoint) once the run has trained this many minutes of wall clock, the "
-                        "earlier segments of a resumed run included")
+                        help="stop (with a checkpoint) once the run has trained this many minutes of one core: the "
+                        "process's CPU time (a paused or crowded run is not charged; N threads count N minutes a "
+                        "minute), the earlier segments of a resumed run included")
     parser.add_argument("--limit-episodes", type=int, default=None, help="use only the first E training episodes")
     parser.add_argument("--val-episodes", type=int, default=0,
                         help="train episodes after the first E held out: their loss is logged at every checkpoint (train.csv)")

@@ -240,7 +240,8 @@ def _budget_rows(training: dict, order: list[str], cap: float | None) -> list[st
                 continue
             plateau = {True: "plateau", False: "not at plateau", None: "plateau unknown"}[t.get("plateau")]
             capped = model not in DIFFUSION_MODELS and cap is not None and t["minutes"] >= 0.98 * cap
-            cells.append(f"{t['iterations']} it, {t['minutes']:.0f} min, {plateau}{', stopped by the cap' if capped else ''}")
+            clock = "" if model in DIFFUSION_MODELS or t.get("clock") == "cpu" else " of wall clock"
+            cells.append(f"{t['iterations']} it, {t['minutes']:.0f} min{clock}, {plateau}{', stopped by the cap' if capped else ''}")
         lines.append(f"| {task.replace('-v3', '')} | " + " | ".join(cells) + " |")
     return lines
 
@@ -335,8 +336,10 @@ def write_comparison_report(opts, command: str) -> dict:
               f"Iterations, minutes of one core and whether the validation loss reached its plateau (it fell by less than 1 % "
               f"over the last 20 % of the run). Common cap: {f'{opts.baseline_minutes:g} minutes' if opts.baseline_minutes else 'none'} "
               "per baseline; R2-Diff and Basic diffusion train their fixed recipe of "
-              f"{opts.iterations} iterations. Minutes are wall clock, summed over the segments of a resumed run, pauses "
-              "of the run included.", "", *_budget_rows(training, order, opts.baseline_minutes), ""]
+              f"{opts.iterations} iterations. A baseline's minutes (and its cap) are the CPU time of its one-thread "
+              "process, summed over the segments of a resumed run, so a pause or a crowded core is not charged; "
+              "R2-Diff's and Basic diffusion's, and a baseline's marked so (its log has no CPU time), are wall clock, "
+              "pauses included.", "", *_budget_rows(training, order, opts.baseline_minutes), ""]
     if chosen:
         lines += ["## Choices made on validation", "",
                   "Per task, what the suite wrote into R2-Diff's model file from its validation episodes (never the test "

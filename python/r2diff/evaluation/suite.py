@@ -426,8 +426,9 @@ def expand_results(doc: dict) -> dict:
 
 
 def training_summary(run_dir: str) -> dict:
-    """Iterations, wall time and whether the run reached its plateau: the validation loss (logged at every
-    checkpoint) fell by less than PLATEAU_DROP over the last PLATEAU_SHARE of the run."""
+    """Iterations, minutes of one core (and the clock they were read from) and whether the run reached its
+    plateau: the validation loss (logged at every checkpoint) fell by less than PLATEAU_DROP over the last
+    PLATEAU_SHARE of the run."""
     path = os.path.join(run_dir, LOG_CSV)
     if not os.path.isfile(path):
         return {}
@@ -436,7 +437,10 @@ def training_summary(run_dir: str) -> dict:
     if not rows:
         return {}
     last = rows[-1]
-    out = {"iterations": int(last["iteration"]), "minutes": round(logged_seconds(rows) / 60, 2)}
+    # Minutes of one core: a segment's CPU seconds where it logs them (the baselines), its wall seconds otherwise.
+    logs_cpu = {bool(r.get("cpu_s")) for r in rows if r.get("elapsed_s")}
+    out = {"iterations": int(last["iteration"]), "minutes": round(logged_seconds(rows, "cpu_s") / 60, 2),
+           "clock": {frozenset({True}): "cpu", frozenset({False}): "wall"}.get(frozenset(logs_cpu), "cpu and wall")}
     val = [(int(r["iteration"]), float(r["val_loss"])) for r in rows if r.get("val_loss")]
     out["plateau"] = None  # unknown: fewer than two validation losses
     if len(val) >= 2:
