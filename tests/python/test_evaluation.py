@@ -452,6 +452,24 @@ def test_training_summary_judges_the_plateau_on_the_last_fifth_of_the_validation
     assert training_summary(str(tmp_path / "missing")) == {}
 
 
+def test_the_suite_evaluates_anew_the_results_of_a_baseline_trained_further(tmp_path):
+    """A baseline part run again under more iterations resumes its run directory: the results file of the shorter
+    run (which eval refuses to resume, its checkpoint's digest changed) is made again; that of the same checkpoint
+    resumes."""
+    from r2diff.evaluation.harness import model_digests
+    from r2diff.evaluation.suite import made_with_other_models
+
+    run_dir = tmp_path / "vinn"
+    run_dir.mkdir()
+    (run_dir / "checkpoint.pt").write_bytes(b"470 iterations")
+    models = {"vinn_run": str(run_dir)}
+    results = tmp_path / "eval-vinn.json"
+    results.write_text(json.dumps({"methods": {}, "model_digests": model_digests(models)}))
+    assert not made_with_other_models(str(results), models)
+    (run_dir / "checkpoint.pt").write_bytes(b"1800 iterations")
+    assert made_with_other_models(str(results), models)
+
+
 @pytest.mark.parametrize("steps", [1, 2, 7, 30, 1000])
 def test_denoise_check_bands_partition_the_steps(steps):
     from r2diff.evaluation.denoise_check import noise_bands

@@ -171,6 +171,20 @@ def is_stale(output: str, source: str) -> bool:
     return not os.path.isfile(output) or os.path.getmtime(output) < os.path.getmtime(source)
 
 
+def made_with_other_models(results: str, models: dict[str, str]) -> bool:
+    """True when the results file `results` records the digest of another model than the one now at a path of
+    `models` (eval's model keys -> model files or baseline run directories); a file with no digests (written before
+    eval recorded them) by its age against the model files."""
+    from r2diff.evaluation.harness import model_digests
+
+    with open(results) as f:
+        recorded = json.load(f).get("model_digests")
+    if recorded is None:
+        return any(os.path.isfile(m) and is_stale(results, m) for m in models.values())
+    now = model_digests(models)
+    return any(now.get(key) != digest for key, digest in recorded.items())
+
+
 def export_if_stale(stage: Stage, run_dir: str, data: str, model: str) -> None:
     if not is_stale(model, os.path.join(run_dir, "checkpoint.pt")):
         return
@@ -587,9 +601,10 @@ class TaskRun:
         """`r2diff eval` of `methods` with `models` (eval's options by dest: model, basic_model, a baseline's run_key)
         on the suite's test starts (all of them when eval_episodes is 0), into the task's `out`."""
         count, path = self.opts.eval_episodes, self.path(out)
-        # eval resumes a results file of the same settings, which name the model files but not their contents: the
-        # results of a model file exported again since (a choice on validation changed it) are evaluated anew.
-        if os.path.isfile(path) and any(os.path.isfile(m) and is_stale(path, m) for m in models.values()):
+        # eval resumes a results file of the same settings and refuses one of other models: the results of a model
+        # file exported again since (a choice on validation changed it) or of a baseline trained further (a part
+        # run again under more iterations) are evaluated anew.
+        if os.path.isfile(path) and made_with_other_models(path, models):
             os.remove(path)
         self.stage(name, "eval", **models, data=self.dataset(), methods=",".join(methods), episodes=count or None,
                    out=path, **options, no_progress=True)
