@@ -1041,6 +1041,8 @@ def test_comparison_report_averages_with_standard_errors_and_judges_the_targets(
         {"rt1": {"iterations": 900, "minutes": 45.0, "plateau": False, "clock": "cpu"}}))
     (tmp_path / "work" / "b-v3" / "training-rt1.json").write_text(json.dumps(  # logged before CPU time was
         {"rt1": {"iterations": 900, "minutes": 40.0, "plateau": True}}))
+    (tmp_path / "work" / "b-v3" / "training-vinn.json").write_text(json.dumps(  # resumed after CPU time was logged
+        {"vinn": {"iterations": 1800, "minutes": 32.0, "plateau": False, "clock": "cpu and wall"}}))
     opts = SuiteOptions(tasks=["a-v3", "b-v3", "c-v3"], out=str(tmp_path / "work"), data_dir="", results=str(tmp_path / "res"),
                         ddim_steps=0, baseline_minutes=45)
     summary = write_comparison_report(opts, "r2diff suite --task-set x")
@@ -1062,7 +1064,7 @@ def test_comparison_report_averages_with_standard_errors_and_judges_the_targets(
     assert "**Partial: 2 of 3 tasks finished**" in readme
     # The cap binds the baselines only: R2-Diff's fixed recipe near the cap's length is not marked stopped by it.
     assert "| 3600 it, 44 min, plateau | – | 900 it, 45 min, not at plateau, stopped by the cap |" in readme
-    assert "| b | – | – | 900 it, 40 min of wall clock, plateau |" in readme
+    assert "| b | – | – | 900 it, 40 min of wall clock, plateau | 1800 it, 32 min (partly wall clock), not at plateau |" in readme
     assert (tmp_path / "res" / "table2.png").stat().st_size > 0
     assert json.loads((tmp_path / "res" / "results.json").read_text())["tasks"]["b-v3"]["mse"]["success_rate"] == 0.6
 

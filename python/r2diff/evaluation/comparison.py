@@ -240,7 +240,8 @@ def _budget_rows(training: dict, order: list[str], cap: float | None) -> list[st
                 continue
             plateau = {True: "plateau", False: "not at plateau", None: "plateau unknown"}[t.get("plateau")]
             capped = model not in DIFFUSION_MODELS and cap is not None and t["minutes"] >= 0.98 * cap
-            clock = "" if model in DIFFUSION_MODELS or t.get("clock") == "cpu" else " of wall clock"
+            clock = "" if model in DIFFUSION_MODELS else {"cpu": "", "cpu and wall": " (partly wall clock)"}.get(
+                t.get("clock"), " of wall clock")
             cells.append(f"{t['iterations']} it, {t['minutes']:.0f} min{clock}, {plateau}{', stopped by the cap' if capped else ''}")
         lines.append(f"| {task.replace('-v3', '')} | " + " | ".join(cells) + " |")
     return lines
@@ -338,8 +339,8 @@ def write_comparison_report(opts, command: str) -> dict:
               "per baseline; R2-Diff and Basic diffusion train their fixed recipe of "
               f"{opts.iterations} iterations. A baseline's minutes (and its cap) are the CPU time of its one-thread "
               "process, summed over the segments of a resumed run, so a pause or a crowded core is not charged; "
-              "R2-Diff's and Basic diffusion's, and a baseline's marked so (its log has no CPU time), are wall clock, "
-              "pauses included.", "", *_budget_rows(training, order, opts.baseline_minutes), ""]
+              "R2-Diff's and Basic diffusion's, and a baseline's marked so (segments logged before train.csv had CPU time), "
+              "are wall clock, pauses included.", "", *_budget_rows(training, order, opts.baseline_minutes), ""]
     if chosen:
         lines += ["## Choices made on validation", "",
                   "Per task, what the suite wrote into R2-Diff's model file from its validation episodes (never the test "
