@@ -452,9 +452,9 @@ def training_summary(run_dir: str) -> dict:
         return {}
     last = rows[-1]
     # Minutes of one core: a segment's CPU seconds where it logs them (the baselines), its wall seconds otherwise.
-    logs_cpu = {bool(r.get("cpu_s")) for r in rows if r.get("elapsed_s")}
+    logs_cpu = [bool(r.get("cpu_s")) for r in rows if r.get("elapsed_s")]
     out = {"iterations": int(last["iteration"]), "minutes": round(logged_seconds(rows, "cpu_s") / 60, 2),
-           "clock": {frozenset({True}): "cpu", frozenset({False}): "wall"}.get(frozenset(logs_cpu), "cpu and wall")}
+           "clock": "cpu" if all(logs_cpu) else "cpu and wall" if any(logs_cpu) else "wall"}
     val = [(int(r["iteration"]), float(r["val_loss"])) for r in rows if r.get("val_loss")]
     out["plateau"] = None  # unknown: fewer than two validation losses
     if len(val) >= 2:

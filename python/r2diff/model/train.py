@@ -26,8 +26,8 @@ from r2diff.model.config import HEAD_GROUPS, RGB_CHANNELS, ModelConfig, preset
 from r2diff.model.motion_basis import SPECTRUM_FLOOR, neighbour_spectrum
 from r2diff.model.network import R2DiffNetwork
 from r2diff.model.scheduler import Scheduler
-from r2diff.model.train_log import LOG_CSV, append_csv, deadline_after, logged_seconds, truncate_csv
 from r2diff.model.ste import grid_transform
+from r2diff.model.train_log import LOG_CSV, append_csv, deadline_after, logged_seconds, truncate_csv
 from r2diff import schedule as sched
 
 CHECKPOINT = "checkpoint.pt"
