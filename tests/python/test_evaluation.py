@@ -690,6 +690,22 @@ def test_refinement_effect_describes_the_starts_refinement_gained():
     assert (effect["method"], effect["lost"], effect["gained"]) == ("r2diff-start", 1, 0)
 
 
+def test_a_part_that_needs_r2diff_alone_trains_no_basic_diffusion(tmp_path):
+    """On a machine where records restored the diffusion rows, the n sweep trains R2-Diff and chooses for it on
+    validation once, and Basic diffusion only when a part asks for it."""
+    from r2diff.evaluation.suite import SuiteOptions, TaskRun
+
+    run, trained, chosen = TaskRun("reach-v3", SuiteOptions(tasks=["reach-v3"], out=str(tmp_path), data_dir="", results=""), command_line), [], []
+    run.train_diffusion = lambda name, schedule: trained.append((name, schedule)) or f"{name}.safetensors"
+    run.choose_on_validation = lambda name, model: chosen.append(model) or ["choose-n.json"]
+    assert run.models("r2diff") == {"r2diff": "r2diff.safetensors"}
+    assert trained == [("r2diff", "tuned")] and chosen == ["r2diff.safetensors"]
+    assert run.models() == {"r2diff": "r2diff.safetensors", "basic": "basic.safetensors"}
+    assert run.models("r2diff") == {"r2diff": "r2diff.safetensors"}
+    assert trained == [("r2diff", "tuned"), ("basic", "linear")] and chosen == ["r2diff.safetensors"]
+    assert run._choices == ["choose-n.json"]
+
+
 def test_suite_trains_the_chosen_preset_and_flags_and_records_them_in_the_parts_they_decide(tmp_path):
     from r2diff.cli import build_parser
     from r2diff.evaluation.suite import SuiteOptions, TaskRun, diffusion_options, task_parts
@@ -1128,3 +1144,62 @@ def test_the_eight_task_report_rebuilds_from_its_committed_records(tmp_path):
         return [line for line in text.splitlines() if not line.startswith("r2diff suite")]
 
     assert body((tmp_path / "results" / "README.md").read_text()) == body(readme)
+
+
+def test_a_dataset_collected_again_is_checked_against_the_records_before_a_part_runs_on_it(setup, tmp_path):
+    """A suite resumed on another machine collects its datasets again: its parts must run on the episodes the
+    recorded parts were measured on. Records name the dataset's digest of its starts and motions (not its images);
+    older ones are checked through their replay row's demonstration lengths."""
+    import threading
+
+    import h5py
+
+    from r2diff.data.storage import episodes_digest
+    from r2diff.evaluation.suite import Part, SuiteOptions, TaskRun, recorded_dataset_problem, run_parts
+
+    _, data, _ = setup
+    opts = SuiteOptions(tasks=["reach-v3"], out=str(tmp_path / "runs"), data_dir=str(tmp_path), results=str(tmp_path / "results"),
+                        train_episodes=11, val_episodes=0, test_episodes=3, eval_episodes=0)
+    copy = tmp_path / "reach-v3.h5"
+    shutil.copyfile(data, copy)
+    digest = episodes_digest(str(copy))
+    with h5py.File(copy, "r+") as f:
+        f["train/rgb"][0] = 255 - f["train/rgb"][0]
+        lengths = [int(n) for n in f["test/length"][()]]
+    assert episodes_digest(str(copy)) == digest  # the frames are not the episodes
+
+    # A part run by the suite records the digest.
+    run = TaskRun("reach-v3", opts, command_line)
+
+    def probe() -> list[str]:
+        run.dataset()
+        Path(run.path("probe.json")).write_text("{}")
+        return ["probe.json"]
+
+    run_parts(run, [Part("probe", {"train_episodes": 11, "val_episodes": 0, "test_episodes": 3}, probe)], threading.Lock())
+    record_file = tmp_path / "results" / "runs" / "reach-v3" / "probe.json"
+    assert json.loads(record_file.read_text())["dataset"] == digest
+    assert recorded_dataset_problem(opts, "reach-v3", str(copy), episodes_digest(str(copy))) is None
+
+    # An older record without a digest: its replay lengths.
+    replay = {"settings": {"first_episode": 1}, "methods": {"replay": {"columns": {"duration": [float(n) for n in lengths[1:]]}}}}
+    older = tmp_path / "results" / "runs" / "reach-v3" / "diffusion.json"
+    older.write_text(json.dumps({"options": {"train_episodes": 11, "val_episodes": 0, "test_episodes": 3}, "files": {"eval.json": replay}}))
+    assert recorded_dataset_problem(opts, "reach-v3", str(copy), episodes_digest(str(copy))) is None
+
+    with h5py.File(copy, "r+") as f:
+        f["test/length"][2] += 1
+    problem = recorded_dataset_problem(opts, "reach-v3", str(copy), episodes_digest(str(copy)))
+    assert problem.startswith(f"{copy} is not the dataset {tmp_path / 'results' / 'runs' / 'reach-v3' / 'diffusion.json'}")
+    assert "lengths differ" in problem
+    older.unlink()
+    problem = recorded_dataset_problem(opts, "reach-v3", str(copy), episodes_digest(str(copy)))
+    assert "probe.json was measured on: its episodes' sha256" in problem and digest[:12] in problem
+    # A record of other demonstrations or starts says nothing about this dataset.
+    assert recorded_dataset_problem(SuiteOptions(**{**opts.__dict__, "train_episodes": 10}), "reach-v3", str(copy), "0" * 64) is None
+
+    # The suite refuses to run a part on it, and writes nothing.
+    run = TaskRun("reach-v3", opts, command_line)
+    with pytest.raises(RuntimeError, match="not be comparable with the recorded ones"):
+        run_parts(run, [Part("other", {}, lambda: [run.dataset()])], threading.Lock())
+    assert sorted(p.name for p in record_file.parent.iterdir()) == ["probe.json"]

@@ -284,6 +284,26 @@ def read_stored_split(path: str, split: str) -> StoredSplit:
         return StoredSplit(g["seed"][()], g["rand_vec"][()], g["motion"][()], g["length"][()], motion_point_of(f))
 
 
+
+# What a dataset's episodes are, without their images: the simulator's starts and the demonstrations. Two
+# collections with the same digest start and move alike, whatever rendered their frames.
+EPISODE_CONTENT = ("seed", "rand_vec", "motion", "length")
+
+
+def episodes_digest(path: str) -> str:
+    """sha256 of every split's EPISODE_CONTENT (an imported dataset has no start states: its seeds, motions and
+    lengths), so a dataset collected again can be told apart from the one a result was measured on."""
+    import hashlib
+
+    digest = hashlib.sha256()
+    with open_dataset(path, ("motion", "seed", "length")) as f:
+        for split in SPLITS:
+            for name in (n for n in EPISODE_CONTENT if n in f[split]):
+                array = np.ascontiguousarray(f[split][name][()])
+                digest.update(f"{split}/{name}:{array.dtype.str}:{array.shape}".encode())
+                digest.update(array.tobytes())
+    return digest.hexdigest()
+
 def info(path: str) -> str:
     """A human-readable summary of a dataset file."""
     lines = [f"{path}"]

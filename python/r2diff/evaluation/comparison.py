@@ -11,8 +11,8 @@ import os
 
 import numpy as np
 
-from r2diff.evaluation.protocol import (COMPARISON_TARGETS, DEMONSTRATION_TARGET, RETRIEVAL_CANDIDATES, RETRIEVAL_RULE,
-                                        SCHEDULE_VARIANTS, choices_folder, target_met, target_name)
+from r2diff.evaluation.protocol import (COMPARISON_TARGETS, DEMONSTRATION_TARGET, DIFFUSION_MODELS, RETRIEVAL_CANDIDATES,
+                                        RETRIEVAL_RULE, SCHEDULE_VARIANTS, choices_folder, target_met, target_name)
 
 # The paper's averages over its sixteen RLBench tasks (Tables 1-4 of seed/r2-diff-paper.tex).
 PAPER_AVERAGE = {"rt1": 20.5, "vinn": 18.7, "dmo-ebm": 56.6, "dp": 46.0, "r2diff-ret": 62.9, "basic-rand": 54.4,
@@ -39,7 +39,6 @@ TABLE_NOTES = {"table2": (("basic-ret", "basic-same-start"),
                           "Basic diffusion (ret) two ways: refining R2-Diff's start (the same retrieved motion, so it "
                           "differs from R2-Diff (ret) in the schedule alone) and refining its own model file's start; the "
                           "paper's average is beside both.")}
-DIFFUSION_MODELS = ("r2diff", "basic")  # trained by their fixed recipe; the wall-clock cap binds the rest
 LEARNED = (*DIFFUSION_MODELS, "rt1", "vinn", "dmo-ebm", "dp")  # the trained models of a task
 BASELINES = ("rt1", "vinn", "dmo-ebm", "dp")
 DEMONSTRATION_METHODS = ("r2diff-ret", "basic-rand")

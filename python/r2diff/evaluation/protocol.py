@@ -5,6 +5,8 @@ reports judge."""
 from r2diff.baselines import KINDS
 
 # The N / rank variants of --sweep-schedule-tasks: run name, train flags, table label.
+# The two diffusion models every task trains, by run name, with the schedule each trains under.
+DIFFUSION_MODELS = {"r2diff": "tuned", "basic": "linear"}
 SCHEDULE_VARIANTS = (("N100", {"diffusion_steps": 100}, "N = 100, rank 1"),
                      ("N500", {"diffusion_steps": 500}, "N = 500, rank 1"),
                      ("rank5", {"rank": 5}, "N = 1000, rank 5"),

@@ -10,7 +10,8 @@ all tasks. A finished part's results (the small JSON files the report reads, per
 columns) are recorded in RESULTS/runs/<task>/<part>.json with the options and the commit that produced them. A
 later suite with the same options takes them from there instead of running the part again, so a suite longer
 than one machine's lifetime finishes across machines that share only the results directory (e.g. through
-version control), without its datasets, checkpoints or model files.
+version control), without its datasets, checkpoints or model files. Such a machine collects the datasets again;
+each is checked against the task's records (the digest of its starts and motions) before a part runs on it.
 """
 
 from __future__ import annotations
@@ -30,9 +31,9 @@ from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
-from r2diff.evaluation.protocol import (CORRECTION_CANDIDATES, CORRECTION_RULE, MAIN_METHODS, PLATEAU_DROP, PLATEAU_SHARE,
-                                        RETRIEVAL_CANDIDATES, RETRIEVAL_MEAN_NEIGHBOURS, RETRIEVAL_RULE, ROUGHNESS_LIMIT,
-                                        SCHEDULE_VARIANTS, SWEEP_ALPHA_BAR, choices_folder)
+from r2diff.evaluation.protocol import (CORRECTION_CANDIDATES, CORRECTION_RULE, DIFFUSION_MODELS, MAIN_METHODS, PLATEAU_DROP,
+                                        PLATEAU_SHARE, RETRIEVAL_CANDIDATES, RETRIEVAL_MEAN_NEIGHBOURS, RETRIEVAL_RULE,
+                                        ROUGHNESS_LIMIT, SCHEDULE_VARIANTS, SWEEP_ALPHA_BAR, choices_folder)
 from r2diff.model.train_log import LOG_CSV, logged_seconds
 
 # Named task sets, so one command reproduces a whole comparison. easy8: the eight tasks of the first
@@ -46,7 +47,6 @@ TASK_SETS = {
                "peg-insert-side-v3", "sweep-into-v3", "assembly-v3", "hand-insert-v3", "pick-out-of-hole-v3",
                "pick-place-v3", "push-v3", "disassemble-v3", "shelf-place-v3", "stick-push-v3"),
 }
-
 
 @dataclass
 class SuiteOptions:
@@ -143,6 +143,45 @@ def dataset_ready(path: str, train: int, test: int) -> bool:
 
     with h5py.File(path, "r") as f:
         return f["train/motion"].shape[0] >= train and f["test/motion"].shape[0] >= test
+
+
+def recorded_dataset_problem(opts: SuiteOptions, task: str, data: str, digest: str) -> str | None:
+    """Why `data`, whose episodes_digest is `digest`, is not the dataset that the task's records of the same
+    demonstrations and starts were measured on, or None. A record names its dataset's digest; one written before
+    records did is checked through the test demonstrations' lengths its replay row executed. A part run on another
+    collection would not be comparable with the recorded ones, so a machine that collects a dataset again checks it
+    first."""
+    import glob
+
+    from r2diff.data.storage import read_stored_split
+
+    sizes = {k: v for k, v in split_options(opts).items() if k != "eval_episodes"}
+    lengths = None
+    for path in sorted(glob.glob(os.path.join(opts.results, "runs", task, "*.json"))):
+        try:
+            with open(path) as f:
+                record = json.load(f)
+        except (OSError, ValueError):
+            continue  # a record cut short: restore_part ignores it too
+        if any(record.get("options", {}).get(k) != v for k, v in sizes.items()):
+            continue
+        if "dataset" in record:
+            if record["dataset"] != digest:
+                return (f"{data} is not the dataset {path} was measured on: its episodes' sha256 is {digest[:12]}, the "
+                        f"record's {record['dataset'][:12]}")
+            continue
+        for name, doc in record.get("files", {}).items():
+            replay = doc.get("methods", {}).get("replay") if isinstance(doc, dict) else None
+            if not replay or "duration" not in replay.get("columns", {}):
+                continue
+            if lengths is None:
+                lengths = [int(n) for n in read_stored_split(data, "test").length]
+            first = int(doc.get("settings", {}).get("first_episode") or 0)
+            recorded = [int(n) for n in replay["columns"]["duration"]]
+            if lengths[first : first + len(recorded)] != recorded:
+                return (f"{data} is not the dataset {path} was measured on: the test demonstrations' lengths differ from "
+                        f"those its {name} replayed")
+    return None
 
 
 def resumes(run_dir: str) -> bool:
@@ -512,15 +551,17 @@ def _recorded_form(path: str):
         return None
 
 
-def write_part_record(opts: SuiteOptions, task: str, part: Part, task_dir: str, files: list[str]) -> None:
+def write_part_record(opts: SuiteOptions, task: str, part: Part, task_dir: str, files: list[str],
+                      dataset: str | None = None) -> None:
     docs = {}
     for name in files:
         with open(os.path.join(task_dir, name)) as f:
             docs[name] = compact_results(json.load(f))
     path = record_path(opts, task, part.name)
     os.makedirs(os.path.dirname(path), exist_ok=True)
+    # `dataset`: its episodes_digest, so that a machine collecting it again can tell whether it measures the same.
     record = {"task": task, "part": part.name, "options": part.options, **code_version(opts.results),
-              "finished": time.strftime("%Y-%m-%dT%H:%M:%S"), "files": docs}
+              **({"dataset": dataset} if dataset else {}), "finished": time.strftime("%Y-%m-%dT%H:%M:%S"), "files": docs}
     with open(f"{path}.tmp", "w") as f:  # one line of compact JSON: records are written once, read by machines
         json.dump(record, f, separators=(",", ":"))
         f.write("\n")
@@ -537,7 +578,8 @@ class TaskRun:
         os.makedirs(self.dir, exist_ok=True)
         self.stage = Stage(self.dir, command_line)
         self.data = os.path.join(opts.data_dir, f"{task}.h5")
-        self._models: dict[str, str] | None = None
+        self._models: dict[str, str] = {}
+        self._digest: str | None = None  # the dataset's, once it is checked against the records
         self._choices: list[str] = []
 
     def path(self, name: str) -> str:
@@ -552,7 +594,20 @@ class TaskRun:
                                    "collect it again or lower --train-episodes/--val-episodes/--test-episodes")
             self.stage("collect", "collect", task=self.task, out=self.data, train=collected, test=opts.test_episodes,
                        workers=opts.collect_workers, no_progress=True, resume=os.path.exists(self.data + ".partial"))
+        if self._digest is None:
+            from r2diff.data.storage import episodes_digest
+
+            digest = episodes_digest(self.data)
+            problem = recorded_dataset_problem(opts, self.task, self.data, digest)
+            if problem:
+                raise RuntimeError(f"{problem}; parts run on it would not be comparable with the recorded ones: bring "
+                                   "back that dataset, or move the task's records away to measure the task anew")
+            self._digest = digest
         return self.data
+
+    def dataset_digest(self) -> str | None:
+        """The episodes_digest of the dataset the parts of this run used (None: none did)."""
+        return self._digest
 
     def train_diffusion(self, name: str, schedule: str, episodes: int | None = None, variant: dict | None = None) -> str:
         """Train (resumably) and export one diffusion model, with a schedule variant's options; returns its model file."""
@@ -568,13 +623,17 @@ class TaskRun:
         export_if_stale(self.stage, run_dir, data, model)
         return model
 
-    def models(self) -> dict[str, str]:
-        """R2-Diff and Basic diffusion, with the choices made on validation written into R2-Diff's file."""
-        if self._models is None:
-            models = {"r2diff": self.train_diffusion("r2diff", "tuned"), "basic": self.train_diffusion("basic", "linear")}
-            self._choices = self.choose_on_validation("r2diff", models["r2diff"])
-            self._models = models
-        return self._models
+    def models(self, *names: str) -> dict[str, str]:
+        """R2-Diff ("r2diff") and Basic diffusion ("basic"), or those of `names`, each trained when first asked for,
+        with the choices made on validation written into R2-Diff's file. A part that needs one model alone (the n
+        sweep) does not train the other: on a machine without the run directory, a record restored the rest."""
+        for name in names or DIFFUSION_MODELS:
+            if name not in self._models:
+                model = self.train_diffusion(name, DIFFUSION_MODELS[name])
+                if name == "r2diff":
+                    self._choices = self.choose_on_validation(name, model)
+                self._models[name] = model
+        return {name: self._models[name] for name in names or DIFFUSION_MODELS}
 
     def choose_on_validation(self, name: str, model: str) -> list[str]:
         """The suite's choices on the validation episodes (K', then n, then the retrieval rule) for the R2-Diff run
@@ -664,7 +723,7 @@ class TaskRun:
                    **baseline_options(kind, self.dataset(), run_dir, self.opts, episodes))
 
     def sweep_n(self) -> list[str]:
-        model = self.models()["r2diff"]
+        model = self.models("r2diff")["r2diff"]
         from r2diff.model.export import load_model_file
 
         steps = load_model_file(model).schedule.steps
@@ -721,7 +780,8 @@ def run_parts(run: TaskRun, parts: list[Part], lock: threading.Lock, report_only
                     print(f"[suite] {run.task}: {part.name} finished earlier, taken from {record_path(run.opts, run.task, part.name)}",
                           flush=True)
             elif not report_only:
-                write_part_record(run.opts, run.task, part, run.dir, part.run())
+                files = part.run()
+                write_part_record(run.opts, run.task, part, run.dir, files, run.dataset_digest())
                 with Stage.lock:
                     print(f"[suite] {run.task}: {part.name} done", flush=True)
 
