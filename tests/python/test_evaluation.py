@@ -706,6 +706,41 @@ def test_a_part_that_needs_r2diff_alone_trains_no_basic_diffusion(tmp_path):
     assert run._choices == ["choose-n.json"]
 
 
+def test_a_diffusion_model_trained_again_is_compared_with_the_one_its_record_measured(tmp_path, capsys):
+    """A sweep on a machine without the run directory trains R2-Diff again: the log says when the file is not the one
+    the task's diffusion rows measured, and the n sweep's table marks the rows measured with it."""
+    from r2diff.evaluation.report import Report, n_sweep_section
+    from r2diff.evaluation.suite import Part, SuiteOptions, TaskRun, diffusion_options, write_part_record
+
+    opts = SuiteOptions(tasks=["reach-v3"], out=str(tmp_path / "runs"), data_dir="", results=str(tmp_path / "results"),
+                        sweep_n_tasks=("reach-v3",))
+    recorded, retrained = tmp_path / "recorded.safetensors", tmp_path / "retrained.safetensors"
+    recorded.write_bytes(b"the model the rows measured")
+    retrained.write_bytes(b"another model")
+    task_dir = Path(opts.out) / "reach-v3"
+    task_dir.mkdir(parents=True)
+    (task_dir / "eval.json").write_text(json.dumps({"model_digests": model_digests({"model": str(recorded)})}))
+    write_part_record(opts, "reach-v3", Part("diffusion", diffusion_options(opts), lambda: []), str(task_dir), ["eval.json"])
+
+    for model, differs in ((recorded, False), (retrained, True)):
+        run = TaskRun("reach-v3", opts, command_line)
+        run.train_diffusion = lambda name, schedule, model=model: str(model)
+        run.choose_on_validation = lambda name, model: []
+        run.models("r2diff")
+        said = capsys.readouterr().err
+        assert ("is not the model its diffusion record measured" in said) == differs, said
+
+    for n, model in ((0, retrained), (500, recorded)):
+        (task_dir / f"sweep-n-{n}.json").write_text(json.dumps({"model_digests": model_digests({"model": str(model)}),
+                                                                "methods": {"r2diff-ret": {"success_rate": 0.5}}}))
+    report = Report(opts, evals={}, present=[], summary={"sweeps": {}}, checks={})
+    table = "\n".join(n_sweep_section(report))
+    assert "| reach-v3 | 50 † (n = 0) | 50 (n = 500) |" in table and "†: measured with a model file other than" in table
+    (task_dir / "sweep-n-0.json").write_text(json.dumps({"model_digests": model_digests({"model": str(recorded)}),
+                                                         "methods": {"r2diff-ret": {"success_rate": 0.5}}}))
+    assert "†" not in "\n".join(n_sweep_section(Report(opts, evals={}, present=[], summary={"sweeps": {}}, checks={})))
+
+
 def test_suite_trains_the_chosen_preset_and_flags_and_records_them_in_the_parts_they_decide(tmp_path):
     from r2diff.cli import build_parser
     from r2diff.evaluation.suite import SuiteOptions, TaskRun, diffusion_options, task_parts

@@ -384,21 +384,28 @@ def _denoise_check(r: Report) -> list[str]:
 
 
 def n_sweep_section(r: Report) -> list[str]:
-    rows = []
+    rows, other_model = [], False
     for task in r.opts.sweep_n_tasks:
         directory = os.path.join(r.opts.out, task)
+        main = ((r.load(task, "eval.json") or {}).get("model_digests") or {}).get("model")
         found = []
         for name in sorted(os.listdir(directory)) if os.path.isdir(directory) else []:
             if name.startswith("sweep-n-") and name.endswith(".json") and (result := r.load(task, name)):
-                found.append((int(name[8:-5]), result["methods"]["r2diff-ret"]))
+                # A sweep run where the task's model file was trained again (a run resumed on another machine) that
+                # did not reproduce it measures another model than the task's other rows.
+                other = main is not None and (result.get("model_digests") or {}).get("model") not in (None, main)
+                found.append((int(name[8:-5]), result["methods"]["r2diff-ret"], other))
         if found:
-            found.sort()
-            r.summary["sweeps"][f"{task} n"] = {n: x["success_rate"] for n, x in found}
-            rows.append([task, *(f"{_pct(x['success_rate'])} (n = {n})" for n, x in found)])
+            found.sort(key=lambda f: f[0])
+            other_model |= any(other for *_, other in found)
+            r.summary["sweeps"][f"{task} n"] = {n: x["success_rate"] for n, x, _ in found}
+            rows.append([task, *(f"{_pct(x['success_rate'])}{' †' if other else ''} (n = {n})" for n, x, other in found)])
     if not rows:
         return []
+    note = (" †: measured with a model file other than the one of the task's other rows (its digest differs: the model "
+            "was trained again and did not come out the same).") if other_model else ""
     return _section("Start step n of R2-Diff (ret)", "n = 0 executes the retrieved motion; n = N starts from "
-                    "the retrieved motion noised to alpha_bar_N. Success %:", ["task", "n = 0", "N/4", "N/2", "3N/4", "N"], rows)
+                    f"the retrieved motion noised to alpha_bar_N. Success %:{note}", ["task", "n = 0", "N/4", "N/2", "3N/4", "N"], rows)
 
 
 def _chosen_n(r: Report) -> list[str]:

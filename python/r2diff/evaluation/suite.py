@@ -633,7 +633,29 @@ class TaskRun:
                 if name == "r2diff":
                     self._choices = self.choose_on_validation(name, model)
                 self._models[name] = model
+                self._compare_with_record(name, model)
         return {name: self._models[name] for name in names or DIFFUSION_MODELS}
+
+    def _compare_with_record(self, name: str, model: str) -> None:
+        """Say so in the log where a diffusion model trained here differs from the one the task's diffusion record
+        measured (a sweep on another machine trains it again); the n sweep's table marks its rows then."""
+        from r2diff.evaluation.harness import model_digests
+
+        try:
+            with open(record_path(self.opts, self.task, "diffusion")) as f:
+                record = json.load(f)
+        except (OSError, ValueError):
+            return
+        key = {"r2diff": "model", "basic": "basic_model"}[name]
+        recorded = record["files"].get("eval.json", {}).get("model_digests", {}).get(key)
+        if record.get("options") != diffusion_options(self.opts) or recorded is None:
+            return
+        now = model_digests({key: model})[key]
+        if now != recorded:
+            with Stage.lock:
+                print(f"[suite] {self.task}: {model}, trained again, is not the model its diffusion record measured "
+                      f"(sha256 {now[:12]}, recorded {recorded[:12]}): parts run with it measure another model",
+                      file=sys.stderr, flush=True)
 
     def choose_on_validation(self, name: str, model: str) -> list[str]:
         """The suite's choices on the validation episodes (K', then n, then the retrieval rule) for the R2-Diff run
