@@ -11,6 +11,7 @@ import os
 
 import numpy as np
 
+from r2diff.evaluation.harness import read_json
 from r2diff.evaluation.protocol import (COMPARISON_TARGETS, DEMONSTRATION_TARGET, DIFFUSION_MODELS, RETRIEVAL_CANDIDATES,
                                         RETRIEVAL_RULE, SCHEDULE_VARIANTS, choices_folder, target_met, target_name)
 
@@ -44,13 +45,6 @@ BASELINES = ("rt1", "vinn", "dmo-ebm", "dp")
 DEMONSTRATION_METHODS = ("r2diff-ret", "basic-rand")
 
 
-def _load(path: str) -> dict | None:
-    if not os.path.isfile(path):
-        return None
-    with open(path) as f:
-        return json.load(f)
-
-
 def _counts(result: dict) -> dict:
     return {"episodes": result["episodes"], "successes": result["successes"], "success_rate": result["success_rate"]}
 
@@ -59,16 +53,16 @@ def task_results(opts, task: str) -> dict:
     """method -> {episodes, successes, success_rate, ...} of one task's finished evaluations."""
     folder = os.path.join(opts.out, task)
     out = {}
-    if main := _load(os.path.join(folder, "eval.json")):
+    if main := read_json(os.path.join(folder, "eval.json")):
         for method, r in main["methods"].items():
             out[method] = {**_counts(r), "latency_ms_median": r["latency_ms_median"]}
-    if opts.ddim_steps and (ddim := _load(os.path.join(folder, f"ddim-{opts.ddim_steps}.json"))):
+    if opts.ddim_steps and (ddim := read_json(os.path.join(folder, f"ddim-{opts.ddim_steps}.json"))):
         r = ddim["methods"]["r2diff-ret"]
         out["r2diff-ret-ddim"] = {**_counts(r), "latency_ms_median": r["latency_ms_median"], "steps": opts.ddim_steps}
     from r2diff.evaluation.report import EXTRA_RESULTS
 
     for name, _ in EXTRA_RESULTS:  # the baselines' results, the MSE mean's, Basic diffusion from R2-Diff's start
-        if result := _load(os.path.join(folder, name)):
+        if result := read_json(os.path.join(folder, name)):
             for method, r in result["methods"].items():
                 out[method] = {**_counts(r), "latency_ms_median": r["latency_ms_median"]}
     return out
@@ -77,9 +71,9 @@ def task_results(opts, task: str) -> dict:
 def training_results(opts, task: str) -> dict:
     """model -> {iterations, minutes, plateau, ...} of one task's trained models."""
     folder = os.path.join(opts.out, task)
-    out = dict(_load(os.path.join(folder, "training.json")) or {})
+    out = dict(read_json(os.path.join(folder, "training.json")) or {})
     for kind in BASELINES:
-        out.update(_load(os.path.join(folder, f"training-{kind}.json")) or {})
+        out.update(read_json(os.path.join(folder, f"training-{kind}.json")) or {})
     return out
 
 
@@ -88,11 +82,11 @@ def choices(opts, task: str, model: str = "r2diff") -> dict:
     K', n and the retrieval rule, each with what it was chosen from (absent where the suite did not choose it)."""
     folder = os.path.join(opts.out, task, choices_folder(model))
     out = {}
-    if correction := _load(os.path.join(folder, "choose-correction.json")):
+    if correction := read_json(os.path.join(folder, "choose-correction.json")):
         out["correction_terms"] = correction["chosen"]
-    if n := _load(os.path.join(folder, "choose-n.json")):
+    if n := read_json(os.path.join(folder, "choose-n.json")):
         out["start_step"] = n["chosen"]
-    if retrieval := _load(os.path.join(folder, "choose-retrieval.json")):  # it records the file's K' and n as well
+    if retrieval := read_json(os.path.join(folder, "choose-retrieval.json")):  # it records the file's K' and n as well
         out.setdefault("correction_terms", retrieval["correction_terms"])
         out.setdefault("start_step", retrieval["start_step"])
         out["retrieval"] = retrieval["chosen"]
@@ -160,10 +154,10 @@ def demonstration_results(opts) -> dict:
             if e == opts.train_episodes:
                 found = {m: full[m] for m in (*DEMONSTRATION_METHODS, opts.demonstration_baseline) if m and m in full}
             else:
-                found = {m: _counts(r) for m, r in ((_load(os.path.join(folder, f"demonstrations-{e}.json")) or {})
+                found = {m: _counts(r) for m, r in ((read_json(os.path.join(folder, f"demonstrations-{e}.json")) or {})
                                                     .get("methods", {})).items()}
                 kind = opts.demonstration_baseline
-                if kind and (b := _load(os.path.join(folder, f"demonstrations-{e}-{kind}.json"))):
+                if kind and (b := read_json(os.path.join(folder, f"demonstrations-{e}-{kind}.json"))):
                     found[kind] = _counts(b["methods"][kind])
             for method, counts in found.items():
                 rows.setdefault(method, {})[str(e)] = {k: counts[k] for k in ("episodes", "successes", "success_rate")}

@@ -75,6 +75,14 @@ def summarise(records: list[dict]) -> dict:
     }
 
 
+def read_json(path: str) -> dict | None:
+    """The JSON object at path, or None where there is no file (a result not written yet)."""
+    if not os.path.isfile(path):
+        return None
+    with open(path) as f:
+        return json.load(f)
+
+
 def write_json_atomic(path: str, obj: dict) -> None:
     """Write obj as JSON through a temporary file, so a kill never leaves a half-written file."""
     tmp = f"{path}.tmp"

@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from r2diff.baselines import KINDS
+from r2diff.evaluation.harness import read_json
 from r2diff.evaluation.methods import METHODS
 from r2diff.evaluation.protocol import (CORRECTION_RULE, REFINEMENT_LOWERS_SHARE, RETRIEVAL_MEAN_NEIGHBOURS,
                                         ROUGHNESS_LIMIT, SCHEDULE_VARIANTS, SUITE_TARGETS, SWEEP_ALPHA_BAR, target_met,
@@ -34,13 +35,6 @@ TABLE_ROWS = [
 EXTRA_RESULTS = (*((f"eval-{kind}.json", f"{kind.replace('-', '_')}_eval_command") for kind in KINDS),
                  ("retrieval-mean.json", "retrieval_mean_eval_command"),
                  ("basic-same-start.json", "basic_same_start_eval_command"))
-
-
-def _load(path: str) -> dict | None:
-    if not os.path.isfile(path):
-        return None
-    with open(path) as f:
-        return json.load(f)
 
 
 def _pct(x: float) -> str:
@@ -69,7 +63,7 @@ def alpha_bar_table(opts) -> dict:
     """Per task: alpha_bar_N by rank, as the finished task recorded it, else from its dataset."""
     out = {}
     for task in opts.tasks:
-        recorded = (_load(os.path.join(opts.out, task, "alpha-bar.json")) or {}).get("by_rank")
+        recorded = (read_json(os.path.join(opts.out, task, "alpha-bar.json")) or {}).get("by_rank")
         data = os.path.join(opts.data_dir, f"{task}.h5")
         if recorded is None and os.path.isfile(data):
             recorded = alpha_bar_of(data, opts.train_episodes)
@@ -160,7 +154,7 @@ class Report:
         return [t for t in self.opts.tasks if t not in self.evals]
 
     def load(self, task: str, name: str) -> dict | None:
-        return _load(os.path.join(self.opts.out, task, name))
+        return read_json(os.path.join(self.opts.out, task, name))
 
     def header(self, *columns: str) -> list[str]:
         """A table's first two lines: the method column, one per finished task, then `columns`."""
@@ -171,12 +165,12 @@ class Report:
 def finished_evaluations(opts) -> tuple[dict, dict]:
     """Each task's eval.json completed by its EXTRA_RESULTS files, and results.json's tasks: each method's figures
     (not its per-episode records) and the commands behind them."""
-    evals = {t: r for t in opts.tasks if (r := _load(os.path.join(opts.out, t, "eval.json")))}
+    evals = {t: r for t in opts.tasks if (r := read_json(os.path.join(opts.out, t, "eval.json")))}
     tasks = {}
     for task, result in evals.items():
         commands = {"eval_command": result.get("command")}
         for name, key in EXTRA_RESULTS:
-            if extra := _load(os.path.join(opts.out, task, name)):
+            if extra := read_json(os.path.join(opts.out, task, name)):
                 result["methods"].update(extra["methods"])
                 if extra.get("command"):
                     commands[key] = extra["command"]
@@ -191,7 +185,7 @@ def write_report(opts, command: str) -> dict:
     os.makedirs(opts.results, exist_ok=True)
     evals, tasks = finished_evaluations(opts)
     present = [m for m, _ in TABLE_ROWS if any(m in r["methods"] for r in evals.values())]
-    checks = {task: c for task in opts.tasks if (c := _load(os.path.join(opts.out, task, "denoise-check.json")))}
+    checks = {task: c for task in opts.tasks if (c := read_json(os.path.join(opts.out, task, "denoise-check.json")))}
     report = Report(opts, evals, present, {"command": command, "tasks": tasks, "sweeps": {}, "alpha_bar_N": {}}, checks)
     lines = []
     for section in SECTIONS:
@@ -535,7 +529,7 @@ def _alpha_bar_N(out: str, task: str, model: str) -> float:
     if os.path.isfile(path):
         return model_file.alpha_bar_N(path)
     for name in ("alpha-bar.json", SWEEP_ALPHA_BAR):
-        recorded = (_load(os.path.join(out, task, name)) or {}).get("models", {})
+        recorded = (read_json(os.path.join(out, task, name)) or {}).get("models", {})
         if model in recorded:
             return recorded[model]
     return float("nan")
