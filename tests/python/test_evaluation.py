@@ -1095,7 +1095,7 @@ def test_comparison_report_averages_with_standard_errors_and_judges_the_targets(
     (tmp_path / "work" / "b-v3" / "training-vinn.json").write_text(json.dumps(  # resumed after CPU time was logged
         {"vinn": {"iterations": 1800, "minutes": 32.0, "plateau": False, "clock": "cpu and wall"}}))
     opts = SuiteOptions(tasks=["a-v3", "b-v3", "c-v3"], out=str(tmp_path / "work"), data_dir="", results=str(tmp_path / "res"),
-                        ddim_steps=0, baseline_minutes=45)
+                        ddim_steps=0, baseline_minutes=45, baselines=("rt1", "dp"))
     summary = write_comparison_report(opts, "r2diff suite --task-set x")
     ret = summary["averages"]["r2diff-ret"]
     assert ret["mean"] == pytest.approx(70.0) and ret["tasks"] == 2
@@ -1113,6 +1113,8 @@ def test_comparison_report_averages_with_standard_errors_and_judges_the_targets(
     assert "| Basic diffusion (ret), R2-Diff's start | 60.0 ± 3.2 | 52.2 | 80 | 40 |" in readme
     assert "Basic diffusion (ret) two ways" not in readme  # the note explains two rows; only one is measured
     assert "**Partial: 2 of 3 tasks finished**" in readme
+    # A baseline the command trains has its row before any task has it; one it does not train has none.
+    assert "| Diffusion-Policy-style | – | 46.0 | – | – |" in readme and "\n| DMO-EBM |" not in readme
     # The cap binds the baselines only: R2-Diff's fixed recipe near the cap's length is not marked stopped by it.
     assert "| 3600 it, 44 min, plateau | – | 900 it, 45 min, not at plateau, stopped by the cap |" in readme
     assert "| b | – | – | 900 it, 40 min of wall clock, plateau | 1800 it, 32 min (partly wall clock), not at plateau |" in readme

@@ -308,7 +308,8 @@ def write_comparison_report(opts, command: str) -> dict:
         lines += [f"**Partial: {len(finished)} of {len(opts.tasks)} tasks finished**; still to run: {', '.join(pending)}. "
                   "The same command resumes them.", ""]
     for title, stem, rows in TABLES:
-        present = tuple(m for m in rows if m in methods)
+        # A baseline the command trains keeps its row before any task has it, so a pending method reads as pending.
+        present = tuple(m for m in rows if m in methods or m in opts.baselines)
         if not present:
             continue
         needs, note = TABLE_NOTES.get(stem, ((), None))
